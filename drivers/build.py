@@ -1,0 +1,163 @@
+"""Build the drivers of a rig from its ``[drivers.NAME]`` tables.
+
+Parsing (:func:`parse_drivers`) checks every value and every message/signal name against the wire
+schema at load time; building (:func:`DriverSpecs.build`) makes fresh driver objects from the
+checked settings, so a gateway, a test and a bench can each have their own.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from .busload import sample_load
+from .config import Section
+from .dac import Dac, DacBank, DacConfig
+from .dispatch import FrameDispatcher
+from .dynamometer import Dynamometer, DynamometerConfig
+from .encoder import Encoder, EncoderConfig
+from .errors import ConfigError, SchemaError
+from .load_cell import LoadCell, LoadCellConfig
+from .node_status import DEFAULT_HEARTBEAT_EVERY, NodeMonitor
+from .pmac import PmacFeed, PmacFeedConfig
+from .schema import SYNC_ID, Schema
+
+#: kind -> (settings class, driver class)
+DRIVER_KINDS = {
+    "encoder": (EncoderConfig, Encoder),
+    "load_cell": (LoadCellConfig, LoadCell),
+    "pmac_feed": (PmacFeedConfig, PmacFeed),
+    "dynamometer": (DynamometerConfig, Dynamometer),
+    "dac": (DacConfig, Dac),
+}
+
+
+@dataclass(frozen=True)
+class DriverSpec:
+    name: str
+    kind: str
+    config: object
+
+
+@dataclass
+class DriverSet:
+    """The live drivers of one rig: inputs fed by the dispatcher, DAC banks producing command frames."""
+
+    schema: Schema
+    inputs: dict
+    dacs: dict
+    banks: tuple
+    nodes: NodeMonitor
+    dispatcher: FrameDispatcher
+
+    def command_frames(self, volts: Mapping[str, float]) -> list[tuple[int, bytes]]:
+        """One frame per DAC message; a channel missing from ``volts`` gets its safe value."""
+        out = []
+        for bank in self.banks:
+            v = [volts.get(d.name, d.safe_code * d.volts_per_code) for d in bank.dacs]
+            out.append((bank.frame_id, bank.encode(v)))
+        return out
+
+    def safe_frames(self) -> list[tuple[int, bytes]]:
+        return [(b.frame_id, b.encode_safe()) for b in self.banks]
+
+    def sync_frame(self, k: int) -> tuple[int, bytes]:
+        return SYNC_ID, self.schema.message("SYNC").encode_raw((k & 0xFF,))
+
+    def stale(self, k: int) -> list[str]:
+        return [n for n, d in self.inputs.items() if d.is_stale(k)]
+
+    def status(self, k: int) -> dict:
+        return {"inputs": {n: d.status(k) for n, d in self.inputs.items()},
+                "outputs": {n: d.status() for n, d in self.dacs.items()},
+                "nodes": self.nodes.status(k),
+                "rejected": self.dispatcher.rejections(),
+                "ignored": dict(self.dispatcher.ignored)}
+
+
+@dataclass(frozen=True)
+class DriverSpecs:
+    """Checked driver settings of one rig."""
+
+    specs: tuple[DriverSpec, ...]
+    heartbeat_every: int = DEFAULT_HEARTBEAT_EVERY
+
+    def build(self, schema: Schema) -> DriverSet:
+        inputs, dacs = {}, {}
+        for s in self.specs:
+            _, cls = DRIVER_KINDS[s.kind]
+            codec = schema.message(s.config.message)
+            obj = cls(s.name, s.config, codec)
+            (dacs if s.kind == "dac" else inputs)[s.name] = obj
+        by_msg: dict[str, list[Dac]] = {}
+        for d in dacs.values():
+            by_msg.setdefault(d.message, []).append(d)
+        banks = tuple(DacBank(schema.message(m), ds) for m, ds in by_msg.items())
+        nodes = NodeMonitor(schema.message("NODE_STATUS"), self.heartbeat_every)
+        dispatcher = FrameDispatcher(schema, [*inputs.values(), nodes])
+        return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher)
+
+    def sample_messages(self, schema: Schema) -> list[str]:
+        """Frames of one sample: SYNC, the command messages, the measurement messages."""
+        cmds = sorted({s.config.message for s in self.specs if s.kind == "dac"})
+        meas = sorted({s.config.message for s in self.specs if s.kind != "dac"})
+        return ["SYNC", *cmds, *meas]
+
+    def measurement_nodes(self, schema: Schema) -> list[str]:
+        """Device nodes that send this rig's measurements (DBC senders), each sending a heartbeat."""
+        nodes = []
+        for s in self.specs:
+            if s.kind != "dac":
+                for n in schema.message(s.config.message).senders:
+                    if n not in nodes:
+                        nodes.append(n)
+        return nodes
+
+    def bus_load(self, schema: Schema, bitrate: int, sample_period_s: float) -> dict:
+        return sample_load(schema, self.sample_messages(schema), len(self.measurement_nodes(schema)),
+                           self.heartbeat_every, bitrate, sample_period_s)
+
+
+def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
+                  heartbeat_every: int = DEFAULT_HEARTBEAT_EVERY) -> DriverSpecs:
+    """Check every ``[drivers.NAME]`` table of ``sec`` and return the settings."""
+    specs = []
+    names = [n for n in sec._data]  # noqa: SLF001 - the table's own keys are the driver names
+    if not names:
+        raise ConfigError(sec.path, "a rig needs at least one driver")
+    for name in names:
+        d = sec.get_section(name)
+        kind = d.get_str("kind", choices=tuple(DRIVER_KINDS))
+        cfg_cls, _ = DRIVER_KINDS[kind]
+        cfg = cfg_cls.from_section(d, sample_period_s)
+        d.finish()
+        _check_binding(d, schema, cfg)
+        specs.append(DriverSpec(name, kind, cfg))
+    sec.finish()
+    # two DAC channels on one signal, or a DAC message with an unbound signal, is a config error
+    by_msg: dict[str, list[str]] = {}
+    for s in specs:
+        if s.kind == "dac":
+            by_msg.setdefault(s.config.message, []).append(s.config.signal)
+    for m, sigs in by_msg.items():
+        want = schema.message(m).signal_names
+        if sorted(sigs) != sorted(want):
+            raise ConfigError(f"{sec.path}", f"DAC message {m} needs exactly one channel per signal {list(want)}, got {sigs}")
+    return DriverSpecs(tuple(specs), heartbeat_every)
+
+
+def _check_binding(d: Section, schema: Schema, cfg) -> None:
+    try:
+        codec = schema.message(cfg.message)
+    except SchemaError as exc:
+        raise ConfigError(d.key("message"), str(exc)) from None
+    sig = getattr(cfg, "signal", None)
+    if sig is not None:
+        try:
+            codec.index(sig)
+        except SchemaError as exc:
+            raise ConfigError(d.key("signal"), str(exc)) from None
+    if isinstance(cfg, PmacFeedConfig) or isinstance(cfg, DynamometerConfig):
+        needs = ("feed_raw", "ram_ref_raw", "extrude", "program_state") if isinstance(cfg, PmacFeedConfig) else ("f_x", "f_y", "f_z")
+        for n in needs:
+            if n not in codec.signal_names:
+                raise ConfigError(d.key("message"), f"{cfg.message} lacks signal {n!r} that a {type(cfg).__name__[:-6]} reads")

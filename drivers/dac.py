@@ -1,0 +1,127 @@
+"""+-10 V DAC: volts -> code, saturation, quantisation, a flag when it clipped.
+
+The code width and volts per code come from the wire schema (the DAC signal's bit length and
+scale: 16 bits, 10/32767 V per code), so the driver and the wire cannot disagree. ``limit_V``
+saturates below the schema's own range where a rig wants a tighter limit.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .config import Section
+from .errors import SchemaError
+from .schema import MessageCodec
+
+#: The DAC range of both rigs, V.
+FULL_SCALE_V = 10.0
+
+
+@dataclass(frozen=True)
+class DacConfig:
+    """``[drivers.NAME]`` with ``kind = "dac"``.
+
+    limit_V: saturation magnitude, V (0 < limit <= the schema's range, 10 V). safe_V: the value
+    applied for a non-finite request, V (inside +-limit_V).
+    """
+
+    message: str
+    signal: str
+    limit_V: float = FULL_SCALE_V
+    safe_V: float = 0.0
+
+    @classmethod
+    def from_section(cls, sec: Section, sample_period_s: float) -> "DacConfig":
+        limit = sec.get_float("limit_V", FULL_SCALE_V, above=0.0, maxval=FULL_SCALE_V)
+        return cls(message=sec.get_str("message"), signal=sec.get_str("signal"), limit_V=limit,
+                   safe_V=sec.get_float("safe_V", 0.0, minval=-limit, maxval=limit))
+
+
+@dataclass(frozen=True)
+class DacOutput:
+    """What one conversion did: the code on the wire and the volts it produces."""
+
+    code: int
+    volts: float
+    clipped: bool
+    invalid: bool
+
+
+class Dac:
+    """One DAC channel. Keeps the last applied code and volts, and counts clips and invalid requests."""
+
+    kind = "dac"
+
+    def __init__(self, name: str, cfg: DacConfig, codec: MessageCodec):
+        spec = codec.signal(cfg.signal)
+        if spec.scale <= 0 or spec.offset != 0:
+            raise SchemaError(f"{codec.name}.{cfg.signal} is not a DAC code (needs offset 0, positive scale)")
+        self.name = name
+        self.cfg = cfg
+        self.message = codec.name
+        self.signal = cfg.signal
+        self.index = codec.index(cfg.signal)
+        self.volts_per_code = float(spec.scale)
+        self.limit_V = min(cfg.limit_V, spec.maximum, -spec.minimum)
+        self._code_hi = min(spec.raw_hi, math.floor(self.limit_V / self.volts_per_code + 1e-9))
+        self._code_lo = max(spec.raw_lo, -self._code_hi)
+        self.safe_code = round(cfg.safe_V / self.volts_per_code)
+        self.code = self.safe_code
+        self.volts = self.code * self.volts_per_code
+        self.clipped = False
+        self.clips = 0
+        self.invalid = 0
+
+    def convert(self, volts: float) -> DacOutput:
+        """Saturate to +-limit_V and quantise to the nearest code; non-finite -> the safe value."""
+        if not (isinstance(volts, (int, float)) and math.isfinite(volts)):
+            self.invalid += 1
+            self.code, self.clipped = self.safe_code, False
+            self.volts = self.code * self.volts_per_code
+            return DacOutput(self.code, self.volts, False, True)
+        code = round(volts / self.volts_per_code)
+        clipped = False
+        if code > self._code_hi:
+            code, clipped = self._code_hi, True
+        elif code < self._code_lo:
+            code, clipped = self._code_lo, True
+        if clipped:
+            self.clips += 1
+        self.code, self.clipped = code, clipped
+        self.volts = code * self.volts_per_code
+        return DacOutput(code, self.volts, clipped, False)
+
+    def status(self) -> dict:
+        return {"kind": self.kind, "message": self.message, "volts": self.volts, "code": self.code,
+                "clipped": self.clipped, "clips": self.clips, "invalid": self.invalid}
+
+
+class DacBank:
+    """The DAC channels that share one command message: volts in, one frame out.
+
+    Every signal of the message must have a channel (a frame always carries all of them).
+    """
+
+    def __init__(self, codec: MessageCodec, dacs: Sequence[Dac]):
+        by_index = {d.index: d for d in dacs}
+        missing = [s for i, s in enumerate(codec.signal_names) if i not in by_index]
+        if missing or len(by_index) != len(dacs):
+            raise SchemaError(f"{codec.name} needs one DAC channel per signal; missing {missing or 'none'}"
+                              f"{'' if len(by_index) == len(dacs) else ', and two channels share a signal'}")
+        self.codec = codec
+        self.frame_id = codec.frame_id
+        self.dacs = tuple(by_index[i] for i in range(len(codec.signal_names)))
+        self.names = tuple(d.name for d in self.dacs)
+
+    def encode(self, volts: Sequence[float]) -> bytes:
+        """Convert each channel (schema order) and pack the codes into one payload."""
+        codes = [d.convert(v).code for d, v in zip(self.dacs, volts, strict=True)]
+        return self.codec.encode_raw(codes)
+
+    def encode_safe(self) -> bytes:
+        return self.codec.encode_raw([d.safe_code for d in self.dacs])
+
+    @property
+    def applied_V(self) -> tuple[float, ...]:
+        return tuple(d.volts for d in self.dacs)

@@ -1,0 +1,99 @@
+"""Quadrature encoder: counts -> mm, 32-bit wrap-around, velocity by differencing."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .base import DEFAULT_STALE_AFTER, InputDriver
+from .config import Section
+from .schema import MessageCodec
+
+#: The table-top CNC's linear resolution (Paper I): 0.1075 um per count, in mm.
+CNC_RESOLUTION_MM = 1.075e-4
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """``[drivers.NAME]`` with ``kind = "encoder"``.
+
+    resolution_mm: travel per count, mm (> 0). invert: count direction opposite to the axis.
+    sample_period_s: the SYNC period used for velocity, s. stale_after_samples: samples without a
+    frame before the driver reports stale.
+    """
+
+    message: str
+    signal: str
+    resolution_mm: float
+    sample_period_s: float = 1e-3
+    invert: bool = False
+    stale_after_samples: int = DEFAULT_STALE_AFTER
+
+    @classmethod
+    def from_section(cls, sec: Section, sample_period_s: float) -> "EncoderConfig":
+        return cls(
+            message=sec.get_str("message"),
+            signal=sec.get_str("signal"),
+            resolution_mm=sec.get_float("resolution_mm", above=0.0, maxval=1.0),
+            sample_period_s=sample_period_s,
+            invert=sec.get_bool("invert", False),
+            stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000),
+        )
+
+
+class Encoder(InputDriver):
+    """Position and velocity of one axis from a wrapping hardware counter.
+
+    The counter is ``bits`` wide (32 on the wire) and wraps; the driver unwraps it, so position is
+    continuous across the wrap as long as fewer than 2**31 counts pass between two frames.
+    ``position_mm`` is relative to counter zero (or to :meth:`home`). ``velocity_mm_s`` is the
+    backward difference over the samples since the previous frame (a missed frame widens the step,
+    it does not double the speed).
+    """
+
+    kind = "encoder"
+
+    def __init__(self, name: str, cfg: EncoderConfig, codec: MessageCodec):
+        super().__init__(name, codec, (cfg.signal,), cfg.stale_after_samples)
+        spec = codec.signal(cfg.signal)
+        self.bits = spec.length
+        self._modulus = 1 << self.bits
+        self._half = 1 << (self.bits - 1)
+        self.cfg = cfg
+        self.resolution_mm = cfg.resolution_mm
+        self._sign = -1 if cfg.invert else 1
+        self._T = cfg.sample_period_s
+        self.counts: int | None = None       # last raw counter value
+        self.unwrapped: int = 0              # counts since counter zero, unwrapped
+        self._home = 0
+        self.position_mm = 0.0
+        self.velocity_mm_s = 0.0
+        self.wraps = 0
+
+    def _update(self, values: list, k: int) -> None:
+        self.update_counts(values[0], k)
+
+    def update_counts(self, counts: int, k: int) -> None:
+        """Take a raw counter value read in sample ``k`` (what :meth:`on_frame` does per frame)."""
+        if self.counts is None:
+            self.unwrapped = counts
+            self.velocity_mm_s = 0.0
+        else:
+            delta = ((counts - self.counts + self._half) % self._modulus) - self._half
+            raw_delta = counts - self.counts
+            if raw_delta != delta:
+                self.wraps += 1
+            self.unwrapped += delta
+            dk = k - self.last_k if self.last_k is not None else 1
+            if dk > 0:
+                self.velocity_mm_s = self._sign * delta * self.resolution_mm / (dk * self._T)
+        self.counts = counts
+        self.position_mm = self._sign * (self.unwrapped - self._home) * self.resolution_mm
+
+    def home(self, position_mm: float = 0.0) -> None:
+        """Make the current position read ``position_mm``."""
+        self._home = self.unwrapped - round(self._sign * position_mm / self.resolution_mm)
+        self.position_mm = self._sign * (self.unwrapped - self._home) * self.resolution_mm
+
+    def status(self, k: int) -> dict:
+        d = super().status(k)
+        d.update(position_mm=self.position_mm, velocity_mm_s=self.velocity_mm_s, counts=self.counts, wraps=self.wraps)
+        return d

@@ -1,0 +1,84 @@
+"""Delta Tau PMAC I/O: the analog feed-rate and ram-velocity references and the start/stop bit.
+
+On the FEF rig the PMAC's analog outputs are read by 12-bit ADCs (as by the PXI-6025E of the
+original set-up): the feed rate unipolar (0..4095 counts for 0..10 V), the ram-velocity reference
+bipolar (-2048..2047 for -10..10 V). The driver turns counts into mm/s with one scale each.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .base import DEFAULT_STALE_AFTER, InputDriver
+from .config import Section
+from .schema import MessageCodec
+
+#: PMAC program states carried in PMAC_FEED.program_state (the DBC's VAL_ table).
+PROGRAM_STATES = ("IDLE", "RUNNING", "DWELL", "DONE", "FAULT")
+#: Default scales: 10 V = 25.4 mm/s table feed (the FEF gantry's maximum), 10 V = 0.5 mm/s ram.
+DEFAULT_FEED_MM_S_PER_COUNT = 25.4 / 4095
+DEFAULT_RAM_REF_MM_S_PER_COUNT = 0.5 / 2047
+
+
+@dataclass(frozen=True)
+class PmacFeedConfig:
+    """``[drivers.NAME]`` with ``kind = "pmac_feed"``.
+
+    feed_mm_s_per_count: table feed rate per ADC count, mm/s. ram_ref_mm_s_per_count: ram-velocity
+    reference per ADC count, mm/s (positive extrudes).
+    """
+
+    message: str = "PMAC_FEED"
+    feed_mm_s_per_count: float = DEFAULT_FEED_MM_S_PER_COUNT
+    ram_ref_mm_s_per_count: float = DEFAULT_RAM_REF_MM_S_PER_COUNT
+    stale_after_samples: int = DEFAULT_STALE_AFTER
+
+    @classmethod
+    def from_section(cls, sec: Section, sample_period_s: float) -> "PmacFeedConfig":
+        return cls(
+            message=sec.get_str("message", "PMAC_FEED"),
+            feed_mm_s_per_count=sec.get_float("feed_mm_s_per_count", DEFAULT_FEED_MM_S_PER_COUNT, above=0.0, maxval=1.0),
+            ram_ref_mm_s_per_count=sec.get_float("ram_ref_mm_s_per_count", DEFAULT_RAM_REF_MM_S_PER_COUNT, above=0.0, maxval=1.0),
+            stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000),
+        )
+
+
+class PmacFeed(InputDriver):
+    """Feed rate (mm/s), ram-velocity reference (mm/s), extrude bit and program state from PMAC_FEED.
+
+    ``feed_saturated`` / ``ram_ref_saturated`` are set when the ADC reads full scale (the true
+    reference may be larger).
+    """
+
+    kind = "pmac_feed"
+
+    def __init__(self, name: str, cfg: PmacFeedConfig, codec: MessageCodec):
+        super().__init__(name, codec, ("feed_raw", "ram_ref_raw", "extrude", "program_state"), cfg.stale_after_samples)
+        self.cfg = cfg
+        f, r = codec.signal("feed_raw"), codec.signal("ram_ref_raw")
+        self._feed_hi = f.raw_hi
+        self._ram_lo, self._ram_hi = r.raw_lo, r.raw_hi
+        self.feed_mm_s = 0.0
+        self.ram_ref_mm_s = 0.0
+        self.extrude = False
+        self.program_state = 0
+        self.feed_saturated = False
+        self.ram_ref_saturated = False
+
+    @property
+    def program_state_name(self) -> str:
+        return PROGRAM_STATES[self.program_state] if 0 <= self.program_state < len(PROGRAM_STATES) else "?"
+
+    def _update(self, values: list, k: int) -> None:
+        feed, ram, extrude, state = values
+        self.feed_mm_s = feed * self.cfg.feed_mm_s_per_count
+        self.ram_ref_mm_s = ram * self.cfg.ram_ref_mm_s_per_count
+        self.extrude = bool(extrude)
+        self.program_state = state
+        self.feed_saturated = feed >= self._feed_hi
+        self.ram_ref_saturated = ram <= self._ram_lo or ram >= self._ram_hi
+
+    def status(self, k: int) -> dict:
+        d = super().status(k)
+        d.update(feed_mm_s=self.feed_mm_s, ram_ref_mm_s=self.ram_ref_mm_s, extrude=self.extrude,
+                 program_state=self.program_state_name)
+        return d

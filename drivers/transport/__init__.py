@@ -1,0 +1,91 @@
+"""Transports: the carrier between the gateway and the device nodes, chosen by the rig file.
+
+``[transport]`` of a rig description::
+
+    carrier = "can"                 # "can" (python-can) or "zmq"
+    interface = "socketcan"         # any python-can interface: socketcan, virtual, udp_multicast, ...
+    channel = "can0"                # interface channel (udp_multicast: the IPv4 multicast group)
+    port = 43113                    # udp_multicast only
+    multicast_interface = "127.0.0.1"  # udp_multicast only: keep the stand-in bus on this host
+    bitrate = 1000000               # bit/s, for bus-load figures (socketcan sets it with `ip link`)
+
+    carrier = "zmq"
+    down = "ipc:///tmp/hil-cnc-down"   # gateway -> nodes
+    up = "ipc:///tmp/hil-cnc-up"       # nodes -> gateway
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from ..config import Section
+from ..errors import ConfigError
+from .base import Frame, Transport
+from .can import CanTransport
+from .zmq import ZmqTransport
+
+CARRIERS = ("can", "zmq")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    carrier: str = "can"
+    interface: str = "virtual"
+    channel: str = "hil"
+    port: int | None = None
+    multicast_interface: str = "127.0.0.1"
+    bitrate: int = 1_000_000
+    down: str = ""
+    up: str = ""
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_section(cls, sec: Section) -> "TransportConfig":
+        carrier = sec.get_str("carrier", "can", choices=CARRIERS)
+        bitrate = sec.get_int("bitrate", 1_000_000, minval=10_000, maxval=8_000_000)
+        if carrier == "can":
+            interface = sec.get_str("interface")
+            channel = sec.get_str("channel")
+            port = sec.get_int("port", None, minval=1024, maxval=65535) if interface == "udp_multicast" else None
+            mif = sec.get_str("multicast_interface", "127.0.0.1") if interface == "udp_multicast" else ""
+            opts = sec.get_any("options", {})
+            if not isinstance(opts, dict):
+                raise ConfigError(sec.key("options"), "expected a table of extra python-can arguments")
+            sec.finish()
+            return cls("can", interface, channel, port, mif, bitrate, options=dict(opts))
+        down = sec.get_str("down")
+        up = sec.get_str("up")
+        for k, v in (("down", down), ("up", up)):
+            if not v.startswith(("ipc://", "tcp://", "inproc://")):
+                raise ConfigError(sec.key(k), f"{v!r} is not a ZeroMQ endpoint; allowed: ipc://PATH, tcp://HOST:PORT, inproc://NAME")
+            if v.startswith("tcp://*") or v.startswith("tcp://0.0.0.0"):
+                raise ConfigError(sec.key(k), f"{v!r} listens on all interfaces; name an address (tcp://127.0.0.1:PORT)")
+        sec.finish()
+        return cls("zmq", bitrate=bitrate, down=down, up=up)
+
+    def with_bus(self, **changes) -> "TransportConfig":
+        return replace(self, **changes)
+
+    def describe(self) -> dict[str, Any]:
+        if self.carrier == "zmq":
+            return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate}
+        d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate}
+        if self.port is not None:
+            d["port"] = self.port
+            d["multicast_interface"] = self.multicast_interface
+        if self.options:
+            d["options"] = dict(self.options)
+        return d
+
+
+def open_transport(cfg: TransportConfig, role: str = "master") -> Transport:
+    """Open the carrier ``cfg`` describes; ``role`` matters for ZeroMQ (master binds, node connects)."""
+    if cfg.carrier == "zmq":
+        return ZmqTransport(cfg.down, cfg.up, role=role)
+    opts = dict(cfg.options)
+    if cfg.port is not None:
+        opts["port"] = cfg.port
+    return CanTransport(cfg.interface, cfg.channel, multicast_interface=cfg.multicast_interface or None, **opts)
+
+
+__all__ = ["Frame", "Transport", "CanTransport", "ZmqTransport", "TransportConfig", "open_transport", "CARRIERS"]

@@ -1,0 +1,102 @@
+"""CAN through python-can: ``socketcan``/``can0`` on a real rig, ``virtual`` or ``udp_multicast`` here.
+
+``udp_multicast`` hands every bus its own frames back. Each :class:`CanTransport` stamps what it
+sends with a private token in ``Message.channel`` (which that interface carries verbatim) and drops
+received frames carrying its own token; on socketcan the token never comes back, so the filter costs
+nothing there.
+
+``udp_multicast`` normally uses the default route (it would leave the host with TTL 1). Rig files
+set ``multicast_interface = "127.0.0.1"`` by default so the stand-in bus stays on this host; set it
+to ``""`` to let the kernel choose (a multi-host test bench).
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import socket
+from typing import Any
+
+import can
+
+from ..errors import TransportError
+from .base import Frame, Transport, check_outgoing
+
+log = logging.getLogger(__name__)
+_tokens = itertools.count()
+
+
+class CanTransport(Transport):
+    """A python-can bus as a :class:`Transport`.
+
+    ``interface`` and ``channel`` are passed to ``can.Bus`` unchanged, with ``options`` as extra
+    keyword arguments (``port`` for udp_multicast, ``bitrate`` where the interface takes one).
+    """
+
+    def __init__(self, interface: str, channel: str, *, multicast_interface: str | None = None,
+                 **options: Any):
+        self.interface = interface
+        self.channel = channel
+        self.description = f"can:{interface}:{channel}" + (f":{options['port']}" if "port" in options else "")
+        self._token = f"hil-{os.getpid()}-{next(_tokens)}"
+        try:
+            self._bus = can.Bus(interface=interface, channel=channel, **options)
+        except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+            raise TransportError(f"cannot open CAN bus {self.description}: {exc}") from exc
+        if interface == "udp_multicast" and multicast_interface:
+            self._pin_multicast(multicast_interface)
+        self._closed = False
+
+    def _pin_multicast(self, address: str) -> None:
+        """Keep udp_multicast traffic on the interface that owns ``address`` (IPv4 only)."""
+        try:
+            sock = self._bus._multicast._socket  # python-can 4.x internals, pinned in pyproject
+            group = socket.inet_aton(self.channel)
+            iface = socket.inet_aton(address)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, group + socket.inet_aton("0.0.0.0"))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group + iface)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
+        except (AttributeError, OSError) as exc:
+            self._bus.shutdown()
+            raise TransportError(
+                f"cannot pin {self.description} to interface {address}: {exc} "
+                "(multicast_interface needs an IPv4 group and python-can 4.x)") from exc
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        check_outgoing(arbitration_id, data)
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+                          channel=self._token, check=False)
+        try:
+            self._bus.send(msg)
+        except can.CanError as exc:
+            raise TransportError(f"send on {self.description} failed: {exc}") from exc
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        while True:
+            try:
+                msg = self._bus.recv(timeout_s)
+            except can.CanOperationError as exc:  # e.g. a datagram that is not a packed frame
+                return Frame(-1, b"", 0.0, False, f"carrier could not unpack a frame: {exc}")
+            if msg is None:
+                return None
+            if msg.channel == self._token:
+                timeout_s = 0.0 if timeout_s is not None else None
+                continue  # our own frame, handed back by udp_multicast
+            data = bytes(msg.data)
+            if msg.is_error_frame:
+                return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id, "CAN error frame")
+            if msg.is_remote_frame:
+                return Frame(msg.arbitration_id, b"", msg.timestamp, msg.is_extended_id,
+                             f"remote (RTR) frame for id 0x{msg.arbitration_id:X} carries no payload")
+            if msg.is_fd or len(data) > 8:
+                return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id,
+                             f"CAN FD frame of {len(data)} bytes on a classic-CAN schema")
+            return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id, None)
+
+    def fileno(self) -> int:
+        return self._bus.fileno()
+
+    def close(self) -> None:
+        if not getattr(self, "_closed", True):
+            self._closed = True
+            self._bus.shutdown()

@@ -1,0 +1,113 @@
+"""ZeroMQ carrier, for device nodes bridged over Ethernet.
+
+A frame travels as a two-part message ``[id, payload]``: ``id`` is the 11-bit arbitration id as a
+4-byte big-endian unsigned integer, ``payload`` the same 0-8 bytes as on CAN.
+
+Topology is a star around the gateway (the *master*): it binds a PUB socket on ``down`` (SYNC and
+commands) and a SUB socket on ``up`` (measurements); every node connects the other way round.
+Endpoints default to ``ipc://`` paths; use ``tcp://127.0.0.1:PORT`` for loopback TCP. PUB/SUB drops
+what is sent before a peer has connected ("slow joiner"): :meth:`ZmqTransport.wait_connected`
+waits for the first peer, and the gateway's SYNC protocol resends until nodes answer.
+"""
+from __future__ import annotations
+
+import struct
+import time
+
+import zmq
+
+from ..errors import TransportError
+from .base import Frame, Transport, check_outgoing
+
+_ID = struct.Struct(">I")
+
+
+class ZmqTransport(Transport):
+    """One side of the ZeroMQ star: ``role`` is ``"master"`` (gateway, binds) or ``"node"`` (connects)."""
+
+    def __init__(self, down: str, up: str, role: str = "master", context: zmq.Context | None = None):
+        if role not in ("master", "node"):
+            raise ValueError(f"role {role!r} is not allowed; allowed: master, node")
+        self.role = role
+        self.description = f"zmq:{role}:{down}|{up}"
+        self._ctx = context or zmq.Context.instance()
+        self._pub = self._ctx.socket(zmq.PUB)
+        self._sub = self._ctx.socket(zmq.SUB)
+        for s in (self._pub, self._sub):
+            s.setsockopt(zmq.LINGER, 0)
+        self._sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self._monitor = self._pub.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_CONNECTED)
+        try:
+            if role == "master":
+                self._pub.bind(down)
+                self._sub.bind(up)
+            else:
+                self._pub.connect(up)
+                self._sub.connect(down)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise TransportError(f"cannot open {self.description}: {exc}") from exc
+        self._poller = zmq.Poller()
+        self._poller.register(self._sub, zmq.POLLIN)
+        self._peers = 0
+        self._closed = False
+
+    def wait_connected(self, timeout_s: float = 2.0) -> bool:
+        """Wait until our PUB socket has at least one peer; True if it has."""
+        deadline = time.monotonic() + timeout_s
+        while self._peers == 0:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._monitor.poll(int(left * 1000)):
+                return False
+            self._monitor.recv_multipart()
+            self._peers += 1
+        # a connected TCP/IPC pipe still needs the subscription to travel back
+        time.sleep(0.05)
+        return True
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        check_outgoing(arbitration_id, data)
+        try:
+            self._pub.send_multipart((_ID.pack(arbitration_id), data), copy=True)
+        except zmq.ZMQError as exc:
+            raise TransportError(f"send on {self.description} failed: {exc}") from exc
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        if timeout_s is None:
+            ms = -1
+        else:
+            ms = int(timeout_s * 1000 + 0.999) if timeout_s > 0 else 0
+        if not self._sub.poll(ms, zmq.POLLIN):
+            return None
+        parts = self._sub.recv_multipart(copy=True)
+        now = time.time()
+        if len(parts) != 2:
+            return Frame(-1, b"".join(parts)[:16], now, False,
+                         f"ZeroMQ message has {len(parts)} parts; a frame is [4-byte id, payload]")
+        head, data = parts
+        if len(head) != 4:
+            return Frame(-1, data, now, False, f"ZeroMQ frame id part has {len(head)} bytes, expected 4")
+        (fid,) = _ID.unpack(head)
+        if fid > 0x7FF:
+            return Frame(fid, data, now, True, f"id 0x{fid:X} is not a standard 11-bit id")
+        if len(data) > 8:
+            return Frame(fid, data, now, False, f"payload of {len(data)} bytes exceeds the classic CAN limit of 8")
+        return Frame(fid, data, now, False, None)
+
+    def send_raw_parts(self, parts: list[bytes]) -> None:
+        """Send arbitrary parts (tests and fault injection only)."""
+        self._pub.send_multipart(parts)
+
+    def close(self) -> None:
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
+        for s in ("_monitor", "_pub", "_sub"):
+            sock = getattr(self, s, None)
+            if sock is not None:
+                if s == "_pub":
+                    try:
+                        sock.disable_monitor()
+                    except zmq.ZMQError:
+                        pass
+                sock.close(0)

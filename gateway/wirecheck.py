@@ -1,0 +1,181 @@
+"""``hil wire``: look at a rig's bus through the drivers, and a two-process self-test of the wire.
+
+``hil wire listen`` decodes what is on a rig's bus (like candump with the DBC, but through the
+drivers, in engineering units) and reports what was rejected and why.
+
+``hil wire selftest`` starts a scripted node in a second process on a private udp_multicast
+group. On every SYNC it answers CNC_ENCODER counts of a known trajectory, and now and then a bad
+frame of each kind (unknown id, wrong length, out-of-range value, a datagram that is no CAN
+frame). The first process decodes through the CNC drivers and checks every position, velocity,
+rejection count and the last good values. It is what ``make demo`` runs until the virtual rigs
+and the gateway exist: it shows the wire end to end, across processes, in about a second.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+
+from drivers.schema import load_schema
+from drivers.transport import TransportConfig, open_transport
+
+#: Samples at which the scripted node injects each kind of bad frame (after its good frame).
+INJECT = {"unknown_id": 17, "bad_length": 29, "out_of_range": 41, "undecodable": 53}
+VEL_COUNTS_PER_SAMPLE = 74              # 7.955 mm/s at 0.1075 um/count and 1 ms: near Paper I's 8 mm/s
+START_COUNTS = 2**31 - 74 * 100         # the x counter wraps past +2**31 at sample 100
+
+
+def expected_counts(k: int) -> tuple[int, int]:
+    x = START_COUNTS + VEL_COUNTS_PER_SAMPLE * k
+    x = ((x + 2**31) % 2**32) - 2**31
+    y = -5_000 - 3 * k
+    return x, y
+
+
+def scripted_node(group: str, port: int, samples: int) -> int:
+    """The node side: answer SYNCs for ``samples`` samples, then exit."""
+    schema = load_schema()
+    cfg = TransportConfig("can", "udp_multicast", group, port, "127.0.0.1")
+    bus = open_transport(cfg, role="node")
+    enc, dyn, sync = schema.message("CNC_ENCODER"), schema.message("DYNAMOMETER"), schema.message("SYNC")
+    answered = 0
+    deadline = time.monotonic() + 30.0
+    raw = None
+    try:
+        print("READY", flush=True)
+        while answered < samples and time.monotonic() < deadline:
+            f = bus.recv(0.5)
+            if f is None or f.error or f.arbitration_id != sync.frame_id:
+                continue
+            (counter,) = sync.decode(f.data)
+            k = answered  # the node's own sample count; counter carries k & 0xFF
+            if counter != (k & 0xFF):
+                print(f"SYNC counter {counter} != {k & 0xFF}", file=sys.stderr)
+            bus.send(enc.frame_id, enc.encode_raw(expected_counts(k)))
+            bus.send(dyn.frame_id, dyn.encode((1.0, -2.0, 0.5)))
+            if k == INJECT["unknown_id"]:
+                bus.send(0x3FF, b"\x00\x01")
+            elif k == INJECT["bad_length"]:
+                bus.send(enc.frame_id, b"\x01\x02\x03")
+            elif k == INJECT["out_of_range"]:
+                bus.send(dyn.frame_id, (30_000).to_bytes(2, "little", signed=True) + bytes(4))  # f_x = 300 N > 250 N
+            elif k == INJECT["undecodable"]:
+                raw = raw or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+                raw.sendto(b"not a packed CAN frame", (group, port))
+            answered += 1
+    finally:
+        bus.close()
+    return 0 if answered == samples else 1
+
+
+def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
+    """Run the two-process wire self-test; returns the figures and ``ok``."""
+    from gateway.config import load_rig
+
+    group = f"239.74.{random.randint(170, 250)}.{random.randint(1, 250)}"
+    port = random.randint(45000, 55000)
+    rig = load_rig("cnc-virtual", [f'transport.channel="{group}"', f"transport.port={port}"])
+    schema = load_schema()
+    ds = rig.drivers.build(schema)
+    bus = open_transport(rig.transport)
+    proc = subprocess.Popen([sys.executable, "-m", "gateway.cli", "wire", "script-node", "--group", group,
+                             "--port", str(port), "--samples", str(samples)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = proc.stdout.readline()
+        if line.strip() != "READY":
+            raise RuntimeError(f"scripted node did not start: {line!r} {proc.stderr.read()}")
+        x, y, forces = ds.inputs["x"], ds.inputs["y"], ds.inputs["forces"]
+        errors = []
+        t0 = time.perf_counter()
+        deadline = time.monotonic() + timeout_s
+        k = 0
+        while k < samples and time.monotonic() < deadline:
+            sid, data = ds.sync_frame(k)
+            bus.send(sid, data)
+            for fid, payload in ds.command_frames({"u_x": 1.0, "u_y": -1.0}):
+                bus.send(fid, payload)
+            # lockstep: wait for this sample's encoder frame (resend SYNC(0) until the node has joined)
+            t_wait = time.monotonic()
+            while x.last_k != k and time.monotonic() < deadline:
+                f = bus.recv(0.05)
+                if f is not None:
+                    ds.dispatcher.dispatch(f, k)
+                elif k == 0 and time.monotonic() - t_wait > 0.2:
+                    bus.send(sid, data)
+                    t_wait = time.monotonic()
+            ds.dispatcher.poll(bus, k)
+            ex, ey = expected_counts(k)
+            if x.counts != ex or y.counts != ey:
+                errors.append(f"sample {k}: counts {x.counts},{y.counts} != {ex},{ey}")
+            k += 1
+        time.sleep(0.05)
+        ds.dispatcher.poll(bus, k - 1)
+        wall = time.perf_counter() - t0
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        bus.close()
+    v_expected = VEL_COUNTS_PER_SAMPLE * 1.075e-4 / 1e-3
+    pos_expected = (START_COUNTS + VEL_COUNTS_PER_SAMPLE * (samples - 1)) * 1.075e-4
+    rej = ds.dispatcher.rejections()
+    want = {"bus": {"unknown_id": 1, "undecodable": 1}, "x": {"bad_length": 1}, "y": {"bad_length": 1},
+            "forces": {"out_of_range": 1}}
+    res = {
+        "samples": k,
+        "wall_s": round(wall, 3),
+        "x_position_mm": round(x.position_mm, 6),
+        "x_position_expected_mm": round(pos_expected, 6),
+        "x_velocity_mm_s": round(x.velocity_mm_s, 6),
+        "x_velocity_expected_mm_s": round(v_expected, 6),
+        "x_wraps": x.wraps,
+        "forces_N": forces.forces_N,
+        "rejected": rej,
+        "rejected_expected": want,
+        "count_mismatches": len(errors),
+        "node_exit": proc.returncode,
+    }
+    res["ok"] = (k == samples and not errors and rej == want and x.wraps == 1 and proc.returncode == 0
+                 and abs(x.position_mm - pos_expected) < 1e-6 and abs(x.velocity_mm_s - v_expected) < 1e-9
+                 and forces.forces_N == (1.0, -2.0, 0.5))
+    if errors:
+        res["first_mismatch"] = errors[0]
+    return res
+
+
+def listen(rig_name: str, overrides, duration_s: float) -> dict:
+    from gateway.config import load_rig
+
+    rig = load_rig(rig_name, overrides)
+    ds = rig.drivers.build(load_schema())
+    bus = open_transport(rig.transport)
+    k = 0
+    sync_id = load_schema().message("SYNC").frame_id
+    frames = 0
+    try:
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            f = bus.recv(0.1)
+            if f is None:
+                continue
+            frames += 1
+            if f.arbitration_id == sync_id and f.error is None and len(f.data) == 1:
+                k += 1  # follow the bus's own sample clock
+                continue
+            ds.dispatcher.dispatch(f, k)
+    finally:
+        bus.close()
+    out = {"rig": rig.name, "transport": rig.transport.describe(), "frames": frames, "syncs": k}
+    out.update(ds.status(k))
+    return out
+
+
+def print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, default=str))
