@@ -89,7 +89,8 @@ class Dac:
         if clipped:
             self.clips += 1
         self.code, self.clipped = code, clipped
-        self.volts = code * self.volts_per_code
+        # code * scale can exceed the limit by float noise (the DBC's 10/32767 is printed rounded)
+        self.volts = min(self.limit_V, max(-self.limit_V, code * self.volts_per_code))
         return DacOutput(code, self.volts, clipped, False)
 
     def status(self) -> dict:

@@ -6,8 +6,10 @@ A frame travels as a two-part message ``[id, payload]``: ``id`` is the 11-bit ar
 Topology is a star around the gateway (the *master*): it binds a PUB socket on ``down`` (SYNC and
 commands) and a SUB socket on ``up`` (measurements); every node connects the other way round.
 Endpoints default to ``ipc://`` paths; use ``tcp://127.0.0.1:PORT`` for loopback TCP. PUB/SUB drops
-what is sent before a peer has connected ("slow joiner"): :meth:`ZmqTransport.wait_connected`
-waits for the first peer, and the gateway's SYNC protocol resends until nodes answer.
+what is sent before a peer's subscription has arrived ("slow joiner"), and libzmq attaches a new
+peer only when the socket is next used. So the publishing side is an XPUB socket, which sees the
+peer's subscription arrive: :meth:`ZmqTransport.poll_ready` (non-blocking) and
+:meth:`ZmqTransport.wait_connected` say when a frame sent now will be delivered.
 """
 from __future__ import annotations
 
@@ -31,12 +33,11 @@ class ZmqTransport(Transport):
         self.role = role
         self.description = f"zmq:{role}:{down}|{up}"
         self._ctx = context or zmq.Context.instance()
-        self._pub = self._ctx.socket(zmq.PUB)
+        self._pub = self._ctx.socket(zmq.XPUB)
         self._sub = self._ctx.socket(zmq.SUB)
         for s in (self._pub, self._sub):
             s.setsockopt(zmq.LINGER, 0)
         self._sub.setsockopt(zmq.SUBSCRIBE, b"")
-        self._monitor = self._pub.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_CONNECTED)
         try:
             if role == "master":
                 self._pub.bind(down)
@@ -52,17 +53,27 @@ class ZmqTransport(Transport):
         self._peers = 0
         self._closed = False
 
+    def poll_ready(self) -> bool:
+        """Non-blocking: True once a peer has subscribed to what we publish.
+
+        Also lets our own SUB socket attach new peers, so the far side becomes ready too.
+        """
+        self._sub.getsockopt(zmq.EVENTS)  # process pending commands: attach pipes, send subscription
+        while self._pub.poll(0, zmq.POLLIN):
+            msg = self._pub.recv()
+            if msg[:1] == b"\x01":
+                self._peers += 1
+            elif msg[:1] == b"\x00":
+                self._peers = max(0, self._peers - 1)
+        return self._peers > 0
+
     def wait_connected(self, timeout_s: float = 2.0) -> bool:
-        """Wait until our PUB socket has at least one peer; True if it has."""
+        """Wait until a peer has subscribed to what we publish; True if one has."""
         deadline = time.monotonic() + timeout_s
-        while self._peers == 0:
-            left = deadline - time.monotonic()
-            if left <= 0 or not self._monitor.poll(int(left * 1000)):
+        while not self.poll_ready():
+            if time.monotonic() >= deadline:
                 return False
-            self._monitor.recv_multipart()
-            self._peers += 1
-        # a connected TCP/IPC pipe still needs the subscription to travel back
-        time.sleep(0.05)
+            time.sleep(0.002)
         return True
 
     def send(self, arbitration_id: int, data: bytes) -> None:
@@ -102,12 +113,7 @@ class ZmqTransport(Transport):
         if getattr(self, "_closed", False):
             return
         self._closed = True
-        for s in ("_monitor", "_pub", "_sub"):
+        for s in ("_pub", "_sub"):
             sock = getattr(self, s, None)
             if sock is not None:
-                if s == "_pub":
-                    try:
-                        sock.disable_monitor()
-                    except zmq.ZMQError:
-                        pass
                 sock.close(0)

@@ -1,0 +1,36 @@
+import itertools
+import os
+import random
+
+import pytest
+
+from drivers.schema import load_schema
+
+_ports = itertools.count(random.Random(os.getpid()).randint(20000, 40000))
+
+
+@pytest.fixture(scope="session")
+def schema():
+    return load_schema()
+
+
+@pytest.fixture
+def mcast():
+    """A private udp_multicast group and port for one test (runs must not hear each other)."""
+    port = next(_ports)
+    group = f"239.74.{(port >> 8) & 0xFF}.{port & 0xFF or 1}"
+    return group, port
+
+
+@pytest.fixture
+def zmq_endpoints(tmp_path):
+    return f"ipc://{tmp_path}/down", f"ipc://{tmp_path}/up"
+
+
+def random_values(codec, rng):
+    """Random physical values inside every signal's range, exactly representable on the wire."""
+    out = []
+    for s in codec.signals:
+        raw = rng.randint(s.raw_lo, s.raw_hi)
+        out.append(raw if s.is_integer else raw * s.scale + s.offset)
+    return out

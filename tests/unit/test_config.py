@@ -1,0 +1,71 @@
+import pytest
+
+from drivers.errors import ConfigError
+from gateway.config import list_rigs, load_rig, parse_override
+
+
+def test_builtin_rigs_load():
+    assert {"cnc-virtual", "cnc-socketcan", "fef-virtual", "fef-socketcan"} <= set(list_rigs())
+    r = load_rig("cnc-virtual")
+    assert r.machine == "cnc" and r.sample_period_s == 1e-3
+    assert r.transport.interface == "udp_multicast" and r.transport.multicast_interface == "127.0.0.1"
+    assert load_rig("cnc-socketcan").transport.describe() == {
+        "carrier": "can", "interface": "socketcan", "channel": "can0", "bitrate": 1_000_000}
+
+
+@pytest.mark.parametrize("machine", ["cnc", "fef"])
+def test_virtual_and_socketcan_rigs_differ_only_in_transport(machine):
+    v, s = load_rig(f"{machine}-virtual").data, load_rig(f"{machine}-socketcan").data
+    strip = lambda d: {k: val for k, val in d.items() if k not in ("transport",)}  # noqa: E731
+    sv, ss = strip(v), strip(s)
+    sv["rig"] = {k: x for k, x in sv["rig"].items() if k not in ("name", "description")}
+    ss["rig"] = {k: x for k, x in ss["rig"].items() if k not in ("name", "description")}
+    assert sv == ss
+    assert v["transport"] != s["transport"]
+
+
+def test_set_overrides_a_value():
+    r = load_rig("cnc-virtual", ["drivers.x.resolution_mm=2e-4", 'transport.channel="239.1.2.3"'])
+    assert r.drivers.specs[0].config.resolution_mm == 2e-4
+    assert r.transport.channel == "239.1.2.3"
+
+
+@pytest.mark.parametrize("override,key,words", [
+    ("drivers.x.resolution_mm=-1", "drivers.x.resolution_mm", "greater than 0"),
+    ("drivers.x.resolutoin_mm=1e-4", "drivers.x.resolutoin_mm", "unknown key"),
+    ("drivers.u_x.limit_V=12", "drivers.u_x.limit_V", "above the maximum 10.0"),
+    ("drivers.x.signal=z_counts", "drivers.x.signal", "x_counts, y_counts"),
+    ("drivers.x.kind=encodr", "drivers.x.kind", "allowed: encoder"),
+    ("drivers.zz.kind=encoder", "drivers.zz", "no such table"),
+    ("transport.port=80", "transport.port", "below the minimum 1024"),
+    ("rig.machine=lathe", "rig.machine", "allowed: cnc, fef"),
+    ("drivers.force.gain_N_per_count=0", "drivers.force.gain_N_per_count", "must not be 0"),
+])
+def test_bad_values_are_refused_naming_the_key_and_range(override, key, words):
+    rig = "fef-virtual" if "force" in override else "cnc-virtual"
+    with pytest.raises(ConfigError) as e:
+        load_rig(rig, [override])
+    assert e.value.key.startswith(key), str(e.value)
+    assert words in str(e.value)
+
+
+def test_override_syntax():
+    assert parse_override("a.b=3") == (["a", "b"], 3)
+    assert parse_override("a.b=can1") == (["a", "b"], "can1")
+    assert parse_override("a.b=true") == (["a", "b"], True)
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_override("a.b")
+
+
+def test_unknown_rig_lists_the_builtin_ones():
+    with pytest.raises(ConfigError, match="cnc-virtual"):
+        load_rig("cnc-virtul")
+
+
+def test_dac_message_needs_every_channel(tmp_path):
+    text = (load_rig("cnc-virtual").source and open(load_rig("cnc-virtual").source).read())
+    text = text.split("[drivers.u_y]")[0]
+    p = tmp_path / "rig.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match="one channel per signal"):
+        load_rig(p)

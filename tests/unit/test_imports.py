@@ -1,0 +1,54 @@
+"""The import rules of DESIGN.md: controllers never import drivers or virtual_hw (and the rest)."""
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+#: package -> top-level project packages it must not import
+FORBIDDEN = {
+    "controllers": {"drivers", "virtual_hw"},
+    "drivers": {"gateway", "controllers", "virtual_hw"},
+    "virtual_hw": {"gateway", "controllers"},
+    "gateway": {"controllers", "virtual_hw"},
+}
+
+
+def imported_packages(source: str) -> set[str]:
+    tops = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            tops |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            tops.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) in ("import_module", "__import__"):
+            if node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str):
+                tops.add(node.args[0].value.split(".")[0])
+    return tops
+
+
+def violations(package: str) -> list[str]:
+    bad = []
+    for p in sorted((ROOT / package).rglob("*.py")):
+        hit = imported_packages(p.read_text()) & FORBIDDEN[package]
+        if hit:
+            bad.append(f"{p.relative_to(ROOT)} imports {', '.join(sorted(hit))}")
+    return bad
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN))
+def test_package_respects_the_import_rules(package):
+    assert (ROOT / package / "__init__.py").exists()
+    assert violations(package) == []
+
+
+@pytest.mark.parametrize("src", ["import drivers", "from drivers.encoder import Encoder", "import virtual_hw.cnc as c",
+                                 "from virtual_hw import cnc", "importlib.import_module('drivers.dac')",
+                                 "def f():\n    import drivers.schema\n"])
+def test_the_checker_catches_every_spelling(src):
+    assert imported_packages(src) & FORBIDDEN["controllers"]
+
+
+def test_the_checker_accepts_the_allowed_imports():
+    assert not imported_packages("import numpy\nfrom gateway.protocol import Sample\nfrom . import x\n") & FORBIDDEN["controllers"]

@@ -1,0 +1,129 @@
+import random
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from drivers.transport import CanTransport, TransportConfig, ZmqTransport, open_transport
+from tests.conftest import random_values
+
+
+def _recv(t, timeout=2.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        f = t.recv(0.05)
+        if f is not None:
+            return f
+    return None
+
+
+def _roundtrip_all(schema, tx, rx):
+    rng = random.Random(7)
+    for codec in schema.messages:
+        for _ in range(3):
+            values = random_values(codec, rng)
+            tx.send(codec.frame_id, codec.encode(values))
+            f = _recv(rx)
+            assert f is not None, f"{codec.name} not received on {rx}"
+            assert f.error is None and f.arbitration_id == codec.frame_id
+            got = schema.decode(f.arbitration_id, f.data)[1]
+            assert got == pytest.approx(tuple(values)), codec.name
+
+
+def test_every_message_round_trips_on_python_can_virtual(schema):
+    a = CanTransport("virtual", "hil-test-rt")
+    b = CanTransport("virtual", "hil-test-rt")
+    with a, b:
+        _roundtrip_all(schema, a, b)
+        assert a.recv(0.0) is None                         # virtual does not echo our own frames
+
+
+def test_every_message_round_trips_on_udp_multicast(schema, mcast):
+    group, port = mcast
+    cfg = TransportConfig("can", "udp_multicast", group, port, "127.0.0.1")
+    with open_transport(cfg) as a, open_transport(cfg) as b:
+        _roundtrip_all(schema, a, b)
+        time.sleep(0.05)
+        assert a.recv(0.05) is None                        # own frames handed back are filtered
+
+
+def wait_both(a, b, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if a.poll_ready() & b.poll_ready():
+            return True
+        time.sleep(0.002)
+    return False
+
+
+def test_every_message_round_trips_on_zeromq(schema, zmq_endpoints):
+    down, up = zmq_endpoints
+    with ZmqTransport(down, up, "master") as gw, ZmqTransport(down, up, "node") as node:
+        assert wait_both(gw, node)
+        _roundtrip_all(schema, gw, node)                   # gateway -> node
+        _roundtrip_all(schema, node, gw)                   # node -> gateway
+
+
+def test_send_refuses_what_classic_can_cannot_carry():
+    with CanTransport("virtual", "hil-test-limits") as t:
+        with pytest.raises(ValueError, match="11-bit"):
+            t.send(0x800, b"")
+        with pytest.raises(ValueError, match="8"):
+            t.send(0x100, bytes(9))
+
+
+def test_zeromq_endpoints_are_checked_at_load():
+    from drivers.config import Section
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match="all interfaces"):
+        TransportConfig.from_section(Section({"carrier": "zmq", "down": "tcp://*:5555", "up": "ipc:///tmp/x"}, "transport"))
+    with pytest.raises(ConfigError, match="transport.up"):
+        TransportConfig.from_section(Section({"carrier": "zmq", "down": "ipc:///tmp/a", "up": "http://x"}, "transport"))
+
+
+def test_bad_transport_is_a_transport_error():
+    from drivers.errors import TransportError
+    with pytest.raises(TransportError, match="no_such_interface"):
+        CanTransport("no_such_interface", "x")
+
+
+SENDER = textwrap.dedent('''
+    import sys, time
+    from drivers.schema import load_schema
+    from drivers.transport import TransportConfig, open_transport
+    group, port = sys.argv[1], int(sys.argv[2])
+    s = load_schema()
+    t = open_transport(TransportConfig("can", "udp_multicast", group, port, "127.0.0.1"))
+    enc = s.message("CNC_ENCODER")
+    print("READY", flush=True)
+    sys.stdin.readline()                          # wait until the receiver listens
+    for k in range(20):
+        t.send(enc.frame_id, enc.encode((1000 * k - 2**31, -7 * k)))
+        time.sleep(0.002)
+    t.close()
+''')
+
+
+def test_a_frame_sent_by_another_process_over_udp_multicast_is_decoded(schema, mcast):
+    group, port = mcast
+    rx = open_transport(TransportConfig("can", "udp_multicast", group, port, "127.0.0.1"))
+    p = subprocess.Popen([sys.executable, "-c", SENDER, group, str(port)], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "READY"
+        p.stdin.write("go\n")
+        p.stdin.flush()
+        got = []
+        end = time.monotonic() + 5
+        while len(got) < 20 and time.monotonic() < end:
+            f = rx.recv(0.1)
+            if f is not None:
+                got.append(schema.decode(f.arbitration_id, f.data)[1])
+        assert got == [(1000 * k - 2**31, -7 * k) for k in range(20)]
+        assert p.wait(5) == 0
+    finally:
+        rx.close()
+        if p.poll() is None:
+            p.kill()
