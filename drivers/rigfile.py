@@ -1,0 +1,107 @@
+"""Reading rig descriptions: the TOML file, ``--set`` overrides, and the tables every side shares.
+
+A rig file is read by two programs: the gateway (``[rig]``, ``[transport]``, ``[drivers.*]``) and,
+for a virtual rig, the virtual device process (``[rig]``, ``[transport]``, ``[devices.*]``, and the
+encoder resolutions of ``[drivers.*]``, which state the encoders once for both). This module holds
+what both need, so neither imports the other.
+"""
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import Section
+from .errors import ConfigError
+from .transport import TransportConfig
+
+#: The built-in rigs ship in the gateway package (``gateway/rigs/*.toml``); located by path so that
+#: drivers and virtual_hw can read them without importing the gateway.
+BUILTIN_RIGS_DIR = Path(__file__).resolve().parent.parent / "gateway" / "rigs"
+MACHINES = ("cnc", "fef")
+
+
+@dataclass(frozen=True)
+class RigHeader:
+    """``[rig]`` and ``[transport]``: what every reader of a rig file needs."""
+
+    name: str
+    machine: str
+    description: str
+    sample_period_s: float
+    heartbeat_every: int
+    transport: TransportConfig
+    source: str
+
+
+def list_rigs() -> list[str]:
+    return sorted(p.stem for p in BUILTIN_RIGS_DIR.glob("*.toml"))
+
+
+def rig_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError("rig", f"rig file {p} does not exist")
+        return p
+    cand = BUILTIN_RIGS_DIR / f"{name_or_path}.toml"
+    if not cand.is_file():
+        raise ConfigError("rig", f"no rig named {name_or_path!r}; built-in rigs: {', '.join(list_rigs())} (or give a path to a .toml file)")
+    return cand
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"a.b.c=value"`` -> (["a", "b", "c"], value); value read as TOML, else as a plain string."""
+    if "=" not in text:
+        raise ConfigError("--set", f"{text!r} is not KEY=VALUE (for example drivers.x.resolution_mm=1e-4)")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError("--set", f"{text!r}: the key must be dotted names, for example transport.channel=can1")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    """Apply ``--set`` overrides to a copy of ``data``. The tables on the path must exist."""
+    out = copy.deepcopy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = out
+        for i, part in enumerate(path[:-1]):
+            nxt = node.get(part)
+            if not isinstance(nxt, dict):
+                have = ", ".join(k for k, v in node.items() if isinstance(v, dict)) or "(none)"
+                raise ConfigError(".".join(path[: i + 1]), f"no such table in the rig (--set {text}); tables here: {have}")
+            node = nxt
+        node[path[-1]] = value
+    return out
+
+
+def read_rig_data(name_or_path: str | Path, overrides: Sequence[str] = ()) -> tuple[dict, str]:
+    """The rig file as a dict with the overrides applied, and its path."""
+    path = rig_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"is not valid TOML: {exc}") from None
+    return apply_overrides(data, overrides), str(path)
+
+
+def parse_header(top: Section, source: str) -> RigHeader:
+    """Read ``[rig]`` and ``[transport]`` from the top-level section (marks them used)."""
+    rig = top.get_section("rig")
+    name = rig.get_str("name")
+    machine = rig.get_str("machine", choices=MACHINES)
+    description = rig.get_str("description", "")
+    period = rig.get_float("sample_period_s", 1e-3, minval=1e-4, maxval=0.1)
+    heartbeat = rig.get_int("heartbeat_every_samples", 10, minval=1, maxval=10_000)
+    rig.finish()
+    transport = TransportConfig.from_section(top.get_section("transport"))
+    return RigHeader(name, machine, description, period, heartbeat, transport, source)

@@ -1,0 +1,123 @@
+"""The virtual table-top CNC: two feed-drive axes (Paper I), encoders, DAC, optional milling (Paper II).
+
+Nodes: ``CNC_ENC`` (node 1: both encoder counters and the two-channel DAC) and ``CNC_DYN``
+(node 2: the dynamometer, present when milling is enabled).
+"""
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+
+from drivers.config import Section
+from drivers.schema import Schema
+
+from .axis import FeedDriveAxis, FrictionParams
+from .milling import MillingParams, MillingProcess
+
+#: Paper I identification of the table-top CNC.
+PAPER1_AXES = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
+DAC_LIMIT_V = 10.0
+DYN_RANGE_N = 250.0
+
+
+@dataclass(frozen=True)
+class CncParams:
+    tau_x_s: float = PAPER1_AXES["tau_x_s"]
+    tau_y_s: float = PAPER1_AXES["tau_y_s"]
+    K_x: float = PAPER1_AXES["K_x"]
+    K_y: float = PAPER1_AXES["K_y"]
+    friction: FrictionParams = field(default_factory=FrictionParams)
+    substeps: int = 2
+    x0_mm: float = 0.0
+    y0_mm: float = 0.0
+    encoder_noise_counts: float = 0.0     # off: the encoder is digital
+    seed: int = 1
+    resolution_x_mm: float = 1.075e-4     # from the rig's encoder driver tables
+    resolution_y_mm: float = 1.075e-4
+    milling: MillingParams = field(default_factory=MillingParams)
+
+    @classmethod
+    def from_section(cls, sec: Section, milling: Section, resolution_x_mm: float, resolution_y_mm: float) -> "CncParams":
+        d = cls()
+        out = cls(
+            tau_x_s=sec.get_float("tau_x_s", d.tau_x_s, above=0.0, maxval=10.0),
+            tau_y_s=sec.get_float("tau_y_s", d.tau_y_s, above=0.0, maxval=10.0),
+            K_x=sec.get_float("K_x", d.K_x, above=0.0, maxval=1000.0),
+            K_y=sec.get_float("K_y", d.K_y, above=0.0, maxval=1000.0),
+            friction=FrictionParams.from_section(sec.get_section("friction", {})),
+            substeps=sec.get_int("substeps", d.substeps, minval=1, maxval=100),
+            x0_mm=sec.get_float("x0_mm", 0.0, minval=-1e4, maxval=1e4),
+            y0_mm=sec.get_float("y0_mm", 0.0, minval=-1e4, maxval=1e4),
+            encoder_noise_counts=sec.get_float("encoder_noise_counts", 0.0, minval=0.0, maxval=1e6),
+            seed=sec.get_int("seed", 1, minval=0),
+            resolution_x_mm=resolution_x_mm,
+            resolution_y_mm=resolution_y_mm,
+            milling=MillingParams.from_section(milling),
+        )
+        sec.finish()
+        return out
+
+
+class VirtualCnc:
+    machine = "cnc"
+    command_messages = ("CNC_DAC",)
+
+    def __init__(self, p: CncParams, schema: Schema, period_s: float = 1e-3):
+        self.p = p
+        self.T = period_s
+        self.x = FeedDriveAxis(p.tau_x_s, p.K_x, period_s, p.friction, p.substeps, p.x0_mm)
+        self.y = FeedDriveAxis(p.tau_y_s, p.K_y, period_s, p.friction, p.substeps, p.y0_mm)
+        self.u = [0.0, 0.0]                      # held DAC voltages, V
+        self.t_s = 0.0
+        self.milling = MillingProcess(p.milling) if p.milling.enabled else None
+        self.node_names = ("CNC_ENC", "CNC_DYN") if self.milling else ("CNC_ENC",)
+        self._enc = schema.message("CNC_ENCODER")
+        self._dyn = schema.message("DYNAMOMETER")
+        self._rx, self._ry = p.resolution_x_mm, p.resolution_y_mm
+        self._noise = random.Random(p.seed)
+        self.forces_N = (0.0, 0.0, 0.0)
+
+    # node side ----------------------------------------------------------------
+    def apply_command(self, message: str, values: tuple) -> None:
+        ux, uy = values
+        # the DAC saturates at +-10 V (the wire's range is the same; kept explicit here)
+        self.u[0] = min(DAC_LIMIT_V, max(-DAC_LIMIT_V, ux))
+        self.u[1] = min(DAC_LIMIT_V, max(-DAC_LIMIT_V, uy))
+
+    def step(self) -> None:
+        self.x.step(self.u[0])
+        self.y.step(self.u[1])
+        self.t_s += self.T
+
+    def counts(self) -> tuple[int, int]:
+        cx = math.floor(self.x.x_mm / self._rx)
+        cy = math.floor(self.y.x_mm / self._ry)
+        n = self.p.encoder_noise_counts
+        if n > 0:
+            cx += round(self._noise.gauss(0.0, n))
+            cy += round(self._noise.gauss(0.0, n))
+        return _wrap32(cx), _wrap32(cy)
+
+    def measurements(self) -> list[tuple[int, bytes]]:
+        out = [(self._enc.frame_id, self._enc.encode_raw(self.counts()))]
+        if self.milling is not None:
+            fx, fy, fz = self.milling.forces(self.t_s, self.x.v_mm_s, self.y.v_mm_s)
+            n = self.p.milling.noise_N
+            if n > 0:
+                fx += self._noise.gauss(0.0, n)
+                fy += self._noise.gauss(0.0, n)
+                fz += self._noise.gauss(0.0, n)
+            self.forces_N = (fx, fy, fz)
+            out.append((self._dyn.frame_id, self._dyn.encode_raw(tuple(
+                max(-25000, min(25000, round(f * 100.0))) for f in self.forces_N))))
+        return out
+
+    def status(self) -> dict:
+        return {"t_s": self.t_s, "x_mm": self.x.x_mm, "y_mm": self.y.x_mm, "vx_mm_s": self.x.v_mm_s,
+                "vy_mm_s": self.y.v_mm_s, "u_V": list(self.u), "forces_N": list(self.forces_N),
+                "breakaways": self.x.breakaways + self.y.breakaways}
+
+
+def _wrap32(c: int) -> int:
+    return ((c + 2**31) % 2**32) - 2**31

@@ -1,0 +1,87 @@
+"""Rig descriptions as the virtual devices read them: ``[rig]``, ``[transport]``, ``[devices.*]``.
+
+The sensor scales (encoder resolution, load-cell gain and offset, PMAC analog scales) are read from
+the rig's ``[drivers.*]`` tables: a rig states its instruments once, and the virtual device then
+produces exactly the counts the real one would for the gateway's drivers.
+
+``[devices.cnc]`` (+ ``.friction``), ``[devices.milling]``, ``[devices.fef]`` (+ ``.friction``,
+``.bubbles``) and ``[devices.pmac]``: every key is optional and range-checked; the defaults are in
+:mod:`virtual_hw.cnc`, :mod:`virtual_hw.milling`, :mod:`virtual_hw.extruder`, :mod:`virtual_hw.pmac`.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from drivers.build import DriverSpecs, parse_drivers
+from drivers.config import Section
+from drivers.errors import ConfigError
+from drivers.rigfile import RigHeader, parse_header, read_rig_data
+from drivers.schema import Schema, load_schema
+
+from .cnc import CncParams, VirtualCnc
+from .extruder import ExtruderParams
+from .fef import FefScales, VirtualFef
+from .pmac import DashProgram
+
+
+@dataclass(frozen=True)
+class VirtualRigConfig:
+    header: RigHeader
+    drivers: DriverSpecs
+    cnc: CncParams | None = None
+    fef: ExtruderParams | None = None
+    pmac: DashProgram | None = None
+    scales: FefScales | None = None
+
+    def build(self, schema: Schema | None = None):
+        schema = schema or load_schema()
+        T = self.header.sample_period_s
+        if self.header.machine == "cnc":
+            return VirtualCnc(self.cnc, schema, T)
+        return VirtualFef(self.fef, self.pmac, self.scales, schema, T)
+
+    def describe(self) -> dict:
+        d = {"machine": self.header.machine, "sample_period_s": self.header.sample_period_s}
+        for k in ("cnc", "fef", "pmac", "scales"):
+            v = getattr(self, k)
+            if v is not None:
+                d[k] = asdict(v)
+        return d
+
+
+def _driver(specs: DriverSpecs, kind: str, message: str, signal: str | None = None):
+    for s in specs.specs:
+        if s.kind == kind and s.config.message == message and (signal is None or getattr(s.config, "signal", None) == signal):
+            return s.config
+    raise ConfigError("drivers", f"a virtual rig needs a {kind} driver on {message}{'.' + signal if signal else ''} for its scale")
+
+
+def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), machine: str | None = None,
+                     schema: Schema | None = None) -> VirtualRigConfig:
+    data, source = read_rig_data(name_or_path, overrides)
+    schema = schema or load_schema()
+    top = Section(data, "")
+    h = parse_header(top, source)
+    if machine is not None and h.machine != machine:
+        raise ConfigError("rig.machine", f"rig {h.name!r} is a {h.machine} rig, not a {machine} rig")
+    drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every)
+    dev = top.get_section("devices", {})
+    top.finish()
+    if h.machine == "cnc":
+        ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
+        ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
+        cnc = CncParams.from_section(dev.get_section("cnc", {}), dev.get_section("milling", {}),
+                                     ex.resolution_mm, ey.resolution_mm)
+        dev.finish()
+        return VirtualRigConfig(h, drivers, cnc=cnc)
+    ram = _driver(drivers, "encoder", "RAM_ENCODER", "ram_counts")
+    lc = _driver(drivers, "load_cell", "LOAD_CELL")
+    pm = _driver(drivers, "pmac_feed", "PMAC_FEED")
+    fef = ExtruderParams.from_section(dev.get_section("fef", {}))
+    prog = DashProgram.from_section(dev.get_section("pmac", {}))
+    dev.finish()
+    scales = FefScales(ram.resolution_mm, lc.gain_N_per_count, lc.offset_counts, pm.feed_mm_s_per_count,
+                       pm.ram_ref_mm_s_per_count)
+    return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales)

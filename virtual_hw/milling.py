@@ -1,0 +1,127 @@
+"""Micro end-milling forces (Paper II): a mechanistic model on the instantaneous chip load.
+
+The tool (``flutes`` flutes, ``helix_deg`` helix, diameter ``tool_diameter_mm``) slots along the
+path it travels, so the half of the tool facing its direction of travel is in the material. The
+engaged length (the depth of cut ``d``) is split into ``axial_divisions`` slices of height
+``dz = d / N_d``; each flute edge in slice j lags the tool-bottom edge by ``z_j tan(helix) / R``.
+
+For flute i in slice j at angle ``theta`` from the tool's direction of travel (Paper II eq. 6-12):
+
+    f_t   = 60 |v| / (N_s N_f)                 feed per tooth, mm (|v| in mm/s, N_s in rpm)
+    h     = f_t cos(theta)                     chip thickness, mm; sigma = 1 when h > 0 (eq. 10)
+    V     = pi D N_s                           cutting speed, mm/min (as in eq. 19: 2 pi R_t N_s)
+    F_K   = K_K h^(alpha_K) d^(beta_K) V^(gamma_K) * (h dz)     for K in C, T, L  (eq. 6, 9)
+    F_x'  = sum(-F_T cos(theta) + F_C sin(theta)),  F_y' = sum(-F_T sin(theta) - F_C cos(theta)),
+    F_z   = sum(-F_L)                                             (eq. 12)
+
+(x', y') is the frame of the direction of travel; the forces are rotated into machine x, y. They are
+the forces on the tool (Paper II's sign convention), in N. The chip load uses the tool's *actual*
+velocity, so the force follows what the axes do, not what the interpolator asked.
+
+Two readings of the printed text, chosen here and stated:
+- eq. (8) prints ``V = (D_t/2) N_s``; eq. (19) uses ``2 pi R_t N_s``, the cutting speed. We use the latter.
+- eq. (11) prints ``dz^(beta+1)``, which would make the total force scale as ``N_d^-beta`` with the
+  number of slices; eq. (6) and (19) give ``d^beta dz`` (depth of cut to the beta, chip area
+  ``h dz``), which sums to a force independent of ``N_d``. We use eq. (6).
+
+The tool diameter and the number of slices are not given in the paper: 1.0 mm and 10 by default.
+The force does not load the feed drives (as in Paper II's simulation).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.config import Section
+
+#: Paper II cutting coefficients (graphite-epoxy composite, AlTiN-coated 4-flute end mill).
+PAPER2_COEFFS = {
+    "K_C": 1.06e5, "K_T": 3.02e5, "K_L": 2.79e3,
+    "alpha_C": 0.959, "alpha_T": 1.91, "alpha_L": -6.72e-2,
+    "beta_C": 1.05, "beta_T": 1.58, "beta_L": 0.933,
+    "gamma_C": 0.320, "gamma_T": 0.263, "gamma_L": -0.504,
+}
+
+
+@dataclass(frozen=True)
+class MillingParams:
+    enabled: bool = False
+    tool_diameter_mm: float = 1.0
+    flutes: int = 4
+    helix_deg: float = 40.0
+    spindle_rpm: float = 7000.0
+    depth_of_cut_mm: float = 0.5
+    axial_divisions: int = 10
+    noise_N: float = 0.02          # dynamometer noise, N (1 sigma)
+    coefficients: tuple = tuple(sorted(PAPER2_COEFFS.items()))
+
+    @classmethod
+    def from_section(cls, sec: Section) -> "MillingParams":
+        d = cls()
+        out = cls(
+            enabled=sec.get_bool("enabled", d.enabled),
+            tool_diameter_mm=sec.get_float("tool_diameter_mm", d.tool_diameter_mm, above=0.0, maxval=50.0),
+            flutes=sec.get_int("flutes", d.flutes, minval=1, maxval=12),
+            helix_deg=sec.get_float("helix_deg", d.helix_deg, minval=0.0, maxval=60.0),
+            spindle_rpm=sec.get_float("spindle_rpm", d.spindle_rpm, above=0.0, maxval=200_000.0),
+            depth_of_cut_mm=sec.get_float("depth_of_cut_mm", d.depth_of_cut_mm, above=0.0, maxval=20.0),
+            axial_divisions=sec.get_int("axial_divisions", d.axial_divisions, minval=1, maxval=200),
+            noise_N=sec.get_float("noise_N", d.noise_N, minval=0.0, maxval=50.0),
+        )
+        sec.finish()
+        return out
+
+
+class MillingProcess:
+    """Forces on the tool for a tool moving at (vx, vy) mm/s at time t s."""
+
+    def __init__(self, p: MillingParams):
+        self.p = p
+        c = dict(p.coefficients)
+        R = p.tool_diameter_mm / 2.0
+        dz = p.depth_of_cut_mm / p.axial_divisions
+        z = (np.arange(p.axial_divisions) + 0.5) * dz
+        lag = z * math.tan(math.radians(p.helix_deg)) / R
+        flute = 2.0 * math.pi * np.arange(p.flutes) / p.flutes
+        self._base = (flute[:, None] - lag[None, :]).ravel()          # edge angles at t = 0, rad
+        self._omega = 2.0 * math.pi * p.spindle_rpm / 60.0            # rad/s
+        V = math.pi * p.tool_diameter_mm * p.spindle_rpm               # cutting speed, mm/min
+        d = p.depth_of_cut_mm
+        # F_K = k_K * h^(alpha_K + 1), with k_K = K_K d^beta_K V^gamma_K dz
+        self._k = {K: c[f"K_{K}"] * d ** c[f"beta_{K}"] * V ** c[f"gamma_{K}"] * dz for K in "CTL"}
+        self._e = {K: c[f"alpha_{K}"] + 1.0 for K in "CTL"}
+        self._tooth_s = 60.0 / (p.spindle_rpm * p.flutes)             # time per tooth, s
+
+    def feed_per_tooth_mm(self, speed_mm_s: float) -> float:
+        return speed_mm_s * self._tooth_s
+
+    def forces(self, t_s: float, vx: float, vy: float) -> tuple[float, float, float]:
+        """(F_x, F_y, F_z) on the tool, N. No motion, no chip, no force."""
+        speed = math.hypot(vx, vy)
+        if speed < 1e-9:
+            return 0.0, 0.0, 0.0
+        psi = math.atan2(vy, vx)
+        theta = self._base + (self._omega * t_s - psi)
+        c = np.cos(theta)
+        engaged = c > 0.0
+        if not engaged.any():
+            return 0.0, 0.0, 0.0
+        c = c[engaged]
+        s = np.sin(theta[engaged])
+        h = self.feed_per_tooth_mm(speed) * c
+        FC = self._k["C"] * h ** self._e["C"]
+        FT = self._k["T"] * h ** self._e["T"]
+        FL = self._k["L"] * h ** self._e["L"]
+        fx_p = float(np.sum(-FT * c + FC * s))
+        fy_p = float(np.sum(-FT * s - FC * c))
+        fz = float(-np.sum(FL))
+        cp, sp = vx / speed, vy / speed
+        return cp * fx_p - sp * fy_p, sp * fx_p + cp * fy_p, fz
+
+    def max_normal_force_per_rev(self, speed_mm_s: float, psi: float = 0.0, samples: int = 720) -> float:
+        """Largest in-plane force over one spindle revolution at a constant feed (Paper II F_n^max), N."""
+        rev = 60.0 / self.p.spindle_rpm
+        vx, vy = speed_mm_s * math.cos(psi), speed_mm_s * math.sin(psi)
+        return max(math.hypot(*self.forces(rev * i / samples, vx, vy)[:2]) for i in range(samples))

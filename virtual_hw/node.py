@@ -1,0 +1,175 @@
+"""Device nodes: what answers on the bus for a virtual rig.
+
+A :class:`NodeHost` serves one virtual plant (the CNC or the FEF extruder), which may stand for
+several device nodes (each with its own frames and its own ``NODE_STATUS`` heartbeat, as on a real
+bus). The coupled physics of one machine is simulated in one process so that a lockstep run stays
+deterministic; on the wire the nodes are separate.
+
+Per frame received:
+
+- a command frame addressed to the plant (``CNC_DAC``, ``RAM_DAC``) is checked against the schema
+  and held (zero-order hold, as a DAC does) until the next one; a bad one is counted, reported in
+  the next heartbeat as ``BAD_COMMAND``, and the previous command stays;
+- ``SYNC(k)``: the plant advances by exactly one period with the held command (none for the first
+  SYNC), then every node answers with its measurement frames, and the nodes whose heartbeat slot
+  this is send ``NODE_STATUS``. A SYNC counter that skips ahead means SYNCs were lost: the plant
+  advances by the missed periods too (time passed for the real machine) and the nodes report
+  ``SYNC_GAP``;
+- anything else (other nodes' frames) is ignored.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from collections import Counter
+from typing import Protocol
+
+from drivers.dispatch import FrameDispatcher
+from drivers.node_status import ERROR_CODES, NODE_NUMBERS, NODE_STATES
+from drivers.schema import SYNC_ID, Schema
+from drivers.transport.base import Frame, Transport
+
+log = logging.getLogger("virtual_hw.node")
+
+OPERATIONAL = NODE_STATES.index("OPERATIONAL")
+PRE_OPERATIONAL = NODE_STATES.index("PRE_OPERATIONAL")
+ERR_NONE = ERROR_CODES.index("NONE")
+ERR_SYNC_GAP = ERROR_CODES.index("SYNC_GAP")
+ERR_BAD_COMMAND = ERROR_CODES.index("BAD_COMMAND")
+
+
+class Plant(Protocol):
+    machine: str
+    node_names: tuple[str, ...]
+    command_messages: tuple[str, ...]
+
+    def apply_command(self, message: str, values: tuple) -> None: ...
+    def step(self) -> None: ...
+    def measurements(self) -> list[tuple[int, bytes]]: ...
+    def status(self) -> dict: ...
+
+
+class _CommandSink:
+    """Receives one command message for the plant through the dispatcher (schema checks included)."""
+
+    def __init__(self, host: "NodeHost", message: str):
+        self.name = f"cmd:{message}"
+        self.message = message
+        self._host = host
+        self.frames = 0
+
+    def on_frame(self, values: tuple, k: int) -> None:
+        self._host.plant.apply_command(self.message, values)
+        self.frames += 1
+
+    def reject(self, reason: str) -> None:
+        self._host.pending_error = ERR_BAD_COMMAND
+
+
+class NodeHost:
+    def __init__(self, plant: Plant, schema: Schema, heartbeat_every: int = 10):
+        self.plant = plant
+        self.schema = schema
+        self.heartbeat_every = heartbeat_every
+        self.sinks = [_CommandSink(self, m) for m in plant.command_messages]
+        self.dispatcher = FrameDispatcher(schema, self.sinks, logger=log)
+        self._status = schema.message("NODE_STATUS")
+        self._sync = schema.message("SYNC")
+        self.node_numbers = tuple(NODE_NUMBERS[n] for n in plant.node_names)
+        self.k = -1                       # samples answered - 1
+        self.state = PRE_OPERATIONAL
+        self.pending_error = ERR_NONE
+        self.sync_gaps = 0
+        self.missed_syncs = 0
+        self.counts: Counter[str] = Counter()
+
+    def handle(self, frame: Frame) -> list[tuple[int, bytes]]:
+        """Process one received frame; returns the frames to send in answer (in order)."""
+        if frame.error is None and frame.arbitration_id == SYNC_ID and not frame.is_extended_id:
+            try:
+                (counter,) = self._sync.decode(frame.data)
+            except Exception:
+                self.dispatcher.dispatch(frame, max(self.k, 0))
+                return []
+            return self._on_sync(counter)
+        self.dispatcher.dispatch(frame, max(self.k, 0))
+        return []
+
+    def _on_sync(self, counter: int) -> list[tuple[int, bytes]]:
+        if self.k < 0:
+            self.k = 0 if counter == 0 else counter   # join at the bus's sample number (mod 256)
+            self.state = OPERATIONAL
+        else:
+            expected = (self.k + 1) & 0xFF
+            gap = (counter - expected) & 0xFF
+            if gap and gap < 128:                       # SYNCs lost on the way: time went on
+                self.sync_gaps += 1
+                self.missed_syncs += gap
+                self.pending_error = ERR_SYNC_GAP
+                for _ in range(gap):
+                    self.plant.step()
+                self.k += gap
+            elif gap:                                   # a repeated/old SYNC: answer again, no step
+                return self.plant.measurements()
+            self.plant.step()
+            self.k += 1
+        out = self.plant.measurements()
+        slot = self.k % self.heartbeat_every
+        for n in self.node_numbers:
+            if n % self.heartbeat_every == slot:
+                out.append((self._status.frame_id, self._status.encode_raw(
+                    (n, self.state, self.pending_error, self.k & 0xFF))))
+                self.pending_error = ERR_NONE
+        self.counts["syncs"] += 1
+        return out
+
+    def status(self) -> dict:
+        return {"k": self.k, "syncs": self.counts["syncs"], "sync_gaps": self.sync_gaps,
+                "missed_syncs": self.missed_syncs, "rejected": self.dispatcher.rejections(),
+                "plant": self.plant.status()}
+
+    def serve(self, transport: Transport, duration_s: float | None = None, idle_exit_s: float | None = None,
+              max_samples: int | None = None) -> dict:
+        """Answer on ``transport`` until SIGTERM/SIGINT, ``duration_s``, ``idle_exit_s`` without a
+        SYNC after the first, or ``max_samples`` SYNCs. Returns :meth:`status`."""
+        stop = {"flag": False}
+
+        def _stop(*_):
+            stop["flag"] = True
+
+        old = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                old[sig] = signal.signal(sig, _stop)
+            except ValueError:  # not the main thread
+                pass
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        last_sync = None
+        try:
+            while not stop["flag"]:
+                now = time.monotonic()
+                if t_end is not None and now >= t_end:
+                    break
+                if idle_exit_s is not None and last_sync is not None and now - last_sync > idle_exit_s:
+                    break
+                f = transport.recv(0.05)
+                if f is None:
+                    continue
+                is_sync = f.arbitration_id == SYNC_ID and f.error is None
+                try:
+                    out = self.handle(f)
+                except Exception:  # a plant bug must not kill the node silently mid-run
+                    log.exception("node host failed on frame 0x%03X", f.arbitration_id)
+                    self.pending_error = ERROR_CODES.index("INTERNAL")
+                    continue
+                for fid, data in out:
+                    transport.send(fid, data)
+                if is_sync:
+                    last_sync = time.monotonic()
+                    if max_samples is not None and self.counts["syncs"] >= max_samples:
+                        break
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return self.status()

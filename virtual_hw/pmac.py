@@ -1,0 +1,112 @@
+"""A virtual Delta Tau PMAC running a dash-line program (Paper III's test pieces).
+
+For each dash: extrude on with the ram-velocity reference, dwell with the table still while the
+paste starts, move the table at the set feed over the dash length, extrude off, travel to the next
+dash at the travel feed. The program is a fixed schedule of segments, so the table position and
+the signals are exact functions of time (the table follows its feed command exactly: the gantry is
+not simulated).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from drivers.config import Section
+from drivers.pmac import PROGRAM_STATES
+
+IDLE, RUNNING, DWELL, DONE, FAULT = (PROGRAM_STATES.index(s) for s in ("IDLE", "RUNNING", "DWELL", "DONE", "FAULT"))
+
+#: FEF gantry limit, mm/s.
+MAX_TABLE_MM_S = 25.4
+
+
+@dataclass(frozen=True)
+class DashProgram:
+    """Defaults: Paper III's runs: 0.01 mm/s ram, 16.9 mm/s feed, 70 ms dwell (Gypsum)."""
+
+    dashes: int = 3
+    dash_length_mm: float = 20.0
+    feed_mm_s: float = 16.9
+    gap_mm: float = 10.0
+    travel_mm_s: float = 25.4
+    ram_velocity_mm_s: float = 0.01
+    dwell_s: float = 0.07
+    start_delay_s: float = 0.5
+    end_delay_s: float = 0.5
+
+    @classmethod
+    def from_section(cls, sec: Section) -> "DashProgram":
+        d = cls()
+        out = cls(
+            dashes=sec.get_int("dashes", d.dashes, minval=1, maxval=1000),
+            dash_length_mm=sec.get_float("dash_length_mm", d.dash_length_mm, above=0.0, maxval=1000.0),
+            feed_mm_s=sec.get_float("feed_mm_s", d.feed_mm_s, above=0.0, maxval=MAX_TABLE_MM_S),
+            gap_mm=sec.get_float("gap_mm", d.gap_mm, minval=0.0, maxval=1000.0),
+            travel_mm_s=sec.get_float("travel_mm_s", d.travel_mm_s, above=0.0, maxval=MAX_TABLE_MM_S),
+            ram_velocity_mm_s=sec.get_float("ram_velocity_mm_s", d.ram_velocity_mm_s, above=0.0, maxval=3.33),
+            dwell_s=sec.get_float("dwell_s", d.dwell_s, minval=0.0, maxval=60.0),
+            start_delay_s=sec.get_float("start_delay_s", d.start_delay_s, minval=0.0, maxval=3600.0),
+            end_delay_s=sec.get_float("end_delay_s", d.end_delay_s, minval=0.0, maxval=3600.0),
+        )
+        sec.finish()
+        return out
+
+    def segments(self) -> list[tuple[float, float, int, float, bool, float, int]]:
+        """(t_start, t_end, state, feed mm/s, extrude, s_start mm, dash index)."""
+        segs, t, s = [], 0.0, 0.0
+        segs.append((t, t + self.start_delay_s, IDLE, 0.0, False, s, -1))
+        t += self.start_delay_s
+        for i in range(self.dashes):
+            segs.append((t, t + self.dwell_s, DWELL, 0.0, True, s, i))
+            t += self.dwell_s
+            dur = self.dash_length_mm / self.feed_mm_s
+            segs.append((t, t + dur, RUNNING, self.feed_mm_s, True, s, i))
+            t += dur
+            s += self.dash_length_mm
+            if i < self.dashes - 1 and self.gap_mm > 0:
+                dur = self.gap_mm / self.travel_mm_s
+                segs.append((t, t + dur, RUNNING, self.travel_mm_s, False, s, i))
+                t += dur
+                s += self.gap_mm
+        segs.append((t, t + self.end_delay_s, RUNNING, 0.0, False, s, self.dashes - 1))
+        t += self.end_delay_s
+        segs.append((t, float("inf"), DONE, 0.0, False, s, self.dashes - 1))
+        return segs
+
+    @property
+    def duration_s(self) -> float:
+        return self.segments()[-1][0]
+
+
+class VirtualPmac:
+    """The program's signals at the present time; :meth:`advance` moves time on by one period."""
+
+    def __init__(self, program: DashProgram, period_s: float = 1e-3):
+        self.program = program
+        self.T = period_s
+        self._segs = program.segments()
+        self._i = 0
+        self.t_s = 0.0
+        self._update()
+
+    def _update(self) -> None:
+        while self.t_s >= self._segs[self._i][1] - 1e-12:
+            self._i += 1
+        t0, _, self.state, self.feed_mm_s, self.extrude, s0, self.dash = self._segs[self._i]
+        self.s_mm = s0 + self.feed_mm_s * (self.t_s - t0)
+        self.ram_ref_mm_s = self.program.ram_velocity_mm_s if self.extrude else 0.0
+
+    def position_at(self, t_s: float) -> float:
+        """Table position along the program path at time ``t_s``, mm."""
+        i = 0
+        while t_s >= self._segs[i][1]:
+            i += 1
+        t0, _, _, feed, _, s0, _ = self._segs[i]
+        return s0 + feed * (t_s - t0)
+
+    def advance(self) -> None:
+        self.t_s += self.T
+        self._update()
+
+    @property
+    def done(self) -> bool:
+        return self.state == DONE
