@@ -6,6 +6,8 @@
     hil bench codec [--json]          encode+decode cost of one sample's frames
     hil wire selftest [--json]        two-process check of the wire through the drivers
     hil wire listen --rig RIG         decode a rig's bus through its drivers
+    hil virtual cnc|fef --rig RIG     serve a virtual rig's device nodes on its bus
+    hil bench plant [--json]          cost of one period of each virtual plant
 
 Every command that takes ``--rig`` takes ``--set dotted.key=value`` (repeatable).
 Exit codes: 0 success, 1 a check failed, 2 bad usage or configuration.
@@ -15,6 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import subprocess
 import sys
 
 from drivers.errors import DriverError
@@ -47,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     bc = bsub.add_parser("codec", help="encode+decode of one CNC and one FEF sample's frames")
     bc.add_argument("--json", action="store_true")
     bc.add_argument("--samples", type=int, default=5000, help="repetitions (default 5000)")
+    bsub.add_parser("plant", help="us per period of each virtual plant (python -m virtual_hw bench plant)")
+    sub.add_parser("virtual", help="serve a virtual rig: hil virtual cnc|fef --rig RIG (python -m virtual_hw)", add_help=False)
 
     wire = sub.add_parser("wire", help="look at the wire")
     wsub = wire.add_subparsers(dest="wire_cmd", required=True)
@@ -63,7 +69,23 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _handover(argv: list[str]) -> None:
+    """Commands served by another package's entry point. The gateway does not import virtual_hw
+    or controllers (DESIGN.md): it hands the process over to ``python -m PACKAGE`` (same PID, so
+    signals reach the node)."""
+    if argv[:1] == ["virtual"]:
+        pkg, rest = "virtual_hw", argv[1:]
+    elif argv[:2] == ["bench", "plant"]:
+        pkg, rest = "virtual_hw", argv
+    else:
+        return
+    sys.stdout.flush()
+    os.execv(sys.executable, [sys.executable, "-m", pkg, *rest])
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    _handover(argv)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -126,6 +148,16 @@ def _cmd_rigs(args) -> int:
     r = load_rig(args.rig, args.overrides)
     data = r.resolved()
     data["bus_load"] = r.bus_load()
+    if "devices" in data:
+        # the device tables are checked by the virtual devices' own reader (another package)
+        cmd = [sys.executable, "-m", "virtual_hw", "show", "--rig", args.rig]
+        for o in args.overrides:
+            cmd += ["--set", o]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.stderr.write(proc.stderr.replace("hil virtual: error", "hil: error"))
+            return 2
+        data["devices_resolved"] = json.loads(proc.stdout)
     if args.json:
         print(json.dumps(data, indent=2, default=str))
     else:

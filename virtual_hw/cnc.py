@@ -32,6 +32,7 @@ class CncParams:
     x0_mm: float = 0.0
     y0_mm: float = 0.0
     encoder_noise_counts: float = 0.0     # off: the encoder is digital
+    encoder_offset_counts: int = 0        # counter value at x = 0 (a counter powers up anywhere)
     seed: int = 1
     resolution_x_mm: float = 1.075e-4     # from the rig's encoder driver tables
     resolution_y_mm: float = 1.075e-4
@@ -50,6 +51,7 @@ class CncParams:
             x0_mm=sec.get_float("x0_mm", 0.0, minval=-1e4, maxval=1e4),
             y0_mm=sec.get_float("y0_mm", 0.0, minval=-1e4, maxval=1e4),
             encoder_noise_counts=sec.get_float("encoder_noise_counts", 0.0, minval=0.0, maxval=1e6),
+            encoder_offset_counts=sec.get_int("encoder_offset_counts", 0, minval=-2**31, maxval=2**31 - 1),
             seed=sec.get_int("seed", 1, minval=0),
             resolution_x_mm=resolution_x_mm,
             resolution_y_mm=resolution_y_mm,
@@ -91,8 +93,9 @@ class VirtualCnc:
         self.t_s += self.T
 
     def counts(self) -> tuple[int, int]:
-        cx = math.floor(self.x.x_mm / self._rx)
-        cy = math.floor(self.y.x_mm / self._ry)
+        off = self.p.encoder_offset_counts
+        cx = math.floor(self.x.x_mm / self._rx) + off
+        cy = math.floor(self.y.x_mm / self._ry) + off
         n = self.p.encoder_noise_counts
         if n > 0:
             cx += round(self._noise.gauss(0.0, n))

@@ -307,3 +307,28 @@ class Bead:
                         "min_width_mm": min(core), "max_width_mm": max(core),
                         "mean_width_over_nozzle": m / self.d_n})
         return out
+
+
+def paste_table(V_r_mm_s: float = 0.01, params: ExtruderParams | None = None) -> list[dict]:
+    """Per preset: the bulk-velocity line, the steady force at ``V_r``, and the start-up time.
+
+    ``startup_full_ram_s``: from the paste at rest (F = F_fp) to the steady force with the ram at
+    its 10 V maximum, as force control does at a dash start; ``startup_at_V_r_s``: the same at V_r alone.
+    """
+    base = params or ExtruderParams()
+    out = []
+    for name, pp in PASTES.items():
+        F_ss = pp.steady_force_N(V_r_mm_s)
+        row = {"paste": name, "source": pp.source, "slope_um_s_per_N": pp.slope_um_s_per_N,
+               "offset_um_s": round(pp.offset_um_s, 3), "l0_mm": pp.l0_mm,
+               "nozzle_length_mm": pp.nozzle_length_mm, "steady_force_N": round(F_ss, 1)}
+        for key, u in (("startup_full_ram_s", 10.0), ("startup_at_V_r_s", V_r_mm_s / base.K_r)):
+            e = Extruder(ExtruderParams(paste=name, friction=FrictionParams(enabled=False), load_cell_noise_N=0.0,
+                                        tau_r_s=base.tau_r_s, K_r=base.K_r), 1e-3)
+            k = 0
+            while e.force_N < 0.99 * F_ss and k < 600_000:
+                e.step(u)
+                k += 1
+            row[key] = round(k * 1e-3, 3) if k < 600_000 else None
+        out.append(row)
+    return out

@@ -48,3 +48,46 @@ def test_schema_command():
     d = json.loads(hil("schema", "--json").stdout)
     assert {m["name"] for m in d["messages"]} >= {"SYNC", "CNC_DAC", "PMAC_FEED", "NODE_STATUS"}
     assert all(v["within_half"] for v in d["bus_load"].values())
+
+
+def test_bench_plant_prints_json():
+    r = hil("bench", "plant", "--json", "--steps", "2000", timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["us_per_step_cnc"] > 0 and res["us_per_step_fef"] > 0 and res["us_per_step_cnc_milling"] > 0
+
+
+@pytest.mark.parametrize("override,key", [
+    ("devices.cnc.tau_x_s=0", "devices.cnc.tau_x_s"),
+    ("devices.cnc.friction.static_mm_s=0.01", "devices.cnc.friction.static_mm_s"),
+    ("devices.milling.flutes=40", "devices.milling.flutes"),
+    ("devices.cnc.frictoin=1", "devices.cnc.frictoin"),
+])
+def test_virtual_refuses_bad_device_settings(override, key):
+    r = hil("virtual", "cnc", "--rig", "cnc-virtual", "--set", override, "--duration", "0.1")
+    assert r.returncode == 2 and key in r.stderr, r.stderr
+
+
+def test_virtual_refuses_a_rig_of_the_other_machine():
+    r = hil("virtual", "cnc", "--rig", "fef-virtual", "--duration", "0.1")
+    assert r.returncode == 2 and "fef rig" in r.stderr
+
+
+def test_virtual_fef_paste_must_be_a_preset():
+    r = hil("rigs", "show", "fef-virtual", "--set", "devices.fef.paste=clay")
+    assert r.returncode == 2 and "devices.fef.paste" in r.stderr and "gypsum-run" in r.stderr
+
+
+def test_rigs_show_includes_the_resolved_devices():
+    d = json.loads(hil("rigs", "show", "fef-virtual", "--json", "--set", "devices.fef.paste=alumina45").stdout)
+    assert d["devices_resolved"]["fef"]["paste"] == "alumina45"
+    assert d["devices_resolved"]["scales"]["lc_gain_N_per_count"] == 7.0
+
+
+def test_pastes_table():
+    rows = json.loads(hil("virtual", "pastes", "--json").stdout)
+    by = {r["paste"]: r for r in rows}
+    assert by["gypsum-run"]["steady_force_N"] == pytest.approx(190.0, abs=0.5)
+    assert by["alumina60-run"]["steady_force_N"] == pytest.approx(585.0, abs=0.5)
+    assert by["gypsum12"]["steady_force_N"] == pytest.approx(250.5, abs=0.5)   # Table 1 vs the 190 N measured
+    assert all(r["startup_full_ram_s"] < 0.5 for r in rows)                    # within HGTC's 0.5 s switch

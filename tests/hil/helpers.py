@@ -1,0 +1,57 @@
+"""A minimal lockstep bus master for tests of the virtual devices as separate processes."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from drivers.transport import open_transport
+
+
+def start_virtual(machine: str, rig: str, group: str, port: int, *overrides: str) -> subprocess.Popen:
+    """``hil virtual MACHINE --rig RIG`` on a private udp_multicast group; returns once it is READY."""
+    cmd = [sys.executable, "-m", "gateway.cli", "virtual", machine, "--rig", rig,
+           "--set", f'transport.channel="{group}"', "--set", f"transport.port={port}", "--idle-exit", "5"]
+    for o in overrides:
+        cmd += ["--set", o]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    if not line.startswith("READY"):
+        p.kill()
+        raise RuntimeError(f"virtual {machine} did not start: {line!r} {p.stderr.read()}")
+    return p
+
+
+class LockstepMaster:
+    """SYNC(k), wait until every awaited input driver has a frame of sample k, then commands."""
+
+    def __init__(self, rig_cfg, drivers, awaited: list[str], timeout_s: float = 5.0):
+        self.bus = open_transport(rig_cfg.transport)
+        self.ds = drivers
+        self.awaited = [drivers.inputs[n] for n in awaited]
+        self.timeout_s = timeout_s
+        self.k = 0
+
+    def sample(self, volts: dict) -> None:
+        k = self.k
+        sid, data = self.ds.sync_frame(k)
+        self.bus.send(sid, data)
+        deadline = time.monotonic() + self.timeout_s
+        resend = time.monotonic() + 0.2
+        while any(d.last_k != k for d in self.awaited):
+            now = time.monotonic()
+            if now > deadline:
+                raise TimeoutError(f"no answer to SYNC({k}) within {self.timeout_s} s")
+            f = self.bus.recv(0.02)
+            if f is not None:
+                self.ds.dispatcher.dispatch(f, k)
+            elif k == 0 and now > resend:          # the node may not have joined yet
+                self.bus.send(sid, data)
+                resend = now + 0.2
+        self.ds.dispatcher.poll(self.bus, k)
+        for fid, payload in self.ds.command_frames(volts):
+            self.bus.send(fid, payload)
+        self.k += 1
+
+    def close(self):
+        self.bus.close()
