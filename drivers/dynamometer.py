@@ -39,6 +39,12 @@ class Dynamometer(InputDriver):
         ox, oy, oz = self.cfg.offsets_N
         self.forces_N = (values[0] - ox, values[1] - oy, values[2] - oz)
 
+    def signals(self) -> tuple[tuple[str, str], ...]:
+        return tuple((f"{self.name}_{a}_N", "N") for a in "xyz")
+
+    def values(self) -> tuple[float, float, float]:
+        return self.forces_N
+
     def status(self, k: int) -> dict:
         d = super().status(k)
         d.update(f_x_N=self.forces_N[0], f_y_N=self.forces_N[1], f_z_N=self.forces_N[2])

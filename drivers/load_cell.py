@@ -88,6 +88,12 @@ class LoadCell(InputDriver):
             self.overloads += 1
         self.overload = over
 
+    def signals(self) -> tuple[tuple[str, str], ...]:
+        return ((f"{self.name}_N", "N"),)
+
+    def values(self) -> tuple[float]:
+        return (self.force_N,)
+
     def tare(self) -> float:
         """Zero the reading at the present load; returns the tare, N."""
         self.tare_N = self.gross_N

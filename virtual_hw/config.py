@@ -68,6 +68,8 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
         raise ConfigError("rig.machine", f"rig {h.name!r} is a {h.machine} rig, not a {machine} rig")
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every)
     dev = top.get_section("devices", {})
+    top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway
+    top.get_any("safety", None)
     top.finish()
     if h.machine == "cnc":
         ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")

@@ -1,0 +1,315 @@
+"""The controller link: a versioned protocol over ZeroMQ, and the client side controllers use.
+
+This is the only module of the gateway that ``controllers/`` may import (with numpy/scipy/torch).
+
+Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths named after the rig):
+
+- ``control``: the gateway binds a ROUTER; a controller connects a DEALER. Messages are msgpack
+  maps, every one carrying ``"v": PROTOCOL_VERSION`` and ``"type"``:
+
+  controller -> gateway
+    ``hello``    ``{name, role: "controller"|"observer", outputs: [names] (default: all)}``
+    ``command``  ``{k, u: [volts in output order] | {name: volts}}``: the answer to ``sample`` k
+    ``bye``      ``{}``
+  gateway -> controller
+    ``welcome``  ``{rig: RigInfo.to_dict()}``: signals and outputs with units and limits
+    ``sample``   ``{k, t, x: [values in signal order], faults: [latched fault names]}``
+    ``error``    ``{reason, refused: the offending message's type, k?}``: nothing was changed
+
+- ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
+  ``sample`` messages with the applied outputs added (``a``), without commanding anything.
+- ``status``: the gateway binds a REP; ``{"type": "status"}`` and ``{"type": "reset"}`` (``hil status``,
+  ``hil reset``).
+
+A message of the wrong version, type, shape or sample number is refused with an ``error`` to its
+sender and changes nothing. A second controller asking for outputs already commanded is refused
+while the first is connected.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zmq
+
+PROTOCOL_VERSION = 1
+MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset")
+_RIGS_DIR = Path(__file__).with_name("rigs")
+
+
+class ProtocolError(Exception):
+    """A message that cannot be accepted; ``reason`` is what goes back to the sender."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(reason)
+
+
+def pack(msg: dict) -> bytes:
+    msg.setdefault("v", PROTOCOL_VERSION)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def unpack(data: bytes) -> dict:
+    """Decode and check the envelope (a map, the right version, a known type)."""
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception as exc:
+        raise ProtocolError(f"message is not msgpack: {type(exc).__name__}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError(f"message is a {type(msg).__name__}, expected a map with 'v' and 'type'")
+    v = msg.get("v")
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {v!r} is not supported; this gateway speaks version {PROTOCOL_VERSION}")
+    t = msg.get("type")
+    if t not in MESSAGE_TYPES:
+        raise ProtocolError(f"message type {t!r} is unknown; allowed: {', '.join(MESSAGE_TYPES)}")
+    return msg
+
+
+# ------------------------------------------------------------------------------ rig description
+@dataclass(frozen=True)
+class SignalInfo:
+    name: str
+    unit: str
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class OutputInfo:
+    name: str
+    unit: str
+    minimum: float
+    maximum: float
+    safe: float
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class RigInfo:
+    """What a controller is told on connect: the sample period, its inputs and its outputs."""
+
+    name: str
+    machine: str
+    sample_period_s: float
+    mode: str
+    signals: tuple[SignalInfo, ...]
+    outputs: tuple[OutputInfo, ...]
+    parameters: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RigInfo":
+        return cls(d["name"], d["machine"], float(d["sample_period_s"]), d["mode"],
+                   tuple(SignalInfo(**s) for s in d["signals"]), tuple(OutputInfo(**o) for o in d["outputs"]),
+                   dict(d.get("parameters", {})))
+
+    @property
+    def signal_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.signals)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.outputs)
+
+    def output(self, name: str) -> OutputInfo:
+        for o in self.outputs:
+            if o.name == name:
+                return o
+        raise KeyError(f"rig {self.name} has no output {name!r}; it has {', '.join(self.output_names)}")
+
+
+class Sample:
+    """One sample as a controller sees it: ``k``, ``t`` (s) and the values by name (``s["x_mm"]``)."""
+
+    __slots__ = ("k", "t", "values", "faults", "_index")
+
+    def __init__(self, k: int, t: float, values: list, index: dict[str, int], faults: list | None = None):
+        self.k, self.t, self.values, self._index, self.faults = k, t, values, index, faults or []
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[self._index[name]]
+
+    def get(self, name: str, default: float | None = None):
+        i = self._index.get(name)
+        return default if i is None else self.values[i]
+
+    def as_dict(self) -> dict[str, float]:
+        return {n: self.values[i] for n, i in self._index.items()}
+
+
+# ------------------------------------------------------------------------------ endpoints
+@dataclass(frozen=True)
+class Endpoints:
+    control: str
+    observe: str
+    status: str
+
+
+def runtime_dir() -> str:
+    return os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
+
+
+def default_endpoints(rig_name: str) -> Endpoints:
+    base = f"ipc://{runtime_dir()}/hil-{rig_name}"
+    return Endpoints(f"{base}-control", f"{base}-observe", f"{base}-status")
+
+
+def check_endpoint(key: str, ep: str) -> str:
+    if not ep.startswith(("ipc://", "tcp://", "inproc://")):
+        raise ValueError(f"{key}: {ep!r} is not a ZeroMQ endpoint; allowed: ipc://PATH, tcp://127.0.0.1:PORT")
+    if ep.startswith(("tcp://*", "tcp://0.0.0.0", "tcp://[::]")):
+        raise ValueError(f"{key}: {ep!r} would listen on all interfaces; name an address, e.g. tcp://127.0.0.1:5555")
+    return ep
+
+
+def endpoints_from_table(rig_name: str, table: dict | None) -> Endpoints:
+    """Endpoints from a rig's ``[gateway]`` table (``control``, ``observe``, ``status``; or ``tcp_port``)."""
+    d = default_endpoints(rig_name)
+    table = table or {}
+    port = table.get("tcp_port")
+    if port is not None:
+        if isinstance(port, bool) or not isinstance(port, int) or not 1024 <= port <= 65533:
+            raise ValueError(f"gateway.tcp_port: {port!r} must be an integer in 1024..65533 (three ports from it)")
+        d = Endpoints(f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}", f"tcp://127.0.0.1:{port + 2}")
+    return Endpoints(*(check_endpoint(f"gateway.{k}", table.get(k, getattr(d, k))) for k in ("control", "observe", "status")))
+
+
+def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
+    """Endpoints of a rig, for processes that do not read the whole rig file (controllers).
+
+    ``rig`` is a built-in rig name or a path; ``overrides`` may set ``gateway.*`` keys
+    (``gateway.control=tcp://127.0.0.1:5555``); other keys are the gateway's business and ignored here.
+    """
+    p = Path(rig)
+    path = p if (p.suffix == ".toml" or p.exists()) else _RIGS_DIR / f"{rig}.toml"
+    if not path.is_file():
+        known = ", ".join(sorted(q.stem for q in _RIGS_DIR.glob("*.toml")))
+        raise ValueError(f"no rig named {rig!r}; built-in rigs: {known} (or give a path to a .toml file)")
+    data = tomllib.loads(path.read_text())
+    name = data.get("rig", {}).get("name", path.stem)
+    table = dict(data.get("gateway", {}))
+    for o in overrides or []:
+        key, _, val = o.partition("=")
+        if key.startswith("gateway."):
+            try:
+                table[key[8:]] = tomllib.loads(f"v = {val}")["v"]
+            except tomllib.TOMLDecodeError:
+                table[key[8:]] = val
+        elif key == "rig.name":
+            name = val.strip('"')
+    return endpoints_from_table(name, table)
+
+
+# ------------------------------------------------------------------------------ client side
+class GatewayError(Exception):
+    """The gateway refused something or did not answer."""
+
+
+class ControllerLink:
+    """The controller's end of the link: connect, receive samples, send commands.
+
+    ::
+
+        link = ControllerLink(endpoints.control, name="pid")
+        rig = link.connect()                     # RigInfo
+        while (s := link.next_sample(1.0)) is not None:
+            link.send_command(s.k, {"u_x": 1.0, "u_y": 0.0})
+    """
+
+    def __init__(self, endpoint: str, name: str, outputs: list[str] | None = None, role: str = "controller",
+                 context: zmq.Context | None = None):
+        self.endpoint = endpoint
+        self.name = name
+        self.role = role
+        self.outputs = outputs
+        self._ctx = context or zmq.Context.instance()
+        self._sock = self._ctx.socket(zmq.DEALER)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.connect(endpoint)
+        self.rig: RigInfo | None = None
+        self._index: dict[str, int] = {}
+        self._out_index: dict[str, int] = {}
+        self.errors: list[dict] = []
+
+    def connect(self, timeout_s: float = 10.0) -> RigInfo:
+        """Say hello until the gateway answers (it may not be up yet); returns the rig."""
+        deadline = time.monotonic() + timeout_s
+        hello = {"type": "hello", "name": self.name, "role": self.role}
+        if self.outputs is not None:
+            hello["outputs"] = list(self.outputs)
+        while True:
+            self._sock.send(pack(dict(hello)))
+            wait = min(0.5, max(0.0, deadline - time.monotonic()))
+            if self._sock.poll(int(wait * 1000)):
+                msg = unpack(self._sock.recv())
+                if msg["type"] == "welcome":
+                    self.rig = RigInfo.from_dict(msg["rig"])
+                    self._index = {n: i for i, n in enumerate(self.rig.signal_names)}
+                    self._out_index = {n: i for i, n in enumerate(self.rig.output_names)}
+                    return self.rig
+                if msg["type"] == "error":
+                    raise GatewayError(f"gateway refused {self.name}: {msg.get('reason')}")
+            if time.monotonic() >= deadline:
+                raise GatewayError(f"no gateway answered on {self.endpoint} within {timeout_s} s")
+
+    def next_sample(self, timeout_s: float | None = 1.0) -> Sample | None:
+        """The next sample, or None on time-out. Refusals from the gateway are kept in ``errors``."""
+        ms = -1 if timeout_s is None else int(timeout_s * 1000)
+        while True:
+            if not self._sock.poll(ms):
+                return None
+            msg = unpack(self._sock.recv())
+            t = msg["type"]
+            if t == "sample":
+                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"))
+            if t == "error":
+                self.errors.append(msg)
+            ms = 0 if timeout_s is not None else -1
+
+    def send_command(self, k: int, volts: dict[str, float] | list[float]) -> None:
+        if isinstance(volts, dict):
+            u = [float(volts[n]) if n in volts else math.nan for n in self.rig.output_names]
+        else:
+            u = [float(v) for v in volts]
+        self._sock.send(pack({"type": "command", "k": k, "u": u}))
+
+    def send_raw(self, data: bytes) -> None:
+        """Send arbitrary bytes (tests and fault injection)."""
+        self._sock.send(data)
+
+    def recv_raw(self, timeout_s: float = 1.0) -> dict | None:
+        if not self._sock.poll(int(timeout_s * 1000)):
+            return None
+        return unpack(self._sock.recv())
+
+    def close(self) -> None:
+        try:
+            self._sock.send(pack({"type": "bye"}), zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+        self._sock.close(0)
+
+
+def request(endpoint: str, msg: dict, timeout_s: float = 2.0) -> dict:
+    """One request to a gateway's status socket (``hil status``, ``hil reset``)."""
+    ctx = zmq.Context.instance()
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(endpoint)
+    try:
+        s.send(pack(dict(msg)))
+        if not s.poll(int(timeout_s * 1000)):
+            raise GatewayError(f"no gateway answered on {endpoint} within {timeout_s} s (is `hil gateway` running?)")
+        return unpack(s.recv())
+    finally:
+        s.close(0)

@@ -1,0 +1,157 @@
+"""Recording: one HDF5 row per sample, written by a background thread, flushed every 50 ms.
+
+Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
+
+    /samples/k            int64   sample number
+    /samples/t_s          float64 sample time k*T, s
+    /samples/signals      float64 [n, S]  every input in engineering units (attrs: names, units)
+    /samples/requested    float64 [n, O]  the controller's command (NaN: none came)
+    /samples/applied      float64 [n, O]  what went to the DACs after the safety supervisor, V
+    /samples/faults       uint16  latched-fault bits (attrs: bits)
+    /samples/clipped      uint8   per-output clamp bits
+    /samples/missed       uint8   1 when no valid command came for this sample
+    /timing/wall_s        float64 seconds since start (monotonic)
+    /timing/late_us       float32 wake-up lateness of the SYNC (realtime), us
+    /timing/turnaround_us float32 sample sent -> command received, us (NaN: none)
+    /timing/overrun       uint16  sample slots skipped before this one (a stall)
+    /events               compound (k, kind, detail, latched): every safety intervention
+
+``/samples`` is deterministic in lockstep (two runs give identical data); ``/timing`` is the wall
+clock's. Attributes: the resolved rig (JSON), software version, mode, schema version.
+
+The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
+thread appends what is new to the file and flushes at least every 100 ms (every ``flush_s``).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+log = logging.getLogger("gateway.recorder")
+
+EVENT_DTYPE = np.dtype([("k", "<i8"), ("kind", "S24"), ("detail", "S200"), ("latched", "u1")])
+
+
+class Recorder:
+    def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
+                 capacity: int = 1 << 17, flush_s: float = 0.05):
+        self.path = Path(path)
+        self.S, self.O = len(signal_names), len(output_names)
+        self.C = capacity
+        self.flush_s = flush_s
+        self.k = np.zeros(capacity, np.int64)
+        self.t = np.zeros(capacity, np.float64)
+        self.sig = np.zeros((capacity, self.S), np.float64)
+        self.req = np.zeros((capacity, self.O), np.float64)
+        self.app = np.zeros((capacity, self.O), np.float64)
+        self.faults = np.zeros(capacity, np.uint16)
+        self.clipped = np.zeros(capacity, np.uint8)
+        self.missed = np.zeros(capacity, np.uint8)
+        self.wall = np.zeros(capacity, np.float64)
+        self.late = np.zeros(capacity, np.float32)
+        self.turn = np.zeros(capacity, np.float32)
+        self.overrun = np.zeros(capacity, np.uint16)
+        self.n = 0                  # rows appended by the loop
+        self.written = 0            # rows in the file
+        self.lost = 0
+        self._events: list = []
+        self._stop = threading.Event()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = h5py.File(self.path, "w", libver="latest")
+        g = self.f.create_group("samples")
+        tg = self.f.create_group("timing")
+        ch = 4096
+
+        def ds(grp, name, dtype, cols=None):
+            shape, maxshape, chunks = ((0,), (None,), (ch,)) if cols is None else ((0, cols), (None, cols), (ch, max(cols, 1)))
+            return grp.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
+
+        self._ds = {
+            "k": ds(g, "k", np.int64), "t": ds(g, "t_s", np.float64), "sig": ds(g, "signals", np.float64, self.S),
+            "req": ds(g, "requested", np.float64, self.O), "app": ds(g, "applied", np.float64, self.O),
+            "faults": ds(g, "faults", np.uint16), "clipped": ds(g, "clipped", np.uint8), "missed": ds(g, "missed", np.uint8),
+            "wall": ds(tg, "wall_s", np.float64), "late": ds(tg, "late_us", np.float32),
+            "turn": ds(tg, "turnaround_us", np.float32), "overrun": ds(tg, "overrun", np.uint16),
+        }
+        self._ev = self.f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(256,), dtype=EVENT_DTYPE)
+        self._ds["sig"].attrs["names"] = json.dumps(list(signal_names))
+        self._ds["sig"].attrs["units"] = json.dumps(list(signal_units))
+        for key in ("req", "app"):
+            self._ds[key].attrs["names"] = json.dumps(list(output_names))
+        for key, value in attrs.items():
+            self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
+        self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+        self.f.swmr_mode = True
+        self.f.flush()
+        self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
+        self._thread.start()
+
+    # ---------------------------------------------------------------- the loop's side
+    def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun):
+        i = self.n % self.C
+        self.k[i] = k
+        self.t[i] = t
+        self.sig[i] = signals
+        self.req[i] = requested
+        self.app[i] = applied
+        self.faults[i] = faults
+        self.clipped[i] = clipped
+        self.missed[i] = missed
+        self.wall[i] = wall
+        self.late[i] = late_us
+        self.turn[i] = turnaround_us
+        self.overrun[i] = overrun
+        self.n += 1
+
+    def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
+        self._events.append((k, kind.encode()[:24], detail.encode("utf-8", "replace")[:200], int(latched)))
+
+    # ---------------------------------------------------------------- the writer thread
+    def _writer(self) -> None:
+        while not self._stop.wait(self.flush_s):
+            try:
+                self._write_new()
+            except Exception:  # keep recording what we can; the loop must not die of it
+                log.exception("recorder: write to %s failed", self.path)
+
+    def _write_new(self) -> None:
+        n = self.n
+        lo = self.written
+        if n - lo > self.C:                         # the writer fell a whole ring behind
+            self.lost += n - lo - self.C
+            lo = n - self.C
+        if n > lo:
+            m = n - lo
+            i0, i1 = lo % self.C, n % self.C
+            idx = np.arange(lo, n) % self.C if i1 <= i0 else slice(i0, i1)
+            base = self._ds["k"].shape[0]
+            for key, arr in (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
+                             ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed),
+                             ("wall", self.wall), ("late", self.late), ("turn", self.turn), ("overrun", self.overrun)):
+                d = self._ds[key]
+                d.resize(base + m, axis=0)
+                d[base:base + m] = arr[idx]
+            self.written = n
+        if self._events:
+            evs, self._events = self._events, []
+            b = self._ev.shape[0]
+            self._ev.resize(b + len(evs), axis=0)
+            self._ev[b:] = np.array(evs, dtype=EVENT_DTYPE)
+        self.f.flush()
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=10)
+        try:
+            self._write_new()
+        finally:
+            self.f.close()

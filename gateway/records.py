@@ -1,0 +1,141 @@
+"""Reading records: ``hil record summary FILE`` and ``hil record plot FILE --out PNG``."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .safety import FAULT_BITS
+
+
+def open_record(path: str | Path) -> h5py.File:
+    """Open a record for reading, also one left by a gateway that was killed (SWMR)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"record {p} does not exist")
+    try:
+        return h5py.File(p, "r")
+    except OSError:
+        return h5py.File(p, "r", swmr=True)   # still open for writing, or its writer was killed
+
+
+def load(path: str | Path) -> dict:
+    with open_record(path) as f:
+        g, tg = f["samples"], f["timing"]
+        out = {
+            "attrs": {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()},
+            "signal_names": json.loads(g["signals"].attrs["names"]),
+            "signal_units": json.loads(g["signals"].attrs["units"]),
+            "output_names": json.loads(g["applied"].attrs["names"]),
+            "events": [{"k": int(e["k"]), "kind": e["kind"].decode(), "detail": e["detail"].decode(), "latched": bool(e["latched"])}
+                       for e in f["events"][:]],
+        }
+        for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
+            out[key] = g[key][:]
+        for key in ("wall_s", "late_us", "turnaround_us", "overrun"):
+            out[key] = tg[key][:]
+    return out
+
+
+def summary(path: str | Path) -> dict:
+    r = load(path)
+    n = len(r["k"])
+    attrs = r["attrs"]
+    rig = json.loads(attrs.get("rig", "{}")) if isinstance(attrs.get("rig"), str) else {}
+    sig = r["signals"]
+    stats = {}
+    for j, name in enumerate(r["signal_names"]):
+        col = sig[:, j] if n else np.zeros(0)
+        stats[name] = {"unit": r["signal_units"][j], "min": _f(col.min()) if n else None,
+                       "max": _f(col.max()) if n else None, "last": _f(col[-1]) if n else None}
+    outs = {}
+    for j, name in enumerate(r["output_names"]):
+        a = r["applied"][:, j] if n else np.zeros(0)
+        outs[name] = {"min_V": _f(a.min()) if n else None, "max_V": _f(a.max()) if n else None,
+                      "clipped_samples": int(np.count_nonzero(r["clipped"] & (1 << j))) if n else 0}
+    faults_seen = sorted(k for k, b in FAULT_BITS.items() if n and np.any(r["faults"] & b))
+    late = r["late_us"]
+    turn = r["turnaround_us"][np.isfinite(r["turnaround_us"])]
+    gaps = int(np.sum(np.diff(r["k"]) - 1)) if n > 1 else 0
+    return {
+        "file": str(path),
+        "rig": rig.get("rig", {}).get("name") if rig else None,
+        "mode": attrs.get("mode"),
+        "software_version": attrs.get("software_version"),
+        "created": attrs.get("created"),
+        "samples": n,
+        "first_k": int(r["k"][0]) if n else None,
+        "last_k": int(r["k"][-1]) if n else None,
+        "duration_s": _f(r["t_s"][-1] - r["t_s"][0]) if n else 0.0,
+        "wall_s": _f(r["wall_s"][-1]) if n else 0.0,
+        "skipped_samples": gaps,
+        "missed_commands": int(r["missed"].sum()) if n else 0,
+        "signals": stats,
+        "outputs": outs,
+        "faults_seen": faults_seen,
+        "events": len(r["events"]),
+        "event_kinds": sorted({e["kind"] for e in r["events"]}),
+        "timing": {"p50_late_us": _pct(late, 50), "p99_late_us": _pct(late, 99), "max_late_us": _f(late.max()) if n else None,
+                   "p50_turnaround_us": _pct(turn, 50), "p99_turnaround_us": _pct(turn, 99)},
+    }
+
+
+def _f(x) -> float:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _pct(a, p):
+    return round(float(np.percentile(a, p)), 2) if len(a) else None
+
+
+def plot(path: str | Path, out: str | Path) -> Path:
+    """Inputs (grouped by unit), applied vs requested outputs, faults and timing, one PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = load(path)
+    t = r["t_s"]
+    units = {}
+    for j, (name, unit) in enumerate(zip(r["signal_names"], r["signal_units"])):
+        units.setdefault(unit, []).append((j, name))
+    plotted = [u for u in units if u in ("mm", "mm/s", "N")]
+    rows = len(plotted) + 2
+    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
+    for ax, unit in zip(axes, plotted):
+        for j, name in units[unit]:
+            ax.plot(t, r["signals"][:, j], lw=1, label=name)
+        ax.set_ylabel(unit)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    ax = axes[len(plotted)]
+    for j, name in enumerate(r["output_names"]):
+        ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied")
+        ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", label=f"{name} requested")
+    ax.set_ylabel("V")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    ax = axes[-1]
+    ax.plot(t, r["late_us"], lw=0.6, label="SYNC lateness (us)")
+    ax.set_ylabel("us")
+    for e in r["events"]:
+        if e["latched"]:
+            tk = e["k"] * (t[1] - t[0] if len(t) > 1 else 1e-3)
+            for a in axes:
+                a.axvline(tk, color="red", lw=0.8, alpha=0.6)
+            axes[0].annotate(e["kind"], (tk, 1.0), xycoords=("data", "axes fraction"), color="red", fontsize=8, rotation=90, va="top")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("t (s)")
+    s = summary(path)
+    fig.suptitle(f"{s['rig']} ({s['mode']}): {s['samples']} samples, {s['missed_commands']} missed commands, "
+                 f"faults: {', '.join(s['faults_seen']) or 'none'}", fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
