@@ -39,10 +39,10 @@ class Dynamometer(InputDriver):
         ox, oy, oz = self.cfg.offsets_N
         self.forces_N = (values[0] - ox, values[1] - oy, values[2] - oz)
 
-    def signals(self) -> tuple[tuple[str, str], ...]:
+    def sample_signals(self) -> tuple[tuple[str, str], ...]:
         return tuple((f"{self.name}_{a}_N", "N") for a in "xyz")
 
-    def values(self) -> tuple[float, float, float]:
+    def sample_values(self) -> tuple[float, float, float]:
         return self.forces_N
 
     def status(self, k: int) -> dict:

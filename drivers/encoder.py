@@ -88,11 +88,11 @@ class Encoder(InputDriver):
         self.counts = counts
         self.position_mm = self._sign * (self.unwrapped - self._home) * self.resolution_mm
 
-    def signals(self) -> tuple[tuple[str, str], ...]:
+    def sample_signals(self) -> tuple[tuple[str, str], ...]:
         """(name, unit) of the values this driver puts in a sample."""
         return ((f"{self.name}_mm", "mm"), (f"{self.name}_mm_s", "mm/s"))
 
-    def values(self) -> tuple[float, float]:
+    def sample_values(self) -> tuple[float, float]:
         return (self.position_mm, self.velocity_mm_s)
 
     def home(self, position_mm: float = 0.0) -> None:

@@ -88,10 +88,10 @@ class LoadCell(InputDriver):
             self.overloads += 1
         self.overload = over
 
-    def signals(self) -> tuple[tuple[str, str], ...]:
+    def sample_signals(self) -> tuple[tuple[str, str], ...]:
         return ((f"{self.name}_N", "N"),)
 
-    def values(self) -> tuple[float]:
+    def sample_values(self) -> tuple[float]:
         return (self.force_N,)
 
     def tare(self) -> float:

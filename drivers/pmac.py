@@ -68,12 +68,12 @@ class PmacFeed(InputDriver):
     def program_state_name(self) -> str:
         return PROGRAM_STATES[self.program_state] if 0 <= self.program_state < len(PROGRAM_STATES) else "?"
 
-    def signals(self) -> tuple[tuple[str, str], ...]:
+    def sample_signals(self) -> tuple[tuple[str, str], ...]:
         n = self.name
         return ((f"{n}_feed_mm_s", "mm/s"), (f"{n}_ram_ref_mm_s", "mm/s"), (f"{n}_extrude", "0/1"),
                 (f"{n}_program_state", "IDLE=0 RUNNING=1 DWELL=2 DONE=3 FAULT=4"))
 
-    def values(self) -> tuple:
+    def sample_values(self) -> tuple:
         return (self.feed_mm_s, self.ram_ref_mm_s, float(self.extrude), float(self.program_state))
 
     def _update(self, values: list, k: int) -> None:

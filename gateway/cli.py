@@ -8,6 +8,14 @@
     hil wire listen --rig RIG         decode a rig's bus through its drivers
     hil virtual cnc|fef --rig RIG     serve a virtual rig's device nodes on its bus
     hil bench plant [--json]          cost of one period of each virtual plant
+    hil gateway --rig RIG [--mode realtime|lockstep] [--duration S] [--record FILE]
+    hil status --rig RIG [--json]     ask a running gateway for its state
+    hil reset --rig RIG               clear the latched faults the rig allows
+    hil control NAME --rig RIG        run a controller (playback, pid) against the gateway
+    hil record summary FILE [--json]  what is in a record
+    hil record plot FILE --out PNG    draw it
+    hil identify cnc --rig RIG        fit tau and K of both axes through the gateway
+    hil bench loop|lockstep [--json]  realtime lateness; lockstep speed (three processes)
 
 Every command that takes ``--rig`` takes ``--set dotted.key=value`` (repeatable).
 Exit codes: 0 success, 1 a check failed, 2 bad usage or configuration.
@@ -52,7 +60,51 @@ def build_parser() -> argparse.ArgumentParser:
     bc.add_argument("--json", action="store_true")
     bc.add_argument("--samples", type=int, default=5000, help="repetitions (default 5000)")
     bsub.add_parser("plant", help="us per period of each virtual plant (python -m virtual_hw bench plant)")
+    bl = bsub.add_parser("loop", help="the realtime loop for 30 s with a controller process connected")
+    bl.add_argument("--json", action="store_true")
+    bl.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
+    bl.add_argument("--rig", default="cnc-virtual")
+    bl.add_argument("--rt-priority", type=int, default=None)
+    bl.add_argument("--cpu", type=int, default=None)
+    bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, CNC rig, three processes")
+    bk.add_argument("--json", action="store_true")
+    bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
+    bk.add_argument("--rig", default="cnc-virtual")
     sub.add_parser("virtual", help="serve a virtual rig: hil virtual cnc|fef --rig RIG (python -m virtual_hw)", add_help=False)
+    sub.add_parser("control", help="run a controller: hil control playback|pid --rig RIG (python -m controllers)", add_help=False)
+
+    gw = sub.add_parser("gateway", help="run the gateway service in the foreground")
+    _add_rig(gw)
+    gw.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    gw.add_argument("--duration", type=float, default=None, help="stop after S seconds of samples")
+    gw.add_argument("--record", default=None, help="write an HDF5 record to FILE")
+    gw.add_argument("--rt-priority", type=int, default=None, help="ask for SCHED_FIFO at this priority")
+    gw.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    gw.add_argument("--wait-controller", type=float, default=None, help="lockstep: wait S s for a controller first")
+    gw.add_argument("--json", action="store_true", help="print the final summary as JSON")
+    st = sub.add_parser("status", help="ask a running gateway for its state")
+    _add_rig(st)
+    st.add_argument("--json", action="store_true")
+    rs = sub.add_parser("reset", help="clear latched faults the rig allows to be cleared")
+    _add_rig(rs)
+    rs.add_argument("--json", action="store_true")
+    rec = sub.add_parser("record", help="look at a record")
+    rsub = rec.add_subparsers(dest="record_cmd", required=True)
+    rsm = rsub.add_parser("summary", help="what is in a record")
+    rsm.add_argument("file")
+    rsm.add_argument("--json", action="store_true")
+    rpl = rsub.add_parser("plot", help="draw a record")
+    rpl.add_argument("file")
+    rpl.add_argument("--out", required=True, help="PNG file to write")
+    idn = sub.add_parser("identify", help="identify a rig's dynamics through the gateway")
+    idn.add_argument("machine", choices=("cnc",))
+    _add_rig(idn)
+    idn.add_argument("--mode", choices=("realtime", "lockstep"), default="lockstep")
+    idn.add_argument("--duration", type=float, default=6.0, help="seconds of excitation (default 6)")
+    idn.add_argument("--devices", choices=("auto", "virtual", "none"), default="auto",
+                     help="start the virtual devices (auto: when the rig is virtual)")
+    idn.add_argument("--record", default=None, help="keep the record here (default: a temporary file)")
+    idn.add_argument("--json", action="store_true")
 
     wire = sub.add_parser("wire", help="look at the wire")
     wsub = wire.add_subparsers(dest="wire_cmd", required=True)
@@ -77,6 +129,8 @@ def _handover(argv: list[str]) -> None:
         pkg, rest = "virtual_hw", argv[1:]
     elif argv[:2] == ["bench", "plant"]:
         pkg, rest = "virtual_hw", argv
+    elif argv[:1] == ["control"]:
+        pkg, rest = "controllers", argv[1:]
     else:
         return
     sys.stdout.flush()
@@ -91,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return _run(args)
-    except DriverError as exc:
+    except (DriverError, RuntimeError) as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -103,6 +157,16 @@ def _run(args) -> int:
         return _cmd_rigs(args)
     if args.cmd == "schema":
         return _cmd_schema(args)
+    if args.cmd == "gateway":
+        return _cmd_gateway(args)
+    if args.cmd in ("status", "reset"):
+        return _cmd_status(args, reset=args.cmd == "reset")
+    if args.cmd == "record":
+        return _cmd_record(args)
+    if args.cmd == "identify":
+        return _cmd_identify(args)
+    if args.cmd == "bench" and args.bench_cmd in ("loop", "lockstep"):
+        return _cmd_bench(args)
     if args.cmd == "bench":
         from gateway.bench import bench_codec
 
@@ -133,6 +197,138 @@ def _run(args) -> int:
             wirecheck.print_json(wirecheck.listen(args.rig, args.overrides, args.duration))
             return 0
     raise AssertionError(args)
+
+
+def _cmd_gateway(args) -> int:
+    from gateway.config import load_rig
+    from gateway.service import GatewayService
+
+    rig = load_rig(args.rig, args.overrides)
+    svc = GatewayService(rig, args.mode, args.record, args.duration, rt_priority=args.rt_priority, cpu=args.cpu,
+                         wait_controller_s=args.wait_controller)
+
+    def ready(s):
+        eps = s.settings.endpoints
+        print(f"READY {rig.name} mode={s.mode} bus={s.bus.description} control={eps.control} "
+              f"observe={eps.observe} status={eps.status}", flush=True)
+
+    res = svc.run(on_ready=ready)
+    if args.json:
+        print(json.dumps(res, default=str), flush=True)
+    else:
+        t = res["timing"]
+        print(f"gateway {rig.name} ({args.mode}): {res['samples']} samples, {t['missed_commands']} missed commands, "
+              f"{t['skipped_slots']} skipped slots, faults: {', '.join(res['faults']) or 'none'}"
+              + (f", record {args.record}" if args.record else ""))
+    return 0
+
+
+def _cmd_status(args, reset: bool = False) -> int:
+    from gateway.config import load_rig
+    from gateway.protocol import GatewayError, request
+
+    rig = load_rig(args.rig, args.overrides)
+    try:
+        reply = request(rig.gateway.endpoints.status, {"type": "reset" if reset else "status"})
+    except GatewayError as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 1
+    if reply.get("type") == "error":
+        print(f"hil: error: {reply.get('reason')}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(reply, indent=2, default=str))
+        return 0
+    st = reply["status"]
+    if reset:
+        r = reply["result"]
+        print(f"cleared: {', '.join(r['cleared']) or 'nothing'}")
+        for k, why in r["kept"].items():
+            print(f"kept:    {k} ({why})")
+    c = st["controller"]
+    t = st["timing"]
+    print(f"gateway {st['rig']} ({st['mode']}): sample {st['sample']}, {st['samples']} samples, up {st['uptime_s']} s")
+    print(f"  controller  {'none' if c is None else (c['name'] + (' connected' if c['connected'] else ' lost'))}")
+    print(f"  faults      {', '.join(st['faults']) or 'none'}")
+    print(f"  timing      late p50 {t['p50_late_us']} us, p99 {t['p99_late_us']} us, max {t['max_late_us']} us; "
+          f"{t['missed_commands']} missed commands, {t['skipped_slots']} skipped slots")
+    for e in st["recent_events"][-5:]:
+        print(f"  event       k={e['k']} {e['kind']}: {e['detail']}")
+    return 0
+
+
+def _cmd_record(args) -> int:
+    from gateway import records
+
+    try:
+        if args.record_cmd == "summary":
+            s = records.summary(args.file)
+            if args.json:
+                print(json.dumps(s, indent=2, default=str))
+            else:
+                print(f"{s['file']}: rig {s['rig']}, {s['mode']}, {s['samples']} samples (k {s['first_k']}..{s['last_k']}), "
+                      f"{s['duration_s']} s simulated in {s['wall_s']} s")
+                print(f"  missed commands {s['missed_commands']}, skipped samples {s['skipped_samples']}, "
+                      f"faults {', '.join(s['faults_seen']) or 'none'}, {s['events']} events {s['event_kinds']}")
+                for n, v in s["signals"].items():
+                    print(f"  {n:24s} [{v['min']}, {v['max']}] {v['unit']}")
+            return 0
+        out = records.plot(args.file, args.out)
+        print(f"wrote {out}")
+        return 0
+    except (FileNotFoundError, OSError, KeyError) as exc:
+        print(f"hil: error: {args.file} is not a readable gateway record: {exc}", file=sys.stderr)
+        return 2
+
+
+def _cmd_identify(args) -> int:
+    import tempfile
+
+    from gateway import launch
+    from gateway.identify import identify_record
+
+    rig, over = launch.load_private(args.rig, args.overrides, "identify")
+    start_dev = args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
+    tmp = None
+    record = args.record
+    if record is None:
+        tmp = tempfile.TemporaryDirectory()
+        record = f"{tmp.name}/identify.h5"
+    procs = []
+    try:
+        if start_dev:
+            procs.append(launch.start_virtual(rig, args.rig, over))
+        gw = launch.start_gateway(args.rig, over, args.mode, record, args.duration + 0.2)
+        procs.append(gw)
+        ctl = launch.start_controller("playback", args.rig, over, [
+            "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
+            f"duration_s={args.duration}", "seed=11"])
+        procs.append(ctl)
+        gw.popen.wait(timeout=max(120.0, 20 * args.duration))
+        ctl.popen.wait(timeout=30)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    try:
+        res = identify_record(record)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        for a, v in res.items():
+            print(f"{a}: tau = {v['tau_s'] * 1e3:.3f} ms, K = {v['K']:.4f} (mm/s)/V "
+                  f"(Coulomb {v['coulomb_mm_s']:.3f} mm/s, {v['samples_used']} samples, rms {v['fit_rms_um']:.3f} um)")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from gateway import benchloop
+
+    res = benchloop.bench_loop(args) if args.bench_cmd == "loop" else benchloop.bench_lockstep(args)
+    print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
+    return 0
 
 
 def _cmd_rigs(args) -> int:

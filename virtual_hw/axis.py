@@ -29,16 +29,18 @@ class FrictionParams:
 
     ``Ff(v) = sign(v) (Fc + (Fs - Fc) exp(-(v/vs)^2)) + b v`` while slipping; ``|Ff| <= Fs`` at rest.
     Defaults for the table-top CNC: 0.12 mm/s Coulomb (0.064 V on an axis with K = 1.88), 0.20 mm/s
-    static (0.106 V break-away), 0.5 mm/s Stribeck velocity, 2 % viscous. They are not from the
-    papers (which treat friction as an unknown disturbance the IMP rejects): they are small
-    against the 8 mm/s feeds, large enough to show stick-slip at axis reversals.
+    static (0.106 V break-away), 0.5 mm/s Stribeck velocity, no extra viscous term. They are not
+    from the papers (which treat friction as an unknown disturbance the IMP rejects): they are
+    small against the 8 mm/s feeds, large enough to show stick-slip at axis reversals. The
+    viscous term defaults to 0 because the model's own ``x'`` term already is the (normalised)
+    viscous damping: an extra ``b x'`` only rescales the identified tau and K by 1/(1+b).
     """
 
     enabled: bool = True
     coulomb_mm_s: float = 0.12
     static_mm_s: float = 0.20
     stribeck_mm_s: float = 0.5
-    viscous: float = 0.02
+    viscous: float = 0.0
 
     @classmethod
     def from_section(cls, sec: Section, defaults: "FrictionParams | None" = None) -> "FrictionParams":

@@ -1,0 +1,41 @@
+"""``python -m controllers NAME --rig RIG [--set k=v]`` (what ``hil control`` runs)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from gateway.protocol import GatewayError, rig_endpoints
+
+from .base import ControllerError, parse_settings
+from .runner import run
+from .simple import REGISTRY
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hil control", description="Run a controller against a running gateway.")
+    ap.add_argument("name", choices=sorted(REGISTRY))
+    ap.add_argument("--rig", required=True, help="the gateway's rig (name or .toml path), for its endpoints")
+    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                    help="a controller setting (see --help-settings), or gateway.control=ENDPOINT")
+    ap.add_argument("--endpoint", default=None, help="the gateway's control endpoint (default: from the rig)")
+    ap.add_argument("--idle-exit", type=float, default=5.0, help="stop after S seconds without a sample")
+    ap.add_argument("--connect-timeout", type=float, default=30.0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    gw = [s for s in args.settings if s.startswith("gateway.") or s.startswith("rig.")]
+    mine = [s for s in args.settings if s not in gw]
+    cls = REGISTRY[args.name]
+    try:
+        settings = parse_settings(cls.Settings, mine)
+        endpoint = args.endpoint or rig_endpoints(args.rig, gw).control
+        res = run(cls(settings), endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout)
+    except (ControllerError, GatewayError, ValueError) as exc:
+        print(f"hil control: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(res) if args.json else f"{res['controller']}: {res['samples']} samples, {res['refusals']} refusals")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

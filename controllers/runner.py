@@ -1,0 +1,57 @@
+"""Connect any controller to a gateway: ``hil control NAME --rig RIG [--set k=v]``.
+
+The runner says hello, hands the rig description to ``controller.reset(rig)``, then for each
+sample calls ``controller.step(sample)`` and sends the command back, until the controller is done,
+the gateway stops sending samples for ``idle_exit_s``, or SIGTERM/Ctrl-C.
+"""
+from __future__ import annotations
+
+import signal
+import time
+
+from gateway.protocol import ControllerLink
+
+from .base import Controller
+
+
+def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
+        connect_timeout_s: float = 30.0, max_samples: int | None = None) -> dict:
+    stop = {"flag": False}
+
+    def _stop(*_):
+        stop["flag"] = True
+
+    old = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            old[sig] = signal.signal(sig, _stop)
+        except ValueError:
+            pass
+    link = ControllerLink(endpoint, name or controller.name)
+    n = 0
+    t_step = 0.0
+    try:
+        rig = link.connect(connect_timeout_s)
+        controller.reset(rig)
+        last = time.monotonic()
+        while not stop["flag"] and not controller.done:
+            s = link.next_sample(0.2)
+            if s is None:
+                if time.monotonic() - last > idle_exit_s:
+                    break
+                continue
+            last = time.monotonic()
+            t0 = time.perf_counter()
+            u = controller.step(s)
+            t_step += time.perf_counter() - t0
+            link.send_command(s.k, u)
+            n += 1
+            if max_samples is not None and n >= max_samples:
+                break
+    finally:
+        link.close()
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
+            "first_refusal": link.errors[0].get("reason") if link.errors else None,
+            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done}

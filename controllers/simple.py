@@ -1,0 +1,172 @@
+"""Two simple controllers for first use and tests: ``playback`` (open loop) and ``pid``.
+
+Axis naming: an output ``u_<axis>`` drives the input ``<axis>_mm`` (``u_x`` -> ``x_mm`` on the CNC,
+``u_ram`` -> ``ram_mm`` on the FEF).
+"""
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gateway.protocol import RigInfo, Sample
+
+from .base import Controller, ControllerError
+
+
+def axis_of(output: str) -> str:
+    return output[2:] if output.startswith("u_") else output
+
+
+@dataclass(frozen=True)
+class PlaybackSettings:
+    """file: a .csv or .npy of volts, one row per sample, one column per output (header optional).
+    Without a file, a generated sequence: ``signal`` = "steps" (random steps of ``amplitude_V``
+    between ``min_V`` and it, held ``hold_min_s``..``hold_max_s``, alternating sign so the axis
+    stays near where it started), "sine" (``amplitude_V`` at ``frequency_hz``) or "zero", on the
+    outputs in ``outputs`` (default all), for ``duration_s``. ``seed`` makes "steps" repeatable."""
+
+    file: str = ""
+    signal: str = "steps"
+    outputs: list = field(default_factory=list)
+    amplitude_V: float = 4.0
+    min_V: float = 1.0
+    hold_min_s: float = 0.05
+    hold_max_s: float = 0.15
+    frequency_hz: float = 1.0
+    duration_s: float = 2.0
+    seed: int = 1
+    repeat: bool = False
+
+
+def generate(signal: str, n: int, T: float, s: PlaybackSettings, rng: random.Random) -> np.ndarray:
+    if signal == "zero":
+        return np.zeros(n)
+    if signal == "sine":
+        return s.amplitude_V * np.sin(2 * math.pi * s.frequency_hz * T * np.arange(n))
+    if signal == "steps":
+        out = np.empty(n)
+        i, sign = 0, 1.0
+        while i < n:
+            hold = max(1, round(rng.uniform(s.hold_min_s, s.hold_max_s) / T))
+            out[i:i + hold] = sign * rng.uniform(s.min_V, s.amplitude_V)
+            sign = -sign
+            i += hold
+        return out
+    raise ControllerError(f"signal {signal!r} is not allowed; allowed: steps, sine, zero")
+
+
+class Playback(Controller):
+    """Plays a voltage sequence open loop; ``done`` at its end unless ``repeat``."""
+
+    name = "playback"
+    Settings = PlaybackSettings
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        s = self.settings
+        names = rig.output_names
+        if s.file:
+            p = Path(s.file)
+            if not p.is_file():
+                raise ControllerError(f"playback file {p} does not exist")
+            if p.suffix == ".npy":
+                seq = np.load(p)
+            else:
+                try:
+                    seq = np.loadtxt(p, delimiter=",", ndmin=2)
+                except ValueError:
+                    seq = np.loadtxt(p, delimiter=",", ndmin=2, skiprows=1)
+            seq = np.atleast_2d(seq.astype(float))
+            if seq.ndim != 2 or seq.shape[1] != len(names):
+                raise ControllerError(f"playback file {p}: {seq.shape[1] if seq.ndim == 2 else '?'} columns, the rig has "
+                                      f"{len(names)} outputs ({', '.join(names)})")
+        else:
+            outs = s.outputs or list(names)
+            bad = [o for o in outs if o not in names]
+            if bad:
+                raise ControllerError(f"outputs {bad}: this rig's outputs are {', '.join(names)}")
+            n = max(1, round(s.duration_s / rig.sample_period_s))
+            rng = random.Random(s.seed)
+            seq = np.zeros((n, len(names)))
+            for j, o in enumerate(names):
+                if o in outs:
+                    seq[:, j] = generate(s.signal, n, rig.sample_period_s, s, rng)
+        if not np.all(np.isfinite(seq)):
+            raise ControllerError("the playback sequence holds non-finite values")
+        self.seq = seq
+        self.i = 0
+
+    def step(self, sample: Sample) -> list[float]:
+        if self.i >= len(self.seq):
+            if not self.settings.repeat:
+                self.done = True
+                return [0.0] * self.seq.shape[1]
+            self.i = 0
+        u = self.seq[self.i].tolist()
+        self.i += 1
+        return u
+
+
+@dataclass(frozen=True)
+class PidSettings:
+    """Per-axis PID on position: ``setpoints_mm`` (axis -> mm; default: hold where it starts),
+    optional sinusoidal tracking ``amplitude_mm`` at ``frequency_hz`` around the set point,
+    gains ``kp`` (V/mm), ``ki`` (V/(mm s)), ``kd`` (V s/mm), output limit ``limit_V``; the
+    integrator stops while the output saturates (anti-windup)."""
+
+    setpoints_mm: dict = field(default_factory=dict)
+    amplitude_mm: float = 0.0
+    frequency_hz: float = 0.5
+    kp: float = 60.0
+    ki: float = 600.0
+    kd: float = 0.5
+    limit_V: float = 10.0
+
+
+class Pid(Controller):
+    name = "pid"
+    Settings = PidSettings
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        self.axes = []
+        sig = set(rig.signal_names)
+        for o in rig.output_names:
+            a = axis_of(o)
+            if f"{a}_mm" not in sig:
+                raise ControllerError(f"output {o} has no position input {a}_mm on rig {rig.name}")
+            self.axes.append(a)
+        bad = set(self.settings.setpoints_mm) - set(self.axes)
+        if bad:
+            raise ControllerError(f"setpoints_mm: unknown axes {sorted(bad)}; axes: {', '.join(self.axes)}")
+        self.sp = None
+        self.integral = [0.0] * len(self.axes)
+        self.prev_e = [0.0] * len(self.axes)
+        self.T = rig.sample_period_s
+
+    def target(self, j: int, t: float) -> float:
+        s = self.settings
+        return self.sp[j] + s.amplitude_mm * math.sin(2 * math.pi * s.frequency_hz * t)
+
+    def step(self, sample: Sample) -> list[float]:
+        s = self.settings
+        if self.sp is None:
+            self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
+            self.prev_e = [self.target(j, sample.t) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
+        u = []
+        for j, a in enumerate(self.axes):
+            e = self.target(j, sample.t) - sample[f"{a}_mm"]
+            d = (e - self.prev_e[j]) / self.T
+            self.prev_e[j] = e
+            v = s.kp * e + s.ki * self.integral[j] + s.kd * d
+            if -s.limit_V < v < s.limit_V:
+                self.integral[j] += e * self.T
+            u.append(max(-s.limit_V, min(s.limit_V, v)))
+        return u
+
+
+REGISTRY = {"playback": Playback, "pid": Pid}

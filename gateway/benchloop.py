@@ -1,0 +1,62 @@
+"""``hil bench loop`` and ``hil bench lockstep``: the gateway with a virtual rig and a controller,
+each its own process, on a private bus.
+
+``loop``: the realtime loop for ``--duration`` s (30 by default) with the PID controller holding
+both axes; prints the SYNC wake-up lateness (p50, p99, max, us), the slots skipped after stalls
+(``missed``), the commands that missed their deadline, and the samples run.
+
+``lockstep``: ``--duration`` simulated seconds in lockstep with the playback controller; prints
+``realtime_factor`` = simulated seconds per wall second (three processes, 2 cores here).
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+
+from . import launch
+from .records import summary
+
+
+def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None) -> tuple[dict, dict]:
+    rig, over = launch.load_private(rig_arg, [], f"bench-{mode}")
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = f"{tmp}/bench.h5"
+        procs = []
+        try:
+            procs.append(launch.start_virtual(rig, rig_arg, over))
+            gw = launch.start_gateway(rig_arg, over, mode, rec, duration, extra)
+            procs.append(gw)
+            procs.append(launch.start_controller(controller, rig_arg, over, settings))
+            gw.popen.wait(timeout=duration * 20 + 60)
+            time.sleep(0.1)
+            res = gw.last_json() or {}
+        finally:
+            for p in reversed(procs):
+                p.stop()
+        return res, summary(rec)
+
+
+def bench_loop(args) -> dict:
+    extra = []
+    if args.rt_priority is not None:
+        extra += ["--rt-priority", str(args.rt_priority)]
+    if args.cpu is not None:
+        extra += ["--cpu", str(args.cpu)]
+    res, s = _run(args.rig, "realtime", args.duration, "pid", [], extra)
+    t = s["timing"]
+    return {
+        "p50_late_us": t["p50_late_us"], "p99_late_us": t["p99_late_us"], "max_late_us": round(t["max_late_us"], 1),
+        "missed": res.get("timing", {}).get("skipped_slots"), "late_commands": s["missed_commands"],
+        "samples": s["samples"], "p50_turnaround_us": t["p50_turnaround_us"], "p99_turnaround_us": t["p99_turnaround_us"],
+        "duration_s": args.duration, "faults": s["faults_seen"], "realtime_setup": res.get("realtime_setup"),
+        "aim_p99_late_us": 50.0,
+    }
+
+
+def bench_lockstep(args) -> dict:
+    res, s = _run(args.rig, "lockstep", args.duration, "playback",
+                  ["signal=steps", "amplitude_V=3.0", f"duration_s={args.duration}", "repeat=true"])
+    return {"realtime_factor": round(s["duration_s"] / max(1e-9, s["wall_s"]), 2), "samples": s["samples"],
+            "simulated_s": s["duration_s"], "wall_s": round(s["wall_s"], 3), "missed_commands": s["missed_commands"],
+            "faults": s["faults_seen"], "aim_realtime_factor": 10.0}

@@ -1,0 +1,60 @@
+"""``hil identify cnc``: fit each axis's ``tau`` and ``K`` from an open-loop record.
+
+The axis is ``tau x'' + x' = K u - Ff``; with the voltage held over each period its positions obey
+exactly (the zero-order-hold model, REFERENCE.md)
+
+    dx(k+1) = p dx(k) + b1' u(k) + b2' u(k-1) - c sign(v),      dx(k) = x(k) - x(k-1),
+
+with ``p = exp(-T/tau)``, ``b1' + b2' = K T (1 - p)``, and ``c`` the Coulomb friction's share (a
+constant against the motion between reversals). Least squares over the samples where the axis
+moves steadily one way (speed above ``min_speed_mm_s`` and no reversal in the window) gives
+``p, b1', b2', c``; then ``tau = -T / ln p`` and ``K = (b1' + b2') / (T (1 - p))``. The encoder's
+quantisation (0.1075 um) is noise on ``dx`` small against the ~5-100 counts per period moved.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .records import load
+
+
+def fit_axis(x_mm: np.ndarray, u_V: np.ndarray, T: float, min_speed_mm_s: float = 1.0) -> dict:
+    dx = np.diff(x_mm)                       # dx[i] = x[i+1] - x[i]
+    # rows: predict dx[i+1] from dx[i], u[i+1], u[i]  (u[i+1] is applied over [i+1, i+2])
+    y = dx[1:]
+    d0 = dx[:-1]
+    u1 = u_V[1:-1]
+    u0 = u_V[:-2]
+    s = np.sign(d0)
+    speed = np.abs(d0) / T
+    steady = (speed > min_speed_mm_s) & (np.sign(y) == s)
+    if steady.sum() < 50:
+        raise ValueError(f"only {int(steady.sum())} usable samples (axis moving faster than {min_speed_mm_s} mm/s); "
+                         "drive it with larger or longer voltage steps")
+    A = np.column_stack([d0, u1, u0, s])[steady]
+    coef, *_ = np.linalg.lstsq(A, y[steady], rcond=None)
+    p, b1, b2, c = coef
+    if not 0 < p < 1:
+        raise ValueError(f"fitted pole p = {p:.6f} is not in (0, 1): the record does not look like a first-order drive")
+    tau = -T / math.log(p)
+    K = (b1 + b2) / (T * (1 - p))
+    resid = y[steady] - A @ coef
+    return {"tau_s": tau, "K": K, "coulomb_mm_s": c / (T * (1 - p)) * -1.0,
+            "fit_rms_um": float(np.sqrt(np.mean(resid ** 2)) * 1e3), "samples_used": int(steady.sum())}
+
+
+def identify_record(path: str, axes: tuple[str, ...] = ("x", "y")) -> dict:
+    r = load(path)
+    names, outs = r["signal_names"], r["output_names"]
+    T = float(r["attrs"].get("sample_period_s", 1e-3))
+    out = {}
+    for a in axes:
+        try:
+            xi = names.index(f"{a}_mm")
+            ui = outs.index(f"u_{a}")
+        except ValueError:
+            raise ValueError(f"record {path} has no {a}_mm input or u_{a} output") from None
+        out[a] = fit_axis(r["signals"][:, xi], r["applied"][:, ui], T)
+    return out

@@ -1,0 +1,130 @@
+"""Starting the three processes of a HIL run: the virtual rig, the gateway, the controller.
+
+Orchestrating commands (``hil identify``, ``hil bench``, later ``hil run``) on a virtual rig use a
+*private session*: their own udp_multicast group and port and their own ipc endpoints, so they
+never hear another run, or a gateway a user left running on the same rig. A real rig's bus cannot
+be moved, so on a real rig only the endpoints are private.
+
+The gateway never imports ``virtual_hw`` or ``controllers``: it starts them as processes
+(``python -m virtual_hw``, ``python -m controllers``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from .config import RigConfig, load_rig
+from .protocol import runtime_dir
+
+VIRTUAL_INTERFACES = ("udp_multicast", "virtual")
+
+
+def is_virtual(rig: RigConfig) -> bool:
+    t = rig.transport
+    return t.carrier == "can" and t.interface in VIRTUAL_INTERFACES and "devices" in rig.data
+
+
+def private_overrides(rig: RigConfig, tag: str = "") -> list[str]:
+    """``--set`` values that give a run its own bus (virtual rigs) and endpoints."""
+    r = random.Random(f"{os.getpid()}-{time.time_ns()}-{tag}")
+    base = f"ipc://{runtime_dir()}/hil-{rig.name}-{os.getpid()}-{r.randrange(1 << 30):x}"
+    out = [f'gateway.control="{base}-control"', f'gateway.observe="{base}-observe"', f'gateway.status="{base}-status"']
+    if rig.transport.carrier == "can" and rig.transport.interface == "udp_multicast":
+        out += [f'transport.channel="239.77.{r.randint(1, 254)}.{r.randint(1, 254)}"', f"transport.port={r.randint(20000, 60000)}"]
+    elif rig.transport.carrier == "can" and rig.transport.interface == "virtual":
+        out += [f'transport.channel="hil-{r.randrange(1 << 30):x}"']
+    return out
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    ready_line: str = ""
+    lines: list = field(default_factory=list)
+    _reader: threading.Thread | None = None
+
+    def last_json(self) -> dict | None:
+        for line in reversed(self.lines):
+            line = line.strip()
+            if line.startswith("{"):
+                try:
+                    return json.loads(line)
+                except ValueError:
+                    continue
+        return None
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        if self.popen.poll() is None:
+            self.popen.terminate()
+            try:
+                self.popen.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(5)
+        if self._reader is not None:
+            self._reader.join(2)
+        return self.popen.returncode
+
+
+def _spawn(name: str, cmd: list[str], ready_prefix: str | None, timeout_s: float = 30.0) -> Proc:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = Proc(name, p)
+    if ready_prefix is not None:
+        line = p.stdout.readline()
+        if not line.startswith(ready_prefix):
+            err = p.stderr.read() if p.poll() is not None else ""
+            p.kill()
+            raise RuntimeError(f"{name} did not start ({' '.join(cmd)}): {line.strip()!r} {err.strip()}")
+        proc.ready_line = line.strip()
+
+    def _read():
+        for line in p.stdout:
+            proc.lines.append(line)
+    proc._reader = threading.Thread(target=_read, daemon=True)
+    proc._reader.start()
+    return proc
+
+
+def start_virtual(rig: RigConfig, rig_arg: str, overrides: list[str]) -> Proc:
+    cmd = [sys.executable, "-m", "virtual_hw", rig.machine, "--rig", rig_arg, "--idle-exit", "10"]
+    for o in overrides:
+        cmd += ["--set", o]
+    return _spawn(f"virtual {rig.machine}", cmd, "READY")
+
+
+def start_controller(name: str, rig_arg: str, overrides: list[str], settings: list[str],
+                     idle_exit_s: float = 3.0) -> Proc:
+    cmd = [sys.executable, "-m", "controllers", name, "--rig", rig_arg, "--json", "--idle-exit", str(idle_exit_s)]
+    for o in overrides:
+        if o.startswith(("gateway.", "rig.name")):
+            cmd += ["--set", o]
+    for s in settings:
+        cmd += ["--set", s]
+    return _spawn(f"controller {name}", cmd, None)
+
+
+def start_gateway(rig_arg: str, overrides: list[str], mode: str, record: str | None, duration_s: float | None,
+                  extra: list[str] | None = None) -> Proc:
+    cmd = [sys.executable, "-m", "gateway.cli", "gateway", "--rig", rig_arg, "--mode", mode, "--json"]
+    if record:
+        cmd += ["--record", record]
+    if duration_s is not None:
+        cmd += ["--duration", str(duration_s)]
+    for o in overrides:
+        cmd += ["--set", o]
+    cmd += extra or []
+    return _spawn("gateway", cmd, "READY")
+
+
+def load_private(rig_arg: str, overrides: list[str], tag: str = "") -> tuple[RigConfig, list[str]]:
+    rig = load_rig(rig_arg, overrides)
+    over = list(overrides) + private_overrides(rig, tag)
+    return load_rig(rig_arg, over), over
