@@ -18,8 +18,9 @@ from . import launch
 from .records import summary
 
 
-def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None) -> tuple[dict, dict]:
-    rig, over = launch.load_private(rig_arg, [], f"bench-{mode}")
+def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None,
+         overrides=()) -> tuple[dict, dict]:
+    rig, over = launch.load_private(rig_arg, list(overrides), f"bench-{mode}")
     with tempfile.TemporaryDirectory() as tmp:
         rec = f"{tmp}/bench.h5"
         procs = []
@@ -43,7 +44,7 @@ def bench_loop(args) -> dict:
         extra += ["--rt-priority", str(args.rt_priority)]
     if args.cpu is not None:
         extra += ["--cpu", str(args.cpu)]
-    res, s = _run(args.rig, "realtime", args.duration, "pid", [], extra)
+    res, s = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []))
     t = s["timing"]
     return {
         "p50_late_us": t["p50_late_us"], "p99_late_us": t["p99_late_us"], "max_late_us": round(t["max_late_us"], 1),

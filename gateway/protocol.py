@@ -293,11 +293,12 @@ class ControllerLink:
         return unpack(self._sock.recv())
 
     def close(self) -> None:
+        """Say bye (so a lockstep gateway stops waiting for us at once) and close."""
         try:
             self._sock.send(pack({"type": "bye"}), zmq.NOBLOCK)
         except zmq.ZMQError:
             pass
-        self._sock.close(0)
+        self._sock.close(linger=200)
 
 
 def request(endpoint: str, msg: dict, timeout_s: float = 2.0) -> dict:

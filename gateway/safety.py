@@ -141,6 +141,9 @@ class SafetySupervisor:
         self._clamping = [False] * self.n
         self._nonfinite = [False] * self.n
         self._outward = [False] * self.n
+        #: samples served since each input's last frame (kept by the service: a slot skipped after a
+        #: stall sent no SYNC, so it does not count against the device)
+        self.silent: dict[str, int] = {n: 0 for n in inputs}
         self._stale_inputs = [(n, d, tuple(self._oi[o] for o in cfg.feeds.get(n, ()))) for n, d in inputs.items()
                               if n in cfg.feeds]
         self._axis_outputs = {n: [self._oi[o] for o in cfg.feeds.get(n, ())] for n in cfg.soft_limits_mm}
@@ -159,13 +162,16 @@ class SafetySupervisor:
             self._event(k, kind, detail, latched=True)
 
     # ------------------------------------------------------------------ per sample
-    def check(self, k: int, requested: list | None) -> list[float]:
-        """Volts to apply at sample ``k`` for the ``requested`` command (None: none came)."""
+    def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
+        """Volts to apply at sample ``k`` for the ``requested`` command (None: none came).
+
+        ``controlled``: a controller is connected. Without one every output is safe, and the
+        watchdog does not count (no controller is not a fault; a controller that stops is)."""
         cfg = self.cfg
         # 1. interlocks on the measurements
         for name, drv, _ in self._stale_inputs:
-            if drv.is_stale(k):
-                self._latch(k, "stale_sensor", name, f"{name} ({drv.message}) silent for {drv.age(k) if drv.last_k is not None else 'all'} samples (limit {drv.stale_after_samples})",
+            if self.silent[name] >= drv.stale_after_samples:
+                self._latch(k, "stale_sensor", name, f"{name} ({drv.message}) silent for {self.silent[name]} samples (limit {drv.stale_after_samples})",
                             cfg.feeds[name])
         if cfg.force_input is not None:
             f = self.inputs[cfg.force_input]
@@ -188,7 +194,9 @@ class SafetySupervisor:
                 outside[name] = 1 if x > hi else -1
                 self._latch(k, "soft_limit", name, f"{name} at {x:.3f} mm outside [{lo:g}, {hi:g}] mm", self.all_outputs)
         # 2. the command, or the watchdog
-        if requested is None:
+        if requested is None and not controlled:
+            u = list(self.safe)
+        elif requested is None:
             self.missed += 1
             if self.missed >= cfg.watchdog_samples:
                 self._latch(k, "watchdog", "", f"no command for {self.missed} samples (limit {cfg.watchdog_samples})", self.all_outputs)
@@ -262,7 +270,7 @@ class SafetySupervisor:
 
     def _still_present(self, f: Fault, k: int) -> str | None:
         cfg = self.cfg
-        if f.kind == "stale_sensor" and self.inputs[f.source].is_stale(k):
+        if f.kind == "stale_sensor" and self.silent[f.source] >= self.inputs[f.source].stale_after_samples:
             return f"{f.source} is still silent"
         if f.kind == "force_limit" and self.inputs[cfg.force_input].force_N > cfg.max_force_N:
             return f"force still {self.inputs[cfg.force_input].force_N:.0f} N"

@@ -214,12 +214,18 @@ class GatewayService:
                 if first is not None and (all(d.last_k == 0 for d in self.inputs)
                                           or time.monotonic() - first > self.settings.join_grace_s):
                     self._live = [d for d in self.inputs if d.last_k == 0]
-                    self._joined = True
+                    for n, d in self.ds.inputs.items():   # absent devices are not waited for
+                        if d.last_k != 0:
+                            self.safety.silent[n] = d.stale_after_samples
+                            log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
                     return
         self._live = []
+        for n, d in self.ds.inputs.items():
+            self.safety.silent[n] = d.stale_after_samples
         log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
 
     def _run_realtime(self) -> None:
+        self._join_devices()
         clock = RealtimeClock(self.T)
         clock.start()
         self._clock = clock
@@ -247,7 +253,7 @@ class GatewayService:
         # 2. measurements
         if realtime:
             until = slot_ns + round(self.settings.measure_budget * T_ns)
-            live = [d for d in self.inputs if not d.is_stale(k)]
+            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
             while True:
                 left = until - time.monotonic_ns()
                 if left <= 0:
@@ -259,7 +265,7 @@ class GatewayService:
                 if live and all(d.last_k == k for d in live):
                     break
         else:
-            live = [d for d in self.inputs if not d.is_stale(k)] if k else self._live
+            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
             t_end = time.monotonic() + self.settings.lockstep_timeout_s
             while any(d.last_k != k for d in live):
                 f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
@@ -268,6 +274,9 @@ class GatewayService:
                 elif time.monotonic() >= t_end:
                     break
             disp.poll(bus, k)
+        silent = self.safety.silent
+        for name, d in self.ds.inputs.items():
+            silent[name] = 0 if d.last_k == k else silent[name] + 1
         values = [v for d in self.inputs for v in d.sample_values()]
         t = k * self.T
         # 3. the sample to the controller
@@ -295,12 +304,13 @@ class GatewayService:
         else:
             self._service_sockets(wait_ms=0, k=k)
         requested = self._cmd
-        if requested is None:
+        controlled = self.slot is not None
+        if requested is None and controlled:
             self.stats.missed_commands += 1
-            if self.slot is not None and self.safety.missed + 1 >= self.rig.safety.watchdog_samples and not self.slot.lost:
+            if self.safety.missed + 1 >= self.rig.safety.watchdog_samples and not self.slot.lost:
                 self.slot.lost = True
-        # 5. safety
-        applied = self.safety.check(k, requested)
+        # 5. safety (no controller yet: every output safe, which is not a fault)
+        applied = self.safety.check(k, requested, controlled)
         # 6. out to the DACs
         for bank in self.ds.banks:
             bus.send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))

@@ -15,9 +15,11 @@ import itertools
 import logging
 import os
 import socket
+import time
 from typing import Any
 
 import can
+from can.interfaces.udp_multicast.utils import unpack_message
 
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
@@ -45,6 +47,10 @@ class CanTransport(Transport):
             raise TransportError(f"cannot open CAN bus {self.description}: {exc}") from exc
         if interface == "udp_multicast" and multicast_interface:
             self._pin_multicast(multicast_interface)
+        # udp_multicast fast path: python-can's own datagram reader and unpacker, with our own
+        # frames recognised by their token in the raw datagram (no unpack, no Message for them)
+        self._mc = getattr(self._bus, "_multicast", None) if interface == "udp_multicast" else None
+        self._token_b = self._token.encode()
         self._closed = False
 
     def _pin_multicast(self, address: str) -> None:
@@ -71,10 +77,25 @@ class CanTransport(Transport):
         except can.CanError as exc:
             raise TransportError(f"send on {self.description} failed: {exc}") from exc
 
+    def _recv_mc(self, timeout_s: float | None):
+        """udp_multicast: the next foreign frame as a can.Message (own frames skipped)."""
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            got = self._mc.recv(None if end is None else max(0.0, end - time.monotonic()))
+            if got is None:
+                return None
+            data, _addr, ts = got
+            if self._token_b in data:
+                continue
+            try:
+                return unpack_message(data, replace={"timestamp": ts}, check=True)
+            except Exception as exc:
+                raise can.CanOperationError(f"could not unpack received message: {type(exc).__name__}") from None
+
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         while True:
             try:
-                msg = self._bus.recv(timeout_s)
+                msg = self._recv_mc(timeout_s) if self._mc is not None else self._bus.recv(timeout_s)
             except can.CanOperationError as exc:  # e.g. a datagram that is not a packed frame
                 return Frame(-1, b"", 0.0, False, f"carrier could not unpack a frame: {exc}")
             if msg is None:
