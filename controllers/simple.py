@@ -26,7 +26,8 @@ class PlaybackSettings:
     """file: a .csv or .npy of volts, one row per sample, one column per output (header optional).
     Without a file, a generated sequence: ``signal`` = "steps" (random steps of ``amplitude_V``
     between ``min_V`` and it, held ``hold_min_s``..``hold_max_s``, alternating sign so the axis
-    stays near where it started), "sine" (``amplitude_V`` at ``frequency_hz``) or "zero", on the
+    stays near where it started), "sine" (``amplitude_V`` at ``frequency_hz``), "constant"
+    (``amplitude_V``) or "zero", on the
     outputs in ``outputs`` (default all), for ``duration_s``. ``seed`` makes "steps" repeatable."""
 
     file: str = ""
@@ -45,6 +46,8 @@ class PlaybackSettings:
 def generate(signal: str, n: int, T: float, s: PlaybackSettings, rng: random.Random) -> np.ndarray:
     if signal == "zero":
         return np.zeros(n)
+    if signal == "constant":
+        return np.full(n, s.amplitude_V)
     if signal == "sine":
         return s.amplitude_V * np.sin(2 * math.pi * s.frequency_hz * T * np.arange(n))
     if signal == "steps":
@@ -56,7 +59,7 @@ def generate(signal: str, n: int, T: float, s: PlaybackSettings, rng: random.Ran
             sign = -sign
             i += hold
         return out
-    raise ControllerError(f"signal {signal!r} is not allowed; allowed: steps, sine, zero")
+    raise ControllerError(f"signal {signal!r} is not allowed; allowed: steps, sine, constant, zero")
 
 
 class Playback(Controller):

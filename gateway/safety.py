@@ -146,6 +146,7 @@ class SafetySupervisor:
         self.silent: dict[str, int] = {n: 0 for n in inputs}
         self._stale_inputs = [(n, d, tuple(self._oi[o] for o in cfg.feeds.get(n, ()))) for n, d in inputs.items()
                               if n in cfg.feeds]
+        self._recovering: set[str] = set()     # soft limit reset while outside: inward moves only
         self._axis_outputs = {n: [self._oi[o] for o in cfg.feeds.get(n, ())] for n in cfg.soft_limits_mm}
         self._force_outputs = frozenset(o for o in cfg.feeds.get(cfg.force_input, outputs)) if cfg.force_input else frozenset()
 
@@ -192,7 +193,10 @@ class SafetySupervisor:
             x = self.inputs[name].position_mm
             if x < lo or x > hi:
                 outside[name] = 1 if x > hi else -1
-                self._latch(k, "soft_limit", name, f"{name} at {x:.3f} mm outside [{lo:g}, {hi:g}] mm", self.all_outputs)
+                if name not in self._recovering:
+                    self._latch(k, "soft_limit", name, f"{name} at {x:.3f} mm outside [{lo:g}, {hi:g}] mm", self.all_outputs)
+            else:
+                self._recovering.discard(name)
         # 2. the command, or the watchdog
         if requested is None and not controlled:
             u = list(self.safe)
@@ -263,6 +267,8 @@ class SafetySupervisor:
                 continue
             del self.latched[key]
             cleared.append(key)
+            if f.kind == "soft_limit":
+                self._recovering.add(f.source)
         if "watchdog" in cleared:
             self.missed = 0
         self._event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))

@@ -198,31 +198,41 @@ class GatewayService:
             self.k += 1
 
     def _join_devices(self) -> None:
-        """Resend SYNC(0) until a device answers, then give the others ``join_grace_s``."""
+        """Send SYNC(0) (again every 100 ms while nobody answers), give the other devices
+        ``join_grace_s`` after the first answer, then discard what is still in flight, so that no
+        answer to a repeated SYNC(0) is taken for the answer to a later SYNC."""
         sync = self.ds.sync_frame(0)
         t_end = time.monotonic() + max(self.settings.lockstep_timeout_s, 5.0)
         first = None
-        while time.monotonic() < t_end and not self._stop:
-            self.bus.send(*sync)
-            t_next = time.monotonic() + 0.1
-            while time.monotonic() < t_next:
-                f = self.bus.recv(0.01)
-                if f is not None:
-                    self.ds.dispatcher.dispatch(f, 0)
-                if first is None and any(d.last_k == 0 for d in self.inputs):
-                    first = time.monotonic()
-                if first is not None and (all(d.last_k == 0 for d in self.inputs)
-                                          or time.monotonic() - first > self.settings.join_grace_s):
-                    self._live = [d for d in self.inputs if d.last_k == 0]
-                    for n, d in self.ds.inputs.items():   # absent devices are not waited for
-                        if d.last_k != 0:
-                            self.safety.silent[n] = d.stale_after_samples
-                            log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
-                    return
-        self._live = []
-        for n, d in self.ds.inputs.items():
-            self.safety.silent[n] = d.stale_after_samples
-        log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
+        next_send = 0.0
+        while not self._stop:
+            now = time.monotonic()
+            if now >= t_end:
+                break
+            if first is None and now >= next_send:
+                self.bus.send(*sync)
+                next_send = now + 0.1
+            f = self.bus.recv(0.01)
+            if f is not None:
+                self.ds.dispatcher.dispatch(f, 0)
+            if first is None and any(d.last_k == 0 for d in self.inputs):
+                first = time.monotonic()
+            if first is not None and (all(d.last_k == 0 for d in self.inputs)
+                                      or time.monotonic() - first > self.settings.join_grace_s):
+                break
+        quiet_until = time.monotonic() + 0.03
+        while time.monotonic() < quiet_until:
+            f = self.bus.recv(0.005)
+            if f is not None:
+                self.ds.dispatcher.dispatch(f, 0)
+                quiet_until = time.monotonic() + 0.03
+        self._live = [d for d in self.inputs if d.last_k == 0]
+        for n, d in self.ds.inputs.items():   # absent devices are not waited for
+            if d.last_k != 0:
+                self.safety.silent[n] = d.stale_after_samples
+                log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
+        if not self._live:
+            log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
 
     def _run_realtime(self) -> None:
         self._join_devices()
@@ -247,13 +257,17 @@ class GatewayService:
         realtime = slot_ns is not None
         T_ns = round(self.T * 1e9)
         bus, disp = self.bus, self.ds.dispatcher
-        # 1. SYNC
+        # 1. SYNC (an input has answered it when its frame count has moved on)
+        if realtime:
+            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
+        else:
+            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
+        before = [d.frames for d in live]
         sid, sdata = self.ds.sync_frame(k)
         bus.send(sid, sdata)
         # 2. measurements
         if realtime:
             until = slot_ns + round(self.settings.measure_budget * T_ns)
-            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
             while True:
                 left = until - time.monotonic_ns()
                 if left <= 0:
@@ -262,12 +276,11 @@ class GatewayService:
                 if f is None:
                     break
                 disp.dispatch(f, k)
-                if live and all(d.last_k == k for d in live):
+                if live and all(d.frames > b for d, b in zip(live, before)):
                     break
         else:
-            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
             t_end = time.monotonic() + self.settings.lockstep_timeout_s
-            while any(d.last_k != k for d in live):
+            while any(d.frames <= b for d, b in zip(live, before)):
                 f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
                 if f is not None:
                     disp.dispatch(f, k)

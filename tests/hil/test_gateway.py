@@ -1,0 +1,276 @@
+"""The gateway with the virtual rig and a controller, each its own process (lockstep unless noted)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from gateway import launch, records
+from gateway.config import load_rig
+from gateway.protocol import ControllerLink, pack, request
+
+pytestmark = pytest.mark.hil
+T = 1e-3
+
+
+def session(rig="cnc-virtual", *overrides):
+    return launch.load_private(rig, list(overrides), "test")
+
+
+def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
+              overrides=(), virtual_rig=None):
+    cfg, over = session(rig, *overrides)
+    rec = str(tmp_path / f"{name}.h5")
+    procs = []
+    try:
+        vcfg = load_rig(virtual_rig or rig, over) if virtual_rig else cfg
+        procs.append(launch.start_virtual(vcfg, virtual_rig or rig, over))
+        gw = launch.start_gateway(rig, over, mode, rec, duration)
+        procs.append(gw)
+        procs.append(launch.start_controller(controller, rig, over, list(settings)))
+        gw.popen.wait(timeout=120)
+        time.sleep(0.05)
+        out = gw.last_json()
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    return out, rec
+
+
+def test_lockstep_runs_are_deterministic(tmp_path):
+    sets = ["amplitude_mm=0.5", "frequency_hz=2.0"]
+    a_sum, a = run_three(tmp_path, "a", settings=sets)
+    b_sum, b = run_three(tmp_path, "b", settings=sets)
+    ra, rb = records.load(a), records.load(b)
+    assert len(ra["k"]) == len(rb["k"]) == 1000
+    for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
+        assert np.array_equal(ra[key], rb[key], equal_nan=True), key
+    assert ra["events"] == rb["events"]
+    # and it did something: x followed the 0.5 mm sine
+    x = ra["signals"][:, ra["signal_names"].index("x_mm")]
+    assert x.max() > 0.3 and x.min() < -0.3
+    assert a_sum["faults"] == [] and a_sum["timing"]["missed_commands"] == 0
+
+
+def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_path):
+    # lockstep waits lockstep_timeout_s for each command: short here, so N misses take 0.5 s
+    cfg, over = session("cnc-virtual", "gateway.lockstep_timeout_s=0.05")
+    rec = str(tmp_path / "wd.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, None)
+        procs.append(gw)
+        ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
+        procs.append(ctl)
+        eps = cfg.gateway.endpoints
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            st = request(eps.status, {"type": "status"})["status"]
+            if st["samples"] > 300:
+                break
+            time.sleep(0.05)
+        os.kill(ctl.popen.pid, signal.SIGKILL)
+        ctl.popen.wait(5)
+        k_kill = request(eps.status, {"type": "status"})["status"]["sample"]
+        time.sleep(1.5)
+        st = request(eps.status, {"type": "status"})["status"]      # still answering
+        assert st["sample"] > k_kill + 10
+        assert "watchdog" in st["faults"]
+        gw.popen.send_signal(signal.SIGTERM)
+        assert gw.popen.wait(10) == 0
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    r = records.load(rec)
+    wd = [e for e in r["events"] if e["kind"] == "watchdog"]
+    assert len(wd) == 1
+    k_trip = wd[0]["k"]
+    missed = r["missed"].astype(bool)
+    first_missed = int(r["k"][np.argmax(missed & (r["k"] > 300))])
+    N = cfg.safety.watchdog_samples
+    assert k_trip - first_missed == N - 1                 # on the N-th missing command
+    applied = r["applied"][r["k"] >= k_trip]
+    assert np.all(applied == 0.0)                         # every output safe from then on
+    before = r["applied"][(r["k"] > first_missed) & (r["k"] < k_trip)]
+    assert np.all(before == r["applied"][r["k"] == first_missed - 1])   # the last command held until then
+
+
+def test_killed_gateway_leaves_a_readable_record(tmp_path):
+    cfg, over = session()
+    rec = str(tmp_path / "kill.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, None)
+        procs.append(gw)
+        procs.append(launch.start_controller("pid", "cnc-virtual", over, []))
+        time.sleep(1.5)
+        k_status = request(cfg.gateway.endpoints.status, {"type": "status"})["status"]["sample"]
+        os.kill(gw.popen.pid, signal.SIGKILL)
+        gw.popen.wait(5)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    s = records.summary(rec)                              # opens although never closed
+    assert s["samples"] > 500
+    assert s["last_k"] >= k_status - 100                  # at most the last 100 ms (100 samples) missing
+
+
+def test_malformed_controller_messages_are_refused_with_reasons(tmp_path):
+    cfg, over = session()
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", None, None)
+        procs.append(gw)
+        ctl = cfg.gateway.endpoints.control
+        good = ControllerLink(ctl, "good")
+        rig = good.connect(10)
+        assert rig.output_names == ("u_x", "u_y") and "x_mm" in rig.signal_names
+        assert rig.sample_period_s == T and rig.output("u_x").maximum == pytest.approx(10.0, abs=1e-3)
+        s = good.next_sample(5)
+        assert s.k == 0
+        other = ControllerLink(ctl, "intruder")
+
+        def refused(link, data):
+            link.send_raw(data)
+            msg = link.recv_raw(3)
+            assert msg is not None and msg["type"] == "error", msg
+            return msg["reason"]
+
+        assert "not msgpack" in refused(other, b"\x00\xc1junk")
+        assert "version 7" in refused(other, pack({"v": 7, "type": "hello"}))
+        assert "unknown" in refused(other, pack({"type": "take_over"}))
+        assert "send hello first" in refused(other, pack({"type": "command", "k": 0, "u": [0, 0]}))
+        reason = refused(other, pack({"type": "hello", "name": "intruder"}))
+        assert "commanded by controller 'good'" in reason
+        assert "answers sample 5" in refused(good, pack({"type": "command", "k": 5, "u": [0.0, 0.0]}))
+        assert "must be 2 numbers" in refused(good, pack({"type": "command", "k": 0, "u": [0.0]}))
+        assert "must be 2 numbers" in refused(good, pack({"type": "command", "k": 0, "u": ["a", 1.0]}))
+        assert "unknown outputs" in refused(good, pack({"type": "command", "k": 0, "u": {"u_z": 1.0}}))
+        # nothing changed: sample 0 is still waiting for its command, which is then taken
+        good.send_command(0, {"u_x": 0.5, "u_y": -0.5})
+        s1 = good.next_sample(5)
+        assert s1.k == 1 and good.errors == []
+        st = request(cfg.gateway.endpoints.status, {"type": "status"})["status"]
+        assert st["controller"]["name"] == "good" and st["controller"]["refused"] == 4
+        other.close()
+        good.close()
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def test_observers_receive_samples_without_commanding(tmp_path):
+    import zmq
+    cfg, over = session()
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        procs.append(launch.start_gateway("cnc-virtual", over, "lockstep", None, 2.0))
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(cfg.gateway.endpoints.observe)
+        procs.append(launch.start_controller("pid", "cnc-virtual", over, []))
+        from gateway.protocol import unpack
+        assert sub.poll(10_000)
+        msg = unpack(sub.recv())
+        assert msg["type"] == "sample" and len(msg["a"]) == 2
+        sub.close(0)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def test_swap_virtual_for_real_the_controller_cannot_tell(tmp_path):
+    """A socketcan rig whose bus is pointed at the udp_multicast group the virtual CNC runs on."""
+    cfg_v, over = session("cnc-virtual")
+    bus = [o for o in over if o.startswith("transport.")]
+    eps = [o for o in over if o.startswith("gateway.")]
+    real_over = eps + bus + ['transport.interface="udp_multicast"', 'transport.multicast_interface="127.0.0.1"']
+    rec = str(tmp_path / "swap.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg_v, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-socketcan", real_over, "lockstep", rec, 1.0)
+        procs.append(gw)
+        ctl = launch.start_controller("pid", "cnc-socketcan", real_over, ["amplitude_mm=0.3"])
+        procs.append(ctl)
+        gw.popen.wait(60)
+        ctl.popen.wait(20)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    s = records.summary(rec)
+    assert s["rig"] == "cnc-socketcan" and s["samples"] == 1000 and s["faults_seen"] == []
+    assert s["signals"]["x_mm"]["max"] > 0.2
+    assert json.loads(ctl.lines[-1])["samples"] >= 999
+
+
+def test_status_and_reset_from_the_command_line(tmp_path):
+    cfg, over = session()
+    procs = []
+    hil = [sys.executable, "-m", "gateway.cli"]
+    sets = sum((["--set", o] for o in over), [])
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        procs.append(launch.start_gateway("cnc-virtual", over, "realtime", None, None))
+        time.sleep(0.5)                                    # no controller: safe, and not a fault
+        st = json.loads(subprocess.run(hil + ["status", "--rig", "cnc-virtual", "--json"] + sets,
+                                       capture_output=True, text=True, timeout=20).stdout)["status"]
+        assert st["mode"] == "realtime" and st["controller"] is None and st["faults"] == []
+        ctl = launch.start_controller("pid", "cnc-virtual", over, [])
+        procs.append(ctl)
+        time.sleep(1.0)
+        ctl.stop()                                         # SIGTERM: it says bye, no watchdog
+        time.sleep(0.3)
+        ctl2 = launch.start_controller("pid", "cnc-virtual", over, [])
+        procs.append(ctl2)
+        time.sleep(0.8)
+        os.kill(ctl2.popen.pid, signal.SIGKILL)            # this one just dies: watchdog
+        time.sleep(0.5)
+        out = subprocess.run(hil + ["status", "--rig", "cnc-virtual"] + sets, capture_output=True, text=True, timeout=20).stdout
+        assert "watchdog" in out
+        r = subprocess.run(hil + ["reset", "--rig", "cnc-virtual"] + sets, capture_output=True, text=True, timeout=20)
+        assert r.returncode == 0 and "cleared: watchdog" in r.stdout
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def test_status_without_a_gateway_says_so():
+    cfg, over = session()
+    r = subprocess.run([sys.executable, "-m", "gateway.cli", "status", "--rig", "cnc-virtual"]
+                       + sum((["--set", o] for o in over), []), capture_output=True, text=True, timeout=20)
+    assert r.returncode == 1 and "no gateway answered" in r.stderr
+
+
+def test_fef_force_interlock_end_to_end(tmp_path):
+    """Open loop at 10 V the ram overloads the paste: the ram goes safe in the sample the load
+    cell first reads more than 800 N, and stays safe."""
+    out, rec = run_three(tmp_path, "force", rig="fef-virtual", duration=1.5, controller="playback",
+                         settings=["signal=constant", "amplitude_V=10.0", "duration_s=1.5"])
+    r = records.load(rec)
+    F = r["signals"][:, r["signal_names"].index("force_N")]
+    over = np.nonzero(F > 800.0)[0]
+    assert len(over), F.max()
+    i = over[0]
+    assert r["applied"][i, 0] == 0.0 and r["requested"][i, 0] > 0.0
+    assert np.all(r["applied"][i:, 0] == 0.0)
+    assert r["applied"][i - 1, 0] > 0.0
+    assert "force_limit" in out["faults"]
+
+
+def test_identify_recovers_paper1_tau_and_K():
+    r = subprocess.run([sys.executable, "-m", "gateway.cli", "identify", "cnc", "--rig", "cnc-virtual", "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    for axis, tau, K in (("x", 9.943e-3, 1.882), ("y", 1.044e-2, 1.764)):
+        assert res[axis]["tau_s"] == pytest.approx(tau, rel=0.02), res
+        assert res[axis]["K"] == pytest.approx(K, rel=0.02), res

@@ -1,0 +1,78 @@
+import json
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from gateway import records
+from gateway.protocol import (PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints,
+                              unpack)
+from gateway.recorder import Recorder
+
+
+def test_envelope_round_trip():
+    msg = unpack(pack({"type": "command", "k": 3, "u": [1.0, 2.0]}))
+    assert msg == {"type": "command", "k": 3, "u": [1.0, 2.0], "v": PROTOCOL_VERSION}
+
+
+@pytest.mark.parametrize("data,words", [
+    (b"\xc1garbage", "not msgpack"),
+    (msgpack.packb([1, 2]), "expected a map"),
+    (msgpack.packb({"v": 99, "type": "hello"}), "version 99"),
+    (msgpack.packb({"v": PROTOCOL_VERSION, "type": "launch"}), "unknown"),
+])
+def test_bad_envelopes_are_refused_with_a_reason(data, words):
+    with pytest.raises(ProtocolError) as e:
+        unpack(data)
+    assert words in e.value.reason
+
+
+def test_endpoints_default_to_ipc_and_never_all_interfaces(tmp_path):
+    eps = endpoints_from_table("cnc-virtual", {})
+    assert all(e.startswith("ipc://") for e in (eps.control, eps.observe, eps.status))
+    assert endpoints_from_table("r", {"tcp_port": 5600}).control == "tcp://127.0.0.1:5600"
+    with pytest.raises(ValueError, match="all interfaces"):
+        endpoints_from_table("r", {"control": "tcp://*:5555"})
+    assert rig_endpoints("cnc-virtual", ['gateway.control="ipc:///tmp/x"']).control == "ipc:///tmp/x"
+    with pytest.raises(ValueError, match="cnc-virtual"):
+        rig_endpoints("cnc-virtul")
+
+
+def test_recorder_writes_every_row_and_event(tmp_path):
+    path = tmp_path / "r.h5"
+    rec = Recorder(path, ["x_mm", "x_mm_s"], ["mm", "mm/s"], ["u_x"], {"rig": {"rig": {"name": "t"}}, "mode": "lockstep",
+                                                                        "sample_period_s": 1e-3})
+    for k in range(3000):
+        rec.append(k, k * 1e-3, [k * 0.1, 1.0], [0.5] if k % 7 else [math.nan], [0.5], 0, 0, k % 7 == 0,
+                   k * 1e-3, 1.0, 20.0, 0)
+        if k == 1234:
+            rec.event(k, "watchdog", "no command for 10 samples", True)
+    rec.close()
+    r = records.load(path)
+    assert list(r["k"]) == list(range(3000))
+    assert np.allclose(r["signals"][:, 0], np.arange(3000) * 0.1)
+    assert r["events"] == [{"k": 1234, "kind": "watchdog", "detail": "no command for 10 samples", "latched": True}]
+    s = records.summary(path)
+    assert s["samples"] == 3000 and s["missed_commands"] == len(range(0, 3000, 7)) and s["mode"] == "lockstep"
+    assert s["signals"]["x_mm"]["max"] == pytest.approx(299.9)
+
+
+def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path):
+    rec = Recorder(tmp_path / "f.h5", ["a"], [""], ["u"], {}, capacity=1024, flush_s=0.01)
+    for k in range(20000):
+        rec.append(k, 0.0, [0.0], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+    rec.close()
+    s = records.summary(tmp_path / "f.h5")
+    assert s["samples"] + rec.lost == 20000           # anything lost is counted, never silently
+
+
+def test_plot_writes_a_png(tmp_path):
+    path = tmp_path / "p.h5"
+    rec = Recorder(path, ["x_mm", "x_mm_s"], ["mm", "mm/s"], ["u_x"], {"rig": json.dumps({"rig": {"name": "t"}})})
+    for k in range(500):
+        rec.append(k, k * 1e-3, [math.sin(k / 50), 0.0], [1.0], [1.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+    rec.event(200, "speed_limit", "test", True)
+    rec.close()
+    out = records.plot(path, tmp_path / "p.png")
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

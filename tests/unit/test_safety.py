@@ -1,0 +1,186 @@
+"""The safety supervisor, rule by rule: each trips when it should, and not otherwise."""
+import math
+
+import pytest
+
+from drivers.config import Section
+from drivers.errors import ConfigError
+from gateway.config import load_rig
+from gateway.safety import FAULT_BITS, SafetyConfig, SafetySupervisor
+
+
+@pytest.fixture
+def cnc(schema):
+    rig = load_rig("cnc-virtual")
+    ds = rig.drivers.build(schema)
+    outs = tuple(ds.dacs)
+    sup = SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs)
+    return sup, ds
+
+
+@pytest.fixture
+def fef(schema):
+    rig = load_rig("fef-virtual")
+    ds = rig.drivers.build(schema)
+    outs = tuple(ds.dacs)
+    sup = SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs)
+    return sup, ds
+
+
+def feed(ds, k, x=0.0, y=0.0, dx=0.0, dy=0.0):
+    """Put encoder readings into the CNC drivers as if frames of sample k had come."""
+    for name, pos, vel in (("x", x, dx), ("y", y, dy)):
+        e = ds.inputs[name]
+        e.position_mm, e.velocity_mm_s, e.last_k = pos, vel, k
+
+
+def test_commands_pass_unchanged_when_all_is_well(cnc):
+    sup, ds = cnc
+    for k in range(50):
+        feed(ds, k, dx=5.0)
+        assert sup.check(k, [1.5, -2.0]) == [1.5, -2.0]
+    assert sup.latched == {} and sup.events == [] and sup.faults_word == 0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_is_refused_and_the_safe_value_applied(cnc, bad):
+    sup, ds = cnc
+    feed(ds, 0)
+    assert sup.check(0, [bad, 3.0]) == [0.0, 3.0]
+    assert [e.kind for e in sup.events] == ["non_finite"] and not sup.latched
+    feed(ds, 1)
+    sup.check(1, [bad, 3.0])
+    assert len(sup.events) == 1                      # one event per run of bad values, not per sample
+
+
+def test_commands_clamp_to_10_V(cnc):
+    sup, ds = cnc
+    feed(ds, 0)
+    assert sup.check(0, [12.0, -15.0]) == [10.0, -10.0]
+    assert sup.clipped == [True, True] and {e.kind for e in sup.events} == {"clamped"}
+    feed(ds, 1)
+    assert sup.check(1, [9.99, -10.0]) == [9.99, -10.0] and sup.clipped == [False, False]
+
+
+def test_watchdog_trips_after_N_missed_commands_not_before(cnc):
+    sup, ds = cnc
+    N = sup.cfg.watchdog_samples
+    feed(ds, 0)
+    sup.check(0, [2.0, 1.0])
+    for k in range(1, N):
+        feed(ds, k)
+        assert sup.check(k, None) == [2.0, 1.0]      # below N the last command holds
+        assert "watchdog" not in sup.latched
+    feed(ds, N)
+    assert sup.check(N, None) == [0.0, 0.0]
+    assert "watchdog" in sup.latched and sup.faults_word & FAULT_BITS["watchdog"]
+    feed(ds, N + 1)
+    assert sup.check(N + 1, [2.0, 1.0]) == [0.0, 0.0]   # a controller that comes back: still safe
+    assert sup.reset(N + 1)["cleared"] == ["watchdog"]
+    feed(ds, N + 2)
+    assert sup.check(N + 2, [2.0, 1.0]) == [2.0, 1.0]   # ... until the fault is reset
+
+
+def test_no_controller_is_safe_but_not_a_fault(cnc):
+    sup, ds = cnc
+    for k in range(100):
+        feed(ds, k)
+        assert sup.check(k, None, controlled=False) == [0.0, 0.0]
+    assert sup.latched == {}
+
+
+def test_speed_interlock(cnc):
+    sup, ds = cnc
+    feed(ds, 0, dx=17.0, dy=17.0)                     # 24.04 mm/s: allowed
+    assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
+    feed(ds, 1, dx=18.0, dy=18.0)                     # 25.46 mm/s > 25.4
+    assert sup.check(1, [1.0, 1.0]) == [0.0, 0.0]
+    assert "speed_limit" in sup.latched and "25.46" in sup.latched["speed_limit"].detail
+
+
+def test_soft_limit_stops_and_then_lets_only_inward_moves(cnc):
+    sup, ds = cnc
+    feed(ds, 0, x=59.9)
+    assert sup.check(0, [1.0, 0.5]) == [1.0, 0.5]
+    feed(ds, 1, x=60.1)
+    assert sup.check(1, [1.0, 0.5]) == [0.0, 0.0]
+    assert "soft_limit:x" in sup.latched
+    assert sup.reset(2)["cleared"] == ["soft_limit:x"]
+    feed(ds, 2, x=60.1)                               # still outside after the reset:
+    assert sup.check(2, [1.0, 0.5]) == [0.0, 0.5]     # outward refused, y free
+    assert "soft_limit:x" not in sup.latched and sup.events[-1].kind == "outward_blocked"
+    feed(ds, 3, x=60.05)
+    assert sup.check(3, [-1.0, 0.5]) == [-1.0, 0.5]   # inward allowed
+    feed(ds, 4, x=59.0)                               # inside, then out again: latches again
+    assert sup.check(4, [1.0, 0.5]) == [1.0, 0.5]
+    feed(ds, 5, x=60.2)
+    assert sup.check(5, [1.0, 0.5]) == [0.0, 0.0] and "soft_limit:x" in sup.latched
+
+
+def test_stale_sensor_puts_the_outputs_it_feeds_safe(cnc):
+    sup, ds = cnc
+    limit = ds.inputs["x"].stale_after_samples
+    sup.silent["x"] = limit - 1
+    feed(ds, 0)
+    assert sup.check(0, [1.0, 2.0]) == [1.0, 2.0]
+    sup.silent["x"] = limit
+    assert sup.check(1, [1.0, 2.0]) == [0.0, 2.0]     # only u_x, which x feeds
+    assert "stale_sensor:x" in sup.latched
+    assert sup.reset(2)["kept"] == {"stale_sensor:x": "x is still silent"}
+    sup.silent["x"] = 0
+    assert sup.reset(3)["cleared"] == ["stale_sensor:x"]
+
+
+def test_force_interlock_within_one_sample_and_latched(fef):
+    sup, ds = fef
+    f = ds.inputs["force"]
+    for k, force in enumerate((700.0, 799.0)):
+        f.force_N, f.last_k = force, k
+        assert sup.check(k, [3.0]) == [3.0]
+    f.force_N, f.last_k = 805.0, 2
+    assert sup.check(2, [3.0]) == [0.0]               # the same sample the force is seen
+    f.force_N, f.last_k = 300.0, 3
+    assert sup.check(3, [3.0]) == [0.0]               # latched
+    r = sup.reset(4)
+    assert r["cleared"] == ["force_limit"]
+    assert sup.check(4, [3.0]) == [3.0]
+
+
+def test_force_reset_refused_while_the_force_is_high(fef):
+    sup, ds = fef
+    f = ds.inputs["force"]
+    f.force_N, f.last_k = 900.0, 0
+    sup.check(0, [1.0])
+    assert "force still 900 N" in sup.reset(1)["kept"]["force_limit"]
+
+
+def test_pmac_feed_interlock(fef):
+    sup, ds = fef
+    p = ds.inputs["pmac"]
+    p.feed_mm_s, p.last_k = 25.5, 0
+    assert sup.check(0, [1.0]) == [0.0] and "speed_limit" in sup.latched
+
+
+def test_a_fault_the_rig_does_not_allow_to_clear_stays(schema):
+    rig = load_rig("cnc-virtual", ['safety.resettable=["watchdog"]'])
+    ds = rig.drivers.build(schema)
+    sup = SafetySupervisor(rig.safety, tuple(ds.dacs), {"u_x": 10.0, "u_y": 10.0}, {"u_x": 0.0, "u_y": 0.0}, ds.inputs)
+    feed(ds, 0, dx=30.0)
+    sup.check(0, [0.0, 0.0])
+    assert sup.reset(1)["kept"] == {"speed_limit": "this rig does not allow it to be cleared"}
+
+
+@pytest.mark.parametrize("table,key", [
+    ({"feeds": {"z": ["u_x"]}}, "safety.feeds.z"),
+    ({"feeds": {"x": ["u_z"]}}, "safety.feeds.x"),
+    ({"force_input": "x", "max_force_N": 800.0}, "safety.force_input"),
+    ({"soft_limits_mm": {"x": [5.0, -5.0]}}, "safety.soft_limits_mm.x"),
+    ({"resettable": ["everything"]}, "safety.resettable"),
+    ({"watchdog_samples": 0}, "safety.watchdog_samples"),
+    ({"speed_inputs": ["forces"]}, "safety.speed_inputs"),
+])
+def test_safety_settings_are_checked_at_load(table, key):
+    inputs = {"x": "encoder", "y": "encoder", "forces": "dynamometer"}
+    with pytest.raises(ConfigError) as e:
+        SafetyConfig.from_section(Section(table, "safety"), inputs, ("u_x", "u_y"))
+    assert e.value.key.startswith(key)
