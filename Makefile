@@ -18,6 +18,10 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/hil schema
 	$(VENV)/bin/hil wire selftest
+	mkdir -p out
+	$(VENV)/bin/hil identify cnc --rig cnc-virtual --record out/identify.h5
+	$(VENV)/bin/hil record summary out/identify.h5
+	$(VENV)/bin/hil record plot out/identify.h5 --out out/identify.png
 
 bench: $(STAMP)
 	$(VENV)/bin/hil bench codec --json

@@ -50,9 +50,19 @@ class RealtimeClock:
                 return k, now - target, skipped
 
 
+def set_timer_slack_ns(ns: int = 1) -> bool:
+    """Linux timer slack (default 50 us) delays every sleep and select wake-up; ask for ``ns``."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0      # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
 def realtime_setup(priority: int | None = None, cpu: int | None = None) -> dict:
     """Try SCHED_FIFO at ``priority`` and pinning to ``cpu``; report what took effect."""
-    got = {"sched_fifo": False, "cpu": None}
+    got = {"sched_fifo": False, "cpu": None, "timer_slack_1ns": set_timer_slack_ns(1)}
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})

@@ -48,6 +48,7 @@ class Proc:
     popen: subprocess.Popen
     ready_line: str = ""
     lines: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
     _reader: threading.Thread | None = None
 
     def last_json(self) -> dict | None:
@@ -88,8 +89,14 @@ def _spawn(name: str, cmd: list[str], ready_prefix: str | None, timeout_s: float
     def _read():
         for line in p.stdout:
             proc.lines.append(line)
+
+    def _read_err():   # an unread stderr pipe fills and blocks the child: always drain it
+        for line in p.stderr:
+            proc.errors.append(line)
+            del proc.errors[:-200]
     proc._reader = threading.Thread(target=_read, daemon=True)
     proc._reader.start()
+    threading.Thread(target=_read_err, daemon=True).start()
     return proc
 
 

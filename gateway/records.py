@@ -102,6 +102,8 @@ def plot(path: str | Path, out: str | Path) -> Path:
     t = r["t_s"]
     units = {}
     for j, (name, unit) in enumerate(zip(r["signal_names"], r["signal_units"])):
+        if len(t) and not np.any(r["signals"][:, j]):
+            continue                                   # an input that never read anything (absent)
         units.setdefault(unit, []).append((j, name))
     plotted = [u for u in units if u in ("mm", "mm/s", "N")]
     rows = len(plotted) + 2
@@ -120,7 +122,9 @@ def plot(path: str | Path, out: str | Path) -> Path:
     ax.legend(loc="upper right", fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
     ax = axes[-1]
-    ax.plot(t, r["late_us"], lw=0.6, label="SYNC lateness (us)")
+    if r["attrs"].get("mode") == "realtime":
+        ax.plot(t, r["late_us"], lw=0.6, label="SYNC lateness (us)")
+    ax.plot(t, r["turnaround_us"], lw=0.6, label="controller turnaround (us)")
     ax.set_ylabel("us")
     for e in r["events"]:
         if e["latched"]:

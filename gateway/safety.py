@@ -32,6 +32,8 @@ log = logging.getLogger("gateway.safety")
 
 FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit")
 EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller")
+#: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
+QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
 FAULT_BITS = {k: 1 << i for i, k in enumerate(FAULT_KINDS)}
 
@@ -154,6 +156,11 @@ class SafetySupervisor:
     def _event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
         self.events.append(Event(k, kind, detail, latched))
         self.event_counts[kind] += 1
+        n = self.event_counts[kind]
+        if kind in QUIET_KINDS and n > 1:
+            if n & (n - 1) == 0:            # the 2nd, 4th, 8th, ... so a stalling VM cannot flood the log
+                log.warning("safety [%s]: %d so far (latest at sample %d: %s)", kind, n, k, detail)
+            return
         log.warning("safety [%s] at sample %d: %s", kind, k, detail)
 
     def _latch(self, k: int, kind: str, source: str, detail: str, outputs) -> None:

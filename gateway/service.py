@@ -157,7 +157,7 @@ class GatewayService:
         gc.freeze()
         try:
             if self.mode == "realtime":
-                self.rt_got = realtime_setup(*self.rt) if any(v is not None for v in self.rt) else {}
+                self.rt_got = realtime_setup(*self.rt)
                 self._run_realtime()
             else:
                 self._run_lockstep()
