@@ -315,7 +315,7 @@ def _cmd_identify(args) -> int:
     try:
         if start_dev:
             procs.append(launch.start_virtual(rig, args.rig, over))
-        gw = launch.start_gateway(args.rig, over, args.mode, record, args.duration + 0.2)
+        gw = launch.start_gateway(args.rig, over, args.mode, record, args.duration)
         procs.append(gw)
         ctl = launch.start_controller("playback", args.rig, over, [
             "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
