@@ -1,0 +1,92 @@
+"""The Internal-Model-Principle error-space model of a feed-drive axis (Paper I, eq. 3-13) and the
+optimal gains of the hierarchical controller (eq. 15-24).
+
+Per axis, ``tau x'' + x' = K u`` sampled with a zero-order hold at T has
+``G(z) = (b1' z + b2') / ((z - 1)(z - p))``, ``p = exp(-T/tau)``,
+``b1' = K tau (T/tau - 1 + p)``, ``b2' = K tau (1 - p - (T/tau) p)``. Multiplied by (z-1)/(z-1)
+(the IMP: constant disturbances such as friction are rejected, ramps tracked):
+
+    a1 = -(2 + p)     a2 = 1 + 2p     a3 = -p
+    b1 = b1'          b2 = b2' - b1'  b3 = -b2'
+
+(the printed eq. (5) of Paper I / eq. (4) of Paper II carry stray ``z`` factors and lost signs; these
+are the corrected coefficients of REFERENCE.md, re-derived here and checked by a test against the
+exact discretisation). The error state per axis is ``[e(k-2), e(k-1), e(k)]``, ``e = r - x``:
+
+    e(k) = A_e e(k-1) + B_e mu(k-1),   A_e = [[0,1,0],[0,0,1],[-a3,-a2,-a1]],  B_e = [0,0,1]^T
+    mu(k) = r(k+1) + a1 r(k) + a2 r(k-1) + a3 r(k-2) - b1 u(k) - b2 u(k-1) - b3 u(k-2)
+
+The hierarchical controller minimises ``sum (C x_b)' q (C x_b) + u_b' R_b u_b + x_b' Q_b x_b`` with
+``C = [0 0 c_x 0 0 c_y]`` the contour-error aggregation; the steady-state Riccati solution gives
+``u_b = -K_b x_b`` (eq. 23-24).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+
+@dataclass(frozen=True)
+class AxisModel:
+    tau_s: float
+    K: float
+    T: float = 1e-3
+
+    @property
+    def p(self) -> float:
+        return math.exp(-self.T / self.tau_s)
+
+    @property
+    def zoh(self) -> tuple[float, float]:
+        """(b1', b2') of the zero-order-hold transfer function (before the IMP factor)."""
+        p, r = self.p, self.T / self.tau_s
+        return self.K * self.tau_s * (r - 1 + p), self.K * self.tau_s * (1 - p - r * p)
+
+    @property
+    def a(self) -> tuple[float, float, float]:
+        p = self.p
+        return -(2 + p), 1 + 2 * p, -p
+
+    @property
+    def b(self) -> tuple[float, float, float]:
+        b1p, b2p = self.zoh
+        return b1p, b2p - b1p, -b2p
+
+    def A_e(self) -> np.ndarray:
+        a1, a2, a3 = self.a
+        return np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-a3, -a2, -a1]])
+
+
+@dataclass(frozen=True)
+class Weights:
+    q: float          # contour-error weight
+    q_b: float        # axial error-state weight (Q_b = q_b I6)
+    r_b: float = 8.0  # control weight (R_b = r_b I2), Paper I
+
+
+def bottom_level(x: AxisModel, y: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+    A = np.zeros((6, 6))
+    A[:3, :3] = x.A_e()
+    A[3:, 3:] = y.A_e()
+    B = np.zeros((6, 2))
+    B[2, 0] = 1.0
+    B[5, 1] = 1.0
+    return A, B
+
+
+def contour_row(c_x: float, c_y: float) -> np.ndarray:
+    C = np.zeros((1, 6))
+    C[0, 2], C[0, 5] = c_x, c_y
+    return C
+
+
+def exact_gain(A: np.ndarray, B: np.ndarray, w: Weights, c_x: float, c_y: float) -> np.ndarray:
+    """K_b (2x6) from the steady-state Riccati solution for ``C' q C + Q_b``, ``R_b`` (eq. 22-24)."""
+    C = contour_row(c_x, c_y)
+    Q = w.q * (C.T @ C) + w.q_b * np.eye(6)
+    R = w.r_b * np.eye(2)
+    P = solve_discrete_are(A, B, Q, R)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
