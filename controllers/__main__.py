@@ -9,7 +9,18 @@ from gateway.protocol import GatewayError, rig_endpoints
 
 from .base import ControllerError, parse_settings
 from .runner import run
-from .simple import REGISTRY
+from .simple import REGISTRY as _SIMPLE
+
+REGISTRY = dict(_SIMPLE)
+
+
+def _contour_registry() -> None:
+    from .baselines import CrossCoupled
+    from .contour import DecentralizedContour, HierarchicalContour
+    REGISTRY.update(hierarchical=HierarchicalContour, decentralized=DecentralizedContour, ccc=CrossCoupled)
+
+
+_contour_registry()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = parse_settings(cls.Settings, mine)
         endpoint = args.endpoint or rig_endpoints(args.rig, gw).control
-        res = run(cls(settings), endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout)
+        controller = cls(settings)          # heavy off-line work (gain tables) before connecting
+        res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout)
     except (ControllerError, GatewayError, ValueError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2

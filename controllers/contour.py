@@ -1,0 +1,168 @@
+"""Paper I: hierarchical optimal contour control, and its decentralized special case (q = 0).
+
+Per sample (eq. 25), with the error state ``x_b = [e_x(k-2), e_x(k-1), e_x(k), e_y(k-2), e_y(k-1), e_y(k)]``
+and ``e = r - x``:
+
+    b1 u(k) = r(k+1) + a1 r(k) + a2 r(k-1) + a3 r(k-2) + [K_b x_b(k)]_axis - b2 u(k-1) - b3 u(k-2)
+
+for each axis, with ``K_b`` the steady-state optimal gain for the contour aggregation
+``C = [0 0 c_x 0 0 c_y]``: on a line ``c_x = l_y / L``, ``c_y = -l_x / L`` (eq. 26), constant per
+segment, so its exact gain is solved once, off line, per segment; on an arc or a curve
+``c_x = sin(theta) + e_x / (2 rho)``, ``c_y = -(cos(theta) + e_y / (2 rho))`` (eq. 27-28) change every
+sample, and the gain comes from the cached table (:mod:`controllers.gains`). The voltage is
+saturated at +-10 V and the *saturated* value goes into the controller's own ``u`` history
+(otherwise the integral action of the IMP winds up).
+
+The reference starts at the first sample the controller is given (the tool at rest at the start
+of the path) and holds the path's end after it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.protocol import RigInfo, Sample
+
+from .base import Controller, ControllerError
+from .errorspace import AxisModel, Weights, bottom_level, exact_gain
+from .gains import GainTable
+from .trajectories import Line, interpolate, load_path
+
+PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
+
+
+@dataclass(frozen=True)
+class ContourSettings:
+    """contour: ``diamond``, ``freeform`` or a G-code file; size_mm, speed_mm_s (the
+    interpolator's feed); q, q_b, r_b: the weights (Paper I: R_b = 8 I2, Q_b = q_b I6); the axis
+    models (default Paper I's); grid: gain-table nodes per side; settle_s: time held at the end."""
+
+    contour: str = "diamond"
+    size_mm: float = 10.0
+    speed_mm_s: float = 8.0
+    settle_s: float = 0.3
+    q: float = 1e-3
+    q_b: float = 0.1
+    r_b: float = 8.0
+    tau_x_s: float = PAPER1["tau_x_s"]
+    tau_y_s: float = PAPER1["tau_y_s"]
+    K_x: float = PAPER1["K_x"]
+    K_y: float = PAPER1["K_y"]
+    T: float = 1e-3
+    grid: int = 61
+    limit_V: float = 10.0
+
+
+class HierarchicalContour(Controller):
+    name = "hierarchical"
+    Settings = ContourSettings
+    force_q_zero = False
+
+    def __init__(self, settings=None):
+        super().__init__(settings)
+        s = self.settings
+        for key in ("q", "q_b", "r_b"):
+            v = getattr(s, key)
+            if not (math.isfinite(v) and v >= 0) or (key == "r_b" and v <= 0):
+                raise ControllerError(f"{key} = {v} must be a finite number >= 0 (r_b > 0)")
+        if s.q_b <= 0:
+            raise ControllerError("q_b must be > 0 (Q_b = q_b I6 must be positive definite for the DARE)")
+        self.q = 0.0 if self.force_q_zero else s.q
+        self.mx = AxisModel(s.tau_x_s, s.K_x, s.T)
+        self.my = AxisModel(s.tau_y_s, s.K_y, s.T)
+        self.w = Weights(self.q, s.q_b, s.r_b)
+        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s)
+        self.ref = interpolate(self.path, s.T, s.settle_s)
+        A, B = bottom_level(self.mx, self.my)
+        # off line: one exact gain per straight part; the table for arcs and curves
+        self.part_gain: dict[int, np.ndarray] = {}
+        needs_table = False
+        for i, p in enumerate(self.path.parts):
+            if isinstance(p, Line):
+                th = math.atan2(p.p1[1] - p.p0[1], p.p1[0] - p.p0[0])
+                self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
+            else:
+                needs_table = True
+        self.table = GainTable.cached(self.mx, self.my, self.w, s.grid) if needs_table and self.q > 0 else None
+        if needs_table and self.q == 0:
+            K0 = exact_gain(A, B, self.w, 0.0, 0.0)          # q = 0: the gain does not depend on C
+            for i in range(len(self.path.parts)):
+                self.part_gain.setdefault(i, K0)
+        self.ax, self.bx = self.mx.a, self.mx.b
+        self.ay, self.by = self.my.a, self.my.b
+
+    @property
+    def samples(self) -> int:
+        return len(self.ref)
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        if abs(rig.sample_period_s - self.settings.T) > 1e-12:
+            raise ControllerError(f"the rig samples every {rig.sample_period_s} s; the controller was built for T = {self.settings.T} s")
+        for n in ("x_mm", "y_mm"):
+            if n not in rig.signal_names:
+                raise ControllerError(f"rig {rig.name} has no input {n}")
+        if rig.output_names[:2] != ("u_x", "u_y"):
+            raise ControllerError(f"rig {rig.name} outputs are {rig.output_names}, expected u_x, u_y")
+        self.k0 = None
+        self.ex = [0.0, 0.0, 0.0]      # e(k-2), e(k-1), e(k)
+        self.ey = [0.0, 0.0, 0.0]
+        self.ux = [0.0, 0.0]           # u(k-1), u(k-2) as applied (saturated)
+        self.uy = [0.0, 0.0]
+        self.last_c = (0.0, 0.0)
+        self.saturated = 0
+
+    def _r(self, i: int) -> tuple[float, float]:
+        n = len(self.ref.x)
+        i = 0 if i < 0 else (n - 1 if i >= n else i)
+        return self.ref.x[i], self.ref.y[i]
+
+    def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
+        n = len(self.ref.x)
+        j = min(max(i, 0), n - 1)
+        th, rho = self.ref.theta[j], self.ref.rho[j]
+        if math.isinf(rho):
+            return math.sin(th), -math.cos(th)
+        return math.sin(th) + ex / (2 * rho), -(math.cos(th) + ey / (2 * rho))
+
+    def gain(self, i: int, c: tuple[float, float]) -> np.ndarray:
+        j = min(max(i, 0), len(self.ref.part) - 1)
+        K = self.part_gain.get(int(self.ref.part[j]))
+        return K if K is not None else self.table.lookup(*c)
+
+    def step(self, sample: Sample) -> list[float]:
+        if self.k0 is None:
+            self.k0 = sample.k
+        i = sample.k - self.k0
+        rx, ry = self._r(i)
+        ex = rx - sample["x_mm"]
+        ey = ry - sample["y_mm"]
+        self.ex = [self.ex[1], self.ex[2], ex]
+        self.ey = [self.ey[1], self.ey[2], ey]
+        c = self.aggregation(i, ex, ey)
+        self.last_c = c
+        K = self.gain(i, c)
+        xb = np.array(self.ex + self.ey)
+        kx, ky = K @ xb
+        u = []
+        for (a1, a2, a3), (b1, b2, b3), hist, kv, axis in ((self.ax, self.bx, self.ux, kx, 0), (self.ay, self.by, self.uy, ky, 1)):
+            r1, r0, rm1, rm2 = (self._r(i + 1)[axis], self._r(i)[axis], self._r(i - 1)[axis], self._r(i - 2)[axis])
+            v = (r1 + a1 * r0 + a2 * rm1 + a3 * rm2 + kv - b2 * hist[0] - b3 * hist[1]) / b1
+            lim = self.settings.limit_V
+            if v > lim or v < -lim:
+                v = lim if v > 0 else -lim
+                self.saturated += 1
+            hist[1], hist[0] = hist[0], v
+            u.append(v)
+        if i >= len(self.ref.x) - 1:
+            self.done = True
+        return u
+
+
+class DecentralizedContour(HierarchicalContour):
+    """The baseline of Papers I-II: the same optimal controller with q = 0 (no axis coupling)."""
+
+    name = "decentralized"
+    force_q_zero = True

@@ -1,0 +1,169 @@
+"""``hil run contour``: one Paper I contouring run through the gateway, and its metrics.
+
+Metrics come from the gateway's record (what the rig did), not from the controller:
+
+- ``ex``, ``ey``: the axial errors ``r(k) - x(k)`` against the same constant-velocity reference the
+  controller tracks (the reference starts at the first sample the gateway recorded);
+- ``contour``: the true shortest distance from the measured position to the path geometry
+  (:meth:`controllers.trajectories.Path.distance`), not the controller's estimate.
+
+Windows (samples at T = 1 ms):
+
+- ``max_transient_um``: over the whole run;
+- ``corners`` (paths with corners): from the sample the reference turns the corner to 300 ms after
+  it (``CORNER_WINDOW_S``); ``right``, ``top``, ``bottom`` of the diamond, and ``left``, where it
+  arrives and stops;
+- ``steady_rms_um``: every sample while the reference moves, except the first 300 ms
+  (``START_S``), 50 ms before to 300 ms after each corner or axis reversal of the reference
+  (``BEFORE_S``, ``AFTER_S``), and everything after the path's end.
+"""
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from controllers.trajectories import interpolate, load_path
+from gateway import launch
+from gateway.records import load
+
+CORNER_WINDOW_S = 0.3
+START_S = 0.3
+BEFORE_S = 0.05
+AFTER_S = 0.3
+CONTROLLERS = ("hierarchical", "decentralized", "ccc")
+
+#: Paper I's cases: I-V on the diamond, VI-X on the freeform, the same (q, q_b) in the same order.
+CASES = {
+    "I": (1e-3, 0.1), "II": (1e-2, 0.1), "III": (0.1, 0.1), "IV": (0.1, 1e-2), "V": (0.1, 1e-3),
+    "VI": (1e-3, 0.1), "VII": (1e-2, 0.1), "VIII": (0.1, 0.1), "IX": (0.1, 1e-2), "X": (0.1, 1e-3),
+}
+DIAMOND_CASES = ("I", "II", "III", "IV", "V")
+FREEFORM_CASES = ("VI", "VII", "VIII", "IX", "X")
+
+
+@dataclass
+class RunSpec:
+    contour: str = "diamond"
+    controller: str = "hierarchical"
+    q: float | None = None
+    q_b: float | None = None
+    r_b: float = 8.0
+    speed_mm_s: float = 8.0
+    size_mm: float = 10.0
+    rig: str = "cnc-virtual"
+    mode: str = "lockstep"
+    overrides: tuple = ()
+    record: str | None = None
+
+    def controller_settings(self) -> list[str]:
+        s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
+        if self.controller != "ccc":
+            if self.q is not None:
+                s.append(f"q={self.q}")
+            if self.q_b is not None:
+                s.append(f"q_b={self.q_b}")
+            s.append(f"r_b={self.r_b}")
+        return s
+
+
+def run(spec: RunSpec) -> dict:
+    if spec.controller not in CONTROLLERS:
+        raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
+    path = load_path(spec.contour, spec.size_mm, spec.speed_mm_s)       # refuse a bad path before starting anything
+    ref = interpolate(path)
+    rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
+    tmp = None
+    record = spec.record
+    if record is None:
+        tmp = tempfile.mkdtemp(prefix="hil-contour-")
+        record = f"{tmp}/contour.h5"
+    procs = []
+    t0 = time.perf_counter()
+    try:
+        if launch.is_virtual(rig):
+            procs.append(launch.start_virtual(rig, spec.rig, over))
+        gw = launch.start_gateway(spec.rig, over, spec.mode, record, len(ref) * ref.T)
+        procs.append(gw)
+        ctl = launch.start_controller(spec.controller, spec.rig, over, spec.controller_settings())
+        procs.append(ctl)
+        gw.popen.wait(timeout=600)
+        ctl.popen.wait(timeout=60)
+        if gw.popen.returncode != 0:
+            raise RuntimeError(f"the gateway failed: {''.join(gw.errors[-5:])}")
+        if ctl.popen.returncode != 0:
+            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    wall = time.perf_counter() - t0
+    m = metrics(record, path, ref)
+    m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
+             speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
+             record=record if spec.record else None, wall_s=round(wall, 2))
+    return m
+
+
+def _windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Corner windows and the steady-state mask over the record's samples ``k`` (from 0)."""
+    T = ref.T
+    events = dict(ref.corner_k)
+    # axis reversals of the reference (corners of the diamond are reversals too)
+    vx = np.diff(ref.x[:ref.moving_samples])
+    vy = np.diff(ref.y[:ref.moving_samples])
+    rev = []
+    for v in (vx, vy):
+        sgn = np.sign(np.where(np.abs(v) < 1e-12, 0, v))
+        nz = np.nonzero(sgn)[0]
+        flips = nz[1:][sgn[nz[1:]] != sgn[nz[:-1]]]
+        rev.extend(int(i) for i in flips)
+    steady = (k * T >= START_S) & (k < ref.moving_samples)
+    for kc in list(events.values()) + rev:
+        steady &= ~((k >= kc - BEFORE_S / T) & (k <= kc + AFTER_S / T))
+    return events, steady
+
+
+def metrics(record: str, path, ref) -> dict:
+    r = load(record)
+    names = r["signal_names"]
+    x = r["signals"][:, names.index("x_mm")]
+    y = r["signals"][:, names.index("y_mm")]
+    k = r["k"] - r["k"][0]
+    idx = np.clip(k, 0, len(ref.x) - 1)
+    ex = ref.x[idx] - x
+    ey = ref.y[idx] - y
+    cont = path.distance(np.c_[x, y])
+    events, steady = _windows(ref, k)
+    um = 1e3
+
+    def mx(a, mask=None):
+        a = np.abs(a if mask is None else a[mask])
+        return round(float(a.max()) * um, 4) if len(a) else None
+
+    def rms(a, mask):
+        a = a[mask]
+        return round(float(np.sqrt(np.mean(a * a))) * um, 4) if len(a) else None
+
+    corners = {}
+    for name, kc in events.items():
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w)}
+    u = r["applied"]
+    sat = np.any(np.abs(u) >= 9.999, axis=1)
+    return {
+        "max_transient_um": {"ex": mx(ex), "ey": mx(ey), "contour": mx(cont)},
+        "corners": corners,
+        "steady_rms_um": {"ex": rms(ex, steady), "ey": rms(ey, steady), "contour": rms(cont, steady)},
+        "steady_samples": int(steady.sum()),
+        "saturated_fraction": round(float(sat.mean()), 5),
+        "samples": int(len(k)),
+        "missed_commands": int(r["missed"].sum()),
+        "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),
+        "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(r["wall_s"][-1] - r["wall_s"][0])), 2),
+        "record": record,
+    }
