@@ -5,7 +5,12 @@ Metrics come from the gateway's record (what the rig did), not from the controll
 - ``ex``, ``ey``: the axial errors ``r(k) - x(k)`` against the same constant-velocity reference the
   controller tracks (the reference starts at the first sample the gateway recorded);
 - ``contour``: the true shortest distance from the measured position to the path geometry
-  (:meth:`controllers.trajectories.Path.distance`), not the controller's estimate.
+  (:meth:`controllers.trajectories.Path.distance`), not the controller's estimate;
+- ``contour_estimate``: Paper I's own contour error, eq. (26) on lines (the distance to the line of
+  the segment being tracked) and eq. (27) on curves, from the recorded axial errors. It is what
+  the hierarchical controller minimises, and what differs from ``contour`` at a sharp corner:
+  past the diamond's 40 deg apex the true distance is at least the x overshoot, while the
+  estimate measures the distance to the next edge's (infinite) line.
 
 Windows (samples at T = 1 ms):
 
@@ -138,6 +143,11 @@ def metrics(record: str, path, ref) -> dict:
     ex = ref.x[idx] - x
     ey = ref.y[idx] - y
     cont = path.distance(np.c_[x, y])
+    th = ref.theta[idx]
+    rho = ref.rho[idx]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(np.isinf(rho), 0.0, 1.0 / rho)
+    est = (np.sin(th) + ex * inv / 2) * ex - (np.cos(th) + ey * inv / 2) * ey      # eq. (26)-(27)
     events, steady = _windows(ref, k)
     um = 1e3
 
@@ -152,13 +162,14 @@ def metrics(record: str, path, ref) -> dict:
     corners = {}
     for name, kc in events.items():
         w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
-        corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w)}
+        corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w), "contour_estimate": mx(est, w)}
     u = r["applied"]
     sat = np.any(np.abs(u) >= 9.999, axis=1)
     return {
-        "max_transient_um": {"ex": mx(ex), "ey": mx(ey), "contour": mx(cont)},
+        "max_transient_um": {"ex": mx(ex), "ey": mx(ey), "contour": mx(cont), "contour_estimate": mx(est)},
         "corners": corners,
-        "steady_rms_um": {"ex": rms(ex, steady), "ey": rms(ey, steady), "contour": rms(cont, steady)},
+        "steady_rms_um": {"ex": rms(ex, steady), "ey": rms(ey, steady), "contour": rms(cont, steady),
+                          "contour_estimate": rms(est, steady)},
         "steady_samples": int(steady.sum()),
         "saturated_fraction": round(float(sat.mean()), 5),
         "samples": int(len(k)),

@@ -16,6 +16,10 @@
     hil record plot FILE --out PNG    draw it
     hil identify cnc --rig RIG        fit tau and K of both axes through the gateway
     hil bench loop|lockstep [--json]  realtime lateness; lockstep speed (three processes)
+    hil run contour ...               a Paper I run: gateway, virtual CNC, controller; metrics
+    hil report contour [--out DIR]    Paper I's cases I-X and the baselines as figures
+    hil bench gains [--json]          the gain table against the exact DARE
+    hil demo contour                  cases I and V side by side
 
 Every command that takes ``--rig`` takes ``--set dotted.key=value`` (repeatable).
 Exit codes: 0 success, 1 a check failed, 2 bad usage or configuration.
@@ -72,7 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     bk.add_argument("--rig", default="cnc-virtual")
     sub.add_parser("virtual", help="serve a virtual rig: hil virtual cnc|fef --rig RIG (python -m virtual_hw)", add_help=False)
-    sub.add_parser("control", help="run a controller: hil control playback|pid --rig RIG (python -m controllers)", add_help=False)
+    sub.add_parser("control", help="run a controller: hil control playback|pid|hierarchical|decentralized|ccc --rig RIG", add_help=False)
+    sub.add_parser("run", help="hil run contour ...: a Paper I run through the gateway (python -m experiments)", add_help=False)
+    sub.add_parser("report", help="hil report contour: Paper I's cases as figures", add_help=False)
 
     gw = sub.add_parser("gateway", help="run the gateway service in the foreground")
     _add_rig(gw)
@@ -132,6 +138,8 @@ def _handover(argv: list[str]) -> None:
         pkg, rest = "virtual_hw", argv
     elif argv[:1] == ["control"]:
         pkg, rest = "controllers", argv[1:]
+    elif argv[:1] in (["run"], ["report"]) or argv[:2] in (["bench", "gains"], ["demo", "contour"]):
+        pkg, rest = "experiments", argv
     else:
         return
     sys.stdout.flush()

@@ -1,0 +1,125 @@
+"""``hil report contour``: Paper I's cases I-X (and the baselines) through the gateway, as figures.
+
+Writes, into ``--out`` (default ``out/report``):
+
+- ``corners_diamond.png``: right- and top-corner transients of cases I-V (path near the corner,
+  e_x and e_y against time), as Paper I's Fig. 6-7;
+- ``max_transient.png``: the maximum transient axial and contour errors per case, diamond and
+  freeform, as Fig. 4 and 11 (true distance and Paper I's estimate side by side);
+- ``steady_state.png``: the steady-state RMS errors per case against two encoder resolutions,
+  as Fig. 8 and 12;
+- ``report.md``: the table of every figure, and ``results.json``: every metric.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
+
+ENCODER_UM = 0.1075
+
+
+def run_cases(out: Path, cases=tuple(CASES), baselines: bool = True, progress=print, **kw) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for c in cases:
+        q, qb = CASES[c]
+        contour = "diamond" if c in DIAMOND_CASES else "freeform"
+        progress(f"case {c}: {contour}, q = {q:g}, q_b = {qb:g}")
+        results[c] = run(RunSpec(contour=contour, q=q, q_b=qb, record=str(out / f"case_{c}.h5"), **kw))
+    if baselines:
+        for contour in ("diamond", "freeform"):
+            progress(f"decentralized (q = 0, q_b = 0.1), {contour}")
+            results[f"decentralized-{contour}"] = run(RunSpec(contour=contour, controller="decentralized", q=0.0, q_b=0.1,
+                                                             record=str(out / f"decentralized_{contour}.h5"), **kw))
+            progress(f"cross-coupled (Koren), {contour}")
+            results[f"ccc-{contour}"] = run(RunSpec(contour=contour, controller="ccc", record=str(out / f"ccc_{contour}.h5"), **kw))
+    return results
+
+
+def write_report(results: dict, out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from controllers.trajectories import diamond, interpolate
+    from gateway.records import load
+
+    files = []
+    # --- corner transients (Fig. 6-7)
+    dia = [c for c in DIAMOND_CASES if c in results]
+    if dia:
+        ref = interpolate(diamond(results[dia[0]]["size_mm"], results[dia[0]]["speed_mm_s"]))
+        fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+        for row, corner in enumerate(("right", "top")):
+            kc = ref.corner_k[corner]
+            for c in dia:
+                r = load(results[c]["record"])
+                x, y = r["signals"][:, 0], r["signals"][:, 2]
+                k = r["k"] - r["k"][0]
+                w = (k >= kc - 30) & (k <= kc + 150)
+                lab = f"{c} (q/q_b = {CASES[c][0] / CASES[c][1]:g})"
+                axes[row, 0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
+                axes[row, 1].plot((k[w] - kc), (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
+                axes[row, 2].plot((k[w] - kc), (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
+            kk = np.arange(kc - 60, kc + 60)
+            axes[row, 0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
+            axes[row, 0].set_xlim(-60, 30)
+            axes[row, 0].set_ylim(-45, 45)
+            axes[row, 0].set_title(f"{corner} corner: x-y near the corner (um)")
+            axes[row, 1].set_title(f"{corner} corner: e_x (um) vs samples after it")
+            axes[row, 2].set_title(f"{corner} corner: e_y (um)")
+            for a in axes[row]:
+                a.grid(alpha=0.3)
+            axes[row, 0].legend(fontsize=7)
+        fig.tight_layout()
+        p = out / "corners_diamond.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        files.append(p)
+    # --- maximum transient and steady-state errors (Fig. 4, 8, 11, 12)
+    for what, fname, title in (("max_transient_um", "max_transient.png", "maximum transient error (um)"),
+                               ("steady_rms_um", "steady_state.png", "steady-state RMS error (um)")):
+        fig, axes = plt.subplots(1, 2, figsize=(14, 4.5))
+        for ax, group, label in ((axes[0], DIAMOND_CASES, "diamond"), (axes[1], FREEFORM_CASES, "freeform")):
+            cs = [c for c in group if c in results]
+            if not cs:
+                continue
+            keys = ("ex", "ey", "contour", "contour_estimate")
+            xs = np.arange(len(cs))
+            for i, key in enumerate(keys):
+                ax.bar(xs + (i - 1.5) * 0.2, [results[c][what][key] for c in cs], 0.2, label=key)
+            if what == "steady_rms_um":
+                ax.axhline(2 * ENCODER_UM, color="k", ls="--", lw=1, label="two encoder resolutions")
+            else:
+                ax.set_yscale("log")
+            ax.set_xticks(xs, [f"{c}\nq/q_b={CASES[c][0] / CASES[c][1]:g}" for c in cs])
+            ax.set_title(f"{label}: {title}")
+            ax.grid(alpha=0.3, axis="y")
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        files.append(p)
+    # --- table
+    lines = ["# Paper I through the gateway: hierarchical optimal contour control", "",
+             "Lockstep, friction on, controller, gateway and virtual CNC as separate processes. Errors in um.",
+             "`contour` is the true shortest distance to the path; `estimate` is Paper I's eq. (26)/(27).", "",
+             "| run | q | q_b | max ex | max ey | max contour | max estimate | right-corner contour | right-corner estimate | steady ex | steady ey | steady contour | saturated |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, m in results.items():
+        rc = m["corners"].get("right", {})
+        lines.append(f"| {name} ({m['controller']}, {m['contour']}) | {m['q'] if m['q'] is not None else '-'} | "
+                     f"{m['q_b'] if m['q_b'] is not None else '-'} | {m['max_transient_um']['ex']} | {m['max_transient_um']['ey']} | "
+                     f"{m['max_transient_um']['contour']} | {m['max_transient_um']['contour_estimate']} | {rc.get('contour', '-')} | "
+                     f"{rc.get('contour_estimate', '-')} | {m['steady_rms_um']['ex']} | {m['steady_rms_um']['ey']} | "
+                     f"{m['steady_rms_um']['contour']} | {m['saturated_fraction']:.3f} |")
+    lines += ["", "Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
+    md = out / "report.md"
+    md.write_text("\n".join(lines) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return files + [md]
