@@ -1,0 +1,89 @@
+"""Paper I through the gateway: cases I-X (lockstep, friction on, controller in its own process).
+
+The figures are compared with a golden file (``golden/paper1.json``), so a change that moves them
+fails; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
+"""
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from experiments.contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
+
+pytestmark = pytest.mark.hil
+GOLDEN = Path(__file__).with_name("golden") / "paper1.json"
+TWO_RESOLUTIONS_UM = 0.215
+REL_TOL, ABS_TOL_UM = 0.10, 0.05
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = {}
+    for c in CASES:
+        q, qb = CASES[c]
+        contour = "diamond" if c in DIAMOND_CASES else "freeform"
+        out[c] = run(RunSpec(contour=contour, q=q, q_b=qb))
+    return out
+
+
+def figures(m: dict) -> dict:
+    f = {f"max.{k}": v for k, v in m["max_transient_um"].items()}
+    f.update({f"steady.{k}": v for k, v in m["steady_rms_um"].items()})
+    for corner, vals in m["corners"].items():
+        f.update({f"{corner}.{k}": v for k, v in vals.items()})
+    f["saturated_fraction"] = m["saturated_fraction"]
+    return f
+
+
+def test_steady_state_within_two_encoder_resolutions(results):
+    for c, m in results.items():
+        for key in ("ex", "ey", "contour"):
+            assert m["steady_rms_um"][key] <= TWO_RESOLUTIONS_UM, (c, key, m["steady_rms_um"])
+        assert m["steady_samples"] > 1000 and m["faults"] == [] and m["missed_commands"] == 0, c
+
+
+def test_diamond_right_corner_trend(results):
+    """Paper I: as q/q_b rises the right-corner contour error falls and the axial errors rise.
+
+    It holds for the contour error as Paper I's controller defines it (eq. 26, the distance to the
+    line of the edge being tracked): case V at most 0.7 x case I. The true shortest distance to
+    the diamond does not fall: past the 40 deg apex it is at least the x overshoot, which grows
+    with q/q_b (the controller trades x-axis error for contour error along the next edge's line).
+    That finding is pinned by the golden file, not hidden.
+    """
+    I, V = results["I"]["corners"]["right"], results["V"]["corners"]["right"]
+    assert V["contour_estimate"] <= 0.7 * I["contour_estimate"]
+    assert results["IV"]["corners"]["right"]["contour_estimate"] < I["contour_estimate"]
+    assert V["ex"] > I["ex"] and V["ey"] > I["ey"]
+    assert V["contour"] >= I["contour"]                  # the true distance: see the docstring
+
+
+def test_freeform_axial_errors_rise_with_contour_emphasis(results):
+    VI, X = results["VI"]["max_transient_um"], results["X"]["max_transient_um"]
+    assert X["ey"] > VI["ey"]
+    # the contour error stays sub-micron at every weighting (no sharp corner to overshoot)
+    assert all(results[c]["max_transient_um"]["contour"] < 1.0 for c in FREEFORM_CASES)
+
+
+def test_figures_match_the_golden_file(results):
+    got = {c: figures(m) for c, m in results.items()}
+    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(json.dumps({"tolerance": {"relative": REL_TOL, "absolute_um": ABS_TOL_UM}, "cases": got},
+                                     indent=1, sort_keys=True))
+        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
+            pytest.fail(f"no golden file: wrote {GOLDEN}; check it in after review")
+    want = json.loads(GOLDEN.read_text())["cases"]
+    bad = []
+    for c, figs in want.items():
+        for key, v in figs.items():
+            g = got[c].get(key)
+            if g is None or v is None:
+                if g != v:
+                    bad.append(f"{c} {key}: {g} != {v}")
+                continue
+            tol = ABS_TOL_UM + REL_TOL * abs(v) if key != "saturated_fraction" else 0.01 + REL_TOL * v
+            if abs(g - v) > tol:
+                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
+    assert not bad, "\n".join(bad)
