@@ -154,7 +154,7 @@ class Path:
         """Shortest distance (mm) from each point of ``xy`` (N x 2) to the path.
 
         Lines and arcs exactly; a curve through its dense polyline with the nearest segment
-        projected (error ~ step^2 / (8 rho), below 1e-9 mm here)."""
+        projected (error ~ step^2 / (8 rho): below 1e-6 mm here, 1 nm against a 107.5 nm count)."""
         xy = np.asarray(xy, float)
         if self.kind == "segments":
             d = np.full(len(xy), np.inf)

@@ -87,3 +87,23 @@ def test_figures_match_the_golden_file(results):
             if abs(g - v) > tol:
                 bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
     assert not bad, "\n".join(bad)
+
+
+def test_a_gcode_path_with_arcs_runs(tmp_path):
+    nc = tmp_path / "stadium.nc"
+    nc.write_text("(a stadium: two lines, two half circles)\nG21 G90\nG01 X4 Y0 F480\nG03 X4 Y4 I0 J2\n"
+                  "G01 X0 Y4\nG03 X0 Y0 I0 J-2\n")
+    m = run(RunSpec(contour=str(nc), q=1e-3, q_b=0.1))
+    assert m["faults"] == [] and m["missed_commands"] == 0
+    assert all(v <= TWO_RESOLUTIONS_UM for v in (m["steady_rms_um"]["ex"], m["steady_rms_um"]["ey"], m["steady_rms_um"]["contour"])), m
+    assert m["max_transient_um"]["contour"] < 5.0          # no sharp corner: tangent arcs
+
+
+def test_malformed_gcode_is_refused_by_the_run_command(tmp_path):
+    import subprocess
+    import sys
+    nc = tmp_path / "bad.nc"
+    nc.write_text("G21\nG01 X1 Y0 F480\nG01 X2 Z-0.5\n")
+    r = subprocess.run([sys.executable, "-m", "gateway.cli", "run", "contour", "--contour", str(nc)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "line 3" in r.stderr and "Z" in r.stderr, r.stderr
