@@ -16,9 +16,7 @@ from dataclasses import dataclass
 
 from gateway.protocol import RigInfo, Sample
 
-from .base import Controller, ControllerError
-from .contour import PAPER1
-from .trajectories import interpolate, load_path
+from .contour import PAPER1, PathFollower
 
 
 @dataclass(frozen=True)
@@ -38,27 +36,13 @@ class CccSettings:
     limit_V: float = 10.0
 
 
-class CrossCoupled(Controller):
+class CrossCoupled(PathFollower):
     name = "ccc"
     Settings = CccSettings
 
-    def __init__(self, settings=None):
-        super().__init__(settings)
-        s = self.settings
-        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s)
-        self.ref = interpolate(self.path, s.T, s.settle_s)
-
-    @property
-    def samples(self) -> int:
-        return len(self.ref)
-
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
-        if abs(rig.sample_period_s - self.settings.T) > 1e-12:
-            raise ControllerError(f"the rig samples every {rig.sample_period_s} s; the controller was built for T = {self.settings.T} s")
-        self.k0 = None
         self.ix = self.iy = self.ie = 0.0
-        self.saturated = 0
 
     def step(self, sample: Sample) -> list[float]:
         s = self.settings

@@ -55,7 +55,34 @@ class ContourSettings:
     limit_V: float = 10.0
 
 
-class HierarchicalContour(Controller):
+class PathFollower(Controller):
+    """A controller that follows a reference path on the two CNC axes (settings: contour,
+    size_mm, speed_mm_s, settle_s, T): builds the reference and checks the rig at reset."""
+
+    def __init__(self, settings=None):
+        super().__init__(settings)
+        s = self.settings
+        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s)
+        self.ref = interpolate(self.path, s.T, s.settle_s)
+
+    @property
+    def samples(self) -> int:
+        return len(self.ref)
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        if abs(rig.sample_period_s - self.settings.T) > 1e-12:
+            raise ControllerError(f"the rig samples every {rig.sample_period_s} s; the controller was built for T = {self.settings.T} s")
+        for n in ("x_mm", "y_mm"):
+            if n not in rig.signal_names:
+                raise ControllerError(f"rig {rig.name} has no input {n}")
+        if rig.output_names[:2] != ("u_x", "u_y"):
+            raise ControllerError(f"rig {rig.name} outputs are {rig.output_names}, expected u_x, u_y")
+        self.k0 = None
+        self.saturated = 0
+
+
+class HierarchicalContour(PathFollower):
     name = "hierarchical"
     Settings = ContourSettings
     force_q_zero = False
@@ -73,8 +100,6 @@ class HierarchicalContour(Controller):
         self.mx = AxisModel(s.tau_x_s, s.K_x, s.T)
         self.my = AxisModel(s.tau_y_s, s.K_y, s.T)
         self.w = Weights(self.q, s.q_b, s.r_b)
-        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s)
-        self.ref = interpolate(self.path, s.T, s.settle_s)
         A, B = bottom_level(self.mx, self.my)
         # off line: one exact gain per straight part; the table for arcs and curves
         self.part_gain: dict[int, np.ndarray] = {}
@@ -93,26 +118,13 @@ class HierarchicalContour(Controller):
         self.ax, self.bx = self.mx.a, self.mx.b
         self.ay, self.by = self.my.a, self.my.b
 
-    @property
-    def samples(self) -> int:
-        return len(self.ref)
-
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
-        if abs(rig.sample_period_s - self.settings.T) > 1e-12:
-            raise ControllerError(f"the rig samples every {rig.sample_period_s} s; the controller was built for T = {self.settings.T} s")
-        for n in ("x_mm", "y_mm"):
-            if n not in rig.signal_names:
-                raise ControllerError(f"rig {rig.name} has no input {n}")
-        if rig.output_names[:2] != ("u_x", "u_y"):
-            raise ControllerError(f"rig {rig.name} outputs are {rig.output_names}, expected u_x, u_y")
-        self.k0 = None
         self.ex = [0.0, 0.0, 0.0]      # e(k-2), e(k-1), e(k)
         self.ey = [0.0, 0.0, 0.0]
         self.ux = [0.0, 0.0]           # u(k-1), u(k-2) as applied (saturated)
         self.uy = [0.0, 0.0]
         self.last_c = (0.0, 0.0)
-        self.saturated = 0
 
     def _r(self, i: int) -> tuple[float, float]:
         n = len(self.ref.x)
