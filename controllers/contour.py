@@ -11,7 +11,9 @@ segment, so its exact gain is solved once, off line, per segment; on an arc or a
 ``c_x = sin(theta) + e_x / (2 rho)``, ``c_y = -(cos(theta) + e_y / (2 rho))`` (eq. 27-28) change every
 sample, and the gain comes from the cached table (:mod:`controllers.gains`). The voltage is
 saturated at +-10 V and the *saturated* value goes into the controller's own ``u`` history
-(otherwise the integral action of the IMP winds up).
+(otherwise the integral action of the IMP winds up); where the gateway reports what the DACs
+actually held (the sample's ``applied``: a late command is not applied, the previous one holds;
+the safety supervisor may have put an output safe), that replaces the controller's own value.
 
 The reference starts at the first sample the controller is given (the tool at rest at the start
 of the path) and holds the path's end after it.
@@ -147,6 +149,10 @@ class HierarchicalContour(PathFollower):
     def step(self, sample: Sample) -> list[float]:
         if self.k0 is None:
             self.k0 = sample.k
+        elif sample.applied:
+            # the history must hold what the DACs really did (late command held, safety), not
+            # what this controller asked: otherwise the IMP's integral action winds up
+            self.ux[0], self.uy[0] = sample.applied[0], sample.applied[1]
         i = sample.k - self.k0
         rx, ry = self._r(i)
         ex = rx - sample["x_mm"]

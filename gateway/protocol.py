@@ -13,7 +13,8 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
     ``bye``      ``{}``
   gateway -> controller
     ``welcome``  ``{rig: RigInfo.to_dict()}``: signals and outputs with units and limits
-    ``sample``   ``{k, t, x: [values in signal order], faults: [latched fault names]}``
+    ``sample``   ``{k, t, x: [values in signal order], faults: [latched fault names],
+                 a: [the volts the DACs held over the previous period, output order]}``
     ``error``    ``{reason, refused: the offending message's type, k?}``: nothing was changed
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
@@ -129,12 +130,16 @@ class RigInfo:
 
 
 class Sample:
-    """One sample as a controller sees it: ``k``, ``t`` (s) and the values by name (``s["x_mm"]``)."""
+    """One sample as a controller sees it: ``k``, ``t`` (s), the values by name (``s["x_mm"]``),
+    the latched ``faults``, and ``applied``: what the DACs actually held over the previous period
+    (after the safety supervisor, or the previous command held when a command was late), V."""
 
-    __slots__ = ("k", "t", "values", "faults", "_index")
+    __slots__ = ("k", "t", "values", "faults", "applied", "_index")
 
-    def __init__(self, k: int, t: float, values: list, index: dict[str, int], faults: list | None = None):
+    def __init__(self, k: int, t: float, values: list, index: dict[str, int], faults: list | None = None,
+                 applied: list | None = None):
         self.k, self.t, self.values, self._index, self.faults = k, t, values, index, faults or []
+        self.applied = applied
 
     def __getitem__(self, name: str) -> float:
         return self.values[self._index[name]]
@@ -271,7 +276,7 @@ class ControllerLink:
             msg = unpack(self._sock.recv())
             t = msg["type"]
             if t == "sample":
-                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"))
+                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"))
             if t == "error":
                 self.errors.append(msg)
             ms = 0 if timeout_s is not None else -1

@@ -100,7 +100,9 @@ class GatewayService:
         self._cmd_ns = 0
         self._pub_ns = 0
         self._outputs_index = {n: i for i, n in enumerate(self.outputs)}
+        self._applied_prev = [0.0] * len(self.outputs)
         self._live: list = []
+        self._applied_prev: list = []
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -298,7 +300,8 @@ class GatewayService:
         faults = list(self.safety.latched)
         if slot is not None:
             self._pub_ns = time.monotonic_ns()
-            self.ctl.send_multipart((slot.identity, pack({"type": "sample", "k": k, "t": t, "x": values, "faults": faults})))
+            self.ctl.send_multipart((slot.identity, pack({"type": "sample", "k": k, "t": t, "x": values, "faults": faults,
+                                                          "a": self._applied_prev})))
         # 4. the command
         if realtime:
             until = slot_ns + round(self.settings.command_deadline * T_ns)
@@ -328,6 +331,7 @@ class GatewayService:
         for bank in self.ds.banks:
             bus.send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
         applied_q = [self.ds.dacs[n].volts for n in self.outputs]
+        self._applied_prev = applied_q
         # 7. record, observers, status
         turn = (self._cmd_ns - self._pub_ns) if requested is not None else -1
         if self.recorder is not None:
