@@ -135,6 +135,11 @@ def _windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
 
 def metrics(record: str, path, ref) -> dict:
     r = load(record)
+    # the controller's reference starts at the first sample it commanded (in realtime the gateway
+    # may run, outputs safe, before the controller connects): judge from there
+    commanded = np.nonzero(r["missed"] == 0)[0]
+    i0 = int(commanded[0]) if len(commanded) else 0
+    r = {key: (v[i0:] if isinstance(v, np.ndarray) and len(v) == len(r["k"]) else v) for key, v in r.items()}
     names = r["signal_names"]
     x = r["signals"][:, names.index("x_mm")]
     y = r["signals"][:, names.index("y_mm")]

@@ -103,6 +103,7 @@ class GatewayService:
         self._applied_prev = [0.0] * len(self.outputs)
         self._live: list = []
         self._applied_prev: list = []
+        self._last_k = 0
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -264,9 +265,13 @@ class GatewayService:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
         else:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
+        # frames still queued answer earlier SYNCs (late after a stall): take them as the last
+        # served sample's, before this SYNC, so none is mistaken for this sample's answer
+        disp.poll(bus, self._last_k)
         before = [d.frames for d in live]
         sid, sdata = self.ds.sync_frame(k)
         bus.send(sid, sdata)
+        self._last_k = k
         # 2. measurements
         if realtime:
             until = slot_ns + round(self.settings.measure_budget * T_ns)
