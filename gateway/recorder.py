@@ -14,6 +14,8 @@ Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
     /timing/late_us       float32 wake-up lateness of the SYNC (realtime), us
     /timing/turnaround_us float32 sample sent -> command received, us (NaN: none)
     /timing/overrun       uint16  sample slots skipped before this one (a stall)
+    /timing/late_inputs   uint8   live inputs whose frame for this sample had not come when the
+                                  sample went to the controller (it saw their previous value)
     /events               compound (k, kind, detail, latched): every safety intervention
 
 ``/samples`` is deterministic in lockstep (two runs give identical data); ``/timing`` is the wall
@@ -58,6 +60,7 @@ class Recorder:
         self.late = np.zeros(capacity, np.float32)
         self.turn = np.zeros(capacity, np.float32)
         self.overrun = np.zeros(capacity, np.uint16)
+        self.late_in = np.zeros(capacity, np.uint8)
         self.n = 0                  # rows appended by the loop
         self.written = 0            # rows in the file
         self.lost = 0
@@ -79,6 +82,7 @@ class Recorder:
             "faults": ds(g, "faults", np.uint16), "clipped": ds(g, "clipped", np.uint8), "missed": ds(g, "missed", np.uint8),
             "wall": ds(tg, "wall_s", np.float64), "late": ds(tg, "late_us", np.float32),
             "turn": ds(tg, "turnaround_us", np.float32), "overrun": ds(tg, "overrun", np.uint16),
+            "late_in": ds(tg, "late_inputs", np.uint8),
         }
         self._ev = self.f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(256,), dtype=EVENT_DTYPE)
         self._ds["sig"].attrs["names"] = json.dumps(list(signal_names))
@@ -94,7 +98,8 @@ class Recorder:
         self._thread.start()
 
     # ---------------------------------------------------------------- the loop's side
-    def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun):
+    def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun,
+               late_inputs=0):
         i = self.n % self.C
         self.k[i] = k
         self.t[i] = t
@@ -108,6 +113,7 @@ class Recorder:
         self.late[i] = late_us
         self.turn[i] = turnaround_us
         self.overrun[i] = overrun
+        self.late_in[i] = late_inputs
         self.n += 1
 
     def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
@@ -134,7 +140,8 @@ class Recorder:
             base = self._ds["k"].shape[0]
             for key, arr in (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
                              ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed),
-                             ("wall", self.wall), ("late", self.late), ("turn", self.turn), ("overrun", self.overrun)):
+                             ("wall", self.wall), ("late", self.late), ("turn", self.turn), ("overrun", self.overrun),
+                             ("late_in", self.late_in)):
                 d = self._ds[key]
                 d.resize(base + m, axis=0)
                 d[base:base + m] = arr[idx]

@@ -35,8 +35,8 @@ def load(path: str | Path) -> dict:
         }
         for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
             out[key] = g[key][:]
-        for key in ("wall_s", "late_us", "turnaround_us", "overrun"):
-            out[key] = tg[key][:]
+        for key in ("wall_s", "late_us", "turnaround_us", "overrun", "late_inputs"):
+            out[key] = tg[key][:] if key in tg else np.zeros(len(out["k"]), np.uint8)
     return out
 
 
@@ -73,6 +73,7 @@ def summary(path: str | Path) -> dict:
         "wall_s": _f(r["wall_s"][-1]) if n else 0.0,
         "skipped_samples": gaps,
         "missed_commands": int(r["missed"].sum()) if n else 0,
+        "samples_with_late_inputs": int(np.count_nonzero(r["late_inputs"])) if n else 0,
         "signals": stats,
         "outputs": outs,
         "faults_seen": faults_seen,

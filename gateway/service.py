@@ -56,6 +56,7 @@ class LoopStats:
     skipped: int = 0
     missed_commands: int = 0
     late_commands: int = 0
+    late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     refused_messages: int = 0
     late_ns: list = field(default_factory=list)
     turnaround_ns: list = field(default_factory=list)
@@ -103,7 +104,6 @@ class GatewayService:
         self._applied_prev = [0.0] * len(self.outputs)
         self._live: list = []
         self._applied_prev: list = []
-        self._last_k = 0
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -265,13 +265,9 @@ class GatewayService:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
         else:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
-        # frames still queued answer earlier SYNCs (late after a stall): take them as the last
-        # served sample's, before this SYNC, so none is mistaken for this sample's answer
-        disp.poll(bus, self._last_k)
         before = [d.frames for d in live]
         sid, sdata = self.ds.sync_frame(k)
         bus.send(sid, sdata)
-        self._last_k = k
         # 2. measurements
         if realtime:
             until = slot_ns + round(self.settings.measure_budget * T_ns)
@@ -295,8 +291,16 @@ class GatewayService:
                     break
             disp.poll(bus, k)
         silent = self.safety.silent
+        late_inputs = 0
         for name, d in self.ds.inputs.items():
-            silent[name] = 0 if d.last_k == k else silent[name] + 1
+            if d.last_k == k:
+                silent[name] = 0
+            else:
+                if silent[name] < d.stale_after_samples:
+                    late_inputs += 1            # live, but its answer to this SYNC has not come
+                silent[name] += 1
+        if late_inputs:
+            self.stats.late_inputs += 1
         values = [v for d in self.inputs for v in d.sample_values()]
         t = k * self.T
         # 3. the sample to the controller
@@ -335,6 +339,11 @@ class GatewayService:
         # 6. out to the DACs
         for bank in self.ds.banks:
             bus.send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
+        if realtime:
+            # answers that came late (after the measurement window) belong to this sample: take
+            # them now, off the next slot's critical path, so none passes for the next SYNC's
+            # answer (lockstep waits for every answer, so it has none)
+            disp.poll(bus, k)
         applied_q = [self.ds.dacs[n].volts for n in self.outputs]
         self._applied_prev = applied_q
         # 7. record, observers, status
@@ -347,7 +356,7 @@ class GatewayService:
             self.recorder.append(k, t, values, requested if requested is not None else [math.nan] * len(self.outputs),
                                  applied_q, self.safety.faults_word, clipped, requested is None,
                                  (time.monotonic_ns() / 1e9) - self._started, late_ns / 1000.0,
-                                 turn / 1000.0 if turn >= 0 else math.nan, skipped)
+                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs)
             if self.safety.events:
                 for e in self.safety.events:
                     self.recorder.event(e.k, e.kind, e.detail, e.latched)
@@ -519,6 +528,7 @@ class GatewayService:
             "faults": sorted(self.safety.latched),
             "recent_events": list(getattr(self, "_recent", []))[-20:],
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
+                       "samples_with_late_inputs": st.late_inputs,
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
             "drivers": self.ds.status(self.k),
