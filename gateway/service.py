@@ -55,7 +55,6 @@ class LoopStats:
     samples: int = 0
     skipped: int = 0
     missed_commands: int = 0
-    late_commands: int = 0
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     refused_messages: int = 0
     late_ns: list = field(default_factory=list)
@@ -101,9 +100,10 @@ class GatewayService:
         self._cmd_ns = 0
         self._pub_ns = 0
         self._outputs_index = {n: i for i, n in enumerate(self.outputs)}
-        self._applied_prev = [0.0] * len(self.outputs)
+        # what the DACs held over the previous period (they start at their safe values)
+        self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
         self._live: list = []
-        self._applied_prev: list = []
+        self._recent: list = []
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -241,7 +241,6 @@ class GatewayService:
         self._join_devices()
         clock = RealtimeClock(self.T)
         clock.start()
-        self._clock = clock
         k = 0
         while not self._done():
             k, late_ns, skipped = clock.wait(k)
@@ -372,14 +371,10 @@ class GatewayService:
         if self.stat.poll(0):
             self._answer_status(k)
 
-    _recent: list
-
     def _recent_events(self, evs) -> None:
-        r = getattr(self, "_recent", None)
-        if r is None:
-            r = self._recent = []
-        r.extend(e.to_dict() for e in evs)
-        del r[:-50]
+        """Keep the last 50 events for ``hil status``."""
+        self._recent.extend(e.to_dict() for e in evs)
+        del self._recent[:-50]
 
     # ------------------------------------------------------------------ controller socket
     def _ctl_ready(self, timeout_s: float) -> bool:
@@ -526,8 +521,9 @@ class GatewayService:
                                                   "commands": s.commands, "refused": s.refused},
             "safety": self.safety.status(),
             "faults": sorted(self.safety.latched),
-            "recent_events": list(getattr(self, "_recent", []))[-20:],
+            "recent_events": self._recent[-20:],
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
+                       "refused_messages": st.refused_messages,
                        "samples_with_late_inputs": st.late_inputs,
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
