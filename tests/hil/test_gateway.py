@@ -274,3 +274,33 @@ def test_identify_recovers_paper1_tau_and_K():
     for axis, tau, K in (("x", 9.943e-3, 1.882), ("y", 1.044e-2, 1.764)):
         assert res[axis]["tau_s"] == pytest.approx(tau, rel=0.02), res
         assert res[axis]["K"] == pytest.approx(K, rel=0.02), res
+
+
+def test_devices_bridged_over_zeromq(tmp_path):
+    """The same rig with its [transport] on ZeroMQ: virtual node, gateway and controller unchanged."""
+    import re
+
+    from gateway.config import rig_path
+    text = rig_path("cnc-virtual").read_text()
+    text = re.sub(r"^\[transport\]\n.*?bitrate = 1000000\n",
+                  f'[transport]\ncarrier = "zmq"\ndown = "ipc://{tmp_path}/down"\nup = "ipc://{tmp_path}/up"\n',
+                  text, count=1, flags=re.S | re.M).replace('name = "cnc-virtual"', 'name = "cnc-zmq-test"')
+    rigfile = tmp_path / "cnc-zmq.toml"
+    rigfile.write_text(text)
+    eps = [f'gateway.control="ipc://{tmp_path}/control"', f'gateway.observe="ipc://{tmp_path}/observe"',
+           f'gateway.status="ipc://{tmp_path}/status"']
+    rig = load_rig(rigfile, eps)
+    assert rig.transport.carrier == "zmq"
+    rec = str(tmp_path / "zmq.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(rig, str(rigfile), eps))
+        gw = launch.start_gateway(str(rigfile), eps, "lockstep", rec, 1.0)
+        procs.append(gw)
+        procs.append(launch.start_controller("pid", str(rigfile), eps, ["amplitude_mm=0.3"]))
+        assert gw.popen.wait(60) == 0
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    s = records.summary(rec)
+    assert s["samples"] == 1000 and s["faults_seen"] == [] and s["signals"]["x_mm"]["max"] > 0.2
