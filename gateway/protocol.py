@@ -271,7 +271,8 @@ class ControllerLink:
         """The next sample, or None on time-out. Refusals from the gateway are kept in ``errors``."""
         ms = -1 if timeout_s is None else int(timeout_s * 1000)
         while True:
-            if not self._sock.poll(ms):
+            # EVENTS first: cheap when a message is already in (pyzmq's poll() builds a Poller)
+            if not (self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN) and not self._sock.poll(ms):
                 return None
             msg = unpack(self._sock.recv())
             t = msg["type"]

@@ -104,6 +104,7 @@ class GatewayService:
         self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
         self._live: list = []
         self._recent: list = []
+        self._observers = 0
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -111,7 +112,7 @@ class GatewayService:
         eps = self.settings.endpoints
         self.bus = open_transport(self.rig.transport, role="master")
         self.ctl = self._ctx.socket(zmq.ROUTER)
-        self.obs = self._ctx.socket(zmq.PUB)
+        self.obs = self._ctx.socket(zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = self._ctx.socket(zmq.REP)
         for s in (self.ctl, self.obs, self.stat):
             s.setsockopt(zmq.LINGER, 0)
@@ -362,13 +363,20 @@ class GatewayService:
         if self.safety.events:
             self._recent_events(self.safety.events)
             self.safety.events.clear()
-        self.obs.send(pack({"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "faults": faults}), zmq.NOBLOCK)
+        # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
+        if self.obs.getsockopt(zmq.EVENTS) & zmq.POLLIN or self._observers:
+            while self.obs.getsockopt(zmq.EVENTS) & zmq.POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
+                msg = self.obs.recv()
+                self._observers += 1 if msg[:1] == b"\x01" else -1
+            if self._observers > 0:
+                self.obs.send(pack({"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "faults": faults}),
+                              zmq.NOBLOCK)
         self.stats.samples += 1
         if realtime:
             self.stats.late_ns.append(late_ns)
         if turn >= 0:
             self.stats.turnaround_ns.append(turn)
-        if self.stat.poll(0):
+        if self.stat.getsockopt(zmq.EVENTS) & zmq.POLLIN:
             self._answer_status(k)
 
     def _recent_events(self, evs) -> None:

@@ -59,7 +59,7 @@ class ZmqTransport(Transport):
         Also lets our own SUB socket attach new peers, so the far side becomes ready too.
         """
         self._sub.getsockopt(zmq.EVENTS)  # process pending commands: attach pipes, send subscription
-        while self._pub.poll(0, zmq.POLLIN):
+        while self._pub.getsockopt(zmq.EVENTS) & zmq.POLLIN:
             msg = self._pub.recv()
             if msg[:1] == b"\x01":
                 self._peers += 1
@@ -88,7 +88,8 @@ class ZmqTransport(Transport):
             ms = -1
         else:
             ms = int(timeout_s * 1000 + 0.999) if timeout_s > 0 else 0
-        if not self._sub.poll(ms, zmq.POLLIN):
+        # EVENTS first: cheap when a frame is already in (pyzmq's poll() builds a Poller each call)
+        if not (self._sub.getsockopt(zmq.EVENTS) & zmq.POLLIN) and not self._sub.poll(ms, zmq.POLLIN):
             return None
         parts = self._sub.recv_multipart(copy=True)
         now = time.time()
