@@ -404,7 +404,11 @@ class GatewayService:
                 identity, data = self.ctl.recv_multipart(zmq.NOBLOCK)[:2]
             except (zmq.Again, ValueError):
                 return
-            self._handle(identity, data, k)
+            try:
+                self._handle(identity, data, k)
+            except Exception as exc:   # one bad message must never stop the sample loop
+                log.exception("controller message could not be handled")
+                self._refuse(identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
 
     def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None) -> None:
         self.stats.refused_messages += 1
@@ -511,6 +515,9 @@ class GatewayService:
             reply = {"type": "error", "reason": exc.reason}
         except zmq.Again:
             return
+        except Exception as exc:       # a status request must never stop the sample loop
+            log.exception("status request could not be answered")
+            reply = {"type": "error", "reason": f"status request failed: {type(exc).__name__}: {exc}"[:300]}
         self.stat.send(pack(reply))
 
     def status(self) -> dict:
