@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import zmq
 
+from drivers.errors import TransportError
 from drivers.schema import load_schema
 from drivers.transport import open_transport
 
@@ -57,6 +58,7 @@ class LoopStats:
     missed_commands: int = 0
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     refused_messages: int = 0
+    bus_errors: int = 0
     late_ns: list = field(default_factory=list)
     turnaround_ns: list = field(default_factory=list)
 
@@ -267,7 +269,7 @@ class GatewayService:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
         before = [d.frames for d in live]
         sid, sdata = self.ds.sync_frame(k)
-        bus.send(sid, sdata)
+        self._send(sid, sdata)
         # 2. measurements
         if realtime:
             until = slot_ns + round(self.settings.measure_budget * T_ns)
@@ -338,7 +340,7 @@ class GatewayService:
         applied = self.safety.check(k, requested, controlled)
         # 6. out to the DACs
         for bank in self.ds.banks:
-            bus.send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
+            self._send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
         if realtime:
             # answers that came late (after the measurement window) belong to this sample: take
             # them now, off the next slot's critical path, so none passes for the next SYNC's
@@ -378,6 +380,17 @@ class GatewayService:
             self.stats.turnaround_ns.append(turn)
         if self.stat.getsockopt(zmq.EVENTS) & zmq.POLLIN:
             self._answer_status(k)
+
+    def _send(self, fid: int, data: bytes) -> None:
+        """Send on the device bus; a failed send (a full CAN TX queue, say) is counted and the
+        loop goes on: the node holds its last command, and a silent device trips stale_sensor."""
+        try:
+            self.bus.send(fid, data)
+        except TransportError as exc:
+            self.stats.bus_errors += 1
+            n = self.stats.bus_errors
+            if n & (n - 1) == 0:
+                log.warning("bus send failed (%d so far): %s", n, exc)
 
     def _recent_events(self, evs) -> None:
         """Keep the last 50 events for ``hil status``."""
@@ -538,7 +551,7 @@ class GatewayService:
             "faults": sorted(self.safety.latched),
             "recent_events": self._recent[-20:],
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
-                       "refused_messages": st.refused_messages,
+                       "refused_messages": st.refused_messages, "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},

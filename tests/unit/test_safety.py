@@ -184,3 +184,18 @@ def test_safety_settings_are_checked_at_load(table, key):
     with pytest.raises(ConfigError) as e:
         SafetyConfig.from_section(Section(table, "safety"), inputs, ("u_x", "u_y"))
     assert e.value.key.startswith(key)
+
+
+def test_a_failing_bus_send_is_counted_not_raised(schema, monkeypatch):
+    from drivers.errors import TransportError
+    from gateway.service import GatewayService
+    svc = GatewayService(load_rig("cnc-virtual"), "lockstep")
+
+    class DeadBus:
+        def send(self, fid, data):
+            raise TransportError("No buffer space available")
+
+    svc.bus = DeadBus()
+    for _ in range(5):
+        svc._send(0x80, b"\x00")
+    assert svc.stats.bus_errors == 5
