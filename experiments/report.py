@@ -94,12 +94,15 @@ def write_report(results: dict, out: Path) -> list[Path]:
                 ax.bar(xs + (i - 1.5) * 0.2, [results[c][what][key] for c in cs], 0.2, label=key)
             if what == "steady_rms_um":
                 ax.axhline(2 * ENCODER_UM, color="k", ls="--", lw=1, label="two encoder resolutions")
+                ax.set_ylim(0, 2 * ENCODER_UM * 1.6)
             else:
                 ax.set_yscale("log")
+                lo, hi = ax.get_ylim()
+                ax.set_ylim(lo, hi * 4)              # room for the legend above the bars
             ax.set_xticks(xs, [f"{c}\nq/q_b={CASES[c][0] / CASES[c][1]:g}" for c in cs])
             ax.set_title(f"{label}: {title}")
             ax.grid(alpha=0.3, axis="y")
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=8, loc="upper center", ncol=3)
         fig.tight_layout()
         p = out / fname
         fig.savefig(p, dpi=100)
