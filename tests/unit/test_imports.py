@@ -8,10 +8,11 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: package -> top-level project packages it must not import
 FORBIDDEN = {
-    "controllers": {"drivers", "virtual_hw"},
-    "drivers": {"gateway", "controllers", "virtual_hw"},
-    "virtual_hw": {"gateway", "controllers"},
-    "gateway": {"controllers", "virtual_hw"},
+    "controllers": {"drivers", "virtual_hw", "experiments"},
+    "drivers": {"gateway", "controllers", "virtual_hw", "experiments"},
+    "virtual_hw": {"gateway", "controllers", "experiments"},
+    "gateway": {"controllers", "virtual_hw", "experiments"},
+    "experiments": {"virtual_hw"},
 }
 
 
@@ -52,3 +53,24 @@ def test_the_checker_catches_every_spelling(src):
 
 def test_the_checker_accepts_the_allowed_imports():
     assert not imported_packages("import numpy\nfrom gateway.protocol import Sample\nfrom . import x\n") & FORBIDDEN["controllers"]
+
+
+def gateway_modules(source: str) -> set[str]:
+    """Every ``gateway...`` module a source imports (``import gateway.x``, ``from gateway.x import``)."""
+    mods = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            mods |= {a.name for a in node.names if a.name.split(".")[0] == "gateway"}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and node.module.split(".")[0] == "gateway":
+            mods.add(node.module if node.module != "gateway" else "gateway." + ",".join(a.name for a in node.names))
+    return mods
+
+
+def test_controllers_import_only_the_gateway_protocol():
+    bad = []
+    for p in sorted((ROOT / "controllers").rglob("*.py")):
+        for m in gateway_modules(p.read_text()):
+            if m != "gateway.protocol":
+                bad.append(f"{p.relative_to(ROOT)} imports {m}")
+    assert bad == []
+    assert gateway_modules("from gateway.config import load_rig\nimport gateway.protocol\n") == {"gateway.config", "gateway.protocol"}
