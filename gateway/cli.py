@@ -75,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     bk.add_argument("--json", action="store_true")
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     bk.add_argument("--rig", default="cnc-virtual")
+    bk.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     sub.add_parser("virtual", help="serve a virtual rig: hil virtual cnc|fef --rig RIG (python -m virtual_hw)", add_help=False)
     sub.add_parser("control", help="run a controller: hil control playback|pid|hierarchical|decentralized|ccc --rig RIG", add_help=False)
     sub.add_parser("run", help="hil run contour ...: a Paper I run through the gateway (python -m experiments)", add_help=False)
