@@ -60,6 +60,7 @@ def bench_lockstep(args) -> dict:
     res, s = _run(args.rig, "lockstep", args.duration, "playback",
                   ["signal=steps", "amplitude_V=3.0", f"duration_s={args.duration}", "repeat=true"],
                   overrides=getattr(args, "overrides", []))
-    return {"realtime_factor": round(s["duration_s"] / max(1e-9, s["wall_s"]), 2), "samples": s["samples"],
-            "simulated_s": s["duration_s"], "wall_s": round(s["wall_s"], 3), "missed_commands": s["missed_commands"],
+    # wall time from the first sample to the last (not the start-up: process launch, join, hello)
+    return {"realtime_factor": round(s["duration_s"] / max(1e-9, s["wall_span_s"]), 2), "samples": s["samples"],
+            "simulated_s": s["duration_s"], "wall_s": round(s["wall_span_s"], 3), "missed_commands": s["missed_commands"],
             "faults": s["faults_seen"], "aim_realtime_factor": 10.0}

@@ -71,6 +71,7 @@ def summary(path: str | Path) -> dict:
         "last_k": int(r["k"][-1]) if n else None,
         "duration_s": _f(r["t_s"][-1] - r["t_s"][0]) if n else 0.0,
         "wall_s": _f(r["wall_s"][-1]) if n else 0.0,
+        "wall_span_s": _f(r["wall_s"][-1] - r["wall_s"][0]) if n else 0.0,   # first to last sample
         "skipped_samples": gaps,
         "missed_commands": int(r["missed"].sum()) if n else 0,
         "samples_with_late_inputs": int(np.count_nonzero(r["late_inputs"])) if n else 0,
