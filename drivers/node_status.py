@@ -26,6 +26,8 @@ class NodeState:
     counter: int = 0
     last_k: int | None = None
     heartbeats: int = 0
+    lag: int = 0                 # samples between the SYNC the node answered and the one being served
+    out_of_step: int = 0         # heartbeats that came with a lag
 
     @property
     def state_name(self) -> str:
@@ -52,6 +54,7 @@ class NodeMonitor:
         self.nodes: dict[int, NodeState] = {}
         self.rejected: Counter[str] = Counter({r: 0 for r in REJECT_REASONS})
         self.frames = 0
+        self.out_of_step = 0
 
     def on_frame(self, values: tuple, k: int) -> None:
         node, state, err, counter = (values[i] for i in self._i)
@@ -60,6 +63,12 @@ class NodeMonitor:
             st = self.nodes[node] = NodeState(node)
         st.state, st.error_code, st.counter, st.last_k = state, err, counter, k
         st.heartbeats += 1
+        # the heartbeat carries the low 8 bits of the SYNC the node answered: a node whose answers
+        # arrive while a later SYNC is served is out of step (its frames were taken for that one)
+        st.lag = (k - counter) & 0xFF
+        if st.lag:
+            st.out_of_step += 1
+            self.out_of_step += 1
         self.frames += 1
 
     def reject(self, reason: str) -> None:
@@ -72,4 +81,5 @@ class NodeMonitor:
     def status(self, k: int) -> dict:
         return {str(n): {"state": s.state_name, "error": s.error_name, "counter": s.counter,
                          "age_samples": None if s.last_k is None else k - s.last_k,
-                         "silent": self.is_silent(n, k)} for n, s in sorted(self.nodes.items())}
+                         "silent": self.is_silent(n, k), "lag_samples": s.lag, "out_of_step": s.out_of_step}
+                for n, s in sorted(self.nodes.items())}

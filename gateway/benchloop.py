@@ -50,6 +50,7 @@ def bench_loop(args) -> dict:
         "p50_late_us": t["p50_late_us"], "p99_late_us": t["p99_late_us"], "max_late_us": round(t["max_late_us"], 1),
         "missed": res.get("timing", {}).get("skipped_slots"), "late_commands": s["missed_commands"],
         "samples_with_late_inputs": s["samples_with_late_inputs"],
+        "out_of_step_heartbeats": res.get("timing", {}).get("out_of_step_heartbeats"),
         "samples": s["samples"], "p50_turnaround_us": t["p50_turnaround_us"], "p99_turnaround_us": t["p99_turnaround_us"],
         "duration_s": args.duration, "faults": s["faults_seen"], "realtime_setup": res.get("realtime_setup"),
         "aim_p99_late_us": 50.0,

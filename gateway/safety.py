@@ -31,9 +31,10 @@ from drivers.errors import ConfigError
 log = logging.getLogger("gateway.safety")
 
 FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit")
-EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller")
+EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
+                             "out_of_step")
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
-QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked")
+QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
 FAULT_BITS = {k: 1 << i for i, k in enumerate(FAULT_KINDS)}
 

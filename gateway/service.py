@@ -107,6 +107,7 @@ class GatewayService:
         self._live: list = []
         self._recent: list = []
         self._observers = 0
+        self._out_of_step = 0
         self.rt_got: dict = {}
 
     # ------------------------------------------------------------------ set-up
@@ -285,7 +286,12 @@ class GatewayService:
                     break
         else:
             t_end = time.monotonic() + self.settings.lockstep_timeout_s
-            while any(d.frames <= b for d, b in zip(live, before)):
+            # the heartbeats due this sample too (a node sends its NODE_STATUS after its
+            # measurements): waited for, so none straggles into the next sample
+            nodes = self.ds.nodes
+            every = nodes.heartbeat_every
+            due = [s for n, s in nodes.nodes.items() if n % every == k % every and not nodes.is_silent(n, k)]
+            while any(d.frames <= b for d, b in zip(live, before)) or any(s.last_k != k for s in due):
                 f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
                 if f is not None:
                     disp.dispatch(f, k)
@@ -303,6 +309,11 @@ class GatewayService:
                 silent[name] += 1
         if late_inputs:
             self.stats.late_inputs += 1
+        nodes = self.ds.nodes
+        if nodes.out_of_step != self._out_of_step:
+            self._out_of_step = nodes.out_of_step
+            lagging = {n: s.lag for n, s in nodes.nodes.items() if s.lag}
+            self.safety._event(k, "out_of_step", f"node heartbeat(s) answered an earlier SYNC (node: lag in samples) {lagging}")
         values = [v for d in self.inputs for v in d.sample_values()]
         t = k * self.T
         # 3. the sample to the controller
@@ -553,6 +564,7 @@ class GatewayService:
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
                        "refused_messages": st.refused_messages, "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
+                       "out_of_step_heartbeats": self.ds.nodes.out_of_step,
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
             "drivers": self.ds.status(self.k),

@@ -50,6 +50,7 @@ def test_lockstep_runs_are_deterministic(tmp_path):
     for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
         assert np.array_equal(ra[key], rb[key], equal_nan=True), key
     assert ra["events"] == rb["events"]
+    assert not [e for e in ra["events"] if e["kind"] == "out_of_step"]       # lockstep: always in step
     # and it did something: x followed the 0.5 mm sine
     x = ra["signals"][:, ra["signal_names"].index("x_mm")]
     assert x.max() > 0.3 and x.min() < -0.3

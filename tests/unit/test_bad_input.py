@@ -131,6 +131,16 @@ def test_known_frames_for_another_rig_are_ignored_not_rejected(cnc, schema):
     assert cnc.dispatcher.ignored == {"LOAD_CELL": 1} and cnc.dispatcher.total_rejected == 0
 
 
+def test_a_heartbeat_for_an_earlier_sync_shows_the_node_out_of_step(cnc, schema):
+    ns = schema.message("NODE_STATUS")
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 20))), 20)     # in step
+    assert cnc.nodes.out_of_step == 0
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 30))), 31)     # answered SYNC(30) during 31
+    assert cnc.nodes.out_of_step == 1 and cnc.nodes.status(31)["1"]["lag_samples"] == 1
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 255))), 256)   # the counter wraps
+    assert cnc.nodes.nodes[1].lag == 1
+
+
 def test_node_status_heartbeats_are_tracked(cnc, schema):
     ns = schema.message("NODE_STATUS")
     cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 11))), 11)
