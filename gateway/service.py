@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gc
 import logging
+from collections import deque
 import math
 import select
 import signal
@@ -59,8 +60,9 @@ class LoopStats:
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     refused_messages: int = 0
     bus_errors: int = 0
-    late_ns: list = field(default_factory=list)
-    turnaround_ns: list = field(default_factory=list)
+    # the last 10 000 of each (a gateway runs for hours: a list would grow ~100 MB an hour)
+    late_ns: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    turnaround_ns: deque = field(default_factory=lambda: deque(maxlen=10_000))
 
 
 class GatewayService:
@@ -264,10 +266,10 @@ class GatewayService:
         T_ns = round(self.T * 1e9)
         bus, disp = self.bus, self.ds.dispatcher
         # 1. SYNC (an input has answered it when its frame count has moved on)
-        if realtime:
+        if realtime or k:
             live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
         else:
-            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples] if k else self._live
+            live = self._live                      # lockstep sample 0: those that answered the join
         before = [d.frames for d in live]
         sid, sdata = self.ds.sync_frame(k)
         self._send(sid, sdata)
@@ -547,8 +549,8 @@ class GatewayService:
     def status(self) -> dict:
         s = self.slot
         st = self.stats
-        lat = sorted(st.late_ns[-10000:])
-        turn = sorted(st.turnaround_ns[-10000:])
+        lat = sorted(st.late_ns)
+        turn = sorted(st.turnaround_ns)
 
         def pct(xs, p):
             return round(xs[int(p * (len(xs) - 1))] / 1000.0, 1) if xs else None
