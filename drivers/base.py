@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 
-from .config import Section
 from .errors import REJECT_REASONS
 from .schema import MessageCodec
 
@@ -65,8 +64,3 @@ class InputDriver:
                 "age_samples": self.age(k), "stale": self.is_stale(k),
                 "rejected": {r: n for r, n in self.rejected.items() if n}}
 
-
-def read_binding(sec: Section, default_message: str, default_signal: str | None = None) -> tuple[str, str | None]:
-    message = sec.get_str("message", default_message)
-    signal = sec.get_str("signal", default_signal) if default_signal is not None or sec.has("signal") else None
-    return message, signal

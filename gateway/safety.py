@@ -154,7 +154,8 @@ class SafetySupervisor:
         self._force_outputs = frozenset(o for o in cfg.feeds.get(cfg.force_input, outputs)) if cfg.force_input else frozenset()
 
     # ------------------------------------------------------------------ events
-    def _event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
+    def event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
+        """Record an intervention (also the service's own: overruns, controllers, out of step)."""
         self.events.append(Event(k, kind, detail, latched))
         self.event_counts[kind] += 1
         n = self.event_counts[kind]
@@ -168,7 +169,7 @@ class SafetySupervisor:
         f = Fault(kind, source, k, detail, frozenset(outputs))
         if f.key not in self.latched:
             self.latched[f.key] = f
-            self._event(k, kind, detail, latched=True)
+            self.event(k, kind, detail, latched=True)
 
     # ------------------------------------------------------------------ per sample
     def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
@@ -220,7 +221,7 @@ class SafetySupervisor:
                 v = requested[i]
                 if not (isinstance(v, (int, float)) and math.isfinite(v)):
                     if not self._nonfinite[i]:
-                        self._event(k, "non_finite", f"{self.outputs[i]} = {v!r} refused, safe {self.safe[i]:g} V applied")
+                        self.event(k, "non_finite", f"{self.outputs[i]} = {v!r} refused, safe {self.safe[i]:g} V applied")
                     self._nonfinite[i] = True
                     u[i] = self.safe[i]
                     continue
@@ -228,7 +229,7 @@ class SafetySupervisor:
                 lim = self.limit[i]
                 if v > lim or v < -lim:
                     if not self._clamping[i]:
-                        self._event(k, "clamped", f"{self.outputs[i]} = {v:.3f} V clamped to +-{lim:g} V")
+                        self.event(k, "clamped", f"{self.outputs[i]} = {v:.3f} V clamped to +-{lim:g} V")
                     self._clamping[i] = True
                     self.clipped[i] = True
                     v = lim if v > 0 else -lim
@@ -249,7 +250,7 @@ class SafetySupervisor:
             for i in self._axis_outputs.get(name, ()):
                 if (u[i] - self.safe[i]) * direction > 0:
                     if not self._outward[i]:
-                        self._event(k, "outward_blocked", f"{self.outputs[i]} would drive {name} further outside its travel")
+                        self.event(k, "outward_blocked", f"{self.outputs[i]} would drive {name} further outside its travel")
                     self._outward[i] = True
                     u[i] = self.safe[i]
                 else:
@@ -279,7 +280,7 @@ class SafetySupervisor:
                 self._recovering.add(f.source)
         if "watchdog" in cleared:
             self.missed = 0
-        self._event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
+        self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
         return {"cleared": cleared, "kept": kept}
 
     def _still_present(self, f: Fault, k: int) -> str | None:

@@ -252,7 +252,7 @@ class GatewayService:
             k, late_ns, skipped = clock.wait(k)
             if skipped:
                 self.stats.skipped += skipped
-                self.safety._event(k, "overrun", f"{skipped} sample slot(s) skipped: the loop was late by more than T/2")
+                self.safety.event(k, "overrun", f"{skipped} sample slot(s) skipped: the loop was late by more than T/2")
             self.k = k
             if self.max_samples is not None and k >= self.max_samples:
                 break
@@ -315,7 +315,7 @@ class GatewayService:
         if nodes.out_of_step != self._out_of_step:
             self._out_of_step = nodes.out_of_step
             lagging = {n: s.lag for n, s in nodes.nodes.items() if s.lag}
-            self.safety._event(k, "out_of_step", f"node heartbeat(s) answered an earlier SYNC (node: lag in samples) {lagging}")
+            self.safety.event(k, "out_of_step", f"node heartbeat(s) answered an earlier SYNC (node: lag in samples) {lagging}")
         values = [v for d in self.inputs for v in d.sample_values()]
         t = k * self.T
         # 3. the sample to the controller
@@ -456,7 +456,7 @@ class GatewayService:
             self._command(identity, msg, k)
         elif t == "bye":
             if self.slot is not None and self.slot.identity == identity:
-                self.safety._event(self.k, "controller", f"controller {self.slot.name!r} said bye")
+                self.safety.event(self.k, "controller", f"controller {self.slot.name!r} said bye")
                 self.slot = None
         else:
             self._refuse(identity, f"a controller may send hello, command or bye, not {t!r}", t)
@@ -485,7 +485,7 @@ class GatewayService:
             return
         if s is None or s.identity != identity:
             self.slot = ControllerSlot(identity, name, tuple(outs), self.k)
-            self.safety._event(self.k, "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
+            self.safety.event(self.k, "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
         else:
             s.lost = False
         self.ctl.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict()})))

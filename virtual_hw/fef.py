@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from drivers.pmac import PROGRAM_STATES
 from drivers.schema import Schema
 
 from .cnc import DAC_LIMIT_V, _wrap32
@@ -82,10 +83,5 @@ class VirtualFef:
         e = self.extruder
         return {"t_s": e.t_s, "force_N": e.force_N, "ram_mm": e.ram.x_mm, "ram_mm_s": e.ram.v_mm_s,
                 "air_layer_mm": e.l_mm, "flow_mm3_s": e.flow_mm3_s, "u_V": self.u,
-                "pmac_state": pm_state(self.pmac.state), "dash": self.pmac.dash, "table_mm": self.pmac.s_mm,
+                "pmac_state": PROGRAM_STATES[self.pmac.state], "dash": self.pmac.dash, "table_mm": self.pmac.s_mm,
                 "bubbles": [list(b) for b in e.bubbles_released], "bead": self.bead.summary()}
-
-
-def pm_state(i: int) -> str:
-    from drivers.pmac import PROGRAM_STATES
-    return PROGRAM_STATES[i]

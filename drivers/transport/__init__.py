@@ -15,7 +15,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from ..config import Section
@@ -62,9 +62,6 @@ class TransportConfig:
                 raise ConfigError(sec.key(k), f"{v!r} listens on all interfaces; name an address (tcp://127.0.0.1:PORT)")
         sec.finish()
         return cls("zmq", bitrate=bitrate, down=down, up=up)
-
-    def with_bus(self, **changes) -> "TransportConfig":
-        return replace(self, **changes)
 
     def describe(self) -> dict[str, Any]:
         if self.carrier == "zmq":
