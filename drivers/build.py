@@ -6,7 +6,7 @@ checked settings, so a gateway, a test and a bench can each have their own.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from .busload import sample_load

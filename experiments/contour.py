@@ -24,12 +24,9 @@ Windows (samples at T = 1 ms):
 """
 from __future__ import annotations
 
-import json
-import math
 import tempfile
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -88,24 +85,13 @@ def run(spec: RunSpec) -> dict:
     if record is None:
         tmp = tempfile.mkdtemp(prefix="hil-contour-")
         record = f"{tmp}/contour.h5"
-    procs = []
     t0 = time.perf_counter()
-    try:
-        if launch.is_virtual(rig):
-            procs.append(launch.start_virtual(rig, spec.rig, over))
-        gw = launch.start_gateway(spec.rig, over, spec.mode, record, len(ref) * ref.T)
-        procs.append(gw)
-        ctl = launch.start_controller(spec.controller, spec.rig, over, spec.controller_settings())
-        procs.append(ctl)
-        gw.popen.wait(timeout=600)
-        ctl.popen.wait(timeout=60)
-        if gw.popen.returncode != 0:
-            raise RuntimeError(f"the gateway failed: {''.join(gw.errors[-5:])}")
-        if ctl.popen.returncode != 0:
-            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
-    finally:
-        for p in reversed(procs):
-            p.stop()
+    gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
+                                 spec.controller_settings(), start_devices=launch.is_virtual(rig))
+    if gw.popen.returncode != 0:
+        raise RuntimeError(f"the gateway failed: {''.join(gw.errors[-5:])}")
+    if ctl.popen.returncode != 0:
+        raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
     wall = time.perf_counter() - t0
     m = metrics(record, path, ref)
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,

@@ -10,9 +10,7 @@ both axes; prints the SYNC wake-up lateness (p50, p99, max, us), the slots skipp
 """
 from __future__ import annotations
 
-import json
 import tempfile
-import time
 
 from . import launch
 from .records import summary
@@ -23,19 +21,9 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
     rig, over = launch.load_private(rig_arg, list(overrides), f"bench-{mode}")
     with tempfile.TemporaryDirectory() as tmp:
         rec = f"{tmp}/bench.h5"
-        procs = []
-        try:
-            procs.append(launch.start_virtual(rig, rig_arg, over))
-            gw = launch.start_gateway(rig_arg, over, mode, rec, duration, extra)
-            procs.append(gw)
-            procs.append(launch.start_controller(controller, rig_arg, over, settings))
-            gw.popen.wait(timeout=duration * 20 + 60)
-            time.sleep(0.1)
-            res = gw.last_json() or {}
-        finally:
-            for p in reversed(procs):
-                p.stop()
-        return res, summary(rec)
+        gw, _ = launch.run_session(rig, rig_arg, over, mode, rec, duration, controller, settings,
+                                   gateway_extra=extra, timeout_s=duration * 20 + 60)
+        return gw.last_json() or {}, summary(rec)
 
 
 def bench_loop(args) -> dict:

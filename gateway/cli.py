@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -320,21 +319,9 @@ def _cmd_identify(args) -> int:
     if record is None:
         tmp = tempfile.TemporaryDirectory()
         record = f"{tmp.name}/identify.h5"
-    procs = []
-    try:
-        if start_dev:
-            procs.append(launch.start_virtual(rig, args.rig, over))
-        gw = launch.start_gateway(args.rig, over, args.mode, record, args.duration)
-        procs.append(gw)
-        ctl = launch.start_controller("playback", args.rig, over, [
-            "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
-            f"duration_s={args.duration}", "seed=11"])
-        procs.append(ctl)
-        gw.popen.wait(timeout=max(120.0, 20 * args.duration))
-        ctl.popen.wait(timeout=30)
-    finally:
-        for p in reversed(procs):
-            p.stop()
+    launch.run_session(rig, args.rig, over, args.mode, record, args.duration, "playback", [
+        "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
+        f"duration_s={args.duration}", "seed=11"], start_devices=start_dev, timeout_s=max(120.0, 20 * args.duration))
     try:
         res = identify_record(record)
     finally:

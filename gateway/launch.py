@@ -135,3 +135,29 @@ def load_private(rig_arg: str, overrides: list[str], tag: str = "") -> tuple[Rig
     rig = load_rig(rig_arg, overrides)
     over = list(overrides) + private_overrides(rig, tag)
     return load_rig(rig_arg, over), over
+
+
+def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
+                duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
+                gateway_extra: list[str] | None = None, timeout_s: float = 600.0) -> tuple[Proc, Proc]:
+    """One run of the three processes: the virtual rig (when ``start_devices``), the gateway for
+    ``duration_s``, the controller. Waits for the gateway to finish (and the controller to leave),
+    stops whatever is left, and returns (gateway, controller) for their output."""
+    procs: list[Proc] = []
+    try:
+        if start_devices:
+            procs.append(start_virtual(rig, rig_arg, overrides))
+        gw = start_gateway(rig_arg, overrides, mode, record, duration_s, gateway_extra)
+        procs.append(gw)
+        ctl = start_controller(controller, rig_arg, overrides, settings)
+        procs.append(ctl)
+        gw.popen.wait(timeout=timeout_s)
+        try:
+            ctl.popen.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
+        time.sleep(0.05)            # let the output readers catch the last lines
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    return gw, ctl

@@ -35,7 +35,6 @@ import time
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import msgpack
 import zmq

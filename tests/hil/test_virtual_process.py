@@ -1,6 +1,5 @@
 """The virtual rigs as their own processes, driven over the bus exactly as the gateway will."""
 import json
-import math
 
 import numpy as np
 import pytest
