@@ -9,22 +9,22 @@ from gateway.config import load_rig
 from gateway.safety import FAULT_BITS, SafetyConfig, SafetySupervisor
 
 
-@pytest.fixture
-def cnc(schema):
-    rig = load_rig("cnc-virtual")
+def supervised(schema, rig_name, *overrides):
+    """A safety supervisor over a rig's freshly built drivers (10 V limits, 0 V safe)."""
+    rig = load_rig(rig_name, list(overrides))
     ds = rig.drivers.build(schema)
     outs = tuple(ds.dacs)
-    sup = SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs)
-    return sup, ds
+    return SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs), ds
+
+
+@pytest.fixture
+def cnc(schema):
+    return supervised(schema, "cnc-virtual")
 
 
 @pytest.fixture
 def fef(schema):
-    rig = load_rig("fef-virtual")
-    ds = rig.drivers.build(schema)
-    outs = tuple(ds.dacs)
-    sup = SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs)
-    return sup, ds
+    return supervised(schema, "fef-virtual")
 
 
 def feed(ds, k, x=0.0, y=0.0, dx=0.0, dy=0.0):
@@ -162,9 +162,7 @@ def test_pmac_feed_interlock(fef):
 
 
 def test_a_fault_the_rig_does_not_allow_to_clear_stays(schema):
-    rig = load_rig("cnc-virtual", ['safety.resettable=["watchdog"]'])
-    ds = rig.drivers.build(schema)
-    sup = SafetySupervisor(rig.safety, tuple(ds.dacs), {"u_x": 10.0, "u_y": 10.0}, {"u_x": 0.0, "u_y": 0.0}, ds.inputs)
+    sup, ds = supervised(schema, "cnc-virtual", 'safety.resettable=["watchdog"]')
     feed(ds, 0, dx=30.0)
     sup.check(0, [0.0, 0.0])
     assert sup.reset(1)["kept"] == {"speed_limit": "this rig does not allow it to be cleared"}
