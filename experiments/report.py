@@ -3,7 +3,9 @@
 Writes, into ``--out`` (default ``out/report``):
 
 - ``corners_diamond.png``: right- and top-corner transients of cases I-V (path near the corner,
-  e_x and e_y against time), as Paper I's Fig. 6-7;
+  e_x and e_y against time), as Paper I's Fig. 6-7, and the voltage the DAC held on the axis that
+  reverses there (at the right corner, case V's eq. (25) puts +10 V on x for a sample: the
+  feedforward's brake, see README "Paper I");
 - ``max_transient.png``: the maximum transient axial and contour errors per case, diamond and
   freeform, as Fig. 4 and 11 (true distance and Paper I's estimate side by side);
 - ``steady_state.png``: the steady-state RMS errors per case against two encoder resolutions,
@@ -53,7 +55,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
     dia = [c for c in DIAMOND_CASES if c in results]
     if dia:
         ref = interpolate(diamond(results[dia[0]]["size_mm"], results[dia[0]]["speed_mm_s"]))
-        fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+        fig, axes = plt.subplots(2, 4, figsize=(19, 8))
         for row, corner in enumerate(("right", "top")):
             kc = ref.corner_k[corner]
             for c in dia:
@@ -65,6 +67,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
                 axes[row, 0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
                 axes[row, 1].plot((k[w] - kc), (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
                 axes[row, 2].plot((k[w] - kc), (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
+                axis = 0 if corner == "right" else 1          # the axis that reverses at this corner
+                axes[row, 3].step((k[w] - kc), r["applied"][w, axis], where="post", lw=1, label=lab)
             kk = np.arange(kc - 60, kc + 60)
             axes[row, 0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
             axes[row, 0].set_xlim(-60, 30)
@@ -72,6 +76,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
             axes[row, 0].set_title(f"{corner} corner: x-y near the corner (um)")
             axes[row, 1].set_title(f"{corner} corner: e_x (um) vs samples after it")
             axes[row, 2].set_title(f"{corner} corner: e_y (um)")
+            axes[row, 3].set_title(f"{corner} corner: applied u_{'x' if corner == 'right' else 'y'} (V)")
+            axes[row, 3].set_xlim(-5, 40)
             for a in axes[row]:
                 a.grid(alpha=0.3)
             axes[row, 0].legend(fontsize=7)
