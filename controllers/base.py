@@ -32,6 +32,10 @@ class Controller:
     def step(self, sample: Sample) -> dict[str, float] | list[float]:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def stats(self) -> dict:
+        """Counts the controller keeps (reported by the runner when it stops)."""
+        return {}
+
 
 def parse_settings(cls: type, pairs: list[str]) -> Any:
     """``["kp=2", "axes=['x']"]`` -> ``cls(kp=2.0, axes=['x'])``, checked against the dataclass fields."""

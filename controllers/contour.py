@@ -15,6 +15,10 @@ saturated at +-10 V and the *saturated* value goes into the controller's own ``u
 actually held (the sample's ``applied``: a late command is not applied, the previous one holds;
 the safety supervisor may have put an output safe), that replaces the controller's own value.
 
+A position the gateway marks as old (``sample.age``: its answer was late or lost) is carried
+forward to ``x(k)`` by the axis model (:class:`controllers.errorspace.PositionPredictor`) rather
+than taken as ``x(k)``, which would look like a sample of travel and be answered with a kick.
+
 The reference starts at the first sample the controller is given (the tool at rest at the start
 of the path) and holds the path's end after it.
 """
@@ -28,7 +32,7 @@ import numpy as np
 from gateway.protocol import RigInfo, Sample
 
 from .base import Controller, ControllerError
-from .errorspace import AxisModel, Weights, bottom_level, exact_gain
+from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
 from .gains import GainTable
 from .trajectories import Line, interpolate, load_path
 
@@ -127,6 +131,12 @@ class HierarchicalContour(PathFollower):
         self.ux = [0.0, 0.0]           # u(k-1), u(k-2) as applied (saturated)
         self.uy = [0.0, 0.0]
         self.last_c = (0.0, 0.0)
+        # a position whose answer was late or lost (sample.age > 0) is carried forward by the model
+        self.px, self.py = PositionPredictor(self.mx), PositionPredictor(self.my)
+
+    def stats(self) -> dict:
+        return {"saturated_commands": self.saturated,
+                "predicted_positions": self.px.predicted + self.py.predicted}
 
     def _r(self, i: int) -> tuple[float, float]:
         n = len(self.ref.x)
@@ -149,14 +159,16 @@ class HierarchicalContour(PathFollower):
     def step(self, sample: Sample) -> list[float]:
         if self.k0 is None:
             self.k0 = sample.k
+            self.px.reset(sample["x_mm"])
+            self.py.reset(sample["y_mm"])
         elif sample.applied:
             # the history must hold what the DACs really did (late command held, safety), not
             # what this controller asked: otherwise the IMP's integral action winds up
             self.ux[0], self.uy[0] = sample.applied[0], sample.applied[1]
         i = sample.k - self.k0
         rx, ry = self._r(i)
-        ex = rx - sample["x_mm"]
-        ey = ry - sample["y_mm"]
+        ex = rx - self.px.position(sample["x_mm"], sample.age("x_mm"), self.ux[0])
+        ey = ry - self.py.position(sample["y_mm"], sample.age("y_mm"), self.uy[0])
         self.ex = [self.ex[1], self.ex[2], ex]
         self.ey = [self.ey[1], self.ey[2], ey]
         c = self.aggregation(i, ex, ey)

@@ -90,3 +90,52 @@ def exact_gain(A: np.ndarray, B: np.ndarray, w: Weights, c_x: float, c_y: float)
     R = w.r_b * np.eye(2)
     P = solve_discrete_are(A, B, Q, R)
     return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+class PositionPredictor:
+    """Fills in an axis position the gateway could not measure this sample, from the axis model.
+
+    The sample says how old each value is (``Sample.age``): a value of age ``n`` was measured at
+    ``k - n`` (its answer was late or lost on the bus). Feeding such a value to the IMP law as if
+    it were ``x(k)`` looks like a jump of ``n`` samples of travel (8 um per sample at 8 mm/s),
+    which the stiff gain answers with a saturated kick. Instead, ``x(k - n)`` replaces what was used
+    for that sample and the ZOH model ``x(j) = (1 + p) x(j-1) - p x(j-2) + b1' u(j-1) + b2' u(j-2)``
+    (no friction) carries it forward with the volts the DACs actually held. Up to ``MAX_AGE``
+    samples; an older value is used as it is (the safety supervisor's stale-sensor rule is the
+    limit there). Positions in mm, volts in V.
+    """
+
+    MAX_AGE = 3
+
+    def __init__(self, model: AxisModel):
+        self.p = model.p
+        self.b1, self.b2 = model.zoh
+        self.x = [0.0] * (self.MAX_AGE + 2)   # positions used at k-1, k-2, ...
+        self.u = [0.0] * (self.MAX_AGE + 2)   # volts applied over k-1, k-2, ...
+        self.predicted = 0                    # samples whose position was predicted
+
+    def reset(self, x0: float) -> None:
+        self.x = [x0] * len(self.x)
+        self.u = [0.0] * len(self.u)
+        self.predicted = 0
+
+    def position(self, value: float, age: int | None, u_prev: float) -> float:
+        """``value`` (mm) measured ``age`` samples ago; ``u_prev`` the volts held over the last
+        period. Returns the position to use for this sample, and remembers it."""
+        u = self.u
+        u.insert(0, u_prev)
+        u.pop()
+        x = self.x
+        if age is None or age <= 0 or age > self.MAX_AGE:
+            xk = value
+        else:
+            # x[i] is the position used at k-1-i; the measured one replaces x(k-age) = x[age-1]
+            x[age - 1] = value
+            p, b1, b2 = self.p, self.b1, self.b2
+            for i in range(age - 2, -1, -1):       # x(k-age+1) .. x(k-1), then x(k)
+                x[i] = (1 + p) * x[i + 1] - p * x[i + 2] + b1 * u[i + 1] + b2 * u[i + 2]
+            xk = (1 + p) * x[0] - p * x[1] + b1 * u[0] + b2 * u[1]
+            self.predicted += 1
+        x.insert(0, xk)
+        x.pop()
+        return xk

@@ -54,4 +54,4 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             signal.signal(sig, h)
     return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
             "first_refusal": link.errors[0].get("reason") if link.errors else None,
-            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done}
+            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, **controller.stats()}

@@ -14,7 +14,10 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
   gateway -> controller
     ``welcome``  ``{rig: RigInfo.to_dict()}``: signals and outputs with units and limits
     ``sample``   ``{k, t, x: [values in signal order], faults: [latched fault names],
-                 a: [the volts the DACs held over the previous period, output order]}``
+                 a: [the volts the DACs held over the previous period, output order],
+                 age?: [per signal, samples since its value was measured: 0 = answered this
+                 SYNC, nil = never]}``; ``age`` is there only when some input did not answer
+                 this SYNC in time (its value is then the last one received)
     ``error``    ``{reason, refused: the offending message's type, k?}``: nothing was changed
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
@@ -130,15 +133,26 @@ class RigInfo:
 
 class Sample:
     """One sample as a controller sees it: ``k``, ``t`` (s), the values by name (``s["x_mm"]``),
-    the latched ``faults``, and ``applied``: what the DACs actually held over the previous period
-    (after the safety supervisor, or the previous command held when a command was late), V."""
+    the latched ``faults``, ``applied``: what the DACs actually held over the previous period
+    (after the safety supervisor, or the previous command held when a command was late), V, and
+    ``ages``: None when every input answered this SYNC, else per signal the samples since its
+    value was measured (0 fresh, None never), see :meth:`age`."""
 
-    __slots__ = ("k", "t", "values", "faults", "applied", "_index")
+    __slots__ = ("k", "t", "values", "faults", "applied", "ages", "_index")
 
     def __init__(self, k: int, t: float, values: list, index: dict[str, int], faults: list | None = None,
-                 applied: list | None = None):
+                 applied: list | None = None, ages: list | None = None):
         self.k, self.t, self.values, self._index, self.faults = k, t, values, index, faults or []
         self.applied = applied
+        self.ages = ages
+
+    def age(self, name: str) -> int | None:
+        """Samples since ``name`` was measured: 0 when its device answered this SYNC; n when the
+        value is the one measured at sample k - n (the answer was late or lost); None if it never
+        came."""
+        if self.ages is None:
+            return 0
+        return self.ages[self._index[name]]
 
     def __getitem__(self, name: str) -> float:
         return self.values[self._index[name]]
@@ -276,7 +290,7 @@ class ControllerLink:
             msg = unpack(self._sock.recv())
             t = msg["type"]
             if t == "sample":
-                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"))
+                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"), msg.get("age"))
             if t == "error":
                 self.errors.append(msg)
             ms = 0 if timeout_s is not None else -1

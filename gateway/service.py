@@ -81,6 +81,9 @@ class GatewayService:
         self.inputs = list(self.ds.inputs.values())
         self.outputs = tuple(self.ds.dacs)
         self.signal_info = tuple(SignalInfo(n, u) for d in self.inputs for n, u in d.sample_signals())
+        self._n_signals = tuple(len(d.sample_signals()) for d in self.inputs)   # per input, for the ages
+        self._absent_ages: list | None = None
+        self._absent_n = 0
         dacs = self.ds.dacs
         self.rig_info = RigInfo(rig.name, rig.machine, self.T, mode, self.signal_info,
                                 tuple(OutputInfo(n, "V", -d.limit_V, d.limit_V, d.safe_code * d.volts_per_code)
@@ -302,15 +305,31 @@ class GatewayService:
             disp.poll(bus, k)
         silent = self.safety.silent
         late_inputs = 0
+        never = old = 0
         for name, d in self.ds.inputs.items():
             if d.last_k == k:
                 silent[name] = 0
             else:
+                if d.last_k is None:
+                    never += 1                  # absent: no frame ever (a CNC without its dynamometer)
+                else:
+                    old += 1
                 if silent[name] < d.stale_after_samples:
                     late_inputs += 1            # live, but its answer to this SYNC has not come
                 silent[name] += 1
         if late_inputs:
             self.stats.late_inputs += 1
+        # the controller is told how old each value is when one is not fresh: samples since its
+        # frame, None if none ever came. Nothing is built when all are fresh, and the list for
+        # "only the absent inputs" is built once (it does not change while they stay absent)
+        if not (never or old):
+            ages = None
+        elif old:
+            ages = self._ages(k)
+        else:
+            if self._absent_ages is None or self._absent_n != never:
+                self._absent_ages, self._absent_n = self._ages(k), never
+            ages = self._absent_ages
         nodes = self.ds.nodes
         if nodes.out_of_step != self._out_of_step:
             self._out_of_step = nodes.out_of_step
@@ -324,8 +343,10 @@ class GatewayService:
         faults = list(self.safety.latched)
         if slot is not None:
             self._pub_ns = time.monotonic_ns()
-            self.ctl.send_multipart((slot.identity, pack({"type": "sample", "k": k, "t": t, "x": values, "faults": faults,
-                                                          "a": self._applied_prev})))
+            msg = {"type": "sample", "k": k, "t": t, "x": values, "faults": faults, "a": self._applied_prev}
+            if ages is not None:
+                msg["age"] = ages
+            self.ctl.send_multipart((slot.identity, pack(msg)))
         # 4. the command
         if realtime:
             until = slot_ns + round(self.settings.command_deadline * T_ns)
@@ -384,8 +405,10 @@ class GatewayService:
                 msg = self.obs.recv()
                 self._observers += 1 if msg[:1] == b"\x01" else -1
             if self._observers > 0:
-                self.obs.send(pack({"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "faults": faults}),
-                              zmq.NOBLOCK)
+                msg = {"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "faults": faults}
+                if ages is not None:
+                    msg["age"] = ages
+                self.obs.send(pack(msg), zmq.NOBLOCK)
         self.stats.samples += 1
         if realtime:
             self.stats.late_ns.append(late_ns)
@@ -393,6 +416,10 @@ class GatewayService:
             self.stats.turnaround_ns.append(turn)
         if self.stat.getsockopt(zmq.EVENTS) & zmq.POLLIN:
             self._answer_status(k)
+
+    def _ages(self, k: int) -> list:
+        """Per signal (sample order): samples since its input's last frame, None if none came."""
+        return [d.age(k) for d, n in zip(self.inputs, self._n_signals) for _ in range(n)]
 
     def _send(self, fid: int, data: bytes) -> None:
         """Send on the device bus; a failed send (a full CAN TX queue, say) is counted and the

@@ -5,8 +5,9 @@ the rig's ``[drivers.*]`` tables: a rig states its instruments once, and the vir
 produces exactly the counts the real one would for the gateway's drivers.
 
 ``[devices.cnc]`` (+ ``.friction``), ``[devices.milling]``, ``[devices.fef]`` (+ ``.friction``,
-``.bubbles``) and ``[devices.pmac]``: every key is optional and range-checked; the defaults are in
-:mod:`virtual_hw.cnc`, :mod:`virtual_hw.milling`, :mod:`virtual_hw.extruder`, :mod:`virtual_hw.pmac`.
+``.bubbles``), ``[devices.pmac]`` and ``[devices.faults]``: every key is optional and range-checked;
+the defaults are in :mod:`virtual_hw.cnc`, :mod:`virtual_hw.milling`, :mod:`virtual_hw.extruder`,
+:mod:`virtual_hw.pmac`, :mod:`virtual_hw.node` (fault injection).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from drivers.schema import Schema, load_schema
 from .cnc import CncParams, VirtualCnc
 from .extruder import ExtruderParams
 from .fef import FefScales, VirtualFef
+from .node import FaultInjection
 from .pmac import DashProgram
 
 
@@ -34,6 +36,7 @@ class VirtualRigConfig:
     fef: ExtruderParams | None = None
     pmac: DashProgram | None = None
     scales: FefScales | None = None
+    faults: FaultInjection = FaultInjection()
 
     def build(self, schema: Schema | None = None):
         schema = schema or load_schema()
@@ -44,7 +47,7 @@ class VirtualRigConfig:
 
     def describe(self) -> dict:
         d = {"machine": self.header.machine, "sample_period_s": self.header.sample_period_s}
-        for k in ("cnc", "fef", "pmac", "scales"):
+        for k in ("cnc", "fef", "pmac", "scales", "faults"):
             v = getattr(self, k)
             if v is not None:
                 d[k] = asdict(v)
@@ -68,6 +71,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
         raise ConfigError("rig.machine", f"rig {h.name!r} is a {h.machine} rig, not a {machine} rig")
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every)
     dev = top.get_section("devices", {})
+    faults = FaultInjection.from_section(dev.get_section("faults", {}))
     top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway
     top.get_any("safety", None)
     top.finish()
@@ -77,7 +81,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
         cnc = CncParams.from_section(dev.get_section("cnc", {}), dev.get_section("milling", {}),
                                      ex.resolution_mm, ey.resolution_mm)
         dev.finish()
-        return VirtualRigConfig(h, drivers, cnc=cnc)
+        return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
     ram = _driver(drivers, "encoder", "RAM_ENCODER", "ram_counts")
     lc = _driver(drivers, "load_cell", "LOAD_CELL")
     pm = _driver(drivers, "pmac_feed", "PMAC_FEED")
@@ -86,4 +90,4 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
     dev.finish()
     scales = FefScales(ram.resolution_mm, lc.gain_N_per_count, lc.offset_counts, pm.feed_mm_s_per_count,
                        pm.ram_ref_mm_s_per_count)
-    return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales)
+    return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults)

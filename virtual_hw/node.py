@@ -16,6 +16,11 @@ Per frame received:
   advances by the missed periods too (time passed for the real machine) and the nodes report
   ``SYNC_GAP``;
 - anything else (other nodes' frames) is ignored.
+
+Fault injection (``[devices.faults]`` in the rig file, :class:`FaultInjection`): ``lost_answers``
+lists sample numbers whose answers are lost on the bus: the plant still advances (time goes on
+for the real machine) but none of the nodes' frames for that SYNC is sent, so a controller can be
+tested against a late or lost measurement, deterministically, in lockstep.
 """
 from __future__ import annotations
 
@@ -23,9 +28,12 @@ import logging
 import signal
 import time
 from collections import Counter
+from dataclasses import dataclass
 from typing import Protocol
 
+from drivers.config import Section
 from drivers.dispatch import FrameDispatcher
+from drivers.errors import ConfigError
 from drivers.node_status import ERROR_CODES, NODE_NUMBERS, NODE_STATES
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
@@ -50,6 +58,24 @@ class Plant(Protocol):
     def status(self) -> dict: ...
 
 
+@dataclass(frozen=True)
+class FaultInjection:
+    """Faults the virtual nodes inject on the wire. ``lost_answers``: sample numbers (0 = the
+    join's SYNC(0)) whose answers are not sent, at most 10000 of them."""
+
+    lost_answers: tuple[int, ...] = ()
+
+    @classmethod
+    def from_section(cls, sec: Section) -> "FaultInjection":
+        raw = sec.get_any("lost_answers", [])
+        if not isinstance(raw, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in raw):
+            raise ConfigError(sec.key("lost_answers"), f"expected a list of sample numbers >= 1 (SYNC(0), the join, is always answered), got {raw!r}")
+        if len(raw) > 10000:
+            raise ConfigError(sec.key("lost_answers"), f"{len(raw)} entries; at most 10000 are allowed")
+        sec.finish()
+        return cls(tuple(sorted(set(raw))))
+
+
 class _CommandSink:
     """Receives one command message for the plant through the dispatcher (schema checks included)."""
 
@@ -68,8 +94,11 @@ class _CommandSink:
 
 
 class NodeHost:
-    def __init__(self, plant: Plant, schema: Schema, heartbeat_every: int = 10):
+    def __init__(self, plant: Plant, schema: Schema, heartbeat_every: int = 10,
+                 faults: FaultInjection | None = None):
         self.plant = plant
+        self.faults = faults or FaultInjection()
+        self._lost = frozenset(self.faults.lost_answers)
         self.schema = schema
         self.heartbeat_every = heartbeat_every
         self.sinks = [_CommandSink(self, m) for m in plant.command_messages]
@@ -114,6 +143,10 @@ class NodeHost:
                 return self.plant.measurements()
             self.plant.step()
             self.k += 1
+        self.counts["syncs"] += 1
+        if self.k in self._lost:
+            self.counts["lost_answers"] += 1           # injected: the answer is lost on the bus
+            return []
         out = self.plant.measurements()
         slot = self.k % self.heartbeat_every
         for n in self.node_numbers:
@@ -121,11 +154,10 @@ class NodeHost:
                 out.append((self._status.frame_id, self._status.encode_raw(
                     (n, self.state, self.pending_error, self.k & 0xFF))))
                 self.pending_error = ERR_NONE
-        self.counts["syncs"] += 1
         return out
 
     def status(self) -> dict:
-        return {"k": self.k, "syncs": self.counts["syncs"], "sync_gaps": self.sync_gaps,
+        return {"k": self.k, "syncs": self.counts["syncs"], "lost_answers": self.counts["lost_answers"], "sync_gaps": self.sync_gaps,
                 "missed_syncs": self.missed_syncs, "rejected": self.dispatcher.rejections(),
                 "plant": self.plant.status()}
 

@@ -305,3 +305,39 @@ def test_devices_bridged_over_zeromq(tmp_path):
             p.stop()
     s = records.summary(rec)
     assert s["samples"] == 1000 and s["faults_seen"] == [] and s["signals"]["x_mm"]["max"] > 0.2
+
+
+def test_a_lost_answer_reaches_the_controller_with_its_age(tmp_path):
+    """The virtual CNC loses its answers to SYNC 50 and 51 (fault injection): lockstep gives up on
+    them after lockstep_timeout_s, sends the last values with ``age`` 1 and 2, and goes on."""
+    cfg, over = session("cnc-virtual", "devices.faults.lost_answers=[50, 51]", "gateway.lockstep_timeout_s=0.05")
+    rec = str(tmp_path / "lost.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, 0.1)
+        procs.append(gw)
+        link = ControllerLink(cfg.gateway.endpoints.control, "probe")
+        link.connect(10)
+        seen = {}
+        while True:
+            s = link.next_sample(5)
+            if s is None:
+                break
+            seen[s.k] = (s.age("x_mm"), s.age("y_mm_s"), s["x_mm"], s.ages)
+            link.send_command(s.k, {"u_x": 1.0, "u_y": 0.0})        # x moves, so a stale value shows
+        link.close()
+        gw.popen.wait(30)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    assert sorted(seen) == list(range(100))
+    assert [seen[k][:2] for k in (49, 50, 51, 52)] == [(0, 0), (1, 1), (2, 2), (0, 0)]
+    assert seen[50][2] == seen[51][2] == seen[49][2] and seen[52][2] > seen[49][2]
+    fresh = [k for k in seen if k not in (50, 51)]
+    # every other sample: the encoders fresh; the dynamometer (no milling: absent) never answered
+    assert all(seen[k][0] == 0 for k in fresh)
+    r = records.load(rec)
+    assert seen[10][3] is not None and seen[10][3][r["signal_names"].index("forces_x_N")] is None
+    assert list(np.nonzero(r["late_inputs"])[0]) == [50, 51]            # the record says so too
+    assert not [e for e in r["events"] if e["latched"]]                # two lost answers trip nothing
