@@ -43,7 +43,9 @@ PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
 class ContourSettings:
     """contour: ``diamond``, ``freeform`` or a G-code file; size_mm, speed_mm_s (the
     interpolator's feed); q, q_b, r_b: the weights (Paper I: R_b = 8 I2, Q_b = q_b I6); the axis
-    models (default Paper I's); grid: gain-table nodes per side; settle_s: time held at the end."""
+    models (default Paper I's); grid: gain-table nodes per side; settle_s: time held at the end;
+    predict_stale: carry a late or lost position forward with the axis model (default true; false
+    takes the last value received as x(k), to compare)."""
 
     contour: str = "diamond"
     size_mm: float = 10.0
@@ -59,6 +61,7 @@ class ContourSettings:
     T: float = 1e-3
     grid: int = 61
     limit_V: float = 10.0
+    predict_stale: bool = True
 
 
 class PathFollower(Controller):
@@ -167,8 +170,11 @@ class HierarchicalContour(PathFollower):
             self.ux[0], self.uy[0] = sample.applied[0], sample.applied[1]
         i = sample.k - self.k0
         rx, ry = self._r(i)
-        ex = rx - self.px.position(sample["x_mm"], sample.age("x_mm"), self.ux[0])
-        ey = ry - self.py.position(sample["y_mm"], sample.age("y_mm"), self.uy[0])
+        if self.settings.predict_stale:
+            ex = rx - self.px.position(sample["x_mm"], sample.age("x_mm"), self.ux[0])
+            ey = ry - self.py.position(sample["y_mm"], sample.age("y_mm"), self.uy[0])
+        else:
+            ex, ey = rx - sample["x_mm"], ry - sample["y_mm"]
         self.ex = [self.ex[1], self.ex[2], ex]
         self.ey = [self.ey[1], self.ey[2], ey]
         c = self.aggregation(i, ex, ey)
