@@ -85,3 +85,19 @@ def test_other_nodes_frames_are_ignored(host, schema):
     lc = schema.message("LOAD_CELL")
     assert host.handle(Frame(lc.frame_id, lc.encode((3,)))) == []
     assert host.dispatcher.total_rejected == 0
+
+
+def test_lost_answers_are_not_sent_but_time_goes_on(schema):
+    cfg = load_virtual_rig("cnc-virtual", ["devices.faults.lost_answers=[2, 3]"])
+    host = NodeHost(cfg.build(schema), schema, heartbeat_every=10, faults=cfg.faults)
+    answers = [host.handle(sync(schema, k)) for k in range(6)]
+    assert [bool(a) for a in answers] == [True, True, False, False, True, True]
+    assert host.plant.t_s == pytest.approx(5e-3) and host.status()["lost_answers"] == 2
+
+
+@pytest.mark.parametrize("value,words", [("[0]", ">= 1"), ("3", "a list"), ("[1.5]", "a list"), ("[true]", "a list")])
+def test_bad_lost_answers_are_refused(value, words):
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match="devices.faults.lost_answers") as e:
+        load_virtual_rig("cnc-virtual", [f"devices.faults.lost_answers={value}"])
+    assert words in str(e.value)
