@@ -214,7 +214,10 @@ def test_swap_virtual_for_real_the_controller_cannot_tell(tmp_path):
 
 
 def test_status_and_reset_from_the_command_line(tmp_path):
-    cfg, over = session()
+    # realtime on a shared VM: a stall longer than the rig's 10 ms stale limit is rare but real
+    # (it happened in a clean-clone run under load); this test is about status and reset, so the
+    # encoders get a 200 ms limit and only the watchdog it provokes latches
+    cfg, over = session("cnc-virtual", "drivers.x.stale_after_samples=200", "drivers.y.stale_after_samples=200")
     procs = []
     hil = [sys.executable, "-m", "gateway.cli"]
     sets = sum((["--set", o] for o in over), [])
