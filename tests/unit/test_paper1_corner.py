@@ -23,12 +23,9 @@ import numpy as np
 import pytest
 
 from controllers.contour import ContourSettings, HierarchicalContour
-from gateway.protocol import OutputInfo, RigInfo, Sample, SignalInfo
-from virtual_hw.axis import FeedDriveAxis, FrictionParams
-from virtual_hw.cnc import PAPER1_AXES
+from gateway.protocol import Sample
+from tests.unit.inprocess import INDEX, RIG, paper1_axes
 
-RIG = RigInfo("in-process", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm")),
-              (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0)))
 CASE_I, CASE_IV, CASE_V = (1e-3, 0.1), (0.1, 1e-2), (0.1, 1e-3)
 APEX_X_MM = 10.0                     # the right corner of the default 10 mm diamond
 
@@ -38,17 +35,14 @@ def closed_loop(q: float, q_b: float, hold_x_samples: int = 0) -> dict:
     right corner. Returns positions (mm), applied volts, the true distance (mm) and the corner index."""
     c = HierarchicalContour(ContourSettings(q=q, q_b=q_b))
     c.reset(RIG)
-    f = FrictionParams()
-    ax = FeedDriveAxis(PAPER1_AXES["tau_x_s"], PAPER1_AXES["K_x"], 1e-3, f, 2)
-    ay = FeedDriveAxis(PAPER1_AXES["tau_y_s"], PAPER1_AXES["K_y"], 1e-3, f, 2)
+    ax, ay = paper1_axes()
     kc = c.ref.corner_k["right"]
     n = len(c.ref)
     X, U = np.zeros((n, 2)), np.zeros((n, 2))
-    index = {"x_mm": 0, "y_mm": 1}
     applied = None
     for k in range(n):
         X[k] = ax.x_mm, ay.x_mm
-        u = c.step(Sample(k, k * 1e-3, [ax.x_mm, ay.x_mm], index, applied=applied))
+        u = c.step(Sample(k, k * 1e-3, [ax.x_mm, ay.x_mm], INDEX, applied=applied))
         if kc <= k < kc + hold_x_samples:
             u = [-10.0, u[1]]
         applied = list(u)

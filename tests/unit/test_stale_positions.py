@@ -6,13 +6,10 @@ import pytest
 
 from controllers.contour import ContourSettings, HierarchicalContour
 from controllers.errorspace import AxisModel, PositionPredictor
-from gateway.protocol import OutputInfo, RigInfo, Sample, SignalInfo
+from gateway.protocol import Sample
+from tests.unit.inprocess import INDEX, RIG, paper1_axes
 from virtual_hw.axis import FeedDriveAxis, FrictionParams
 from virtual_hw.cnc import PAPER1_AXES
-
-RIG = RigInfo("in-process", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm")),
-              (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0)))
-INDEX = {"x_mm": 0, "y_mm": 1}
 
 
 @pytest.mark.parametrize("age", [1, 2, 3])
@@ -47,8 +44,7 @@ def diamond(lost: float, tell_age: bool, seed: int = 3) -> tuple[float, float, i
     the maximum of the true contour error (um) and the predicted count."""
     c = HierarchicalContour(ContourSettings(q=1e-3, q_b=0.1))
     c.reset(RIG)
-    ax = FeedDriveAxis(PAPER1_AXES["tau_x_s"], PAPER1_AXES["K_x"], 1e-3, FrictionParams(), 2)
-    ay = FeedDriveAxis(PAPER1_AXES["tau_y_s"], PAPER1_AXES["K_y"], 1e-3, FrictionParams(), 2)
+    ax, ay = paper1_axes()
     rnd = random.Random(seed)
     n = len(c.ref)
     X = np.zeros((n, 2))
