@@ -8,14 +8,13 @@ from controllers.contour import ContourSettings, HierarchicalContour
 from controllers.errorspace import AxisModel, PositionPredictor
 from gateway.protocol import Sample
 from tests.unit.inprocess import INDEX, RIG, paper1_axes
-from virtual_hw.axis import FeedDriveAxis, FrictionParams
 from virtual_hw.cnc import PAPER1_AXES
 
 
 @pytest.mark.parametrize("age", [1, 2, 3])
 def test_prediction_is_exact_on_the_model(age):
     m = AxisModel(PAPER1_AXES["tau_x_s"], PAPER1_AXES["K_x"])
-    axis = FeedDriveAxis(m.tau_s, m.K, 1e-3, FrictionParams(enabled=False))
+    axis = paper1_axes(friction=False)[0]
     pred = PositionPredictor(m)
     rnd = random.Random(age)
     xs, u_prev = [], 0.0
