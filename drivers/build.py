@@ -17,7 +17,7 @@ from .dynamometer import Dynamometer, DynamometerConfig
 from .encoder import Encoder, EncoderConfig
 from .errors import ConfigError, SchemaError
 from .load_cell import LoadCell, LoadCellConfig
-from .node_status import DEFAULT_HEARTBEAT_EVERY, NodeMonitor
+from .node_status import DEFAULT_HEARTBEAT_EVERY, NODE_NUMBERS, NodeMonitor
 from .pmac import PmacFeed, PmacFeedConfig
 from .schema import SYNC_ID, Schema
 
@@ -48,6 +48,7 @@ class DriverSet:
     banks: tuple
     nodes: NodeMonitor
     dispatcher: FrameDispatcher
+    input_nodes: dict = None        # input name -> the node numbers that send its message
 
     def command_frames(self, volts: Mapping[str, float]) -> list[tuple[int, bytes]]:
         """One frame per DAC message; a channel missing from ``volts`` gets its safe value."""
@@ -80,6 +81,7 @@ class DriverSpecs:
 
     specs: tuple[DriverSpec, ...]
     heartbeat_every: int = DEFAULT_HEARTBEAT_EVERY
+    nodes: tuple[str, ...] = ()          # the rig's device nodes (``[rig] nodes``), DBC names
 
     def build(self, schema: Schema) -> DriverSet:
         inputs, dacs = {}, {}
@@ -92,9 +94,12 @@ class DriverSpecs:
         for d in dacs.values():
             by_msg.setdefault(d.message, []).append(d)
         banks = tuple(DacBank(schema.message(m), ds) for m, ds in by_msg.items())
-        nodes = NodeMonitor(schema.message("NODE_STATUS"), self.heartbeat_every)
-        dispatcher = FrameDispatcher(schema, [*inputs.values(), nodes])
-        return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher)
+        nodes = NodeMonitor(schema, self.nodes, self.heartbeat_every)
+        dispatcher = FrameDispatcher(schema, [*inputs.values(), *nodes.inputs])
+        node_of = {n: NODE_NUMBERS[n] for n in self.nodes}
+        input_nodes = {name: tuple(node_of[s] for s in schema.message(d.message).senders if s in node_of)
+                       for name, d in inputs.items()}
+        return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher, input_nodes)
 
     def sample_messages(self, schema: Schema) -> list[str]:
         """Frames of one sample: SYNC, the command messages, the measurement messages."""
@@ -104,6 +109,8 @@ class DriverSpecs:
 
     def measurement_nodes(self, schema: Schema) -> list[str]:
         """Device nodes that send this rig's measurements (DBC senders), each sending a heartbeat."""
+        if self.nodes:
+            return list(self.nodes)
         nodes = []
         for s in self.specs:
             if s.kind != "dac":
@@ -118,7 +125,7 @@ class DriverSpecs:
 
 
 def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
-                  heartbeat_every: int = DEFAULT_HEARTBEAT_EVERY) -> DriverSpecs:
+                  heartbeat_every: int = DEFAULT_HEARTBEAT_EVERY, nodes: tuple[str, ...] | None = None) -> DriverSpecs:
     """Check every ``[drivers.NAME]`` table of ``sec`` and return the settings."""
     specs = []
     names = [n for n in sec._data]  # noqa: SLF001 - the table's own keys are the driver names
@@ -142,7 +149,16 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         want = schema.message(m).signal_names
         if sorted(sigs) != sorted(want):
             raise ConfigError(f"{sec.path}", f"DAC message {m} needs exactly one channel per signal {list(want)}, got {sigs}")
-    return DriverSpecs(tuple(specs), heartbeat_every)
+    spec = DriverSpecs(tuple(specs), heartbeat_every)
+    if nodes is None:        # not declared: the senders of the rig's measurements
+        return DriverSpecs(tuple(specs), heartbeat_every, tuple(spec.measurement_nodes(schema)))
+    for s in specs:          # every frame the rig reads or writes must be sent or received by a declared node
+        codec = schema.message(s.config.message)
+        ends = codec.receivers if s.kind == "dac" else codec.senders
+        if ends and not set(ends) & set(nodes):
+            raise ConfigError(sec.key(s.name), f"{s.config.message} is {'received' if s.kind == 'dac' else 'sent'} by "
+                                               f"{', '.join(ends)}, which is not in rig.nodes {list(nodes)}")
+    return DriverSpecs(tuple(specs), heartbeat_every, tuple(nodes))
 
 
 def _check_binding(d: Section, schema: Schema, cfg) -> None:

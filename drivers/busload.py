@@ -30,7 +30,7 @@ def sample_load(schema: Schema, messages: Iterable[str], heartbeat_nodes: int, h
     """
     msgs = list(messages)
     dlcs = [schema.message(m).length for m in msgs]
-    hb = schema.message("NODE_STATUS").length
+    hb = schema.message("NODE_STATUS_CNC_ENC").length   # every node's heartbeat has the same length
     per_hb_sample = 1 if heartbeat_every >= heartbeat_nodes else -(-heartbeat_nodes // heartbeat_every)
     if heartbeat_nodes == 0:
         per_hb_sample = 0
@@ -39,7 +39,7 @@ def sample_load(schema: Schema, messages: Iterable[str], heartbeat_nodes: int, h
     nominal = sum(frame_bits(d, False) for d in dlcs) + per_hb_sample * frame_bits(hb, False)
     mean = sum(frame_bits(d) for d in dlcs) + heartbeat_nodes / heartbeat_every * frame_bits(hb) if heartbeat_nodes else sum(frame_bits(d) for d in dlcs)
     return {
-        "frames": msgs + (["NODE_STATUS"] * per_hb_sample),
+        "frames": msgs + (["NODE_STATUS_<node>"] * per_hb_sample),
         "bits_worst_sample": worst,
         "bits_nominal_sample": nominal,
         "bits_mean_worst_stuffing": round(mean, 1),

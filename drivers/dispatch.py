@@ -78,6 +78,8 @@ class FrameDispatcher:
         for d in drivers:
             try:
                 d.on_frame(values, k)
+            except FrameError as exc:  # the driver's own check (a heartbeat's node number, say)
+                self._reject(d.name, exc.reason, f"{codec.name}: {exc.detail}", (d,))
             except Exception as exc:  # a driver that cannot take a value keeps its last good one
                 self._reject(d.name, "undecodable", f"{codec.name} rejected by driver: {type(exc).__name__}: {exc}", (d,))
         self.accepted += 1

@@ -16,6 +16,7 @@ from typing import Any
 
 from .config import Section
 from .errors import ConfigError
+from .node_status import NODE_NUMBERS
 from .transport import TransportConfig
 
 #: The built-in rigs ship in the gateway package (``gateway/rigs/*.toml``); located by path so that
@@ -35,6 +36,7 @@ class RigHeader:
     heartbeat_every: int
     transport: TransportConfig
     source: str
+    nodes: tuple[str, ...] | None = None     # the device nodes on the bus (``[rig] nodes``); None: from the drivers
 
 
 def list_rigs() -> list[str]:
@@ -102,6 +104,24 @@ def parse_header(top: Section, source: str) -> RigHeader:
     description = rig.get_str("description", "")
     period = rig.get_float("sample_period_s", 1e-3, minval=1e-4, maxval=0.1)
     heartbeat = rig.get_int("heartbeat_every_samples", 10, minval=1, maxval=10_000)
+    nodes = parse_nodes(rig)
     rig.finish()
     transport = TransportConfig.from_section(top.get_section("transport"))
-    return RigHeader(name, machine, description, period, heartbeat, transport, source)
+    return RigHeader(name, machine, description, period, heartbeat, transport, source, nodes)
+
+
+def parse_nodes(rig: Section) -> tuple[str, ...] | None:
+    """``[rig] nodes``: the device nodes the rig has, by their DBC names (each sends its own heartbeat)."""
+    if not rig.has("nodes"):
+        rig.get_any("nodes", None)
+        return None
+    raw = rig.get_any("nodes")
+    allowed = ", ".join(NODE_NUMBERS)
+    if not isinstance(raw, list) or not raw or not all(isinstance(n, str) for n in raw):
+        raise ConfigError(rig.key("nodes"), f"expected a non-empty list of node names ({allowed}), got {raw!r}")
+    for n in raw:
+        if n not in NODE_NUMBERS:
+            raise ConfigError(rig.key("nodes"), f"{n!r} is not a node of the wire schema; allowed: {allowed}")
+    if len(set(raw)) != len(raw):
+        raise ConfigError(rig.key("nodes"), f"{raw!r} names a node twice")
+    return tuple(raw)

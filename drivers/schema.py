@@ -69,6 +69,7 @@ class MessageCodec:
         self.frame_id: int = message.frame_id
         self.length: int = message.length
         self.senders: tuple[str, ...] = tuple(message.senders)
+        self.receivers: tuple[str, ...] = tuple(sorted(message.receivers))
         self.comment: str = message.comment or ""
         self._message = message
         self.signals: tuple[SignalSpec, ...] = tuple(_signal_spec(s) for s in message.signals)

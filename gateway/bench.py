@@ -18,7 +18,7 @@ CNC_FRAMES = {
     "CNC_DAC": (1.25, -3.5),
     "CNC_ENCODER": (123456, -98765),
     "DYNAMOMETER": (12.5, -8.25, 3.0),
-    "NODE_STATUS": (1, 2, 0, 7),
+    "NODE_STATUS_CNC_ENC": (1, 2, 0, 7),
 }
 FEF_FRAMES = {
     "SYNC": (7,),
@@ -26,7 +26,7 @@ FEF_FRAMES = {
     "RAM_ENCODER": (4567890,),
     "LOAD_CELL": (27,),
     "PMAC_FEED": (2731, 41, 1, 1),
-    "NODE_STATUS": (4, 2, 0, 7),
+    "NODE_STATUS_FEF_LC": (4, 2, 0, 7),
 }
 
 

@@ -104,7 +104,7 @@ def parse_rig(data: dict, source: str = "<memory>", schema: Schema | None = None
     schema = schema or load_schema()
     top = Section(data, "")
     h = parse_header(top, source)
-    drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every)
+    drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
     inputs = {s.name: s.kind for s in drivers.specs if s.kind != "dac"}
     outputs = tuple(s.name for s in drivers.specs if s.kind == "dac")
     safety = SafetyConfig.from_section(top.get_section("safety", {}), inputs, outputs)

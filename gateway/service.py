@@ -243,6 +243,16 @@ class GatewayService:
             if d.last_k != 0:
                 self.safety.silent[n] = d.stale_after_samples
                 log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
+        # the declared nodes that answered the join send heartbeats from now on: each is due (and
+        # waited for in lockstep) from its first slot; a node with no input here is expected too
+        nodes = self.ds.nodes
+        heard = {node for name, d in self.ds.inputs.items() if d.last_k == 0 for node in self.ds.input_nodes[name]}
+        with_inputs = {node for ns in self.ds.input_nodes.values() for node in ns}
+        for node, st in nodes.nodes.items():
+            if node in heard or node not in with_inputs:
+                nodes.expect(node, 0)
+            else:
+                log.warning("node %d (%s) did not answer SYNC(0): its heartbeats are not waited for", node, st.name)
         if not self._live:
             log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
 
@@ -293,9 +303,7 @@ class GatewayService:
             t_end = time.monotonic() + self.settings.lockstep_timeout_s
             # the heartbeats due this sample too (a node sends its NODE_STATUS after its
             # measurements): waited for, so none straggles into the next sample
-            nodes = self.ds.nodes
-            every = nodes.heartbeat_every
-            due = [s for n, s in nodes.nodes.items() if n % every == k % every and not nodes.is_silent(n, k)]
+            due = self.ds.nodes.due(k)      # declared, expected nodes: first heartbeats included
             while any(d.frames <= b for d, b in zip(live, before)) or any(s.last_k != k for s in due):
                 f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
                 if f is not None:

@@ -69,7 +69,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
     h = parse_header(top, source)
     if machine is not None and h.machine != machine:
         raise ConfigError("rig.machine", f"rig {h.name!r} is a {h.machine} rig, not a {machine} rig")
-    drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every)
+    drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
     dev = top.get_section("devices", {})
     faults = FaultInjection.from_section(dev.get_section("faults", {}))
     top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway

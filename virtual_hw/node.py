@@ -1,7 +1,7 @@
 """Device nodes: what answers on the bus for a virtual rig.
 
 A :class:`NodeHost` serves one virtual plant (the CNC or the FEF extruder), which may stand for
-several device nodes (each with its own frames and its own ``NODE_STATUS`` heartbeat, as on a real
+several device nodes (each with its own frames and its own ``NODE_STATUS_<NODE>`` heartbeat at 0x700 + node, as on a real
 bus). The coupled physics of one machine is simulated in one process so that a lockstep run stays
 deterministic; on the wire the nodes are separate.
 
@@ -12,7 +12,7 @@ Per frame received:
   the next heartbeat as ``BAD_COMMAND``, and the previous command stays;
 - ``SYNC(k)``: the plant advances by exactly one period with the held command (none for the first
   SYNC), then every node answers with its measurement frames, and the nodes whose heartbeat slot
-  this is send ``NODE_STATUS``. A SYNC counter that skips ahead means SYNCs were lost: the plant
+  this is send their heartbeats. A SYNC counter that skips ahead means SYNCs were lost: the plant
   advances by the missed periods too (time passed for the real machine) and the nodes report
   ``SYNC_GAP``;
 - anything else (other nodes' frames) is ignored.
@@ -20,7 +20,9 @@ Per frame received:
 Fault injection (``[devices.faults]`` in the rig file, :class:`FaultInjection`): ``lost_answers``
 lists sample numbers whose answers are lost on the bus: the plant still advances (time goes on
 for the real machine) but none of the nodes' frames for that SYNC is sent, so a controller can be
-tested against a late or lost measurement, deterministically, in lockstep.
+tested against a late or lost measurement, deterministically, in lockstep. ``heartbeat_delay_s``
+sends every heartbeat that long after the measurements of its SYNC (a slow node CPU), which is how
+the lockstep race of a first heartbeat taken in the next sample was reproduced.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from typing import Protocol
 from drivers.config import Section
 from drivers.dispatch import FrameDispatcher
 from drivers.errors import ConfigError
-from drivers.node_status import ERROR_CODES, NODE_NUMBERS, NODE_STATES
+from drivers.node_status import ERROR_CODES, HEARTBEAT_BASE_ID, NODE_NUMBERS, NODE_STATES, heartbeat_message
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
 
@@ -64,6 +66,7 @@ class FaultInjection:
     join's SYNC(0)) whose answers are not sent, at most 10000 of them."""
 
     lost_answers: tuple[int, ...] = ()
+    heartbeat_delay_s: float = 0.0     # heartbeats sent this long after the measurements, s (0 .. 0.1)
 
     @classmethod
     def from_section(cls, sec: Section) -> "FaultInjection":
@@ -72,8 +75,9 @@ class FaultInjection:
             raise ConfigError(sec.key("lost_answers"), f"expected a list of sample numbers >= 1 (SYNC(0), the join, is always answered), got {raw!r}")
         if len(raw) > 10000:
             raise ConfigError(sec.key("lost_answers"), f"{len(raw)} entries; at most 10000 are allowed")
+        delay = sec.get_float("heartbeat_delay_s", 0.0, minval=0.0, maxval=0.1)
         sec.finish()
-        return cls(tuple(sorted(set(raw))))
+        return cls(tuple(sorted(set(raw))), delay)
 
 
 class _CommandSink:
@@ -103,9 +107,10 @@ class NodeHost:
         self.heartbeat_every = heartbeat_every
         self.sinks = [_CommandSink(self, m) for m in plant.command_messages]
         self.dispatcher = FrameDispatcher(schema, self.sinks, logger=log)
-        self._status = schema.message("NODE_STATUS")
         self._sync = schema.message("SYNC")
         self.node_numbers = tuple(NODE_NUMBERS[n] for n in plant.node_names)
+        # each node its own heartbeat id, 0x700 + node (as CANopen)
+        self._heartbeats = tuple((NODE_NUMBERS[n], schema.message(heartbeat_message(n))) for n in plant.node_names)
         self.k = -1                       # samples answered - 1
         self.state = PRE_OPERATIONAL
         self.pending_error = ERR_NONE
@@ -149,10 +154,9 @@ class NodeHost:
             return []
         out = self.plant.measurements()
         slot = self.k % self.heartbeat_every
-        for n in self.node_numbers:
+        for n, codec in self._heartbeats:
             if n % self.heartbeat_every == slot:
-                out.append((self._status.frame_id, self._status.encode_raw(
-                    (n, self.state, self.pending_error, self.k & 0xFF))))
+                out.append((codec.frame_id, codec.encode_raw((n, self.state, self.pending_error, self.k & 0xFF))))
                 self.pending_error = ERR_NONE
         return out
 
@@ -195,7 +199,11 @@ class NodeHost:
                     log.exception("node host failed on frame 0x%03X", f.arbitration_id)
                     self.pending_error = ERROR_CODES.index("INTERNAL")
                     continue
+                delay = self.faults.heartbeat_delay_s
                 for fid, data in out:
+                    if delay and fid >= HEARTBEAT_BASE_ID:
+                        time.sleep(delay)
+                        delay = 0.0
                     transport.send(fid, data)
                 if is_sync:
                     last_sync = time.monotonic()

@@ -41,20 +41,33 @@ def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, 
     return out, rec
 
 
-def test_lockstep_runs_are_deterministic(tmp_path):
-    sets = ["amplitude_mm=0.5", "frequency_hz=2.0"]
-    a_sum, a = run_three(tmp_path, "a", settings=sets)
-    b_sum, b = run_three(tmp_path, "b", settings=sets)
-    ra, rb = records.load(a), records.load(b)
-    assert len(ra["k"]) == len(rb["k"]) == 1000
-    for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
-        assert np.array_equal(ra[key], rb[key], equal_nan=True), key
-    assert ra["events"] == rb["events"]
-    assert not [e for e in ra["events"] if e["kind"] == "out_of_step"]       # lockstep: always in step
-    # and it did something: x followed the 0.5 mm sine
-    x = ra["signals"][:, ra["signal_names"].index("x_mm")]
-    assert x.max() > 0.3 and x.min() < -0.3
-    assert a_sum["faults"] == [] and a_sum["timing"]["missed_commands"] == 0
+DETERMINISM_CASES = {
+    "cnc-virtual": ("pid", ["amplitude_mm=0.5", "frequency_hz=2.0"], "x_mm"),
+    "fef-virtual": ("playback", ["signal=steps", "amplitude_V=3.0", "duration_s=1.0"], "ram_mm"),
+}
+
+
+@pytest.mark.parametrize("rig", sorted(DETERMINISM_CASES))
+def test_lockstep_runs_are_deterministic(tmp_path, rig):
+    """Three lockstep runs of one rig give identical records: two plain, and one whose nodes send
+    every heartbeat 3 ms after their measurements (the race that once put an out_of_step event at
+    k = 2 in one run of two: a first heartbeat taken in the next sample)."""
+    controller, sets, moved = DETERMINISM_CASES[rig]
+    runs = [run_three(tmp_path, f"{rig}-{i}", rig=rig, controller=controller, settings=sets, overrides=over)
+            for i, over in enumerate([(), (), ("devices.faults.heartbeat_delay_s=0.003",)])]
+    ra = records.load(runs[0][1])
+    assert len(ra["k"]) == 1000
+    for i, (summ, rec) in enumerate(runs):
+        rb = records.load(rec)
+        for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
+            assert np.array_equal(ra[key], rb[key], equal_nan=True), (i, key)
+        assert rb["events"] == ra["events"], i
+        assert not [e for e in rb["events"] if e["kind"] == "out_of_step"], i      # lockstep: always in step
+        assert summ["faults"] == [] and summ["timing"]["missed_commands"] == 0, i
+        assert summ["timing"]["out_of_step_heartbeats"] == 0, i
+    # and it did something: the axis or the ram moved
+    x = ra["signals"][:, ra["signal_names"].index(moved)]
+    assert x.max() - x.min() > 0.3 if rig.startswith("cnc") else x.max() - x.min() > 0.005
 
 
 def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_path):

@@ -132,7 +132,7 @@ def test_known_frames_for_another_rig_are_ignored_not_rejected(cnc, schema):
 
 
 def test_a_heartbeat_for_an_earlier_sync_shows_the_node_out_of_step(cnc, schema):
-    ns = schema.message("NODE_STATUS")
+    ns = schema.message("NODE_STATUS_CNC_ENC")
     cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 20))), 20)     # in step
     assert cnc.nodes.out_of_step == 0
     cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 30))), 31)     # answered SYNC(30) during 31
@@ -142,8 +142,44 @@ def test_a_heartbeat_for_an_earlier_sync_shows_the_node_out_of_step(cnc, schema)
 
 
 def test_node_status_heartbeats_are_tracked(cnc, schema):
-    ns = schema.message("NODE_STATUS")
+    ns = schema.message("NODE_STATUS_CNC_ENC")
     cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 11))), 11)
     st = cnc.nodes.status(12)["1"]
     assert st["state"] == "OPERATIONAL" and st["error"] == "NONE" and not st["silent"]
     assert cnc.nodes.is_silent(1, 11 + 30) and cnc.nodes.is_silent(2, 12)
+
+
+def test_a_heartbeat_is_matched_to_the_sync_it_answered(cnc, schema):
+    ns = schema.message("NODE_STATUS_CNC_ENC")
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((1, 2, 0, 40))), 42)     # answered SYNC(40), taken in 42
+    assert cnc.nodes.nodes[1].last_k == 40 and cnc.nodes.nodes[1].lag == 2
+
+
+def test_a_heartbeat_whose_node_is_not_its_id_is_rejected(cnc, schema):
+    ns = schema.message("NODE_STATUS_CNC_ENC")
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((2, 2, 0, 5))), 5)       # node 2 on node 1's id
+    assert cnc.nodes.nodes[1].heartbeats == 0
+    assert cnc.dispatcher.rejections() == {"node:CNC_ENC": {"out_of_range": 1}}
+
+
+def test_a_heartbeat_of_an_undeclared_node_is_ignored(cnc, schema):
+    ns = schema.message("NODE_STATUS_FEF_LC")                                    # not a CNC node
+    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((4, 2, 0, 4))), 4)
+    assert 4 not in cnc.nodes.nodes and cnc.dispatcher.ignored == {"NODE_STATUS_FEF_LC": 1}
+
+
+def test_an_expected_node_is_due_from_its_first_slot(cnc):
+    nodes = cnc.nodes
+    assert nodes.due(1) == []                  # nothing expected before the join
+    nodes.expect(1, 0)                         # CNC_ENC answered SYNC(0)
+    assert [s.node for s in nodes.due(1)] == [1] and nodes.due(2) == []
+    assert [s.node for s in nodes.due(21)] == [1]
+    assert nodes.due(31) == []                 # never heard in 30 samples: silent, no longer waited for
+
+
+def test_rig_nodes_are_checked_against_the_drivers(schema):
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match="CNC_DYN, which is not in rig.nodes"):
+        load_rig("cnc-virtual", ['rig.nodes=["CNC_ENC"]'])
+    with pytest.raises(ConfigError, match="rig.nodes: 'CNC_X' is not a node"):
+        load_rig("cnc-virtual", ['rig.nodes=["CNC_ENC", "CNC_X"]'])

@@ -18,7 +18,7 @@ def test_one_sample_fits_half_a_1Mbit_bus(rig, schema):
     load = load_rig(rig).bus_load(schema)
     assert load["budget_bits"] == 1000
     assert load["bits_worst_sample"] <= 500, load
-    assert "SYNC" in load["frames"] and "NODE_STATUS" in load["frames"]
+    assert "SYNC" in load["frames"] and "NODE_STATUS_<node>" in load["frames"]
 
 
 def test_heartbeat_every_sample_would_overload_the_cnc_bus(schema):

@@ -46,7 +46,7 @@ def test_wire_selftest_across_two_processes():
 
 def test_schema_command():
     d = json.loads(hil("schema", "--json").stdout)
-    assert {m["name"] for m in d["messages"]} >= {"SYNC", "CNC_DAC", "PMAC_FEED", "NODE_STATUS"}
+    assert {m["name"] for m in d["messages"]} >= {"SYNC", "CNC_DAC", "PMAC_FEED", "NODE_STATUS_CNC_ENC", "NODE_STATUS_PMAC_IO"}
     assert all(v["within_half"] for v in d["bus_load"].values())
 
 

@@ -45,7 +45,7 @@ def test_heartbeats_are_staggered_by_node_number(host, schema):
     beats = []
     for k in range(30):
         out = host.handle(sync(schema, k))
-        if 0x700 in ids(out):
+        if 0x701 in ids(out):
             beats.append(k)
     assert beats == [1, 11, 21]            # node 1 in slot 1 of every 10
 
@@ -58,7 +58,7 @@ def test_bad_command_keeps_the_previous_one_and_is_reported(host, schema):
     assert host.plant.u == pytest.approx([1.0, 1.0], abs=1e-3)
     assert host.dispatcher.rejections() == {"cmd:CNC_DAC": {"out_of_range": 1, "bad_length": 1}}
     out = dict(host.handle(sync(schema, 1)))                        # node 1 heartbeat slot
-    node, state, err, counter = schema.message("NODE_STATUS").decode(out[0x700])
+    node, state, err, counter = schema.message("NODE_STATUS_CNC_ENC").decode(out[0x701])
     assert (node, ERROR_CODES[err], counter) == (1, "BAD_COMMAND", 1)
 
 
@@ -69,7 +69,7 @@ def test_lost_syncs_advance_time_and_are_reported(host, schema):
     out = dict(host.handle(sync(schema, 11)))                       # 9 SYNCs never arrived
     assert host.k == 11 and host.plant.t_s == pytest.approx(11e-3)
     assert host.missed_syncs == 9
-    node, state, err, counter = schema.message("NODE_STATUS").decode(out[0x700])
+    node, state, err, counter = schema.message("NODE_STATUS_CNC_ENC").decode(out[0x701])
     assert ERROR_CODES[err] == "SYNC_GAP" and counter == 11
 
 

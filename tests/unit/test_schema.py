@@ -17,8 +17,16 @@ REQUIRED = {
     "RAM_ENCODER": {"ram_counts"},
     "LOAD_CELL": {"raw"},
     "PMAC_FEED": {"feed_raw", "ram_ref_raw", "extrude", "program_state"},
-    "NODE_STATUS": {"node", "state", "error_code", "counter"},
+    **{f"NODE_STATUS_{n}": {"node", "state", "error_code", "counter"}
+       for n in ("CNC_ENC", "CNC_DYN", "FEF_RAM", "FEF_LC", "PMAC_IO")},
 }
+
+
+def test_each_node_has_its_own_heartbeat_id_0x700_plus_node(schema):
+    from drivers.node_status import NODE_NUMBERS, heartbeat_message
+    for name, n in NODE_NUMBERS.items():
+        m = schema.message(heartbeat_message(name))
+        assert m.frame_id == 0x700 + n and m.senders == (name,)
 
 
 def test_schema_has_every_required_message_and_signal(schema):
