@@ -32,6 +32,12 @@ class Controller:
     def step(self, sample: Sample) -> dict[str, float] | list[float]:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def resume(self, sample: Sample) -> None:
+        """A reset released outputs the safety supervisor held (``sample.resumed``): forget the
+        state built while they were held (integrators, error and voltage histories) so the first
+        command after it does not answer it. The default re-runs :meth:`reset`."""
+        self.reset(self.rig)
+
     def stats(self) -> dict:
         """Counts the controller keeps (reported by the runner when it stops)."""
         return {}

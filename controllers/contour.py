@@ -90,6 +90,12 @@ class PathFollower(Controller):
         self.k0 = None
         self.saturated = 0
 
+    def resume(self, sample) -> None:
+        """Histories and integrators start again; the reference keeps its time (the path went on)."""
+        k0, sat = self.k0, self.saturated
+        self.reset(self.rig)
+        self.k0, self.saturated = k0, sat
+
 
 class HierarchicalContour(PathFollower):
     name = "hierarchical"

@@ -29,6 +29,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             pass
     link = ControllerLink(endpoint, name or controller.name)
     n = 0
+    resumes = 0
     t_step = 0.0
     try:
         rig = link.connect(connect_timeout_s)
@@ -42,6 +43,9 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 continue
             last = time.monotonic()
             t0 = time.perf_counter()
+            if s.resumed:
+                controller.resume(s)
+                resumes += 1
             u = controller.step(s)
             t_step += time.perf_counter() - t0
             link.send_command(s.k, u)
@@ -54,4 +58,5 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             signal.signal(sig, h)
     return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
             "first_refusal": link.errors[0].get("reason") if link.errors else None,
-            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, **controller.stats()}
+            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,
+            **controller.stats()}

@@ -172,4 +172,41 @@ class Pid(Controller):
         return u
 
 
-REGISTRY = {"playback": Playback, "pid": Pid}
+@dataclass(frozen=True)
+class ForceHoldSettings:
+    """Build the extrusion force to ``target_N`` and hold it: ``u = u_ff + kp_V_per_N (target_N - F)``,
+    clamped to ``limit_V``, with the feedforward ``u_ff = ram_mm_s / gain_mm_s_per_V`` of the
+    extrusion speed that holds the target (default 0: the P term alone). The force control of a
+    dash start (Deuser et al.'s HGTC uses it at start, stop and bubbles); ``input`` names the force
+    signal (N), the one output is the ram's."""
+
+    target_N: float = 600.0
+    kp_V_per_N: float = 0.02
+    ram_mm_s: float = 0.0
+    gain_mm_s_per_V: float = 0.333
+    limit_V: float = 10.0
+    input: str = "force_N"
+
+
+class ForceHold(Controller):
+    name = "force"
+    Settings = ForceHoldSettings
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        s = self.settings
+        if s.input not in rig.signal_names:
+            raise ControllerError(f"input {s.input!r}: rig {rig.name} has no such signal; signals: {', '.join(rig.signal_names)}")
+        if len(rig.output_names) != 1:
+            raise ControllerError(f"force control drives one output (the ram); rig {rig.name} has {', '.join(rig.output_names)}")
+        if not (s.kp_V_per_N >= 0 and s.gain_mm_s_per_V > 0 and 0 < s.limit_V <= 10.0):
+            raise ControllerError("kp_V_per_N must be >= 0, gain_mm_s_per_V > 0, 0 < limit_V <= 10")
+        self.u_ff = s.ram_mm_s / s.gain_mm_s_per_V
+
+    def step(self, sample: Sample) -> list[float]:
+        s = self.settings
+        u = self.u_ff + s.kp_V_per_N * (s.target_N - sample[s.input])
+        return [max(-s.limit_V, min(s.limit_V, u))]
+
+
+REGISTRY = {"playback": Playback, "pid": Pid, "force": ForceHold}

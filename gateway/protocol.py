@@ -136,15 +136,21 @@ class Sample:
     the latched ``faults``, ``applied``: what the DACs actually held over the previous period
     (after the safety supervisor, or the previous command held when a command was late), V, and
     ``ages``: None when every input answered this SYNC, else per signal the samples since its
-    value was measured (0 fresh, None never), see :meth:`age`."""
+    value was measured (0 fresh, None never), see :meth:`age`; ``held``: output -> the latched
+    fault holding it at its safe action (empty when none is held); ``resumed``: True on the one
+    sample after a reset released held outputs: a controller re-initialises its state on it (the
+    released outputs then ramp from their safe values, slew-limited, to what it asks)."""
 
-    __slots__ = ("k", "t", "values", "faults", "applied", "ages", "_index")
+    __slots__ = ("k", "t", "values", "faults", "applied", "ages", "held", "resumed", "_index")
 
     def __init__(self, k: int, t: float, values: list, index: dict[str, int], faults: list | None = None,
-                 applied: list | None = None, ages: list | None = None):
+                 applied: list | None = None, ages: list | None = None, held: dict | None = None,
+                 resumed: bool = False):
         self.k, self.t, self.values, self._index, self.faults = k, t, values, index, faults or []
         self.applied = applied
         self.ages = ages
+        self.held = held or {}
+        self.resumed = resumed
 
     def age(self, name: str) -> int | None:
         """Samples since ``name`` was measured: 0 when its device answered this SYNC; n when the
@@ -290,7 +296,8 @@ class ControllerLink:
             msg = unpack(self._sock.recv())
             t = msg["type"]
             if t == "sample":
-                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"), msg.get("age"))
+                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"), msg.get("age"),
+                              msg.get("held"), msg.get("resumed", False))
             if t == "error":
                 self.errors.append(msg)
             ms = 0 if timeout_s is not None else -1

@@ -1,23 +1,32 @@
 """The safety supervisor: it stands between the controller and the actuators.
 
-Every sample, after the measurements are in and before the command goes out:
+Every sample, after the measurements are in and before the command goes out, the supervisor
 
-1. **Interlocks** on the measurements, configured per rig (``[safety]``), each latching a fault:
-   ``force_limit`` (extrusion force above ``max_force_N``, 800 N on the FEF: the outputs it feeds go
-   to their safe values in this same sample), ``speed_limit`` (table speed above ``max_speed_mm_s``,
-   25.4 mm/s: the vector speed of the CNC axes, or the PMAC feed on the FEF), ``soft_limit`` (a CNC
-   axis outside its travel: everything stops; after a reset, a command that would drive that axis
-   further out is refused until it is back inside), ``stale_sensor`` (an input driver silent for its
-   ``stale_after_samples``: the outputs it feeds go safe).
-2. **Watchdog**: no valid command for ``watchdog_samples`` consecutive samples latches ``watchdog``
-   and puts every output to its safe value; below that the last applied command holds.
-3. **Command checks**: a non-finite value is refused and that output's safe value applied; values
-   are clamped to the DAC limits (+-10 V).
+1. counts how long each input has been silent (:meth:`SafetySupervisor.observe_inputs`);
+2. runs the rig's **interlocks**, one small class per ``[safety.<name>]`` table (its ``kind``
+   chooses the class, :data:`INTERLOCKS`), each reading its own bounded settings, checking one
+   rule, latching one fault kind and naming its safe action:
 
-Latched faults hold their outputs safe until ``reset()`` (``hil reset``) clears them; a fault whose
-condition is still present, or whose kind the rig does not allow to clear, stays. Every
-intervention is an :class:`Event` (kept for the record and ``hil status``); events are made on
-transitions, never per sample.
+   ``force_limit``   a force input (load cell, or a dynamometer component) above ``max_N``, or,
+                     with a stopping model, a force that *stopping now would reach* above it; the
+                     safe action is to retract (``retract_V`` until the force is below
+                     ``release_N``, then the safe value);
+   ``speed_limit``   the vector speed of encoder axes, or a PMAC table feed, above ``max_mm_s``;
+   ``soft_limits``   an axis outside its travel: everything stops; after a reset, a command that
+                     would drive that axis further out is refused until it is back inside;
+   ``stale_inputs``  an input silent for its ``stale_after_samples``: the outputs it feeds go safe;
+   ``watchdog``      no valid command for ``samples`` samples: every output safe;
+
+3. checks the command: a non-finite value is refused and the safe value applied; values are clamped
+   to the DAC limits (+-10 V); below the watchdog's limit a missing command holds the last one;
+4. holds the outputs of every latched fault at their safe action;
+5. **resumes bumplessly**: an output released by a reset starts from what was applied (its safe
+   value) and is slew-limited to ``resume_slew_V_per_s`` until it meets the request; the next
+   sample tells the controller ``resumed`` so it re-initialises its state.
+
+Latched faults hold until ``reset()`` (``hil reset``) clears them; a fault whose cause is still
+present, or whose kind the rig does not allow to clear (``[safety] resettable``), stays. Every
+intervention is an :class:`Event`, made on transitions, never per sample.
 """
 from __future__ import annotations
 
@@ -32,71 +41,458 @@ log = logging.getLogger("gateway.safety")
 
 FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit")
 EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
-                             "out_of_step")
+                             "out_of_step", "retract", "resumed", "input_jump")
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
 FAULT_BITS = {k: 1 << i for i, k in enumerate(FAULT_KINDS)}
+P_ATM_MPA = 0.101325
+
+#: Shipped defaults that survive a process start beside the loop on a loaded 2-core machine (README).
+DEFAULT_WATCHDOG_SAMPLES = 100
+DEFAULT_RESUME_SLEW_V_PER_S = 500.0
+
+
+@dataclass(frozen=True)
+class RigIO:
+    """What interlock settings are checked against: input driver name -> kind, the DAC outputs."""
+
+    inputs: dict
+    outputs: tuple
+
+
+# ---------------------------------------------------------------------------------------- settings
+def _outputs(sec: Section, key: str, io: RigIO, default) -> tuple:
+    outs = sec.get_any(key, list(default))
+    if not isinstance(outs, list) or not outs or any(o not in io.outputs for o in outs):
+        raise ConfigError(sec.key(key), f"expected a non-empty list from {', '.join(io.outputs)}, got {outs!r}")
+    return tuple(outs)
+
+
+def _input(sec: Section, key: str, io: RigIO, kinds: tuple, required: bool = True) -> str | None:
+    if not required and not sec.has(key):
+        sec.get_any(key, None)
+        return None
+    n = sec.get_str(key)
+    if io.inputs.get(n) not in kinds:
+        have = ", ".join(f"{i} ({k})" for i, k in io.inputs.items())
+        raise ConfigError(sec.key(key), f"{n!r} is not a {'/'.join(kinds)} input of this rig; inputs: {have}")
+    return n
+
+
+@dataclass(frozen=True)
+class WatchdogSettings:
+    """``samples``: consecutive samples without a valid command before every output goes safe."""
+
+    samples: int = DEFAULT_WATCHDOG_SAMPLES
+
+    @classmethod
+    def from_section(cls, sec: Section, io: RigIO) -> "WatchdogSettings":
+        return cls(sec.get_int("samples", DEFAULT_WATCHDOG_SAMPLES, minval=1, maxval=100_000))
+
+
+@dataclass(frozen=True)
+class StaleInputsSettings:
+    """``feeds``: input -> the outputs it feeds; a silent input puts those outputs safe."""
+
+    feeds: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_section(cls, sec: Section, io: RigIO) -> "StaleInputsSettings":
+        raw = sec.get_any("feeds", {})
+        if not isinstance(raw, dict):
+            raise ConfigError(sec.key("feeds"), "expected a table: input driver = [outputs it feeds]")
+        feeds = {}
+        for name, outs in raw.items():
+            if name not in io.inputs:
+                raise ConfigError(f"{sec.key('feeds')}.{name}", f"no input driver {name!r}; inputs: {', '.join(io.inputs)}")
+            if not isinstance(outs, list) or any(o not in io.outputs for o in outs):
+                raise ConfigError(f"{sec.key('feeds')}.{name}", f"expected a list of outputs from {', '.join(io.outputs)}, got {outs!r}")
+            feeds[name] = tuple(outs)
+        return cls(feeds)
+
+
+@dataclass(frozen=True)
+class StoppingModel:
+    """How far a force climbs while the ram stops (``force_limit`` with a ``velocity_input``).
+
+    After the trip the ram keeps its measured velocity ``v0`` for ``delay_samples`` (the command
+    reaches the drive one period later), then its first-order drive (``tau_s``, ``gain_mm_s_per_V``)
+    heads for ``retract_V``: ``v(t) = v_r + (v0 - v_r) exp(-t / tau)``, ``v_r = gain retract_V``. The
+    forward travel until it stops is ``d = v0 delay + tau v0 + v_r t*``, ``t* = tau ln((v0 - v_r) / -v_r)``
+    (``d = v0 (delay + tau)`` without a retract). The paste is taken not to flow (worst case) and the
+    air layer to be the stiffest the rig may hold: Li et al.'s isothermal layer ``p l = p0 l0`` with
+    ``l0 = min_air_layer_mm`` under the plunger area, so the force after the travel is
+    ``F' = A_p (p0 l0 / (l - d) - p_atm) + F_fp`` with ``l`` the layer at the measured force."""
+
+    tau_s: float
+    gain_mm_s_per_V: float
+    delay_s: float
+    plunger_area_mm2: float
+    air_p0l0_MPa_mm: float
+    friction_N: float
+
+    def travel_mm(self, v0: float, retract_V: float) -> float:
+        if v0 <= 0.0:
+            return 0.0
+        vr = self.gain_mm_s_per_V * retract_V
+        if vr < 0.0:
+            t_stop = self.tau_s * math.log((v0 - vr) / -vr)
+            return v0 * self.delay_s + self.tau_s * v0 + vr * t_stop
+        return v0 * (self.delay_s + self.tau_s)
+
+    def force_after_N(self, F: float, v0: float, retract_V: float) -> float:
+        d = self.travel_mm(v0, retract_V)
+        if d <= 0.0:
+            return F
+        p = (F - self.friction_N) / self.plunger_area_mm2 + P_ATM_MPA
+        if p <= 0.0:
+            return F
+        l_after = self.air_p0l0_MPa_mm / p - d
+        if l_after <= 0.0:
+            return math.inf
+        return self.plunger_area_mm2 * (self.air_p0l0_MPa_mm / l_after - P_ATM_MPA) + self.friction_N
+
+
+FORCE_COMPONENTS = ("x", "y", "z", "lateral", "magnitude")
+
+
+@dataclass(frozen=True)
+class ForceLimitSettings:
+    """``input`` (a load cell, or a dynamometer with ``component``), ``max_N``, the ``outputs`` it
+    stops (default all); optionally a stopping model (``velocity_input`` and the ``stop_*`` keys)
+    and a retract (``retract_V`` until the force is below ``release_N``)."""
+
+    input: str
+    max_N: float
+    outputs: tuple
+    component: str = "x"
+    stopping: StoppingModel | None = None
+    retract_V: float = 0.0
+    release_N: float = 0.0
+    velocity_input: str | None = None
+
+    @classmethod
+    def from_section(cls, sec: Section, io: RigIO) -> "ForceLimitSettings":
+        name = _input(sec, "input", io, ("load_cell", "dynamometer"))
+        component = "x"
+        if io.inputs[name] == "dynamometer":
+            component = sec.get_str("component", "lateral", choices=FORCE_COMPONENTS)
+        max_N = sec.get_float("max_N", above=0.0, maxval=1e6)
+        outs = _outputs(sec, "outputs", io, io.outputs)
+        vin = _input(sec, "velocity_input", io, ("encoder",), required=False)
+        stopping = None
+        if vin is not None:
+            d = sec.get_float("plunger_diameter_mm", above=0.0, maxval=1000.0)
+            stopping = StoppingModel(
+                tau_s=sec.get_float("stop_tau_s", above=0.0, maxval=10.0),
+                gain_mm_s_per_V=sec.get_float("stop_gain_mm_s_per_V", above=0.0, maxval=1000.0),
+                delay_s=sec.get_float("stop_delay_s", 0.001, minval=0.0, maxval=1.0),
+                plunger_area_mm2=math.pi * (d / 2.0) ** 2,
+                air_p0l0_MPa_mm=sec.get_float("air_p0_MPa", P_ATM_MPA, above=0.0, maxval=100.0)
+                * sec.get_float("min_air_layer_mm", above=0.0, maxval=100.0),
+                friction_N=sec.get_float("plunger_friction_N", 0.0, minval=0.0, maxval=1e4))
+        retract = sec.get_float("retract_V", 0.0, minval=-10.0, maxval=10.0)
+        release = sec.get_float("release_N", 0.0, minval=0.0, maxval=max_N)
+        if retract and not sec.has("release_N"):
+            raise ConfigError(sec.key("release_N"), "a retract_V needs the release_N below which the retract ends")
+        return cls(name, max_N, outs, component, stopping, retract, release, vin)
+
+
+@dataclass(frozen=True)
+class SpeedLimitSettings:
+    """``inputs`` (encoders: their vector speed) or ``feed_input`` (a PMAC feed), ``max_mm_s``,
+    the ``outputs`` it stops (default all)."""
+
+    max_mm_s: float
+    inputs: tuple = ()
+    feed_input: str | None = None
+    outputs: tuple = ()
+
+    @classmethod
+    def from_section(cls, sec: Section, io: RigIO) -> "SpeedLimitSettings":
+        speed = sec.get_any("inputs", [])
+        if not isinstance(speed, list) or any(io.inputs.get(s) != "encoder" for s in speed):
+            raise ConfigError(sec.key("inputs"), f"expected a list of encoder inputs, got {speed!r}")
+        feed = _input(sec, "feed_input", io, ("pmac_feed",), required=False)
+        if not speed and feed is None:
+            raise ConfigError(sec.key("inputs"), "a speed limit needs encoder inputs or a feed_input")
+        return cls(sec.get_float("max_mm_s", above=0.0, maxval=1e4), tuple(speed), feed,
+                   _outputs(sec, "outputs", io, io.outputs))
+
+
+@dataclass(frozen=True)
+class SoftLimitsSettings:
+    """``limits_mm``: encoder input -> [min_mm, max_mm]; ``axis_outputs``: input -> the outputs
+    that drive it (for the inward-only moves after a reset; default ``u_<input>``)."""
+
+    limits_mm: dict
+    axis_outputs: dict
+
+    @classmethod
+    def from_section(cls, sec: Section, io: RigIO) -> "SoftLimitsSettings":
+        raw = sec.get_any("limits_mm")
+        if not isinstance(raw, dict) or not raw:
+            raise ConfigError(sec.key("limits_mm"), f"expected a table: encoder input = [min_mm, max_mm], got {raw!r}")
+        limits = {}
+        for n, lim in raw.items():
+            if io.inputs.get(n) != "encoder":
+                raise ConfigError(f"{sec.key('limits_mm')}.{n}", f"{n!r} is not an encoder input of this rig")
+            if (not isinstance(lim, list) or len(lim) != 2 or not all(isinstance(v, (int, float)) for v in lim)
+                    or not lim[0] < lim[1]):
+                raise ConfigError(f"{sec.key('limits_mm')}.{n}", f"expected [min_mm, max_mm] with min < max, got {lim!r}")
+            limits[n] = (float(lim[0]), float(lim[1]))
+        raw_ax = sec.get_any("axis_outputs", {n: [f"u_{n}"] for n in limits if f"u_{n}" in io.outputs})
+        if not isinstance(raw_ax, dict) or any(n not in limits or not isinstance(o, list) or any(x not in io.outputs for x in o)
+                                                for n, o in raw_ax.items()):
+            raise ConfigError(sec.key("axis_outputs"), f"expected input = [outputs from {', '.join(io.outputs)}], got {raw_ax!r}")
+        return cls(limits, {n: tuple(o) for n, o in raw_ax.items()})
+
+
+# ---------------------------------------------------------------------------------------- interlocks
+class Interlock:
+    """One rule. ``check`` latches through the supervisor; ``still_present`` says why a reset may
+    not clear its fault; ``act`` puts the fault's outputs at its safe action."""
+
+    fault = ""
+
+    def __init__(self, name: str, settings, sup: "SafetySupervisor"):
+        self.name = name
+        self.s = settings
+        self.sup = sup
+
+    def check(self, k: int) -> None:
+        pass
+
+    def still_present(self, f: "Fault", k: int) -> str | None:
+        return None
+
+    def act(self, f: "Fault", u: list, k: int) -> None:
+        sup = self.sup
+        for i in f.outputs_i:
+            u[i] = sup.safe[i]
+
+
+class Watchdog(Interlock):
+    fault = "watchdog"
+
+    def count(self, k: int, requested, controlled: bool) -> None:
+        sup = self.sup
+        if requested is None and controlled:
+            sup.missed += 1
+            if sup.missed >= self.s.samples:
+                sup.latch(k, self, "", f"no command for {sup.missed} samples (limit {self.s.samples})", sup.outputs)
+        elif requested is not None:
+            sup.missed = 0
+
+
+class StaleInputs(Interlock):
+    fault = "stale_sensor"
+
+    def __init__(self, name, settings, sup):
+        super().__init__(name, settings, sup)
+        self._watch = [(n, sup.inputs[n], settings.feeds[n]) for n in settings.feeds]
+
+    def check(self, k: int) -> None:
+        silent = self.sup.silent
+        for name, drv, outs in self._watch:
+            if silent[name] >= drv.stale_after_samples:
+                self.sup.latch(k, self, name, f"{name} ({drv.message}) silent for {silent[name]} samples "
+                                              f"(limit {drv.stale_after_samples})", outs)
+
+    def still_present(self, f, k):
+        drv = self.sup.inputs[f.source]
+        if self.sup.silent[f.source] >= drv.stale_after_samples:
+            return f"{f.source} is still silent"
+        return None
+
+
+class ForceLimit(Interlock):
+    fault = "force_limit"
+
+    def __init__(self, name, settings, sup):
+        super().__init__(name, settings, sup)
+        self.drv = sup.inputs[settings.input]
+        self.vel = sup.inputs[settings.velocity_input] if settings.velocity_input else None
+        self.predicted_N = 0.0
+        self._retracting = False
+
+    def force_N(self) -> float:
+        d = self.drv
+        if hasattr(d, "forces_N"):
+            fx, fy, fz = d.forces_N
+            c = self.s.component
+            if c == "lateral":
+                return math.hypot(fx, fy)
+            if c == "magnitude":
+                return math.sqrt(fx * fx + fy * fy + fz * fz)
+            return abs({"x": fx, "y": fy, "z": fz}[c])
+        return d.force_N
+
+    def check(self, k: int) -> None:
+        if self.drv.last_k is None:
+            return
+        s = self.s
+        F = self.force_N()
+        pred = F
+        if s.stopping is not None and self.vel is not None and self.vel.last_k is not None:
+            pred = max(F, s.stopping.force_after_N(F, self.vel.velocity_mm_s, s.retract_V))
+        self.predicted_N = pred
+        if pred > s.max_N:
+            what = (f"force {F:.0f} N above {s.max_N:g} N" if F > s.max_N else
+                    f"force {F:.0f} N at {self.vel.velocity_mm_s:.3f} mm/s would reach {pred:.0f} N while stopping, "
+                    f"above {s.max_N:g} N")
+            if self.sup.latch(k, self, "", f"{self.name}: {what}", s.outputs) and s.retract_V:
+                self._retracting = True
+                self.sup.event(k, "retract", f"{self.name}: {', '.join(s.outputs)} at {s.retract_V:g} V until the force "
+                                             f"is below {s.release_N:g} N")
+
+    def act(self, f, u, k):
+        s = self.s
+        if self._retracting and self.force_N() < s.release_N:
+            self._retracting = False
+            self.sup.event(k, "retract", f"{self.name}: force {self.force_N():.0f} N below {s.release_N:g} N, retract ended; "
+                                         f"{', '.join(s.outputs)} safe")
+        sup = self.sup
+        for i in f.outputs_i:
+            u[i] = s.retract_V if self._retracting else sup.safe[i]
+
+    def still_present(self, f, k):
+        if self._retracting:
+            return f"still retracting (force {self.force_N():.0f} N, release below {self.s.release_N:g} N)"
+        if self.force_N() > self.s.max_N:
+            return f"force still {self.force_N():.0f} N"
+        return None
+
+
+class SpeedLimit(Interlock):
+    fault = "speed_limit"
+
+    def __init__(self, name, settings, sup):
+        super().__init__(name, settings, sup)
+        self._axes = [sup.inputs[n] for n in settings.inputs]
+        self._feed = sup.inputs[settings.feed_input] if settings.feed_input else None
+
+    def check(self, k: int) -> None:
+        s = self.s
+        if self._axes:
+            v = math.sqrt(sum(a.velocity_mm_s ** 2 for a in self._axes))
+            if v > s.max_mm_s:
+                self.sup.latch(k, self, "", f"table speed {v:.2f} mm/s above {s.max_mm_s:g} mm/s", s.outputs)
+        p = self._feed
+        if p is not None and p.last_k is not None and p.feed_mm_s > s.max_mm_s:
+            self.sup.latch(k, self, "", f"PMAC table feed {p.feed_mm_s:.2f} mm/s above {s.max_mm_s:g} mm/s", s.outputs)
+
+
+class SoftLimits(Interlock):
+    fault = "soft_limit"
+
+    def __init__(self, name, settings, sup):
+        super().__init__(name, settings, sup)
+        self.recovering: set[str] = set()      # reset while outside: inward moves only
+        self.outside: dict[str, int] = {}
+        self._axis_i = {n: [sup.index[o] for o in outs] for n, outs in settings.axis_outputs.items()}
+        self._outward = [False] * sup.n
+
+    def check(self, k: int) -> None:
+        self.outside.clear()
+        for name, (lo, hi) in self.s.limits_mm.items():
+            x = self.sup.inputs[name].position_mm
+            if x < lo or x > hi:
+                self.outside[name] = 1 if x > hi else -1
+                if name not in self.recovering:
+                    self.sup.latch(k, self, name, f"{name} at {x:.3f} mm outside [{lo:g}, {hi:g}] mm", self.sup.outputs)
+            else:
+                self.recovering.discard(name)
+
+    def block_outward(self, u: list, k: int) -> None:
+        sup = self.sup
+        for name, direction in self.outside.items():
+            for i in self._axis_i.get(name, ()):
+                if (u[i] - sup.safe[i]) * direction > 0:
+                    if not self._outward[i]:
+                        sup.event(k, "outward_blocked", f"{sup.outputs[i]} would drive {name} further outside its travel")
+                    self._outward[i] = True
+                    u[i] = sup.safe[i]
+                else:
+                    self._outward[i] = False
+
+    def cleared(self, f) -> None:
+        self.recovering.add(f.source)
+
+
+#: kind -> (settings class, interlock class). A new interlock is one class and one entry here.
+INTERLOCKS = {
+    "watchdog": (WatchdogSettings, Watchdog),
+    "stale_inputs": (StaleInputsSettings, StaleInputs),
+    "force_limit": (ForceLimitSettings, ForceLimit),
+    "speed_limit": (SpeedLimitSettings, SpeedLimit),
+    "soft_limits": (SoftLimitsSettings, SoftLimits),
+}
+
+
+@dataclass(frozen=True)
+class InterlockSpec:
+    name: str
+    kind: str
+    settings: object
 
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """``[safety]`` of a rig file."""
+    """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s`` and one
+    ``[safety.<name>]`` table per interlock (``kind`` one of :data:`INTERLOCKS`; a table named
+    after its kind may leave ``kind`` out). A rig always has a watchdog and a stale-input rule."""
 
-    watchdog_samples: int = 10
-    feeds: dict = field(default_factory=dict)            # input driver -> outputs it feeds
-    max_force_N: float | None = None
-    force_input: str | None = None
-    max_speed_mm_s: float | None = None
-    speed_inputs: tuple = ()                             # encoder drivers (vector speed)
-    feed_input: str | None = None                        # pmac driver (table feed)
-    soft_limits_mm: dict = field(default_factory=dict)   # encoder driver -> (lo, hi)
+    interlocks: tuple = ()
     resettable: tuple = FAULT_KINDS
+    resume_slew_V_per_s: float = DEFAULT_RESUME_SLEW_V_PER_S
 
     @classmethod
     def from_section(cls, sec: Section, inputs: dict[str, str], outputs: tuple[str, ...]) -> "SafetyConfig":
         """``inputs``: input driver name -> kind; ``outputs``: DAC names."""
-        wd = sec.get_int("watchdog_samples", 10, minval=1, maxval=100_000)
-        feeds_raw = sec.get_any("feeds", {})
-        if not isinstance(feeds_raw, dict):
-            raise ConfigError(sec.key("feeds"), "expected a table: input driver = [outputs it feeds]")
-        feeds = {}
-        for name, outs in feeds_raw.items():
-            if name not in inputs:
-                raise ConfigError(f"{sec.key('feeds')}.{name}", f"no input driver {name!r}; inputs: {', '.join(inputs)}")
-            if not isinstance(outs, list) or any(o not in outputs for o in outs):
-                raise ConfigError(f"{sec.key('feeds')}.{name}", f"expected a list of outputs from {', '.join(outputs)}, got {outs!r}")
-            feeds[name] = tuple(outs)
-
-        def _input(key, kinds):
-            n = sec.get_str(key, None) if sec.has(key) else None
-            if n is not None and inputs.get(n) not in kinds:
-                raise ConfigError(sec.key(key), f"{n!r} is not a {'/'.join(kinds)} driver of this rig; inputs: {inputs}")
-            return n
-
-        force_input = _input("force_input", ("load_cell",))
-        max_force = sec.get_float("max_force_N", None, above=0.0, maxval=1e6) if sec.has("max_force_N") else None
-        if (force_input is None) != (max_force is None):
-            raise ConfigError(sec.key("max_force_N"), "force_input and max_force_N go together")
-        speed = sec.get_any("speed_inputs", [])
-        if not isinstance(speed, list) or any(inputs.get(s) != "encoder" for s in speed):
-            raise ConfigError(sec.key("speed_inputs"), f"expected a list of encoder drivers, got {speed!r}")
-        feed_input = _input("feed_input", ("pmac_feed",))
-        max_speed = sec.get_float("max_speed_mm_s", None, above=0.0, maxval=1e4) if sec.has("max_speed_mm_s") else None
-        limits_raw = sec.get_any("soft_limits_mm", {})
-        limits = {}
-        for n, lim in (limits_raw or {}).items():
-            if inputs.get(n) != "encoder":
-                raise ConfigError(f"{sec.key('soft_limits_mm')}.{n}", f"{n!r} is not an encoder driver of this rig")
-            if (not isinstance(lim, list) or len(lim) != 2 or not all(isinstance(v, (int, float)) for v in lim)
-                    or not lim[0] < lim[1]):
-                raise ConfigError(f"{sec.key('soft_limits_mm')}.{n}", f"expected [min_mm, max_mm] with min < max, got {lim!r}")
-            limits[n] = (float(lim[0]), float(lim[1]))
+        io = RigIO(dict(inputs), tuple(outputs))
         res = sec.get_any("resettable", list(FAULT_KINDS))
         if not isinstance(res, list) or any(r not in FAULT_KINDS for r in res):
             raise ConfigError(sec.key("resettable"), f"expected a list from {', '.join(FAULT_KINDS)}, got {res!r}")
+        slew = sec.get_float("resume_slew_V_per_s", DEFAULT_RESUME_SLEW_V_PER_S, above=0.0, maxval=500.0)
+        specs = []
+        for name in list(sec._data):  # noqa: SLF001 - the table's own keys are the interlock names
+            if name in ("resettable", "resume_slew_V_per_s"):
+                continue
+            raw = sec._data[name]     # noqa: SLF001
+            if not isinstance(raw, dict):
+                raise ConfigError(sec.key(name), f"unknown key; allowed here: resettable, resume_slew_V_per_s, "
+                                                 f"and one [safety.<name>] table per interlock (kind: {', '.join(INTERLOCKS)})")
+            t = sec.get_section(name)
+            if t.has("kind") or name not in INTERLOCKS:
+                kind = t.get_str("kind", choices=tuple(INTERLOCKS))
+            else:
+                kind = name
+            settings_cls, _ = INTERLOCKS[kind]
+            specs.append(InterlockSpec(name, kind, settings_cls.from_section(t, io)))
+            t.finish()
         sec.finish()
-        return cls(wd, feeds, max_force, force_input, max_speed, tuple(speed), feed_input, limits, tuple(res))
+        kinds = [s.kind for s in specs]
+        for once in ("watchdog", "stale_inputs"):
+            if kinds.count(once) > 1:
+                raise ConfigError(sec.path, f"a rig has one {once} interlock, got {kinds.count(once)}")
+        if "watchdog" not in kinds:
+            specs.insert(0, InterlockSpec("watchdog", "watchdog", WatchdogSettings()))
+        if "stale_inputs" not in kinds:
+            specs.insert(1, InterlockSpec("stale_inputs", "stale_inputs", StaleInputsSettings()))
+        return cls(tuple(specs), tuple(res), slew)
+
+    def of_kind(self, kind: str) -> list:
+        return [s.settings for s in self.interlocks if s.kind == kind]
+
+    @property
+    def watchdog_samples(self) -> int:
+        return self.of_kind("watchdog")[0].samples
+
+    @property
+    def feeds(self) -> dict:
+        return self.of_kind("stale_inputs")[0].feeds
 
 
 @dataclass
@@ -117,6 +513,8 @@ class Fault:
     k: int
     detail: str
     outputs: frozenset
+    outputs_i: tuple = ()
+    interlock: Interlock | None = field(default=None, repr=False)
 
     @property
     def key(self) -> str:
@@ -124,16 +522,18 @@ class Fault:
 
 
 class SafetySupervisor:
+    """Owns all safety state: the interlocks, the latched faults, silence counts, the watchdog's
+    count, the resume slew."""
+
     def __init__(self, cfg: SafetyConfig, outputs: tuple[str, ...], limits_V: dict[str, float],
-                 safe_V: dict[str, float], inputs: dict):
+                 safe_V: dict[str, float], inputs: dict, sample_period_s: float = 1e-3):
         self.cfg = cfg
         self.outputs = outputs
         self.n = len(outputs)
         self.limit = [limits_V[o] for o in outputs]
         self.safe = [safe_V[o] for o in outputs]
-        self._oi = {o: i for i, o in enumerate(outputs)}
+        self.index = {o: i for i, o in enumerate(outputs)}
         self.inputs = inputs
-        self.all_outputs = frozenset(outputs)
         self.latched: dict[str, Fault] = {}
         self.events: list[Event] = []          # drained by the service (record, status)
         self.event_counts: dict[str, int] = {k: 0 for k in EVENT_KINDS}
@@ -143,15 +543,19 @@ class SafetySupervisor:
         self.faults_word = 0
         self._clamping = [False] * self.n
         self._nonfinite = [False] * self.n
-        self._outward = [False] * self.n
-        #: samples served since each input's last frame (kept by the service: a slot skipped after a
-        #: stall sent no SYNC, so it does not count against the device)
+        #: samples served since each input's last frame (a slot skipped after a stall sent no SYNC,
+        #: so it does not count against the device)
         self.silent: dict[str, int] = {n: 0 for n in inputs}
-        self._stale_inputs = [(n, d, tuple(self._oi[o] for o in cfg.feeds.get(n, ()))) for n, d in inputs.items()
-                              if n in cfg.feeds]
-        self._recovering: set[str] = set()     # soft limit reset while outside: inward moves only
-        self._axis_outputs = {n: [self._oi[o] for o in cfg.feeds.get(n, ())] for n in cfg.soft_limits_mm}
-        self._force_outputs = frozenset(o for o in cfg.feeds.get(cfg.force_input, outputs)) if cfg.force_input else frozenset()
+        self.interlocks = [INTERLOCKS[s.kind][1](s.name, s.settings, self) for s in cfg.interlocks]
+        self.watchdog = next(i for i in self.interlocks if isinstance(i, Watchdog))
+        self._checks = [i for i in self.interlocks if not isinstance(i, Watchdog)]
+        self._soft = [i for i in self.interlocks if isinstance(i, SoftLimits)]
+        # bumpless resume: per output, slewing from what was applied towards the request
+        self.slew_V = cfg.resume_slew_V_per_s * sample_period_s
+        self._slewing = [False] * self.n
+        self._held_prev = [False] * self.n
+        self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
+        self._resumed = False
 
     # ------------------------------------------------------------------ events
     def event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
@@ -165,57 +569,62 @@ class SafetySupervisor:
             return
         log.warning("safety [%s] at sample %d: %s", kind, k, detail)
 
-    def _latch(self, k: int, kind: str, source: str, detail: str, outputs) -> None:
-        f = Fault(kind, source, k, detail, frozenset(outputs))
-        if f.key not in self.latched:
-            self.latched[f.key] = f
-            self.event(k, kind, detail, latched=True)
+    def latch(self, k: int, interlock: Interlock, source: str, detail: str, outputs) -> bool:
+        """Latch ``interlock``'s fault (once); True when it is new."""
+        f = Fault(interlock.fault, source, k, detail, frozenset(outputs), tuple(self.index[o] for o in outputs), interlock)
+        if f.key in self.latched:
+            return False
+        self.latched[f.key] = f
+        self.event(k, f.kind, detail, latched=True)
+        return True
+
+    # ------------------------------------------------------------------ inputs
+    def observe_inputs(self, k: int) -> tuple[int, int, int]:
+        """Count silence after sample ``k``'s measurements: (live inputs late, inputs never heard,
+        inputs heard before but not this sample)."""
+        silent = self.silent
+        late = never = old = 0
+        for name, d in self.inputs.items():
+            if d.last_k == k:
+                silent[name] = 0
+            else:
+                if d.last_k is None:
+                    never += 1                  # absent: no frame ever (a CNC without its dynamometer)
+                else:
+                    old += 1
+                if silent[name] < d.stale_after_samples:
+                    late += 1                   # live, but its answer to this SYNC has not come
+                silent[name] += 1
+        return late, never, old
+
+    def mark_absent(self, name: str) -> None:
+        """An input that did not answer the join: stale from the start (not waited for)."""
+        self.silent[name] = self.inputs[name].stale_after_samples
+
+    def is_live(self, name: str) -> bool:
+        return self.silent[name] < self.inputs[name].stale_after_samples
 
     # ------------------------------------------------------------------ per sample
+    def take_resumed(self) -> bool:
+        """True once after a reset released held outputs: the controller must re-initialise."""
+        r, self._resumed = self._resumed, False
+        return r
+
     def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
         """Volts to apply at sample ``k`` for the ``requested`` command (None: none came).
 
         ``controlled``: a controller is connected. Without one every output is safe, and the
         watchdog does not count (no controller is not a fault; a controller that stops is)."""
-        cfg = self.cfg
         # 1. interlocks on the measurements
-        for name, drv, _ in self._stale_inputs:
-            if self.silent[name] >= drv.stale_after_samples:
-                self._latch(k, "stale_sensor", name, f"{name} ({drv.message}) silent for {self.silent[name]} samples (limit {drv.stale_after_samples})",
-                            cfg.feeds[name])
-        if cfg.force_input is not None:
-            f = self.inputs[cfg.force_input]
-            if f.last_k is not None and f.force_N > cfg.max_force_N:
-                self._latch(k, "force_limit", "", f"extrusion force {f.force_N:.0f} N above {cfg.max_force_N:g} N", self._force_outputs)
-        if cfg.max_speed_mm_s is not None:
-            if cfg.speed_inputs:
-                v = math.sqrt(sum(self.inputs[n].velocity_mm_s ** 2 for n in cfg.speed_inputs))
-                if v > cfg.max_speed_mm_s:
-                    self._latch(k, "speed_limit", "", f"table speed {v:.2f} mm/s above {cfg.max_speed_mm_s:g} mm/s", self.all_outputs)
-            if cfg.feed_input is not None:
-                p = self.inputs[cfg.feed_input]
-                if p.last_k is not None and p.feed_mm_s > cfg.max_speed_mm_s:
-                    self._latch(k, "speed_limit", "", f"PMAC table feed {p.feed_mm_s:.2f} mm/s above {cfg.max_speed_mm_s:g} mm/s",
-                                self._force_outputs or self.all_outputs)
-        outside = {}
-        for name, (lo, hi) in cfg.soft_limits_mm.items():
-            x = self.inputs[name].position_mm
-            if x < lo or x > hi:
-                outside[name] = 1 if x > hi else -1
-                if name not in self._recovering:
-                    self._latch(k, "soft_limit", name, f"{name} at {x:.3f} mm outside [{lo:g}, {hi:g}] mm", self.all_outputs)
-            else:
-                self._recovering.discard(name)
+        for il in self._checks:
+            il.check(k)
         # 2. the command, or the watchdog
+        self.watchdog.count(k, requested, controlled)
         if requested is None and not controlled:
             u = list(self.safe)
         elif requested is None:
-            self.missed += 1
-            if self.missed >= cfg.watchdog_samples:
-                self._latch(k, "watchdog", "", f"no command for {self.missed} samples (limit {cfg.watchdog_samples})", self.all_outputs)
             u = list(self.last_applied)
         else:
-            self.missed = 0
             u = [0.0] * self.n
             for i in range(self.n):
                 v = requested[i]
@@ -237,27 +646,45 @@ class SafetySupervisor:
                     self._clamping[i] = False
                     self.clipped[i] = False
                 u[i] = v
-        # 3. latched faults hold their outputs safe
-        word = 0
+        # 3. which outputs a latched fault holds; one released since the last sample starts to slew
+        held = None
         if self.latched:
+            held = [False] * self.n
             for f in self.latched.values():
-                word |= FAULT_BITS[f.kind]
-                for o in f.outputs:
-                    i = self._oi[o]
-                    u[i] = self.safe[i]
-        # soft limit after a reset: no command further out
-        for name, direction in outside.items():
-            for i in self._axis_outputs.get(name, ()):
-                if (u[i] - self.safe[i]) * direction > 0:
-                    if not self._outward[i]:
-                        self.event(k, "outward_blocked", f"{self.outputs[i]} would drive {name} further outside its travel")
-                    self._outward[i] = True
-                    u[i] = self.safe[i]
-                else:
-                    self._outward[i] = False
+                for i in f.outputs_i:
+                    held[i] = True
+        if held is not None or any(self._held_prev):
+            self._update_held(held or [False] * self.n)
+        # 4. bumpless resume: a released output slews from what was applied towards the request
+        if any(self._slewing):
+            step = self.slew_V
+            for i in range(self.n):
+                if self._slewing[i]:
+                    prev = self.last_applied[i]
+                    if abs(u[i] - prev) <= step:
+                        self._slewing[i] = False
+                    else:
+                        u[i] = prev + (step if u[i] > prev else -step)
+        # 5. latched faults hold their outputs at their safe action
+        word = 0
+        for f in self.latched.values():
+            word |= FAULT_BITS[f.kind]
+            f.interlock.act(f, u, k)
+        for il in self._soft:        # soft limit after a reset: no command further out
+            il.block_outward(u, k)
         self.faults_word = word
         self.last_applied = u
         return u
+
+    def _update_held(self, held: list) -> None:
+        if held == self._held_prev:
+            return
+        for i in range(self.n):
+            if self._held_prev[i] and not held[i]:
+                self._slewing[i] = True       # released: slew from the safe value it held
+        self._held_prev = held
+        self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)
+                     for i in range(self.n) if held[i]}
 
     def all_safe(self) -> list[float]:
         return list(self.safe)
@@ -270,29 +697,24 @@ class SafetySupervisor:
             if f.kind not in self.cfg.resettable:
                 kept[key] = "this rig does not allow it to be cleared"
                 continue
-            still = self._still_present(f, k)
+            still = f.interlock.still_present(f, k)
             if still:
                 kept[key] = still
                 continue
             del self.latched[key]
             cleared.append(key)
-            if f.kind == "soft_limit":
-                self._recovering.add(f.source)
+            if isinstance(f.interlock, SoftLimits):
+                f.interlock.cleared(f)
         if "watchdog" in cleared:
             self.missed = 0
+        if cleared:
+            self._resumed = True
         self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
         return {"cleared": cleared, "kept": kept}
-
-    def _still_present(self, f: Fault, k: int) -> str | None:
-        cfg = self.cfg
-        if f.kind == "stale_sensor" and self.silent[f.source] >= self.inputs[f.source].stale_after_samples:
-            return f"{f.source} is still silent"
-        if f.kind == "force_limit" and self.inputs[cfg.force_input].force_N > cfg.max_force_N:
-            return f"force still {self.inputs[cfg.force_input].force_N:.0f} N"
-        return None
 
     def status(self) -> dict:
         return {"latched": {k: {"kind": f.kind, "since_k": f.k, "detail": f.detail, "outputs": sorted(f.outputs)}
                             for k, f in self.latched.items()},
+                "held": dict(self.held),
                 "missed_commands_in_a_row": self.missed,
                 "event_counts": {k: v for k, v in self.event_counts.items() if v}}

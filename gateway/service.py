@@ -82,6 +82,7 @@ class GatewayService:
         self.outputs = tuple(self.ds.dacs)
         self.signal_info = tuple(SignalInfo(n, u) for d in self.inputs for n, u in d.sample_signals())
         self._n_signals = tuple(len(d.sample_signals()) for d in self.inputs)   # per input, for the ages
+        self._nan_values = tuple((math.nan,) * n for n in self._n_signals)
         self._absent_ages: list | None = None
         self._absent_n = 0
         dacs = self.ds.dacs
@@ -90,7 +91,7 @@ class GatewayService:
                                       for n, d in dacs.items()),
                                 {"schema_version": self.schema.version})
         self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
-                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs)
+                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T)
         self.max_samples = max_samples if max_samples is not None else (
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
@@ -241,7 +242,7 @@ class GatewayService:
         self._live = [d for d in self.inputs if d.last_k == 0]
         for n, d in self.ds.inputs.items():   # absent devices are not waited for
             if d.last_k != 0:
-                self.safety.silent[n] = d.stale_after_samples
+                self.safety.mark_absent(n)
                 log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
         # the declared nodes that answered the join send heartbeats from now on: each is due (and
         # waited for in lockstep) from its first slot; a node with no input here is expected too
@@ -280,7 +281,7 @@ class GatewayService:
         bus, disp = self.bus, self.ds.dispatcher
         # 1. SYNC (an input has answered it when its frame count has moved on)
         if realtime or k:
-            live = [d for n, d in self.ds.inputs.items() if self.safety.silent[n] < d.stale_after_samples]
+            live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n)]
         else:
             live = self._live                      # lockstep sample 0: those that answered the join
         before = [d.frames for d in live]
@@ -311,20 +312,7 @@ class GatewayService:
                 elif time.monotonic() >= t_end:
                     break
             disp.poll(bus, k)
-        silent = self.safety.silent
-        late_inputs = 0
-        never = old = 0
-        for name, d in self.ds.inputs.items():
-            if d.last_k == k:
-                silent[name] = 0
-            else:
-                if d.last_k is None:
-                    never += 1                  # absent: no frame ever (a CNC without its dynamometer)
-                else:
-                    old += 1
-                if silent[name] < d.stale_after_samples:
-                    late_inputs += 1            # live, but its answer to this SYNC has not come
-                silent[name] += 1
+        late_inputs, never, old = self.safety.observe_inputs(k)
         if late_inputs:
             self.stats.late_inputs += 1
         # the controller is told how old each value is when one is not fresh: samples since its
@@ -343,17 +331,25 @@ class GatewayService:
             self._out_of_step = nodes.out_of_step
             lagging = {n: s.lag for n, s in nodes.nodes.items() if s.lag}
             self.safety.event(k, "out_of_step", f"node heartbeat(s) answered an earlier SYNC (node: lag in samples) {lagging}")
-        values = [v for d in self.inputs for v in d.sample_values()]
+        # an input that never answered has no value: NaN (not its driver's initial 0.0)
+        values = [v for d, nan in zip(self.inputs, self._nan_values)
+                  for v in (d.sample_values() if d.last_k is not None else nan)]
         t = k * self.T
         # 3. the sample to the controller
         self._cmd = None
         slot = self.slot
         faults = list(self.safety.latched)
+        held = self.safety.held
+        resumed = self.safety.take_resumed()
         if slot is not None:
             self._pub_ns = time.monotonic_ns()
             msg = {"type": "sample", "k": k, "t": t, "x": values, "faults": faults, "a": self._applied_prev}
             if ages is not None:
                 msg["age"] = ages
+            if held:                            # output -> the fault holding it safe
+                msg["held"] = held
+            if resumed:                         # a reset released held outputs: re-initialise
+                msg["resumed"] = True
             self.ctl.send_multipart((slot.identity, pack(msg)))
         # 4. the command
         if realtime:
@@ -373,13 +369,16 @@ class GatewayService:
         else:
             self._service_sockets(wait_ms=0, k=k)
         requested = self._cmd
-        controlled = self.slot is not None
+        # a controller the watchdog gave up on holds no slot: no more misses are counted against it
+        # (a reset then holds), and a new controller may take over
+        controlled = self.slot is not None and not self.slot.lost
         if requested is None and controlled:
             self.stats.missed_commands += 1
-            if self.safety.missed + 1 >= self.rig.safety.watchdog_samples and not self.slot.lost:
-                self.slot.lost = True
         # 5. safety (no controller yet: every output safe, which is not a fault)
         applied = self.safety.check(k, requested, controlled)
+        if controlled and "watchdog" in self.safety.latched and requested is None:
+            self.slot.lost = True
+            self.safety.event(k, "controller", f"controller {self.slot.name!r} lost (watchdog): its slot is free")
         # 6. out to the DACs
         for bank in self.ds.banks:
             self._send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
@@ -398,7 +397,7 @@ class GatewayService:
                 if c:
                     clipped |= 1 << i
             self.recorder.append(k, t, values, requested if requested is not None else [math.nan] * len(self.outputs),
-                                 applied_q, self.safety.faults_word, clipped, requested is None,
+                                 applied_q, self.safety.faults_word, clipped, requested is None and controlled,
                                  (time.monotonic_ns() / 1e9) - self._started, late_ns / 1000.0,
                                  turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs)
             if self.safety.events:

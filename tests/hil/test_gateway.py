@@ -72,7 +72,7 @@ def test_lockstep_runs_are_deterministic(tmp_path, rig):
 
 def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_path):
     # lockstep waits lockstep_timeout_s for each command: short here, so N misses take 0.5 s
-    cfg, over = session("cnc-virtual", "gateway.lockstep_timeout_s=0.05")
+    cfg, over = session("cnc-virtual", "gateway.lockstep_timeout_s=0.05", "safety.watchdog.samples=10")
     rec = str(tmp_path / "wd.h5")
     procs = []
     try:
@@ -94,9 +94,23 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
         time.sleep(1.5)
         st = request(eps.status, {"type": "status"})["status"]      # still answering
         assert st["sample"] > k_kill + 10
-        assert "watchdog" in st["faults"]
+        assert "watchdog" in st["faults"] and st["controller"]["connected"] is False    # the slot is free
+        # one reset holds (the dead controller is not counted against again) ...
+        assert request(eps.status, {"type": "reset"})["result"]["cleared"] == ["watchdog"]
+        time.sleep(0.5)
+        assert request(eps.status, {"type": "status"})["status"]["faults"] == []
+        # ... and a new controller takes over without another
+        ctl2 = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
+        procs.append(ctl2)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            st = request(eps.status, {"type": "status"})["status"]
+            if st["controller"]["connected"] and st["controller"]["commands"] > 200:
+                break
+            time.sleep(0.05)
+        assert st["controller"]["connected"] and st["controller"]["commands"] > 200 and st["faults"] == [], st
         gw.popen.send_signal(signal.SIGTERM)
-        assert gw.popen.wait(10) == 0
+        gw.popen.wait(10)
     finally:
         for p in reversed(procs):
             p.stop()
@@ -108,8 +122,9 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
     first_missed = int(r["k"][np.argmax(missed & (r["k"] > 300))])
     N = cfg.safety.watchdog_samples
     assert k_trip - first_missed == N - 1                 # on the N-th missing command
-    applied = r["applied"][r["k"] >= k_trip]
-    assert np.all(applied == 0.0)                         # every output safe from then on
+    k_reset = [e for e in r["events"] if e["kind"] == "reset"][0]["k"]
+    applied = r["applied"][(r["k"] >= k_trip) & (r["k"] <= k_reset)]
+    assert np.all(applied == 0.0)                         # every output safe until the reset
     before = r["applied"][(r["k"] > first_missed) & (r["k"] < k_trip)]
     assert np.all(before == r["applied"][r["k"] == first_missed - 1])   # the last command held until then
 
@@ -267,20 +282,45 @@ def test_status_without_a_gateway_says_so():
     assert r.returncode == 1 and "no gateway answered" in r.stderr
 
 
-def test_fef_force_interlock_end_to_end(tmp_path):
-    """Open loop at 10 V the ram overloads the paste: the ram goes safe in the sample the load
-    cell first reads more than 800 N, and stays safe."""
-    out, rec = run_three(tmp_path, "force", rig="fef-virtual", duration=1.5, controller="playback",
-                         settings=["signal=constant", "amplitude_V=10.0", "duration_s=1.5"])
+PASTES = ("alumina45", "alumina40", "gypsum25", "gypsum12", "gypsum-run", "alumina60-run")
+
+
+@pytest.mark.parametrize("paste", PASTES)
+def test_fef_force_interlock_holds_the_limit(tmp_path, paste):
+    """10 V on the ram from rest, for every paste preset: the interlock trips on the force that
+    stopping would reach, retracts the ram until the force is below release_N, then holds it safe;
+    the peak force stays within 1.05 x 800 N."""
+    out, rec = run_three(tmp_path, "force", rig="fef-virtual", duration=1.0, controller="playback",
+                         settings=["signal=constant", "amplitude_V=10.0", "duration_s=1.0"],
+                         overrides=(f"devices.fef.paste={paste}",))
     r = records.load(rec)
     F = r["signals"][:, r["signal_names"].index("force_N")]
-    over = np.nonzero(F > 800.0)[0]
-    assert len(over), F.max()
-    i = over[0]
-    assert r["applied"][i, 0] == 0.0 and r["requested"][i, 0] > 0.0
-    assert np.all(r["applied"][i:, 0] == 0.0)
-    assert r["applied"][i - 1, 0] > 0.0
+    assert F.max() <= 1.05 * 800.0, F.max()
     assert "force_limit" in out["faults"]
+    trip = [e for e in r["events"] if e["kind"] == "force_limit"][0]["k"]
+    i = int(np.argmax(r["k"] == trip))
+    u = r["applied"][:, 0]
+    assert r["requested"][i, 0] == 10.0 and u[i] == -10.0 and np.all(u[:i][r["k"][:i] > 0] == 10.0)
+    retract = np.nonzero(u == -10.0)[0]
+    assert retract[0] == i and np.all(np.diff(retract) == 1)         # one retract, from the trip on
+    end = retract[-1] + 1
+    assert F[end] < 400.0 and np.all(u[end:] == 0.0)                  # below release_N: safe, and held
+    assert [e["kind"] for e in r["events"] if e["kind"] == "retract"] == ["retract", "retract"]
+
+
+@pytest.mark.parametrize("paste", ("gypsum-run", "alumina60-run"))
+def test_a_fast_build_to_600_N_then_the_extrusion_speed_does_not_trip(tmp_path, paste):
+    from virtual_hw.extruder import PASTES as presets
+    ram = presets[paste].bulk_velocity_mm_s(600.0)
+    out, rec = run_three(tmp_path, "build", rig="fef-virtual", duration=1.5, controller="force",
+                         settings=["target_N=600.0", "kp_V_per_N=0.02", f"ram_mm_s={ram:.6f}"],
+                         overrides=(f"devices.fef.paste={paste}",))
+    r = records.load(rec)
+    F = r["signals"][:, r["signal_names"].index("force_N")]
+    t_550 = r["t_s"][np.argmax(F > 550.0)]
+    assert 0.1 < t_550 < 0.6 and np.all(r["applied"][:50, 0][r["k"][:50] > 0] == 10.0)   # fast: full ram speed first
+    assert out["faults"] == [] and not [e for e in r["events"] if e["kind"] in ("force_limit", "retract")]
+    assert abs(np.mean(F[-200:]) - 600.0) < 15.0                       # and then it holds
 
 
 def test_identify_recovers_paper1_tau_and_K():

@@ -76,9 +76,14 @@ def test_watchdog_trips_after_N_missed_commands_not_before(cnc):
     assert "watchdog" in sup.latched and sup.faults_word & FAULT_BITS["watchdog"]
     feed(ds, N + 1)
     assert sup.check(N + 1, [2.0, 1.0]) == [0.0, 0.0]   # a controller that comes back: still safe
-    assert sup.reset(N + 1)["cleared"] == ["watchdog"]
-    feed(ds, N + 2)
-    assert sup.check(N + 2, [2.0, 1.0]) == [2.0, 1.0]   # ... until the fault is reset
+    assert sup.reset(N + 1)["cleared"] == ["watchdog"] and sup.take_resumed()
+    # ... until the fault is reset; then each output ramps from 0 V at 500 V/s (0.5 V a sample)
+    got = []
+    for k in range(N + 2, N + 7):
+        feed(ds, k)
+        got.append(sup.check(k, [2.0, 1.0]))
+    assert got == [[0.5, 0.5], [1.0, 1.0], [1.5, 1.0], [2.0, 1.0], [2.0, 1.0]]
+    assert not sup.take_resumed()                   # told once
 
 
 def test_no_controller_is_safe_but_not_a_fault(cnc):
@@ -110,11 +115,13 @@ def test_soft_limit_stops_and_then_lets_only_inward_moves(cnc):
     assert sup.check(2, [1.0, 0.5]) == [0.0, 0.5]     # outward refused, y free
     assert "soft_limit:x" not in sup.latched and sup.events[-1].kind == "outward_blocked"
     feed(ds, 3, x=60.05)
-    assert sup.check(3, [-1.0, 0.5]) == [-1.0, 0.5]   # inward allowed
-    feed(ds, 4, x=59.0)                               # inside, then out again: latches again
-    assert sup.check(4, [1.0, 0.5]) == [1.0, 0.5]
-    feed(ds, 5, x=60.2)
-    assert sup.check(5, [1.0, 0.5]) == [0.0, 0.0] and "soft_limit:x" in sup.latched
+    assert sup.check(3, [-1.0, 0.5]) == [-0.5, 0.5]   # inward allowed (ramping from 0 V after the reset)
+    feed(ds, 4, x=60.01)
+    assert sup.check(4, [-1.0, 0.5]) == [-1.0, 0.5]
+    feed(ds, 5, x=59.0)                               # inside, then out again: latches again
+    assert sup.check(5, [1.0, 0.5]) == [1.0, 0.5]
+    feed(ds, 6, x=60.2)
+    assert sup.check(6, [1.0, 0.5]) == [0.0, 0.0] and "soft_limit:x" in sup.latched
 
 
 def test_stale_sensor_puts_the_outputs_it_feeds_safe(cnc):
@@ -131,27 +138,63 @@ def test_stale_sensor_puts_the_outputs_it_feeds_safe(cnc):
     assert sup.reset(3)["cleared"] == ["stale_sensor:x"]
 
 
-def test_force_interlock_within_one_sample_and_latched(fef):
+def set_force(ds, k, force, ram_mm_s=0.0):
+    f, r = ds.inputs["force"], ds.inputs["ram"]
+    f.force_N, f.last_k = force, k
+    r.velocity_mm_s, r.last_k = ram_mm_s, k
+
+
+def test_force_interlock_within_one_sample_retracts_then_holds_safe(fef):
     sup, ds = fef
-    f = ds.inputs["force"]
-    for k, force in enumerate((700.0, 799.0)):
-        f.force_N, f.last_k = force, k
+    for k, force in enumerate((700.0, 799.0)):        # at rest: nothing to stop, the force itself counts
+        set_force(ds, k, force)
         assert sup.check(k, [3.0]) == [3.0]
-    f.force_N, f.last_k = 805.0, 2
-    assert sup.check(2, [3.0]) == [0.0]               # the same sample the force is seen
-    f.force_N, f.last_k = 300.0, 3
-    assert sup.check(3, [3.0]) == [0.0]               # latched
-    r = sup.reset(4)
-    assert r["cleared"] == ["force_limit"]
-    assert sup.check(4, [3.0]) == [3.0]
+    set_force(ds, 2, 805.0)
+    assert sup.check(2, [3.0]) == [-10.0]             # the same sample the force is seen: retract
+    assert [e.kind for e in sup.events][-2:] == ["force_limit", "retract"]
+    set_force(ds, 3, 450.0, -2.0)
+    assert sup.check(3, [3.0]) == [-10.0]             # still above release_N = 400 N
+    assert "still retracting" in sup.reset(3)["kept"]["force_limit"]
+    set_force(ds, 4, 390.0, -3.0)
+    assert sup.check(4, [3.0]) == [0.0]               # below it: the safe value, latched
+    assert "retract ended" in sup.events[-1].detail
+    set_force(ds, 5, 300.0)
+    assert sup.check(5, [3.0]) == [0.0]
+    assert sup.reset(6)["cleared"] == ["force_limit"]
+    set_force(ds, 6, 300.0)
+    assert sup.check(6, [3.0]) == [0.5]               # released: ramps from the safe value
+
+
+def test_force_interlock_trips_on_the_force_stopping_would_reach(fef):
+    sup, ds = fef
+    il = next(i for i in sup.interlocks if i.name == "extrusion_force")
+    model = il.s.stopping
+    # 3.33 mm/s at 540 N: stopping (1 ms delay, 20 ms drive, retract at -10 V) takes ~24 um, which
+    # on a 0.6 mm air layer adds several hundred N
+    assert model.travel_mm(3.33, -10.0) == pytest.approx(3.33 * 0.021 - 3.33 * 0.020 * math.log(2.0), rel=1e-9)
+    assert model.force_after_N(540.0, 3.33, -10.0) > 800.0 > model.force_after_N(500.0, 3.33, -10.0)
+    assert model.force_after_N(500.0, 0.01, -10.0) < 510.0      # at the extrusion speed: a few N
+    set_force(ds, 0, 500.0, 0.01)
+    assert sup.check(0, [3.0]) == [3.0]
+    set_force(ds, 1, 540.0, 3.33)
+    assert sup.check(1, [3.0]) == [-10.0]
+    assert "would reach" in sup.latched["force_limit"].detail
 
 
 def test_force_reset_refused_while_the_force_is_high(fef):
     sup, ds = fef
-    f = ds.inputs["force"]
-    f.force_N, f.last_k = 900.0, 0
+    set_force(ds, 0, 900.0)
     sup.check(0, [1.0])
-    assert "force still 900 N" in sup.reset(1)["kept"]["force_limit"]
+    set_force(ds, 1, 900.0)
+    sup.check(1, [1.0])
+    assert "still retracting (force 900 N" in sup.reset(1)["kept"]["force_limit"]
+
+
+def test_held_outputs_are_named_with_their_fault(fef):
+    sup, ds = fef
+    set_force(ds, 0, 900.0)
+    sup.check(0, [1.0])
+    assert sup.held == {"u_ram": "force_limit"}
 
 
 def test_pmac_feed_interlock(fef):
@@ -169,19 +212,39 @@ def test_a_fault_the_rig_does_not_allow_to_clear_stays(schema):
 
 
 @pytest.mark.parametrize("table,key", [
-    ({"feeds": {"z": ["u_x"]}}, "safety.feeds.z"),
-    ({"feeds": {"x": ["u_z"]}}, "safety.feeds.x"),
-    ({"force_input": "x", "max_force_N": 800.0}, "safety.force_input"),
-    ({"soft_limits_mm": {"x": [5.0, -5.0]}}, "safety.soft_limits_mm.x"),
+    ({"stale_inputs": {"feeds": {"z": ["u_x"]}}}, "safety.stale_inputs.feeds.z"),
+    ({"stale_inputs": {"feeds": {"x": ["u_z"]}}}, "safety.stale_inputs.feeds.x"),
+    ({"f": {"kind": "force_limit", "input": "x", "max_N": 800.0}}, "safety.f.input"),
+    ({"f": {"kind": "force_limit", "input": "forces", "max_N": 100.0, "component": "w"}}, "safety.f.component"),
+    ({"f": {"kind": "force_limit", "input": "forces", "max_N": 100.0, "retract_V": -1.0}}, "safety.f.release_N"),
+    ({"travel": {"kind": "soft_limits", "limits_mm": {"x": [5.0, -5.0]}}}, "safety.travel.limits_mm.x"),
     ({"resettable": ["everything"]}, "safety.resettable"),
-    ({"watchdog_samples": 0}, "safety.watchdog_samples"),
-    ({"speed_inputs": ["forces"]}, "safety.speed_inputs"),
+    ({"watchdog": {"samples": 0}}, "safety.watchdog.samples"),
+    ({"watchdog": {"sample": 10}}, "safety.watchdog.sample"),
+    ({"v": {"kind": "speed_limit", "inputs": ["forces"], "max_mm_s": 1.0}}, "safety.v.inputs"),
+    ({"v": {"kind": "warp_limit"}}, "safety.v.kind"),
+    ({"v": {"max_mm_s": 1.0}}, "safety.v.kind"),
+    ({"resume_slew_V_per_s": 1e4}, "safety.resume_slew_V_per_s"),
+    ({"watchdog_samples": 10}, "safety.watchdog_samples"),
 ])
 def test_safety_settings_are_checked_at_load(table, key):
     inputs = {"x": "encoder", "y": "encoder", "forces": "dynamometer"}
     with pytest.raises(ConfigError) as e:
         SafetyConfig.from_section(Section(table, "safety"), inputs, ("u_x", "u_y"))
     assert e.value.key.startswith(key)
+
+
+def test_a_force_limit_on_a_dynamometer_component(schema):
+    inputs = {"x": "encoder", "forces": "dynamometer"}
+    cfg = SafetyConfig.from_section(Section({"tool": {"kind": "force_limit", "input": "forces", "max_N": 100.0}}, "safety"),
+                                    inputs, ("u_x",))
+    ds = load_rig("cnc-virtual").drivers.build(schema)
+    sup = SafetySupervisor(cfg, ("u_x",), {"u_x": 10.0}, {"u_x": 0.0}, {"x": ds.inputs["x"], "forces": ds.inputs["forces"]})
+    dyn = ds.inputs["forces"]
+    dyn.forces_N, dyn.last_k = (60.0, 79.0, 500.0), 0          # lateral 99.2 N (z is not lateral)
+    assert sup.check(0, [1.0]) == [1.0]
+    dyn.forces_N, dyn.last_k = (60.0, 81.0, 0.0), 1            # lateral 100.8 N
+    assert sup.check(1, [1.0]) == [0.0] and "force_limit" in sup.latched
 
 
 def test_a_failing_bus_send_is_counted_not_raised(schema, monkeypatch):
