@@ -3,7 +3,8 @@
 Every device node has its own heartbeat frame, ``NODE_STATUS_<NODE>`` at id ``0x700 + node`` (as
 CANopen's heartbeat), so two nodes never transmit the same id on a real bus. The payload carries
 the node number again (checked against the id), its NMT-like state, an error code, and the low 8
-bits of the SYNC counter it answered. A node sends it when ``k % heartbeat_every == node``.
+bits of the SYNC counter it answered. A node sends it when ``(k mod 256) % heartbeat_every == node``
+(the counter, which is all a node that joins a running bus knows of ``k``).
 
 The rig declares its nodes up front (``[rig] nodes``). :class:`NodeMonitor` listens only to the
 declared nodes' heartbeats (another node's is a known frame nobody here listens to, counted as
@@ -145,7 +146,7 @@ class NodeMonitor:
 
     def due(self, k: int) -> list[NodeState]:
         """The expected, not silent nodes whose heartbeat answers SYNC(k)."""
-        return [s for s in self._by_slot[k % self.heartbeat_every] if not self.is_silent(s.node, k)]
+        return [s for s in self._by_slot[(k & 0xFF) % self.heartbeat_every] if not self.is_silent(s.node, k)]
 
     def status(self, k: int) -> dict:
         return {str(n): {"name": s.name, "state": s.state_name, "error": s.error_name, "counter": s.counter,

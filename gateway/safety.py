@@ -51,6 +51,11 @@ P_ATM_MPA = 0.101325
 #: Shipped defaults that survive a process start beside the loop on a loaded 2-core machine (README).
 DEFAULT_WATCHDOG_SAMPLES = 100
 DEFAULT_RESUME_SLEW_V_PER_S = 500.0
+#: An input that comes back from silence: its outputs were safe, so its axis coasts to rest from the
+#: speed v0 it had, ``v0 tau`` on a first-order drive (tau ~10-20 ms here); ``v0 COAST_S`` allows
+#: 1.5-3 tau. Further, plus JUMP_COUNTS counts of encoder noise, is a jump (a restarted device).
+COAST_S = 0.03
+JUMP_COUNTS = 10
 
 
 @dataclass(frozen=True)
@@ -554,6 +559,9 @@ class SafetySupervisor:
         self.slew_V = cfg.resume_slew_V_per_s * sample_period_s
         self._slewing = [False] * self.n
         self._held_prev = [False] * self.n
+        self.T = sample_period_s
+        self._went_silent: dict[str, tuple] = {}
+        self._untrusted: set[str] = set()      # jumped: not trusted until a reset has told the controller
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
         self._resumed = False
 
@@ -581,13 +589,20 @@ class SafetySupervisor:
     # ------------------------------------------------------------------ inputs
     def observe_inputs(self, k: int) -> tuple[int, int, int]:
         """Count silence after sample ``k``'s measurements: (live inputs late, inputs never heard,
-        inputs heard before but not this sample)."""
+        inputs heard before but not this sample). An encoder that comes back from silence further
+        from where it went silent than its speed limit allows (a restarted device) is an
+        ``input_jump`` event, and its stale fault is latched if it was not: its outputs stay held
+        until a reset, whose next sample tells the controller ``resumed``."""
         silent = self.silent
         late = never = old = 0
         for name, d in self.inputs.items():
             if d.last_k == k:
+                if silent[name]:
+                    self._returned(k, name, d, silent[name])
                 silent[name] = 0
             else:
+                if silent[name] == 0 and d.last_k is not None and hasattr(d, "position_mm"):
+                    self._went_silent[name] = (d.position_mm, d.velocity_mm_s)   # where it fell silent
                 if d.last_k is None:
                     never += 1                  # absent: no frame ever (a CNC without its dynamometer)
                 else:
@@ -596,6 +611,24 @@ class SafetySupervisor:
                     late += 1                   # live, but its answer to this SYNC has not come
                 silent[name] += 1
         return late, never, old
+
+    def _returned(self, k: int, name: str, d, gap: int) -> None:
+        x0 = self._went_silent.pop(name, None)
+        if x0 is None or gap < d.stale_after_samples:
+            return
+        x0, v0 = x0
+        jump = d.position_mm - x0
+        # its outputs went safe while it was silent: from v0 the axis coasts to rest within COAST_S
+        allowed = abs(v0) * min((gap + 1) * self.T, COAST_S) + JUMP_COUNTS * getattr(d, "resolution_mm", 0.0)
+        if abs(jump) > allowed:
+            self.event(k, "input_jump", f"{name} came back after {gap} silent samples {jump:+.4f} mm from where it went "
+                                        f"silent at {v0:+.3f} mm/s (it could coast {allowed:.4f} mm): a restarted "
+                                        f"device? its outputs are held until a reset")
+            stale = next((i for i in self._checks if isinstance(i, StaleInputs)), None)
+            outs = self.cfg.feeds.get(name, self.outputs)
+            if stale is not None:
+                self.latch(k, stale, name, f"{name} jumped {jump:+.4f} mm after {gap} silent samples", outs)
+            self._untrusted.add(name)
 
     def mark_absent(self, name: str) -> None:
         """An input that did not answer the join: stale from the start (not waited for)."""
@@ -707,6 +740,9 @@ class SafetySupervisor:
                 f.interlock.cleared(f)
         if "watchdog" in cleared:
             self.missed = 0
+        for key in cleared:
+            if key.startswith("stale_sensor:"):
+                self._untrusted.discard(key.partition(":")[2])
         if cleared:
             self._resumed = True
         self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
@@ -716,5 +752,6 @@ class SafetySupervisor:
         return {"latched": {k: {"kind": f.kind, "since_k": f.k, "detail": f.detail, "outputs": sorted(f.outputs)}
                             for k, f in self.latched.items()},
                 "held": dict(self.held),
+                "untrusted_inputs": sorted(self._untrusted),
                 "missed_commands_in_a_row": self.missed,
                 "event_counts": {k: v for k, v in self.event_counts.items() if v}}

@@ -153,7 +153,7 @@ class NodeHost:
             self.counts["lost_answers"] += 1           # injected: the answer is lost on the bus
             return []
         out = self.plant.measurements()
-        slot = self.k % self.heartbeat_every
+        slot = (self.k & 0xFF) % self.heartbeat_every      # the counter: all a node joining late knows
         for n, codec in self._heartbeats:
             if n % self.heartbeat_every == slot:
                 out.append((codec.frame_id, codec.encode_raw((n, self.state, self.pending_error, self.k & 0xFF))))

@@ -397,3 +397,63 @@ def test_a_lost_answer_reaches_the_controller_with_its_age(tmp_path):
     assert seen[10][3] is not None and seen[10][3][r["signal_names"].index("forces_x_N")] is None
     assert list(np.nonzero(r["late_inputs"])[0]) == [50, 51]            # the record says so too
     assert not [e for e in r["events"] if e["latched"]]                # two lost answers trip nothing
+
+
+def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
+    """The virtual CNC is SIGKILLed while the PID tracks a sine: stale_sensor holds the outputs
+    safe; the restarted plant comes back at 0 mm (an input_jump); after `hil reset` the outputs
+    ramp from 0 V at no more than the slew limit, and the controller was told `resumed`."""
+    cfg, over = session("cnc-virtual", "gateway.lockstep_timeout_s=0.01")
+    rec = str(tmp_path / "resume.h5")
+    eps = cfg.gateway.endpoints
+    procs = []
+
+    def wait_for(pred, what, timeout_s=30):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = request(eps.status, {"type": "status"})["status"]
+            if pred(st):
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}: {st}")
+
+    try:
+        dev = launch.start_virtual(cfg, "cnc-virtual", over)
+        procs.append(dev)
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, None)
+        procs.append(gw)
+        ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
+        procs.append(ctl)
+        wait_for(lambda st: st["samples"] > 300, "300 samples")
+        os.kill(dev.popen.pid, signal.SIGKILL)
+        dev.popen.wait(5)
+        wait_for(lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor")
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))           # the plant restarts at 0 mm
+        wait_for(lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0 if "drivers" in st else
+                 not st["safety"]["untrusted_inputs"] == [], "the restarted device")
+        time.sleep(0.3)
+        res = request(eps.status, {"type": "reset"})["result"]
+        assert {"stale_sensor:x", "stale_sensor:y"} <= set(res["cleared"]), res
+        time.sleep(0.5)
+        gw.popen.send_signal(signal.SIGTERM)
+        gw.popen.wait(10)
+        ctl.popen.wait(30)
+        time.sleep(0.1)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    summary = ctl.last_json()
+    assert summary["resumes"] == 1, summary
+    r = records.load(rec)
+    kinds = [e["kind"] for e in r["events"]]
+    assert "input_jump" in kinds
+    k_reset = [e for e in r["events"] if e["kind"] == "reset"][0]["k"]
+    after = r["k"] > k_reset
+    u = r["applied"][after]
+    req = r["requested"][after]
+    before = r["applied"][r["k"] == k_reset][0]
+    assert np.all(before == 0.0)                               # held safe up to the reset
+    step = 500.0 * T + 1e-9                                     # the rig's resume_slew_V_per_s
+    met = np.argmax(np.all(np.abs(u - req) < 1e-9, axis=1))    # first sample that meets the request
+    ramp = np.vstack([before, u[:met + 1]])
+    assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()

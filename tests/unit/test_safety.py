@@ -260,3 +260,36 @@ def test_a_failing_bus_send_is_counted_not_raised(schema, monkeypatch):
     for _ in range(5):
         svc._send(0x80, b"\x00")
     assert svc.stats.bus_errors == 5
+
+
+def test_an_encoder_that_comes_back_elsewhere_is_a_jump_and_stays_held(cnc):
+    sup, ds = cnc
+    x = ds.inputs["x"]
+    for k in range(5):
+        feed(ds, k, x=0.357, dx=2.0)
+        sup.observe_inputs(k)
+        sup.check(k, [1.0, 1.0])
+    gap = x.stale_after_samples + 20
+    for k in range(5, 5 + gap):                      # x and y silent: the device died
+        sup.observe_inputs(k)
+        sup.check(k, [1.0, 1.0])
+    assert "stale_sensor:x" in sup.latched
+    k = 5 + gap
+    feed(ds, k, x=0.0, y=0.0)                        # a restarted plant counts from 0
+    sup.observe_inputs(k)
+    assert [e.kind for e in sup.events if e.kind == "input_jump"] == ["input_jump"]   # x only: y did not move
+    assert "-0.3570 mm" in [e for e in sup.events if e.kind == "input_jump"][0].detail
+    assert sup.check(k, [1.0, 1.0]) == [0.0, 0.0] and sup.status()["untrusted_inputs"] == ["x"]
+    assert set(sup.reset(k)["cleared"]) == {"stale_sensor:x", "stale_sensor:y"} and sup.take_resumed()
+    assert sup.status()["untrusted_inputs"] == []
+
+
+def test_an_encoder_that_coasted_is_not_a_jump(cnc):
+    sup, ds = cnc
+    feed(ds, 0, x=1.0, dx=2.0)
+    sup.observe_inputs(0)
+    for k in range(1, 80):
+        sup.observe_inputs(k)
+    feed(ds, 80, x=1.0 + 2.0 * 0.02)                 # 40 um: 2 tau of coasting from 2 mm/s
+    sup.observe_inputs(80)
+    assert not [e for e in sup.events if e.kind == "input_jump"]
