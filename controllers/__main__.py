@@ -23,12 +23,29 @@ def _contour_registry() -> None:
 _contour_registry()
 
 
+def settings_help(cls) -> str:
+    """The controller's settings: its docstring (units) and each field with its type and default."""
+    import dataclasses
+    import inspect
+    doc = inspect.cleandoc(cls.Settings.__doc__ or "")
+    rows = [f"  {f.name:18s} {getattr(f.type, '__name__', str(f.type)):6s} default "
+            f"{f.default if f.default is not dataclasses.MISSING else f.default_factory()!r}"
+            for f in dataclasses.fields(cls.Settings)]
+    return f"settings of {cls.name} (--set KEY=VALUE):\n" + "\n".join(rows) + (f"\n\n{doc}" if doc else "")
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="hil control", description="Run a controller against a running gateway.")
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) >= 2 and argv[0] in REGISTRY and ("--help" in argv or "-h" in argv):
+        print(f"usage: hil control {argv[0]} --rig RIG [--set KEY=VALUE ...] [--endpoint EP] [--idle-exit S] [--json]\n")
+        print(settings_help(REGISTRY[argv[0]]))
+        return 0
+    ap = argparse.ArgumentParser(prog="hil control", description="Run a controller against a running gateway. "
+                                 "hil control NAME --help lists NAME's settings.")
     ap.add_argument("name", choices=sorted(REGISTRY))
     ap.add_argument("--rig", required=True, help="the gateway's rig (name or .toml path), for its endpoints")
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                    help="a controller setting (see --help-settings), or gateway.control=ENDPOINT")
+                    help="a controller setting (hil control NAME --help lists them), or gateway.control=ENDPOINT")
     ap.add_argument("--endpoint", default=None, help="the gateway's control endpoint (default: from the rig)")
     ap.add_argument("--idle-exit", type=float, default=5.0, help="stop after S seconds without a sample")
     ap.add_argument("--connect-timeout", type=float, default=30.0)

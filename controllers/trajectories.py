@@ -340,7 +340,11 @@ def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0) -> Path
     p = FsPath(spec)
     if not p.is_file():
         raise PathError(f"contour {spec!r}: not 'diamond', 'freeform' or an existing G-code file")
-    return gcode(p.read_text(), p.stem, speed_mm_s)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise PathError(f"contour {spec!r} is not a text file (G-code is plain text)") from None
+    return gcode(text, p.stem, speed_mm_s)
 
 
 # ------------------------------------------------------------------------------ interpolator

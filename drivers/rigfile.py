@@ -90,7 +90,11 @@ def read_rig_data(name_or_path: str | Path, overrides: Sequence[str] = ()) -> tu
     """The rig file as a dict with the overrides applied, and its path."""
     path = rig_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "is not a text file (a rig file is UTF-8 TOML)") from None
+    except OSError as exc:
+        raise ConfigError(str(path), f"cannot be read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"is not valid TOML: {exc}") from None
     return apply_overrides(data, overrides), str(path)

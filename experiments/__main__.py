@@ -67,6 +67,9 @@ def _run(args) -> int:
             print(json.dumps(m, indent=2, default=str))
         else:
             _print_run(m)
+        if m["faults"]:       # exit 1: a fault latched during the run
+            print(f"hil run contour: faults latched during the run: {', '.join(m['faults'])}", file=sys.stderr)
+            return 1
         return 0
     if args.cmd == "report":
         from .report import run_cases, write_report

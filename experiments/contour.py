@@ -24,6 +24,8 @@ Windows (samples at T = 1 ms):
 """
 from __future__ import annotations
 
+import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -74,26 +76,51 @@ class RunSpec:
         return s
 
 
+def check_path_fits(rig, ref) -> None:
+    """Refuse a path that leaves the rig's soft limits, or a rig without the two axes, before
+    anything moves (the run would only trip soft_limit)."""
+    names = {s.name: s for s in rig.drivers.specs}
+    for axis in ("x", "y"):
+        if axis not in names or names[axis].kind != "encoder" or f"u_{axis}" not in names:
+            raise ValueError(f"rig {rig.name} has no {axis} axis (an encoder {axis!r} and a DAC 'u_{axis}'): "
+                             f"a contour run needs the CNC's two axes")
+    for lim in rig.safety.of_kind("soft_limits"):
+        for axis, pos in (("x", ref.x), ("y", ref.y)):
+            if axis in lim.limits_mm:
+                lo, hi = lim.limits_mm[axis]
+                if pos.min() < lo or pos.max() > hi:
+                    raise ValueError(f"the path runs {axis} over [{pos.min():.3f}, {pos.max():.3f}] mm, outside the rig's "
+                                     f"soft limits [{lo:g}, {hi:g}] mm; make it smaller (--size) or move it")
+
+
 def run(spec: RunSpec) -> dict:
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
     path = load_path(spec.contour, spec.size_mm, spec.speed_mm_s)       # refuse a bad path before starting anything
     ref = interpolate(path)
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
+    check_path_fits(rig, ref)
     tmp = None
     record = spec.record
     if record is None:
         tmp = tempfile.mkdtemp(prefix="hil-contour-")
         record = f"{tmp}/contour.h5"
     t0 = time.perf_counter()
-    gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
-                                 spec.controller_settings(), start_devices=launch.is_virtual(rig))
-    if gw.popen.returncode != 0:
-        raise RuntimeError(f"the gateway failed: {''.join(gw.errors[-5:])}")
-    if ctl.popen.returncode != 0:
-        raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
-    wall = time.perf_counter() - t0
-    m = metrics(record, path, ref)
+    try:
+        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
+                                     spec.controller_settings(), start_devices=launch.is_virtual(rig))
+        if gw.popen.returncode not in (0, 1):          # 1: a fault latched; the metrics say which
+            raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
+        if ctl.popen.returncode != 0:
+            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
+        wall = time.perf_counter() - t0
+        m = metrics(record, path, ref)
+    except BaseException:
+        if tmp is not None:
+            print(f"hil run contour: the run failed; its record is kept in {record}", file=sys.stderr)
+        raise
+    if tmp is not None:                                # a temporary record goes when the run is done
+        shutil.rmtree(tmp, ignore_errors=True)
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
              record=record if spec.record else None, wall_s=round(wall, 2))
@@ -123,7 +150,7 @@ def metrics(record: str, path, ref) -> dict:
     r = load(record)
     # the controller's reference starts at the first sample it commanded (in realtime the gateway
     # may run, outputs safe, before the controller connects): judge from there
-    commanded = np.nonzero(r["missed"] == 0)[0]
+    commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
     i0 = int(commanded[0]) if len(commanded) else 0
     r = {key: (v[i0:] if isinstance(v, np.ndarray) and len(v) == len(r["k"]) else v) for key, v in r.items()}
     names = r["signal_names"]

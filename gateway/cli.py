@@ -44,7 +44,7 @@ def _add_rig(p: argparse.ArgumentParser, required: bool = True) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil", description="Hardware-in-the-loop gateway for manufacturing control research.")
-    ap.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level (the gateway's own commands)")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     rigs = sub.add_parser("rigs", help="list rigs, or show one")
@@ -62,7 +62,6 @@ def build_parser() -> argparse.ArgumentParser:
     bc = bsub.add_parser("codec", help="encode+decode of one CNC and one FEF sample's frames")
     bc.add_argument("--json", action="store_true")
     bc.add_argument("--samples", type=int, default=5000, help="repetitions (default 5000)")
-    bsub.add_parser("plant", help="us per period of each virtual plant (python -m virtual_hw bench plant)")
     bl = bsub.add_parser("loop", help="the realtime loop for 30 s with a controller process connected")
     bl.add_argument("--json", action="store_true")
     bl.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
@@ -75,11 +74,15 @@ def build_parser() -> argparse.ArgumentParser:
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     bk.add_argument("--rig", default="cnc-virtual")
     bk.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    sub.add_parser("virtual", help="serve a virtual rig: hil virtual cnc|fef --rig RIG (python -m virtual_hw)", add_help=False)
-    sub.add_parser("control", help="run a controller: hil control playback|pid|hierarchical|decentralized|ccc --rig RIG", add_help=False)
-    sub.add_parser("run", help="hil run contour ...: a Paper I run through the gateway (python -m experiments)", add_help=False)
-    sub.add_parser("report", help="hil report contour: Paper I's cases as figures", add_help=False)
-
+    # commands served by another package (``python -m PACKAGE``); their own parser reads the rest
+    for name, pkg, text in DELEGATED:
+        d = sub.add_parser(name, help=text, add_help=False)
+        d.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        d.set_defaults(delegate=pkg, delegate_prefix=[name] if pkg == "experiments" else [])
+    for name, pkg, text in DELEGATED_BENCH:
+        d = bsub.add_parser(name, help=text, add_help=False)
+        d.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        d.set_defaults(delegate=pkg, delegate_prefix=["bench", name])
     gw = sub.add_parser("gateway", help="run the gateway service in the foreground")
     _add_rig(gw)
     gw.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
@@ -121,41 +124,54 @@ def build_parser() -> argparse.ArgumentParser:
     ls = wsub.add_parser("listen", help="decode a rig's bus through its drivers")
     _add_rig(ls)
     ls.add_argument("--duration", type=float, default=5.0, help="seconds to listen (default 5)")
-    sn = wsub.add_parser("script-node", help=argparse.SUPPRESS)
-    sn.add_argument("--group", required=True)
-    sn.add_argument("--port", type=int, required=True)
-    sn.add_argument("--samples", type=int, required=True)
     return ap
 
 
-def _handover(argv: list[str]) -> None:
-    """Commands served by another package's entry point. The gateway does not import virtual_hw
-    or controllers (DESIGN.md): it hands the process over to ``python -m PACKAGE`` (same PID, so
-    signals reach the node)."""
-    if argv[:1] == ["virtual"]:
-        pkg, rest = "virtual_hw", argv[1:]
-    elif argv[:2] == ["bench", "plant"]:
-        pkg, rest = "virtual_hw", argv
-    elif argv[:1] == ["control"]:
-        pkg, rest = "controllers", argv[1:]
-    elif argv[:1] in (["run"], ["report"]) or argv[:2] in (["bench", "gains"], ["demo", "contour"]):
-        pkg, rest = "experiments", argv
-    else:
-        return
+#: (command, package, help): served by ``python -m PACKAGE``. The gateway does not import virtual_hw
+#: or controllers (DESIGN.md): it hands the process over (``os.execv``, same PID, so signals reach it).
+DELEGATED = (
+    ("virtual", "virtual_hw", "serve a virtual rig: hil virtual cnc|fef --rig RIG"),
+    ("control", "controllers", "run a controller: hil control NAME --rig RIG (hil control NAME --help: its settings)"),
+    ("run", "experiments", "hil run contour ...: a Paper I run through the gateway"),
+    ("report", "experiments", "hil report contour: Paper I's cases as figures"),
+    ("demo", "experiments", "hil demo contour: cases I and V side by side"),
+)
+DELEGATED_BENCH = (
+    ("plant", "virtual_hw", "us per period of each virtual plant"),
+    ("gains", "experiments", "the gain table against the exact DARE"),
+)
+
+
+def _handover(args, argv: list[str]) -> None:
+    """Everything after the command's own words goes to ``python -m PACKAGE`` verbatim."""
+    words = args.delegate_prefix or [args.cmd]
+    i = argv.index(words[0])
+    rest = argv[i + len(words):]
     sys.stdout.flush()
-    os.execv(sys.executable, [sys.executable, "-m", pkg, *rest])
+    pre = args.delegate_prefix if args.delegate_prefix else []
+    os.execv(sys.executable, [sys.executable, "-m", args.delegate, *pre, *rest])
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    _handover(argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if getattr(args, "delegate", None):
+        _handover(args, argv)
+    if unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     _setup_logging(args.verbose)
     try:
         return _run(args)
     except (DriverError, RuntimeError) as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:          # `hil rigs show ... | head`: the reader left; not an error of ours
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
     except KeyboardInterrupt:
         return 130
 
@@ -209,8 +225,6 @@ def _run(args) -> int:
     if args.cmd == "wire":
         from gateway import wirecheck
 
-        if args.wire_cmd == "script-node":
-            return wirecheck.scripted_node(args.group, args.port, args.samples)
         if args.wire_cmd == "selftest":
             res = wirecheck.selftest(args.samples)
             if args.json:
@@ -226,9 +240,13 @@ def _run(args) -> int:
 
 def _cmd_gateway(args) -> int:
     from gateway.config import load_rig
+    from gateway.instance import GatewayRunning
     from gateway.service import GatewayService
 
     rig = load_rig(args.rig, args.overrides)
+    if args.duration is not None and not args.duration > 0:
+        print(f"hil: error: --duration {args.duration}: must be > 0 s (leave it out to run until Ctrl-C)", file=sys.stderr)
+        return 2
     svc = GatewayService(rig, args.mode, args.record, args.duration, rt_priority=args.rt_priority, cpu=args.cpu,
                          wait_controller_s=args.wait_controller)
 
@@ -237,7 +255,13 @@ def _cmd_gateway(args) -> int:
         print(f"READY {rig.name} mode={s.mode} bus={s.bus.description} control={eps.control} "
               f"observe={eps.observe} status={eps.status}", flush=True)
 
-    res = svc.run(on_ready=ready)
+    try:
+        res = svc.run(on_ready=ready)
+    except GatewayRunning as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+    from gateway.safety import FAULT_KINDS
+    latched = sorted(k for k, n in res["safety"]["event_counts"].items() if k in FAULT_KINDS and n)
     if args.json:
         print(json.dumps(res, default=str), flush=True)
     else:
@@ -245,6 +269,9 @@ def _cmd_gateway(args) -> int:
         print(f"gateway {rig.name} ({args.mode}): {res['samples']} samples, {t['missed_commands']} missed commands, "
               f"{t['skipped_slots']} skipped slots, faults: {', '.join(res['faults']) or 'none'}"
               + (f", record {args.record}" if args.record else ""))
+    if latched:       # exit 1: a fault latched during the run (README, exit codes)
+        print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -313,6 +340,15 @@ def _cmd_identify(args) -> int:
     from gateway.identify import identify_record
 
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
+    kinds = {s.name: s.kind for s in rig.drivers.specs}
+    missing = [a for a in ("x", "y") if kinds.get(a) != "encoder" or kinds.get(f"u_{a}") != "dac"]
+    if missing:      # refused before anything moves
+        print(f"hil: error: rig {rig.name} ({rig.machine}) has no CNC axis {', '.join(missing)} (an encoder and a DAC "
+              f"u_{missing[0]}); hil identify cnc drives the two feed axes", file=sys.stderr)
+        return 2
+    if not args.duration > 0:
+        print(f"hil: error: --duration {args.duration}: must be > 0 s", file=sys.stderr)
+        return 2
     start_dev = args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
     tmp = None
     record = args.record

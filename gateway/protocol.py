@@ -70,10 +70,10 @@ def unpack(data: bytes) -> dict:
         raise ProtocolError(f"message is a {type(msg).__name__}, expected a map with 'v' and 'type'")
     v = msg.get("v")
     if v != PROTOCOL_VERSION:
-        raise ProtocolError(f"protocol version {v!r} is not supported; this gateway speaks version {PROTOCOL_VERSION}")
+        raise ProtocolError(f"protocol version {repr(v)[:40]} is not supported; this gateway speaks version {PROTOCOL_VERSION}")
     t = msg.get("type")
     if t not in MESSAGE_TYPES:
-        raise ProtocolError(f"message type {t!r} is unknown; allowed: {', '.join(MESSAGE_TYPES)}")
+        raise ProtocolError(f"message type {repr(t)[:40]} is unknown; allowed: {', '.join(MESSAGE_TYPES)}")
     return msg
 
 
@@ -219,7 +219,10 @@ def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
     if not path.is_file():
         known = ", ".join(sorted(q.stem for q in _RIGS_DIR.glob("*.toml")))
         raise ValueError(f"no rig named {rig!r}; built-in rigs: {known} (or give a path to a .toml file)")
-    data = tomllib.loads(path.read_text())
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"rig file {path} is not a valid UTF-8 TOML file ({type(exc).__name__})") from None
     name = data.get("rig", {}).get("name", path.stem)
     table = dict(data.get("gateway", {}))
     for o in overrides or []:

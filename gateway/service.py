@@ -35,10 +35,20 @@ from . import __version__
 from .clock import RealtimeClock, realtime_setup
 from .config import RigConfig
 from .protocol import OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
-from .safety import SafetySupervisor
+from .instance import InstanceLock
+from .safety import FAULT_KINDS, SafetySupervisor
 
 log = logging.getLogger("gateway.service")
 MODES = ("realtime", "lockstep")
+#: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
+#: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
+MAX_MESSAGE_BYTES = 16 * 1024
+
+
+def _brief(value, limit: int = 80) -> str:
+    """``repr`` cut to ``limit`` characters: an error reply never echoes a payload."""
+    r = repr(value)
+    return r if len(r) <= limit else r[:limit] + f"... ({len(r)} characters)"
 
 
 @dataclass
@@ -119,12 +129,23 @@ class GatewayService:
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
         eps = self.settings.endpoints
-        self.bus = open_transport(self.rig.transport, role="master")
+        self.lock = InstanceLock(eps, self.rig.name)
+        self.lock.acquire()                        # one gateway per rig: refused before anything is bound
+        for p in self.lock.cleaned:
+            log.info("removed a dead gateway's endpoint %s", p)
+        try:
+            self.bus = open_transport(self.rig.transport, role="master")
+        except Exception:
+            self.lock.release()
+            raise
         self.ctl = self._ctx.socket(zmq.ROUTER)
         self.obs = self._ctx.socket(zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = self._ctx.socket(zmq.REP)
         for s in (self.ctl, self.obs, self.stat):
             s.setsockopt(zmq.LINGER, 0)
+            # a message larger than any legal one drops its sender's connection in ZeroMQ's I/O
+            # thread, unread: it costs the loop nothing and reaches no handler
+            s.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         self.ctl.setsockopt(zmq.ROUTER_MANDATORY, 0)
         try:
             self.ctl.bind(eps.control)
@@ -132,6 +153,8 @@ class GatewayService:
             self.stat.bind(eps.status)
         except zmq.ZMQError as exc:
             self._close_sockets()
+            self.bus.close()
+            self.lock.release()
             raise RuntimeError(f"cannot bind the gateway's endpoints ({eps.control}, {eps.observe}, {eps.status}): {exc}; "
                                "is another gateway running on this rig?") from exc
         if self.record_path:
@@ -196,6 +219,7 @@ class GatewayService:
             self.recorder.close()
         self.bus.close()
         self._close_sockets()
+        self.lock.release()                        # and the ipc socket files with it
 
     def _done(self) -> bool:
         return self._stop or (self.max_samples is not None and self.k >= self.max_samples)
@@ -234,7 +258,8 @@ class GatewayService:
                                       or time.monotonic() - first > self.settings.join_grace_s):
                 break
         quiet_until = time.monotonic() + 0.03
-        while time.monotonic() < quiet_until:
+        give_up = time.monotonic() + 1.0           # a bus that never goes quiet (another master on it)
+        while time.monotonic() < min(quiet_until, give_up) and not self._stop:
             f = self.bus.recv(0.005)
             if f is not None:
                 self.ds.dispatcher.dispatch(f, 0)
@@ -493,7 +518,7 @@ class GatewayService:
                 self.safety.event(self.k, "controller", f"controller {self.slot.name!r} said bye")
                 self.slot = None
         else:
-            self._refuse(identity, f"a controller may send hello, command or bye, not {t!r}", t)
+            self._refuse(identity, f"a controller may send hello, command or bye, not {_brief(t)}", None)
 
     def _hello(self, identity: bytes, msg: dict, k: int | None) -> None:
         role = msg.get("role", "controller")
@@ -503,14 +528,14 @@ class GatewayService:
                                                      "observe": self.settings.endpoints.observe})))
             return
         if role != "controller":
-            self._refuse(identity, f"role {role!r} is not allowed; allowed: controller, observer", "hello")
+            self._refuse(identity, f"role {_brief(role)} is not allowed; allowed: controller, observer", "hello")
             return
         outs = msg.get("outputs", list(self.outputs))
         if not isinstance(outs, list) or not outs or any(o not in self.outputs for o in outs):
-            self._refuse(identity, f"outputs {outs!r}: this rig's outputs are {', '.join(self.outputs)}", "hello")
+            self._refuse(identity, f"outputs {_brief(outs)}: this rig's outputs are {', '.join(self.outputs)}", "hello")
             return
         if set(outs) != set(self.outputs):
-            self._refuse(identity, f"a controller commands every output of this rig ({', '.join(self.outputs)}); asked for {outs}", "hello")
+            self._refuse(identity, f"a controller commands every output of this rig ({', '.join(self.outputs)}); asked for {_brief(outs)}", "hello")
             return
         s = self.slot
         if s is not None and s.identity != identity and not s.lost:
@@ -532,7 +557,7 @@ class GatewayService:
         ck = msg.get("k")
         if k is None or ck != k or self._cmd is not None:
             what = "no sample is being served" if k is None else (
-                f"sample {k} is already commanded" if ck == k else f"it answers sample {ck!r}, the gateway is serving sample {k}")
+                f"sample {k} is already commanded" if ck == k else f"it answers sample {_brief(ck)}, the gateway is serving sample {k}")
             s.refused += 1
             self._refuse(identity, f"command refused: {what}", "command", ck if isinstance(ck, int) else None)
             return
@@ -541,12 +566,12 @@ class GatewayService:
         if isinstance(u, dict):
             if set(u) - set(self.outputs):
                 s.refused += 1
-                self._refuse(identity, f"unknown outputs {sorted(set(u) - set(self.outputs))}; outputs: {', '.join(self.outputs)}", "command", k)
+                self._refuse(identity, f"unknown outputs {_brief(sorted(map(str, set(u) - set(self.outputs))))}; outputs: {', '.join(self.outputs)}", "command", k)
                 return
             u = [u.get(o, math.nan) for o in self.outputs]
         if not isinstance(u, list) or len(u) != n or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in u):
             s.refused += 1
-            self._refuse(identity, f"command 'u' must be {n} numbers (V) in the order {', '.join(self.outputs)}; got {u!r}"[:300], "command", k)
+            self._refuse(identity, f"command 'u' must be {n} numbers (V) in the order {', '.join(self.outputs)}; got {_brief(u)}", "command", k)
             return
         self._cmd = [float(v) for v in u]
         self._cmd_ns = time.monotonic_ns()
@@ -570,7 +595,7 @@ class GatewayService:
                             self.recorder.event(e.k, e.kind, e.detail, e.latched)
                     self.safety.events.clear()
             else:
-                reply = {"type": "error", "reason": f"the status socket answers status and reset, not {t!r}"}
+                reply = {"type": "error", "reason": f"the status socket answers status and reset, not {_brief(t)}"}
         except ProtocolError as exc:
             reply = {"type": "error", "reason": exc.reason}
         except zmq.Again:

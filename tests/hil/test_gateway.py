@@ -457,3 +457,80 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     met = np.argmax(np.all(np.abs(u - req) < 1e-9, axis=1))    # first sample that meets the request
     ramp = np.vstack([before, u[:met + 1]])
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()
+
+
+def test_a_second_gateway_on_a_rig_is_refused_and_the_first_keeps_serving(tmp_path):
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
+        procs.append(gw)
+        second = subprocess.run([sys.executable, "-m", "gateway.cli", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
+                                 *sum((["--set", o] for o in over), [])], capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2, second
+        assert f"PID {gw.popen.pid}" in second.stderr and eps.control in second.stderr and "Traceback" not in second.stderr
+        st = request(eps.status, {"type": "status"})["status"]            # the first still answers
+        assert st["rig"] == "cnc-virtual" and st["samples"] > 0
+        gw.popen.send_signal(signal.SIGTERM)
+        gw.popen.wait(10)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    ipc = [e[len("ipc://"):] for e in (eps.control, eps.observe, eps.status)]
+    assert not [p for p in ipc + [ipc[0] + ".lock"] if os.path.exists(p)]   # a clean stop leaves no files
+
+
+def test_a_dead_gateways_endpoints_are_cleaned_at_start(tmp_path):
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
+    os.kill(gw.popen.pid, signal.SIGKILL)
+    gw.popen.wait(5)
+    assert os.path.exists(eps.control[len("ipc://"):])                 # left behind by the dead one
+    dev = launch.start_virtual(cfg, "cnc-virtual", over)
+    try:
+        gw2 = launch.start_gateway("cnc-virtual", over, "realtime", None, 0.2)     # starts on the same paths
+        assert gw2.popen.wait(20) == 0, gw2.errors
+    finally:
+        dev.stop()
+    assert not os.path.exists(eps.control[len("ipc://"):])
+
+
+def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path):
+    import zmq
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
+        procs.append(gw)
+        procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.0"], idle_exit_s=10))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            st = request(eps.status, {"type": "status"})["status"]
+            if st["controller"] and st["controller"]["commands"] > 500:
+                break
+            time.sleep(0.05)
+        before = st["controller"]["commands"]
+        ctx = zmq.Context.instance()
+        big = b"\x00" * (100 * 1024 * 1024)
+        many = pack({"type": "hello", "role": "controller", "outputs": ["u_x"] * 5_000_000})
+        for payload in (big, many):
+            s = ctx.socket(zmq.DEALER)
+            s.setsockopt(zmq.LINGER, 0)
+            s.connect(eps.control)
+            s.send(payload)
+            assert s.poll(500) == 0                                    # no reply, let alone an echo
+            s.close(0)
+        time.sleep(0.5)
+        st = request(eps.status, {"type": "status"})["status"]
+        assert st["faults"] == [], st["faults"]                        # the watchdog did not trip
+        assert st["controller"]["connected"] and st["controller"]["commands"] > before
+        gw.popen.send_signal(signal.SIGTERM)
+        gw.popen.wait(10)
+    finally:
+        for p in reversed(procs):
+            p.stop()
