@@ -145,11 +145,9 @@ DELEGATED_BENCH = (
 def _handover(args, argv: list[str]) -> None:
     """Everything after the command's own words goes to ``python -m PACKAGE`` verbatim."""
     words = args.delegate_prefix or [args.cmd]
-    i = argv.index(words[0])
-    rest = argv[i + len(words):]
+    rest = argv[argv.index(words[0]) + len(words):]
     sys.stdout.flush()
-    pre = args.delegate_prefix if args.delegate_prefix else []
-    os.execv(sys.executable, [sys.executable, "-m", args.delegate, *pre, *rest])
+    os.execv(sys.executable, [sys.executable, "-m", args.delegate, *args.delegate_prefix, *rest])
 
 
 def main(argv: list[str] | None = None) -> int:

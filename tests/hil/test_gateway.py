@@ -21,6 +21,16 @@ def session(rig="cnc-virtual", *overrides):
     return launch.load_private(rig, list(overrides), "test")
 
 
+def wait_status(eps, pred, what="", timeout_s=20.0) -> dict:
+    """Poll the gateway's status until ``pred(status)``; the last status either way."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = request(eps.status, {"type": "status"})["status"]
+        if pred(st) or time.monotonic() >= deadline:
+            return st
+        time.sleep(0.05)
+
+
 def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
               overrides=(), virtual_rig=None):
     cfg, over = session(rig, *overrides)
@@ -82,12 +92,7 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
         ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
         procs.append(ctl)
         eps = cfg.gateway.endpoints
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            st = request(eps.status, {"type": "status"})["status"]
-            if st["samples"] > 300:
-                break
-            time.sleep(0.05)
+        wait_status(eps, lambda st: st["samples"] > 300)
         os.kill(ctl.popen.pid, signal.SIGKILL)
         ctl.popen.wait(5)
         k_kill = request(eps.status, {"type": "status"})["status"]["sample"]
@@ -102,12 +107,7 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
         # ... and a new controller takes over without another
         ctl2 = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
         procs.append(ctl2)
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            st = request(eps.status, {"type": "status"})["status"]
-            if st["controller"]["connected"] and st["controller"]["commands"] > 200:
-                break
-            time.sleep(0.05)
+        st = wait_status(eps, lambda st: st["controller"]["connected"] and st["controller"]["commands"] > 200)
         assert st["controller"]["connected"] and st["controller"]["commands"] > 200 and st["faults"] == [], st
         gw.popen.send_signal(signal.SIGTERM)
         gw.popen.wait(10)
@@ -408,15 +408,6 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     eps = cfg.gateway.endpoints
     procs = []
 
-    def wait_for(pred, what, timeout_s=30):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            st = request(eps.status, {"type": "status"})["status"]
-            if pred(st):
-                return st
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}: {st}")
-
     try:
         dev = launch.start_virtual(cfg, "cnc-virtual", over)
         procs.append(dev)
@@ -424,12 +415,12 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
         procs.append(gw)
         ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
         procs.append(ctl)
-        wait_for(lambda st: st["samples"] > 300, "300 samples")
+        wait_status(eps, lambda st: st["samples"] > 300, "300 samples")
         os.kill(dev.popen.pid, signal.SIGKILL)
         dev.popen.wait(5)
-        wait_for(lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor")
+        wait_status(eps, lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor")
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))           # the plant restarts at 0 mm
-        wait_for(lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0 if "drivers" in st else
+        wait_status(eps, lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0 if "drivers" in st else
                  not st["safety"]["untrusted_inputs"] == [], "the restarted device")
         time.sleep(0.3)
         res = request(eps.status, {"type": "reset"})["result"]
@@ -508,12 +499,7 @@ def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path
         gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.0"], idle_exit_s=10))
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            st = request(eps.status, {"type": "status"})["status"]
-            if st["controller"] and st["controller"]["commands"] > 500:
-                break
-            time.sleep(0.05)
+        st = wait_status(eps, lambda st: st["controller"] and st["controller"]["commands"] > 500)
         before = st["controller"]["commands"]
         ctx = zmq.Context.instance()
         big = b"\x00" * (100 * 1024 * 1024)
