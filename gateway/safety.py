@@ -321,18 +321,17 @@ class ForceLimit(Interlock):
         self.vel = sup.inputs[settings.velocity_input] if settings.velocity_input else None
         self.predicted_N = 0.0
         self._retracting = False
+        # which force, chosen once: -1 a load cell; 0-2 a dynamometer component; 3 lateral; 4 magnitude
+        self._axis = FORCE_COMPONENTS.index(settings.component) if hasattr(self.drv, "forces_N") else -1
 
     def force_N(self) -> float:
-        d = self.drv
-        if hasattr(d, "forces_N"):
-            fx, fy, fz = d.forces_N
-            c = self.s.component
-            if c == "lateral":
-                return math.hypot(fx, fy)
-            if c == "magnitude":
-                return math.sqrt(fx * fx + fy * fy + fz * fz)
-            return abs({"x": fx, "y": fy, "z": fz}[c])
-        return d.force_N
+        if self._axis < 0:
+            return self.drv.force_N
+        f = self.drv.forces_N
+        if self._axis < 3:
+            return abs(f[self._axis])
+        fx, fy, fz = f
+        return math.hypot(fx, fy) if self._axis == 3 else math.sqrt(fx * fx + fy * fy + fz * fz)
 
     def check(self, k: int) -> None:
         if self.drv.last_k is None:
@@ -531,7 +530,10 @@ class SafetySupervisor:
     count, the resume slew."""
 
     def __init__(self, cfg: SafetyConfig, outputs: tuple[str, ...], limits_V: dict[str, float],
-                 safe_V: dict[str, float], inputs: dict, sample_period_s: float = 1e-3):
+                 safe_V: dict[str, float], inputs: dict, sample_period_s: float = 1e-3,
+                 quantum_V: dict[str, float] | None = None):
+        """``quantum_V``: each DAC's volts per code. The resume slew steps in whole codes, so the
+        quantised output the DAC applies never steps by more than the slew limit either."""
         self.cfg = cfg
         self.outputs = outputs
         self.n = len(outputs)
@@ -556,7 +558,9 @@ class SafetySupervisor:
         self._checks = [i for i in self.interlocks if not isinstance(i, Watchdog)]
         self._soft = [i for i in self.interlocks if isinstance(i, SoftLimits)]
         # bumpless resume: per output, slewing from what was applied towards the request
-        self.slew_V = cfg.resume_slew_V_per_s * sample_period_s
+        slew = cfg.resume_slew_V_per_s * sample_period_s
+        q = quantum_V or {}
+        self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
         self._held_prev = [False] * self.n
         self.T = sample_period_s
@@ -690,9 +694,9 @@ class SafetySupervisor:
             self._update_held(held or [False] * self.n)
         # 4. bumpless resume: a released output slews from what was applied towards the request
         if any(self._slewing):
-            step = self.slew_V
             for i in range(self.n):
                 if self._slewing[i]:
+                    step = self.slew_V[i]
                     prev = self.last_applied[i]
                     if abs(u[i] - prev) <= step:
                         self._slewing[i] = False

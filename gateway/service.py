@@ -101,7 +101,8 @@ class GatewayService:
                                       for n, d in dacs.items()),
                                 {"schema_version": self.schema.version})
         self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
-                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T)
+                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T,
+                                       {n: d.volts_per_code for n, d in dacs.items()})
         self.max_samples = max_samples if max_samples is not None else (
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
