@@ -7,42 +7,30 @@ import sys
 
 from gateway.protocol import GatewayError, rig_endpoints
 
+from hilconf import RegistryError, help_text
+
 from .base import ControllerError, parse_settings
+from .registry import discover
 from .runner import run
-from .simple import REGISTRY as _SIMPLE
-
-REGISTRY = dict(_SIMPLE)
-
-
-def _contour_registry() -> None:
-    from .baselines import CrossCoupled
-    from .contour import DecentralizedContour, HierarchicalContour
-    REGISTRY.update(hierarchical=HierarchicalContour, decentralized=DecentralizedContour, ccc=CrossCoupled)
-
-
-_contour_registry()
 
 
 def settings_help(cls) -> str:
-    """The controller's settings: its docstring (units) and each field with its type and default."""
-    import dataclasses
+    """The controller's settings, each with its type, default, unit and range, and its docstring."""
     import inspect
     doc = inspect.cleandoc(cls.Settings.__doc__ or "")
-    rows = [f"  {f.name:18s} {getattr(f.type, '__name__', str(f.type)):6s} default "
-            f"{f.default if f.default is not dataclasses.MISSING else f.default_factory()!r}"
-            for f in dataclasses.fields(cls.Settings)]
-    return f"settings of {cls.name} (--set KEY=VALUE):\n" + "\n".join(rows) + (f"\n\n{doc}" if doc else "")
+    return f"settings of {cls.name} (--set KEY=VALUE):\n{help_text(cls.Settings)}" + (f"\n\n{doc}" if doc else "")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) >= 2 and argv[0] in REGISTRY and ("--help" in argv or "-h" in argv):
+    registry = discover()
+    if len(argv) >= 2 and argv[0] in registry and ("--help" in argv or "-h" in argv):
         print(f"usage: hil control {argv[0]} --rig RIG [--set KEY=VALUE ...] [--endpoint EP] [--idle-exit S] [--json]\n")
-        print(settings_help(REGISTRY[argv[0]]))
+        print(settings_help(registry.get(argv[0])))
         return 0
     ap = argparse.ArgumentParser(prog="hil control", description="Run a controller against a running gateway. "
                                  "hil control NAME --help lists NAME's settings.")
-    ap.add_argument("name", choices=sorted(REGISTRY))
+    ap.add_argument("name", choices=registry.names(), help="; ".join(f"{n}: {registry.help(n)}" for n in registry))
     ap.add_argument("--rig", required=True, help="the gateway's rig (name or .toml path), for its endpoints")
     ap.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                     help="a controller setting (hil control NAME --help lists them), or gateway.control=ENDPOINT")
@@ -53,13 +41,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     gw = [s for s in args.settings if s.startswith("gateway.") or s.startswith("rig.")]
     mine = [s for s in args.settings if s not in gw]
-    cls = REGISTRY[args.name]
+    cls = registry.get(args.name)
     try:
         settings = parse_settings(cls.Settings, mine)
         endpoint = args.endpoint or rig_endpoints(args.rig, gw).control
         controller = cls(settings)          # heavy off-line work (gain tables) before connecting
         res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout)
-    except (ControllerError, GatewayError, ValueError) as exc:
+    except (ControllerError, GatewayError, RegistryError, ValueError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(res) if args.json else f"{res['controller']}: {res['samples']} samples, {res['refusals']} refusals")

@@ -1,16 +1,16 @@
 """What every controller is: ``reset(rig)`` then ``step(sample) -> command``, with no I/O.
 
 Settings come from ``--set key=value`` and are checked by :func:`parse_settings` against the
-controller's settings dataclass: an unknown key or a value of the wrong type is refused with the
-key and what is allowed.
+controller's settings dataclass, whose fields declare their units and ranges
+(:func:`hilconf.setting`): an unknown key, a value of the wrong type or out of its range is refused
+with the key and what is allowed.
 """
 from __future__ import annotations
 
-import dataclasses
-import tomllib
 from typing import Any
 
 from gateway.protocol import RigInfo, Sample
+from hilconf import SettingsError, parse_pairs
 
 
 class ControllerError(ValueError):
@@ -44,27 +44,9 @@ class Controller:
 
 
 def parse_settings(cls: type, pairs: list[str]) -> Any:
-    """``["kp=2", "axes=['x']"]`` -> ``cls(kp=2.0, axes=['x'])``, checked against the dataclass fields."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kw: dict[str, Any] = {}
-    for p in pairs:
-        key, sep, raw = p.partition("=")
-        key = key.strip()
-        if not sep:
-            raise ControllerError(f"--set {p!r} is not KEY=VALUE")
-        if key not in fields:
-            raise ControllerError(f"--set {key}: unknown setting; allowed: {', '.join(fields)}")
-        try:
-            val = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            val = raw.strip()
-        default = fields[key].default if fields[key].default is not dataclasses.MISSING else None
-        if isinstance(default, float) and isinstance(val, int) and not isinstance(val, bool):
-            val = float(val)
-        if default is not None and not isinstance(val, type(default)):
-            raise ControllerError(f"--set {key}={raw}: expected {type(default).__name__}, got {type(val).__name__}")
-        kw[key] = val
+    """``["kp=2", "setpoints_mm={x = 1}"]`` -> ``cls(kp=2.0, ...)``: each value checked against the
+    type, unit and range its field declares (:mod:`hilconf.settings`), before anything connects."""
     try:
-        return cls(**kw)
-    except (TypeError, ValueError) as exc:
+        return parse_pairs(cls, pairs)
+    except SettingsError as exc:
         raise ControllerError(str(exc)) from None

@@ -15,28 +15,36 @@ import math
 from dataclasses import dataclass
 
 from gateway.protocol import RigInfo, Sample
+from hilconf import setting
 
 from .contour import PAPER1, PathFollower
+from .registry import controller
 
 
 @dataclass(frozen=True)
 class CccSettings:
-    contour: str = "diamond"
-    size_mm: float = 10.0
-    speed_mm_s: float = 8.0
-    settle_s: float = 0.3
-    kp: float = 25.0          # V/mm
-    ki: float = 250.0         # V/(mm s)
-    wp: float = 50.0          # V/mm on the contour error
-    wi: float = 500.0         # V/(mm s)
-    feedforward: bool = True
-    K_x: float = PAPER1["K_x"]
-    K_y: float = PAPER1["K_y"]
-    T: float = 1e-3
-    limit_V: float = 10.0
+    """Koren's cross-coupled control on the path (contour, size_mm, speed_mm_s, settle_s as for
+    hierarchical): PI per axis with velocity feed-forward, PI on the estimated contour error."""
+
+    contour: str = setting("diamond", doc="diamond, freeform, or a G-code file")
+    size_mm: float = setting(10.0, unit="mm", above=0.0, maxval=1000.0, doc="the built-in contour's size")
+    speed_mm_s: float = setting(8.0, unit="mm/s", above=0.0, maxval=1000.0, doc="the interpolator's feed")
+    settle_s: float = setting(0.3, unit="s", minval=0.0, maxval=600.0, doc="time held at the path's end")
+    kp: float = setting(25.0, unit="V/mm", minval=0.0, maxval=1e4, doc="axis proportional gain")
+    ki: float = setting(250.0, unit="V/(mm s)", minval=0.0, maxval=1e6, doc="axis integral gain")
+    wp: float = setting(50.0, unit="V/mm", minval=0.0, maxval=1e4, doc="proportional gain on the contour error")
+    wi: float = setting(500.0, unit="V/(mm s)", minval=0.0, maxval=1e6, doc="integral gain on the contour error")
+    feedforward: bool = setting(True, doc="velocity feed-forward v_r / K")
+    K_x: float = setting(PAPER1["K_x"], unit="mm/s/V", above=0.0, maxval=1e4, doc="x axis gain (feed-forward)")
+    K_y: float = setting(PAPER1["K_y"], unit="mm/s/V", above=0.0, maxval=1e4, doc="y axis gain (feed-forward)")
+    T: float = setting(1e-3, unit="s", above=0.0, maxval=1.0, doc="sample period (must be the rig's)")
+    limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
 
 
+@controller
 class CrossCoupled(PathFollower):
+    """Koren's cross-coupled control (CCC), Paper I's classic contouring baseline"""
+
     name = "ccc"
     Settings = CccSettings
 

@@ -30,10 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.protocol import RigInfo, Sample
+from hilconf import setting
 
 from .base import Controller, ControllerError
 from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
 from .gains import GainTable
+from .registry import controller
 from .trajectories import Line, interpolate, load_path
 
 PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
@@ -47,21 +49,21 @@ class ContourSettings:
     predict_stale: carry a late or lost position forward with the axis model (default true; false
     takes the last value received as x(k), to compare)."""
 
-    contour: str = "diamond"
-    size_mm: float = 10.0
-    speed_mm_s: float = 8.0
-    settle_s: float = 0.3
-    q: float = 1e-3
-    q_b: float = 0.1
-    r_b: float = 8.0
-    tau_x_s: float = PAPER1["tau_x_s"]
-    tau_y_s: float = PAPER1["tau_y_s"]
-    K_x: float = PAPER1["K_x"]
-    K_y: float = PAPER1["K_y"]
-    T: float = 1e-3
-    grid: int = 61
-    limit_V: float = 10.0
-    predict_stale: bool = True
+    contour: str = setting("diamond", doc="diamond, freeform, or a G-code file")
+    size_mm: float = setting(10.0, unit="mm", above=0.0, maxval=1000.0, doc="the built-in contour's size")
+    speed_mm_s: float = setting(8.0, unit="mm/s", above=0.0, maxval=1000.0, doc="the interpolator's feed")
+    settle_s: float = setting(0.3, unit="s", minval=0.0, maxval=600.0, doc="time held at the path's end")
+    q: float = setting(1e-3, minval=0.0, maxval=1e6, doc="weight of the contour error (0: decentralized)")
+    q_b: float = setting(0.1, above=0.0, maxval=1e6, doc="weight of the axis errors, Q_b = q_b I6")
+    r_b: float = setting(8.0, above=0.0, maxval=1e6, doc="weight of the inputs, R_b = r_b I2")
+    tau_x_s: float = setting(PAPER1["tau_x_s"], unit="s", above=0.0, maxval=10.0, doc="x axis time constant")
+    tau_y_s: float = setting(PAPER1["tau_y_s"], unit="s", above=0.0, maxval=10.0, doc="y axis time constant")
+    K_x: float = setting(PAPER1["K_x"], unit="mm/s/V", above=0.0, maxval=1e4, doc="x axis gain")
+    K_y: float = setting(PAPER1["K_y"], unit="mm/s/V", above=0.0, maxval=1e4, doc="y axis gain")
+    T: float = setting(1e-3, unit="s", above=0.0, maxval=1.0, doc="sample period (must be the rig's)")
+    grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
+    limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
+    predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
 
 
 class PathFollower(Controller):
@@ -97,7 +99,10 @@ class PathFollower(Controller):
         self.k0, self.saturated = k0, sat
 
 
+@controller
 class HierarchicalContour(PathFollower):
+    """Paper I: hierarchical optimal contour control (contour and axis errors weighed by q, q_b)"""
+
     name = "hierarchical"
     Settings = ContourSettings
     force_q_zero = False
@@ -203,6 +208,7 @@ class HierarchicalContour(PathFollower):
         return u
 
 
+@controller
 class DecentralizedContour(HierarchicalContour):
     """The baseline of Papers I-II: the same optimal controller with q = 0 (no axis coupling)."""
 

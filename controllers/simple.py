@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from gateway.protocol import RigInfo, Sample
+from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError
+from .registry import controller
 
 
 def axis_of(output: str) -> str:
@@ -30,17 +32,21 @@ class PlaybackSettings:
     (``amplitude_V``) or "zero", on the
     outputs in ``outputs`` (default all), for ``duration_s``. ``seed`` makes "steps" repeatable."""
 
-    file: str = ""
-    signal: str = "steps"
-    outputs: list = field(default_factory=list)
-    amplitude_V: float = 4.0
-    min_V: float = 1.0
-    hold_min_s: float = 0.05
-    hold_max_s: float = 0.15
-    frequency_hz: float = 1.0
-    duration_s: float = 2.0
-    seed: int = 1
-    repeat: bool = False
+    file: str = setting("", doc=".csv or .npy of volts (one column per output); empty: a generated signal")
+    signal: str = setting("steps", choices=("steps", "sine", "constant", "zero"))
+    outputs: list[str] = setting([], doc="the outputs it drives (default all)")
+    amplitude_V: float = setting(4.0, unit="V", minval=-10.0, maxval=10.0)
+    min_V: float = setting(1.0, unit="V", minval=0.0, maxval=10.0, doc="steps: the smallest step")
+    hold_min_s: float = setting(0.05, unit="s", above=0.0, maxval=600.0, doc="steps: shortest hold")
+    hold_max_s: float = setting(0.15, unit="s", above=0.0, maxval=600.0, doc="steps: longest hold")
+    frequency_hz: float = setting(1.0, unit="Hz", minval=0.0, maxval=500.0, doc="sine frequency")
+    duration_s: float = setting(2.0, unit="s", above=0.0, maxval=86400.0, doc="length of a generated signal")
+    seed: int = setting(1, minval=0, doc="steps: random seed")
+    repeat: bool = setting(False, doc="start again at the end instead of stopping")
+
+    def __post_init__(self):
+        if self.hold_max_s < self.hold_min_s:
+            raise SettingsError("hold_max_s", f"{self.hold_max_s} s is below hold_min_s = {self.hold_min_s} s")
 
 
 def generate(signal: str, n: int, T: float, s: PlaybackSettings, rng: random.Random) -> np.ndarray:
@@ -62,6 +68,7 @@ def generate(signal: str, n: int, T: float, s: PlaybackSettings, rng: random.Ran
     raise ControllerError(f"signal {signal!r} is not allowed; allowed: steps, sine, constant, zero")
 
 
+@controller
 class Playback(Controller):
     """Plays a voltage sequence open loop; ``done`` at its end unless ``repeat``."""
 
@@ -121,16 +128,19 @@ class PidSettings:
     gains ``kp`` (V/mm), ``ki`` (V/(mm s)), ``kd`` (V s/mm), output limit ``limit_V``; the
     integrator stops while the output saturates (anti-windup)."""
 
-    setpoints_mm: dict = field(default_factory=dict)
-    amplitude_mm: float = 0.0
-    frequency_hz: float = 0.5
-    kp: float = 60.0
-    ki: float = 600.0
-    kd: float = 0.5
-    limit_V: float = 10.0
+    setpoints_mm: dict = setting({}, unit="mm", doc="axis -> set point (default: hold where it starts)")
+    amplitude_mm: float = setting(0.0, unit="mm", minval=0.0, maxval=1000.0, doc="sine tracking amplitude")
+    frequency_hz: float = setting(0.5, unit="Hz", minval=0.0, maxval=500.0, doc="sine tracking frequency")
+    kp: float = setting(60.0, unit="V/mm", minval=0.0, maxval=1e5, doc="proportional gain")
+    ki: float = setting(600.0, unit="V/(mm s)", minval=0.0, maxval=1e7, doc="integral gain")
+    kd: float = setting(0.5, unit="V s/mm", minval=0.0, maxval=1e3, doc="derivative gain")
+    limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
 
 
+@controller
 class Pid(Controller):
+    """Per-axis PID on position with anti-windup (hold a set point or track a sine)"""
+
     name = "pid"
     Settings = PidSettings
 
@@ -180,15 +190,18 @@ class ForceHoldSettings:
     dash start (Deuser et al.'s HGTC uses it at start, stop and bubbles); ``input`` names the force
     signal (N), the one output is the ram's."""
 
-    target_N: float = 600.0
-    kp_V_per_N: float = 0.02
-    ram_mm_s: float = 0.0
-    gain_mm_s_per_V: float = 0.333
-    limit_V: float = 10.0
-    input: str = "force_N"
+    target_N: float = setting(600.0, unit="N", minval=0.0, maxval=1e5, doc="the force to build and hold")
+    kp_V_per_N: float = setting(0.02, unit="V/N", minval=0.0, maxval=10.0, doc="proportional gain on force")
+    ram_mm_s: float = setting(0.0, unit="mm/s", minval=-100.0, maxval=100.0, doc="feedforward extrusion speed")
+    gain_mm_s_per_V: float = setting(0.333, unit="mm/s/V", above=0.0, maxval=1000.0, doc="the ram drive's gain")
+    limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
+    input: str = setting("force_N", doc="the force signal")
 
 
+@controller
 class ForceHold(Controller):
+    """Builds the extrusion force to a target and holds it (P on force with a feedforward)"""
+
     name = "force"
     Settings = ForceHoldSettings
 
@@ -199,8 +212,6 @@ class ForceHold(Controller):
             raise ControllerError(f"input {s.input!r}: rig {rig.name} has no such signal; signals: {', '.join(rig.signal_names)}")
         if len(rig.output_names) != 1:
             raise ControllerError(f"force control drives one output (the ram); rig {rig.name} has {', '.join(rig.output_names)}")
-        if not (s.kp_V_per_N >= 0 and s.gain_mm_s_per_V > 0 and 0 < s.limit_V <= 10.0):
-            raise ControllerError("kp_V_per_N must be >= 0, gain_mm_s_per_V > 0, 0 < limit_V <= 10")
         self.u_ff = s.ram_mm_s / s.gain_mm_s_per_V
 
     def step(self, sample: Sample) -> list[float]:
@@ -209,4 +220,3 @@ class ForceHold(Controller):
         return [max(-s.limit_V, min(s.limit_V, u))]
 
 
-REGISTRY = {"playback": Playback, "pid": Pid, "force": ForceHold}

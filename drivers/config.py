@@ -10,6 +10,9 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from hilconf import settings as _settings
+from hilconf.settings import SettingsError
+
 from .errors import ConfigError
 
 _MISSING = object()
@@ -78,6 +81,18 @@ class Section:
 
     def get_any(self, name: str, default: Any = _MISSING) -> Any:
         return self._raw(name, default)
+
+    def load(self, cls: type, context: Any = None, skip: tuple[str, ...] = ()) -> Any:
+        """The whole table as the settings class ``cls`` (units and ranges declared in its fields,
+        :mod:`hilconf.settings`); ``skip``: keys read elsewhere (``kind``)."""
+        data = {k: v for k, v in self._data.items() if k not in skip}
+        self._used |= set(self._data)
+        try:
+            return _settings.load(cls, data, self.path, context)
+        except ConfigError:
+            raise
+        except SettingsError as exc:
+            raise ConfigError(exc.key, exc.reason) from None
 
     def finish(self) -> None:
         """Refuse keys that were not read: they are misspellings or belong elsewhere."""

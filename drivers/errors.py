@@ -6,20 +6,21 @@ them per driver and per reason, logs the first of each kind, and drops the frame
 """
 from __future__ import annotations
 
+from hilconf.settings import SettingsError
+
 
 class DriverError(Exception):
     """Base of every error raised by :mod:`drivers`."""
 
 
-class ConfigError(DriverError, ValueError):
+class ConfigError(DriverError, SettingsError):
     """A rig-description value is missing, unknown, of the wrong type, or out of its range.
 
     ``key`` is the dotted path of the offending value (``drivers.x.resolution_mm``).
     """
 
     def __init__(self, key: str, message: str):
-        self.key = key
-        super().__init__(f"{key}: {message}")
+        SettingsError.__init__(self, key, message)
 
 
 class SchemaError(DriverError):

@@ -27,6 +27,8 @@ from drivers.schema import Schema, load_schema
 from drivers.errors import ConfigError
 from drivers.transport import TransportConfig
 
+from hilconf import SettingsError, setting
+
 from .protocol import Endpoints, endpoints_from_table
 from .safety import SafetyConfig
 
@@ -63,35 +65,37 @@ class RigConfig:
 
 @dataclass(frozen=True)
 class GatewaySettings:
-    """``[gateway]``: endpoints and the clocks' budgets."""
+    """``[gateway]``: endpoints and the clocks' budgets (fractions of the sample period)."""
 
-    endpoints: Endpoints | None = None
-    lockstep_timeout_s: float = 1.0
-    measure_budget: float = 0.4
-    command_deadline: float = 0.85
-    wait_controller_s: float = 10.0
-    join_grace_s: float = 0.2
+    control: str | None = setting(None, doc="the controller's endpoint (default ipc in the temp directory)")
+    observe: str | None = setting(None, doc="the observers' endpoint")
+    status: str | None = setting(None, doc="the status endpoint")
+    tcp_port: int | None = setting(None, minval=1024, maxval=65533, doc="serve the three on TCP ports from this one")
+    lockstep_timeout_s: float = setting(1.0, unit="s", above=0.0, maxval=600.0,
+                                        doc="lockstep: the longest wait for a device answer or a command")
+    measure_budget: float = setting(0.4, unit="period", above=0.0, maxval=0.9,
+                                    doc="realtime: how long after SYNC the measurements are collected")
+    command_deadline: float = setting(0.85, unit="period", above=0.0, maxval=0.95,
+                                      doc="realtime: how long after SYNC a command is waited for")
+    wait_controller_s: float = setting(10.0, unit="s", minval=0.0, maxval=3600.0,
+                                       doc="lockstep: how long the first sample waits for a controller")
+    join_grace_s: float = setting(0.2, unit="s", minval=0.0, maxval=60.0,
+                                  doc="how long the device join waits for late nodes")
+    endpoints: Endpoints | None = field(default=None, init=False, compare=False)
 
-    @classmethod
-    def from_section(cls, sec: Section, rig_name: str) -> "GatewaySettings":
-        table = {k: sec.get_any(k) for k in ("control", "observe", "status", "tcp_port") if sec.has(k)}
+    def __post_init__(self):
+        if self.command_deadline <= self.measure_budget:
+            raise SettingsError("command_deadline", f"{self.command_deadline} must be later than measure_budget = {self.measure_budget}")
+
+    def check(self, rig_name: str, path: str) -> "GatewaySettings":
+        table = {k: getattr(self, k) for k in ("control", "observe", "status", "tcp_port") if getattr(self, k) is not None}
         try:
             eps = endpoints_from_table(rig_name, table)
         except ValueError as exc:
             key, _, msg = str(exc).partition(": ")
             raise ConfigError(key, msg) from None
-        out = cls(
-            endpoints=eps,
-            lockstep_timeout_s=sec.get_float("lockstep_timeout_s", 1.0, above=0.0, maxval=600.0),
-            measure_budget=sec.get_float("measure_budget", 0.4, above=0.0, maxval=0.9),
-            command_deadline=sec.get_float("command_deadline", 0.85, above=0.0, maxval=0.95),
-            wait_controller_s=sec.get_float("wait_controller_s", 10.0, minval=0.0, maxval=3600.0),
-            join_grace_s=sec.get_float("join_grace_s", 0.2, minval=0.0, maxval=60.0),
-        )
-        if out.command_deadline <= out.measure_budget:
-            raise ConfigError(sec.key("command_deadline"), f"{out.command_deadline} must be later than measure_budget = {out.measure_budget}")
-        sec.finish()
-        return out
+        object.__setattr__(self, "endpoints", eps)    # derived once, at load
+        return self
 
 
 def load_rig(name_or_path: str | Path, overrides: Sequence[str] = (), schema: Schema | None = None) -> RigConfig:
@@ -108,7 +112,7 @@ def parse_rig(data: dict, source: str = "<memory>", schema: Schema | None = None
     inputs = {s.name: s.kind for s in drivers.specs if s.kind != "dac"}
     outputs = tuple(s.name for s in drivers.specs if s.kind == "dac")
     safety = SafetyConfig.from_section(top.get_section("safety", {}), inputs, outputs)
-    gw = GatewaySettings.from_section(top.get_section("gateway", {}), h.name)
+    gw = top.get_section("gateway", {}).load(GatewaySettings, h.name)
     top.get_any("devices", None)  # device tables are read by virtual_hw (the virtual nodes)
     top.finish()
     return RigConfig(h.name, h.machine, h.description, h.sample_period_s, h.heartbeat_every, h.transport,

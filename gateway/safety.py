@@ -32,9 +32,10 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from drivers.config import Section
+from hilconf import load, setting
 from drivers.errors import ConfigError
 
 log = logging.getLogger("gateway.safety")
@@ -67,54 +68,52 @@ class RigIO:
 
 
 # ---------------------------------------------------------------------------------------- settings
-def _outputs(sec: Section, key: str, io: RigIO, default) -> tuple:
-    outs = sec.get_any(key, list(default))
-    if not isinstance(outs, list) or not outs or any(o not in io.outputs for o in outs):
-        raise ConfigError(sec.key(key), f"expected a non-empty list from {', '.join(io.outputs)}, got {outs!r}")
+# Each interlock's settings are declared once (unit, range, meaning) with hilconf.setting; the
+# loader checks types and ranges, ``check(io, path)`` checks names against the rig and fills the
+# defaults that depend on it (all outputs).
+def _need_outputs(key: str, outs: tuple, io: RigIO) -> tuple:
+    if not outs:
+        return tuple(io.outputs)
+    bad = [o for o in outs if o not in io.outputs]
+    if bad:
+        raise ConfigError(key, f"{bad[0]!r} is not an output of this rig; outputs: {', '.join(io.outputs)}")
     return tuple(outs)
 
 
-def _input(sec: Section, key: str, io: RigIO, kinds: tuple, required: bool = True) -> str | None:
-    if not required and not sec.has(key):
-        sec.get_any(key, None)
-        return None
-    n = sec.get_str(key)
-    if io.inputs.get(n) not in kinds:
+def _need_input(key: str, name: str, io: RigIO, kinds: tuple) -> None:
+    if io.inputs.get(name) not in kinds:
         have = ", ".join(f"{i} ({k})" for i, k in io.inputs.items())
-        raise ConfigError(sec.key(key), f"{n!r} is not a {'/'.join(kinds)} input of this rig; inputs: {have}")
-    return n
+        raise ConfigError(key, f"{name!r} is not a {'/'.join(kinds)} input of this rig; inputs: {have}")
+
+
+def _k(path: str, name: str) -> str:
+    return f"{path}.{name}" if path else name
 
 
 @dataclass(frozen=True)
 class WatchdogSettings:
-    """``samples``: consecutive samples without a valid command before every output goes safe."""
+    """No valid command for ``samples`` samples while a controller holds the slot: every output safe."""
 
-    samples: int = DEFAULT_WATCHDOG_SAMPLES
-
-    @classmethod
-    def from_section(cls, sec: Section, io: RigIO) -> "WatchdogSettings":
-        return cls(sec.get_int("samples", DEFAULT_WATCHDOG_SAMPLES, minval=1, maxval=100_000))
+    samples: int = setting(DEFAULT_WATCHDOG_SAMPLES, unit="samples", minval=1, maxval=100_000,
+                           doc="consecutive samples without a valid command before every output goes safe")
 
 
 @dataclass(frozen=True)
 class StaleInputsSettings:
-    """``feeds``: input -> the outputs it feeds; a silent input puts those outputs safe."""
+    """An input silent for its driver's ``stale_after_samples`` puts the outputs it feeds safe."""
 
-    feeds: dict = field(default_factory=dict)
+    feeds: dict = setting({}, doc="input driver -> [the outputs it feeds]")
 
-    @classmethod
-    def from_section(cls, sec: Section, io: RigIO) -> "StaleInputsSettings":
-        raw = sec.get_any("feeds", {})
-        if not isinstance(raw, dict):
-            raise ConfigError(sec.key("feeds"), "expected a table: input driver = [outputs it feeds]")
+    def check(self, io: RigIO, path: str) -> "StaleInputsSettings":
         feeds = {}
-        for name, outs in raw.items():
+        for name, outs in self.feeds.items():
+            key = f"{_k(path, 'feeds')}.{name}"
             if name not in io.inputs:
-                raise ConfigError(f"{sec.key('feeds')}.{name}", f"no input driver {name!r}; inputs: {', '.join(io.inputs)}")
-            if not isinstance(outs, list) or any(o not in io.outputs for o in outs):
-                raise ConfigError(f"{sec.key('feeds')}.{name}", f"expected a list of outputs from {', '.join(io.outputs)}, got {outs!r}")
+                raise ConfigError(key, f"no input driver {name!r}; inputs: {', '.join(io.inputs)}")
+            if not isinstance(outs, list) or not outs or any(o not in io.outputs for o in outs):
+                raise ConfigError(key, f"expected a list of outputs from {', '.join(io.outputs)}, got {outs!r}")
             feeds[name] = tuple(outs)
-        return cls(feeds)
+        return replace(self, feeds=feeds)
 
 
 @dataclass(frozen=True)
@@ -160,99 +159,109 @@ class StoppingModel:
 
 
 FORCE_COMPONENTS = ("x", "y", "z", "lateral", "magnitude")
+_STOP_KEYS = ("plunger_diameter_mm", "stop_tau_s", "stop_gain_mm_s_per_V", "min_air_layer_mm")
 
 
 @dataclass(frozen=True)
 class ForceLimitSettings:
-    """``input`` (a load cell, or a dynamometer with ``component``), ``max_N``, the ``outputs`` it
-    stops (default all); optionally a stopping model (``velocity_input`` and the ``stop_*`` keys)
-    and a retract (``retract_V`` until the force is below ``release_N``)."""
+    """A force input above ``max_N`` (or, with a stopping model, a force that stopping now would
+    reach above it) stops ``outputs``; optionally a retract (``retract_V`` until the force is
+    below ``release_N``). The stopping model needs ``velocity_input`` and the ``stop_*``,
+    ``plunger_diameter_mm`` and ``min_air_layer_mm`` keys."""
 
-    input: str
-    max_N: float
-    outputs: tuple
-    component: str = "x"
-    stopping: StoppingModel | None = None
-    retract_V: float = 0.0
-    release_N: float = 0.0
-    velocity_input: str | None = None
+    input: str = setting(doc="a load-cell or dynamometer input driver")
+    max_N: float = setting(unit="N", above=0.0, maxval=1e6, doc="the force the machine must not exceed")
+    component: str | None = setting(None, choices=FORCE_COMPONENTS,
+                                    doc="dynamometer only: which force (default lateral = hypot(x, y))")
+    outputs: tuple[str, ...] = setting((), doc="the outputs it stops (default all)")
+    velocity_input: str | None = setting(None, doc="encoder of the ram: enables the stopping model")
+    stop_tau_s: float | None = setting(None, unit="s", above=0.0, maxval=10.0, doc="the ram drive's time constant")
+    stop_gain_mm_s_per_V: float | None = setting(None, unit="mm/s/V", above=0.0, maxval=1000.0, doc="the ram drive's gain")
+    stop_delay_s: float = setting(0.001, unit="s", minval=0.0, maxval=1.0, doc="delay before the stop reaches the drive")
+    plunger_diameter_mm: float | None = setting(None, unit="mm", above=0.0, maxval=1000.0)
+    min_air_layer_mm: float | None = setting(None, unit="mm", above=0.0, maxval=100.0,
+                                             doc="the thinnest (stiffest) air layer the rig may hold")
+    air_p0_MPa: float = setting(P_ATM_MPA, unit="MPa", above=0.0, maxval=100.0, doc="the air layer's pressure at that thickness")
+    plunger_friction_N: float = setting(0.0, unit="N", minval=0.0, maxval=1e4)
+    retract_V: float = setting(0.0, unit="V", minval=-10.0, maxval=10.0, doc="safe action: this voltage until release_N")
+    release_N: float | None = setting(None, unit="N", minval=0.0, doc="the retract ends below this force")
 
-    @classmethod
-    def from_section(cls, sec: Section, io: RigIO) -> "ForceLimitSettings":
-        name = _input(sec, "input", io, ("load_cell", "dynamometer"))
-        component = "x"
-        if io.inputs[name] == "dynamometer":
-            component = sec.get_str("component", "lateral", choices=FORCE_COMPONENTS)
-        max_N = sec.get_float("max_N", above=0.0, maxval=1e6)
-        outs = _outputs(sec, "outputs", io, io.outputs)
-        vin = _input(sec, "velocity_input", io, ("encoder",), required=False)
-        stopping = None
-        if vin is not None:
-            d = sec.get_float("plunger_diameter_mm", above=0.0, maxval=1000.0)
-            stopping = StoppingModel(
-                tau_s=sec.get_float("stop_tau_s", above=0.0, maxval=10.0),
-                gain_mm_s_per_V=sec.get_float("stop_gain_mm_s_per_V", above=0.0, maxval=1000.0),
-                delay_s=sec.get_float("stop_delay_s", 0.001, minval=0.0, maxval=1.0),
-                plunger_area_mm2=math.pi * (d / 2.0) ** 2,
-                air_p0l0_MPa_mm=sec.get_float("air_p0_MPa", P_ATM_MPA, above=0.0, maxval=100.0)
-                * sec.get_float("min_air_layer_mm", above=0.0, maxval=100.0),
-                friction_N=sec.get_float("plunger_friction_N", 0.0, minval=0.0, maxval=1e4))
-        retract = sec.get_float("retract_V", 0.0, minval=-10.0, maxval=10.0)
-        release = sec.get_float("release_N", 0.0, minval=0.0, maxval=max_N)
-        if retract and not sec.has("release_N"):
-            raise ConfigError(sec.key("release_N"), "a retract_V needs the release_N below which the retract ends")
-        return cls(name, max_N, outs, component, stopping, retract, release, vin)
+    def check(self, io: RigIO, path: str) -> "ForceLimitSettings":
+        _need_input(_k(path, "input"), self.input, io, ("load_cell", "dynamometer"))
+        component = self.component
+        if io.inputs[self.input] == "dynamometer":
+            component = component or "lateral"
+        elif component is not None:
+            raise ConfigError(_k(path, "component"), f"{self.input!r} is a load cell: it has one force, no component")
+        if self.velocity_input is not None:
+            _need_input(_k(path, "velocity_input"), self.velocity_input, io, ("encoder",))
+            for key in _STOP_KEYS:
+                if getattr(self, key) is None:
+                    raise ConfigError(_k(path, key), "is required with a velocity_input (the stopping model)")
+        else:
+            given = [key for key in _STOP_KEYS if getattr(self, key) is not None]
+            if given:
+                raise ConfigError(_k(path, given[0]), "belongs to the stopping model, which needs a velocity_input")
+        if self.retract_V and self.release_N is None:
+            raise ConfigError(_k(path, "release_N"), "a retract_V needs the release_N below which the retract ends")
+        if self.release_N is not None and self.release_N > self.max_N:
+            raise ConfigError(_k(path, "release_N"), f"{self.release_N:g} N is above max_N {self.max_N:g} N")
+        return replace(self, component=component, outputs=_need_outputs(_k(path, "outputs"), self.outputs, io),
+                       release_N=self.release_N if self.release_N is not None else 0.0)
+
+    @property
+    def stopping(self) -> StoppingModel | None:
+        if self.velocity_input is None:
+            return None
+        return StoppingModel(tau_s=self.stop_tau_s, gain_mm_s_per_V=self.stop_gain_mm_s_per_V, delay_s=self.stop_delay_s,
+                             plunger_area_mm2=math.pi * (self.plunger_diameter_mm / 2.0) ** 2,
+                             air_p0l0_MPa_mm=self.air_p0_MPa * self.min_air_layer_mm, friction_N=self.plunger_friction_N)
 
 
 @dataclass(frozen=True)
 class SpeedLimitSettings:
-    """``inputs`` (encoders: their vector speed) or ``feed_input`` (a PMAC feed), ``max_mm_s``,
-    the ``outputs`` it stops (default all)."""
+    """The vector speed of encoder ``inputs``, or a PMAC ``feed_input``'s table feed, above
+    ``max_mm_s`` stops ``outputs``."""
 
-    max_mm_s: float
-    inputs: tuple = ()
-    feed_input: str | None = None
-    outputs: tuple = ()
+    max_mm_s: float = setting(unit="mm/s", above=0.0, maxval=1e4)
+    inputs: tuple[str, ...] = setting((), doc="encoder inputs whose vector speed is limited")
+    feed_input: str | None = setting(None, doc="a PMAC feed input")
+    outputs: tuple[str, ...] = setting((), doc="the outputs it stops (default all)")
 
-    @classmethod
-    def from_section(cls, sec: Section, io: RigIO) -> "SpeedLimitSettings":
-        speed = sec.get_any("inputs", [])
-        if not isinstance(speed, list) or any(io.inputs.get(s) != "encoder" for s in speed):
-            raise ConfigError(sec.key("inputs"), f"expected a list of encoder inputs, got {speed!r}")
-        feed = _input(sec, "feed_input", io, ("pmac_feed",), required=False)
-        if not speed and feed is None:
-            raise ConfigError(sec.key("inputs"), "a speed limit needs encoder inputs or a feed_input")
-        return cls(sec.get_float("max_mm_s", above=0.0, maxval=1e4), tuple(speed), feed,
-                   _outputs(sec, "outputs", io, io.outputs))
+    def check(self, io: RigIO, path: str) -> "SpeedLimitSettings":
+        for n in self.inputs:
+            _need_input(_k(path, "inputs"), n, io, ("encoder",))
+        if self.feed_input is not None:
+            _need_input(_k(path, "feed_input"), self.feed_input, io, ("pmac_feed",))
+        if not self.inputs and self.feed_input is None:
+            raise ConfigError(_k(path, "inputs"), "a speed limit needs encoder inputs or a feed_input")
+        return replace(self, outputs=_need_outputs(_k(path, "outputs"), self.outputs, io))
 
 
 @dataclass(frozen=True)
 class SoftLimitsSettings:
-    """``limits_mm``: encoder input -> [min_mm, max_mm]; ``axis_outputs``: input -> the outputs
-    that drive it (for the inward-only moves after a reset; default ``u_<input>``)."""
+    """Each encoder of ``limits_mm`` inside [min_mm, max_mm]; outside, everything stops, and after
+    a reset a command that drives it further out (through ``axis_outputs``) is refused."""
 
-    limits_mm: dict
-    axis_outputs: dict
+    limits_mm: dict = setting(unit="mm", doc="encoder input -> [min_mm, max_mm]")
+    axis_outputs: dict = setting({}, doc="encoder input -> [the outputs that drive it] (default u_<input>)")
 
-    @classmethod
-    def from_section(cls, sec: Section, io: RigIO) -> "SoftLimitsSettings":
-        raw = sec.get_any("limits_mm")
-        if not isinstance(raw, dict) or not raw:
-            raise ConfigError(sec.key("limits_mm"), f"expected a table: encoder input = [min_mm, max_mm], got {raw!r}")
+    def check(self, io: RigIO, path: str) -> "SoftLimitsSettings":
+        key = _k(path, "limits_mm")
+        if not self.limits_mm:
+            raise ConfigError(key, "expected a table: encoder input = [min_mm, max_mm]")
         limits = {}
-        for n, lim in raw.items():
+        for n, lim in self.limits_mm.items():
             if io.inputs.get(n) != "encoder":
-                raise ConfigError(f"{sec.key('limits_mm')}.{n}", f"{n!r} is not an encoder input of this rig")
-            if (not isinstance(lim, list) or len(lim) != 2 or not all(isinstance(v, (int, float)) for v in lim)
-                    or not lim[0] < lim[1]):
-                raise ConfigError(f"{sec.key('limits_mm')}.{n}", f"expected [min_mm, max_mm] with min < max, got {lim!r}")
+                raise ConfigError(f"{key}.{n}", f"{n!r} is not an encoder input of this rig")
+            if (not isinstance(lim, list) or len(lim) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                                      for v in lim) or not lim[0] < lim[1]):
+                raise ConfigError(f"{key}.{n}", f"expected [min_mm, max_mm] with min < max, got {lim!r}")
             limits[n] = (float(lim[0]), float(lim[1]))
-        raw_ax = sec.get_any("axis_outputs", {n: [f"u_{n}"] for n in limits if f"u_{n}" in io.outputs})
-        if not isinstance(raw_ax, dict) or any(n not in limits or not isinstance(o, list) or any(x not in io.outputs for x in o)
-                                                for n, o in raw_ax.items()):
-            raise ConfigError(sec.key("axis_outputs"), f"expected input = [outputs from {', '.join(io.outputs)}], got {raw_ax!r}")
-        return cls(limits, {n: tuple(o) for n, o in raw_ax.items()})
-
+        raw_ax = self.axis_outputs or {n: [f"u_{n}"] for n in limits if f"u_{n}" in io.outputs}
+        if any(n not in limits or not isinstance(o, list) or any(x not in io.outputs for x in o) for n, o in raw_ax.items()):
+            raise ConfigError(_k(path, "axis_outputs"), f"expected input = [outputs from {', '.join(io.outputs)}], got {raw_ax!r}")
+        return replace(self, limits_mm=limits, axis_outputs={n: tuple(o) for n, o in raw_ax.items()})
 
 # ---------------------------------------------------------------------------------------- interlocks
 class Interlock:
@@ -474,17 +483,16 @@ class SafetyConfig:
             else:
                 kind = name
             settings_cls, _ = INTERLOCKS[kind]
-            specs.append(InterlockSpec(name, kind, settings_cls.from_section(t, io)))
-            t.finish()
+            specs.append(InterlockSpec(name, kind, t.load(settings_cls, io, skip=("kind",))))
         sec.finish()
         kinds = [s.kind for s in specs]
         for once in ("watchdog", "stale_inputs"):
             if kinds.count(once) > 1:
                 raise ConfigError(sec.path, f"a rig has one {once} interlock, got {kinds.count(once)}")
         if "watchdog" not in kinds:
-            specs.insert(0, InterlockSpec("watchdog", "watchdog", WatchdogSettings()))
+            specs.insert(0, InterlockSpec("watchdog", "watchdog", load(WatchdogSettings, {}, "safety.watchdog", io)))
         if "stale_inputs" not in kinds:
-            specs.insert(1, InterlockSpec("stale_inputs", "stale_inputs", StaleInputsSettings()))
+            specs.insert(1, InterlockSpec("stale_inputs", "stale_inputs", load(StaleInputsSettings, {}, "safety.stale_inputs", io)))
         return cls(tuple(specs), tuple(res), slew)
 
     def of_kind(self, kind: str) -> list:

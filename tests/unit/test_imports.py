@@ -13,6 +13,8 @@ FORBIDDEN = {
     "virtual_hw": {"gateway", "controllers", "experiments"},
     "gateway": {"controllers", "virtual_hw", "experiments"},
     "experiments": {"virtual_hw"},
+    # the leaf package every side may import: settings with units and ranges, registries
+    "hilconf": {"drivers", "gateway", "controllers", "virtual_hw", "experiments"},
 }
 
 

@@ -1,0 +1,7 @@
+"""The leaf package every side may import: settings declared once with units and ranges
+(:mod:`hilconf.settings`) and name registries (:mod:`hilconf.registry`). It imports only the
+standard library (``tests/unit/test_imports.py`` checks it)."""
+from .registry import Registry, RegistryError
+from .settings import SettingsError, describe, help_text, load, parse_pairs, setting
+
+__all__ = ["Registry", "RegistryError", "SettingsError", "describe", "help_text", "load", "parse_pairs", "setting"]

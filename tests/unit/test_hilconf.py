@@ -1,0 +1,124 @@
+"""The one settings mechanism (units and ranges in field metadata) and the registries."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+
+from hilconf import Registry, RegistryError, SettingsError, describe, help_text, load, parse_pairs, setting
+
+
+@dataclass(frozen=True)
+class Demo:
+    """A demo."""
+
+    gain_V_per_mm: float = setting(2.0, unit="V/mm", minval=0.0, maxval=10.0, doc="a gain")
+    n: int = setting(3, minval=1)
+    mode: str = setting("a", choices=("a", "b"))
+    axes: tuple[str, ...] = setting(("x",), choices=("x", "y"))
+    limit_N: float | None = setting(None, unit="N", above=0.0)
+    table: dict = setting({})
+
+    def __post_init__(self):
+        if self.n > 5 and self.mode == "a":
+            raise SettingsError("n", "mode a allows at most 5")
+
+
+@dataclass(frozen=True)
+class Needs:
+    rate_hz: float = setting(unit="Hz", above=0.0)
+
+
+def test_load_converts_and_checks_each_field():
+    d = load(Demo, {"gain_V_per_mm": 3, "axes": ["x", "y"], "limit_N": 5}, "sec")
+    assert d.gain_V_per_mm == 3.0 and isinstance(d.gain_V_per_mm, float)
+    assert d.axes == ("x", "y") and d.limit_N == 5.0
+    assert Demo().table == {} and Demo().table is not Demo().table
+
+
+@pytest.mark.parametrize("data, key, text", [
+    ({"gain_V_per_mm": 11.0}, "sec.gain_V_per_mm", "11.0 V/mm is out of range (allowed >= 0 and <= 10)"),
+    ({"gain_V_per_mm": "2"}, "sec.gain_V_per_mm", "expected a number"),
+    ({"gain_V_per_mm": float("nan")}, "sec.gain_V_per_mm", "must be finite"),
+    ({"n": 1.5}, "sec.n", "expected an integer"),
+    ({"n": True}, "sec.n", "expected an integer"),
+    ({"mode": "c"}, "sec.mode", "allowed: a, b"),
+    ({"axes": ["z"]}, "sec.axes[0]", "allowed: x, y"),
+    ({"limit_N": 0.0}, "sec.limit_N", "allowed > 0"),
+    ({"gain": 1.0}, "sec.gain", "unknown key; allowed here: gain_V_per_mm"),
+    ({"n": 6}, "sec.n", "mode a allows at most 5"),
+])
+def test_bad_values_are_refused_with_key_and_what_is_allowed(data, key, text):
+    with pytest.raises(SettingsError) as e:
+        load(Demo, data, "sec")
+    assert e.value.key == key and text in str(e.value)
+
+
+def test_required_setting():
+    with pytest.raises(SettingsError, match="rate_hz: is required"):
+        load(Needs, {})
+    assert load(Needs, {"rate_hz": 2}).rate_hz == 2.0
+
+
+def test_parse_pairs_reads_toml_values_and_names_the_flag():
+    d = parse_pairs(Demo, ["gain_V_per_mm=4", "mode=b", "axes=['y']", "table={x = 1}"])
+    assert (d.gain_V_per_mm, d.mode, d.axes, d.table) == (4.0, "b", ("y",), {"x": 1})
+    with pytest.raises(SettingsError, match=r"--set gain_V_per_mm: -1.0 V/mm is out of range"):
+        parse_pairs(Demo, ["gain_V_per_mm=-1"])
+    with pytest.raises(SettingsError, match="not KEY=VALUE"):
+        parse_pairs(Demo, ["gain"])
+    with pytest.raises(SettingsError, match="unknown setting; allowed: axes, gain_V_per_mm"):
+        parse_pairs(Demo, ["gian=1"])
+
+
+def test_describe_states_units_and_ranges():
+    rows = {r["name"]: r for r in describe(Demo)}
+    assert rows["gain_V_per_mm"]["unit"] == "V/mm" and rows["gain_V_per_mm"]["range"] == ">= 0 and <= 10"
+    assert rows["mode"]["range"] == "one of a, b"
+    assert "[V/mm]; >= 0 and <= 10  a gain" in help_text(Demo)
+    assert describe(Needs)[0]["default"] == "(required)"
+
+
+def test_check_hook_completes_from_context():
+    @dataclass(frozen=True)
+    class WithRig:
+        outputs: tuple[str, ...] = setting(())
+
+        def check(self, rig_outputs, path):
+            if any(o not in rig_outputs for o in self.outputs):
+                raise SettingsError(f"{path}.outputs", f"allowed: {', '.join(rig_outputs)}")
+            return WithRig(self.outputs or tuple(rig_outputs))
+
+    assert load(WithRig, {}, "s", ("u_x", "u_y")).outputs == ("u_x", "u_y")
+    with pytest.raises(SettingsError, match="s.outputs: allowed: u_x"):
+        load(WithRig, {"outputs": ["u_z"]}, "s", ("u_x",))
+
+
+def test_registry():
+    r = Registry("widget")
+
+    @r.register("a")
+    class A:
+        """Makes a's."""
+
+    r.add("lazy", "json:dumps")
+    assert r.names() == ["a", "lazy"] and r.get("a") is A and r.help("a") == "Makes a's"
+    import json
+    assert r.get("lazy") is json.dumps
+    with pytest.raises(RegistryError, match="no widget 'b'; known: a, lazy"):
+        r.get("b")
+    with pytest.raises(RegistryError, match="registered twice"):
+        r.add("a", object())
+
+
+def test_every_controller_is_registered_and_its_settings_declared():
+    from controllers.registry import discover
+    reg = discover()
+    assert {"playback", "pid", "force", "hierarchical", "decentralized", "ccc"} <= set(reg.names())
+    for name in reg:
+        cls = reg.get(name)
+        assert cls.name == name
+        rows = describe(cls.Settings)
+        assert rows, name
+        # every number states its range where it is declared
+        assert all(r["range"] != "any" for r in rows if r["type"] in ("number", "integer")), name
