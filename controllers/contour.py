@@ -99,6 +99,26 @@ class PathFollower(Controller):
         self.k0, self.saturated = k0, sat
 
 
+#: the settings a gain table depends on (its artifact key), as ``hil build gains`` takes them
+TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid")
+
+
+def table_inputs(s: ContourSettings) -> tuple[AxisModel, AxisModel, Weights, int]:
+    return AxisModel(s.tau_x_s, s.K_x, s.T), AxisModel(s.tau_y_s, s.K_y, s.T), Weights(s.q, s.q_b, s.r_b), s.grid
+
+
+def needs_table(s: ContourSettings, q_zero: bool = False) -> bool:
+    """Whether a controller with these settings reads the gain table: q > 0 and a path with arcs or curves."""
+    return not q_zero and s.q > 0 and any(not isinstance(p, Line) for p in load_path(s.contour, s.size_mm, s.speed_mm_s).parts)
+
+
+def build_command(s: ContourSettings) -> str:
+    """``hil build gains --set ...`` for the table these settings need (non-default inputs only)."""
+    d = ContourSettings()
+    sets = " ".join(f"--set {k}={getattr(s, k)!r}" for k in TABLE_SETTINGS if getattr(s, k) != getattr(d, k))
+    return f"hil build gains {sets}".rstrip()
+
+
 @controller
 class HierarchicalContour(PathFollower):
     """Paper I: hierarchical optimal contour control (contour and axis errors weighed by q, q_b)"""
@@ -130,7 +150,12 @@ class HierarchicalContour(PathFollower):
                 self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
             else:
                 needs_table = True
-        self.table = GainTable.cached(self.mx, self.my, self.w, s.grid) if needs_table and self.q > 0 else None
+        self.table = None
+        if needs_table and self.q > 0:
+            self.table = GainTable.load(self.mx, self.my, self.w, s.grid)
+            if self.table is None:
+                raise ControllerError(f"no gain table for these settings in {GainTable.path_for(self.mx, self.my, self.w, s.grid).parent} "
+                                      f"(the path has arcs or curves); build it first: {build_command(s)}")
         if needs_table and self.q == 0:
             K0 = exact_gain(A, B, self.w, 0.0, 0.0)          # q = 0: the gain does not depend on C
             for i in range(len(self.path.parts)):

@@ -8,9 +8,11 @@ against the exact DARE gain is ~2e-4 for the most contour-weighted case (q = 0.1
 ~1e-7 for the least, at ~6 us per lookup; bilinear on the same grid reaches 2e-3, which is why it
 is bicubic.
 
-Tables are cached as ``.npz`` artifacts under ``$HIL_CACHE`` (default ``~/.cache/hil/gains``),
-named by a hash of everything they depend on (both axis models, T, q, q_b, r_b, the grid and
-this module's version), so a changed model or weight never reuses a stale table.
+Tables are artifacts built off line by ``hil build gains`` (:meth:`GainTable.cached`) and cached
+as ``.npz`` under ``$HIL_CACHE`` (default ``~/.cache/hil``, then ``gains/``), named by a hash of
+everything they depend on (both axis models, T, q, q_b, r_b, the grid and :data:`TABLE_VERSION`),
+so a changed model or weight never reuses a stale table. A controller only *loads* one
+(:meth:`GainTable.load`); a missing one is refused with the command that builds it.
 """
 from __future__ import annotations
 
@@ -69,21 +71,42 @@ class GainTable:
                 "x": [x.tau_s, x.K, x.T], "y": [y.tau_s, y.K, y.T], "version": TABLE_VERSION}
         return cls(tab, n, meta)
 
+    @staticmethod
+    def path_for(x: AxisModel, y: AxisModel, w: Weights, n: int = 61) -> Path:
+        return cache_dir() / f"gains-{_key(x, y, w, n)}.npz"
+
+    @classmethod
+    def load(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61) -> "GainTable | None":
+        """The cached table for exactly these inputs, or None (missing, damaged, or another version)."""
+        path = cls.path_for(x, y, w, n)
+        if not path.is_file():
+            return None
+        try:
+            z = np.load(path, allow_pickle=False)
+            t = cls(z["table"], int(z["n"]), json.loads(str(z["meta"])))
+        except (OSError, ValueError, KeyError):
+            return None
+        if t.meta.get("version") != TABLE_VERSION or t.table.shape != (n + 2, n + 2, 12):
+            return None
+        t.meta["path"] = str(path)
+        return t
+
     @classmethod
     def cached(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61, progress=None) -> "GainTable":
-        path = cache_dir() / f"gains-{_key(x, y, w, n)}.npz"
-        if path.is_file():
-            try:
-                z = np.load(path, allow_pickle=False)
-                return cls(z["table"], int(z["n"]), json.loads(str(z["meta"])))
-            except (OSError, ValueError, KeyError):
-                path.unlink(missing_ok=True)       # a damaged artifact is rebuilt, not trusted
+        """The cached table, built and stored first if it is missing or damaged (off line only)."""
+        t = cls.load(x, y, w, n)
+        if t is not None:
+            t.meta["cached"] = True
+            return t
+        path = cls.path_for(x, y, w, n)
+        path.unlink(missing_ok=True)               # a damaged artifact is rebuilt, not trusted
         t = cls.build(x, y, w, n, progress)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
         np.savez(tmp, table=t.table, n=n, meta=json.dumps(t.meta))
         os.replace(tmp, path)
         t.meta["path"] = str(path)
+        t.meta["cached"] = False
         return t
 
     def lookup(self, c_x: float, c_y: float) -> np.ndarray:

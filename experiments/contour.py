@@ -34,6 +34,8 @@ import numpy as np
 
 from controllers.trajectories import interpolate, load_path
 from gateway import launch
+
+from .registry import Experiment, experiment
 from gateway.records import load
 
 CORNER_WINDOW_S = 0.3
@@ -100,6 +102,9 @@ def run(spec: RunSpec) -> dict:
     ref = interpolate(path)
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
     check_path_fits(rig, ref)
+    if spec.controller == "hierarchical":             # the off-line artifact first, with progress
+        from .build import ensure_gains
+        ensure_gains(spec.controller_settings())
     tmp = None
     record = spec.record
     if record is None:
@@ -196,3 +201,51 @@ def metrics(record: str, path, ref) -> dict:
         "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(r["wall_s"][-1] - r["wall_s"][0])), 2),
         "record": record,
     }
+
+
+@experiment
+class RunContour(Experiment):
+    """One Paper I run: gateway, virtual CNC and controller as three processes; metrics from the record"""
+
+    verb, name = "run", "contour"
+
+    def add_arguments(self, r):
+        r.add_argument("--contour", default="diamond", help="diamond, freeform or a G-code file (default diamond)")
+        r.add_argument("--controller", default="hierarchical", choices=CONTROLLERS)
+        r.add_argument("--q", type=float, default=None, help="contour weight (default: case I, 1e-3; 0 for decentralized)")
+        r.add_argument("--qb", type=float, default=None, help="axial weight q_b (default 0.1)")
+        r.add_argument("--rb", type=float, default=8.0, help="control weight r_b (default 8, Paper I)")
+        r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
+        r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
+        r.add_argument("--rig", default="cnc-virtual")
+        r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+        r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        import json
+        q = args.q
+        if q is None:
+            q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)
+        qb = args.qb if args.qb is not None else (0.1 if args.controller != "ccc" else None)
+        m = run(RunSpec(args.contour, args.controller, q, qb, args.rb, args.speed, args.size, args.rig, args.mode,
+                        tuple(args.overrides), args.record))
+        if args.json:
+            print(json.dumps(m, indent=2, default=str))
+        else:
+            print_run(m)
+        if m["faults"]:       # exit 1: a fault latched during the run
+            print(f"hil run contour: faults latched during the run: {', '.join(m['faults'])}", file=sys.stderr)
+            return 1
+        return 0
+
+
+def print_run(m: dict) -> None:
+    t, s = m["max_transient_um"], m["steady_rms_um"]
+    print(f"{m['controller']} on {m['contour']} (q = {m['q']}, q_b = {m['q_b']}): {m['samples']} samples, "
+          f"{m['realtime_factor']}x real time, saturated {100 * m['saturated_fraction']:.1f} %, faults {m['faults'] or 'none'}")
+    print(f"  max transient  ex {t['ex']} um, ey {t['ey']} um, contour {t['contour']} um (estimate {t['contour_estimate']})")
+    for name, c in m["corners"].items():
+        print(f"  {name:8s} corner  ex {c['ex']} um, ey {c['ey']} um, contour {c['contour']} um (estimate {c['contour_estimate']})")
+    print(f"  steady RMS     ex {s['ex']} um, ey {s['ey']} um, contour {s['contour']} um")

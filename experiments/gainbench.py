@@ -8,6 +8,7 @@ from controllers.errorspace import AxisModel, Weights, bottom_level, exact_gain
 from controllers.gains import GainTable, accuracy
 
 from .contour import CASES, FREEFORM_CASES
+from .registry import Experiment, experiment
 
 
 def bench_gains(points: int = 300) -> dict:
@@ -37,3 +38,19 @@ def bench_gains(points: int = 300) -> dict:
     return {"max_rel_err": worst, "us_per_lookup": round(us_lookup, 2), "us_per_dare": round(us_dare, 1),
             "grid": t.n, "range": [-1.5, 1.5], "interpolation": "bicubic (Catmull-Rom)", "cases": per_case,
             "aim_max_rel_err": 1e-3, "aim_us_per_lookup": 10.0}
+
+
+@experiment
+class BenchGains(Experiment):
+    """The gain table against the exact DARE: accuracy and cost per lookup (JSON)"""
+
+    verb, name = "bench", "gains"
+
+    def add_arguments(self, p):
+        p.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        import json
+        res = bench_gains()
+        print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
+        return 0

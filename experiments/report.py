@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
+from .registry import Experiment, experiment
 
 ENCODER_UM = 0.1075
 
@@ -132,3 +133,55 @@ def write_report(results: dict, out: Path) -> list[Path]:
     md.write_text("\n".join(lines) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     return files + [md]
+
+
+def _progress(text: str) -> None:
+    import sys
+    print(text, file=sys.stderr, flush=True)
+
+
+@experiment
+class ReportContour(Experiment):
+    """Paper I's cases I-X and the baselines through the gateway, as figures"""
+
+    verb, name = "report", "contour"
+
+    def add_arguments(self, p):
+        p.add_argument("--out", default="out/report")
+        p.add_argument("--no-baselines", action="store_true")
+
+    def main(self, args) -> int:
+        out = Path(args.out)
+        res = run_cases(out, baselines=not args.no_baselines, progress=_progress)
+        for f in write_report(res, out):
+            print(f"wrote {f}")
+        return 0
+
+
+@experiment
+class DemoContour(Experiment):
+    """Cases I and V side by side (a first look at Paper I)"""
+
+    verb, name = "demo", "contour"
+
+    def add_arguments(self, p):
+        p.add_argument("--out", default="out/demo")
+
+    def main(self, args) -> int:
+        out = Path(args.out)
+        res = run_cases(out, cases=("I", "V"), baselines=False, progress=_progress)
+        a, b = res["I"], res["V"]
+        print(f"{'diamond, 8 mm/s, hierarchical':36s} {'case I (q/q_b=0.01)':>20s} {'case V (q/q_b=100)':>20s}")
+        rows = [("max transient e_x (um)", ("max_transient_um", "ex")), ("max transient e_y (um)", ("max_transient_um", "ey")),
+                ("max transient contour (um)", ("max_transient_um", "contour")),
+                ("right corner contour (um)", ("corners", "right", "contour")),
+                ("right corner estimate eq.26 (um)", ("corners", "right", "contour_estimate")),
+                ("steady RMS contour (um)", ("steady_rms_um", "contour")), ("saturated fraction", ("saturated_fraction",))]
+        for label, keys in rows:
+            va, vb = a, b
+            for kk in keys:
+                va, vb = va[kk], vb[kk]
+            print(f"{label:36s} {va:>20} {vb:>20}")
+        for f in write_report(res, out):
+            print(f"wrote {f}")
+        return 0

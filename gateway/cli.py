@@ -18,6 +18,7 @@
     hil bench loop|lockstep [--json]  realtime lateness; lockstep speed (three processes)
     hil run contour ...               a Paper I run: gateway, virtual CNC, controller; metrics
     hil report contour [--out DIR]    Paper I's cases I-X and the baselines as figures
+    hil build gains [--set k=v]       the hierarchical controller's gain table, a cached artifact
     hil bench gains [--json]          the gain table against the exact DARE
     hil demo contour                  cases I and V side by side
 
@@ -135,6 +136,7 @@ DELEGATED = (
     ("run", "experiments", "hil run contour ...: a Paper I run through the gateway"),
     ("report", "experiments", "hil report contour: Paper I's cases as figures"),
     ("demo", "experiments", "hil demo contour: cases I and V side by side"),
+    ("build", "experiments", "hil build gains [--set q=Q ...]: an off-line artifact (the gain table), cached"),
 )
 DELEGATED_BENCH = (
     ("plant", "virtual_hw", "us per period of each virtual plant"),

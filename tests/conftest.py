@@ -1,10 +1,16 @@
 import itertools
 import os
 import random
+import tempfile
 
 import pytest
 
 from drivers.schema import load_schema
+
+# Off-line artifacts (gain tables) go to a private cache for the whole run, never the user's
+# ~/.cache/hil; set here, at import, so every process a test starts inherits it.
+_CACHE = tempfile.TemporaryDirectory(prefix="hil-test-cache-")
+os.environ["HIL_CACHE"] = _CACHE.name
 
 _ports = itertools.count(random.Random(os.getpid()).randint(20000, 40000))
 

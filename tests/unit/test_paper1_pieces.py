@@ -1,5 +1,6 @@
 """Paper I's pieces off line: the error-space model, the gains, the paths, the G-code reader."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,3 +117,38 @@ def test_malformed_gcode_is_refused_with_its_line_number(text, line, words):
     with pytest.raises(PathError) as e:
         gcode(text)
     assert str(e.value).startswith(f"line {line}:") and words in str(e.value)
+
+
+def test_the_controller_loads_the_artifact_and_never_builds_it(tmp_path, monkeypatch):
+    """A curved path needs the gain table: missing, the controller refuses with the command that
+    builds it; ``hil build gains`` builds it once (keyed by its inputs); then the controller loads it."""
+    import json
+    import subprocess
+    import sys
+
+    from controllers.base import ControllerError, parse_settings
+    from controllers.contour import ContourSettings, HierarchicalContour
+
+    monkeypatch.setenv("HIL_CACHE", str(tmp_path))
+    sets = ["contour=\"freeform\"", "q=0.1", "q_b=0.001", "grid=21"]
+    s = parse_settings(ContourSettings, sets)
+    with pytest.raises(ControllerError, match=r"build it first: hil build gains --set q=0.1 --set q_b=0.001 --set grid=21"):
+        HierarchicalContour(s)
+    assert not (tmp_path / "gains").exists()          # the constructor built nothing
+    cmd = [sys.executable, "-m", "experiments", "build", "gains", "--set", "q=0.1", "--set", "q_b=0.001",
+           "--set", "grid=21", "--json"]
+    first = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+    again = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+    assert (first["cached"], again["cached"]) == (False, True) and first["path"] == again["path"]
+    assert first["version"] == 1 and first["grid"] == 21
+    c = HierarchicalContour(s)
+    assert c.table is not None and c.table.meta["path"] == first["path"]
+    # another weight is another artifact; a damaged one is not trusted
+    with pytest.raises(ControllerError, match="no gain table"):
+        HierarchicalContour(parse_settings(ContourSettings, [*sets[:2], "q_b=0.01", "grid=21"]))
+    Path(first["path"]).write_bytes(b"not a table")
+    with pytest.raises(ControllerError, match="no gain table"):
+        HierarchicalContour(s)
+    bad = subprocess.run([sys.executable, "-m", "experiments", "build", "gains", "--set", "contour=x"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "depends only on q, q_b" in bad.stderr

@@ -1,0 +1,82 @@
+"""``hil build gains``: the hierarchical controller's gain table, built off line as a cached artifact.
+
+The artifact is keyed by everything it depends on (the axis models, T, q, q_b, r_b, the grid and
+the table's version: :mod:`controllers.gains`) and lives under ``$HIL_CACHE`` (default
+``~/.cache/hil``). ``hil control hierarchical`` only loads it, and refuses a path with arcs or
+curves whose table is missing, naming this command; ``hil run contour`` builds it first. Progress
+goes to stderr (tqdm); the result is one JSON object (``--json``) or one line.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from .registry import Experiment, experiment
+
+
+def ensure_gains(settings: list[str] | object, progress: bool = True) -> dict:
+    """Build (or find) the gain table for hierarchical-controller settings (``--set`` pairs or a
+    ``ContourSettings``); what was done, as a dict."""
+    from controllers.base import parse_settings
+    from controllers.contour import ContourSettings, table_inputs
+    from controllers.gains import GainTable
+
+    s = settings if isinstance(settings, ContourSettings) else parse_settings(ContourSettings, list(settings))
+    if s.q <= 0:
+        return {"needed": False, "why": "q = 0: the gain does not depend on the contour direction"}
+    x, y, w, n = table_inputs(s)
+    bar = None
+    if GainTable.load(x, y, w, n) is None and progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n + 2, desc=f"gain table q={s.q:g} q_b={s.q_b:g} ({n + 2}x{n + 2} DAREs)", unit="row",
+                   file=sys.stderr, leave=False)
+
+    def step(i, total):
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        t = GainTable.cached(x, y, w, n, progress=step)
+    finally:
+        if bar is not None:
+            bar.close()
+    return {"needed": True, "path": t.meta["path"], "cached": t.meta["cached"], "grid": t.n,
+            "build_s": t.meta.get("build_s"), "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "version": t.meta["version"]}
+
+
+@experiment
+class BuildGains(Experiment):
+    """The hierarchical controller's gain table for the given settings, as a cached artifact"""
+
+    verb, name = "build", "gains"
+
+    def add_arguments(self, p):
+        p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                       help="hierarchical-controller settings the table depends on: q, q_b, r_b, tau_x_s, tau_y_s, "
+                            "K_x, K_y, T, grid (hil control hierarchical --help lists them)")
+        p.add_argument("--paper1", action="store_true", help="the tables of Paper I's cases VI-X (the freeform)")
+        p.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        from controllers.contour import TABLE_SETTINGS
+        bad = [kv for kv in args.settings if kv.partition("=")[0].strip() not in TABLE_SETTINGS]
+        if bad:
+            print(f"hil build gains: error: --set {bad[0]}: the table depends only on {', '.join(TABLE_SETTINGS)}",
+                  file=sys.stderr)
+            return 2
+        sets = [args.settings]
+        if args.paper1:
+            from .contour import CASES, FREEFORM_CASES
+            sets = [[*args.settings, f"q={CASES[c][0]}", f"q_b={CASES[c][1]}"] for c in FREEFORM_CASES]
+        out = [ensure_gains(s) for s in sets]
+        for r in out:
+            if args.json:
+                continue
+            if not r["needed"]:
+                print(f"no table needed: {r['why']}")
+            else:
+                how = "found" if r["cached"] else f"built in {r['build_s']} s:"
+                print(f"{how} {r['path']} (q={r['q']:g}, q_b={r['q_b']:g}, r_b={r['r_b']:g}, grid {r['grid']})")
+        if args.json:
+            print(json.dumps(out if args.paper1 else out[0], indent=2))
+        return 0
