@@ -22,7 +22,7 @@ from .transport import TransportConfig
 #: The built-in rigs ship in the gateway package (``gateway/rigs/*.toml``); located by path so that
 #: drivers and virtual_hw can read them without importing the gateway.
 BUILTIN_RIGS_DIR = Path(__file__).resolve().parent.parent / "gateway" / "rigs"
-MACHINES = ("cnc", "fef")
+from .machines import MACHINES  # noqa: E402 - the registry of machine kinds
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ def parse_header(top: Section, source: str) -> RigHeader:
     """Read ``[rig]`` and ``[transport]`` from the top-level section (marks them used)."""
     rig = top.get_section("rig")
     name = rig.get_str("name")
-    machine = rig.get_str("machine", choices=MACHINES)
+    machine = rig.get_str("machine", choices=tuple(MACHINES.names()))
     description = rig.get_str("description", "")
     period = rig.get_float("sample_period_s", 1e-3, minval=1e-4, maxval=0.1)
     heartbeat = rig.get_int("heartbeat_every_samples", 10, minval=1, maxval=10_000)

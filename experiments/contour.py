@@ -81,11 +81,11 @@ class RunSpec:
 def check_path_fits(rig, ref) -> None:
     """Refuse a path that leaves the rig's soft limits, or a rig without the two axes, before
     anything moves (the run would only trip soft_limit)."""
-    names = {s.name: s for s in rig.drivers.specs}
-    for axis in ("x", "y"):
-        if axis not in names or names[axis].kind != "encoder" or f"u_{axis}" not in names:
-            raise ValueError(f"rig {rig.name} has no {axis} axis (an encoder {axis!r} and a DAC 'u_{axis}'): "
-                             f"a contour run needs the CNC's two axes")
+    from drivers.machines import need
+    try:
+        need("cnc", {s.name: s.kind for s in rig.drivers.specs}, "a contour run")
+    except ValueError as exc:
+        raise ValueError(f"rig {rig.name} ({rig.machine}): {exc}") from None
     for lim in rig.safety.of_kind("soft_limits"):
         for axis, pos in (("x", ref.x), ("y", ref.y)):
             if axis in lim.limits_mm:

@@ -339,12 +339,13 @@ def _cmd_identify(args) -> int:
     from gateway import launch
     from gateway.identify import identify_record
 
+    from drivers.machines import need
+
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
-    kinds = {s.name: s.kind for s in rig.drivers.specs}
-    missing = [a for a in ("x", "y") if kinds.get(a) != "encoder" or kinds.get(f"u_{a}") != "dac"]
-    if missing:      # refused before anything moves
-        print(f"hil: error: rig {rig.name} ({rig.machine}) has no CNC axis {', '.join(missing)} (an encoder and a DAC "
-              f"u_{missing[0]}); hil identify cnc drives the two feed axes", file=sys.stderr)
+    try:             # refused before anything moves
+        need("cnc", {s.name: s.kind for s in rig.drivers.specs}, "hil identify cnc (it drives the two feed axes)")
+    except ValueError as exc:
+        print(f"hil: error: rig {rig.name} ({rig.machine}): {exc}", file=sys.stderr)
         return 2
     if not args.duration > 0:
         print(f"hil: error: --duration {args.duration}: must be > 0 s", file=sys.stderr)

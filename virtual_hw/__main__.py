@@ -23,8 +23,9 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil virtual", description="Virtual device nodes answering on a rig's bus.")
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for m in ("cnc", "fef"):
-        p = sub.add_parser(m, help=f"serve the virtual {m.upper()} on the rig's bus")
+    from .config import VIRTUAL      # the loaders register themselves there
+    for m in VIRTUAL.names():
+        p = sub.add_parser(m, help=f"serve {VIRTUAL.help(m)} on the rig's bus")
         p.add_argument("--rig", default=f"{m}-virtual", help=f"rig name or .toml path (default {m}-virtual)")
         p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
         p.add_argument("--duration", type=float, default=None, help="stop after S seconds")

@@ -21,9 +21,12 @@ from drivers.errors import ConfigError
 from drivers.rigfile import RigHeader, parse_header, read_rig_data
 from drivers.schema import Schema, load_schema
 
+from drivers.machines import MACHINES
+
 from .cnc import CncParams, VirtualCnc
 from .extruder import ExtruderParams
 from .fef import FefScales, VirtualFef
+from .machines import VIRTUAL, virtual_machine
 from .node import FaultInjection
 from .pmac import DashProgram
 
@@ -75,19 +78,30 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
     top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway
     top.get_any("safety", None)
     top.finish()
-    if h.machine == "cnc":
-        ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
-        ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
-        cnc = CncParams.from_section(dev.get_section("cnc", {}), dev.get_section("milling", {}),
-                                     ex.resolution_mm, ey.resolution_mm)
-        dev.finish()
-        return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
+    if h.machine not in VIRTUAL:
+        raise ConfigError("rig.machine", f"{h.machine!r} ({MACHINES.help(h.machine)}) has no virtual twin; "
+                                         f"virtual machines: {', '.join(VIRTUAL.names())}")
+    cfg = VIRTUAL.get(h.machine)(h, drivers, dev, faults)
+    dev.finish()
+    return cfg
+
+
+@virtual_machine("cnc", "the two-axis table-top CNC (+ micro end milling and its dynamometer)")
+def _cnc(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjection) -> VirtualRigConfig:
+    ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
+    ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
+    cnc = CncParams.from_section(dev.get_section("cnc", {}), dev.get_section("milling", {}),
+                                 ex.resolution_mm, ey.resolution_mm)
+    return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
+
+
+@virtual_machine("fef", "the FEF ram extruder (ram, paste, air bubbles, load cell, PMAC)")
+def _fef(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjection) -> VirtualRigConfig:
     ram = _driver(drivers, "encoder", "RAM_ENCODER", "ram_counts")
     lc = _driver(drivers, "load_cell", "LOAD_CELL")
     pm = _driver(drivers, "pmac_feed", "PMAC_FEED")
     fef = ExtruderParams.from_section(dev.get_section("fef", {}))
     prog = DashProgram.from_section(dev.get_section("pmac", {}))
-    dev.finish()
     scales = FefScales(ram.resolution_mm, lc.gain_N_per_count, lc.offset_counts, pm.feed_mm_s_per_count,
                        pm.ram_ref_mm_s_per_count)
     return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults)

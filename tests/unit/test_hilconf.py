@@ -122,3 +122,20 @@ def test_every_controller_is_registered_and_its_settings_declared():
         assert rows, name
         # every number states its range where it is declared
         assert all(r["range"] != "any" for r in rows if r["type"] in ("number", "integer")), name
+
+
+def test_machines_registry_checks_rigs_and_virtual_twins():
+    from drivers.errors import ConfigError
+    from drivers.machines import MACHINES, need
+    from gateway.config import load_rig
+    from virtual_hw.machines import VIRTUAL
+    import virtual_hw.config  # noqa: F401 - registers the twins
+
+    assert MACHINES.names() == ["cnc", "fef"] and VIRTUAL.names() == ["cnc", "fef"]
+    fef = load_rig("fef-virtual")
+    kinds = {s.name: s.kind for s in fef.drivers.specs}
+    need("fef", kinds, "x")
+    with pytest.raises(ValueError, match=r"needs a cnc rig \(two-axis table-top CNC\); this rig lacks x \(encoder\)"):
+        need("cnc", kinds, "a contour run")
+    with pytest.raises(ConfigError, match="rig.machine: 'lathe' is not allowed; allowed: cnc, fef"):
+        load_rig("cnc-virtual", ["rig.machine=\"lathe\""])
