@@ -1,4 +1,9 @@
-"""The two sample clocks.
+"""The two sample clocks, and what each makes of a sample's waits.
+
+The sample loop (:mod:`gateway.service`) is the same in both modes; where they differ (when a
+slot starts, how long the measurements and the command are waited for, and whether late answers
+are taken after the DAC frames) is one of two objects with the same four methods:
+:class:`LockstepSampleClock` and :class:`RealtimeSampleClock`.
 
 ``RealtimeClock``: slot k starts at ``t0 + k T`` on the monotonic clock. ``wait(k)`` sleeps to just
 before the slot (``spin_s`` early) and spins the rest. If the loop is already more than half a period
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 
 class RealtimeClock:
@@ -48,6 +54,114 @@ class RealtimeClock:
             now = time.monotonic_ns()
             if now >= target:
                 return k, now - target, skipped
+
+
+class LockstepSampleClock:
+    """Lockstep: no wall time. A sample waits (bounded by ``lockstep_timeout_s``) for the frame of
+    every live input and every heartbeat due from a declared node (first ones included), then
+    for the command of a connected controller. Deterministic: the same rig, controller and
+    seed give the same record."""
+
+    mode = "lockstep"
+
+    def __init__(self, bus, dispatcher, nodes, link, timeout_s: float, stopped: Callable[[], bool]):
+        self.bus, self.disp, self.nodes, self.link = bus, dispatcher, nodes, link
+        self.timeout_s = timeout_s
+        self.stopped = stopped
+        self.skipped = 0
+
+    def start(self) -> None:
+        pass
+
+    def next_slot(self, k: int) -> tuple[int, int, int]:
+        """(k, lateness ns, slots skipped): lockstep never skips."""
+        return k, 0, 0
+
+    def collect(self, k: int, live: list, before: list) -> None:
+        bus, disp = self.bus, self.disp
+        t_end = time.monotonic() + self.timeout_s
+        # the heartbeats due this sample too (a node sends its NODE_STATUS after its measurements):
+        # waited for, so none straggles into the next sample
+        due = self.nodes.due(k)
+        while any(d.frames <= b for d, b in zip(live, before)) or any(s.last_k != k for s in due):
+            f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
+            if f is not None:
+                disp.dispatch(f, k)
+            elif time.monotonic() >= t_end:
+                break
+        disp.poll(bus, k)
+
+    def await_command(self, k: int) -> None:
+        link = self.link
+        if not link.controlled:
+            link.service(0.0, k)
+            return
+        t_end = time.monotonic() + self.timeout_s
+        while link.command is None and not self.stopped():
+            left = t_end - time.monotonic()
+            if left <= 0:
+                break
+            link.service(max(0.001, left), k)
+
+    def after_apply(self, k: int) -> None:
+        pass
+
+
+class RealtimeSampleClock:
+    """Realtime: slot k at ``t0 + k T`` (:class:`RealtimeClock`); measurements until
+    ``measure_budget`` of the period (or every live input answered), the command until
+    ``command_deadline`` (else the previous one holds and the miss is counted); answers that came
+    after the window are taken after the DAC frames, off the next slot's critical path."""
+
+    mode = "realtime"
+
+    def __init__(self, period_s: float, bus, dispatcher, link, measure_budget: float, command_deadline: float):
+        self.clock = RealtimeClock(period_s)
+        self.bus, self.disp, self.link = bus, dispatcher, link
+        T_ns = self.clock.T_ns
+        self.measure_ns = round(measure_budget * T_ns)
+        self.command_ns = round(command_deadline * T_ns)
+        self._slot_ns = 0
+
+    @property
+    def skipped(self) -> int:
+        return self.clock.skipped
+
+    def start(self) -> None:
+        self.clock.start()
+
+    def next_slot(self, k: int) -> tuple[int, int, int]:
+        k, late_ns, skipped = self.clock.wait(k)
+        self._slot_ns = self.clock.slot_start_ns(k)
+        return k, late_ns, skipped
+
+    def collect(self, k: int, live: list, before: list) -> None:
+        bus, disp = self.bus, self.disp
+        until = self._slot_ns + self.measure_ns
+        while True:
+            left = until - time.monotonic_ns()
+            if left <= 0:
+                break
+            f = bus.recv(left / 1e9)
+            if f is None:
+                break
+            disp.dispatch(f, k)
+            if live and all(d.frames > b for d, b in zip(live, before)):
+                break
+
+    def await_command(self, k: int) -> None:
+        link = self.link
+        until = self._slot_ns + self.command_ns
+        while link.command is None:
+            left = until - time.monotonic_ns()
+            if left <= 0:
+                break
+            link.service(left / 1e9, k)
+
+    def after_apply(self, k: int) -> None:
+        # answers that came late (after the measurement window) belong to this sample: take them
+        # now, so none passes for the next SYNC's answer (lockstep waits for every answer)
+        self.disp.poll(self.bus, k)
 
 
 def set_timer_slack_ns(ns: int = 1) -> bool:

@@ -1,28 +1,32 @@
 """The gateway service: the sample loop between the device nodes and one controller.
 
-One sample k (DESIGN.md), in :meth:`GatewayService._sample`:
+One sample k (DESIGN.md), :meth:`GatewayService._sample`, reads as its steps:
 
-1. ``SYNC(k)`` on the device transport;
-2. the device nodes answer; the drivers decode (lockstep: wait until every live input has its
-   frame of sample k; realtime: until ``measure_budget`` of the period has passed);
-3. ``Sample(k, t, values)`` to the controller (and to observers);
-4. ``Command(k, values)`` back (lockstep: waited for; realtime: until ``command_deadline``, else the
-   previous command holds and the miss is counted);
-5. the safety supervisor decides what is applied;
-6. the DAC frames go out; the nodes hold them for the next period;
-7. one row to the record.
+    sync -> collect -> publish -> await command -> safety -> apply -> record
 
-Nothing on this path allocates more than a few small lists, logs per sample, or imports anything.
+1. ``SYNC(k)`` on the device transport (:meth:`_sync`);
+2. the device nodes answer and the drivers decode (:meth:`_collect`; how long is waited is the
+   clock's: lockstep until every live input and due heartbeat is in, realtime until
+   ``measure_budget`` of the period);
+3. ``Sample(k, t, values)`` to the controller (:meth:`_publish`, through :mod:`gateway.link`);
+4. ``Command(k, values)`` back (the clock's ``await_command``: lockstep waits for it; realtime
+   until ``command_deadline``, else the previous command holds and the miss is counted);
+5. the safety supervisor decides what is applied (:meth:`_safety`);
+6. the DAC frames go out (:meth:`_apply`); the nodes hold them for the next period;
+7. one row to the record, the observers and status (:meth:`_record`).
+
+The realtime/lockstep differences are in two clock objects (:mod:`gateway.clock`), the
+controller's socket and protocol in :class:`gateway.link.ControllerLink`. Nothing on this path
+allocates more than a few small lists, logs per sample, or imports anything.
 """
 from __future__ import annotations
 
 import gc
 import logging
-from collections import deque
 import math
-import select
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import zmq
@@ -32,43 +36,21 @@ from drivers.schema import load_schema
 from drivers.transport import open_transport
 
 from . import __version__
-from .clock import RealtimeClock, realtime_setup
+from .clock import LockstepSampleClock, RealtimeSampleClock, realtime_setup
 from .config import RigConfig
-from .protocol import OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
 from .instance import InstanceLock
-from .safety import FAULT_KINDS, SafetySupervisor
+from .link import ControllerLink, bounded_socket, brief
+from .protocol import OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
+from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
 MODES = ("realtime", "lockstep")
-#: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
-#: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
-MAX_MESSAGE_BYTES = 16 * 1024
-
-
-def _brief(value, limit: int = 80) -> str:
-    """``repr`` cut to ``limit`` characters: an error reply never echoes a payload."""
-    r = repr(value)
-    return r if len(r) <= limit else r[:limit] + f"... ({len(r)} characters)"
-
-
-@dataclass
-class ControllerSlot:
-    identity: bytes
-    name: str
-    outputs: tuple[str, ...]
-    since_k: int
-    lost: bool = False          # the watchdog tripped on it: a new controller may take over
-    commands: int = 0
-    refused: int = 0
-
-
 @dataclass
 class LoopStats:
     samples: int = 0
     skipped: int = 0
     missed_commands: int = 0
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
-    refused_messages: int = 0
     bus_errors: int = 0
     # the last 10 000 of each (a gateway runs for hours: a list would grow ~100 MB an hour)
     late_ns: deque = field(default_factory=lambda: deque(maxlen=10_000))
@@ -109,19 +91,16 @@ class GatewayService:
         self.rt = (rt_priority, cpu)
         self.wait_controller_s = self.settings.wait_controller_s if wait_controller_s is None else wait_controller_s
         self._ctx = context or zmq.Context.instance()
-        self.slot: ControllerSlot | None = None
+        self.link: ControllerLink | None = None
+        self.clock = None
         self.stats = LoopStats()
         self.k = 0
         self.recorder = None
         self._stop = False
         self._started = time.monotonic()
-        self._cmd: list | None = None
-        self._cmd_ns = 0
-        self._pub_ns = 0
         self._outputs_index = {n: i for i, n in enumerate(self.outputs)}
         # what the DACs held over the previous period (they start at their safe values)
         self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
-        self._live: list = []
         self._recent: list = []
         self._observers = 0
         self._out_of_step = 0
@@ -139,17 +118,12 @@ class GatewayService:
         except Exception:
             self.lock.release()
             raise
-        self.ctl = self._ctx.socket(zmq.ROUTER)
-        self.obs = self._ctx.socket(zmq.XPUB)      # XPUB: it sees observers (un)subscribe
-        self.stat = self._ctx.socket(zmq.REP)
-        for s in (self.ctl, self.obs, self.stat):
-            s.setsockopt(zmq.LINGER, 0)
-            # a message larger than any legal one drops its sender's connection in ZeroMQ's I/O
-            # thread, unread: it costs the loop nothing and reaches no handler
-            s.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
-        self.ctl.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k)
+        # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
+        self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
+        self.stat = bounded_socket(self._ctx, zmq.REP)
         try:
-            self.ctl.bind(eps.control)
+            self.link.bind(eps.control)
             self.obs.bind(eps.observe)
             self.stat.bind(eps.status)
         except zmq.ZMQError as exc:
@@ -165,10 +139,18 @@ class GatewayService:
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
                                                     "mode": self.mode, "schema_version": self.schema.version,
                                                     "sample_period_s": self.T, "rig_name": self.rig.name})
-        self._ctl_fd = self.ctl.getsockopt(zmq.FD)
+        st = self.settings
+        if self.mode == "realtime":
+            self.clock = RealtimeSampleClock(self.T, self.bus, self.ds.dispatcher, self.link,
+                                             st.measure_budget, st.command_deadline)
+        else:
+            self.clock = LockstepSampleClock(self.bus, self.ds.dispatcher, self.ds.nodes, self.link,
+                                             st.lockstep_timeout_s, lambda: self._stop)
 
     def _close_sockets(self) -> None:
-        for name in ("ctl", "obs", "stat"):
+        if self.link is not None:
+            self.link.close()
+        for name in ("obs", "stat"):
             s = getattr(self, name, None)
             if s is not None:
                 s.close(0)
@@ -195,9 +177,10 @@ class GatewayService:
         try:
             if self.mode == "realtime":
                 self.rt_got = realtime_setup(*self.rt)
-                self._run_realtime()
             else:
-                self._run_lockstep()
+                self._wait_for_controller()
+            self._join_devices()
+            self._loop()
         finally:
             self._shutdown()
             for sig, h in handlers.items():
@@ -225,15 +208,27 @@ class GatewayService:
     def _done(self) -> bool:
         return self._stop or (self.max_samples is not None and self.k >= self.max_samples)
 
-    def _run_lockstep(self) -> None:
-        # wait for a controller (the run is deterministic only with one from sample 0)
+    def _wait_for_controller(self) -> None:
+        """Lockstep: wait for a controller first (the run is deterministic only with one from sample 0)."""
         deadline = time.monotonic() + self.wait_controller_s
-        while self.slot is None and time.monotonic() < deadline and not self._stop:
-            self._service_sockets(wait_ms=20)
-        self._join_devices()
+        while self.link.slot is None and time.monotonic() < deadline and not self._stop:
+            self.link.service(0.02)
+
+    def _loop(self) -> None:
+        clock = self.clock
+        clock.start()
+        k = 0
         while not self._done():
-            self._sample(self.k, None, 0, 0)
-            self.k += 1
+            k, late_ns, skipped = clock.next_slot(k)
+            if skipped:
+                self.stats.skipped += skipped
+                self.safety.event(k, "overrun", f"{skipped} sample slot(s) skipped: the loop was late by more than T/2")
+            self.k = k
+            if self.max_samples is not None and k >= self.max_samples:
+                break
+            self._sample(k, late_ns, skipped)
+            k += 1
+        self.k = k
 
     def _join_devices(self) -> None:
         """Send SYNC(0) (again every 100 ms while nobody answers), give the other devices
@@ -265,7 +260,7 @@ class GatewayService:
             if f is not None:
                 self.ds.dispatcher.dispatch(f, 0)
                 quiet_until = time.monotonic() + 0.03
-        self._live = [d for d in self.inputs if d.last_k == 0]
+        live = [d for d in self.inputs if d.last_k == 0]
         for n, d in self.ds.inputs.items():   # absent devices are not waited for
             if d.last_k != 0:
                 self.safety.mark_absent(n)
@@ -280,64 +275,33 @@ class GatewayService:
                 nodes.expect(node, 0)
             else:
                 log.warning("node %d (%s) did not answer SYNC(0): its heartbeats are not waited for", node, st.name)
-        if not self._live:
+        if not live:
             log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
 
-    def _run_realtime(self) -> None:
-        self._join_devices()
-        clock = RealtimeClock(self.T)
-        clock.start()
-        k = 0
-        while not self._done():
-            k, late_ns, skipped = clock.wait(k)
-            if skipped:
-                self.stats.skipped += skipped
-                self.safety.event(k, "overrun", f"{skipped} sample slot(s) skipped: the loop was late by more than T/2")
-            self.k = k
-            if self.max_samples is not None and k >= self.max_samples:
-                break
-            self._sample(k, clock.slot_start_ns(k), late_ns, skipped)
-            k += 1
-        self.k = k
-
     # ------------------------------------------------------------------ one sample
-    def _sample(self, k: int, slot_ns: int | None, late_ns: int, skipped: int) -> None:
-        realtime = slot_ns is not None
-        T_ns = round(self.T * 1e9)
-        bus, disp = self.bus, self.ds.dispatcher
-        # 1. SYNC (an input has answered it when its frame count has moved on)
-        if realtime or k:
-            live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n)]
-        else:
-            live = self._live                      # lockstep sample 0: those that answered the join
+    def _sample(self, k: int, late_ns: int, skipped: int) -> None:
+        live, before = self._sync(k)
+        self.clock.collect(k, live, before)
+        values, ages, late_inputs = self._measurements(k)
+        faults = list(self.safety.latched)
+        self._publish(k, values, ages, faults)
+        self.clock.await_command(k)
+        requested = self.link.command
+        controlled = self.link.controlled
+        applied = self._safety(k, requested, controlled)
+        self._apply(applied)
+        self.clock.after_apply(k)
+        self._record(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
+
+    def _sync(self, k: int) -> tuple[list, list]:
+        """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
+        live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n)]
         before = [d.frames for d in live]
-        sid, sdata = self.ds.sync_frame(k)
-        self._send(sid, sdata)
-        # 2. measurements
-        if realtime:
-            until = slot_ns + round(self.settings.measure_budget * T_ns)
-            while True:
-                left = until - time.monotonic_ns()
-                if left <= 0:
-                    break
-                f = bus.recv(left / 1e9)
-                if f is None:
-                    break
-                disp.dispatch(f, k)
-                if live and all(d.frames > b for d, b in zip(live, before)):
-                    break
-        else:
-            t_end = time.monotonic() + self.settings.lockstep_timeout_s
-            # the heartbeats due this sample too (a node sends its NODE_STATUS after its
-            # measurements): waited for, so none straggles into the next sample
-            due = self.ds.nodes.due(k)      # declared, expected nodes: first heartbeats included
-            while any(d.frames <= b for d, b in zip(live, before)) or any(s.last_k != k for s in due):
-                f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
-                if f is not None:
-                    disp.dispatch(f, k)
-                elif time.monotonic() >= t_end:
-                    break
-            disp.poll(bus, k)
+        self._send(*self.ds.sync_frame(k))
+        return live, before
+
+    def _measurements(self, k: int) -> tuple[list, list | None, int]:
+        """(values in sample order, ages or None when all are fresh, live inputs late)."""
         late_inputs, never, old = self.safety.observe_inputs(k)
         if late_inputs:
             self.stats.late_inputs += 1
@@ -360,63 +324,41 @@ class GatewayService:
         # an input that never answered has no value: NaN (not its driver's initial 0.0)
         values = [v for d, nan in zip(self.inputs, self._nan_values)
                   for v in (d.sample_values() if d.last_k is not None else nan)]
-        t = k * self.T
-        # 3. the sample to the controller
-        self._cmd = None
-        slot = self.slot
-        faults = list(self.safety.latched)
+        return values, ages, late_inputs
+
+    def _publish(self, k: int, values: list, ages: list | None, faults: list) -> None:
+        msg = {"type": "sample", "k": k, "t": k * self.T, "x": values, "faults": faults, "a": self._applied_prev}
+        if ages is not None:
+            msg["age"] = ages
         held = self.safety.held
-        resumed = self.safety.take_resumed()
-        if slot is not None:
-            self._pub_ns = time.monotonic_ns()
-            msg = {"type": "sample", "k": k, "t": t, "x": values, "faults": faults, "a": self._applied_prev}
-            if ages is not None:
-                msg["age"] = ages
-            if held:                            # output -> the fault holding it safe
-                msg["held"] = held
-            if resumed:                         # a reset released held outputs: re-initialise
-                msg["resumed"] = True
-            self.ctl.send_multipart((slot.identity, pack(msg)))
-        # 4. the command
-        if realtime:
-            until = slot_ns + round(self.settings.command_deadline * T_ns)
-            while self._cmd is None:
-                left = until - time.monotonic_ns()
-                if left <= 0:
-                    break
-                self._service_sockets(k=k, wait_ns=left)
-        elif slot is not None and not slot.lost:
-            t_end = time.monotonic() + self.settings.lockstep_timeout_s
-            while self._cmd is None and not self._stop:
-                left = t_end - time.monotonic()
-                if left <= 0:
-                    break
-                self._service_sockets(wait_ms=max(1, int(left * 1000)), k=k)
-        else:
-            self._service_sockets(wait_ms=0, k=k)
-        requested = self._cmd
+        if held:                                # output -> the fault holding it safe
+            msg["held"] = held
+        if self.safety.take_resumed():          # a reset released held outputs: re-initialise
+            msg["resumed"] = True
+        self.link.publish(msg)
+
+    def _safety(self, k: int, requested: list | None, controlled: bool) -> list:
         # a controller the watchdog gave up on holds no slot: no more misses are counted against it
         # (a reset then holds), and a new controller may take over
-        controlled = self.slot is not None and not self.slot.lost
         if requested is None and controlled:
             self.stats.missed_commands += 1
-        # 5. safety (no controller yet: every output safe, which is not a fault)
+        # no controller yet: every output safe, which is not a fault
         applied = self.safety.check(k, requested, controlled)
-        if controlled and "watchdog" in self.safety.latched and requested is None:
-            self.slot.lost = True
-            self.safety.event(k, "controller", f"controller {self.slot.name!r} lost (watchdog): its slot is free")
-        # 6. out to the DACs
+        if controlled and requested is None and "watchdog" in self.safety.latched:
+            self.link.lose(k)
+        return applied
+
+    def _apply(self, applied: list) -> None:
+        idx = self._outputs_index
         for bank in self.ds.banks:
-            self._send(bank.frame_id, bank.encode([applied[self._outputs_index[d.name]] for d in bank.dacs]))
-        if realtime:
-            # answers that came late (after the measurement window) belong to this sample: take
-            # them now, off the next slot's critical path, so none passes for the next SYNC's
-            # answer (lockstep waits for every answer, so it has none)
-            disp.poll(bus, k)
-        applied_q = [self.ds.dacs[n].volts for n in self.outputs]
-        self._applied_prev = applied_q
-        # 7. record, observers, status
-        turn = (self._cmd_ns - self._pub_ns) if requested is not None else -1
+            self._send(bank.frame_id, bank.encode([applied[idx[d.name]] for d in bank.dacs]))
+        self._applied_prev = [self.ds.dacs[n].volts for n in self.outputs]    # as quantised by the DACs
+
+    def _record(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
+                skipped: int, late_inputs: int) -> None:
+        t = k * self.T
+        applied_q = self._applied_prev
+        turn = self.link.turnaround_ns()
         if self.recorder is not None:
             clipped = 0
             for i, c in enumerate(self.safety.clipped):
@@ -443,7 +385,7 @@ class GatewayService:
                     msg["age"] = ages
                 self.obs.send(pack(msg), zmq.NOBLOCK)
         self.stats.samples += 1
-        if realtime:
+        if self.mode == "realtime":
             self.stats.late_ns.append(late_ns)
         if turn >= 0:
             self.stats.turnaround_ns.append(turn)
@@ -470,116 +412,6 @@ class GatewayService:
         self._recent.extend(e.to_dict() for e in evs)
         del self._recent[:-50]
 
-    # ------------------------------------------------------------------ controller socket
-    def _ctl_ready(self, timeout_s: float) -> bool:
-        """Is a message waiting on the control socket? Waits up to ``timeout_s`` (us resolution:
-        ZeroMQ's own poll counts in whole ms, too coarse inside a 1 ms period)."""
-        if self.ctl.getsockopt(zmq.EVENTS) & zmq.POLLIN:
-            return True
-        if timeout_s <= 0:
-            return False
-        select.select([self._ctl_fd], [], [], timeout_s)
-        return bool(self.ctl.getsockopt(zmq.EVENTS) & zmq.POLLIN)
-
-    def _service_sockets(self, wait_ms: int = 0, k: int | None = None, wait_ns: int | None = None) -> None:
-        """Handle what arrived on the control socket, waiting up to ``wait_ms`` (or ``wait_ns``) for it."""
-        if not self._ctl_ready(wait_ns / 1e9 if wait_ns is not None else wait_ms / 1000.0):
-            return
-        while True:
-            try:
-                identity, data = self.ctl.recv_multipart(zmq.NOBLOCK)[:2]
-            except (zmq.Again, ValueError):
-                return
-            try:
-                self._handle(identity, data, k)
-            except Exception as exc:   # one bad message must never stop the sample loop
-                log.exception("controller message could not be handled")
-                self._refuse(identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
-
-    def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None) -> None:
-        self.stats.refused_messages += 1
-        msg = {"type": "error", "reason": reason, "refused": refused}
-        if k is not None:
-            msg["k"] = k
-        self.ctl.send_multipart((identity, pack(msg)))
-
-    def _handle(self, identity: bytes, data: bytes, k: int | None) -> None:
-        try:
-            msg = unpack(data)
-        except ProtocolError as exc:
-            self._refuse(identity, exc.reason)
-            return
-        t = msg["type"]
-        if t == "hello":
-            self._hello(identity, msg, k)
-        elif t == "command":
-            self._command(identity, msg, k)
-        elif t == "bye":
-            if self.slot is not None and self.slot.identity == identity:
-                self.safety.event(self.k, "controller", f"controller {self.slot.name!r} said bye")
-                self.slot = None
-        else:
-            self._refuse(identity, f"a controller may send hello, command or bye, not {_brief(t)}", None)
-
-    def _hello(self, identity: bytes, msg: dict, k: int | None) -> None:
-        role = msg.get("role", "controller")
-        name = str(msg.get("name", "controller"))[:64]
-        if role == "observer":
-            self.ctl.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict(),
-                                                     "observe": self.settings.endpoints.observe})))
-            return
-        if role != "controller":
-            self._refuse(identity, f"role {_brief(role)} is not allowed; allowed: controller, observer", "hello")
-            return
-        outs = msg.get("outputs", list(self.outputs))
-        if not isinstance(outs, list) or not outs or any(o not in self.outputs for o in outs):
-            self._refuse(identity, f"outputs {_brief(outs)}: this rig's outputs are {', '.join(self.outputs)}", "hello")
-            return
-        if set(outs) != set(self.outputs):
-            self._refuse(identity, f"a controller commands every output of this rig ({', '.join(self.outputs)}); asked for {_brief(outs)}", "hello")
-            return
-        s = self.slot
-        if s is not None and s.identity != identity and not s.lost:
-            self._refuse(identity, f"outputs {', '.join(sorted(set(outs) & set(s.outputs)))} are commanded by controller "
-                                   f"{s.name!r} (connected since sample {s.since_k}); refused while it is connected", "hello")
-            return
-        if s is None or s.identity != identity:
-            self.slot = ControllerSlot(identity, name, tuple(outs), self.k)
-            self.safety.event(self.k, "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
-        else:
-            s.lost = False
-        self.ctl.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict()})))
-
-    def _command(self, identity: bytes, msg: dict, k: int | None) -> None:
-        s = self.slot
-        if s is None or s.identity != identity:
-            self._refuse(identity, "send hello first: this connection is not the rig's controller", "command")
-            return
-        ck = msg.get("k")
-        if k is None or ck != k or self._cmd is not None:
-            what = "no sample is being served" if k is None else (
-                f"sample {k} is already commanded" if ck == k else f"it answers sample {_brief(ck)}, the gateway is serving sample {k}")
-            s.refused += 1
-            self._refuse(identity, f"command refused: {what}", "command", ck if isinstance(ck, int) else None)
-            return
-        u = msg.get("u")
-        n = len(self.outputs)
-        if isinstance(u, dict):
-            if set(u) - set(self.outputs):
-                s.refused += 1
-                self._refuse(identity, f"unknown outputs {_brief(sorted(map(str, set(u) - set(self.outputs))))}; outputs: {', '.join(self.outputs)}", "command", k)
-                return
-            u = [u.get(o, math.nan) for o in self.outputs]
-        if not isinstance(u, list) or len(u) != n or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in u):
-            s.refused += 1
-            self._refuse(identity, f"command 'u' must be {n} numbers (V) in the order {', '.join(self.outputs)}; got {_brief(u)}", "command", k)
-            return
-        self._cmd = [float(v) for v in u]
-        self._cmd_ns = time.monotonic_ns()
-        s.commands += 1
-        if s.lost:
-            s.lost = False
-
     # ------------------------------------------------------------------ status
     def _answer_status(self, k: int) -> None:
         try:
@@ -596,7 +428,7 @@ class GatewayService:
                             self.recorder.event(e.k, e.kind, e.detail, e.latched)
                     self.safety.events.clear()
             else:
-                reply = {"type": "error", "reason": f"the status socket answers status and reset, not {_brief(t)}"}
+                reply = {"type": "error", "reason": f"the status socket answers status and reset, not {brief(t)}"}
         except ProtocolError as exc:
             reply = {"type": "error", "reason": exc.reason}
         except zmq.Again:
@@ -607,7 +439,7 @@ class GatewayService:
         self.stat.send(pack(reply))
 
     def status(self) -> dict:
-        s = self.slot
+        s = self.link.slot if self.link is not None else None
         st = self.stats
         lat = sorted(st.late_ns)
         turn = sorted(st.turnaround_ns)
@@ -624,7 +456,7 @@ class GatewayService:
             "faults": sorted(self.safety.latched),
             "recent_events": self._recent[-20:],
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
-                       "refused_messages": st.refused_messages, "bus_send_errors": st.bus_errors,
+                       "refused_messages": self.link.refused_messages if self.link is not None else 0, "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
                        "out_of_step_heartbeats": self.ds.nodes.out_of_step,
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),

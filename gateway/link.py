@@ -1,0 +1,218 @@
+"""The link to the one controller process: its ZeroMQ ROUTER socket, the controller slot, and
+the hello / command / bye protocol (:mod:`gateway.protocol`).
+
+Per sample the loop calls :meth:`ControllerLink.publish` (the sample out) and
+:meth:`ControllerLink.service` (handle what arrived, waiting up to a bound) until
+:attr:`ControllerLink.command` is set or the clock gives up. Every refusal is answered with an
+``error`` message that says what was wrong and what is allowed, never echoing the payload
+(:func:`brief`); one bad message never stops the loop.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import select
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zmq
+
+from .protocol import ProtocolError, RigInfo, pack, unpack
+
+log = logging.getLogger("gateway.link")
+
+#: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
+#: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
+MAX_MESSAGE_BYTES = 16 * 1024
+
+
+def brief(value, limit: int = 80) -> str:
+    """``repr`` cut to ``limit`` characters: an error reply never echoes a payload."""
+    r = repr(value)
+    return r if len(r) <= limit else r[:limit] + f"... ({len(r)} characters)"
+
+
+def bounded_socket(ctx: zmq.Context, kind: int) -> zmq.Socket:
+    """A socket that drops (in ZeroMQ's I/O thread, unread) a sender of an oversized message:
+    it costs the loop nothing and reaches no handler."""
+    s = ctx.socket(kind)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+    return s
+
+
+@dataclass
+class ControllerSlot:
+    identity: bytes
+    name: str
+    outputs: tuple[str, ...]
+    since_k: int
+    lost: bool = False          # the watchdog tripped on it: a new controller may take over
+    commands: int = 0
+    refused: int = 0
+
+
+class ControllerLink:
+    """``event(k, kind, detail)`` reports connects and byes (the safety supervisor's events);
+    ``current_k()`` is the sample being served (for those events)."""
+
+    def __init__(self, ctx: zmq.Context, outputs: tuple[str, ...], rig_info: RigInfo, observe_endpoint: str,
+                 event: Callable[[int, str, str], None], current_k: Callable[[], int]):
+        self.outputs = outputs
+        self._out_set = frozenset(outputs)
+        self.rig_info = rig_info
+        self.observe_endpoint = observe_endpoint
+        self._event = event
+        self._k = current_k
+        self.sock = bounded_socket(ctx, zmq.ROUTER)
+        self.sock.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        self._fd = None
+        self.slot: ControllerSlot | None = None
+        self.command: list | None = None     # the command of the sample being served, once it came
+        self.command_ns = 0
+        self.published_ns = 0
+        self.refused_messages = 0
+
+    def bind(self, endpoint: str) -> None:
+        self.sock.bind(endpoint)
+        self._fd = self.sock.getsockopt(zmq.FD)
+
+    def close(self) -> None:
+        self.sock.close(0)
+
+    @property
+    def controlled(self) -> bool:
+        """A controller holds the slot (and the watchdog has not given up on it)."""
+        return self.slot is not None and not self.slot.lost
+
+    def lose(self, k: int) -> None:
+        """The watchdog gave up on the controller: its slot is free for a new one."""
+        if self.controlled:
+            self.slot.lost = True
+            self._event(k, "controller", f"controller {self.slot.name!r} lost (watchdog): its slot is free")
+
+    # ------------------------------------------------------------------ per sample
+    def publish(self, msg: dict) -> None:
+        """The sample to the controller (if one is connected); the command slot is cleared."""
+        self.command = None
+        if self.slot is not None:
+            self.published_ns = time.monotonic_ns()
+            self.sock.send_multipart((self.slot.identity, pack(msg)))
+
+    def turnaround_ns(self) -> int:
+        """Publish to command, ns; -1 without a command this sample."""
+        return self.command_ns - self.published_ns if self.command is not None else -1
+
+    def _ready(self, timeout_s: float) -> bool:
+        """Is a message waiting? Waits up to ``timeout_s`` (us resolution: ZeroMQ's own poll counts
+        in whole ms, too coarse inside a 1 ms period)."""
+        if self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            return True
+        if timeout_s <= 0:
+            return False
+        select.select([self._fd], [], [], timeout_s)
+        return bool(self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN)
+
+    def service(self, timeout_s: float = 0.0, k: int | None = None) -> None:
+        """Handle what arrived, waiting up to ``timeout_s`` for it; ``k``: the sample being served
+        (None: none, so a command is refused)."""
+        if not self._ready(timeout_s):
+            return
+        while True:
+            try:
+                identity, data = self.sock.recv_multipart(zmq.NOBLOCK)[:2]
+            except (zmq.Again, ValueError):
+                return
+            try:
+                self._handle(identity, data, k)
+            except Exception as exc:   # one bad message must never stop the sample loop
+                log.exception("controller message could not be handled")
+                self._refuse(identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
+
+    # ------------------------------------------------------------------ protocol
+    def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None) -> None:
+        self.refused_messages += 1
+        msg = {"type": "error", "reason": reason, "refused": refused}
+        if k is not None:
+            msg["k"] = k
+        self.sock.send_multipart((identity, pack(msg)))
+
+    def _handle(self, identity: bytes, data: bytes, k: int | None) -> None:
+        try:
+            msg = unpack(data)
+        except ProtocolError as exc:
+            self._refuse(identity, exc.reason)
+            return
+        t = msg["type"]
+        if t == "hello":
+            self._hello(identity, msg)
+        elif t == "command":
+            self._command(identity, msg, k)
+        elif t == "bye":
+            if self.slot is not None and self.slot.identity == identity:
+                self._event(self._k(), "controller", f"controller {self.slot.name!r} said bye")
+                self.slot = None
+        else:
+            self._refuse(identity, f"a controller may send hello, command or bye, not {brief(t)}", None)
+
+    def _hello(self, identity: bytes, msg: dict) -> None:
+        role = msg.get("role", "controller")
+        name = str(msg.get("name", "controller"))[:64]
+        if role == "observer":
+            self.sock.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict(),
+                                                      "observe": self.observe_endpoint})))
+            return
+        if role != "controller":
+            self._refuse(identity, f"role {brief(role)} is not allowed; allowed: controller, observer", "hello")
+            return
+        outs = msg.get("outputs", list(self.outputs))
+        if not isinstance(outs, list) or not outs or any(o not in self._out_set for o in outs):
+            self._refuse(identity, f"outputs {brief(outs)}: this rig's outputs are {', '.join(self.outputs)}", "hello")
+            return
+        if set(outs) != self._out_set:
+            self._refuse(identity, f"a controller commands every output of this rig ({', '.join(self.outputs)}); "
+                                   f"asked for {brief(outs)}", "hello")
+            return
+        s = self.slot
+        if s is not None and s.identity != identity and not s.lost:
+            self._refuse(identity, f"outputs {', '.join(sorted(set(outs) & set(s.outputs)))} are commanded by controller "
+                                   f"{s.name!r} (connected since sample {s.since_k}); refused while it is connected", "hello")
+            return
+        if s is None or s.identity != identity:
+            self.slot = ControllerSlot(identity, name, tuple(outs), self._k())
+            self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
+        else:
+            s.lost = False
+        self.sock.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict()})))
+
+    def _command(self, identity: bytes, msg: dict, k: int | None) -> None:
+        s = self.slot
+        if s is None or s.identity != identity:
+            self._refuse(identity, "send hello first: this connection is not the rig's controller", "command")
+            return
+        ck = msg.get("k")
+        if k is None or ck != k or self.command is not None:
+            what = "no sample is being served" if k is None else (
+                f"sample {k} is already commanded" if ck == k else f"it answers sample {brief(ck)}, the gateway is serving sample {k}")
+            s.refused += 1
+            self._refuse(identity, f"command refused: {what}", "command", ck if isinstance(ck, int) else None)
+            return
+        u = msg.get("u")
+        n = len(self.outputs)
+        if isinstance(u, dict):
+            extra = set(u) - self._out_set
+            if extra:
+                s.refused += 1
+                self._refuse(identity, f"unknown outputs {brief(sorted(map(str, extra)))}; outputs: {', '.join(self.outputs)}", "command", k)
+                return
+            u = [u.get(o, math.nan) for o in self.outputs]
+        if not isinstance(u, list) or len(u) != n or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in u):
+            s.refused += 1
+            self._refuse(identity, f"command 'u' must be {n} numbers (V) in the order {', '.join(self.outputs)}; got {brief(u)}", "command", k)
+            return
+        self.command = [float(v) for v in u]
+        self.command_ns = time.monotonic_ns()
+        s.commands += 1
+        if s.lost:
+            s.lost = False
