@@ -14,13 +14,23 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def _setuptools_major() -> int:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return int(version("setuptools").split(".")[0])
+    except (PackageNotFoundError, ValueError):
+        return 0
+
+
 def test_a_plain_install_runs_a_contour_outside_the_checkout(tmp_path):
     # from a copy of the sources: a build/ left in the checkout must not leak stale files in
     src = tmp_path / "src"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__",
                                                              ".pytest_cache", "out"))
     target = tmp_path / "site"
-    build = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+    # the build backend pyproject.toml asks for: this environment's if it has it, else pip fetches it
+    isolation = ["--no-build-isolation"] if _setuptools_major() >= 77 else []
+    build = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", *isolation,
                             "--target", str(target), str(src)], capture_output=True, text=True, timeout=300,
                            cwd=tmp_path)
     assert build.returncode == 0, build.stderr[-2000:]
