@@ -135,8 +135,7 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         d = sec.get_section(name)
         kind = d.get_str("kind", choices=tuple(DRIVER_KINDS))
         cfg_cls, _ = DRIVER_KINDS[kind]
-        cfg = cfg_cls.from_section(d, sample_period_s)
-        d.finish()
+        cfg = d.load(cfg_cls, sample_period_s, skip=("kind",))
         _check_binding(d, schema, cfg)
         specs.append(DriverSpec(name, kind, cfg))
     sec.finish()

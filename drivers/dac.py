@@ -10,7 +10,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .config import Section
+from hilconf import SettingsError, setting
+
 from .errors import SchemaError
 from .schema import MessageCodec
 
@@ -26,16 +27,17 @@ class DacConfig:
     applied for a non-finite request, V (inside +-limit_V).
     """
 
-    message: str
-    signal: str
-    limit_V: float = FULL_SCALE_V
-    safe_V: float = 0.0
+    message: str = setting(doc="the DBC message carrying the code")
+    signal: str = setting(doc="this channel's signal in it")
+    limit_V: float = setting(FULL_SCALE_V, unit="V", above=0.0, maxval=FULL_SCALE_V, doc="saturation magnitude")
+    safe_V: float = setting(0.0, unit="V", minval=-FULL_SCALE_V, maxval=FULL_SCALE_V,
+                            doc="applied when an output is held safe (inside +-limit_V)")
 
-    @classmethod
-    def from_section(cls, sec: Section, sample_period_s: float) -> "DacConfig":
-        limit = sec.get_float("limit_V", FULL_SCALE_V, above=0.0, maxval=FULL_SCALE_V)
-        return cls(message=sec.get_str("message"), signal=sec.get_str("signal"), limit_V=limit,
-                   safe_V=sec.get_float("safe_V", 0.0, minval=-limit, maxval=limit))
+    def __post_init__(self):
+        if abs(self.safe_V) > self.limit_V:
+            raise SettingsError("safe_V", f"{self.safe_V} V is outside +-limit_V = {self.limit_V} V")
+
+
 
 
 @dataclass(frozen=True)

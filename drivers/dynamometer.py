@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hilconf import setting
+
 from .base import DEFAULT_STALE_AFTER, InputDriver
-from .config import Section
 from .schema import MessageCodec
 
 
@@ -12,19 +13,12 @@ from .schema import MessageCodec
 class DynamometerConfig:
     """``[drivers.NAME]`` with ``kind = "dynamometer"``; offsets_N are subtracted (drift zeroing)."""
 
-    message: str = "DYNAMOMETER"
-    offsets_N: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    stale_after_samples: int = DEFAULT_STALE_AFTER
+    message: str = setting("DYNAMOMETER")
+    offsets_N: tuple[float, ...] = setting((0.0, 0.0, 0.0), unit="N", length=3, minval=-1e5, maxval=1e5,
+                                           doc="[f_x, f_y, f_z] subtracted (drift zeroing)")
+    stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
 
-    @classmethod
-    def from_section(cls, sec: Section, sample_period_s: float) -> "DynamometerConfig":
-        offs = sec.get_any("offsets_N", [0.0, 0.0, 0.0])
-        if (not isinstance(offs, list) or len(offs) != 3
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in offs)):
-            from .errors import ConfigError
-            raise ConfigError(sec.key("offsets_N"), f"expected three numbers [f_x, f_y, f_z] in N, got {offs!r}")
-        return cls(message=sec.get_str("message", "DYNAMOMETER"), offsets_N=tuple(float(v) for v in offs),
-                   stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000))
+
 
 
 class Dynamometer(InputDriver):

@@ -1,10 +1,11 @@
 """Quadrature encoder: counts -> mm, 32-bit wrap-around, velocity by differencing."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+from hilconf import derived, setting
 
 from .base import DEFAULT_STALE_AFTER, InputDriver
-from .config import Section
 from .schema import MessageCodec
 
 #: The table-top CNC's linear resolution (Paper I): 0.1075 um per count, in mm.
@@ -20,23 +21,17 @@ class EncoderConfig:
     frame before the driver reports stale.
     """
 
-    message: str
-    signal: str
-    resolution_mm: float
-    sample_period_s: float = 1e-3
-    invert: bool = False
-    stale_after_samples: int = DEFAULT_STALE_AFTER
+    message: str = setting(doc="the DBC message carrying the count")
+    signal: str = setting(doc="the count's signal in it")
+    resolution_mm: float = setting(unit="mm/count", above=0.0, maxval=1.0, doc="travel per count")
+    invert: bool = setting(False, doc="count direction opposite to the axis")
+    stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
+    sample_period_s: float = derived(1e-3, doc="the SYNC period (the rig's), s, for velocity")
 
-    @classmethod
-    def from_section(cls, sec: Section, sample_period_s: float) -> "EncoderConfig":
-        return cls(
-            message=sec.get_str("message"),
-            signal=sec.get_str("signal"),
-            resolution_mm=sec.get_float("resolution_mm", above=0.0, maxval=1.0),
-            sample_period_s=sample_period_s,
-            invert=sec.get_bool("invert", False),
-            stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000),
-        )
+    def check(self, sample_period_s: float, path: str) -> "EncoderConfig":
+        return replace(self, sample_period_s=sample_period_s)
+
+
 
 
 class Encoder(InputDriver):

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hilconf import SettingsError, setting
+
 from .base import DEFAULT_STALE_AFTER, InputDriver
-from .config import Section
 from .schema import MessageCodec
 
 #: Omega LC-305 rated load (Paper III), N.
@@ -22,29 +23,20 @@ class LoadCellConfig:
     reading is flagged overloaded. tare_N: force subtracted from the reading, N (``tare()`` sets it).
     """
 
-    message: str = "LOAD_CELL"
-    signal: str = "raw"
-    gain_N_per_count: float = FEF_RESOLUTION_N
-    offset_counts: float = 0.0
-    rated_N: float = LC305_RATED_N
-    tare_N: float = 0.0
-    stale_after_samples: int = DEFAULT_STALE_AFTER
+    message: str = setting("LOAD_CELL")
+    signal: str = setting("raw")
+    gain_N_per_count: float = setting(FEF_RESOLUTION_N, unit="N/count", minval=-1e4, maxval=1e4,
+                                      doc="force per ADC count (its magnitude is the resolution); not 0")
+    offset_counts: float = setting(0.0, unit="counts", minval=-1e6, maxval=1e6, doc="the ADC reading at zero load")
+    rated_N: float = setting(LC305_RATED_N, unit="N", above=0.0, maxval=1e6, doc="rated load; above it: overloaded")
+    tare_N: float = setting(0.0, unit="N", minval=-1e6, maxval=1e6, doc="subtracted from the reading")
+    stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
 
-    @classmethod
-    def from_section(cls, sec: Section, sample_period_s: float) -> "LoadCellConfig":
-        gain = sec.get_float("gain_N_per_count", FEF_RESOLUTION_N, minval=-1e4, maxval=1e4)
-        if gain == 0:
-            from .errors import ConfigError
-            raise ConfigError(sec.key("gain_N_per_count"), "must not be 0 (allowed: non-zero, |gain| <= 1e4 N/count)")
-        return cls(
-            message=sec.get_str("message", "LOAD_CELL"),
-            signal=sec.get_str("signal", "raw"),
-            gain_N_per_count=gain,
-            offset_counts=sec.get_float("offset_counts", 0.0, minval=-1e6, maxval=1e6),
-            rated_N=sec.get_float("rated_N", LC305_RATED_N, above=0.0, maxval=1e6),
-            tare_N=sec.get_float("tare_N", 0.0, minval=-1e6, maxval=1e6),
-            stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000),
-        )
+    def __post_init__(self):
+        if self.gain_N_per_count == 0:
+            raise SettingsError("gain_N_per_count", "must not be 0 (allowed: non-zero, |gain| <= 1e4 N/count)")
+
+
 
 
 class LoadCell(InputDriver):

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hilconf import setting
+
 from .base import DEFAULT_STALE_AFTER, InputDriver
-from .config import Section
 from .schema import MessageCodec
 
 #: PMAC program states carried in PMAC_FEED.program_state (the DBC's VAL_ table).
@@ -27,19 +28,14 @@ class PmacFeedConfig:
     reference per ADC count, mm/s (positive extrudes).
     """
 
-    message: str = "PMAC_FEED"
-    feed_mm_s_per_count: float = DEFAULT_FEED_MM_S_PER_COUNT
-    ram_ref_mm_s_per_count: float = DEFAULT_RAM_REF_MM_S_PER_COUNT
-    stale_after_samples: int = DEFAULT_STALE_AFTER
+    message: str = setting("PMAC_FEED")
+    feed_mm_s_per_count: float = setting(DEFAULT_FEED_MM_S_PER_COUNT, unit="mm/s/count", above=0.0, maxval=1.0,
+                                         doc="table feed rate per ADC count")
+    ram_ref_mm_s_per_count: float = setting(DEFAULT_RAM_REF_MM_S_PER_COUNT, unit="mm/s/count", above=0.0, maxval=1.0,
+                                            doc="ram-velocity reference per ADC count (positive extrudes)")
+    stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
 
-    @classmethod
-    def from_section(cls, sec: Section, sample_period_s: float) -> "PmacFeedConfig":
-        return cls(
-            message=sec.get_str("message", "PMAC_FEED"),
-            feed_mm_s_per_count=sec.get_float("feed_mm_s_per_count", DEFAULT_FEED_MM_S_PER_COUNT, above=0.0, maxval=1.0),
-            ram_ref_mm_s_per_count=sec.get_float("ram_ref_mm_s_per_count", DEFAULT_RAM_REF_MM_S_PER_COUNT, above=0.0, maxval=1.0),
-            stale_after_samples=sec.get_int("stale_after_samples", DEFAULT_STALE_AFTER, minval=1, maxval=10_000),
-        )
+
 
 
 class PmacFeed(InputDriver):

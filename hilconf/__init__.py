@@ -2,6 +2,6 @@
 (:mod:`hilconf.settings`) and name registries (:mod:`hilconf.registry`). It imports only the
 standard library (``tests/unit/test_imports.py`` checks it)."""
 from .registry import Registry, RegistryError
-from .settings import SettingsError, describe, help_text, load, parse_pairs, setting
+from .settings import SettingsError, derived, describe, help_text, load, parse_pairs, setting
 
-__all__ = ["Registry", "RegistryError", "SettingsError", "describe", "help_text", "load", "parse_pairs", "setting"]
+__all__ = ["Registry", "RegistryError", "SettingsError", "derived", "describe", "help_text", "load", "parse_pairs", "setting"]

@@ -51,6 +51,7 @@ class Spec:
     choices: tuple | None = None
     length: int | None = None
     doc: str = ""
+    derived: bool = False       # filled by ``check`` from the context, never read from a table
 
     def range_text(self) -> str:
         lo = f"> {self.above:g}" if self.above is not None else (f">= {self.minval:g}" if self.minval is not None else "")
@@ -71,6 +72,12 @@ def setting(default: Any = _MISSING, *, unit: str = "", minval: float | None = N
     if isinstance(default, (list, dict)):
         return dataclasses.field(default_factory=lambda d=default: type(d)(d), metadata=md)
     return dataclasses.field(default=default, metadata=md)
+
+
+def derived(default: Any, doc: str = "") -> Any:
+    """A field the loader never reads from a table: ``check`` fills it from the context (the
+    rig's sample period, say)."""
+    return dataclasses.field(default=default, metadata={META: Spec(doc=doc, derived=True)})
 
 
 def spec_of(f: dataclasses.Field) -> Spec:
@@ -101,10 +108,16 @@ def type_name(tp: Any) -> str:
 def _check_number(key: str, v: float, spec: Spec) -> None:
     if not math.isfinite(v):
         raise SettingsError(key, f"must be finite, got {v!r}")
-    if ((spec.minval is not None and v < spec.minval) or (spec.maxval is not None and v > spec.maxval)
-            or (spec.above is not None and not v > spec.above)):
-        unit = f" {spec.unit}" if spec.unit else ""
-        raise SettingsError(key, f"{v!r}{unit} is out of range (allowed {spec.range_text()})")
+    unit = f" {spec.unit}" if spec.unit else ""
+    if spec.minval is not None and v < spec.minval:
+        why = f"is below the minimum {spec.minval!r}"
+    elif spec.maxval is not None and v > spec.maxval:
+        why = f"is above the maximum {spec.maxval!r}"
+    elif spec.above is not None and not v > spec.above:
+        why = f"must be greater than {spec.above!r}"
+    else:
+        return
+    raise SettingsError(key, f"{v!r}{unit} {why} (allowed {spec.range_text()})")
 
 
 def convert(key: str, value: Any, tp: Any, spec: Spec) -> Any:
@@ -168,7 +181,7 @@ def load(cls: type, data: Mapping[str, Any], path: str = "", context: Any = None
 
     if not isinstance(data, Mapping):
         raise SettingsError(path or "(settings)", f"expected a table, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and not spec_of(f).derived}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise SettingsError(key(unknown[0]), f"unknown key; allowed here: {', '.join(fields) or '(none)'}")
@@ -213,7 +226,7 @@ def parse_pairs(cls: type, pairs: list[str], path: str = "--set", context: Any =
         if not sep or not k:
             raise SettingsError(f"{path} {p!r}", "is not KEY=VALUE")
         data[k] = parse_value(raw)
-    fields = {f.name for f in dataclasses.fields(cls) if f.init}
+    fields = {f.name for f in dataclasses.fields(cls) if f.init and not spec_of(f).derived}
     unknown = sorted(set(data) - fields)
     if unknown:
         raise SettingsError(f"{path} {unknown[0]}", f"unknown setting; allowed: {', '.join(sorted(fields))}")
@@ -236,9 +249,9 @@ def describe(cls: type) -> list[dict[str, Any]]:
     hints = _hints(cls)
     rows = []
     for f in dataclasses.fields(cls):
-        if not f.init:
-            continue
         s = spec_of(f)
+        if not f.init or s.derived:
+            continue
         d = default_of(f)
         rows.append({"name": f.name, "type": type_name(hints[f.name]), "default": "(required)" if d is _MISSING else d,
                      "unit": s.unit, "range": s.range_text(), "doc": s.doc})

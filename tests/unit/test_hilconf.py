@@ -37,7 +37,7 @@ def test_load_converts_and_checks_each_field():
 
 
 @pytest.mark.parametrize("data, key, text", [
-    ({"gain_V_per_mm": 11.0}, "sec.gain_V_per_mm", "11.0 V/mm is out of range (allowed >= 0 and <= 10)"),
+    ({"gain_V_per_mm": 11.0}, "sec.gain_V_per_mm", "11.0 V/mm is above the maximum 10.0 (allowed >= 0 and <= 10)"),
     ({"gain_V_per_mm": "2"}, "sec.gain_V_per_mm", "expected a number"),
     ({"gain_V_per_mm": float("nan")}, "sec.gain_V_per_mm", "must be finite"),
     ({"n": 1.5}, "sec.n", "expected an integer"),
@@ -63,7 +63,7 @@ def test_required_setting():
 def test_parse_pairs_reads_toml_values_and_names_the_flag():
     d = parse_pairs(Demo, ["gain_V_per_mm=4", "mode=b", "axes=['y']", "table={x = 1}"])
     assert (d.gain_V_per_mm, d.mode, d.axes, d.table) == (4.0, "b", ("y",), {"x": 1})
-    with pytest.raises(SettingsError, match=r"--set gain_V_per_mm: -1.0 V/mm is out of range"):
+    with pytest.raises(SettingsError, match=r"--set gain_V_per_mm: -1.0 V/mm is below the minimum 0.0"):
         parse_pairs(Demo, ["gain_V_per_mm=-1"])
     with pytest.raises(SettingsError, match="not KEY=VALUE"):
         parse_pairs(Demo, ["gain"])
