@@ -173,9 +173,13 @@ def convert(key: str, value: Any, tp: Any, spec: Spec) -> Any:
     return value
 
 
-def load(cls: type, data: Mapping[str, Any], path: str = "", context: Any = None) -> Any:
+def load(cls: type, data: Mapping[str, Any], path: str = "", context: Any = None, base: Any = None) -> Any:
     """An instance of the settings class ``cls`` from ``data`` (a rig-file table or parsed
-    ``--set`` pairs), every value checked; unknown keys refused, naming the allowed ones."""
+    ``--set`` pairs), every value checked; unknown keys refused, naming the allowed ones.
+
+    A field whose type is itself a settings dataclass is a sub-table, loaded the same way over
+    the field's default (so a sub-table with one key keeps the parent's defaults for the rest);
+    ``base``: an instance whose values stand in for the keys ``data`` leaves out."""
     def key(name: str) -> str:
         return f"{path}.{name}" if path else name
 
@@ -188,8 +192,15 @@ def load(cls: type, data: Mapping[str, Any], path: str = "", context: Any = None
     hints = _hints(cls)
     kw = {}
     for name, f in fields.items():
+        tp = _base(hints[name])[0]
         if name in data:
-            kw[name] = convert(key(name), data[name], hints[name], spec_of(f))
+            if dataclasses.is_dataclass(tp):
+                sub_base = getattr(base, name) if base is not None else default_of(f)
+                kw[name] = load(tp, data[name], key(name), context, None if sub_base is _MISSING else sub_base)
+            else:
+                kw[name] = convert(key(name), data[name], hints[name], spec_of(f))
+        elif base is not None:
+            kw[name] = getattr(base, name)
         elif f.default is _MISSING and f.default_factory is _MISSING:
             raise SettingsError(key(name), "is required")
     try:

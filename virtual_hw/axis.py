@@ -19,8 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.config import Section
-from drivers.errors import ConfigError
+from hilconf import SettingsError, setting
 
 
 @dataclass(frozen=True)
@@ -36,24 +35,17 @@ class FrictionParams:
     viscous damping: an extra ``b x'`` only rescales the identified tau and K by 1/(1+b).
     """
 
-    enabled: bool = True
-    coulomb_mm_s: float = 0.12
-    static_mm_s: float = 0.20
-    stribeck_mm_s: float = 0.5
-    viscous: float = 0.0
+    enabled: bool = setting(True)
+    coulomb_mm_s: float = setting(0.12, unit="mm/s", minval=0.0, maxval=100.0, doc="Coulomb level Fc")
+    static_mm_s: float = setting(0.20, unit="mm/s", minval=0.0, maxval=100.0, doc="static (break-away) level Fs >= Fc")
+    stribeck_mm_s: float = setting(0.5, unit="mm/s", above=0.0, maxval=100.0, doc="Stribeck velocity vs")
+    viscous: float = setting(0.0, unit="1", minval=0.0, maxval=10.0, doc="extra viscous term b")
 
-    @classmethod
-    def from_section(cls, sec: Section, defaults: "FrictionParams | None" = None) -> "FrictionParams":
-        d = defaults or cls()
-        enabled = sec.get_bool("enabled", d.enabled)
-        fc = sec.get_float("coulomb_mm_s", d.coulomb_mm_s, minval=0.0, maxval=100.0)
-        fs = sec.get_float("static_mm_s", d.static_mm_s, minval=0.0, maxval=100.0)
-        if fs < fc:
-            raise ConfigError(sec.key("static_mm_s"), f"{fs} is below coulomb_mm_s = {fc}; the static (break-away) level must be >= the Coulomb level")
-        vs = sec.get_float("stribeck_mm_s", d.stribeck_mm_s, above=0.0, maxval=100.0)
-        b = sec.get_float("viscous", d.viscous, minval=0.0, maxval=10.0)
-        sec.finish()
-        return cls(enabled, fc, fs, vs, b)
+    def __post_init__(self):
+        if self.static_mm_s < self.coulomb_mm_s:
+            raise SettingsError("static_mm_s", f"{self.static_mm_s} is below coulomb_mm_s = {self.coulomb_mm_s}; "
+                                               "the static (break-away) level must be >= the Coulomb level")
+
 
 
 class FeedDriveAxis:

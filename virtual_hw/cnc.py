@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import math
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-from drivers.config import Section
 from drivers.schema import Schema
+from hilconf import derived, setting
 
 from .axis import FeedDriveAxis, FrictionParams
 from .milling import MillingParams, MillingProcess
@@ -23,42 +23,29 @@ DYN_RANGE_N = 250.0
 
 @dataclass(frozen=True)
 class CncParams:
-    tau_x_s: float = PAPER1_AXES["tau_x_s"]
-    tau_y_s: float = PAPER1_AXES["tau_y_s"]
-    K_x: float = PAPER1_AXES["K_x"]
-    K_y: float = PAPER1_AXES["K_y"]
-    friction: FrictionParams = field(default_factory=FrictionParams)
-    substeps: int = 2
-    x0_mm: float = 0.0
-    y0_mm: float = 0.0
-    encoder_noise_counts: float = 0.0     # off: the encoder is digital
-    encoder_offset_counts: int = 0        # counter value at x = 0 (a counter powers up anywhere)
-    seed: int = 1
-    resolution_x_mm: float = 1.075e-4     # from the rig's encoder driver tables
-    resolution_y_mm: float = 1.075e-4
-    milling: MillingParams = field(default_factory=MillingParams)
+    """``[devices.cnc]`` (+ ``.friction``): the two feed drives, first order, Paper I's by default."""
 
-    @classmethod
-    def from_section(cls, sec: Section, milling: Section, resolution_x_mm: float, resolution_y_mm: float) -> "CncParams":
-        d = cls()
-        out = cls(
-            tau_x_s=sec.get_float("tau_x_s", d.tau_x_s, above=0.0, maxval=10.0),
-            tau_y_s=sec.get_float("tau_y_s", d.tau_y_s, above=0.0, maxval=10.0),
-            K_x=sec.get_float("K_x", d.K_x, above=0.0, maxval=1000.0),
-            K_y=sec.get_float("K_y", d.K_y, above=0.0, maxval=1000.0),
-            friction=FrictionParams.from_section(sec.get_section("friction", {})),
-            substeps=sec.get_int("substeps", d.substeps, minval=1, maxval=100),
-            x0_mm=sec.get_float("x0_mm", 0.0, minval=-1e4, maxval=1e4),
-            y0_mm=sec.get_float("y0_mm", 0.0, minval=-1e4, maxval=1e4),
-            encoder_noise_counts=sec.get_float("encoder_noise_counts", 0.0, minval=0.0, maxval=1e6),
-            encoder_offset_counts=sec.get_int("encoder_offset_counts", 0, minval=-2**31, maxval=2**31 - 1),
-            seed=sec.get_int("seed", 1, minval=0),
-            resolution_x_mm=resolution_x_mm,
-            resolution_y_mm=resolution_y_mm,
-            milling=MillingParams.from_section(milling),
-        )
-        sec.finish()
-        return out
+    tau_x_s: float = setting(PAPER1_AXES["tau_x_s"], unit="s", above=0.0, maxval=10.0)
+    tau_y_s: float = setting(PAPER1_AXES["tau_y_s"], unit="s", above=0.0, maxval=10.0)
+    K_x: float = setting(PAPER1_AXES["K_x"], unit="mm/s/V", above=0.0, maxval=1000.0)
+    K_y: float = setting(PAPER1_AXES["K_y"], unit="mm/s/V", above=0.0, maxval=1000.0)
+    friction: FrictionParams = field(default_factory=FrictionParams)
+    substeps: int = setting(2, minval=1, maxval=100, doc="integration steps per period (with friction)")
+    x0_mm: float = setting(0.0, unit="mm", minval=-1e4, maxval=1e4)
+    y0_mm: float = setting(0.0, unit="mm", minval=-1e4, maxval=1e4)
+    encoder_noise_counts: float = setting(0.0, unit="counts", minval=0.0, maxval=1e6, doc="off: the encoder is digital")
+    encoder_offset_counts: int = setting(0, unit="counts", minval=-2**31, maxval=2**31 - 1,
+                                         doc="counter value at x = 0 (a counter powers up anywhere)")
+    seed: int = setting(1, minval=0)
+    resolution_x_mm: float = derived(1.075e-4, doc="from the rig's encoder driver table")
+    resolution_y_mm: float = derived(1.075e-4)
+    milling: MillingParams = derived(MillingParams(), doc="from [devices.milling]")
+
+    def check(self, ctx: tuple, path: str) -> "CncParams":
+        """``ctx``: (resolution_x_mm, resolution_y_mm, milling parameters)."""
+        rx, ry, milling = ctx
+        return replace(self, resolution_x_mm=rx, resolution_y_mm=ry, milling=milling)
+
 
 
 class VirtualCnc:

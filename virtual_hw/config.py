@@ -25,6 +25,7 @@ from drivers.machines import MACHINES
 
 from .cnc import CncParams, VirtualCnc
 from .extruder import ExtruderParams
+from .milling import MillingParams
 from .fef import FefScales, VirtualFef
 from .machines import VIRTUAL, virtual_machine
 from .node import FaultInjection
@@ -74,7 +75,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
         raise ConfigError("rig.machine", f"rig {h.name!r} is a {h.machine} rig, not a {machine} rig")
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
     dev = top.get_section("devices", {})
-    faults = FaultInjection.from_section(dev.get_section("faults", {}))
+    faults = dev.get_section("faults", {}).load(FaultInjection)
     top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway
     top.get_any("safety", None)
     top.finish()
@@ -90,8 +91,8 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
 def _cnc(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjection) -> VirtualRigConfig:
     ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
     ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
-    cnc = CncParams.from_section(dev.get_section("cnc", {}), dev.get_section("milling", {}),
-                                 ex.resolution_mm, ey.resolution_mm)
+    milling = dev.get_section("milling", {}).load(MillingParams)
+    cnc = dev.get_section("cnc", {}).load(CncParams, (ex.resolution_mm, ey.resolution_mm, milling))
     return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
 
 
@@ -100,8 +101,8 @@ def _fef(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjectio
     ram = _driver(drivers, "encoder", "RAM_ENCODER", "ram_counts")
     lc = _driver(drivers, "load_cell", "LOAD_CELL")
     pm = _driver(drivers, "pmac_feed", "PMAC_FEED")
-    fef = ExtruderParams.from_section(dev.get_section("fef", {}))
-    prog = DashProgram.from_section(dev.get_section("pmac", {}))
+    fef = dev.get_section("fef", {}).load(ExtruderParams)
+    prog = dev.get_section("pmac", {}).load(DashProgram)
     scales = FefScales(ram.resolution_mm, lc.gain_N_per_count, lc.offset_counts, pm.feed_mm_s_per_count,
                        pm.ram_ref_mm_s_per_count)
     return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults)

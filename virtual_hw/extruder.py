@@ -42,8 +42,7 @@ import math
 import random
 from dataclasses import dataclass, field
 
-from drivers.config import Section
-from drivers.errors import ConfigError
+from hilconf import SettingsError, setting
 
 from .axis import FeedDriveAxis, FrictionParams
 
@@ -89,80 +88,42 @@ PASTES: dict[str, PastePreset] = {p.name: p for p in (
 class BubbleParams:
     """Air-bubble releases: ``times_s``/``sizes_N`` scheduled, plus random ones at ``rate_per_s``."""
 
-    times_s: tuple[float, ...] = ()
-    sizes_N: tuple[float, ...] = ()
-    rate_per_s: float = 0.0
-    min_size_N: float = 30.0
-    max_size_N: float = 80.0
-    release_s: float = 0.05
-    seed: int = 1
+    times_s: tuple[float, ...] = setting((), unit="s", minval=0.0, doc="scheduled releases")
+    sizes_N: tuple[float, ...] = setting((), unit="N", above=0.0, doc="their force drops, one per time")
+    rate_per_s: float = setting(0.0, unit="1/s", minval=0.0, maxval=100.0, doc="random releases (Poisson)")
+    min_size_N: float = setting(30.0, unit="N", above=0.0, maxval=1000.0, doc="random release: smallest drop")
+    max_size_N: float = setting(80.0, unit="N", above=0.0, maxval=1000.0, doc="random release: largest drop")
+    release_s: float = setting(0.05, unit="s", minval=0.0, maxval=5.0, doc="how long a release takes")
+    seed: int = setting(1, minval=0)
 
-    @classmethod
-    def from_section(cls, sec: Section) -> "BubbleParams":
-        times = _floats(sec, "times_s", [])
-        sizes = _floats(sec, "sizes_N", [])
-        if len(times) != len(sizes):
-            raise ConfigError(sec.key("sizes_N"), f"needs one size per time in times_s ({len(times)} times, {len(sizes)} sizes)")
-        if any(t < 0 for t in times) or any(s <= 0 for s in sizes):
-            raise ConfigError(sec.key("times_s"), "times must be >= 0 s and sizes > 0 N")
-        lo = sec.get_float("min_size_N", 30.0, above=0.0, maxval=1000.0)
-        hi = sec.get_float("max_size_N", 80.0, minval=lo, maxval=1000.0)
-        out = cls(tuple(times), tuple(sizes), sec.get_float("rate_per_s", 0.0, minval=0.0, maxval=100.0), lo, hi,
-                  sec.get_float("release_s", 0.05, minval=0.0, maxval=5.0), sec.get_int("seed", 1, minval=0))
-        sec.finish()
-        return out
+    def __post_init__(self):
+        if len(self.times_s) != len(self.sizes_N):
+            raise SettingsError("sizes_N", f"needs one size per time in times_s ({len(self.times_s)} times, "
+                                           f"{len(self.sizes_N)} sizes)")
+        if self.max_size_N < self.min_size_N:
+            raise SettingsError("max_size_N", f"{self.max_size_N} N is below min_size_N = {self.min_size_N} N")
 
-
-def _floats(sec: Section, key: str, default) -> list[float]:
-    v = sec.get_any(key, default)
-    if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        raise ConfigError(sec.key(key), f"expected a list of numbers, got {v!r}")
-    return [float(x) for x in v]
 
 
 @dataclass(frozen=True)
 class ExtruderParams:
-    paste: str = "gypsum-run"
-    tau_r_s: float = 0.020
-    K_r: float = 0.333
+    """``[devices.fef]`` (+ ``.friction``, ``.bubbles``): ram, paste and air layer (Li et al.)."""
+
+    paste: str = setting("gypsum-run", choices=tuple(PASTES), doc="the paste preset (hil virtual pastes)")
+    tau_r_s: float = setting(0.020, unit="s", above=0.0, maxval=10.0, doc="ram drive time constant")
+    K_r: float = setting(0.333, unit="mm/s/V", above=0.0, maxval=100.0, doc="ram drive gain")
     friction: FrictionParams = field(default_factory=lambda: FrictionParams(True, 0.004, 0.006, 0.01, 0.0))
-    plunger_diameter_mm: float = 29.5
-    nozzle_diameter_mm: float = 0.609
-    p0_MPa: float = P_ATM_MPA
-    p_atm_MPa: float = P_ATM_MPA
-    F_fp_N: float = 20.0
-    l0_mm: float | None = None          # None: the paste preset's
-    load_cell_noise_N: float = 1.5
-    bead_bin_mm: float = 0.1
-    seed: int = 1
+    plunger_diameter_mm: float = setting(29.5, unit="mm", above=0.0, maxval=500.0)
+    nozzle_diameter_mm: float = setting(0.609, unit="mm", above=0.0, maxval=50.0)
+    p0_MPa: float = setting(P_ATM_MPA, unit="MPa", above=0.0, maxval=100.0, doc="air-layer pressure at l0")
+    p_atm_MPa: float = setting(P_ATM_MPA, unit="MPa", above=0.0, maxval=1.0)
+    F_fp_N: float = setting(20.0, unit="N", minval=0.0, maxval=1000.0, doc="plunger friction")
+    l0_mm: float | None = setting(None, unit="mm", above=0.0, maxval=50.0, doc="air layer (default: the preset's)")
+    load_cell_noise_N: float = setting(1.5, unit="N", minval=0.0, maxval=500.0, doc="1 sigma, before the 7 N quantisation")
+    bead_bin_mm: float = setting(0.1, unit="mm", above=0.0, maxval=10.0, doc="bead width sampled every bin along the path")
+    seed: int = setting(1, minval=0)
     bubbles: BubbleParams = field(default_factory=BubbleParams)
 
-    @classmethod
-    def from_section(cls, sec: Section) -> "ExtruderParams":
-        d = cls()
-        paste = sec.get_str("paste", d.paste, choices=tuple(PASTES))
-        fr = FrictionParams.from_section(sec.get_section("friction", {}), d.friction)
-        l0 = sec.get_float("l0_mm", -1.0, minval=-1.0, maxval=50.0) if sec.has("l0_mm") else None
-        if l0 is not None and l0 <= 0:
-            raise ConfigError(sec.key("l0_mm"), f"{l0} must be > 0 mm (allowed 0 < l0_mm <= 50)")
-        out = cls(
-            paste=paste,
-            tau_r_s=sec.get_float("tau_r_s", d.tau_r_s, above=0.0, maxval=10.0),
-            K_r=sec.get_float("K_r", d.K_r, above=0.0, maxval=100.0),
-            friction=fr,
-            plunger_diameter_mm=sec.get_float("plunger_diameter_mm", d.plunger_diameter_mm, above=0.0, maxval=500.0),
-            nozzle_diameter_mm=sec.get_float("nozzle_diameter_mm", d.nozzle_diameter_mm, above=0.0, maxval=50.0),
-            p0_MPa=sec.get_float("p0_MPa", d.p0_MPa, above=0.0, maxval=100.0),
-            p_atm_MPa=sec.get_float("p_atm_MPa", d.p_atm_MPa, above=0.0, maxval=1.0),
-            F_fp_N=sec.get_float("F_fp_N", d.F_fp_N, minval=0.0, maxval=1000.0),
-            l0_mm=l0,
-            load_cell_noise_N=sec.get_float("load_cell_noise_N", d.load_cell_noise_N, minval=0.0, maxval=500.0),
-            bead_bin_mm=sec.get_float("bead_bin_mm", d.bead_bin_mm, above=0.0, maxval=10.0),
-            seed=sec.get_int("seed", d.seed, minval=0),
-            bubbles=BubbleParams.from_section(sec.get_section("bubbles", {})),
-        )
-        sec.finish()
-        return out
 
 
 class Extruder:

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.config import Section
+from hilconf import derived, setting
 
 #: Paper II cutting coefficients (graphite-epoxy composite, AlTiN-coated 4-flute end mill).
 PAPER2_COEFFS = {
@@ -47,31 +47,16 @@ PAPER2_COEFFS = {
 
 @dataclass(frozen=True)
 class MillingParams:
-    enabled: bool = False
-    tool_diameter_mm: float = 1.0
-    flutes: int = 4
-    helix_deg: float = 40.0
-    spindle_rpm: float = 7000.0
-    depth_of_cut_mm: float = 0.5
-    axial_divisions: int = 10
-    noise_N: float = 0.02          # dynamometer noise, N (1 sigma)
-    coefficients: tuple = tuple(sorted(PAPER2_COEFFS.items()))
+    enabled: bool = setting(False, doc="cut: the dynamometer node answers")
+    tool_diameter_mm: float = setting(1.0, unit="mm", above=0.0, maxval=50.0)
+    flutes: int = setting(4, minval=1, maxval=12)
+    helix_deg: float = setting(40.0, unit="deg", minval=0.0, maxval=60.0)
+    spindle_rpm: float = setting(7000.0, unit="rpm", above=0.0, maxval=200_000.0)
+    depth_of_cut_mm: float = setting(0.5, unit="mm", above=0.0, maxval=20.0)
+    axial_divisions: int = setting(10, minval=1, maxval=200, doc="slices of the helical edge")
+    noise_N: float = setting(0.02, unit="N", minval=0.0, maxval=50.0, doc="dynamometer noise (1 sigma)")
+    coefficients: tuple = derived(tuple(sorted(PAPER2_COEFFS.items())), doc="Paper II's force coefficients")
 
-    @classmethod
-    def from_section(cls, sec: Section) -> "MillingParams":
-        d = cls()
-        out = cls(
-            enabled=sec.get_bool("enabled", d.enabled),
-            tool_diameter_mm=sec.get_float("tool_diameter_mm", d.tool_diameter_mm, above=0.0, maxval=50.0),
-            flutes=sec.get_int("flutes", d.flutes, minval=1, maxval=12),
-            helix_deg=sec.get_float("helix_deg", d.helix_deg, minval=0.0, maxval=60.0),
-            spindle_rpm=sec.get_float("spindle_rpm", d.spindle_rpm, above=0.0, maxval=200_000.0),
-            depth_of_cut_mm=sec.get_float("depth_of_cut_mm", d.depth_of_cut_mm, above=0.0, maxval=20.0),
-            axial_divisions=sec.get_int("axial_divisions", d.axial_divisions, minval=1, maxval=200),
-            noise_N=sec.get_float("noise_N", d.noise_N, minval=0.0, maxval=50.0),
-        )
-        sec.finish()
-        return out
 
 
 class MillingProcess:

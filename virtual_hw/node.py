@@ -33,12 +33,11 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Protocol
 
-from drivers.config import Section
 from drivers.dispatch import FrameDispatcher
-from drivers.errors import ConfigError
 from drivers.node_status import ERROR_CODES, HEARTBEAT_BASE_ID, NODE_NUMBERS, NODE_STATES, heartbeat_message
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
+from hilconf import SettingsError, setting
 
 log = logging.getLogger("virtual_hw.node")
 
@@ -65,19 +64,14 @@ class FaultInjection:
     """Faults the virtual nodes inject on the wire. ``lost_answers``: sample numbers (0 = the
     join's SYNC(0)) whose answers are not sent, at most 10000 of them."""
 
-    lost_answers: tuple[int, ...] = ()
-    heartbeat_delay_s: float = 0.0     # heartbeats sent this long after the measurements, s (0 .. 0.1)
+    lost_answers: tuple[int, ...] = setting((), minval=1, doc="samples whose answers are not sent (SYNC(0), the join, always is)")
+    heartbeat_delay_s: float = setting(0.0, unit="s", minval=0.0, maxval=0.1, doc="heartbeats sent this long after the measurements")
 
-    @classmethod
-    def from_section(cls, sec: Section) -> "FaultInjection":
-        raw = sec.get_any("lost_answers", [])
-        if not isinstance(raw, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in raw):
-            raise ConfigError(sec.key("lost_answers"), f"expected a list of sample numbers >= 1 (SYNC(0), the join, is always answered), got {raw!r}")
-        if len(raw) > 10000:
-            raise ConfigError(sec.key("lost_answers"), f"{len(raw)} entries; at most 10000 are allowed")
-        delay = sec.get_float("heartbeat_delay_s", 0.0, minval=0.0, maxval=0.1)
-        sec.finish()
-        return cls(tuple(sorted(set(raw))), delay)
+    def __post_init__(self):
+        if len(self.lost_answers) > 10000:
+            raise SettingsError("lost_answers", f"{len(self.lost_answers)} entries; at most 10000 are allowed")
+        object.__setattr__(self, "lost_answers", tuple(sorted(set(self.lost_answers))))
+
 
 
 class _CommandSink:

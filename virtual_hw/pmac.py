@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.config import Section
 from drivers.pmac import PROGRAM_STATES
+from hilconf import setting
 
 IDLE, RUNNING, DWELL, DONE, FAULT = (PROGRAM_STATES.index(s) for s in ("IDLE", "RUNNING", "DWELL", "DONE", "FAULT"))
 
@@ -23,32 +23,15 @@ MAX_TABLE_MM_S = 25.4
 class DashProgram:
     """Defaults: Paper III's runs: 0.01 mm/s ram, 16.9 mm/s feed, 70 ms dwell (Gypsum)."""
 
-    dashes: int = 3
-    dash_length_mm: float = 20.0
-    feed_mm_s: float = 16.9
-    gap_mm: float = 10.0
-    travel_mm_s: float = 25.4
-    ram_velocity_mm_s: float = 0.01
-    dwell_s: float = 0.07
-    start_delay_s: float = 0.5
-    end_delay_s: float = 0.5
-
-    @classmethod
-    def from_section(cls, sec: Section) -> "DashProgram":
-        d = cls()
-        out = cls(
-            dashes=sec.get_int("dashes", d.dashes, minval=1, maxval=1000),
-            dash_length_mm=sec.get_float("dash_length_mm", d.dash_length_mm, above=0.0, maxval=1000.0),
-            feed_mm_s=sec.get_float("feed_mm_s", d.feed_mm_s, above=0.0, maxval=MAX_TABLE_MM_S),
-            gap_mm=sec.get_float("gap_mm", d.gap_mm, minval=0.0, maxval=1000.0),
-            travel_mm_s=sec.get_float("travel_mm_s", d.travel_mm_s, above=0.0, maxval=MAX_TABLE_MM_S),
-            ram_velocity_mm_s=sec.get_float("ram_velocity_mm_s", d.ram_velocity_mm_s, above=0.0, maxval=3.33),
-            dwell_s=sec.get_float("dwell_s", d.dwell_s, minval=0.0, maxval=60.0),
-            start_delay_s=sec.get_float("start_delay_s", d.start_delay_s, minval=0.0, maxval=3600.0),
-            end_delay_s=sec.get_float("end_delay_s", d.end_delay_s, minval=0.0, maxval=3600.0),
-        )
-        sec.finish()
-        return out
+    dashes: int = setting(3, minval=1, maxval=1000)
+    dash_length_mm: float = setting(20.0, unit="mm", above=0.0, maxval=1000.0)
+    feed_mm_s: float = setting(16.9, unit="mm/s", above=0.0, maxval=MAX_TABLE_MM_S, doc="table feed while extruding")
+    gap_mm: float = setting(10.0, unit="mm", minval=0.0, maxval=1000.0, doc="travel between dashes")
+    travel_mm_s: float = setting(25.4, unit="mm/s", above=0.0, maxval=MAX_TABLE_MM_S, doc="table feed between dashes")
+    ram_velocity_mm_s: float = setting(0.01, unit="mm/s", above=0.0, maxval=3.33, doc="the ram-velocity reference")
+    dwell_s: float = setting(0.07, unit="s", minval=0.0, maxval=60.0, doc="extruding at rest before each dash")
+    start_delay_s: float = setting(0.5, unit="s", minval=0.0, maxval=3600.0)
+    end_delay_s: float = setting(0.5, unit="s", minval=0.0, maxval=3600.0)
 
     def segments(self) -> list[tuple[float, float, int, float, bool, float, int]]:
         """(t_start, t_end, state, feed mm/s, extrude, s_start mm, dash index)."""

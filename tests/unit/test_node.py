@@ -95,7 +95,7 @@ def test_lost_answers_are_not_sent_but_time_goes_on(schema):
     assert host.plant.t_s == pytest.approx(5e-3) and host.status()["lost_answers"] == 2
 
 
-@pytest.mark.parametrize("value,words", [("[0]", ">= 1"), ("3", "a list"), ("[1.5]", "a list"), ("[true]", "a list")])
+@pytest.mark.parametrize("value,words", [("[0]", ">= 1"), ("3", "a list"), ("[1.5]", "expected an integer"), ("[true]", "expected an integer")])
 def test_bad_lost_answers_are_refused(value, words):
     from drivers.errors import ConfigError
     with pytest.raises(ConfigError, match="devices.faults.lost_answers") as e:

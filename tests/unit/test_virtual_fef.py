@@ -96,7 +96,7 @@ def test_random_bubbles_are_seeded():
 
 def test_bubble_settings_are_checked():
     with pytest.raises(ConfigError, match="one size per time"):
-        BubbleParams.from_section(Section({"times_s": [1.0, 2.0], "sizes_N": [50.0]}, "devices.fef.bubbles"))
+        Section({"times_s": [1.0, 2.0], "sizes_N": [50.0]}, "devices.fef.bubbles").load(BubbleParams)
 
 
 def test_nozzle_velocity_is_volume_conservation():
