@@ -6,27 +6,17 @@ the gateway stops sending samples for ``idle_exit_s``, or SIGTERM/Ctrl-C.
 """
 from __future__ import annotations
 
-import signal
 import time
 
 from gateway.protocol import ControllerLink
+from hilconf.signals import StopOnSignals
 
 from .base import Controller
 
 
 def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
         connect_timeout_s: float = 30.0, max_samples: int | None = None) -> dict:
-    stop = {"flag": False}
-
-    def _stop(*_):
-        stop["flag"] = True
-
-    old = {}
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        try:
-            old[sig] = signal.signal(sig, _stop)
-        except ValueError:
-            pass
+    stop = StopOnSignals().install()
     link = ControllerLink(endpoint, name or controller.name)
     n = 0
     resumes = 0
@@ -35,7 +25,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         rig = link.connect(connect_timeout_s)
         controller.reset(rig)
         last = time.monotonic()
-        while not stop["flag"] and not controller.done:
+        while not stop.requested and not controller.done:
             s = link.next_sample(0.2)
             if s is None:
                 if time.monotonic() - last > idle_exit_s:
@@ -54,8 +44,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 break
     finally:
         link.close()
-        for sig, h in old.items():
-            signal.signal(sig, h)
+        stop.restore()
     return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
             "first_refusal": link.errors[0].get("reason") if link.errors else None,
             "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,

@@ -571,6 +571,8 @@ class SafetySupervisor:
         self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
         self._held_prev = [False] * self.n
+        self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
+        self._held_seen = 0
         self.T = sample_period_s
         self._went_silent: dict[str, tuple] = {}
         self._untrusted: set[str] = set()      # jumped: not trusted until a reset has told the controller
@@ -595,6 +597,7 @@ class SafetySupervisor:
         if f.key in self.latched:
             return False
         self.latched[f.key] = f
+        self._latch_changes += 1
         self.event(k, f.kind, detail, latched=True)
         return True
 
@@ -691,15 +694,15 @@ class SafetySupervisor:
                     self._clamping[i] = False
                     self.clipped[i] = False
                 u[i] = v
-        # 3. which outputs a latched fault holds; one released since the last sample starts to slew
-        held = None
-        if self.latched:
+        # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
+        # one released since then starts to slew
+        if self._held_seen != self._latch_changes:
+            self._held_seen = self._latch_changes
             held = [False] * self.n
             for f in self.latched.values():
                 for i in f.outputs_i:
                     held[i] = True
-        if held is not None or any(self._held_prev):
-            self._update_held(held or [False] * self.n)
+            self._update_held(held)
         # 4. bumpless resume: a released output slews from what was applied towards the request
         if any(self._slewing):
             for i in range(self.n):
@@ -747,6 +750,7 @@ class SafetySupervisor:
                 kept[key] = still
                 continue
             del self.latched[key]
+            self._latch_changes += 1
             cleared.append(key)
             if isinstance(f.interlock, SoftLimits):
                 f.interlock.cleared(f)

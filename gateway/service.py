@@ -24,7 +24,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import signal
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -34,6 +33,8 @@ import zmq
 from drivers.errors import TransportError
 from drivers.schema import load_schema
 from drivers.transport import open_transport
+
+from hilconf.signals import StopOnSignals
 
 from . import __version__
 from .clock import LockstepSampleClock, RealtimeSampleClock, realtime_setup
@@ -166,12 +167,7 @@ class GatewayService:
         self._open()
         if on_ready is not None:
             on_ready(self)
-        handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                handlers[sig] = signal.signal(sig, self.stop)
-            except ValueError:
-                pass
+        signals = StopOnSignals(self.stop).install()
         gc.collect()
         gc.freeze()
         try:
@@ -183,8 +179,7 @@ class GatewayService:
             self._loop()
         finally:
             self._shutdown()
-            for sig, h in handlers.items():
-                signal.signal(sig, h)
+            signals.restore()
             gc.unfreeze()
         return self.summary()
 

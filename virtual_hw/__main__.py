@@ -110,4 +110,5 @@ def _run(args) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from hilconf.signals import run_main
+    run_main(main)

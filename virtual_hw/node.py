@@ -27,7 +27,6 @@ the lockstep race of a first heartbeat taken in the next sample was reproduced.
 from __future__ import annotations
 
 import logging
-import signal
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -38,6 +37,7 @@ from drivers.node_status import ERROR_CODES, HEARTBEAT_BASE_ID, NODE_NUMBERS, NO
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
 from hilconf import SettingsError, setting
+from hilconf.signals import StopOnSignals
 
 log = logging.getLogger("virtual_hw.node")
 
@@ -163,21 +163,11 @@ class NodeHost:
               max_samples: int | None = None) -> dict:
         """Answer on ``transport`` until SIGTERM/SIGINT, ``duration_s``, ``idle_exit_s`` without a
         SYNC after the first, or ``max_samples`` SYNCs. Returns :meth:`status`."""
-        stop = {"flag": False}
-
-        def _stop(*_):
-            stop["flag"] = True
-
-        old = {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                old[sig] = signal.signal(sig, _stop)
-            except ValueError:  # not the main thread
-                pass
+        stop = StopOnSignals().install()
         t_end = None if duration_s is None else time.monotonic() + duration_s
         last_sync = None
         try:
-            while not stop["flag"]:
+            while not stop.requested:
                 now = time.monotonic()
                 if t_end is not None and now >= t_end:
                     break
@@ -204,6 +194,5 @@ class NodeHost:
                     if max_samples is not None and self.counts["syncs"] >= max_samples:
                         break
         finally:
-            for sig, h in old.items():
-                signal.signal(sig, h)
+            stop.restore()
         return self.status()

@@ -420,8 +420,8 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
         dev.popen.wait(5)
         wait_status(eps, lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor")
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))           # the plant restarts at 0 mm
-        wait_status(eps, lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0 if "drivers" in st else
-                 not st["safety"]["untrusted_inputs"] == [], "the restarted device")
+        wait_status(eps, lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0
+                    and "x" in st["safety"]["untrusted_inputs"], "the restarted device, its jump seen")
         time.sleep(0.3)
         res = request(eps.status, {"type": "reset"})["result"]
         assert {"stale_sensor:x", "stale_sensor:y"} <= set(res["cleared"]), res

@@ -139,3 +139,18 @@ def test_machines_registry_checks_rigs_and_virtual_twins():
         need("cnc", kinds, "a contour run")
     with pytest.raises(ConfigError, match="rig.machine: 'lathe' is not allowed; allowed: cnc, fef"):
         load_rig("cnc-virtual", ["rig.machine=\"lathe\""])
+
+
+def test_stop_on_signals_asks_the_loop_to_stop_and_restores_the_handlers():
+    import os
+    import signal
+
+    from hilconf.signals import StopOnSignals
+
+    before = signal.getsignal(signal.SIGTERM)
+    called = []
+    with StopOnSignals(lambda: called.append(1)) as stop:
+        assert not stop.requested
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.requested and called == [1]
+    assert signal.getsignal(signal.SIGTERM) is before
