@@ -9,7 +9,9 @@ emphasis ``q_dF`` of the schedule's current row; the first control move is the c
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+
+import numpy as np
 
 from gateway.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
@@ -29,7 +31,7 @@ class NmpcControllerSettings:
     first sample, each held until the next (``q_dF`` in [0, q_dF_max]: 0 full velocity emphasis,
     q_dF_max full force emphasis); ``duration_s``: then done."""
 
-    schedule: list = setting([[0.0, 0.0, 400.0, 10.0], [1.0, 0.01, 400.0, 0.0]], doc="[t_s, V_ref_mm_s, F_ref_N, q_dF] rows")
+    schedule: list = setting([[0.0, 0.0, 400.0, 0.3], [1.0, 0.01, 400.0, 0.0]], doc="[t_s, V_ref_mm_s, F_ref_N, q_dF] rows")
     duration_s: float = setting(2.0, unit="s", above=0.0, maxval=3600.0)
     velocity_window: int = setting(10, unit="samples", minval=1, maxval=1000, doc="ram velocity from travel over this window")
     force: str = setting("force_N", doc="the force signal")
@@ -126,3 +128,168 @@ class OnlineNmpc(Controller):
     def stats(self) -> dict:
         return {"nmpc_solves": self.nmpc.solves, "nmpc_failures": self.nmpc.failures,
                 "d_hat_range_N_s": [round(v, 1) for v in self.d_hat_seen]}
+
+
+@dataclass(frozen=True)
+class PasteIdSettings:
+    """Paper III's bulk-velocity identification, driven by the controller: ram-velocity control at
+    a series of constant speeds, each held until the force is steady. To get there in seconds
+    rather than minutes (the force settles with ``1 / (G(F) slope)``, 5-15 s here), a probe first
+    holds two forces (``probe_N``) under force control, where the ram's mean speed is the bulk
+    velocity; its line predicts each point's steady force, which force control reaches first;
+    then the ram is held at the point's constant speed (position-ramp tracking, so its mean speed
+    is exact) until the force drifts less than ``steady_N_s`` over ``window_s`` (at most
+    ``max_hold_s``). The points are the speed held and the mean force over that window, read by
+    ``hil identify paste`` from the record."""
+
+    probe_N: list[float] = setting([250.0, 600.0], unit="N", minval=50.0, maxval=750.0, doc="the two probe forces")
+    probe_s: float = setting(2.0, unit="s", above=0.0, maxval=60.0, doc="least hold at each probe force; the last "
+                             "probe_window_s is measured once the force is steady there")
+    probe_window_s: float = setting(2.0, unit="s", above=0.0, maxval=60.0)
+    points: int = setting(5, minval=2, maxval=50, doc="steady points, their predicted forces spread evenly over "
+                          "force_range_N above the paste's zero-flow force")
+    force_range_N: list[float] = setting([200.0, 600.0], unit="N", minval=0.0, maxval=750.0, length=2)
+    window_s: float = setting(3.0, unit="s", above=0.0, maxval=60.0, doc="steady window (the drift's fit: "
+                              "~0.06 N/s standard error over 3 s with the 7 N load cell)")
+    steady_N_s: float = setting(0.15, unit="N/s", above=0.0, maxval=1000.0, doc="force drift allowed over the window")
+    max_hold_s: float = setting(30.0, unit="s", above=0.0, maxval=3600.0)
+    approach_s: float = setting(2.0, unit="s", above=0.0, maxval=60.0, doc="longest force-controlled approach")
+    kp_V_per_N: float = setting(0.02, unit="V/N", above=0.0, maxval=10.0, doc="force loop P")
+    ki_V_per_N_s: float = setting(0.05, unit="V/(N s)", minval=0.0, maxval=100.0, doc="force loop I")
+    kp_V_per_mm: float = setting(150.0, unit="V/mm", above=0.0, maxval=1e5, doc="ram position loop P")
+    ki_V_per_mm_s: float = setting(1500.0, unit="V/(mm s)", minval=0.0, maxval=1e7, doc="ram position loop I")
+    K_r_mm_s_per_V: float = setting(0.333, unit="mm/s/V", above=0.0, maxval=100.0, doc="feedforward gain")
+    force: str = setting("force_N")
+    ram: str = setting("ram")
+
+    def __post_init__(self):
+        if len(self.probe_N) != 2 or self.probe_N[0] >= self.probe_N[1]:
+            raise SettingsError("probe_N", "expected two increasing forces")
+        if self.force_range_N[0] >= self.force_range_N[1]:
+            raise SettingsError("force_range_N", "expected [low, high] with low < high")
+
+
+@controller
+class PasteId(Controller):
+    """Paper III's paste bulk-velocity identification (ram-velocity steps, steady forces)"""
+
+    name = "paste-id"
+    Settings = PasteIdSettings
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        s = self.settings
+        for n in (s.force, f"{s.ram}_mm"):
+            if n not in rig.signal_names:
+                raise ControllerError(f"rig {rig.name} has no signal {n!r}; signals: {', '.join(rig.signal_names)}")
+        if len(rig.output_names) != 1:
+            raise ControllerError(f"paste identification drives one output (the ram); rig {rig.name} has "
+                                  f"{', '.join(rig.output_names)}")
+        self.T = rig.sample_period_s
+        self.probe_forces = list(s.probe_N)
+        self.phase = ("probe", 0)
+        self.t_phase = 0
+        self.integral = 0.0
+        self.probe: list[dict] = []
+        self.points: list[dict] = []
+        self.line = None
+        self._hist: list[tuple[int, float, float]] = []     # (k, F, x) of the current phase
+        self.failed: list[str] = []
+
+    def _start(self, phase: tuple, k: int) -> None:
+        self.phase, self.t_phase, self._hist = phase, k, []
+
+    def _force_u(self, F_ref: float, F: float) -> float:
+        s = self.settings
+        e = F_ref - F
+        u = s.kp_V_per_N * e + self.integral
+        if -10.0 < u < 10.0:
+            self.integral += s.ki_V_per_N_s * e * self.T
+        return u
+
+    def _targets(self) -> list[tuple[float, float]]:
+        """(speed mm/s, predicted force N) of each point from the probe's line: forces spread over
+        the range, starting 50 N above the force where the paste stops flowing."""
+        s = self.settings
+        slope, offset = self.line
+        lo, hi = s.force_range_N
+        lo = max(lo, -offset / slope + 50.0)
+        if lo >= hi:
+            return []
+        return [(slope * F + offset, F) for F in np.linspace(lo, hi, s.points)]
+
+    def step(self, sample: Sample) -> list[float]:
+        s = self.settings
+        k = sample.k
+        F = sample[s.force]
+        x = sample[f"{s.ram}_mm"]
+        kind, i = self.phase
+        self._hist.append((k, F, x))
+        el = (k - self.t_phase) * self.T
+        if kind == "probe":
+            F_probe = self.probe_forces[i]
+            u = self._force_u(F_probe, F)
+            n_w = round(s.probe_window_s / self.T)
+            if el >= s.probe_s and (k - self.t_phase) % 50 == 0:
+                w = self._hist[-n_w:]
+                Fs = np.array([h[1] for h in w])
+                drift = float(np.polyfit(np.arange(len(w)) * self.T, Fs, 1)[0])
+                if not (abs(Fs.mean() - F_probe) <= 1.0 and abs(drift) <= s.steady_N_s) and el < s.max_hold_s:
+                    return [u]                      # not steady at the probe force yet
+                v = (w[-1][2] - w[0][2]) / ((w[-1][0] - w[0][0]) * self.T)
+                self.probe.append({"force_N": float(Fs.mean()), "velocity_mm_s": v, "drift_N_s": round(drift, 3),
+                                   "hold_s": round(el, 3)})
+                if i == 0:
+                    self._start(("probe", 1), k)
+                    return [u]
+                low, high = self.probe[-2], self.probe[-1]
+                if low["velocity_mm_s"] < 1e-3 and len(self.probe) < 6:
+                    # the low probe force is below where the paste flows (no speed holds it): probe
+                    # halfway up instead (the high probe is measured again after it)
+                    self.probe_forces[0] = (self.probe_forces[0] + self.probe_forces[1]) / 2.0
+                    self.integral = 0.0
+                    self._start(("probe", 0), k)
+                    return [u]
+                slope = (high["velocity_mm_s"] - low["velocity_mm_s"]) / (high["force_N"] - low["force_N"])
+                self.line = (slope, low["velocity_mm_s"] - slope * low["force_N"])
+                self.targets = self._targets() if slope > 0 else []
+                if len(self.targets) < 2:
+                    self.failed.append(f"the probe's line (slope {slope * 1e3:.4f} (um/s)/N, offset "
+                                       f"{self.line[1] * 1e3:.2f} um/s) leaves fewer than two points in force_range_N")
+                    self.done = True
+                    return [0.0]
+                self._start(("approach", 0), k)
+            return [u]
+        v_pt, F_pt = self.targets[i]
+        if kind == "approach":
+            u = self._force_u(F_pt, F)
+            near = abs(F - F_pt) <= 7.0
+            if (near and el >= 0.1) or el >= s.approach_s:
+                self._start(("hold", i), k)
+                self.x0, self.ix = x, 0.0
+            return [u]
+        # hold: ram-velocity control at the point's constant speed (position-ramp tracking)
+        e = self.x0 + v_pt * el - x
+        u = v_pt / s.K_r_mm_s_per_V + s.kp_V_per_mm * e + s.ki_V_per_mm_s * self.ix
+        if -10.0 < u < 10.0:
+            self.ix += e * self.T
+        n_w = round(s.window_s / self.T)
+        if el >= s.window_s and len(self._hist) >= n_w and (k - self.t_phase) % 50 == 0:
+            w = self._hist[-n_w:]
+            t = np.array([(h[0] - w[0][0]) * self.T for h in w])
+            Fs = np.array([h[1] for h in w])
+            drift = float(np.polyfit(t, Fs, 1)[0])
+            if abs(drift) <= s.steady_N_s or el >= s.max_hold_s:
+                self.points.append({"velocity_cmd_mm_s": v_pt, "k0": w[0][0], "k1": w[-1][0], "force_N": float(Fs.mean()),
+                                    "drift_N_s": round(drift, 3), "steady": abs(drift) <= s.steady_N_s,
+                                    "hold_s": round(el, 3), "predicted_N": F_pt})
+                if i + 1 < len(self.targets):
+                    self.integral = 0.0
+                    self._start(("approach", i + 1), k)
+                else:
+                    self.done = True
+        return [u]
+
+    def stats(self) -> dict:
+        return {"probe": self.probe, "points": self.points, "failed": self.failed,
+                "probe_line_um_s_per_N": None if self.line is None else [self.line[0] * 1e3, self.line[1] * 1e3]}

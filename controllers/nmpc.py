@@ -46,8 +46,10 @@ class NmpcSettings:
     dt_s: float = setting(0.001, unit="s", above=0.0, maxval=1.0, doc="prediction step (default: the rig's period)")
     substeps: int = setting(2, minval=1, maxval=50, doc="RK4 steps per prediction step")
     u_max_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="input bound, |V_c| <= u_max_V")
-    q_dV_max: float = setting(2.0, unit="1/((mm/s)^2 s)", minval=0.0, maxval=1e12, doc="full velocity emphasis weight")
-    q_dF_max: float = setting(10.0, unit="1/(N^2 s)", minval=0.0, maxval=1e12, doc="full force emphasis weight")
+    # re-derived by Paper III's procedure through the gateway on fef-virtual (hil build weights, README):
+    # the paper's 2e6 and 10 were for its own units and loop
+    q_dV_max: float = setting(1780.0, unit="1/((mm/s)^2 s)", minval=0.0, maxval=1e12, doc="full velocity emphasis weight")
+    q_dF_max: float = setting(0.3, unit="1/(N^2 s)", minval=0.0, maxval=1e12, doc="full force emphasis weight")
     R: float = setting(1.0, unit="1/(V^2 s)", above=0.0, maxval=1e6, doc="input weight (Paper III: 1)")
 
     def __post_init__(self):

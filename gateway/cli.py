@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     gw.add_argument("--rt-priority", type=int, default=None, help="ask for SCHED_FIFO at this priority")
     gw.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     gw.add_argument("--wait-controller", type=float, default=None, help="lockstep: wait S s for a controller first")
+    gw.add_argument("--stop-on-bye", action="store_true",
+                    help="stop when the controller says bye (a run whose length the controller decides)")
     gw.add_argument("--json", action="store_true", help="print the final summary as JSON")
     st = sub.add_parser("status", help="ask a running gateway for its state")
     _add_rig(st)
@@ -108,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     rpl.add_argument("file")
     rpl.add_argument("--out", required=True, help="PNG file to write")
     idn = sub.add_parser("identify", help="identify a rig's dynamics through the gateway")
-    idn.add_argument("machine", choices=("cnc",))
+    idn.add_argument("machine", choices=("cnc", "paste"),
+                     help="cnc: tau and K of both feed axes; paste: the bulk-velocity line (Paper III)")
     _add_rig(idn)
     idn.add_argument("--mode", choices=("realtime", "lockstep"), default="lockstep")
     idn.add_argument("--duration", type=float, default=6.0, help="seconds of excitation (default 6)")
@@ -116,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start the virtual devices (auto: when the rig is virtual)")
     idn.add_argument("--record", default=None, help="keep the record here (default: a temporary file)")
     idn.add_argument("--json", action="store_true")
+    idn.add_argument("--plot", default=None, metavar="PNG", help="paste: the points and the fitted line")
 
     wire = sub.add_parser("wire", help="look at the wire")
     wsub = wire.add_subparsers(dest="wire_cmd", required=True)
@@ -248,7 +252,7 @@ def _cmd_gateway(args) -> int:
         print(f"hil: error: --duration {args.duration}: must be > 0 s (leave it out to run until Ctrl-C)", file=sys.stderr)
         return 2
     svc = GatewayService(rig, args.mode, args.record, args.duration, rt_priority=args.rt_priority, cpu=args.cpu,
-                         wait_controller_s=args.wait_controller)
+                         wait_controller_s=args.wait_controller, stop_on_bye=args.stop_on_bye)
 
     def ready(s):
         eps = s.settings.endpoints
@@ -342,6 +346,8 @@ def _cmd_identify(args) -> int:
     from drivers.machines import need
 
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
+    if args.machine == "paste":
+        return _identify_paste(args, rig, over)
     try:             # refused before anything moves
         need("cnc", {s.name: s.kind for s in rig.drivers.specs}, "hil identify cnc (it drives the two feed axes)")
     except ValueError as exc:
@@ -371,6 +377,79 @@ def _cmd_identify(args) -> int:
             print(f"{a}: tau = {v['tau_s'] * 1e3:.3f} ms, K = {v['K']:.4f} (mm/s)/V "
                   f"(Coulomb {v['coulomb_mm_s']:.3f} mm/s, {v['samples_used']} samples, rms {v['fit_rms_um']:.3f} um)")
     return 0
+
+
+def _identify_paste(args, rig, over) -> int:
+    import tempfile
+
+    from drivers.machines import need
+    from gateway import launch
+    from gateway.identify import identify_paste_record
+
+    try:             # refused before anything moves
+        need("fef", {s.name: s.kind for s in rig.drivers.specs}, "hil identify paste (it drives the ram against the load cell)")
+    except ValueError as exc:
+        print(f"hil: error: rig {rig.name} ({rig.machine}): {exc}", file=sys.stderr)
+        return 2
+    start_dev = args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
+    tmp = None
+    record = args.record
+    if record is None:
+        tmp = tempfile.TemporaryDirectory(prefix="hil-identify-")
+        record = f"{tmp.name}/paste.h5"
+    # the controller decides the run's length (each point held until steady); the gateway stops at
+    # its bye, or after an hour of samples at most
+    print("hil identify paste: probing two forces, then ram-velocity steps held until the force is steady ...",
+          file=sys.stderr, flush=True)
+    gw, ctl = launch.run_session(rig, args.rig, over, args.mode, record, 3600.0, "paste-id", [],
+                                 start_devices=start_dev, gateway_extra=["--stop-on-bye"], timeout_s=1800.0)
+    try:
+        st = ctl.last_json() or {}
+        if ctl.popen.returncode != 0 or st.get("failed"):
+            print(f"hil: error: paste identification failed: {st.get('failed') or ''.join(ctl.errors[-5:])}", file=sys.stderr)
+            if tmp is not None:
+                print(f"hil: the record is kept in {record}", file=sys.stderr)
+                tmp = None
+            return 1
+        res = identify_paste_record(record, st["points"])
+        res["probe"] = st.get("probe")
+        res["unsteady_points"] = sum(1 for p in res["points"] if not p["steady"])
+        if args.plot:
+            _plot_paste(res, args.plot)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"V_a = {res['slope_um_s_per_N']:.4f} (um/s)/N * F {res['offset_um_s']:+.2f} um/s  (R^2 {res['r2']:.4f}, "
+              f"{len(res['points'])} points)")
+        for p in res["points"]:
+            print(f"  {p['speed_mm_s'] * 1e3:8.3f} um/s  {p['force_N']:7.1f} N  drift {p['drift_N_s']} N/s"
+                  f"{'' if p['steady'] else '  (not steady: max_hold_s reached)'}")
+    return 1 if res["unsteady_points"] else 0
+
+
+def _plot_paste(res: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    F = np.array([p["force_N"] for p in res["points"]])
+    V = np.array([p["speed_mm_s"] * 1e3 for p in res["points"]])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(F, V, "o", label="steady points (ram-velocity control)")
+    f = np.linspace(0, max(F.max() * 1.1, 1.0), 50)
+    ax.plot(f, res["slope_um_s_per_N"] * f + res["offset_um_s"], "-",
+            label=f"V_a = {res['slope_um_s_per_N']:.4f} F {res['offset_um_s']:+.2f} (R^2 {res['r2']:.3f})")
+    ax.set_xlabel("steady extrusion force (N)")
+    ax.set_ylabel("ram velocity (um/s)")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _cmd_bench(args) -> int:

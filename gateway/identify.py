@@ -1,4 +1,5 @@
-"""``hil identify cnc``: fit each axis's ``tau`` and ``K`` from an open-loop record.
+"""``hil identify cnc``: fit each axis's ``tau`` and ``K`` from an open-loop record;
+``hil identify paste``: the paste's bulk-velocity line from the steady points of a record.
 
 The axis is ``tau x'' + x' = K u - Ff``; with the voltage held over each period its positions obey
 exactly (the zero-order-hold model, REFERENCE.md)
@@ -58,3 +59,36 @@ def identify_record(path: str, axes: tuple[str, ...] = ("x", "y")) -> dict:
             raise ValueError(f"record {path} has no {a}_mm input or u_{a} output") from None
         out[a] = fit_axis(r["signals"][:, xi], r["applied"][:, ui], T)
     return out
+
+
+def identify_paste_record(path: str, points: list[dict], ram: str = "ram", force: str = "force_N") -> dict:
+    """Paper III's fit ``V_a = slope F + offset`` over the steady windows ``points`` (each with the
+    sample range ``k0``..``k1`` the controller held one constant ram speed over): from the record,
+    each window's mean force and the ram's mean speed (its travel over the window)."""
+    r = load(path)
+    names = r["signal_names"]
+    try:
+        xi, fi = names.index(f"{ram}_mm"), names.index(force)
+    except ValueError:
+        raise ValueError(f"record {path} has no {ram}_mm or {force} input") from None
+    k = r["k"]
+    T = float(r["attrs"].get("sample_period_s", 1e-3))
+    rows = []
+    for p in points:
+        sel = (k >= p["k0"]) & (k <= p["k1"])
+        if sel.sum() < 10:
+            raise ValueError(f"window {p['k0']}..{p['k1']} has {int(sel.sum())} samples in the record")
+        x = r["signals"][sel, xi]
+        kk = k[sel]
+        v = (x[-1] - x[0]) / ((kk[-1] - kk[0]) * T)
+        rows.append({"speed_mm_s": round(float(v), 6), "force_N": round(float(np.mean(r["signals"][sel, fi])), 2),
+                     "steady": bool(p.get("steady", True)), "drift_N_s": p.get("drift_N_s")})
+    if len(rows) < 2:
+        raise ValueError(f"{len(rows)} steady point(s): a line needs two")
+    F = np.array([q["force_N"] for q in rows])
+    V = np.array([q["speed_mm_s"] * 1e3 for q in rows])           # um/s
+    slope, offset = np.polyfit(F, V, 1)
+    pred = slope * F + offset
+    ss = float(np.sum((V - V.mean()) ** 2))
+    r2 = 1.0 - float(np.sum((V - pred) ** 2)) / ss if ss > 0 else 1.0
+    return {"slope_um_s_per_N": float(slope), "offset_um_s": float(offset), "r2": r2, "points": rows}

@@ -73,6 +73,7 @@ class ControllerLink:
         self.command_ns = 0
         self.published_ns = 0
         self.refused_messages = 0
+        self.said_bye = False                # the controller left by saying bye (not by dying)
 
     def bind(self, endpoint: str) -> None:
         self.sock.bind(endpoint)
@@ -153,6 +154,7 @@ class ControllerLink:
             if self.slot is not None and self.slot.identity == identity:
                 self._event(self._k(), "controller", f"controller {self.slot.name!r} said bye")
                 self.slot = None
+                self.said_bye = True
         else:
             self._refuse(identity, f"a controller may send hello, command or bye, not {brief(t)}", None)
 

@@ -62,7 +62,7 @@ class GatewayService:
     def __init__(self, rig: RigConfig, mode: str = "lockstep", record: str | None = None,
                  duration_s: float | None = None, max_samples: int | None = None,
                  rt_priority: int | None = None, cpu: int | None = None, wait_controller_s: float | None = None,
-                 context: zmq.Context | None = None):
+                 context: zmq.Context | None = None, stop_on_bye: bool = False):
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not allowed; allowed: {', '.join(MODES)}")
         self.rig = rig
@@ -90,6 +90,7 @@ class GatewayService:
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
         self.rt = (rt_priority, cpu)
+        self.stop_on_bye = stop_on_bye
         self.wait_controller_s = self.settings.wait_controller_s if wait_controller_s is None else wait_controller_s
         self._ctx = context or zmq.Context.instance()
         self.link: ControllerLink | None = None
@@ -201,7 +202,8 @@ class GatewayService:
         self.lock.release()                        # and the ipc socket files with it
 
     def _done(self) -> bool:
-        return self._stop or (self.max_samples is not None and self.k >= self.max_samples)
+        return (self._stop or (self.max_samples is not None and self.k >= self.max_samples)
+                or (self.stop_on_bye and self.link.said_bye))
 
     def _wait_for_controller(self) -> None:
         """Lockstep: wait for a controller first (the run is deterministic only with one from sample 0)."""

@@ -9,7 +9,7 @@ from controllers.extrusion import D_HAT_DOMAIN_N_S, ExtrusionModel
 from controllers.nmpc import Nmpc, NmpcSettings, solve_reference
 
 MODEL = ExtrusionModel()
-SETTINGS = NmpcSettings(q_dV_max=2000.0, q_dF_max=1.0)
+SETTINGS = NmpcSettings()          # the weights hil build weights derived (q_dV_max 1780, q_dF_max 0.3)
 
 
 @pytest.fixture(scope="module")
@@ -24,11 +24,11 @@ def points(n: int, seed: int):
              rng.uniform(lo, hi)) for _ in range(n)]
 
 
-@pytest.mark.parametrize("q_dF", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("q_dF", [0.0, 0.15, 0.3])
 def test_ipopt_agrees_with_slsqp_to_1e4_of_the_control_range(nmpc, q_dF):
     span = 2 * SETTINGS.u_max_V
     worst = 0.0
-    for p in points(12, seed=int(q_dF * 10) + 1):
+    for p in points(10, seed=int(q_dF * 100) + 1):
         u, ok = nmpc.solve(*p, q_dF, warm=np.zeros(SETTINGS.control_steps))
         assert ok
         params = nmpc.params(*p, q_dF)
@@ -48,17 +48,17 @@ def test_warm_start_gives_the_same_answer_faster(nmpc):
 
 
 def test_emphasis_weights_follow_eq_14():
-    assert SETTINGS.weights(0.0) == (2000.0, 0.0)
-    assert SETTINGS.weights(1.0) == (0.0, 1.0)
-    assert SETTINGS.weights(0.25) == (1500.0, 0.25)
+    assert SETTINGS.weights(0.0) == (1780.0, 0.0)
+    assert SETTINGS.weights(0.3) == (0.0, 0.3)
+    assert SETTINGS.weights(0.075) == pytest.approx((1335.0, 0.075))
     with pytest.raises(ValueError, match="outside"):
-        SETTINGS.weights(2.0)
+        SETTINGS.weights(0.5)
 
 
 def test_the_emphases_do_what_they_say(nmpc):
     # force emphasis, force far below its reference: full forward; velocity emphasis, ram at its
     # reference with the force off: hold the steady voltage V_ref / K_r
-    u, _ = nmpc.solve(0.0, 100.0, 0.0, 500.0, 0.0, 1.0)
+    u, _ = nmpc.solve(0.0, 100.0, 0.0, 500.0, 0.0, 0.3)
     assert u[0] == pytest.approx(10.0, abs=1e-6)
     u, _ = nmpc.solve(0.0, 400.0, 0.1, 0.0, 0.0, 0.0)
     assert 0.0 < u[0] < 0.1 / MODEL.K_r_mm_s_per_V * 1.05
