@@ -25,10 +25,16 @@ def wait_status(eps, pred, what="", timeout_s=20.0) -> dict:
     """Poll the gateway's status until ``pred(status)``; the last status either way."""
     deadline = time.monotonic() + timeout_s
     while True:
-        st = request(eps.status, {"type": "status"})["status"]
+        # a loaded 2-core machine can keep a realtime gateway from answering for a while: 10 s
+        st = request(eps.status, {"type": "status"}, timeout_s=10.0)["status"]
         if pred(st) or time.monotonic() >= deadline:
             return st
         time.sleep(0.05)
+
+
+def connected(st: dict, commands: int) -> bool:
+    c = st["controller"]
+    return c is not None and c["connected"] and c["commands"] >= commands
 
 
 def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
@@ -96,14 +102,14 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
         os.kill(ctl.popen.pid, signal.SIGKILL)
         ctl.popen.wait(5)
         k_kill = request(eps.status, {"type": "status"})["status"]["sample"]
-        time.sleep(1.5)
-        st = request(eps.status, {"type": "status"})["status"]      # still answering
+        st = wait_status(eps, lambda st: "watchdog" in st["faults"] and st["sample"] > k_kill + 10, "the watchdog")
         assert st["sample"] > k_kill + 10
         assert "watchdog" in st["faults"] and st["controller"]["connected"] is False    # the slot is free
         # one reset holds (the dead controller is not counted against again) ...
-        assert request(eps.status, {"type": "reset"})["result"]["cleared"] == ["watchdog"]
-        time.sleep(0.5)
-        assert request(eps.status, {"type": "status"})["status"]["faults"] == []
+        k_reset = request(eps.status, {"type": "reset"})
+        assert k_reset["result"]["cleared"] == ["watchdog"]
+        k_reset = k_reset["status"]["sample"]
+        assert wait_status(eps, lambda st: st["sample"] > k_reset + 200, "200 samples after the reset")["faults"] == []
         # ... and a new controller takes over without another
         ctl2 = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
         procs.append(ctl2)
@@ -138,8 +144,8 @@ def test_killed_gateway_leaves_a_readable_record(tmp_path):
         gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, None)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, []))
-        time.sleep(1.5)
-        k_status = request(cfg.gateway.endpoints.status, {"type": "status"})["status"]["sample"]
+        k_status = wait_status(cfg.gateway.endpoints, lambda st: st["samples"] > 1000 and connected(st, 500),
+                               "1000 samples, 500 commands")["sample"]
         os.kill(gw.popen.pid, signal.SIGKILL)
         gw.popen.wait(5)
     finally:
@@ -246,26 +252,27 @@ def test_status_and_reset_from_the_command_line(tmp_path):
     # (it happened in a clean-clone run under load); this test is about status and reset, so the
     # encoders get a 200 ms limit and only the watchdog it provokes latches
     cfg, over = session("cnc-virtual", "drivers.x.stale_after_samples=200", "drivers.y.stale_after_samples=200")
+    eps = cfg.gateway.endpoints
     procs = []
     hil = [sys.executable, "-m", "gateway.cli"]
     sets = sum((["--set", o] for o in over), [])
     try:
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         procs.append(launch.start_gateway("cnc-virtual", over, "realtime", None, None))
-        time.sleep(0.5)                                    # no controller: safe, and not a fault
+        wait_status(eps, lambda st: st["samples"] > 300, "300 samples")   # no controller: safe, and not a fault
         st = json.loads(subprocess.run(hil + ["status", "--rig", "cnc-virtual", "--json"] + sets,
                                        capture_output=True, text=True, timeout=20).stdout)["status"]
         assert st["mode"] == "realtime" and st["controller"] is None and st["faults"] == []
         ctl = launch.start_controller("pid", "cnc-virtual", over, [])
         procs.append(ctl)
-        time.sleep(1.0)
+        wait_status(eps, lambda st: connected(st, 300), "the first controller's 300 commands")
         ctl.stop()                                         # SIGTERM: it says bye, no watchdog
-        time.sleep(0.3)
+        assert wait_status(eps, lambda st: st["controller"] is None, "the bye")["faults"] == []
         ctl2 = launch.start_controller("pid", "cnc-virtual", over, [])
         procs.append(ctl2)
-        time.sleep(0.8)
+        wait_status(eps, lambda st: connected(st, 300), "the second controller's 300 commands")
         os.kill(ctl2.popen.pid, signal.SIGKILL)            # this one just dies: watchdog
-        time.sleep(0.5)
+        wait_status(eps, lambda st: "watchdog" in st["faults"], "the watchdog")
         out = subprocess.run(hil + ["status", "--rig", "cnc-virtual"] + sets, capture_output=True, text=True, timeout=20).stdout
         assert "watchdog" in out
         r = subprocess.run(hil + ["reset", "--rig", "cnc-virtual"] + sets, capture_output=True, text=True, timeout=20)
@@ -423,9 +430,10 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
         wait_status(eps, lambda st: st["drivers"]["inputs"]["x"]["age_samples"] == 0
                     and "x" in st["safety"]["untrusted_inputs"], "the restarted device, its jump seen")
         time.sleep(0.3)
-        res = request(eps.status, {"type": "reset"})["result"]
-        assert {"stale_sensor:x", "stale_sensor:y"} <= set(res["cleared"]), res
-        time.sleep(0.5)
+        res = request(eps.status, {"type": "reset"})
+        assert {"stale_sensor:x", "stale_sensor:y"} <= set(res["result"]["cleared"]), res["result"]
+        k_reset = res["status"]["sample"]
+        wait_status(eps, lambda st: st["sample"] > k_reset + 500, "500 samples after the reset (the ramp)")
         gw.popen.send_signal(signal.SIGTERM)
         gw.popen.wait(10)
         ctl.popen.wait(30)
@@ -511,8 +519,7 @@ def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path
             s.send(payload)
             assert s.poll(500) == 0                                    # no reply, let alone an echo
             s.close(0)
-        time.sleep(0.5)
-        st = request(eps.status, {"type": "status"})["status"]
+        st = wait_status(eps, lambda st: st["controller"]["commands"] > before + 200, "200 more commands")
         assert st["faults"] == [], st["faults"]                        # the watchdog did not trip
         assert st["controller"]["connected"] and st["controller"]["commands"] > before
         gw.popen.send_signal(signal.SIGTERM)
