@@ -148,10 +148,11 @@ class PasteIdSettings:
     probe_window_s: float = setting(2.0, unit="s", above=0.0, maxval=60.0)
     points: int = setting(5, minval=2, maxval=50, doc="steady points, their predicted forces spread evenly over "
                           "force_range_N above the paste's zero-flow force")
-    force_range_N: list[float] = setting([200.0, 600.0], unit="N", minval=0.0, maxval=750.0, length=2)
+    force_range_N: list[float] = setting([350.0, 700.0], unit="N", minval=0.0, maxval=750.0, length=2,
+                                         doc="where the points are (the force settles faster the higher it is: G(F) ~ F^2)")
     window_s: float = setting(3.0, unit="s", above=0.0, maxval=60.0, doc="steady window (the drift's fit: "
                               "~0.06 N/s standard error over 3 s with the 7 N load cell)")
-    steady_N_s: float = setting(0.15, unit="N/s", above=0.0, maxval=1000.0, doc="force drift allowed over the window")
+    steady_N_s: float = setting(0.1, unit="N/s", above=0.0, maxval=1000.0, doc="force drift allowed over the window")
     max_hold_s: float = setting(30.0, unit="s", above=0.0, maxval=3600.0)
     approach_s: float = setting(2.0, unit="s", above=0.0, maxval=60.0, doc="longest force-controlled approach")
     kp_V_per_N: float = setting(0.02, unit="V/N", above=0.0, maxval=10.0, doc="force loop P")
@@ -263,8 +264,14 @@ class PasteId(Controller):
         v_pt, F_pt = self.targets[i]
         if kind == "approach":
             u = self._force_u(F_pt, F)
-            near = abs(F - F_pt) <= 7.0
-            if (near and el >= 0.1) or el >= s.approach_s:
+            # reached: the force's mean over the last 100 ms within 2 N of the prediction (the
+            # closer the hold starts to its steady force, the sooner it is steady)
+            if el >= 0.3 and (k - self.t_phase) % 10 == 0:
+                last = self._hist[-100:]
+                near = abs(sum(h[1] for h in last) / len(last) - F_pt) <= 2.0
+            else:
+                near = False
+            if near or el >= s.approach_s:
                 self._start(("hold", i), k)
                 self.x0, self.ix = x, 0.0
             return [u]

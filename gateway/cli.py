@@ -120,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     idn.add_argument("--record", default=None, help="keep the record here (default: a temporary file)")
     idn.add_argument("--json", action="store_true")
     idn.add_argument("--plot", default=None, metavar="PNG", help="paste: the points and the fitted line")
+    idn.add_argument("--points", type=int, default=5, help="paste: steady points over 350-700 N (default 5)")
 
     wire = sub.add_parser("wire", help="look at the wire")
     wsub = wire.add_subparsers(dest="wire_cmd", required=True)
@@ -401,7 +402,10 @@ def _identify_paste(args, rig, over) -> int:
     # its bye, or after an hour of samples at most
     print("hil identify paste: probing two forces, then ram-velocity steps held until the force is steady ...",
           file=sys.stderr, flush=True)
-    gw, ctl = launch.run_session(rig, args.rig, over, args.mode, record, 3600.0, "paste-id", [],
+    if not 2 <= args.points <= 50:
+        print(f"hil: error: --points {args.points}: allowed 2..50", file=sys.stderr)
+        return 2
+    gw, ctl = launch.run_session(rig, args.rig, over, args.mode, record, 3600.0, "paste-id", [f"points={args.points}"],
                                  start_devices=start_dev, gateway_extra=["--stop-on-bye"], timeout_s=1800.0)
     try:
         st = ctl.last_json() or {}
