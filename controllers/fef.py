@@ -24,6 +24,15 @@ from .registry import controller
 _NMPC_KEYS = ("q_dV_max", "q_dF_max", "R", "dt_s", "substeps")
 
 
+def check_ram_rig(rig: RigInfo, force: str, ram: str, what: str) -> None:
+    """A rig with the force signal, the ram's position and one output (the ram's DAC)."""
+    for n in (force, f"{ram}_mm"):
+        if n not in rig.signal_names:
+            raise ControllerError(f"rig {rig.name} has no signal {n!r}; signals: {', '.join(rig.signal_names)}")
+    if len(rig.output_names) != 1:
+        raise ControllerError(f"{what} drives one output (the ram); rig {rig.name} has {', '.join(rig.output_names)}")
+
+
 @dataclass(frozen=True)
 class NmpcControllerSettings:
     """The reference schedule, the nominal model (paste line from ``hil identify paste``) and the
@@ -78,11 +87,7 @@ class OnlineNmpc(Controller):
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
         s = self.settings
-        for n in (s.force, f"{s.ram}_mm"):
-            if n not in rig.signal_names:
-                raise ControllerError(f"rig {rig.name} has no signal {n!r}; signals: {', '.join(rig.signal_names)}")
-        if len(rig.output_names) != 1:
-            raise ControllerError(f"the NMPC drives one output (the ram); rig {rig.name} has {', '.join(rig.output_names)}")
+        check_ram_rig(rig, s.force, s.ram, "the NMPC")
         self.T = rig.sample_period_s
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
         self._x: list[float] = []
@@ -180,12 +185,7 @@ class PasteId(Controller):
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
         s = self.settings
-        for n in (s.force, f"{s.ram}_mm"):
-            if n not in rig.signal_names:
-                raise ControllerError(f"rig {rig.name} has no signal {n!r}; signals: {', '.join(rig.signal_names)}")
-        if len(rig.output_names) != 1:
-            raise ControllerError(f"paste identification drives one output (the ram); rig {rig.name} has "
-                                  f"{', '.join(rig.output_names)}")
+        check_ram_rig(rig, s.force, s.ram, "paste identification")
         self.T = rig.sample_period_s
         self.probe_forces = list(s.probe_N)
         self.phase = ("probe", 0)

@@ -8,14 +8,9 @@ listing the controllers stays cheap.
 """
 from __future__ import annotations
 
-import importlib
-import pkgutil
-
 from hilconf import Registry
 
 CONTROLLERS = Registry("controller")
-_SKIP = {"__main__", "registry", "runner"}
-_found = False
 
 
 def controller(cls):
@@ -26,11 +21,4 @@ def controller(cls):
 
 def discover() -> Registry:
     """Import every module of :mod:`controllers` (once) so each registers its controllers."""
-    global _found
-    if not _found:
-        pkg = importlib.import_module("controllers")
-        for m in pkgutil.iter_modules(pkg.__path__):
-            if m.name not in _SKIP:
-                importlib.import_module(f"controllers.{m.name}")
-        _found = True
-    return CONTROLLERS
+    return CONTROLLERS.discover("controllers", ("__main__", "registry", "runner"))

@@ -9,8 +9,6 @@ commands hand over to) builds its command line from the registry.
 from __future__ import annotations
 
 import argparse
-import importlib
-import pkgutil
 
 from hilconf import Registry
 
@@ -18,8 +16,6 @@ EXPERIMENTS = Registry("experiment")
 VERBS = {"run": "one run through the gateway", "report": "an experiment's cases through the gateway, as figures",
          "demo": "a short demonstration", "build": "an off-line artifact, cached by its inputs",
          "bench": "benchmarks that print JSON"}
-_SKIP = {"__main__", "registry"}
-_found = False
 
 
 class Experiment:
@@ -42,11 +38,5 @@ def experiment(cls):
 
 
 def discover() -> Registry:
-    global _found
-    if not _found:
-        pkg = importlib.import_module("experiments")
-        for m in pkgutil.iter_modules(pkg.__path__):
-            if m.name not in _SKIP:
-                importlib.import_module(f"experiments.{m.name}")
-        _found = True
-    return EXPERIMENTS
+    """Import every module of :mod:`experiments` (once) so each registers its experiments."""
+    return EXPERIMENTS.discover("experiments", ("__main__", "registry"))

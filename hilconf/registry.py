@@ -24,6 +24,7 @@ class Registry:
         self.kind = kind
         self._items: dict[str, Any] = {}
         self._help: dict[str, str] = {}
+        self._discovered: set[str] = set()
 
     def register(self, name: str, help: str = "") -> Callable[[Any], Any]:
         """Decorator: ``@CONTROLLERS.register("pid")`` on a class or function."""
@@ -51,6 +52,17 @@ class Registry:
             if not self._help[name]:
                 self._help[name] = _first_line(obj)
         return obj
+
+    def discover(self, package: str, skip: tuple[str, ...] = ()) -> "Registry":
+        """Import every module of ``package`` (once) but ``skip``, so each registers its entries."""
+        if package not in self._discovered:
+            import pkgutil
+            pkg = importlib.import_module(package)
+            for m in pkgutil.iter_modules(pkg.__path__):
+                if m.name not in skip:
+                    importlib.import_module(f"{package}.{m.name}")
+            self._discovered.add(package)
+        return self
 
     def help(self, name: str) -> str:
         return self._help.get(name, "")
