@@ -328,6 +328,7 @@ class ForceLimit(Interlock):
         super().__init__(name, settings, sup)
         self.drv = sup.inputs[settings.input]
         self.vel = sup.inputs[settings.velocity_input] if settings.velocity_input else None
+        self._stopping = settings.stopping         # built once: the property makes a new model per call
         self.predicted_N = 0.0
         self._retracting = False
         # which force, chosen once: -1 a load cell; 0-2 a dynamometer component; 3 lateral; 4 magnitude
@@ -348,8 +349,9 @@ class ForceLimit(Interlock):
         s = self.s
         F = self.force_N()
         pred = F
-        if s.stopping is not None and self.vel is not None and self.vel.last_k is not None:
-            pred = max(F, s.stopping.force_after_N(F, self.vel.velocity_mm_s, s.retract_V))
+        stopping = self._stopping
+        if stopping is not None and self.vel.last_k is not None:
+            pred = max(F, stopping.force_after_N(F, self.vel.velocity_mm_s, s.retract_V))
         self.predicted_N = pred
         if pred > s.max_N:
             what = (f"force {F:.0f} N above {s.max_N:g} N" if F > s.max_N else

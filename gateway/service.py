@@ -100,7 +100,10 @@ class GatewayService:
         self.recorder = None
         self._stop = False
         self._started = time.monotonic()
-        self._outputs_index = {n: i for i, n in enumerate(self.outputs)}
+        index = {n: i for i, n in enumerate(self.outputs)}
+        # per DAC bank, the indices of its channels in the output order; the DACs in output order
+        self._bank_outputs = [(b, [index[d.name] for d in b.dacs]) for b in self.ds.banks]
+        self._dac_list = [self.ds.dacs[n] for n in self.outputs]
         # what the DACs held over the previous period (they start at their safe values)
         self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
         self._recent: list = []
@@ -346,10 +349,9 @@ class GatewayService:
         return applied
 
     def _apply(self, applied: list) -> None:
-        idx = self._outputs_index
-        for bank in self.ds.banks:
-            self._send(bank.frame_id, bank.encode([applied[idx[d.name]] for d in bank.dacs]))
-        self._applied_prev = [self.ds.dacs[n].volts for n in self.outputs]    # as quantised by the DACs
+        for bank, where in self._bank_outputs:
+            self._send(bank.frame_id, bank.encode([applied[i] for i in where]))
+        self._applied_prev = [d.volts for d in self._dac_list]    # as quantised by the DACs
 
     def _record(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
                 skipped: int, late_inputs: int) -> None:
