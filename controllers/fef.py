@@ -9,6 +9,7 @@ emphasis ``q_dF`` of the schedule's current row; the first control move is the c
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,7 +91,7 @@ class OnlineNmpc(Controller):
         check_ram_rig(rig, s.force, s.ram, "the NMPC")
         self.T = rig.sample_period_s
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
-        self._x: list[float] = []
+        self._x: deque = deque(maxlen=self.settings.velocity_window + 1)
         self.k0 = None
         self.row = 0
         self.failed = 0
@@ -104,9 +105,6 @@ class OnlineNmpc(Controller):
     def velocity_mm_s(self, x_mm: float) -> float:
         buf = self._x
         buf.append(x_mm)
-        n = self.settings.velocity_window
-        if len(buf) > n + 1:
-            del buf[0]
         return (buf[-1] - buf[0]) / ((len(buf) - 1) * self.T) if len(buf) > 1 else 0.0
 
     def step(self, sample: Sample) -> list[float]:

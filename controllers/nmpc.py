@@ -104,7 +104,6 @@ class Nmpc:
         u = ca.SX.sym("u", s.control_steps)
         p = ca.SX.sym("p", 7)             # dV, F, V_ref, F_ref, d_hat, q_dV, q_dF
         J = _cost_terms(model, s, [p[i] for i in range(7)], [u[i] for i in range(s.control_steps)], ca.fmax)
-        self._scale = 1.0
         opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": tol,
                 "ipopt.acceptable_tol": tol * 100, "ipopt.max_iter": 500, "ipopt.mu_strategy": "adaptive"}
         self._solver = ca.nlpsol("nmpc", "ipopt", {"x": u, "p": p, "f": J}, opts)

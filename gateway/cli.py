@@ -339,30 +339,19 @@ def _cmd_record(args) -> int:
 
 
 def _cmd_identify(args) -> int:
-    import tempfile
-
     from gateway import launch
     from gateway.identify import identify_record
-
-    from drivers.machines import need
 
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
     if args.machine == "paste":
         return _identify_paste(args, rig, over)
-    try:             # refused before anything moves
-        need("cnc", {s.name: s.kind for s in rig.drivers.specs}, "hil identify cnc (it drives the two feed axes)")
-    except ValueError as exc:
-        print(f"hil: error: rig {rig.name} ({rig.machine}): {exc}", file=sys.stderr)
+    if not _rig_drives(rig, "cnc", "hil identify cnc (it drives the two feed axes)"):
         return 2
     if not args.duration > 0:
         print(f"hil: error: --duration {args.duration}: must be > 0 s", file=sys.stderr)
         return 2
-    start_dev = args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
-    tmp = None
-    record = args.record
-    if record is None:
-        tmp = tempfile.TemporaryDirectory()
-        record = f"{tmp.name}/identify.h5"
+    start_dev = _start_devices(args, rig)
+    tmp, record = _record_path(args, "identify.h5")
     launch.run_session(rig, args.rig, over, args.mode, record, args.duration, "playback", [
         "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
         f"duration_s={args.duration}", "seed=11"], start_devices=start_dev, timeout_s=max(120.0, 20 * args.duration))
@@ -380,31 +369,47 @@ def _cmd_identify(args) -> int:
     return 0
 
 
-def _identify_paste(args, rig, over) -> int:
-    import tempfile
-
+def _rig_drives(rig, machine: str, what: str) -> bool:
+    """Whether ``rig`` has what ``machine`` needs; if not, says so (refused before anything moves)."""
     from drivers.machines import need
+
+    try:
+        need(machine, {s.name: s.kind for s in rig.drivers.specs}, what)
+    except ValueError as exc:
+        print(f"hil: error: rig {rig.name} ({rig.machine}): {exc}", file=sys.stderr)
+        return False
+    return True
+
+
+def _start_devices(args, rig) -> bool:
+    from gateway import launch
+    return args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
+
+
+def _record_path(args, name: str):
+    """(temporary directory or None, record path): ``--record`` if given, else a temporary file."""
+    import tempfile
+    if args.record is not None:
+        return None, args.record
+    tmp = tempfile.TemporaryDirectory(prefix="hil-identify-")
+    return tmp, f"{tmp.name}/{name}"
+
+
+def _identify_paste(args, rig, over) -> int:
     from gateway import launch
     from gateway.identify import identify_paste_record
 
-    try:             # refused before anything moves
-        need("fef", {s.name: s.kind for s in rig.drivers.specs}, "hil identify paste (it drives the ram against the load cell)")
-    except ValueError as exc:
-        print(f"hil: error: rig {rig.name} ({rig.machine}): {exc}", file=sys.stderr)
+    if not _rig_drives(rig, "fef", "hil identify paste (it drives the ram against the load cell)"):
         return 2
-    start_dev = args.devices == "virtual" or (args.devices == "auto" and launch.is_virtual(rig))
-    tmp = None
-    record = args.record
-    if record is None:
-        tmp = tempfile.TemporaryDirectory(prefix="hil-identify-")
-        record = f"{tmp.name}/paste.h5"
+    if not 2 <= args.points <= 50:
+        print(f"hil: error: --points {args.points}: allowed 2..50", file=sys.stderr)
+        return 2
+    start_dev = _start_devices(args, rig)
+    tmp, record = _record_path(args, "paste.h5")
     # the controller decides the run's length (each point held until steady); the gateway stops at
     # its bye, or after an hour of samples at most
     print("hil identify paste: probing two forces, then ram-velocity steps held until the force is steady ...",
           file=sys.stderr, flush=True)
-    if not 2 <= args.points <= 50:
-        print(f"hil: error: --points {args.points}: allowed 2..50", file=sys.stderr)
-        return 2
     gw, ctl = launch.run_session(rig, args.rig, over, args.mode, record, 3600.0, "paste-id", [f"points={args.points}"],
                                  start_devices=start_dev, gateway_extra=["--stop-on-bye"], timeout_s=1800.0)
     try:
