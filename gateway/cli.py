@@ -449,13 +449,16 @@ def _plot_paste(res: dict, path: str) -> None:
     V = np.array([p["speed_mm_s"] * 1e3 for p in res["points"]])
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(F, V, "o", label="steady points (ram-velocity control)")
-    f = np.linspace(0, max(F.max() * 1.1, 1.0), 50)
-    ax.plot(f, res["slope_um_s_per_N"] * f + res["offset_um_s"], "-",
-            label=f"V_a = {res['slope_um_s_per_N']:.4f} F {res['offset_um_s']:+.2f} (R^2 {res['r2']:.3f})")
+    f = np.linspace(0, max(F.max() * 1.1, 1.0), 200)
+    # the bulk velocity is max(0, line): below the line's zero the paste does not flow
+    ax.plot(f, np.maximum(0.0, res["slope_um_s_per_N"] * f + res["offset_um_s"]), "-",
+            label=f"V_a = max(0, {res['slope_um_s_per_N']:.4f} (um/s)/N F {res['offset_um_s']:+.2f} um/s), "
+                  f"R^2 {res['r2']:.4f}")
+    ax.set_title("paste bulk velocity (hil identify paste)")
     ax.set_xlabel("steady extrusion force (N)")
     ax.set_ylabel("ram velocity (um/s)")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
