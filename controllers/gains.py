@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hilconf import artifacts
+
 from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 
 TABLE_VERSION = 1
@@ -31,7 +33,7 @@ C_RANGE = 1.5
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("HIL_CACHE", Path.home() / ".cache" / "hil")) / "gains"
+    return artifacts.cache_dir("gains")
 
 
 def _key(x: AxisModel, y: AxisModel, w: Weights, n: int) -> str:

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hilconf import artifacts
+
 from .registry import Experiment, experiment
 
 WEIGHTS_VERSION = 1
@@ -45,7 +47,7 @@ Q_DF_CANDIDATES = (0.1, 0.3, 1.0, 3.0, 10.0)
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("HIL_CACHE", Path.home() / ".cache" / "hil")) / "weights"
+    return artifacts.cache_dir("weights")
 
 
 def _run(rig_arg: str, overrides: list[str], settings: list[str], duration_s: float, tag: str) -> dict:

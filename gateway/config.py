@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,7 @@ from drivers.schema import Schema, load_schema
 from drivers.errors import ConfigError
 from drivers.transport import TransportConfig
 
-from hilconf import SettingsError, setting
+from hilconf import SettingsError, derived, setting
 
 from .protocol import Endpoints, endpoints_from_table
 from .safety import SafetyConfig
@@ -81,7 +81,7 @@ class GatewaySettings:
                                        doc="lockstep: how long the first sample waits for a controller")
     join_grace_s: float = setting(0.2, unit="s", minval=0.0, maxval=60.0,
                                   doc="how long the device join waits for late nodes")
-    endpoints: Endpoints | None = field(default=None, init=False, compare=False)
+    endpoints: Endpoints | None = derived(None, doc="from control/observe/status/tcp_port and the rig's name")
 
     def __post_init__(self):
         if self.command_deadline <= self.measure_budget:
@@ -94,8 +94,7 @@ class GatewaySettings:
         except ValueError as exc:
             key, _, msg = str(exc).partition(": ")
             raise ConfigError(key, msg) from None
-        object.__setattr__(self, "endpoints", eps)    # derived once, at load
-        return self
+        return replace(self, endpoints=eps)
 
 
 def load_rig(name_or_path: str | Path, overrides: Sequence[str] = (), schema: Schema | None = None) -> RigConfig:
