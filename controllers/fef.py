@@ -22,7 +22,7 @@ from .extrusion import DisturbanceObserver, ExtrusionModel, ObserverSettings
 from .nmpc import NmpcSettings
 from .registry import controller
 
-_NMPC_KEYS = ("q_dV_max", "q_dF_max", "R", "dt_s", "substeps")
+_NMPC_KEYS = ("q_dV_max", "q_dF_max", "R", "dt_s", "substeps", "solver")
 
 
 def check_ram_rig(rig: RigInfo, force: str, ram: str, what: str) -> None:
@@ -54,6 +54,7 @@ class NmpcControllerSettings:
     R: float = setting(1.0, unit="1/(V^2 s)", above=0.0, maxval=1e6)
     dt_s: float = setting(0.001, unit="s", above=0.0, maxval=1.0, doc="NMPC prediction step")
     substeps: int = setting(2, minval=1, maxval=50)
+    solver: str = setting("sqp", choices=("sqp", "ipopt"), doc="the NMPC's solver (controllers/nmpc.py)")
     observer: bool = setting(True, doc="feed the disturbance estimate to the NMPC (false: d_hat = 0)")
 
     def __post_init__(self):

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 
@@ -103,10 +102,7 @@ class GainTable:
         path = cls.path_for(x, y, w, n)
         path.unlink(missing_ok=True)               # a damaged artifact is rebuilt, not trusted
         t = cls.build(x, y, w, n, progress)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, table=t.table, n=n, meta=json.dumps(t.meta))
-        os.replace(tmp, path)
+        artifacts.write_atomic(path, lambda tmp: np.savez(tmp, table=t.table, n=n, meta=json.dumps(t.meta)))
         t.meta["path"] = str(path)
         t.meta["cached"] = False
         return t

@@ -1,4 +1,4 @@
-"""Paper III eq. (13): the NMPC of the extrusion process level, solved off line (CasADi + IPOPT).
+"""Paper III eq. (13): the NMPC of the extrusion process level, solved off line (CasADi: SQP or IPOPT).
 
 State ``X = [dV_r, F_r]`` (``dV_r = V_r - V_ref`` in mm/s, the force in N), input ``V_c`` (V):
 
@@ -17,11 +17,16 @@ Units of the weights: ``q_dV`` per (mm/s)^2 s, ``q_dF`` per N^2 s, ``R`` per V^2
 time integral). Paper III's values (2e6, 10 with R = 1) were for its own, unstated units and
 loop; the README says how they are re-derived here.
 
-The bulk velocity's ``max(0, .)`` is kept exact (``fmax``): IPOPT meets its kink only where the
-force crosses the paste's zero-flow force, and the cross-check below holds there too.
+The bulk velocity's ``max(0, .)`` is kept exact (``fmax``): the solver meets its kink only where
+the force crosses the paste's zero-flow force, and the cross-check below holds there too.
+
+The solver (``solver``): CasADi's exact-Hessian SQP method with its active-set QP solver qrqp
+(default), or IPOPT. Measured on 200 random points of the explicit MPC's domain, both emphases, cold
+starts: SQP 2.5-5 ms against IPOPT's 52-59 ms per solve on the same loaded VM (10-20x), the first
+moves equal within 1e-7 V; both are checked against SLSQP (tests/unit/test_paper3_nmpc.py).
 
 :func:`solve_reference` is a second, independent method (scipy SLSQP on the same discretisation,
-numpy only) for checking IPOPT's answers on a sample of points.
+numpy only) for checking the solver's answers on a sample of points.
 """
 from __future__ import annotations
 
@@ -51,6 +56,9 @@ class NmpcSettings:
     q_dV_max: float = setting(1780.0, unit="1/((mm/s)^2 s)", minval=0.0, maxval=1e12, doc="full velocity emphasis weight")
     q_dF_max: float = setting(0.3, unit="1/(N^2 s)", minval=0.0, maxval=1e12, doc="full force emphasis weight")
     R: float = setting(1.0, unit="1/(V^2 s)", above=0.0, maxval=1e6, doc="input weight (Paper III: 1)")
+    solver: str = setting("sqp", choices=("sqp", "ipopt"),
+                          doc="sqp: CasADi's SQP method with its qrqp QP solver (10-20x faster here, the same "
+                              "optimum); ipopt: IPOPT (interior point)")
 
     def __post_init__(self):
         if self.control_steps > self.prediction_steps:
@@ -73,6 +81,16 @@ def _rhs(m: ExtrusionModel, x0, x1, V_ref, d_hat, u, fmax):
     return (-x0 - V_ref + m.K_r_mm_s_per_V * u) / tau, G * (x0 + V_ref - Va) + d_hat
 
 
+def rk4_step(m: ExtrusionModel, h: float, x0, x1, V_ref, d_hat, u, fmax=np.maximum):
+    """One RK4 step of ``h`` s of eq. (12) from ``(dV_r, F_r)``; the new pair."""
+    k1 = _rhs(m, x0, x1, V_ref, d_hat, u, fmax)
+    k2 = _rhs(m, x0 + 0.5 * h * k1[0], x1 + 0.5 * h * k1[1], V_ref, d_hat, u, fmax)
+    k3 = _rhs(m, x0 + 0.5 * h * k2[0], x1 + 0.5 * h * k2[1], V_ref, d_hat, u, fmax)
+    k4 = _rhs(m, x0 + h * k3[0], x1 + h * k3[1], V_ref, d_hat, u, fmax)
+    return (x0 + h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+            x1 + h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+
+
 def _cost_terms(m, s: NmpcSettings, p, u_moves, fmax):
     """Rollout of the cost over the horizon (works on casadi symbols and on numpy floats)."""
     dV, F, V_ref, F_ref, d_hat, q_dV, q_dF = p
@@ -82,19 +100,14 @@ def _cost_terms(m, s: NmpcSettings, p, u_moves, fmax):
     for j in range(s.prediction_steps):
         u = u_moves[min(j, s.control_steps - 1)]
         for _ in range(s.substeps):
-            k1 = _rhs(m, x0, x1, V_ref, d_hat, u, fmax)
-            k2 = _rhs(m, x0 + 0.5 * h * k1[0], x1 + 0.5 * h * k1[1], V_ref, d_hat, u, fmax)
-            k3 = _rhs(m, x0 + 0.5 * h * k2[0], x1 + 0.5 * h * k2[1], V_ref, d_hat, u, fmax)
-            k4 = _rhs(m, x0 + h * k3[0], x1 + h * k3[1], V_ref, d_hat, u, fmax)
-            x0 = x0 + h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-            x1 = x1 + h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            x0, x1 = rk4_step(m, h, x0, x1, V_ref, d_hat, u, fmax)
         J = J + (q_dV * x0 * x0 + q_dF * (x1 - F_ref) ** 2 + s.R * u * u) * s.dt_s
     return J
 
 
 class Nmpc:
-    """One NMPC problem, built once (CasADi, IPOPT); :meth:`solve` per point, warm-started from the
-    previous solution unless told otherwise."""
+    """One NMPC problem, built once (CasADi: SQP with qrqp, or IPOPT); :meth:`solve` per point,
+    warm-started from the previous solution unless told otherwise."""
 
     def __init__(self, model: ExtrusionModel, settings: NmpcSettings | None = None, tol: float = 1e-10):
         import casadi as ca           # off line only: never imported on the loop's path
@@ -104,9 +117,16 @@ class Nmpc:
         u = ca.SX.sym("u", s.control_steps)
         p = ca.SX.sym("p", 7)             # dV, F, V_ref, F_ref, d_hat, q_dV, q_dF
         J = _cost_terms(model, s, [p[i] for i in range(7)], [u[i] for i in range(s.control_steps)], ca.fmax)
-        opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": tol,
-                "ipopt.acceptable_tol": tol * 100, "ipopt.max_iter": 500, "ipopt.mu_strategy": "adaptive"}
-        self._solver = ca.nlpsol("nmpc", "ipopt", {"x": u, "p": p, "f": J}, opts)
+        if s.solver == "ipopt":
+            opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "ipopt.tol": tol,
+                    "ipopt.acceptable_tol": tol * 100, "ipopt.max_iter": 500, "ipopt.mu_strategy": "adaptive"}
+        else:       # exact-Hessian SQP; each QP (5 variables, box bounds) by CasADi's active-set qrqp
+            opts = {"qpsol": "qrqp", "hessian_approximation": "exact", "tol_pr": tol, "tol_du": tol, "max_iter": 100,
+                    "print_time": False, "print_header": False, "print_iteration": False, "print_status": False,
+                    "error_on_fail": False,
+                    "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                                      "error_on_fail": False}}
+        self._solver = ca.nlpsol("nmpc", s.solver if s.solver == "ipopt" else "sqpmethod", {"x": u, "p": p, "f": J}, opts)
         self._cost = ca.Function("J", [u, p], [J])
         self._lb = [-s.u_max_V] * s.control_steps
         self._ub = [s.u_max_V] * s.control_steps
@@ -121,7 +141,7 @@ class Nmpc:
 
     def solve(self, dV_r_mm_s: float, F_r_N: float, V_ref_mm_s: float, F_ref_N: float, d_hat_N_s: float,
               q_dF: float, warm: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
-        """The optimal control moves (V) and whether IPOPT reported success. A failed solve is
+        """The optimal control moves (V) and whether the solver reported success. A failed solve is
         counted (``failures``), never hidden."""
         p = self.params(dV_r_mm_s, F_r_N, V_ref_mm_s, F_ref_N, d_hat_N_s, q_dF)
         x0 = self._warm if warm is None else warm

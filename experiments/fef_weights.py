@@ -23,7 +23,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -160,10 +159,7 @@ class BuildWeights(Experiment):
                     bar.set_postfix_str(text)
                     bar.update(1)
                 res = derive(args.rig, args.overrides, say)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(res, indent=2, default=str))
-            os.replace(tmp, path)
+            artifacts.write_atomic(path, lambda tmp: tmp.write_text(json.dumps(res, indent=2, default=str)))
             res["cached"] = False
         res["path"] = str(path)
         if args.json:

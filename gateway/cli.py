@@ -141,11 +141,13 @@ DELEGATED = (
     ("run", "experiments", "hil run contour ...: a Paper I run through the gateway"),
     ("report", "experiments", "hil report contour: Paper I's cases as figures"),
     ("demo", "experiments", "hil demo contour: cases I and V side by side"),
-    ("build", "experiments", "hil build gains [--set q=Q ...]: an off-line artifact (the gain table), cached"),
+    ("build", "experiments", "hil build gains|weights|empc: an off-line artifact (gain table, NMPC weights, "
+                             "explicit MPC), cached"),
 )
 DELEGATED_BENCH = (
     ("plant", "virtual_hw", "us per period of each virtual plant"),
     ("gains", "experiments", "the gain table against the exact DARE"),
+    ("empc", "experiments", "the explicit MPC against the NMPC: us per evaluation, errors, grid throughput"),
 )
 
 

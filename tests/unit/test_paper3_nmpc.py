@@ -17,6 +17,17 @@ def nmpc():
     return Nmpc(MODEL, SETTINGS)
 
 
+def test_sqp_and_ipopt_find_the_same_optimum(nmpc):
+    assert SETTINGS.solver == "sqp"
+    ipopt = Nmpc(MODEL, NmpcSettings(solver="ipopt"))
+    for q_dF in (0.0, 0.3):
+        for p in points(15, seed=77 + int(q_dF * 10)):
+            u_s, ok_s = nmpc.solve(*p, q_dF, warm=np.zeros(SETTINGS.control_steps))
+            u_i, ok_i = ipopt.solve(*p, q_dF, warm=np.zeros(SETTINGS.control_steps))
+            assert ok_s and ok_i
+            assert abs(u_s[0] - u_i[0]) <= 1e-5, (p, q_dF, u_s[0], u_i[0])
+
+
 def points(n: int, seed: int):
     rng = np.random.default_rng(seed)
     lo, hi = D_HAT_DOMAIN_N_S

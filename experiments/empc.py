@@ -1,0 +1,484 @@
+"""``hil build empc`` and ``hil bench empc``: Paper III's explicit MPC, built off line.
+
+1. **The grid** (Paper III section 5): an equidistant grid of ``points_per_axis`` points on each of
+   the NMPC's five inputs over :data:`controllers.empc.DOMAIN`, for each emphasis of eq. (14), each
+   point solved by the NMPC of eq. (13) (:class:`controllers.nmpc.Nmpc`, CasADi + IPOPT). The points
+   are cut into chunks of ``chunk_points`` consecutive grid points, one Dask task each, solved in
+   order and warm-started from the previous point of the chunk (the first one from 0 V), so a chunk's
+   answer does not depend on where or when it ran: the build is deterministic. The NMPC is built once
+   per worker process. Every finished chunk is written to the cache at once, so a stopped build
+   resumes where it stopped. A solve IPOPT does not report as successful is retried from 0 V and
+   from both bounds; one that still fails is kept out of the training, counted and reported.
+2. **Held-out points**: ``validation_points`` per emphasis drawn uniformly over the domain (seeded),
+   solved the same way (and cached the same way).
+3. **The networks** (torch, float64): for each emphasis, Paper III's one hidden layer of 20 sigmoid
+   units and a larger one (:data:`controllers.empc.NETWORKS`), inputs normalised to [-1, 1], output
+   to ``u / u_max``. The loss is the squared error of the *clamped* output (the deployed network
+   clamps to +-u_max), so where the NMPC sits on a bound the network may go past it: most of the
+   domain saturates, and the network spends its units on the band between. Adam, then L-BFGS.
+4. **The artifact** (:mod:`controllers.empc`), with the training and held-out figures in its meta.
+
+The cluster is a ``distributed.LocalCluster`` of ``--workers`` processes by default, or the scheduler
+at ``--scheduler ADDRESS`` (``tcp://host:8786``): the workers there need this package installed
+(``pip install .``) and ``HIL_CACHE`` is only read by the client, which writes every chunk.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from hilconf import artifacts
+
+from .registry import Experiment, experiment
+
+_SOLVERS: dict = {}          # per worker process: the NMPC built once for a grid key
+
+
+def _solver(spec):
+    key = spec.grid_key()
+    if key not in _SOLVERS:
+        from controllers.nmpc import Nmpc
+        _SOLVERS.clear()
+        _SOLVERS[key] = Nmpc(spec.model, spec.nmpc)
+    return _SOLVERS[key]
+
+
+def solve_points(spec, emphasis: str, X: np.ndarray) -> dict:
+    """One task: the NMPC's first move (V) at each row of ``X`` (n, 5), in order, warm-started from
+    the previous row (the first from 0 V); a failed solve is retried from 0 V and both bounds."""
+    n = _solver(spec)
+    q = spec.q_dF(emphasis)
+    umax = spec.nmpc.u_max_V
+    m = spec.nmpc.control_steps
+    u0 = np.empty(len(X))
+    ok = np.zeros(len(X), dtype=bool)
+    retried = 0
+    t0 = time.perf_counter()
+    warm = np.zeros(m)
+    for i, x in enumerate(X):
+        u, good = n.solve(*(float(v) for v in x), q_dF=q, warm=warm)
+        if not good:
+            for start in (0.0, umax, -umax):
+                retried += 1
+                u, good = n.solve(*(float(v) for v in x), q_dF=q, warm=np.full(m, start))
+                if good:
+                    break
+        u0[i] = u[0]
+        ok[i] = good
+        warm = np.concatenate([u[1:], u[-1:]]) if good else np.zeros(m)
+    return {"u0": u0, "ok": ok, "retried": retried, "s": time.perf_counter() - t0,
+            "where": f"{socket.gethostname()}:{os.getpid()}"}
+
+
+def grid_points(spec, emphasis: str) -> np.ndarray:
+    """All points of one emphasis' grid (n, 5), the last input fastest."""
+    mesh = np.meshgrid(*spec.axes(emphasis), indexing="ij")
+    return np.column_stack([g.ravel() for g in mesh])
+
+
+def validation_inputs(spec) -> np.ndarray:
+    """The held-out points: uniform over the domain, seeded, never on the grid's lines by design."""
+    from controllers.empc import DOMAIN
+    from controllers.nmpc import INPUTS
+    rng = np.random.default_rng(spec.seed + 7919)
+    lo = np.array([DOMAIN[k][0] for k in INPUTS])
+    hi = np.array([DOMAIN[k][1] for k in INPUTS])
+    return lo + (hi - lo) * rng.random((spec.validation_points, len(INPUTS)))
+
+
+@contextmanager
+def dask_client(workers: int, scheduler: str | None):
+    """A ``distributed.Client``: on the scheduler at ``scheduler``, or on a private ``LocalCluster``
+    of ``workers`` single-threaded processes."""
+    import logging
+
+    from distributed import Client, LocalCluster
+    if scheduler:
+        with Client(scheduler) as c:
+            yield c
+        return
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as c:
+        yield c
+
+
+class Solved:
+    """The cached answers of one point set (the grid, or the held-out points), by chunk."""
+
+    def __init__(self, folder: Path, spec, X: dict, label: str):
+        self.folder, self.spec, self.X, self.label = folder, spec, X, label
+        self.chunks = [(e, a, min(a + spec.chunk_points, len(X[e]))) for e in X
+                       for a in range(0, len(X[e]), spec.chunk_points)]
+
+    def path(self, e: str, a: int) -> Path:
+        return self.folder / f"{self.label}-{e}-{a:08d}.npz"
+
+    def missing(self) -> list:
+        out = []
+        for e, a, b in self.chunks:
+            try:
+                with np.load(self.path(e, a), allow_pickle=False) as z:
+                    if len(z["u0"]) == b - a:
+                        continue
+            except (OSError, ValueError, KeyError):
+                pass
+            out.append((e, a, b))
+        return out
+
+    def solve(self, client_factory, progress: bool, where: dict) -> dict:
+        """Solve the missing chunks on the cluster, writing each as it finishes."""
+        todo = self.missing()
+        done_pts = sum(b - a for _, a, b in self.chunks) - sum(b - a for _, a, b in todo)
+        stats = {"chunks": len(self.chunks), "chunks_solved_now": len(todo), "solve_s": 0.0}
+        if todo:
+            from distributed import as_completed
+            from tqdm import tqdm
+            t0 = time.perf_counter()
+            total = sum(b - a for _, a, b in self.chunks)
+            with client_factory() as client, tqdm(total=total, initial=done_pts, unit="solve", file=sys.stderr,
+                                                  desc=f"{self.label}: NMPC solves", disable=not progress,
+                                                  smoothing=0.1) as bar:
+                spec_f = client.scatter(self.spec, broadcast=True)
+                futs = {client.submit(solve_points, spec_f, e, self.X[e][a:b], pure=False): (e, a, b) for e, a, b in todo}
+                for fut in as_completed(futs):
+                    e, a, b = futs[fut]
+                    r = fut.result()
+                    artifacts.write_atomic(self.path(e, a), lambda tmp, r=r: np.savez(
+                        tmp, u0=r["u0"], ok=r["ok"], retried=r["retried"], s=r["s"]))
+                    where[r["where"]] = where.get(r["where"], 0) + (b - a)
+                    bar.update(b - a)
+            stats["solve_s"] = round(time.perf_counter() - t0, 2)
+        return stats
+
+    def load(self) -> dict:
+        out = {}
+        for emph in self.X:
+            parts = [np.load(self.path(e, a), allow_pickle=False) for e, a, _ in self.chunks if e == emph]
+            out[emph] = {"u0": np.concatenate([p["u0"] for p in parts]), "ok": np.concatenate([p["ok"] for p in parts]),
+                         "retried": int(sum(int(p["retried"]) for p in parts)),
+                         "cpu_s": float(sum(float(p["s"]) for p in parts))}
+        return out
+
+
+def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, seed: int, lo, hi,
+                  adam_steps: int = 1500, lbfgs_steps: int = 400) -> tuple[list, dict]:
+    """Fit one network (torch, float64) to ``u(X)`` with the clamp-aware loss; its layers as numpy."""
+    import torch
+
+    torch.manual_seed(seed)
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    Xn = torch.tensor(2.0 * (X - lo) / (hi - lo) - 1.0, dtype=torch.float64)
+    y = torch.tensor(u / u_max, dtype=torch.float64)
+    top = y >= 1.0 - 1e-6
+    bot = y <= -1.0 + 1e-6
+    layers, n_in = [], X.shape[1]
+    for h in hidden:
+        layers += [torch.nn.Linear(n_in, h), torch.nn.Sigmoid()]
+        n_in = h
+    layers.append(torch.nn.Linear(n_in, 1))
+    net = torch.nn.Sequential(*layers).double()
+
+    def loss_fn():
+        out = net(Xn).squeeze(1)
+        r = out - y
+        r = torch.where(top & (out > 1.0), torch.zeros_like(r), r)     # past a bound the NMPC sits on: free
+        r = torch.where(bot & (out < -1.0), torch.zeros_like(r), r)
+        return torch.mean(r * r)
+
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, adam_steps)
+    for _ in range(adam_steps):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+        sched.step()
+    lb = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=lbfgs_steps, history_size=50,
+                           line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-15)
+
+    def closure():
+        lb.zero_grad()
+        l_ = loss_fn()
+        l_.backward()
+        return l_
+
+    lb.step(closure)
+    lin = [m for m in net if isinstance(m, torch.nn.Linear)]
+    out = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in lin]
+    return out, {"train_loss": float(loss_fn().detach()), "parameters": int(sum(p.numel() for p in net.parameters()))}
+
+
+def _errors(err: np.ndarray) -> dict:
+    if len(err) == 0:
+        return {"max_err_V": None, "p99_err_V": None, "rms_err_V": None, "points": 0}
+    return {"max_err_V": round(float(err.max()), 5), "p99_err_V": round(float(np.percentile(err, 99)), 5),
+            "rms_err_V": round(float(np.sqrt(np.mean(err * err))), 5), "points": int(len(err))}
+
+
+def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool = True, force: bool = False) -> dict:
+    """Build (or find) the explicit MPC artifact for ``spec``; a summary dict."""
+    from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, ExplicitMpc, artifact_path, cache_dir
+    from controllers.nmpc import INPUTS
+
+    path = artifact_path(spec)
+    if path.is_file() and not force:
+        e = ExplicitMpc(path)
+        return {**e.meta, "path": str(path), "cached": True}
+    t_start = time.perf_counter()
+    folder = cache_dir() / f"grid-{spec.grid_key()}"
+    where: dict = {}
+    factory = lambda: dask_client(workers, scheduler)         # noqa: E731 - started only if a chunk is missing
+    grid = Solved(folder, spec, {e: grid_points(spec, e) for e in EMPHASES}, "grid")
+    g_stats = grid.solve(factory, progress, where)
+    vfolder = cache_dir() / f"val-{spec.grid_key()}-{spec.seed}-{spec.validation_points}"
+    val = Solved(vfolder, replace(spec, chunk_points=max(1, min(spec.chunk_points, spec.validation_points // 4 or 1))),
+                 {e: validation_inputs(spec) for e in EMPHASES}, "held-out")
+    v_stats = val.solve(factory, progress, where)
+    G, V = grid.load(), val.load()
+    lo = [DOMAIN[k][0] for k in INPUTS]
+    hi = [DOMAIN[k][1] for k in INPUTS]
+    umax = spec.nmpc.u_max_V
+    arrays, figures = {}, {}
+    t_train = time.perf_counter()
+    from tqdm import tqdm
+    jobs = [(e, n, h) for e in EMPHASES for n, h in spec.networks]
+    for emph, name, hidden in tqdm(jobs, desc="training (torch)", unit="net", file=sys.stderr, disable=not progress):
+        g, v = G[emph], V[emph]
+        layers, tr = train_network(grid.X[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi)
+        for i, (W, b) in enumerate(layers):
+            arrays[f"{emph}/{name}/W{i}"], arrays[f"{emph}/{name}/b{i}"] = W, b
+        from controllers.empc import Network
+        net = Network(layers, lo, hi, umax)
+        ug, _ = net.batch(grid.X[emph])
+        uv, _ = net.batch(val.X[emph])
+        figures.setdefault(emph, {})[name] = {
+            "hidden": list(hidden), **tr,
+            "grid": _errors(np.abs(ug - g["u0"])[g["ok"]]),
+            "held_out": _errors(np.abs(uv - v["u0"])[v["ok"]])}
+    train_s = time.perf_counter() - t_train
+    solves = {e: {"grid_points": int(len(G[e]["ok"])), "grid_failed": int((~G[e]["ok"]).sum()),
+                  "grid_retried": G[e]["retried"], "grid_cpu_s": round(G[e]["cpu_s"], 2),
+                  "held_out_points": int(len(V[e]["ok"])), "held_out_failed": int((~V[e]["ok"]).sum()),
+                  "held_out_retried": V[e]["retried"]} for e in EMPHASES}
+    meta = {"format": EMPC_FORMAT, "key": spec.key(), "grid_key": spec.grid_key(), "inputs": list(INPUTS),
+            "domain": {k: list(DOMAIN[k]) for k in INPUTS}, "activation": "sigmoid", "output": "V_c_V",
+            "u_max_V": umax, "output_clamp_V": [-umax, umax], "emphases": {e: spec.q_dF(e) for e in EMPHASES},
+            "networks": [[n, list(h)] for n, h in spec.networks], "model": asdict(spec.model), "nmpc": asdict(spec.nmpc),
+            "points_per_axis": spec.points_per_axis, "grid_counts": {e: spec.counts(e) for e in EMPHASES}, "chunk_points": spec.chunk_points,
+            "validation_points": spec.validation_points, "seed": spec.seed, "solves": solves, "figures": figures,
+            "grid_solve_s": g_stats["solve_s"], "held_out_solve_s": v_stats["solve_s"],
+            "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
+            "train_s": round(train_s, 2), "build_s": round(time.perf_counter() - t_start, 2),
+            "workers": {k: v for k, v in sorted(where.items())}, "scheduler": scheduler or f"LocalCluster({workers})"}
+    artifacts.write_atomic(path, lambda tmp: np.savez(tmp, meta=json.dumps(meta), **arrays))
+    return {**meta, "path": str(path), "cached": False}
+
+
+def spec_from_args(args):
+    from controllers.empc import EmpcSpec
+    kw = {}
+    if args.points_per_axis is not None:
+        kw["points_per_axis"] = args.points_per_axis
+    if args.validation_points is not None:
+        kw["validation_points"] = args.validation_points
+    return EmpcSpec(**kw)
+
+
+def _add_build_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--points-per-axis", type=int, default=None, metavar="N",
+                   help="the grids' base resolution (default 6: velocity 72x2x18x2x2, force 6x18x6x18x6 points)")
+    p.add_argument("--validation-points", type=int, default=None, metavar="K",
+                   help="held-out points per emphasis (default 2000)")
+    p.add_argument("--workers", type=int, default=2, metavar="W", help="LocalCluster worker processes (default 2)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="a running Dask scheduler (tcp://host:8786) instead of a LocalCluster")
+
+
+def _check_args(args, cmd: str) -> str | None:
+    if args.workers < 1 or args.workers > 256:
+        return f"{cmd}: error: --workers {args.workers}: allowed 1..256"
+    try:
+        spec_from_args(args)
+    except ValueError as e:
+        return f"{cmd}: error: {e}"
+    return None
+
+
+@experiment
+class BuildEmpc(Experiment):
+    """Paper III's explicit MPC: the NMPC on a grid (Dask), the networks (torch), a cached artifact"""
+
+    verb, name = "build", "empc"
+
+    def add_arguments(self, p):
+        _add_build_args(p)
+        p.add_argument("--force", action="store_true", help="train again even if the artifact exists (solves stay cached)")
+        p.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        err = _check_args(args, "hil build empc")
+        if err:
+            print(err, file=sys.stderr)
+            return 2
+        res = build(spec_from_args(args), args.workers, args.scheduler, progress=True, force=args.force)
+        if args.json:
+            print(json.dumps(res, indent=2))
+            return 0
+        how = "found" if res["cached"] else f"built in {res['build_s']} s:"
+        grids = ", ".join(f"{e} {'x'.join(map(str, c))}" for e, c in res["grid_counts"].items())
+        print(f"{how} {res['path']} (grids: {grids}; {res['validation_points']} held-out points each)")
+        for e, nets in res["figures"].items():
+            s = res["solves"][e]
+            print(f"  {e} emphasis: {s['grid_failed']} of {s['grid_points']} grid solves failed, "
+                  f"{s['held_out_failed']} of {s['held_out_points']} held-out")
+            for n, f in nets.items():
+                print(f"    {n} {f['hidden']}: held-out max {f['held_out']['max_err_V']} V, p99 {f['held_out']['p99_err_V']} V"
+                      f" (grid max {f['grid']['max_err_V']} V)")
+        return 0
+
+
+def _closed_loop_points(spec, emphasis: str, starts: int, steps: int, seed: int) -> list[list[tuple]]:
+    """Sequences of NMPC inputs as the loop meets them: the nominal model (RK4 at the NMPC's step)
+    driven by the NMPC's first move from random starts in the domain, references held."""
+    from controllers.empc import DOMAIN
+    from controllers.nmpc import INPUTS, Nmpc, rk4_step
+    m, s = spec.model, spec.nmpc
+    n = Nmpc(m, s)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(starts):
+        x = [float(rng.uniform(*DOMAIN[k])) for k in INPUTS]
+        x[0] *= 0.2                                        # start near the reference speed
+        dV, F, V_ref, F_ref, d = x
+        seq = []
+        for _k in range(steps):
+            seq.append((dV, F, V_ref, F_ref, d))
+            u = float(n.solve(dV, F, V_ref, F_ref, d, q_dF=spec.q_dF(emphasis))[0][0])
+            h = s.dt_s / s.substeps
+            for _j in range(s.substeps):
+                dV, F = rk4_step(m, h, dV, F, V_ref, d, u)
+            F = min(max(F, DOMAIN["F_r_N"][0]), DOMAIN["F_r_N"][1])
+        out.append(seq)
+    return out
+
+
+def bench_nmpc_us(spec, emphasis: str, seqs) -> float:
+    """Median us of one warm-started NMPC solve along closed-loop sequences (the warm start the
+    on-line NMPC has: the previous sample's moves, shifted)."""
+    from controllers.nmpc import Nmpc
+    n = Nmpc(spec.model, spec.nmpc)
+    times = []
+    for seq in seqs:
+        n.solve(*seq[0], q_dF=spec.q_dF(emphasis), warm=np.zeros(spec.nmpc.control_steps))
+        for x in seq[1:]:
+            t0 = time.perf_counter()
+            n.solve(*x, q_dF=spec.q_dF(emphasis))
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def bench_eval_us(net, X: np.ndarray, repeats: int = 5) -> float:
+    """us per call of the deployed network on one input (the best of ``repeats`` passes over ``X``)."""
+    rows = [tuple(float(v) for v in x) for x in X]
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for x in rows:
+            net(x)
+        best = min(best, (time.perf_counter() - t0) / len(rows))
+    return best * 1e6
+
+
+def bench_grid_rate(spec, workers: int, points: int = 1024, chunk: int = 64) -> float:
+    """NMPC solves per second on a LocalCluster of ``workers`` (the solver built on each worker
+    first, not counted; nothing cached)."""
+    from distributed import wait
+    X = grid_points(spec, "force")
+    X = X[np.linspace(0, len(X) - 1, points).astype(int)]
+    with dask_client(workers, None) as c:
+        sf = c.scatter(spec, broadcast=True)
+        c.run(_solver, spec)                                     # every worker builds its NMPC once
+        t0 = time.perf_counter()
+        futs = [c.submit(solve_points, sf, "force", X[a:a + chunk], pure=False) for a in range(0, points, chunk)]
+        wait(futs)
+        dt = time.perf_counter() - t0
+        for f in futs:
+            f.result()
+    return points / dt
+
+
+@experiment
+class BenchEmpc(Experiment):
+    """The explicit MPC against the NMPC: us per evaluation, speed-up, held-out errors, grid throughput"""
+
+    verb, name = "bench", "empc"
+
+    def add_arguments(self, p):
+        _add_build_args(p)
+        p.add_argument("--network", default="paper", help="the deployed network the headline figures are for "
+                                                          "(paper: 1x20 sigmoid; large)")
+        p.add_argument("--grid-bench-points", type=int, default=1024, metavar="P",
+                       help="NMPC solves per throughput measurement (default 1024)")
+        p.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        from controllers.empc import EMPHASES, ExplicitMpc, artifact_path
+        err = _check_args(args, "hil bench empc")
+        if err is None and not 16 <= args.grid_bench_points <= 1_000_000:
+            err = f"hil bench empc: error: --grid-bench-points {args.grid_bench_points}: allowed 16..1000000"
+        if err:
+            print(err, file=sys.stderr)
+            return 2
+        spec = spec_from_args(args)
+        built = build(spec, args.workers, args.scheduler, progress=True)
+        names = [n for n, _ in spec.networks]
+        if args.network not in names:
+            print(f"hil bench empc: error: --network {args.network}: allowed {', '.join(names)}", file=sys.stderr)
+            return 2
+        say = (lambda s: print(s, file=sys.stderr))
+        say("bench: closed-loop NMPC sequences ...")
+        X = validation_inputs(spec)[:2000]
+        out = {"artifact": str(artifact_path(spec)), "network": args.network, "points_per_axis": spec.points_per_axis}
+        per = {}
+        for net_name in names:
+            e = ExplicitMpc(artifact_path(spec), net_name)
+            per[net_name] = {"us_per_eval": round(bench_eval_us(e.nets["force"], X), 3)}
+            for emph in EMPHASES:
+                f = built["figures"][emph][net_name]["held_out"]
+                per[net_name][f"max_err_V_{emph}"] = f["max_err_V"]
+                per[net_name][f"p99_err_V_{emph}"] = f["p99_err_V"]
+        nmpc_us = {}
+        for emph in EMPHASES:
+            seqs = _closed_loop_points(spec, emph, starts=4, steps=100, seed=spec.seed + 1)
+            nmpc_us[emph] = bench_nmpc_us(spec, emph, seqs)
+        us_nmpc = float(np.median(list(nmpc_us.values())))
+        out["us_per_eval"] = per[args.network]["us_per_eval"]
+        out["us_per_nmpc"] = round(us_nmpc, 1)
+        out["us_per_nmpc_by_emphasis"] = {k: round(v, 1) for k, v in nmpc_us.items()}
+        out["speedup"] = round(us_nmpc / out["us_per_eval"], 1)
+        for k in ("max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity", "p99_err_V_force"):
+            out[k] = per[args.network][k]
+        out["networks"] = per
+        say("bench: grid throughput, 1 worker ...")
+        r1 = bench_grid_rate(spec, 1, args.grid_bench_points)
+        say("bench: grid throughput, 2 workers ...")
+        r2 = bench_grid_rate(spec, 2, args.grid_bench_points)
+        out["grid_points_per_s_1_worker"] = round(r1, 1)
+        out["grid_points_per_s_2_workers"] = round(r2, 1)
+        out["grid_scaling_2_over_1"] = round(r2 / r1, 3)
+        out["cpus"] = os.cpu_count()
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            for k, v in out.items():
+                print(f"{k}: {v}")
+        return 0

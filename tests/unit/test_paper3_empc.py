@@ -1,0 +1,157 @@
+"""Paper III's explicit MPC: a small grid built through ``hil build empc`` (Dask LocalCluster, torch),
+the deployed numpy network checked against fresh NMPC solves, the artifact's refusals, resume and
+determinism of the grid, the clamping of inputs outside the domain."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controllers.empc import (DOMAIN, EMPHASES, EmpcArtifactError, EmpcSpec, ExplicitMpc, Network, artifact_path,
+                              cache_dir)
+from controllers.nmpc import INPUTS, Nmpc
+
+SMALL = ["--points-per-axis", "3", "--validation-points", "200"]
+SPEC = EmpcSpec(points_per_axis=3, validation_points=200)
+
+
+def hil(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "experiments", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def built():
+    r = hil("build", "empc", *SMALL, "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout)
+
+
+def fresh_points(n, seed):
+    rng = np.random.default_rng(seed)
+    return [[float(rng.uniform(*DOMAIN[k])) for k in INPUTS] for _ in range(n)]
+
+
+def test_the_build_reports_every_solve_and_the_figures(built):
+    assert built["key"] == SPEC.key() and built["path"] == str(artifact_path(SPEC))
+    for e in EMPHASES:
+        s = built["solves"][e]
+        assert s["grid_points"] == SPEC.grid_points(e) and s["held_out_points"] == 200
+        assert s["grid_failed"] == 0 and s["held_out_failed"] == 0        # counted, and here none
+        for net in ("paper", "large"):
+            f = built["figures"][e][net]
+            assert f["held_out"]["points"] == 200 and f["held_out"]["max_err_V"] >= f["held_out"]["p99_err_V"]
+    assert sum(built["workers"].values()) == sum(SPEC.grid_points(e) + 200 for e in EMPHASES)
+
+
+def test_the_network_against_fresh_nmpc_solves(built):
+    """Off-grid points the build never saw: the velocity emphasis (a function of dV_r and V_ref
+    alone) is already within Paper III's 0.02 V class on this 3-point grid; the force emphasis' figures
+    in the artifact are what fresh solves give (its own accuracy needs the full grid: README)."""
+    e = ExplicitMpc.for_spec(SPEC, "paper")
+    n = Nmpc(SPEC.model, SPEC.nmpc)
+    errs = {k: [] for k in EMPHASES}
+    for x in fresh_points(40, seed=123):
+        for emph in EMPHASES:
+            u, ok = n.solve(*x, q_dF=SPEC.q_dF(emph), warm=np.zeros(SPEC.nmpc.control_steps))
+            assert ok
+            ev = e(emph, x)
+            assert not ev.clamped and abs(ev.u_V) <= 10.0
+            errs[emph].append(abs(ev.u_V - u[0]))
+    assert max(errs["velocity"]) <= 0.05, max(errs["velocity"])
+    rec = built["figures"]["force"]["paper"]["held_out"]
+    # the stated held-out RMS is what 40 fresh points show, within sampling spread
+    rms = math.sqrt(np.mean(np.square(errs["force"])))
+    assert 0.3 * rec["rms_err_V"] <= rms <= 3.0 * rec["rms_err_V"] + 0.05, (rms, rec)
+
+
+def test_folded_numpy_evaluation_equals_the_trained_sigmoid_network():
+    rng = np.random.default_rng(0)
+    layers = [(rng.normal(size=(7, 5)), rng.normal(size=7)), (rng.normal(size=(4, 7)), rng.normal(size=4)),
+              (rng.normal(size=(1, 4)), rng.normal(size=1))]
+    lo = np.array([DOMAIN[k][0] for k in INPUTS])
+    hi = np.array([DOMAIN[k][1] for k in INPUTS])
+    net = Network(layers, lo, hi, 10.0)
+    sig = lambda a: 1.0 / (1.0 + np.exp(-a))       # noqa: E731
+    for x in fresh_points(20, seed=5):
+        a = 2.0 * (np.array(x) - lo) / (hi - lo) - 1.0
+        for W, b in layers[:-1]:
+            a = sig(W @ a + b)
+        ref = float(np.clip(10.0 * (layers[-1][0] @ a + layers[-1][1])[0], -10, 10))
+        assert net(x).u_V == pytest.approx(ref, abs=1e-12)
+        assert net.batch(np.array([x]))[0][0] == pytest.approx(ref, abs=1e-12)
+
+
+def test_inputs_outside_the_domain_are_clamped_and_flagged(built):
+    e = ExplicitMpc.for_spec(SPEC)
+    inside = [0.0, 500.0, 0.01, 600.0, 0.0]
+    assert not e("force", inside).clamped
+    for i, k in enumerate(INPUTS):
+        lo, hi = DOMAIN[k]
+        for v, edge in ((hi + abs(hi - lo), hi), (lo - abs(hi - lo), lo), (float("nan"), None)):
+            x = list(inside)
+            x[i] = v
+            ev = e("force", x)
+            assert ev.clamped, (k, v)
+            if edge is not None:
+                x[i] = edge
+                assert ev.u_V == e("force", x).u_V
+
+
+def test_a_missing_or_foreign_artifact_is_refused_with_the_build_command(built, tmp_path):
+    other = EmpcSpec(points_per_axis=2, validation_points=200)
+    with pytest.raises(EmpcArtifactError, match="hil build empc --points-per-axis 2"):
+        ExplicitMpc.for_spec(other)
+    bad = tmp_path / "empc.npz"
+    bad.write_bytes(b"not an artifact")
+    with pytest.raises(EmpcArtifactError, match="not a readable"):
+        ExplicitMpc(bad)
+    with pytest.raises(EmpcArtifactError, match="no network"):
+        ExplicitMpc(artifact_path(SPEC), "huge")
+    # an artifact copied under another key is refused too
+    foreign = artifact_path(other)
+    foreign.parent.mkdir(parents=True, exist_ok=True)
+    foreign.write_bytes(artifact_path(SPEC).read_bytes())
+    try:
+        with pytest.raises(EmpcArtifactError, match="built for key"):
+            ExplicitMpc.for_spec(other)
+    finally:
+        foreign.unlink()
+
+
+def test_a_stopped_build_resumes_and_the_grid_is_deterministic(built):
+    folder = cache_dir() / f"grid-{SPEC.grid_key()}"
+    chunks = sorted(folder.glob("grid-*.npz"))
+    assert len(chunks) >= 4
+    gone = [chunks[1], chunks[-1]]
+    before = {p.name: np.load(p)["u0"].copy() for p in gone}
+    for p in gone:
+        p.unlink()
+    r = hil("build", "empc", *SMALL, "--workers", "1", "--force", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    again = json.loads(r.stdout)
+    assert again["chunks_solved_now"] == 2            # only what was missing
+    for p in gone:
+        assert np.array_equal(np.load(p)["u0"], before[p.name])       # bit for bit, on another worker count
+    assert again["figures"] == built["figures"]       # and the same networks: seeded training
+
+
+def test_bad_arguments_are_refused_before_anything_runs():
+    r = hil("build", "empc", "--points-per-axis", "40")
+    assert r.returncode == 2 and "points_per_axis = 40: allowed 2..16" in r.stderr
+    r = hil("build", "empc", "--workers", "0")
+    assert r.returncode == 2 and "--workers 0: allowed 1..256" in r.stderr
+
+
+def test_bench_prints_the_figures_it_promises(built):
+    r = hil("bench", "empc", *SMALL, "--grid-bench-points", "64", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    b = json.loads(r.stdout)
+    for k in ("us_per_eval", "us_per_nmpc", "speedup", "max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity",
+              "p99_err_V_force", "grid_points_per_s_1_worker", "grid_points_per_s_2_workers"):
+        assert isinstance(b[k], float) and b[k] > 0, k
+    assert b["speedup"] == pytest.approx(b["us_per_nmpc"] / b["us_per_eval"], rel=0.01)
+    assert b["max_err_V_force"] == built["figures"]["force"]["paper"]["held_out"]["max_err_V"]
