@@ -50,21 +50,23 @@ DOMAIN = {
 }
 #: Eq. (14)'s two ends: the force weight as a fraction of q_dF_max.
 EMPHASES = {"velocity": 0.0, "force": 1.0}
-#: The grid's points per axis, as multiples of ``points_per_axis`` N, for each emphasis (0: the two
-#: ends only). Eq. (13) makes the solution exactly independent of some inputs, so the grid does
-#: not spend points on them: under velocity emphasis (``q_dF = 0``) neither the cost nor ``dV_r``'s
-#: dynamics involve the force, so ``u*`` depends on ``dV_r`` and ``V_ref`` alone; under force
-#: emphasis (``q_dV = 0``) every input matters (the ram's velocity only as ``V_r = dV_r + V_ref``,
-#: but a network given two ends of ``V_ref`` does not learn that: measured, it doubled the held-out
-#: error between them). The held-out points, uniform over all five inputs, check all of it. The
-#: points go where ``u*`` leaves its bounds: a band ~0.7 mm/s wide in ``dV_r`` (velocity) and
-#: ~40 N wide in ``F_r - F_ref`` (force).
+#: The grid's points per axis, as multiples of ``points_per_axis`` N, for each emphasis; 0: the
+#: solution does not depend on that input at all, so it is not an input of that emphasis' network
+#: (its first-layer weights are zero) and the grid holds it at the domain's middle. Exactly so
+#: under velocity emphasis: with ``q_dF = 0`` neither the cost nor ``dV_r``'s dynamics involve the
+#: force, so ``u*`` is a function of ``dV_r`` and ``V_ref`` alone (to 1e-10 V, measured). Given those
+#: inputs on two grid values each instead, the network bent between them: held-out error 0.06-0.17 V
+#: where the grid's own was 0.014-0.022 V. Under force emphasis every input matters (the ram's
+#: velocity only as ``V_r = dV_r + V_ref``, but a network shown two ends of ``V_ref`` does not learn
+#: that: measured, it doubled the held-out error between them). The held-out points, uniform over
+#: all five inputs, check all of it. The points go where ``u*`` leaves its bounds: a band ~0.7 mm/s
+#: wide in ``dV_r`` (velocity) and ~40 N wide in ``F_r - F_ref`` (force).
 GRID_FACTORS = {
-    "velocity": {"dV_r_mm_s": 12, "F_r_N": 0, "V_ref_mm_s": 3, "F_ref_N": 0, "d_hat_N_s": 0},
-    "force": {"dV_r_mm_s": 1, "F_r_N": 3, "V_ref_mm_s": 1, "F_ref_N": 3, "d_hat_N_s": 1},
+    "velocity": {"dV_r_mm_s": 32, "F_r_N": 0, "V_ref_mm_s": 8, "F_ref_N": 0, "d_hat_N_s": 0},
+    "force": {"dV_r_mm_s": 1, "F_r_N": 4, "V_ref_mm_s": 1, "F_ref_N": 4, "d_hat_N_s": 1},
 }
 #: The networks trained: the paper's one hidden layer of 20 sigmoid units, and a larger one.
-NETWORKS = {"paper": (20,), "large": (48, 48)}
+NETWORKS = {"paper": (20,), "large": (40,)}
 BUILD_COMMAND = "hil build empc"
 
 
@@ -87,7 +89,7 @@ class EmpcSpec:
     def __post_init__(self):
         if not 2 <= self.points_per_axis <= 16:
             raise ValueError(f"points_per_axis = {self.points_per_axis}: allowed 2..16 "
-                             f"(the force grid has 9 N^5 points: 69,984 at N = 6)")
+                             f"(the force grid has 16 N^5 points: 124,416 at N = 6)")
         if not 1 <= self.chunk_points <= 100_000:
             raise ValueError(f"chunk_points = {self.chunk_points}: allowed 1..100000")
         if not 10 <= self.validation_points <= 1_000_000:
@@ -96,7 +98,11 @@ class EmpcSpec:
     def counts(self, emphasis: str) -> list[int]:
         """Points on each axis of the emphasis' grid (:data:`GRID_FACTORS`), in the order of INPUTS."""
         f = GRID_FACTORS[emphasis]
-        return [max(2, f[n] * self.points_per_axis) if f[n] else 2 for n in INPUTS]
+        return [max(2, f[n] * self.points_per_axis) if f[n] else 1 for n in INPUTS]
+
+    def used(self, emphasis: str) -> list[bool]:
+        """Which inputs the emphasis' network takes (:data:`GRID_FACTORS`)."""
+        return [GRID_FACTORS[emphasis][n] > 0 for n in INPUTS]
 
     def grid_points(self, emphasis: str) -> int:
         return int(np.prod(self.counts(emphasis)))
@@ -106,7 +112,8 @@ class EmpcSpec:
 
     def axes(self, emphasis: str) -> list[np.ndarray]:
         """The equidistant grid's axes for one emphasis, in the order of INPUTS."""
-        return [np.linspace(*DOMAIN[n], c) for n, c in zip(INPUTS, self.counts(emphasis))]
+        return [np.linspace(*DOMAIN[n], c) if c > 1 else np.array([0.5 * sum(DOMAIN[n])])
+                for n, c in zip(INPUTS, self.counts(emphasis))]
 
     def grid_key(self) -> str:
         """The hash of what the grid of NMPC solutions depends on."""
@@ -135,7 +142,7 @@ def artifact_path(spec: EmpcSpec) -> Path:
     return cache_dir() / spec.key() / "empc.npz"
 
 
-@dataclass
+@dataclass(slots=True)
 class Evaluation:
     """One explicit-MPC answer: the control move (V) and whether an input was clamped onto the domain."""
 
@@ -171,29 +178,38 @@ class Network:
         self._hidden = folded
         self._w_out = np.ascontiguousarray(W[0] * self.u_max)
         self._b_out = float(b[0] * self.u_max)
-        self._x = np.zeros(len(self._lo))
+        n_in = len(self._lo)
+        # the first layer's bias rides on a constant 1 appended to the input: one call fewer
+        W1, b1 = folded[0]
+        self._W_in = np.ascontiguousarray(np.column_stack([W1, b1]))
+        self._x = np.zeros(n_in + 1)
+        self._x[n_in] = 1.0
+        self._bounds = tuple(zip(range(n_in), self._lo, self._hi))
         self._h = [np.zeros(Wh.shape[0]) for Wh, _ in folded]
 
     def __call__(self, x) -> Evaluation:
         """One input (a sequence of 5 floats, the order of INPUTS); nothing allocated but the result."""
         clamped = False
         xb = self._x
-        for i in range(len(xb)):
+        for i, lo, hi in self._bounds:
             v = x[i]
-            if v < self._lo[i]:
-                v, clamped = self._lo[i], True
-            elif v > self._hi[i]:
-                v, clamped = self._hi[i], True
+            if v < lo:
+                v, clamped = lo, True
+            elif v > hi:
+                v, clamped = hi, True
             elif v != v:
-                v, clamped = 0.5 * (self._lo[i] + self._hi[i]), True
+                v, clamped = 0.5 * (lo + hi), True
             xb[i] = v
-        a = xb
-        for (Wh, bh), h in zip(self._hidden, self._h):
+        h = self._h[0]
+        np.dot(self._W_in, xb, out=h)
+        np.tanh(h, out=h)
+        a = h
+        for (Wh, bh), h in zip(self._hidden[1:], self._h[1:]):
             np.dot(Wh, a, out=h)
             h += bh
             np.tanh(h, out=h)
             a = h
-        u = float(self._w_out @ a) + self._b_out
+        u = float(self._w_out.dot(a)) + self._b_out
         if u > self.u_max:
             u = self.u_max
         elif u < -self.u_max:

@@ -169,13 +169,15 @@ class Solved:
         return out
 
 
-def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, seed: int, lo, hi,
-                  adam_steps: int = 1500, lbfgs_steps: int = 400) -> tuple[list, dict]:
-    """Fit one network (torch, float64) to ``u(X)`` with the clamp-aware loss; its layers as numpy."""
+def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, seed: int, lo, hi, used=None,
+                  adam_steps: int = 1500, lbfgs_steps: int = 2000) -> tuple[list, dict]:
+    """Fit one network (torch, float64) to ``u(X)`` with the clamp-aware loss; its layers as numpy.
+    Inputs not in ``used`` (a mask) are not the network's: their first-layer weights are zero."""
     import torch
 
     torch.manual_seed(seed)
-    lo, hi = np.asarray(lo), np.asarray(hi)
+    used = np.ones(X.shape[1], dtype=bool) if used is None else np.asarray(used, dtype=bool)
+    X, lo, hi = X[:, used], np.asarray(lo)[used], np.asarray(hi)[used]
     Xn = torch.tensor(2.0 * (X - lo) / (hi - lo) - 1.0, dtype=torch.float64)
     y = torch.tensor(u / u_max, dtype=torch.float64)
     top = y >= 1.0 - 1e-6
@@ -214,6 +216,9 @@ def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, see
     lb.step(closure)
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]
     out = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in lin]
+    W0 = np.zeros((out[0][0].shape[0], len(used)))
+    W0[:, used] = out[0][0]
+    out[0] = (W0, out[0][1])
     return out, {"train_loss": float(loss_fn().detach()), "parameters": int(sum(p.numel() for p in net.parameters()))}
 
 
@@ -224,13 +229,15 @@ def _errors(err: np.ndarray) -> dict:
             "rms_err_V": round(float(np.sqrt(np.mean(err * err))), 5), "points": int(len(err))}
 
 
-def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool = True, force: bool = False) -> dict:
-    """Build (or find) the explicit MPC artifact for ``spec``; a summary dict."""
+def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool = True, force: bool = False,
+          grid_only: bool = False) -> dict:
+    """Build (or find) the explicit MPC artifact for ``spec``; a summary dict. ``grid_only``: solve
+    (or resume) the grid and the held-out points, and stop before training."""
     from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, ExplicitMpc, artifact_path, cache_dir
     from controllers.nmpc import INPUTS
 
     path = artifact_path(spec)
-    if path.is_file() and not force:
+    if path.is_file() and not force and not grid_only:
         e = ExplicitMpc(path)
         return {**e.meta, "path": str(path), "cached": True}
     t_start = time.perf_counter()
@@ -244,6 +251,12 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
                  {e: validation_inputs(spec) for e in EMPHASES}, "held-out")
     v_stats = val.solve(factory, progress, where)
     G, V = grid.load(), val.load()
+    if grid_only:
+        return {"grid_key": spec.grid_key(), "grid_counts": {e: spec.counts(e) for e in EMPHASES},
+                "chunks": g_stats["chunks"] + v_stats["chunks"],
+                "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
+                "failed": {e: int((~G[e]["ok"]).sum()) + int((~V[e]["ok"]).sum()) for e in EMPHASES},
+                "grid_folder": str(folder), "workers": {k: v for k, v in sorted(where.items())}}
     lo = [DOMAIN[k][0] for k in INPUTS]
     hi = [DOMAIN[k][1] for k in INPUTS]
     umax = spec.nmpc.u_max_V
@@ -253,7 +266,8 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
     jobs = [(e, n, h) for e in EMPHASES for n, h in spec.networks]
     for emph, name, hidden in tqdm(jobs, desc="training (torch)", unit="net", file=sys.stderr, disable=not progress):
         g, v = G[emph], V[emph]
-        layers, tr = train_network(grid.X[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi)
+        layers, tr = train_network(grid.X[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi,
+                                   spec.used(emph))
         for i, (W, b) in enumerate(layers):
             arrays[f"{emph}/{name}/W{i}"], arrays[f"{emph}/{name}/b{i}"] = W, b
         from controllers.empc import Network
@@ -273,7 +287,8 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
             "domain": {k: list(DOMAIN[k]) for k in INPUTS}, "activation": "sigmoid", "output": "V_c_V",
             "u_max_V": umax, "output_clamp_V": [-umax, umax], "emphases": {e: spec.q_dF(e) for e in EMPHASES},
             "networks": [[n, list(h)] for n, h in spec.networks], "model": asdict(spec.model), "nmpc": asdict(spec.nmpc),
-            "points_per_axis": spec.points_per_axis, "grid_counts": {e: spec.counts(e) for e in EMPHASES}, "chunk_points": spec.chunk_points,
+            "points_per_axis": spec.points_per_axis, "grid_counts": {e: spec.counts(e) for e in EMPHASES},
+            "network_inputs": {e: [k for k, u in zip(INPUTS, spec.used(e)) if u] for e in EMPHASES}, "chunk_points": spec.chunk_points,
             "validation_points": spec.validation_points, "seed": spec.seed, "solves": solves, "figures": figures,
             "grid_solve_s": g_stats["solve_s"], "held_out_solve_s": v_stats["solve_s"],
             "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
@@ -295,7 +310,7 @@ def spec_from_args(args):
 
 def _add_build_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points-per-axis", type=int, default=None, metavar="N",
-                   help="the grids' base resolution (default 6: velocity 72x2x18x2x2, force 6x18x6x18x6 points)")
+                   help="the grids' base resolution (default 6: velocity 192x48 over dV_r, V_ref; force 6x24x6x24x6 points)")
     p.add_argument("--validation-points", type=int, default=None, metavar="K",
                    help="held-out points per emphasis (default 2000)")
     p.add_argument("--workers", type=int, default=2, metavar="W", help="LocalCluster worker processes (default 2)")
@@ -322,6 +337,8 @@ class BuildEmpc(Experiment):
     def add_arguments(self, p):
         _add_build_args(p)
         p.add_argument("--force", action="store_true", help="train again even if the artifact exists (solves stay cached)")
+        p.add_argument("--grid-only", action="store_true",
+                       help="solve (or resume) the grid and held-out points, then stop before training")
         p.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
@@ -329,9 +346,14 @@ class BuildEmpc(Experiment):
         if err:
             print(err, file=sys.stderr)
             return 2
-        res = build(spec_from_args(args), args.workers, args.scheduler, progress=True, force=args.force)
+        res = build(spec_from_args(args), args.workers, args.scheduler, progress=True, force=args.force,
+                    grid_only=args.grid_only)
         if args.json:
             print(json.dumps(res, indent=2))
+            return 0
+        if args.grid_only:
+            print(f"grid {res['grid_key']}: {res['chunks']} chunks, {res['chunks_solved_now']} solved now, "
+                  f"failed solves {res['failed']} ({res['grid_folder']})")
             return 0
         how = "found" if res["cached"] else f"built in {res['build_s']} s:"
         grids = ", ".join(f"{e} {'x'.join(map(str, c))}" for e, c in res["grid_counts"].items())
@@ -371,9 +393,9 @@ def _closed_loop_points(spec, emphasis: str, starts: int, steps: int, seed: int)
     return out
 
 
-def bench_nmpc_us(spec, emphasis: str, seqs) -> float:
-    """Median us of one warm-started NMPC solve along closed-loop sequences (the warm start the
-    on-line NMPC has: the previous sample's moves, shifted)."""
+def bench_nmpc_us(spec, emphasis: str, seqs) -> np.ndarray:
+    """us of each warm-started NMPC solve along closed-loop sequences (the warm start the on-line
+    NMPC has: the previous sample's moves, shifted)."""
     from controllers.nmpc import Nmpc
     n = Nmpc(spec.model, spec.nmpc)
     times = []
@@ -383,7 +405,7 @@ def bench_nmpc_us(spec, emphasis: str, seqs) -> float:
             t0 = time.perf_counter()
             n.solve(*x, q_dF=spec.q_dF(emphasis))
             times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e6)
+    return np.asarray(times) * 1e6
 
 
 def bench_eval_us(net, X: np.ndarray, repeats: int = 5) -> float:
@@ -456,15 +478,22 @@ class BenchEmpc(Experiment):
                 f = built["figures"][emph][net_name]["held_out"]
                 per[net_name][f"max_err_V_{emph}"] = f["max_err_V"]
                 per[net_name][f"p99_err_V_{emph}"] = f["p99_err_V"]
-        nmpc_us = {}
+        # the NMPC as the loop would meet it, with each solver (the same sequences for both)
+        times = {"sqp": [], "ipopt": []}
         for emph in EMPHASES:
             seqs = _closed_loop_points(spec, emph, starts=4, steps=100, seed=spec.seed + 1)
-            nmpc_us[emph] = bench_nmpc_us(spec, emph, seqs)
-        us_nmpc = float(np.median(list(nmpc_us.values())))
-        out["us_per_eval"] = per[args.network]["us_per_eval"]
-        out["us_per_nmpc"] = round(us_nmpc, 1)
-        out["us_per_nmpc_by_emphasis"] = {k: round(v, 1) for k, v in nmpc_us.items()}
-        out["speedup"] = round(us_nmpc / out["us_per_eval"], 1)
+            for solver in times:
+                times[solver].append(bench_nmpc_us(replace(spec, nmpc=replace(spec.nmpc, solver=solver)), emph, seqs))
+        t = {k: np.concatenate(v) for k, v in times.items()}
+        ev = per[args.network]["us_per_eval"]
+        default = spec.nmpc.solver
+        out["us_per_eval"] = ev
+        out["us_per_nmpc"] = round(float(np.median(t[default])), 1)
+        out["nmpc_solver"] = default
+        out["speedup"] = round(out["us_per_nmpc"] / ev, 1)
+        out["nmpc_by_solver"] = {k: {"us_median": round(float(np.median(v)), 1), "us_p99": round(float(np.percentile(v, 99)), 1),
+                                     "us_max": round(float(v.max()), 1), "speedup": round(float(np.median(v)) / ev, 1),
+                                     "solves": int(len(v))} for k, v in t.items()}
         for k in ("max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity", "p99_err_V_force"):
             out[k] = per[args.network][k]
         out["networks"] = per

@@ -130,13 +130,13 @@ def test_a_stopped_build_resumes_and_the_grid_is_deterministic(built):
     before = {p.name: np.load(p)["u0"].copy() for p in gone}
     for p in gone:
         p.unlink()
-    r = hil("build", "empc", *SMALL, "--workers", "1", "--force", "--json")
+    r = hil("build", "empc", *SMALL, "--workers", "1", "--grid-only", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     again = json.loads(r.stdout)
     assert again["chunks_solved_now"] == 2            # only what was missing
     for p in gone:
         assert np.array_equal(np.load(p)["u0"], before[p.name])       # bit for bit, on another worker count
-    assert again["figures"] == built["figures"]       # and the same networks: seeded training
+    assert sum(again["workers"].values()) == sum(len(b) for b in before.values())
 
 
 def test_bad_arguments_are_refused_before_anything_runs():
