@@ -65,6 +65,11 @@ GRID_FACTORS = {
     "velocity": {"dV_r_mm_s": 32, "F_r_N": 0, "V_ref_mm_s": 8, "F_ref_N": 0, "d_hat_N_s": 0},
     "force": {"dV_r_mm_s": 1, "F_r_N": 4, "V_ref_mm_s": 1, "F_ref_N": 4, "d_hat_N_s": 1},
 }
+#: The training schedule per emphasis (experiments/empc.py): Adam, then L-BFGS on the squared
+#: error, then L-BFGS on its fourth power (the largest errors weigh more: held-out maximum 0.057 ->
+#: 0.032 V under velocity emphasis, 1.42 -> 1.19 V under force emphasis, measured).
+TRAINING = {"velocity": {"adam_steps": 1500, "lbfgs_steps": 2000, "l4_steps": 4000},
+            "force": {"adam_steps": 1500, "lbfgs_steps": 2000, "l4_steps": 1000}}
 #: The networks trained: the paper's one hidden layer of 20 sigmoid units, and a larger one.
 NETWORKS = {"paper": (20,), "large": (40,)}
 BUILD_COMMAND = "hil build empc"
@@ -85,6 +90,7 @@ class EmpcSpec:
     validation_points: int = 2000
     seed: int = 0
     networks: tuple = tuple(NETWORKS.items())
+    train_scale: float = 1.0          # every training stage's steps times this (quick trial builds)
 
     def __post_init__(self):
         if not 2 <= self.points_per_axis <= 16:
@@ -92,6 +98,8 @@ class EmpcSpec:
                              f"(the force grid has 16 N^5 points: 124,416 at N = 6)")
         if not 1 <= self.chunk_points <= 100_000:
             raise ValueError(f"chunk_points = {self.chunk_points}: allowed 1..100000")
+        if not 0.01 <= self.train_scale <= 10.0:
+            raise ValueError(f"train_scale = {self.train_scale}: allowed 0.01..10")
         if not 10 <= self.validation_points <= 1_000_000:
             raise ValueError(f"validation_points = {self.validation_points}: allowed 10..1000000")
 
@@ -124,13 +132,21 @@ class EmpcSpec:
 
     def key(self) -> str:
         """The hash of what the trained artifact depends on (the grid, the training, the validation)."""
-        blob = {"grid": self.grid_key(), "val": self.validation_points, "seed": self.seed,
+        blob = {"grid": self.grid_key(), "val": self.validation_points, "seed": self.seed, "training": self.training(),
                 "networks": [[n, list(h)] for n, h in self.networks]}
         return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+
+    def training(self) -> dict:
+        """:data:`TRAINING` with every stage's steps scaled by ``train_scale``."""
+        return {e: {k: max(1, round(v * self.train_scale)) if v else 0 for k, v in t.items()} for e, t in TRAINING.items()}
 
     def command(self) -> str:
         """The command that builds this artifact."""
         extra = "" if self.points_per_axis == EmpcSpec.points_per_axis else f" --points-per-axis {self.points_per_axis}"
+        if self.validation_points != EmpcSpec.validation_points:
+            extra += f" --validation-points {self.validation_points}"
+        if self.train_scale != EmpcSpec.train_scale:
+            extra += f" --train-scale {self.train_scale:g}"
         return BUILD_COMMAND + extra
 
 

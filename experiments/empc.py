@@ -15,7 +15,8 @@
    units and a larger one (:data:`controllers.empc.NETWORKS`), inputs normalised to [-1, 1], output
    to ``u / u_max``. The loss is the squared error of the *clamped* output (the deployed network
    clamps to +-u_max), so where the NMPC sits on a bound the network may go past it: most of the
-   domain saturates, and the network spends its units on the band between. Adam, then L-BFGS.
+   domain saturates, and the network spends its units on the band between. Adam, then L-BFGS on
+   the squared error, then L-BFGS on its fourth power (:data:`controllers.empc.TRAINING`).
 4. **The artifact** (:mod:`controllers.empc`), with the training and held-out figures in its meta.
 
 The cluster is a ``distributed.LocalCluster`` of ``--workers`` processes by default, or the scheduler
@@ -41,6 +42,11 @@ from hilconf import artifacts
 from .registry import Experiment, experiment
 
 _SOLVERS: dict = {}          # per worker process: the NMPC built once for a grid key
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+class SchedulerError(Exception):
+    """The Dask scheduler named by --scheduler cannot be reached."""
 
 
 def _solver(spec):
@@ -103,7 +109,12 @@ def dask_client(workers: int, scheduler: str | None):
 
     from distributed import Client, LocalCluster
     if scheduler:
-        with Client(scheduler) as c:
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError) as e:
+            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler} within {SCHEDULER_TIMEOUT_S:g} s "
+                                 f"({type(e).__name__}: {e})") from None
+        with client as c:
             yield c
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -170,7 +181,7 @@ class Solved:
 
 
 def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, seed: int, lo, hi, used=None,
-                  adam_steps: int = 1500, lbfgs_steps: int = 2000) -> tuple[list, dict]:
+                  adam_steps: int = 1500, lbfgs_steps: int = 2000, l4_steps: int = 0) -> tuple[list, dict]:
     """Fit one network (torch, float64) to ``u(X)`` with the clamp-aware loss; its layers as numpy.
     Inputs not in ``used`` (a mask) are not the network's: their first-layer weights are zero."""
     import torch
@@ -189,12 +200,14 @@ def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, see
     layers.append(torch.nn.Linear(n_in, 1))
     net = torch.nn.Sequential(*layers).double()
 
+    power, scale = [2], [1.0]
+
     def loss_fn():
         out = net(Xn).squeeze(1)
         r = out - y
         r = torch.where(top & (out > 1.0), torch.zeros_like(r), r)     # past a bound the NMPC sits on: free
         r = torch.where(bot & (out < -1.0), torch.zeros_like(r), r)
-        return torch.mean(r * r)
+        return torch.mean((r / scale[0]) ** power[0])
 
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, adam_steps)
@@ -214,6 +227,12 @@ def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, see
         return l_
 
     lb.step(closure)
+    if l4_steps:                 # then the fourth power of the RMS-scaled error: the largest errors weigh more
+        scale[0], power[0] = float(torch.sqrt(loss_fn().detach())), 4
+        lb = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=l4_steps, history_size=50,
+                               line_search_fn="strong_wolfe", tolerance_grad=1e-14, tolerance_change=1e-18)
+        lb.step(closure)
+        power[0], scale[0] = 2, 1.0
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]
     out = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in lin]
     W0 = np.zeros((out[0][0].shape[0], len(used)))
@@ -233,7 +252,7 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
           grid_only: bool = False) -> dict:
     """Build (or find) the explicit MPC artifact for ``spec``; a summary dict. ``grid_only``: solve
     (or resume) the grid and the held-out points, and stop before training."""
-    from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, ExplicitMpc, artifact_path, cache_dir
+    from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, ExplicitMpc, Network, artifact_path, cache_dir
     from controllers.nmpc import INPUTS
 
     path = artifact_path(spec)
@@ -267,10 +286,9 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
     for emph, name, hidden in tqdm(jobs, desc="training (torch)", unit="net", file=sys.stderr, disable=not progress):
         g, v = G[emph], V[emph]
         layers, tr = train_network(grid.X[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi,
-                                   spec.used(emph))
+                                   spec.used(emph), **spec.training()[emph])
         for i, (W, b) in enumerate(layers):
             arrays[f"{emph}/{name}/W{i}"], arrays[f"{emph}/{name}/b{i}"] = W, b
-        from controllers.empc import Network
         net = Network(layers, lo, hi, umax)
         ug, _ = net.batch(grid.X[emph])
         uv, _ = net.batch(val.X[emph])
@@ -286,9 +304,11 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
     meta = {"format": EMPC_FORMAT, "key": spec.key(), "grid_key": spec.grid_key(), "inputs": list(INPUTS),
             "domain": {k: list(DOMAIN[k]) for k in INPUTS}, "activation": "sigmoid", "output": "V_c_V",
             "u_max_V": umax, "output_clamp_V": [-umax, umax], "emphases": {e: spec.q_dF(e) for e in EMPHASES},
-            "networks": [[n, list(h)] for n, h in spec.networks], "model": asdict(spec.model), "nmpc": asdict(spec.nmpc),
+            "networks": [[n, list(h)] for n, h in spec.networks], "training": spec.training(), "train_scale": spec.train_scale,
+            "model": asdict(spec.model), "nmpc": asdict(spec.nmpc),
             "points_per_axis": spec.points_per_axis, "grid_counts": {e: spec.counts(e) for e in EMPHASES},
-            "network_inputs": {e: [k for k, u in zip(INPUTS, spec.used(e)) if u] for e in EMPHASES}, "chunk_points": spec.chunk_points,
+            "network_inputs": {e: [k for k, u in zip(INPUTS, spec.used(e)) if u] for e in EMPHASES},
+            "chunk_points": spec.chunk_points,
             "validation_points": spec.validation_points, "seed": spec.seed, "solves": solves, "figures": figures,
             "grid_solve_s": g_stats["solve_s"], "held_out_solve_s": v_stats["solve_s"],
             "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
@@ -305,6 +325,8 @@ def spec_from_args(args):
         kw["points_per_axis"] = args.points_per_axis
     if args.validation_points is not None:
         kw["validation_points"] = args.validation_points
+    if args.train_scale is not None:
+        kw["train_scale"] = args.train_scale
     return EmpcSpec(**kw)
 
 
@@ -313,6 +335,8 @@ def _add_build_args(p: argparse.ArgumentParser) -> None:
                    help="the grids' base resolution (default 6: velocity 192x48 over dV_r, V_ref; force 6x24x6x24x6 points)")
     p.add_argument("--validation-points", type=int, default=None, metavar="K",
                    help="held-out points per emphasis (default 2000)")
+    p.add_argument("--train-scale", type=float, default=None, metavar="S",
+                   help="every training stage's steps times S (default 1; 0.2 for a quick trial build)")
     p.add_argument("--workers", type=int, default=2, metavar="W", help="LocalCluster worker processes (default 2)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="a running Dask scheduler (tcp://host:8786) instead of a LocalCluster")
@@ -346,8 +370,12 @@ class BuildEmpc(Experiment):
         if err:
             print(err, file=sys.stderr)
             return 2
-        res = build(spec_from_args(args), args.workers, args.scheduler, progress=True, force=args.force,
-                    grid_only=args.grid_only)
+        try:
+            res = build(spec_from_args(args), args.workers, args.scheduler, progress=True, force=args.force,
+                        grid_only=args.grid_only)
+        except SchedulerError as e:
+            print(f"hil build empc: error: {e}; finished chunks are kept, the next build resumes", file=sys.stderr)
+            return 1
         if args.json:
             print(json.dumps(res, indent=2))
             return 0
@@ -461,7 +489,11 @@ class BenchEmpc(Experiment):
             print(err, file=sys.stderr)
             return 2
         spec = spec_from_args(args)
-        built = build(spec, args.workers, args.scheduler, progress=True)
+        try:
+            built = build(spec, args.workers, args.scheduler, progress=True)
+        except SchedulerError as e:
+            print(f"hil bench empc: error: {e}", file=sys.stderr)
+            return 1
         names = [n for n, _ in spec.networks]
         if args.network not in names:
             print(f"hil bench empc: error: --network {args.network}: allowed {', '.join(names)}", file=sys.stderr)

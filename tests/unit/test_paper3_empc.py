@@ -15,8 +15,8 @@ from controllers.empc import (DOMAIN, EMPHASES, EmpcArtifactError, EmpcSpec, Exp
                               cache_dir)
 from controllers.nmpc import INPUTS, Nmpc
 
-SMALL = ["--points-per-axis", "3", "--validation-points", "200"]
-SPEC = EmpcSpec(points_per_axis=3, validation_points=200)
+SMALL = ["--points-per-axis", "3", "--validation-points", "200", "--train-scale", "0.2"]
+SPEC = EmpcSpec(points_per_axis=3, validation_points=200, train_scale=0.2)
 
 
 def hil(*args, timeout=600):
@@ -103,7 +103,7 @@ def test_inputs_outside_the_domain_are_clamped_and_flagged(built):
 
 def test_a_missing_or_foreign_artifact_is_refused_with_the_build_command(built, tmp_path):
     other = EmpcSpec(points_per_axis=2, validation_points=200)
-    with pytest.raises(EmpcArtifactError, match="hil build empc --points-per-axis 2"):
+    with pytest.raises(EmpcArtifactError, match="hil build empc --points-per-axis 2 --validation-points 200"):
         ExplicitMpc.for_spec(other)
     bad = tmp_path / "empc.npz"
     bad.write_bytes(b"not an artifact")
@@ -155,3 +155,12 @@ def test_bench_prints_the_figures_it_promises(built):
         assert isinstance(b[k], float) and b[k] > 0, k
     assert b["speedup"] == pytest.approx(b["us_per_nmpc"] / b["us_per_eval"], rel=0.01)
     assert b["max_err_V_force"] == built["figures"]["force"]["paper"]["held_out"]["max_err_V"]
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(tmp_path):
+    import os
+    env = {**os.environ, "HIL_CACHE": str(tmp_path)}            # nothing cached: the build needs the cluster
+    r = subprocess.run([sys.executable, "-m", "experiments", "build", "empc", "--points-per-axis", "2",
+                        "--scheduler", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 1
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in r.stderr, r.stderr[-1500:]
