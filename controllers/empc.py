@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -140,9 +140,21 @@ class EmpcSpec:
         """:data:`TRAINING` with every stage's steps scaled by ``train_scale``."""
         return {e: {k: max(1, round(v * self.train_scale)) if v else 0 for k, v in t.items()} for e, t in TRAINING.items()}
 
+    def set_pairs(self) -> list[str]:
+        """The ``--set KEY=VALUE`` pairs of the model and NMPC settings that differ from the defaults."""
+        out = []
+        for obj, cls in ((self.model, ExtrusionModel), (self.nmpc, NmpcSettings)):
+            base = cls()
+            for f in fields(cls):
+                v = getattr(obj, f.name)
+                if v != getattr(base, f.name):
+                    out.append(f"{f.name}={json.dumps(v)}")
+        return out
+
     def command(self) -> str:
         """The command that builds this artifact."""
         extra = "" if self.points_per_axis == EmpcSpec.points_per_axis else f" --points-per-axis {self.points_per_axis}"
+        extra += "".join(f" --set {kv}" for kv in self.set_pairs())
         if self.validation_points != EmpcSpec.validation_points:
             extra += f" --validation-points {self.validation_points}"
         if self.train_scale != EmpcSpec.train_scale:

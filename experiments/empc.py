@@ -319,8 +319,29 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
 
 
 def spec_from_args(args):
+    """The EmpcSpec of the command line; ``--set`` pairs go to the model or the NMPC settings."""
+    from dataclasses import fields
+
     from controllers.empc import EmpcSpec
-    kw = {}
+    from controllers.extrusion import ExtrusionModel
+    from controllers.nmpc import NmpcSettings
+    from hilconf import SettingsError, parse_pairs
+    model_keys = {f.name for f in fields(ExtrusionModel)}
+    nmpc_keys = {f.name for f in fields(NmpcSettings)}
+    pairs = {"model": [], "nmpc": []}
+    for kv in args.settings:
+        k = kv.partition("=")[0].strip()
+        if k in model_keys:
+            pairs["model"].append(kv)
+        elif k in nmpc_keys:
+            pairs["nmpc"].append(kv)
+        else:
+            raise ValueError(f"--set {k}: unknown setting; allowed: the model's {', '.join(sorted(model_keys))}; "
+                             f"the NMPC's {', '.join(sorted(nmpc_keys))}")
+    try:
+        kw = {"model": parse_pairs(ExtrusionModel, pairs["model"]), "nmpc": parse_pairs(NmpcSettings, pairs["nmpc"])}
+    except SettingsError as e:
+        raise ValueError(str(e)) from None
     if args.points_per_axis is not None:
         kw["points_per_axis"] = args.points_per_axis
     if args.validation_points is not None:
@@ -331,6 +352,9 @@ def spec_from_args(args):
 
 
 def _add_build_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                   help="the nominal model (slope_um_s_per_N, offset_um_s, l0_mm, ...: hil identify paste gives the "
+                        "paste's line) or the NMPC (q_dV_max, q_dF_max, R, solver, ...); the artifact is keyed by them")
     p.add_argument("--points-per-axis", type=int, default=None, metavar="N",
                    help="the grids' base resolution (default 6: velocity 192x48 over dV_r, V_ref; force 6x24x6x24x6 points)")
     p.add_argument("--validation-points", type=int, default=None, metavar="K",

@@ -144,6 +144,18 @@ def test_bad_arguments_are_refused_before_anything_runs():
     assert r.returncode == 2 and "points_per_axis = 40: allowed 2..16" in r.stderr
     r = hil("build", "empc", "--workers", "0")
     assert r.returncode == 2 and "--workers 0: allowed 1..256" in r.stderr
+    r = hil("build", "empc", "--set", "slope=1")
+    assert r.returncode == 2 and "--set slope: unknown setting; allowed: the model's" in r.stderr
+    r = hil("build", "empc", "--set", "q_dF_max=-1")
+    assert r.returncode == 2 and "q_dF_max" in r.stderr
+
+
+def test_another_paste_is_another_artifact_and_its_command_says_so():
+    from controllers.extrusion import ExtrusionModel
+    other = EmpcSpec(model=ExtrusionModel(slope_um_s_per_N=0.0433, offset_um_s=-12.5))
+    assert other.key() != EmpcSpec().key() and other.grid_key() != EmpcSpec().grid_key()
+    with pytest.raises(EmpcArtifactError, match=r"hil build empc --set slope_um_s_per_N=0.0433 --set offset_um_s=-12.5"):
+        ExplicitMpc.for_spec(other)
 
 
 def test_bench_prints_the_figures_it_promises(built):
