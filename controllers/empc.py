@@ -188,10 +188,7 @@ class Network:
             raise EmpcArtifactError(f"a network needs a hidden and an output layer, got {len(layers)} layers")
         self.lo = np.asarray(lo, dtype=float)
         self.hi = np.asarray(hi, dtype=float)
-        self._lo = [float(v) for v in self.lo]
-        self._hi = [float(v) for v in self.hi]
         self.u_max = float(u_max_V)
-        self.sizes = [int(W.shape[0]) for W, _ in layers[:-1]]
         scale = 2.0 / (self.hi - self.lo)
         shift = -1.0 - self.lo * scale
         # Fold: z = scale x + shift into layer 0; sigmoid(a) = (1 + tanh(a / 2)) / 2 into every layer.
@@ -206,14 +203,16 @@ class Network:
         self._hidden = folded
         self._w_out = np.ascontiguousarray(W[0] * self.u_max)
         self._b_out = float(b[0] * self.u_max)
-        n_in = len(self._lo)
+        n_in = len(self.lo)
         # the first layer's bias rides on a constant 1 appended to the input: one call fewer
         W1, b1 = folded[0]
         self._W_in = np.ascontiguousarray(np.column_stack([W1, b1]))
         self._x = np.zeros(n_in + 1)
         self._x[n_in] = 1.0
-        self._bounds = tuple(zip(range(n_in), self._lo, self._hi))
-        self._h = [np.zeros(Wh.shape[0]) for Wh, _ in folded]
+        self._bounds = tuple(zip(range(n_in), map(float, self.lo), map(float, self.hi)))
+        self._h0 = np.zeros(W1.shape[0])
+        # the deeper layers with their buffers, paired once (not per call)
+        self._deep = [(Wh, bh, np.zeros(Wh.shape[0])) for Wh, bh in folded[1:]]
 
     def __call__(self, x) -> Evaluation:
         """One input (a sequence of 5 floats, the order of INPUTS); nothing allocated but the result."""
@@ -228,11 +227,10 @@ class Network:
             elif v != v:
                 v, clamped = 0.5 * (lo + hi), True
             xb[i] = v
-        h = self._h[0]
-        np.dot(self._W_in, xb, out=h)
-        np.tanh(h, out=h)
-        a = h
-        for (Wh, bh), h in zip(self._hidden[1:], self._h[1:]):
+        a = self._h0
+        np.dot(self._W_in, xb, out=a)
+        np.tanh(a, out=a)
+        for Wh, bh, h in self._deep:
             np.dot(Wh, a, out=h)
             h += bh
             np.tanh(h, out=h)

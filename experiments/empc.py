@@ -200,14 +200,24 @@ def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, see
     layers.append(torch.nn.Linear(n_in, 1))
     net = torch.nn.Sequential(*layers).double()
 
-    power, scale = [2], [1.0]
-
-    def loss_fn():
+    def loss_fn(power: int = 2, scale: float = 1.0):
         out = net(Xn).squeeze(1)
         r = out - y
         r = torch.where(top & (out > 1.0), torch.zeros_like(r), r)     # past a bound the NMPC sits on: free
         r = torch.where(bot & (out < -1.0), torch.zeros_like(r), r)
-        return torch.mean((r / scale[0]) ** power[0])
+        return torch.mean((r / scale) ** power)
+
+    def lbfgs(steps: int, tol_grad: float, tol_change: float, **loss_kw) -> None:
+        opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=steps, history_size=50,
+                                line_search_fn="strong_wolfe", tolerance_grad=tol_grad, tolerance_change=tol_change)
+
+        def closure():
+            opt.zero_grad()
+            loss = loss_fn(**loss_kw)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
 
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, adam_steps)
@@ -217,22 +227,9 @@ def train_network(X: np.ndarray, u: np.ndarray, hidden: tuple, u_max: float, see
         loss.backward()
         opt.step()
         sched.step()
-    lb = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=lbfgs_steps, history_size=50,
-                           line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-15)
-
-    def closure():
-        lb.zero_grad()
-        l_ = loss_fn()
-        l_.backward()
-        return l_
-
-    lb.step(closure)
+    lbfgs(lbfgs_steps, 1e-12, 1e-15)
     if l4_steps:                 # then the fourth power of the RMS-scaled error: the largest errors weigh more
-        scale[0], power[0] = float(torch.sqrt(loss_fn().detach())), 4
-        lb = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=l4_steps, history_size=50,
-                               line_search_fn="strong_wolfe", tolerance_grad=1e-14, tolerance_change=1e-18)
-        lb.step(closure)
-        power[0], scale[0] = 2, 1.0
+        lbfgs(l4_steps, 1e-14, 1e-18, power=4, scale=float(torch.sqrt(loss_fn().detach())))
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]
     out = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in lin]
     W0 = np.zeros((out[0][0].shape[0], len(used)))
