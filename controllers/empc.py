@@ -8,8 +8,15 @@ the fit); this module is what the loop runs, and never imports torch.
 
 **Domain** (:data:`DOMAIN`, the box the grid covers and the network is valid on): Paper III gives
 ``V_r`` in [-3.30, 3.30] mm/s, ``F_r`` in [0, 1000] N, ``d_hat`` in [-25000, 10000] N/s. The
-velocity error ``dV_r`` takes the ram's range, the velocity reference the forward half of it (the
-PMAC's ram reference is an extrusion speed), the force reference the machine's 800 N limit.
+velocity error ``dV_r`` takes the ram's range, the force reference the machine's 800 N limit. The
+velocity reference ``V_ref`` is the PMAC's ram reference, an extrusion speed, 0 to
+:data:`V_REF_MAX_MM_S` = 0.5 mm/s: that is the full scale of the channel that carries it (10 V =
+0.5 mm/s on both FEF rig files; a larger reference cannot reach the controller), and 46 times the
+fastest extrusion Paper III's process allows (its nozzle velocity ``V_n = (r_p/r_n)^2 V_r`` must stay
+under the 25.4 mm/s table limit: ``V_r`` <= 0.011 mm/s with the 0.609 mm nozzle, the largest it
+uses). An earlier domain took ``V_ref`` to the ram's 3.30 mm/s: there the steady voltage comes
+within 0.1 V of the bound, the NMPC's later moves saturate, and the 20 sigmoids rounded that kink
+off by up to 0.032 V on held-out points, where no extrusion ever runs.
 An input outside the box is clamped onto it before the network sees it, and the caller is told
 (:attr:`Evaluation.clamped`): a network does not extrapolate, and the loop must know when it asked.
 
@@ -40,11 +47,13 @@ from .extrusion import D_HAT_DOMAIN_N_S, ExtrusionModel
 from .nmpc import INPUTS, NmpcSettings
 
 EMPC_FORMAT = 1
+#: The velocity reference's upper end, mm/s: the PMAC ram-reference channel's full scale (docstring).
+V_REF_MAX_MM_S = 0.5
 #: Paper III's domain (see the module docstring), in the order of INPUTS.
 DOMAIN = {
     "dV_r_mm_s": (-3.30, 3.30),
     "F_r_N": (0.0, 1000.0),
-    "V_ref_mm_s": (0.0, 3.30),
+    "V_ref_mm_s": (0.0, V_REF_MAX_MM_S),
     "F_ref_N": (0.0, 800.0),
     "d_hat_N_s": D_HAT_DOMAIN_N_S,
 }
