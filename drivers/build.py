@@ -16,9 +16,10 @@ from .dispatch import FrameDispatcher
 from .dynamometer import Dynamometer, DynamometerConfig
 from .encoder import Encoder, EncoderConfig
 from .errors import ConfigError, SchemaError
+from .line_profile import LineProfile, LineProfileConfig
 from .load_cell import LoadCell, LoadCellConfig
 from .node_status import DEFAULT_HEARTBEAT_EVERY, NODE_NUMBERS, NodeMonitor
-from .pmac import PmacFeed, PmacFeedConfig
+from .pmac import PmacFeed, PmacFeedConfig, PmacStart, PmacStartConfig
 from .schema import SYNC_ID, Schema
 
 #: kind -> (settings class, driver class)
@@ -28,7 +29,11 @@ DRIVER_KINDS = {
     "pmac_feed": (PmacFeedConfig, PmacFeed),
     "dynamometer": (DynamometerConfig, Dynamometer),
     "dac": (DacConfig, Dac),
+    "line_profile": (LineProfileConfig, LineProfile),
+    "pmac_start": (PmacStartConfig, PmacStart),
 }
+#: Kinds the gateway sends (the rest are inputs it receives).
+OUTPUT_KINDS = ("dac", "pmac_start")
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class DriverSet:
     nodes: NodeMonitor
     dispatcher: FrameDispatcher
     input_nodes: dict = None        # input name -> the node numbers that send its message
+    program_start: PmacStart | None = None    # the PMAC's program-start output, if the rig has one
 
     def command_frames(self, volts: Mapping[str, float]) -> list[tuple[int, bytes]]:
         """One frame per DAC message; a channel missing from ``volts`` gets its safe value."""
@@ -84,12 +90,15 @@ class DriverSpecs:
     nodes: tuple[str, ...] = ()          # the rig's device nodes (``[rig] nodes``), DBC names
 
     def build(self, schema: Schema) -> DriverSet:
-        inputs, dacs = {}, {}
+        inputs, dacs, starts = {}, {}, []
         for s in self.specs:
             _, cls = DRIVER_KINDS[s.kind]
             codec = schema.message(s.config.message)
             obj = cls(s.name, s.config, codec)
-            (dacs if s.kind == "dac" else inputs)[s.name] = obj
+            if s.kind == "pmac_start":
+                starts.append(obj)
+            else:
+                (dacs if s.kind == "dac" else inputs)[s.name] = obj
         by_msg: dict[str, list[Dac]] = {}
         for d in dacs.values():
             by_msg.setdefault(d.message, []).append(d)
@@ -99,12 +108,12 @@ class DriverSpecs:
         node_of = {n: NODE_NUMBERS[n] for n in self.nodes}
         input_nodes = {name: tuple(node_of[s] for s in schema.message(d.message).senders if s in node_of)
                        for name, d in inputs.items()}
-        return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher, input_nodes)
+        return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher, input_nodes, starts[0] if starts else None)
 
     def sample_messages(self, schema: Schema) -> list[str]:
         """Frames of one sample: SYNC, the command messages, the measurement messages."""
         cmds = sorted({s.config.message for s in self.specs if s.kind == "dac"})
-        meas = sorted({s.config.message for s in self.specs if s.kind != "dac"})
+        meas = sorted({s.config.message for s in self.specs if s.kind not in OUTPUT_KINDS})
         return ["SYNC", *cmds, *meas]
 
     def measurement_nodes(self, schema: Schema) -> list[str]:
@@ -113,7 +122,7 @@ class DriverSpecs:
             return list(self.nodes)
         nodes = []
         for s in self.specs:
-            if s.kind != "dac":
+            if s.kind not in OUTPUT_KINDS:
                 for n in schema.message(s.config.message).senders:
                     if n not in nodes:
                         nodes.append(n)
@@ -139,6 +148,9 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         _check_binding(d, schema, cfg)
         specs.append(DriverSpec(name, kind, cfg))
     sec.finish()
+    if sum(s.kind == "pmac_start" for s in specs) > 1:
+        raise ConfigError(sec.path, "a rig has at most one pmac_start driver (one program to start), got "
+                                    f"{[s.name for s in specs if s.kind == 'pmac_start']}")
     # two DAC channels on one signal, or a DAC message with an unbound signal, is a config error
     by_msg: dict[str, list[str]] = {}
     for s in specs:
@@ -153,9 +165,10 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         return DriverSpecs(tuple(specs), heartbeat_every, tuple(spec.measurement_nodes(schema)))
     for s in specs:          # every frame the rig reads or writes must be sent or received by a declared node
         codec = schema.message(s.config.message)
-        ends = codec.receivers if s.kind == "dac" else codec.senders
+        sent = s.kind in OUTPUT_KINDS
+        ends = codec.receivers if sent else codec.senders
         if ends and not set(ends) & set(nodes):
-            raise ConfigError(sec.key(s.name), f"{s.config.message} is {'received' if s.kind == 'dac' else 'sent'} by "
+            raise ConfigError(sec.key(s.name), f"{s.config.message} is {'received' if sent else 'sent'} by "
                                                f"{', '.join(ends)}, which is not in rig.nodes {list(nodes)}")
     return DriverSpecs(tuple(specs), heartbeat_every, tuple(nodes))
 

@@ -37,7 +37,7 @@ MACHINES.add("cnc", Machine("cnc", "two-axis table-top CNC: x/y encoders and DAC
              "two-axis table-top CNC")
 MACHINES.add("fef", Machine("fef", "FEF ram extruder: ram encoder and DAC, load cell, PMAC feed and I/O",
                             needs=(("ram", "encoder"), ("force", "load_cell"), ("u_ram", "dac")),
-                            optional=(("pmac", "pmac_feed"),)),
+                            optional=(("pmac", "pmac_feed"), ("pmac_start", "pmac_start"), ("line", "line_profile"))),
              "Freeze-form Extrusion Fabrication ram extruder")
 
 

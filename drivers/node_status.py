@@ -29,7 +29,7 @@ NODE_STATES = ("BOOT", "PRE_OPERATIONAL", "OPERATIONAL", "STOPPED", "FAULT")
 ERROR_CODES = ("NONE", "SYNC_GAP", "BAD_COMMAND", "SENSOR_FAULT", "OVERLOAD", "OVERRUN", "CONFIG", "INTERNAL")
 
 #: Node numbers of the device nodes (the DBC's node comments); heartbeat id = 0x700 + number.
-NODE_NUMBERS = {"CNC_ENC": 1, "CNC_DYN": 2, "FEF_RAM": 3, "FEF_LC": 4, "PMAC_IO": 5}
+NODE_NUMBERS = {"CNC_ENC": 1, "CNC_DYN": 2, "FEF_RAM": 3, "FEF_LC": 4, "PMAC_IO": 5, "LINE_SENSOR": 6}
 HEARTBEAT_BASE_ID = 0x700
 
 #: Default heartbeat period, samples. Nodes send when (sync counter % period) == node number, so at

@@ -86,3 +86,60 @@ class PmacFeed(InputDriver):
         d.update(feed_mm_s=self.feed_mm_s, ram_ref_mm_s=self.ram_ref_mm_s, extrude=self.extrude,
                  program_state=self.program_state_name)
         return d
+
+
+#: When the gateway starts the PMAC program (``[drivers.NAME] start_on``).
+START_ON = ("controller", "request")
+
+
+@dataclass(frozen=True)
+class PmacStartConfig:
+    """``[drivers.NAME]`` with ``kind = "pmac_start"``: the PMAC's program-start input.
+
+    start_on: ``controller``: the gateway starts the program at the first sample a controller
+    commands (deterministic in lockstep), and again on every ``hil pmac start``; ``request``: only on
+    ``hil pmac start`` (an operator at a real rig). repeats: the start frame is sent this many
+    samples in a row (the PMAC starts once per new ``run`` value; a lost frame costs one sample).
+    """
+
+    message: str = setting("PMAC_START")
+    start_on: str = setting("controller", choices=START_ON, doc="what starts the program")
+    repeats: int = setting(3, unit="samples", minval=1, maxval=100, doc="samples the start frame is sent in a row")
+
+
+class PmacStart:
+    """The program-start output. :meth:`start` counts a start; :meth:`frame` is what goes on the
+    bus this sample (None when nothing is due). Not a controller output: the safety supervisor
+    does not gate it (starting a program moves the table, not the ram the supervisor guards)."""
+
+    kind = "pmac_start"
+
+    def __init__(self, name: str, cfg: PmacStartConfig, codec: MessageCodec):
+        self.name = name
+        self.cfg = cfg
+        self.codec = codec
+        self.message = codec.name
+        self.frame_id = codec.frame_id
+        self.run = 0                 # starts sent (the frame's counter, modulo 256)
+        self.started_k: list[int] = []
+        self._due = 0
+        self._data = codec.encode_raw((0,))
+
+    def start(self, k: int) -> int:
+        """Start the program (again) from sample ``k``'s commands on; returns the run number."""
+        self.run += 1
+        self.started_k.append(k)
+        del self.started_k[:-20]
+        self._data = self.codec.encode_raw((self.run & 0xFF,))
+        self._due = self.cfg.repeats
+        return self.run
+
+    def frame(self) -> tuple[int, bytes] | None:
+        if not self._due:
+            return None
+        self._due -= 1
+        return self.frame_id, self._data
+
+    def status(self) -> dict:
+        return {"kind": self.kind, "message": self.message, "start_on": self.cfg.start_on, "runs": self.run,
+                "started_at_k": list(self.started_k)}

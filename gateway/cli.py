@@ -101,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     rs = sub.add_parser("reset", help="clear latched faults the rig allows to be cleared")
     _add_rig(rs)
     rs.add_argument("--json", action="store_true")
+    pm = sub.add_parser("pmac", help="the PMAC program of a running FEF gateway")
+    pmsub = pm.add_subparsers(dest="pmac_cmd", required=True)
+    pms = pmsub.add_parser("start", help="start (or run again) the PMAC program at the gateway's next sample")
+    _add_rig(pms)
+    pms.add_argument("--json", action="store_true")
     rec = sub.add_parser("record", help="look at a record")
     rsub = rec.add_subparsers(dest="record_cmd", required=True)
     rsm = rsub.add_parser("summary", help="what is in a record")
@@ -209,6 +214,8 @@ def _run(args) -> int:
         return _cmd_gateway(args)
     if args.cmd in ("status", "reset"):
         return _cmd_status(args, reset=args.cmd == "reset")
+    if args.cmd == "pmac":
+        return _cmd_status(args, start=True)
     if args.cmd == "record":
         return _cmd_record(args)
     if args.cmd == "identify":
@@ -282,13 +289,13 @@ def _cmd_gateway(args) -> int:
     return 0
 
 
-def _cmd_status(args, reset: bool = False) -> int:
+def _cmd_status(args, reset: bool = False, start: bool = False) -> int:
     from gateway.config import load_rig
     from gateway.protocol import GatewayError, request
 
     rig = load_rig(args.rig, args.overrides)
     try:
-        reply = request(rig.gateway.endpoints.status, {"type": "reset" if reset else "status"})
+        reply = request(rig.gateway.endpoints.status, {"type": "start" if start else "reset" if reset else "status"})
     except GatewayError as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return 1
@@ -299,6 +306,9 @@ def _cmd_status(args, reset: bool = False) -> int:
         print(json.dumps(reply, indent=2, default=str))
         return 0
     st = reply["status"]
+    if start:
+        print(f"PMAC program run {reply['run']} starts at the next sample of {st['rig']} (sample {st['sample']} now)")
+        return 0
     if reset:
         r = reply["result"]
         print(f"cleared: {', '.join(r['cleared']) or 'nothing'}")

@@ -108,7 +108,7 @@ def parse_rig(data: dict, source: str = "<memory>", schema: Schema | None = None
     top = Section(data, "")
     h = parse_header(top, source)
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
-    inputs = {s.name: s.kind for s in drivers.specs if s.kind != "dac"}
+    inputs = {s.name: s.kind for s in drivers.specs if s.kind not in ("dac", "pmac_start")}
     outputs = tuple(s.name for s in drivers.specs if s.kind == "dac")
     safety = SafetyConfig.from_section(top.get_section("safety", {}), inputs, outputs)
     gw = top.get_section("gateway", {}).load(GatewaySettings, h.name)

@@ -22,8 +22,9 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
   ``sample`` messages with the applied outputs added (``a``), without commanding anything.
-- ``status``: the gateway binds a REP; ``{"type": "status"}`` and ``{"type": "reset"}`` (``hil status``,
-  ``hil reset``).
+- ``status``: the gateway binds a REP; ``{"type": "status"}``, ``{"type": "reset"}`` and
+  ``{"type": "start"}`` (``hil status``, ``hil reset``, ``hil pmac start``: start the PMAC program
+  at the next sample, on a rig with a ``pmac_start`` output).
 
 A message of the wrong version, type, shape or sample number is refused with an ``error`` to its
 sender and changes nothing. A second controller asking for outputs already commanded is refused
@@ -43,7 +44,7 @@ import msgpack
 import zmq
 
 PROTOCOL_VERSION = 1
-MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset")
+MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset", "start")
 _RIGS_DIR = Path(__file__).with_name("rigs")
 
 

@@ -42,7 +42,9 @@ log = logging.getLogger("gateway.safety")
 
 FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit")
 EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
-                             "out_of_step", "retract", "resumed", "input_jump")
+                             "out_of_step", "retract", "resumed", "input_jump", "program_start")
+#: Event kinds that are routine (recorded, logged at INFO, not WARNING).
+ROUTINE_KINDS = ("program_start",)
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
@@ -591,7 +593,7 @@ class SafetySupervisor:
             if n & (n - 1) == 0:            # the 2nd, 4th, 8th, ... so a stalling VM cannot flood the log
                 log.warning("safety [%s]: %d so far (latest at sample %d: %s)", kind, n, k, detail)
             return
-        log.warning("safety [%s] at sample %d: %s", kind, k, detail)
+        (log.info if kind in ROUTINE_KINDS else log.warning)("safety [%s] at sample %d: %s", kind, k, detail)
 
     def latch(self, k: int, interlock: Interlock, source: str, detail: str, outputs) -> bool:
         """Latch ``interlock``'s fault (once); True when it is new."""

@@ -110,6 +110,9 @@ class GatewayService:
         self._observers = 0
         self._out_of_step = 0
         self.rt_got: dict = {}
+        self._start = self.ds.program_start        # the PMAC's program-start output, or None
+        self._started_slot = None                  # the controller session the program was started for
+        self._start_requested = False
 
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
@@ -289,6 +292,8 @@ class GatewayService:
         requested = self.link.command
         controlled = self.link.controlled
         applied = self._safety(k, requested, controlled)
+        if self._start is not None:
+            self._program_start(k, requested is not None and controlled)
         self._apply(applied)
         self.clock.after_apply(k)
         self._record(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
@@ -348,9 +353,26 @@ class GatewayService:
             self.link.lose(k)
         return applied
 
+    def _program_start(self, k: int, commanded: bool) -> None:
+        """Start the PMAC program (``[drivers.*] kind = "pmac_start"``): on ``hil pmac start``, and
+        with ``start_on = "controller"`` at the first sample a new controller session commands. The
+        frame goes out with this sample's commands; the program's first step is the next period."""
+        st = self._start
+        slot = self.link.slot
+        if self._start_requested or (commanded and st.cfg.start_on == "controller" and slot is not self._started_slot):
+            why = "requested" if self._start_requested else f"controller {slot.name!r} started"
+            self._start_requested = False
+            self._started_slot = slot
+            run = st.start(k)
+            self.safety.event(k, "program_start", f"PMAC program run {run} ({why})")
+
     def _apply(self, applied: list) -> None:
         for bank, where in self._bank_outputs:
             self._send(bank.frame_id, bank.encode([applied[i] for i in where]))
+        if self._start is not None:
+            f = self._start.frame()
+            if f is not None:
+                self._send(*f)
         self._applied_prev = [d.volts for d in self._dac_list]    # as quantised by the DACs
 
     def _record(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
@@ -418,6 +440,13 @@ class GatewayService:
             t = msg["type"]
             if t == "status":
                 reply = {"type": "status", "status": self.status()}
+            elif t == "start":
+                if self._start is None:
+                    reply = {"type": "error", "reason": f"rig {self.rig.name} has no program-start output "
+                                                        "(a [drivers.*] table with kind = \"pmac_start\")"}
+                else:
+                    self._start_requested = True
+                    reply = {"type": "start", "run": self._start.run + 1, "status": self.status()}
             elif t == "reset":
                 reply = {"type": "reset", "result": self.safety.reset(k), "status": self.status()}
                 if self.safety.events:
@@ -427,7 +456,7 @@ class GatewayService:
                             self.recorder.event(e.k, e.kind, e.detail, e.latched)
                     self.safety.events.clear()
             else:
-                reply = {"type": "error", "reason": f"the status socket answers status and reset, not {brief(t)}"}
+                reply = {"type": "error", "reason": f"the status socket answers status, reset and start, not {brief(t)}"}
         except ProtocolError as exc:
             reply = {"type": "error", "reason": exc.reason}
         except zmq.Again:
@@ -461,6 +490,7 @@ class GatewayService:
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
             "drivers": self.ds.status(self.k),
+            "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
             "realtime_setup": self.rt_got,
         }

@@ -5,7 +5,7 @@ the rig's ``[drivers.*]`` tables: a rig states its instruments once, and the vir
 produces exactly the counts the real one would for the gateway's drivers.
 
 ``[devices.cnc]`` (+ ``.friction``), ``[devices.milling]``, ``[devices.fef]`` (+ ``.friction``,
-``.bubbles``), ``[devices.pmac]`` and ``[devices.faults]``: every key is optional and range-checked;
+``.bubbles``), ``[devices.pmac]``, ``[devices.line_sensor]`` and ``[devices.faults]``: every key is optional and range-checked;
 the defaults are in :mod:`virtual_hw.cnc`, :mod:`virtual_hw.milling`, :mod:`virtual_hw.extruder`,
 :mod:`virtual_hw.pmac`, :mod:`virtual_hw.node` (fault injection).
 """
@@ -26,7 +26,7 @@ from drivers.machines import MACHINES
 from .cnc import CncParams, VirtualCnc
 from .extruder import ExtruderParams
 from .milling import MillingParams
-from .fef import FefScales, VirtualFef
+from .fef import FefScales, LineSensorParams, VirtualFef
 from .machines import VIRTUAL, virtual_machine
 from .node import FaultInjection
 from .pmac import DashProgram
@@ -41,17 +41,19 @@ class VirtualRigConfig:
     pmac: DashProgram | None = None
     scales: FefScales | None = None
     faults: FaultInjection = FaultInjection()
+    start_frame: bool = False                     # the rig has a pmac_start output
+    line_sensor: LineSensorParams | None = None   # the rig has a line_profile input
 
     def build(self, schema: Schema | None = None):
         schema = schema or load_schema()
         T = self.header.sample_period_s
         if self.header.machine == "cnc":
             return VirtualCnc(self.cnc, schema, T)
-        return VirtualFef(self.fef, self.pmac, self.scales, schema, T)
+        return VirtualFef(self.fef, self.pmac, self.scales, schema, T, self.start_frame, self.line_sensor)
 
     def describe(self) -> dict:
         d = {"machine": self.header.machine, "sample_period_s": self.header.sample_period_s}
-        for k in ("cnc", "fef", "pmac", "scales", "faults"):
+        for k in ("cnc", "fef", "pmac", "scales", "faults", "line_sensor"):
             v = getattr(self, k)
             if v is not None:
                 d[k] = asdict(v)
@@ -105,4 +107,11 @@ def _fef(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjectio
     prog = dev.get_section("pmac", {}).load(DashProgram)
     scales = FefScales(ram.resolution_mm, lc.gain_N_per_count, lc.offset_counts, pm.feed_mm_s_per_count,
                        pm.ram_ref_mm_s_per_count)
-    return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults)
+    kinds = {s.kind for s in drivers.specs}
+    ls = dev.get_section("line_sensor", {}).load(LineSensorParams)
+    if "line_profile" in kinds and ls.offset_mm > prog.gap_mm:
+        raise ConfigError("devices.line_sensor.offset_mm", f"{ls.offset_mm} mm behind the nozzle, the sensor would not "
+                          f"see the last {ls.offset_mm - prog.gap_mm:g} mm of a dash: the table travels only "
+                          f"devices.pmac.gap_mm = {prog.gap_mm} mm past it (allowed: offset_mm <= gap_mm)")
+    return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults,
+                            start_frame="pmac_start" in kinds, line_sensor=ls if "line_profile" in kinds else None)

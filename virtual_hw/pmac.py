@@ -1,10 +1,18 @@
 """A virtual Delta Tau PMAC running a dash-line program (Paper III's test pieces).
 
 For each dash: extrude on with the ram-velocity reference, dwell with the table still while the
-paste starts, move the table at the set feed over the dash length, extrude off, travel to the next
-dash at the travel feed. The program is a fixed schedule of segments, so the table position and
-the signals are exact functions of time (the table follows its feed command exactly: the gantry is
-not simulated).
+paste starts, move the table at the set feed over the dash length, extrude off, travel on at the
+travel feed (to the next dash, and past the last one, so a sensor behind the nozzle sees every
+dash whole). The program is a fixed schedule of segments, so the table position and the signals
+are exact functions of time (the table follows its feed command exactly: the gantry is not
+simulated).
+
+**Starting.** The program waits in IDLE until it is started: by a ``PMAC_START`` frame whose
+``run`` differs from the last one seen (the gateway sends it when a run starts, ``hil pmac start``
+asks for it), as the real PMAC starts on its program-start input. A rig without a
+``pmac_start`` output starts it at the first SYNC instead. It runs once, ends in DONE, and
+starts again from the beginning on the next start, the table moving on from where it stopped,
+the dashes counted on.
 """
 from __future__ import annotations
 
@@ -34,7 +42,7 @@ class DashProgram:
     end_delay_s: float = setting(0.5, unit="s", minval=0.0, maxval=3600.0)
 
     def segments(self) -> list[tuple[float, float, int, float, bool, float, int]]:
-        """(t_start, t_end, state, feed mm/s, extrude, s_start mm, dash index)."""
+        """(t_start, t_end, state, feed mm/s, extrude, s_start mm, dash index), from the start."""
         segs, t, s = [], 0.0, 0.0
         segs.append((t, t + self.start_delay_s, IDLE, 0.0, False, s, -1))
         t += self.start_delay_s
@@ -45,7 +53,7 @@ class DashProgram:
             segs.append((t, t + dur, RUNNING, self.feed_mm_s, True, s, i))
             t += dur
             s += self.dash_length_mm
-            if i < self.dashes - 1 and self.gap_mm > 0:
+            if self.gap_mm > 0:
                 dur = self.gap_mm / self.travel_mm_s
                 segs.append((t, t + dur, RUNNING, self.travel_mm_s, False, s, i))
                 t += dur
@@ -61,12 +69,32 @@ class DashProgram:
 
 
 class VirtualPmac:
-    """The program's signals at the present time; :meth:`advance` moves time on by one period."""
+    """The program's signals at the present time; :meth:`advance` moves time on by one period.
 
-    def __init__(self, program: DashProgram, period_s: float = 1e-3):
+    ``t_s`` is the time since the program started, ``s_mm`` the table's position along the path
+    (from the device's start: runs continue along it), ``dash`` the dash number counted over all
+    runs (-1 before the first)."""
+
+    def __init__(self, program: DashProgram, period_s: float = 1e-3, autostart: bool = False):
         self.program = program
         self.T = period_s
         self._segs = program.segments()
+        self.runs = 0
+        self._s_base = 0.0              # path position where this run started, mm
+        self._dash_base = 0             # dashes of the runs before this one
+        self.state, self.feed_mm_s, self.extrude = IDLE, 0.0, False
+        self.s_mm, self.dash, self.ram_ref_mm_s, self.t_s = 0.0, -1, 0.0, 0.0
+        self._running = False
+        if autostart:
+            self.start()
+
+    def start(self) -> None:
+        """Start the program from its beginning now (also after DONE: it runs again)."""
+        if self.runs:
+            self._s_base = self.s_mm
+            self._dash_base += self.program.dashes
+        self.runs += 1
+        self._running = True
         self._i = 0
         self.t_s = 0.0
         self._update()
@@ -74,21 +102,15 @@ class VirtualPmac:
     def _update(self) -> None:
         while self.t_s >= self._segs[self._i][1] - 1e-12:
             self._i += 1
-        t0, _, self.state, self.feed_mm_s, self.extrude, s0, self.dash = self._segs[self._i]
-        self.s_mm = s0 + self.feed_mm_s * (self.t_s - t0)
+        t0, _, self.state, self.feed_mm_s, self.extrude, s0, dash = self._segs[self._i]
+        self.s_mm = self._s_base + s0 + self.feed_mm_s * (self.t_s - t0)
+        self.dash = self._dash_base + dash if dash >= 0 else self._dash_base - 1
         self.ram_ref_mm_s = self.program.ram_velocity_mm_s if self.extrude else 0.0
 
-    def position_at(self, t_s: float) -> float:
-        """Table position along the program path at time ``t_s``, mm."""
-        i = 0
-        while t_s >= self._segs[i][1]:
-            i += 1
-        t0, _, _, feed, _, s0, _ = self._segs[i]
-        return s0 + feed * (t_s - t0)
-
     def advance(self) -> None:
-        self.t_s += self.T
-        self._update()
+        if self._running:
+            self.t_s += self.T
+            self._update()
 
     @property
     def done(self) -> bool:

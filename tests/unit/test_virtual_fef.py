@@ -122,6 +122,10 @@ def test_pmac_runs_the_dash_program():
     prog = DashProgram(dashes=2, dash_length_mm=10.0, feed_mm_s=16.9, gap_mm=5.0, travel_mm_s=25.0,
                        ram_velocity_mm_s=0.01, dwell_s=0.07, start_delay_s=0.1, end_delay_s=0.1)
     pm = VirtualPmac(prog, T)
+    for _ in range(5):                        # not started: it waits in IDLE
+        pm.advance()
+    assert pm.state == IDLE and pm.t_s == 0.0 and not pm.extrude
+    pm.start()
     seen = []
     while not pm.done and pm.t_s < 10:
         seen.append((round(pm.t_s, 6), pm.state, pm.extrude, pm.feed_mm_s, pm.ram_ref_mm_s))
@@ -133,9 +137,19 @@ def test_pmac_runs_the_dash_program():
     cutting = [s for s in seen if s[1] == RUNNING and s[2]]
     assert len(cutting) == pytest.approx(2 * 10.0 / 16.9 / T, abs=2) and all(s[3] == 16.9 for s in cutting)
     travel = [s for s in seen if s[1] == RUNNING and not s[2] and s[3] > 0]
-    assert len(travel) == pytest.approx(5.0 / 25.0 / T, abs=1) and all(s[4] == 0.0 for s in travel)
-    assert pm.s_mm == pytest.approx(25.0)
-    assert prog.duration_s == pytest.approx(0.1 + 2 * 0.07 + 2 * 10 / 16.9 + 5 / 25 + 0.1)
+    # the table travels on past the last dash too (a sensor behind the nozzle sees it whole)
+    assert len(travel) == pytest.approx(2 * 5.0 / 25.0 / T, abs=2) and all(s[4] == 0.0 for s in travel)
+    assert pm.s_mm == pytest.approx(30.0)
+    assert prog.duration_s == pytest.approx(0.1 + 2 * 0.07 + 2 * 10 / 16.9 + 2 * 5 / 25 + 0.1)
+    # started again after DONE: the program runs from its beginning, the path and dashes go on
+    pm.start()
+    assert pm.state == IDLE and pm.dash == 1 and pm.s_mm == pytest.approx(30.0)
+    while not pm.extrude:
+        pm.advance()
+    assert pm.state == DWELL and pm.dash == 2 and pm.ram_ref_mm_s == 0.01
+    while not pm.done:
+        pm.advance()
+    assert pm.s_mm == pytest.approx(60.0) and pm.dash == 3 and pm.runs == 2
 
 
 def test_virtual_fef_frames_decode_through_the_rig_drivers(schema):
@@ -145,6 +159,7 @@ def test_virtual_fef_frames_decode_through_the_rig_drivers(schema):
     from drivers.transport.base import Frame
     ds = load_rig("fef-virtual").drivers.build(schema)
     plant.extruder.set_force(190.0)
+    plant.apply_command("PMAC_START", (1,))   # what the gateway sends when a run starts
     for k in range(700):                      # into the first dash's dwell
         plant.apply_command("RAM_DAC", (0.01 / 0.333,))
         plant.step()
@@ -165,11 +180,24 @@ def test_a_whole_dash_program_lays_lines(schema):
                                            "devices.fef.friction.enabled=false"])
     plant = cfg.build(schema)
     plant.extruder.set_force(PASTES["gypsum-run"].steady_force_N(0.01))
+    plant.apply_command("PMAC_START", (1,))
+    plant.apply_command("PMAC_START", (1,))   # a repeated frame does not restart it
+    widths = []
     while not plant.pmac.done:
         plant.apply_command("RAM_DAC", (plant.pmac.ram_ref_mm_s / 0.333,))
         plant.step()
+        if plant.sensor.valid:
+            widths.append((plant.sensor.dash, plant.sensor.s_mm, plant.sensor.width_mm))
+        if len(widths) == 1:
+            apply_at = plant.pmac.s_mm          # the sensor first sees the line 3 mm behind the nozzle
+    assert apply_at == pytest.approx(3.0, abs=0.05)
     dashes = plant.bead.summary()
     assert len(dashes) == 3
+    # the sensor saw every dash whole, and its widths are the bead's
+    for d in dashes:
+        seen = [w for k, s, w in widths if k == d["dash"] and 1.0 <= s - 30.0 * d["dash"] <= d["length_mm"] - 1.0]
+        assert seen and sum(seen) / len(seen) == pytest.approx(d["mean_width_mm"], rel=0.02), d
+        assert max(s for k, s, _ in widths if k == d["dash"]) >= 30.0 * d["dash"] + 19.8
     for d in dashes:
         # steady flow at V_r = 0.01 mm/s and 16.9 mm/s: w = d_n sqrt(V_n / V_t) = 1.18 d_n
         assert d["mean_width_over_nozzle"] == pytest.approx(math.sqrt(1 / 0.72), rel=0.1), d
