@@ -33,7 +33,6 @@ again for ``switch_s``. Its model and poles are tuned on Gypsum (README "The HGT
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -77,7 +76,7 @@ class ProcessSettings:
 
     extrusion_force_N: float = setting(190.0, unit="N", above=0.0, maxval=800.0,
                                        doc="F_ref while extruding: the paste's force at the PMAC's ram speed")
-    stop_force_N: float = setting(70.0, unit="N", minval=0.0, maxval=800.0,
+    stop_force_N: float = setting(73.6, unit="N", minval=0.0, maxval=800.0,
                                   doc="F_ref while not extruding: just below the paste's zero-flow force")
     velocity_window: int = setting(10, unit="samples", minval=1, maxval=1000, doc="ram velocity from travel over this window")
     force: str = setting("force_N", doc="the force signal")
@@ -135,6 +134,9 @@ class HmpcSettings(ProcessSettings):
     offset_um_s: float = setting(-12.9, unit="um/s", minval=-1000.0, maxval=1000.0, doc="nominal bulk velocity: offset")
     l0_mm: float = setting(1.0, unit="mm", above=0.0, maxval=50.0, doc="nominal initial air layer")
     observer: bool = setting(True, doc="feed the disturbance estimate to the network (false: d_hat = 0)")
+    empc_points_per_axis: int = setting(6, minval=2, maxval=16, doc="which artifact: hil build empc --points-per-axis")
+    empc_validation_points: int = setting(2000, minval=10, maxval=1_000_000, doc="which artifact: --validation-points")
+    empc_train_scale: float = setting(1.0, minval=0.01, maxval=10.0, doc="which artifact: --train-scale")
 
     def __post_init__(self):
         self._check()
@@ -154,7 +156,8 @@ class Hmpc(_DashController):
         from .empc import EmpcSpec, ExplicitMpc
         s = self.settings
         self.model = ExtrusionModel(slope_um_s_per_N=s.slope_um_s_per_N, offset_um_s=s.offset_um_s, l0_mm=s.l0_mm)
-        self.spec = EmpcSpec(model=self.model)
+        self.spec = EmpcSpec(model=self.model, points_per_axis=s.empc_points_per_axis,
+                             validation_points=s.empc_validation_points, train_scale=s.empc_train_scale)
         self.empc = ExplicitMpc.for_spec(self.spec, s.network)      # refused here, before connecting
         self.nets = (self.empc.nets["velocity"], self.empc.nets["force"])
         self.clamped = 0
@@ -217,8 +220,8 @@ class HgtcSettings(ProcessSettings):
     line and l0 = 1 mm) and its poles and switching time, tuned on Gypsum (README "The HGTC")."""
 
     switch_s: float = setting(0.5, unit="s", above=0.0, maxval=60.0, doc="force control this long after a start, stop or bubble")
-    pole_force_1_s: float = setting(20.0, unit="1/s", above=0.0, maxval=1000.0, doc="p_F: the force's tracking pole")
-    pole_velocity_1_s: float = setting(80.0, unit="1/s", above=0.0, maxval=10000.0, doc="p_V: the ram velocity's tracking pole")
+    pole_force_1_s: float = setting(60.0, unit="1/s", above=0.0, maxval=1000.0, doc="p_F: the force's tracking pole")
+    pole_velocity_1_s: float = setting(150.0, unit="1/s", above=0.0, maxval=10000.0, doc="p_V: the ram velocity's tracking pole")
     bubble_drop_N: float = setting(50.0, unit="N", above=0.0, maxval=800.0, doc="a drop this far below F_ref is a bubble release")
     design_force_N: float = setting(190.0, unit="N", above=0.0, maxval=800.0,
                                     doc="the force its linear design is made at (Gypsum's 190 N)")

@@ -1,0 +1,264 @@
+"""``hil run dashline``: Paper III's dash-line runs through the gateway, figures from the record.
+
+The virtual FEF, the gateway and the controller (``hmpc`` or ``hgtc``) run as three processes; the
+gateway starts the PMAC program at the controller's first command (``PMAC_START``), the controller
+finishes when the program reports DONE, and the figures come from the record alone: the force
+and the PMAC's signals from the gateway's drivers, the line's width from the rig's line-profile
+sensor (``LINE_PROFILE``, virtual only; README "The line").
+
+**Process data per paste** (what Paper III measured per paste and nozzle before printing, section
+5: not controller tuning): the force at the program's ram speed (``extrusion_force_N``: 190 N
+Gypsum, 585 N Alumina 60 %), the force below which it stops flowing less one load-cell resolution
+(``stop_force_N``), and the dwell (70 ms Gypsum, 200 ms Alumina). On a virtual rig they come from the
+paste preset's bulk-velocity line; on a real rig give them with ``--set extrusion_force_N=...``.
+
+**Per dash** (the i-th extrude-on in the record is dash i):
+
+- ``thickness_mm``: mean, std, min, max of the line sensor's width over the dash's window: its
+  nominal extent (``dash_length_mm`` from where the line starts) less ``TRIM_MM`` at each end (the
+  dwell's blob at the start, the ramp-down at the end);
+- ``force_overshoot_N``: the largest force over ``F_ref`` while extruding (negative: it stayed below);
+- ``time_to_force_s``: extrude on -> the force first within one resolution (7 N) of ``F_ref``;
+- ``start_delay_s``: extrude on -> the line is from then on at least 90 % of the dash's mean width
+  (the last thinner point of the dash's first half, its position taken back to time through the
+  dwell and the feed; the dwell alone when none is thinner);
+- ``stop_delay_s``: extrude off -> the force within one resolution of the paste's zero-flow force
+  (the flow has all but stopped: 0.6 um/s of Gypsum's 10 um/s);
+- ``bubble_recovery_s`` (where a bubble released: a force drop of more than ``BUBBLE_DROP_N``
+  within ``BUBBLE_WITHIN_S``, to as far below ``F_ref``, while extruding): the release -> the force back within
+  7 N of ``F_ref``.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway import launch
+
+from .registry import Experiment, experiment
+
+CONTROLLERS = ("hmpc", "hgtc")
+TRIM_MM = 2.0
+RESOLUTION_N = 7.0
+BUBBLE_DROP_N = 40.0
+BUBBLE_WITHIN_S = 0.002
+#: Paper III's dwell per run paste (s); other presets get the rig's.
+DWELL_S = {"gypsum-run": 0.07, "alumina60-run": 0.2}
+_RIG_TABLES = ("devices.", "gateway.", "safety.", "drivers.", "transport.", "rig.")
+
+
+@dataclass
+class DashSpec:
+    paste: str | None = "gypsum-run"
+    controller: str = "hmpc"
+    dashes: int | None = None
+    rig: str = "fef-virtual"
+    sets: tuple = ()
+    mode: str = "lockstep"
+    record: str | None = None
+
+
+def process_data(paste: str, ram_mm_s: float) -> dict:
+    """The paste's extrusion force at the ram speed and its stop force, from its bulk-velocity line."""
+    from virtual_hw.extruder import PASTES
+    p = PASTES[paste]
+    zero_flow = -p.offset_um_s / p.slope_um_s_per_N
+    return {"extrusion_force_N": round(p.steady_force_N(ram_mm_s), 1), "zero_flow_force_N": round(zero_flow, 1),
+            "stop_force_N": round(zero_flow - RESOLUTION_N, 1)}
+
+
+def split_sets(sets) -> tuple[list, list]:
+    rig = [s for s in sets if s.startswith(_RIG_TABLES)]
+    return rig, [s for s in sets if not s.startswith(_RIG_TABLES)]
+
+
+def run(spec: DashSpec) -> dict:
+    from virtual_hw.config import load_virtual_rig
+    from virtual_hw.extruder import PASTES
+    if spec.controller not in CONTROLLERS:
+        raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
+    rig_sets, ctl_sets = split_sets(spec.sets)
+    over = list(rig_sets)
+    if spec.paste is not None:
+        if spec.paste not in PASTES:
+            raise ValueError(f"paste {spec.paste!r} is not a preset; presets: {', '.join(PASTES)}")
+        over.insert(0, f'devices.fef.paste="{spec.paste}"')
+        if spec.paste in DWELL_S and not any(s.startswith("devices.pmac.dwell_s") for s in rig_sets):
+            over.insert(1, f"devices.pmac.dwell_s={DWELL_S[spec.paste]}")
+    if spec.dashes is not None:
+        over.append(f"devices.pmac.dashes={spec.dashes}")
+    rig, over = launch.load_private(spec.rig, over, "dashline")
+    kinds = {s.name: s.kind for s in rig.drivers.specs}
+    missing = [f"{n} ({k})" for n, k in (("pmac", "pmac_feed"), ("pmac_start", "pmac_start"), ("line", "line_profile"))
+               if kinds.get(n) != k]
+    if rig.machine != "fef" or missing:
+        raise ValueError(f"a dash-line run needs an FEF rig with the PMAC's I/O, its start and the line sensor; rig "
+                         f"{rig.name} ({rig.machine}) lacks {', '.join(missing) or 'the FEF machine'}")
+    if not launch.is_virtual(rig):
+        raise ValueError("a dash-line run starts the virtual FEF; on a real rig start the gateway and "
+                         "`hil control hmpc|hgtc` yourself (the PMAC program starts at the controller's first command)")
+    vr = load_virtual_rig(spec.rig, over)
+    prog = vr.pmac
+    data = process_data(vr.fef.paste, prog.ram_velocity_mm_s)
+    given = {s.split("=", 1)[0] for s in ctl_sets}
+    settings = [f"{k}={data[k]}" for k in ("extrusion_force_N", "stop_force_N") if k not in given] + ctl_sets
+    F_ref = float(dict(s.split("=", 1) for s in settings)["extrusion_force_N"])
+    if spec.controller == "hmpc":
+        _ensure_empc(settings)
+    tmp = None
+    record = spec.record
+    if record is None:
+        tmp = tempfile.mkdtemp(prefix="hil-dashline-")
+        record = f"{tmp}/dashline.h5"
+    t0 = time.perf_counter()
+    try:
+        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, prog.duration_s + 3.0, spec.controller,
+                                     settings, start_devices=True, gateway_extra=["--stop-on-bye"])
+        if gw.popen.returncode not in (0, 1):
+            raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
+        if ctl.popen.returncode != 0:
+            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
+        m = metrics(record, F_ref, data["zero_flow_force_N"], prog)
+    except BaseException:
+        if tmp is not None:
+            print(f"hil run dashline: the run failed; its record is kept in {record}", file=sys.stderr)
+        raise
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    m.update(controller=spec.controller, paste=vr.fef.paste, rig=spec.rig, mode=spec.mode, process=data,
+             controller_settings=settings, controller_stats=ctl.last_json(),
+             record=record if spec.record else None, wall_s=round(time.perf_counter() - t0, 2))
+    return m
+
+
+def _ensure_empc(settings: list[str]) -> None:
+    """Refuse, before anything starts, an HMPC whose artifact is not built (with the command)."""
+    from controllers.base import parse_settings
+    from controllers.dashline import Hmpc
+    Hmpc(parse_settings(Hmpc.Settings, settings))
+
+
+def _edges(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.diff(b.astype(np.int8))
+    on = np.flatnonzero(d == 1) + 1
+    off = np.flatnonzero(d == -1) + 1
+    if len(off) < len(on):
+        off = np.append(off, len(b))
+    return on, off
+
+
+def _first(mask: np.ndarray) -> int | None:
+    i = int(np.argmax(mask)) if len(mask) else 0
+    return i if len(mask) and mask[i] else None
+
+
+def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
+    from gateway.records import load
+    r = load(record)
+    names = r["signal_names"]
+    col = {n: r["signals"][:, names.index(n)] for n in names}
+    T = float(json.loads(r["attrs"]["rig"])["rig"]["sample_period_s"]) if "rig" in r["attrs"] else 1e-3
+    F, ext = col["force_N"], col["pmac_extrude"] > 0.5
+    width, s_line, dash_no, valid = col["line_width_mm"], col["line_s_mm"], col["line_dash"], col["line_valid"] > 0.5
+    on, off = _edges(ext)
+    dashes = []
+    for i, (a, b) in enumerate(zip(on, off)):
+        Fd = F[a:b]
+        reach = _first(np.abs(Fd - F_ref) <= RESOLUTION_N)
+        after = F[b:on[i + 1] if i + 1 < len(on) else len(F)]
+        stop = _first(after <= zero_flow_N + RESOLUTION_N)
+        seen = valid & (dash_no == (i & 0xFF))
+        d = {"dash": i, "t_on_s": round(float(r["t_s"][a]), 3), "force_overshoot_N": round(float(Fd.max() - F_ref), 1),
+             "time_to_force_s": None if reach is None else round(reach * T, 3),
+             "stop_delay_s": None if stop is None else round(stop * T, 3)}
+        if seen.any():
+            s0 = float(s_line[seen].min())
+            rel = s_line[seen] - s0
+            w = width[seen]
+            win = (rel >= TRIM_MM) & (rel <= prog.dash_length_mm - TRIM_MM)
+            ww = w[win]
+            if len(ww):
+                mean = float(ww.mean())
+                d["thickness_mm"] = {"mean": round(mean, 4), "std": round(float(ww.std()), 4),
+                                     "min": round(float(ww.min()), 4), "max": round(float(ww.max()), 4)}
+                thin = np.flatnonzero((w < 0.9 * mean) & (rel < prog.dash_length_mm / 2))
+                # past the dwell's blob, the last point of the first half thinner than 90 % of the mean
+                d["start_delay_s"] = round(prog.dwell_s + (float(rel[thin[-1]]) / prog.feed_mm_s if len(thin) else 0.0), 3)
+        n = max(1, round(BUBBLE_WITHIN_S / T))
+        # a bubble: the force falls by more than BUBBLE_DROP_N within 2 ms (a release is a step), to
+        # below F_ref by as much (not the way down from an overshoot, nor a force loop's oscillation)
+        drops = (np.flatnonzero((Fd[:-n] - Fd[n:] > BUBBLE_DROP_N) & (Fd[n:] < F_ref - BUBBLE_DROP_N))
+                 if len(Fd) > n else np.zeros(0, int))
+        if reach is not None:
+            drops = drops[drops > reach]
+        if len(drops):
+            k = int(drops[0]) + n
+            back = _first(np.abs(Fd[k:] - F_ref) <= RESOLUTION_N)
+            d["bubble_at_s"] = round(float(r["t_s"][a + k]), 3)
+            d["bubble_recovery_s"] = None if back is None else round(back * T, 3)
+        dashes.append(d)
+    th = [d["thickness_mm"] for d in dashes if "thickness_mm" in d]
+
+    def worst(key, fn=max):
+        v = [d[key] for d in dashes if d.get(key) is not None]
+        return fn(v) if v else None
+
+    summary = {"dashes": len(dashes), "force_overshoot_N": worst("force_overshoot_N"),
+               "time_to_force_s": worst("time_to_force_s"), "start_delay_s": worst("start_delay_s"),
+               "stop_delay_s": worst("stop_delay_s"), "bubble_recovery_s": worst("bubble_recovery_s"),
+               "thickness_mm": None if not th else {
+                   "mean_min": min(t["mean"] for t in th), "mean_max": max(t["mean"] for t in th),
+                   "min": min(t["min"] for t in th), "max": max(t["max"] for t in th),
+                   "spread": round(max(t["max"] for t in th) - min(t["min"] for t in th), 4)}}
+    wall = r["wall_s"]
+    return {"dashes": dashes, "summary": summary, "F_ref_N": F_ref, "samples": int(len(r["k"])),
+            "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),
+            "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(wall[-1] - wall[0])), 2)}
+
+
+@experiment
+class RunDashline(Experiment):
+    """Paper III's dash lines: virtual FEF, gateway and hmpc/hgtc as three processes; figures from the record"""
+
+    verb, name = "run", "dashline"
+
+    def add_arguments(self, r):
+        r.add_argument("--paste", default="gypsum-run", help="the virtual paste preset (hil virtual pastes)")
+        r.add_argument("--controller", default="hmpc", choices=CONTROLLERS)
+        r.add_argument("--dashes", type=int, default=None, help="dashes (default: the rig's devices.pmac.dashes)")
+        r.add_argument("--rig", default="fef-virtual")
+        r.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                       help="a rig value (devices.*, gateway.*, safety.*, ...) or a controller setting")
+        r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        from controllers.base import ControllerError
+        from controllers.empc import EmpcArtifactError
+        try:
+            m = run(DashSpec(args.paste, args.controller, args.dashes, args.rig, tuple(args.sets), args.mode, args.record))
+        except (ValueError, ControllerError, EmpcArtifactError) as exc:
+            print(f"hil run dashline: error: {exc}", file=sys.stderr)
+            return 2
+        if args.json:
+            print(json.dumps(m, indent=2, default=str))
+        else:
+            s = m["summary"]
+            print(f"{m['controller']} on {m['paste']} (F_ref {m['F_ref_N']} N): {s['dashes']} dashes, {m['samples']} samples, "
+                  f"{m['realtime_factor']}x real time, faults {m['faults'] or 'none'}")
+            for d in m["dashes"]:
+                t = d.get("thickness_mm", {})
+                print(f"  dash {d['dash']}: thickness {t.get('mean')} mm (min {t.get('min')}, max {t.get('max')}), overshoot "
+                      f"{d['force_overshoot_N']} N, to force {d['time_to_force_s']} s, start {d.get('start_delay_s')} s, "
+                      f"stop {d['stop_delay_s']} s" + (f", bubble recovered in {d['bubble_recovery_s']} s" if "bubble_at_s" in d else ""))
+        if m["faults"]:
+            print(f"hil run dashline: faults latched during the run: {', '.join(m['faults'])}", file=sys.stderr)
+            return 1
+        return 0
