@@ -23,6 +23,7 @@ demo: $(STAMP)
 	$(VENV)/bin/hil record summary out/identify.h5
 	$(VENV)/bin/hil record plot out/identify.h5 --out out/identify.png
 	$(VENV)/bin/hil demo contour --out out/demo
+	$(VENV)/bin/hil demo dashline --out out/demo
 
 bench: $(STAMP)
 	$(VENV)/bin/hil bench codec --json

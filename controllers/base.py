@@ -42,6 +42,15 @@ class Controller:
         """Counts the controller keeps (reported by the runner when it stops)."""
         return {}
 
+    def trace_names(self) -> tuple[str, ...]:
+        """Names (units in them) of the values :meth:`trace` returns after each step; the gateway
+        records them beside the sample (at most ``gateway.protocol.MAX_TRACE``). None by default."""
+        return ()
+
+    def trace(self) -> list[float]:
+        """This step's values of :meth:`trace_names` (the same list object may be reused)."""
+        return []
+
 
 def parse_settings(cls: type, pairs: list[str]) -> Any:
     """``["kp=2", "setpoints_mm={x = 1}"]`` -> ``cls(kp=2.0, ...)``: each value checked against the

@@ -94,7 +94,17 @@ _DONE = 3          # PMAC program state DONE (drivers.pmac.PROGRAM_STATES)
 
 
 class _DashController(Controller):
-    """The PMAC-following part both controllers share."""
+    """The PMAC-following part both controllers share. Each traces (into the record) what it
+    aimed at and how: ``F_ref_N``, ``V_ref_mm_s``, ``force_mode`` (1: force emphasis / control),
+    the velocity estimate it used, and ``d_hat_N_s`` (HMPC; NaN for the HGTC)."""
+
+    TRACE = ("F_ref_N", "V_ref_mm_s", "force_mode", "V_r_est_mm_s", "d_hat_N_s")
+
+    def trace_names(self) -> tuple[str, ...]:
+        return self.TRACE
+
+    def trace(self) -> list[float]:
+        return self._trace
 
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
@@ -103,6 +113,7 @@ class _DashController(Controller):
         self.T = rig.sample_period_s
         self.k0 = None
         self.ran = False                 # the PMAC program has been seen running
+        self._trace = [float("nan")] * len(self.TRACE)
 
     def targets(self, sample: Sample) -> tuple[bool, float, float]:
         """(extruding, V_ref mm/s, F_ref N) from the PMAC's signals; marks done at the program's end."""
@@ -205,6 +216,8 @@ class Hmpc(_DashController):
         ev = self.nets[emph](x)
         if ev.clamped:
             self.clamped += 1
+        tr = self._trace
+        tr[0], tr[1], tr[2], tr[3], tr[4] = F_ref, V_ref, float(emph), V, d_hat
         return [ev.u_V]
 
     def stats(self) -> dict:
@@ -287,6 +300,8 @@ class Hgtc(_DashController):
         else:
             V_d = V_ref
         u = (V + m.tau_r_s * s.pole_velocity_1_s * (V_d - V)) / m.K_r_mm_s_per_V
+        tr = self._trace
+        tr[0], tr[1], tr[2], tr[3] = F_ref, V_ref, float(mode), V
         if u != u:
             u = 0.0
         return [10.0 if u > 10.0 else -10.0 if u < -10.0 else u]

@@ -17,7 +17,8 @@ from .base import Controller
 def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
         connect_timeout_s: float = 30.0, max_samples: int | None = None) -> dict:
     stop = StopOnSignals().install()
-    link = ControllerLink(endpoint, name or controller.name)
+    names = controller.trace_names()
+    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None)
     n = 0
     resumes = 0
     t_step = 0.0
@@ -38,7 +39,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 resumes += 1
             u = controller.step(s)
             t_step += time.perf_counter() - t0
-            link.send_command(s.k, u)
+            link.send_command(s.k, u, controller.trace() if names else None)
             n += 1
             if max_samples is not None and n >= max_samples:
                 break

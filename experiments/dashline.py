@@ -7,7 +7,7 @@ and the PMAC's signals from the gateway's drivers, the line's width from the rig
 sensor (``LINE_PROFILE``, virtual only; README "The line").
 
 **Process data per paste** (what Paper III measured per paste and nozzle before printing, section
-5: not controller tuning): the force at the program's ram speed (``extrusion_force_N``: 190 N
+5: not controller tuning; the paste starts primed, at its stop force): the force at the program's ram speed (``extrusion_force_N``: 190 N
 Gypsum, 585 N Alumina 60 %), the force below which it stops flowing less one load-cell resolution
 (``stop_force_N``), and the dwell (70 ms Gypsum, 200 ms Alumina). On a virtual rig they come from the
 paste preset's bulk-velocity line; on a real rig give them with ``--set extrusion_force_N=...``.
@@ -15,8 +15,9 @@ paste preset's bulk-velocity line; on a real rig give them with ``--set extrusio
 **Per dash** (the i-th extrude-on in the record is dash i):
 
 - ``thickness_mm``: mean, std, min, max of the line sensor's width over the dash's window: its
-  nominal extent (``dash_length_mm`` from where the line starts) less ``TRIM_MM`` at each end (the
-  dwell's blob at the start, the ramp-down at the end);
+  nominal extent (``dash_length_mm`` from where the table stood at extrude on, whether paste came
+  or not) less ``TRIM_MM`` at each end (the dwell's blob at the start, the ramp-down at the end);
+  where the sensor sees no line the width is 0;
 - ``force_overshoot_N``: the largest force over ``F_ref`` while extruding (negative: it stayed below);
 - ``time_to_force_s``: extrude on -> the force first within one resolution (7 N) of ``F_ref``;
 - ``start_delay_s``: extrude on -> the line is from then on at least 90 % of the dash's mean width
@@ -91,6 +92,10 @@ def run(spec: DashSpec) -> dict:
         over.insert(0, f'devices.fef.paste="{spec.paste}"')
         if spec.paste in DWELL_S and not any(s.startswith("devices.pmac.dwell_s") for s in rig_sets):
             over.insert(1, f"devices.pmac.dwell_s={DWELL_S[spec.paste]}")
+        if not any(s.startswith("devices.fef.initial_force_N") for s in rig_sets):
+            # primed, as Paper III's runs were (its force measurement extrudes until the force
+            # settles): the paste starts at its stop force, not relaxed at the plunger friction
+            over.insert(1, f"devices.fef.initial_force_N={process_data(spec.paste, 0.01)['stop_force_N']}")
     if spec.dashes is not None:
         over.append(f"devices.pmac.dashes={spec.dashes}")
     rig, over = launch.load_private(spec.rig, over, "dashline")
@@ -132,16 +137,28 @@ def run(spec: DashSpec) -> dict:
     if tmp is not None:
         shutil.rmtree(tmp, ignore_errors=True)
     m.update(controller=spec.controller, paste=vr.fef.paste, rig=spec.rig, mode=spec.mode, process=data,
+             dash_length_mm=prog.dash_length_mm, dwell_s=prog.dwell_s, feed_mm_s=prog.feed_mm_s,
              controller_settings=settings, controller_stats=ctl.last_json(),
              record=record if spec.record else None, wall_s=round(time.perf_counter() - t0, 2))
     return m
 
 
 def _ensure_empc(settings: list[str]) -> None:
-    """Refuse, before anything starts, an HMPC whose artifact is not built (with the command)."""
+    """The HMPC's explicit MPC artifact, built first (with progress) when it is missing, as
+    ``hil run contour`` builds its gain table: the same build ``hil build empc`` does."""
     from controllers.base import parse_settings
     from controllers.dashline import Hmpc
-    Hmpc(parse_settings(Hmpc.Settings, settings))
+    from controllers.empc import EmpcSpec, artifact_path
+    from controllers.extrusion import ExtrusionModel
+    s = parse_settings(Hmpc.Settings, settings)
+    spec = EmpcSpec(model=ExtrusionModel(slope_um_s_per_N=s.slope_um_s_per_N, offset_um_s=s.offset_um_s, l0_mm=s.l0_mm),
+                    points_per_axis=s.empc_points_per_axis, validation_points=s.empc_validation_points,
+                    train_scale=s.empc_train_scale)
+    if not artifact_path(spec).is_file():
+        from .empc import build
+        print(f"hil run dashline: building the explicit MPC first ({spec.command()}; minutes)", file=sys.stderr)
+        build(spec)
+    Hmpc(s)                                      # the artifact is readable and is the one for s
 
 
 def _edges(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,14 +190,15 @@ def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
         reach = _first(np.abs(Fd - F_ref) <= RESOLUTION_N)
         after = F[b:on[i + 1] if i + 1 < len(on) else len(F)]
         stop = _first(after <= zero_flow_N + RESOLUTION_N)
-        seen = valid & (dash_no == (i & 0xFF))
+        mine = dash_no == (i & 0xFF)          # the sensor over this dash's stretch of path
+        seen = valid & mine
         d = {"dash": i, "t_on_s": round(float(r["t_s"][a]), 3), "force_overshoot_N": round(float(Fd.max() - F_ref), 1),
              "time_to_force_s": None if reach is None else round(reach * T, 3),
              "stop_delay_s": None if stop is None else round(stop * T, 3)}
         if seen.any():
-            s0 = float(s_line[seen].min())
-            rel = s_line[seen] - s0
-            w = width[seen]
+            s0 = float(s_line[mine].min())     # where the dash starts, line or no line
+            rel = s_line[mine] - s0
+            w = width[mine]                    # 0 where the sensor saw no line: a gap is a thickness of 0
             win = (rel >= TRIM_MM) & (rel <= prog.dash_length_mm - TRIM_MM)
             ww = w[win]
             if len(ww):

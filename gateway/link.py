@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import zmq
 
-from .protocol import ProtocolError, RigInfo, pack, unpack
+from .protocol import MAX_TRACE, ProtocolError, RigInfo, pack, unpack
 
 log = logging.getLogger("gateway.link")
 
@@ -51,6 +51,8 @@ class ControllerSlot:
     lost: bool = False          # the watchdog tripped on it: a new controller may take over
     commands: int = 0
     refused: int = 0
+    trace: tuple[str, ...] = ()     # the names of the values it sends with each command
+    bad_traces: int = 0
 
 
 class ControllerLink:
@@ -70,6 +72,8 @@ class ControllerLink:
         self._fd = None
         self.slot: ControllerSlot | None = None
         self.command: list | None = None     # the command of the sample being served, once it came
+        self.trace: list | None = None       # the controller's trace values with that command (or None)
+        self.new_trace_names: tuple | None = None   # set when a controller with trace names connects
         self.command_ns = 0
         self.published_ns = 0
         self.refused_messages = 0
@@ -97,6 +101,7 @@ class ControllerLink:
     def publish(self, msg: dict) -> None:
         """The sample to the controller (if one is connected); the command slot is cleared."""
         self.command = None
+        self.trace = None
         if self.slot is not None:
             self.published_ns = time.monotonic_ns()
             self.sock.send_multipart((self.slot.identity, pack(msg)))
@@ -176,13 +181,21 @@ class ControllerLink:
             self._refuse(identity, f"a controller commands every output of this rig ({', '.join(self.outputs)}); "
                                    f"asked for {brief(outs)}", "hello")
             return
+        trace = msg.get("trace", [])
+        if (not isinstance(trace, list) or len(trace) > MAX_TRACE
+                or any(not isinstance(n, str) or not n or len(n) > 40 or not all(c.isalnum() or c in "_." for c in n)
+                       for n in trace) or len(set(trace)) != len(trace)):
+            self._refuse(identity, f"trace {brief(trace)}: at most {MAX_TRACE} distinct names of letters, digits, '_' "
+                                   "and '.', 1-40 characters each", "hello")
+            return
         s = self.slot
         if s is not None and s.identity != identity and not s.lost:
             self._refuse(identity, f"outputs {', '.join(sorted(set(outs) & set(s.outputs)))} are commanded by controller "
                                    f"{s.name!r} (connected since sample {s.since_k}); refused while it is connected", "hello")
             return
         if s is None or s.identity != identity:
-            self.slot = ControllerSlot(identity, name, tuple(outs), self._k())
+            self.slot = ControllerSlot(identity, name, tuple(outs), self._k(), trace=tuple(trace))
+            self.new_trace_names = tuple(trace)
             self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
         else:
             s.lost = False
@@ -216,5 +229,16 @@ class ControllerLink:
         self.command = [float(v) for v in u]
         self.command_ns = time.monotonic_ns()
         s.commands += 1
+        d = msg.get("d")
+        if d is not None:                    # (none: the trace is NaN for this sample)
+            nt = len(s.trace)
+            if (isinstance(d, list) and len(d) == nt
+                    and not any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in d)):
+                self.trace = d
+            else:                            # the command stands; the trace is dropped and said so
+                s.bad_traces += 1
+                if s.bad_traces & (s.bad_traces - 1) == 0:
+                    self._refuse(identity, f"trace 'd' must be {nt} numbers ({', '.join(s.trace) or 'no trace names were given'}); "
+                                           f"got {brief(d)} ({s.bad_traces} so far); the command was taken", "trace", k)
         if s.lost:
             s.lost = False

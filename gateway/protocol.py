@@ -8,8 +8,13 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
   maps, every one carrying ``"v": PROTOCOL_VERSION`` and ``"type"``:
 
   controller -> gateway
-    ``hello``    ``{name, role: "controller"|"observer", outputs: [names] (default: all)}``
-    ``command``  ``{k, u: [volts in output order] | {name: volts}}``: the answer to ``sample`` k
+    ``hello``    ``{name, role: "controller"|"observer", outputs: [names] (default: all),
+                 trace?: [names]}``: up to ``MAX_TRACE`` names (``[A-Za-z0-9_.]``, at most 40
+                 characters, units in the name) of the controller's own values it sends with each
+                 command, recorded beside the sample (``/controller`` in the record)
+    ``command``  ``{k, u: [volts in output order] | {name: volts}, d?: [one number per trace
+                 name]}``: the answer to ``sample`` k; a bad ``d`` is refused (an ``error`` with
+                 ``refused: "trace"``) without refusing the command
     ``bye``      ``{}``
   gateway -> controller
     ``welcome``  ``{rig: RigInfo.to_dict()}``: signals and outputs with units and limits
@@ -44,6 +49,8 @@ import msgpack
 import zmq
 
 PROTOCOL_VERSION = 1
+#: At most this many trace values per command (``hello.trace``, ``command.d``).
+MAX_TRACE = 8
 MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset", "start")
 _RIGS_DIR = Path(__file__).with_name("rigs")
 
@@ -255,9 +262,10 @@ class ControllerLink:
     """
 
     def __init__(self, endpoint: str, name: str, outputs: list[str] | None = None, role: str = "controller",
-                 context: zmq.Context | None = None):
+                 context: zmq.Context | None = None, trace: list[str] | None = None):
         self.endpoint = endpoint
         self.name = name
+        self.trace = list(trace) if trace else None
         self.role = role
         self.outputs = outputs
         self._ctx = context or zmq.Context.instance()
@@ -275,6 +283,8 @@ class ControllerLink:
         hello = {"type": "hello", "name": self.name, "role": self.role}
         if self.outputs is not None:
             hello["outputs"] = list(self.outputs)
+        if self.trace:
+            hello["trace"] = list(self.trace)
         while True:
             self._sock.send(pack(dict(hello)))
             wait = min(0.5, max(0.0, deadline - time.monotonic()))
@@ -306,12 +316,16 @@ class ControllerLink:
                 self.errors.append(msg)
             ms = 0 if timeout_s is not None else -1
 
-    def send_command(self, k: int, volts: dict[str, float] | list[float]) -> None:
+    def send_command(self, k: int, volts: dict[str, float] | list[float], trace: list[float] | None = None) -> None:
+        """``trace``: one number per name given as ``trace`` at construction (recorded)."""
         if isinstance(volts, dict):
             u = [float(volts[n]) if n in volts else math.nan for n in self.rig.output_names]
         else:
             u = [float(v) for v in volts]
-        self._sock.send(pack({"type": "command", "k": k, "u": u}))
+        msg = {"type": "command", "k": k, "u": u}
+        if trace is not None:
+            msg["d"] = trace
+        self._sock.send(pack(msg))
 
     def send_raw(self, data: bytes) -> None:
         """Send arbitrary bytes (tests and fault injection)."""

@@ -16,6 +16,9 @@ Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
     /timing/overrun       uint16  sample slots skipped before this one (a stall)
     /timing/late_inputs   uint8   live inputs whose frame for this sample had not come when the
                                   sample went to the controller (it saw their previous value)
+    /controller/trace     float64 [n, 8]  the controller's own values sent with its command
+                                  (``hello.trace``), NaN where none came
+    /controller/names     S40 [8]  their names (written when the controller connects; "" unused)
     /events               compound (k, kind, detail, latched): every safety intervention
 
 ``/samples`` is deterministic in lockstep (two runs give identical data); ``/timing`` is the wall
@@ -38,6 +41,8 @@ import numpy as np
 log = logging.getLogger("gateway.recorder")
 
 EVENT_DTYPE = np.dtype([("k", "<i8"), ("kind", "S24"), ("detail", "S200"), ("latched", "u1")])
+#: Trace columns kept per sample (gateway.protocol.MAX_TRACE).
+TRACE_COLUMNS = 8
 
 
 class Recorder:
@@ -60,6 +65,9 @@ class Recorder:
         self.turn = np.zeros(capacity, np.float32)
         self.overrun = np.zeros(capacity, np.uint16)
         self.late_in = np.zeros(capacity, np.uint8)
+        self.trace = np.full((capacity, TRACE_COLUMNS), np.nan)
+        self._nan_trace = np.full(TRACE_COLUMNS, np.nan)
+        self._names: list | None = None
         self.n = 0                  # rows appended by the loop
         self.written = 0            # rows in the file
         self.lost = 0
@@ -83,6 +91,9 @@ class Recorder:
             "turn": ds(tg, "turnaround_us", np.float32), "overrun": ds(tg, "overrun", np.uint16),
             "late_in": ds(tg, "late_inputs", np.uint8),
         }
+        cg = self.f.create_group("controller")
+        self._ds["trace"] = ds(cg, "trace", np.float64, TRACE_COLUMNS)
+        self._trace_names = cg.create_dataset("names", shape=(TRACE_COLUMNS,), dtype="S40")
         self._ev = self.f.create_dataset("events", shape=(0,), maxshape=(None,), chunks=(256,), dtype=EVENT_DTYPE)
         self._ds["sig"].attrs["names"] = json.dumps(list(signal_names))
         self._ds["sig"].attrs["units"] = json.dumps(list(signal_units))
@@ -98,8 +109,14 @@ class Recorder:
 
     # ---------------------------------------------------------------- the loop's side
     def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun,
-               late_inputs=0):
+               late_inputs=0, trace=None):
         i = self.n % self.C
+        if trace is None:
+            self.trace[i] = self._nan_trace
+        else:
+            row = self.trace[i]
+            row[:] = np.nan
+            row[:len(trace)] = trace
         self.k[i] = k
         self.t[i] = t
         self.sig[i] = signals
@@ -114,6 +131,10 @@ class Recorder:
         self.overrun[i] = overrun
         self.late_in[i] = late_inputs
         self.n += 1
+
+    def trace_names(self, names) -> None:
+        """The connected controller's trace names (written by the writer thread)."""
+        self._names = list(names)[:TRACE_COLUMNS]
 
     def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
         self._events.append((k, kind.encode()[:24], detail.encode("utf-8", "replace")[:200], int(latched)))
@@ -140,11 +161,14 @@ class Recorder:
             for key, arr in (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
                              ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed),
                              ("wall", self.wall), ("late", self.late), ("turn", self.turn), ("overrun", self.overrun),
-                             ("late_in", self.late_in)):
+                             ("late_in", self.late_in), ("trace", self.trace)):
                 d = self._ds[key]
                 d.resize(base + m, axis=0)
                 d[base:base + m] = arr[idx]
             self.written = n
+        if self._names is not None:
+            names, self._names = self._names, None
+            self._trace_names[:] = np.array([n.encode()[:40] for n in names] + [b""] * (TRACE_COLUMNS - len(names)), dtype="S40")
         if self._events:
             evs, self._events = self._events, []
             b = self._ev.shape[0]

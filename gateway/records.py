@@ -37,6 +37,11 @@ def load(path: str | Path) -> dict:
             out[key] = g[key][:]
         for key in ("wall_s", "late_us", "turnaround_us", "overrun", "late_inputs"):
             out[key] = tg[key][:] if key in tg else np.zeros(len(out["k"]), np.uint8)
+        # the controller's trace (records before it have none)
+        names = [n.decode() for n in f["controller/names"][:]] if "controller" in f else []
+        used = [i for i, n in enumerate(names) if n]
+        out["trace_names"] = [names[i] for i in used]
+        out["trace"] = f["controller/trace"][:, used] if used else np.zeros((len(out["k"]), 0))
     return out
 
 
@@ -102,21 +107,57 @@ def plot(path: str | Path, out: str | Path) -> Path:
 
     r = load(path)
     t = r["t_s"]
-    units = {}
+    units: dict = {}
+    states = []                                        # bits and program states: a step panel
     for j, (name, unit) in enumerate(zip(r["signal_names"], r["signal_units"])):
         if len(t) and not np.any(r["signals"][:, j]):
             continue                                   # an input that never read anything (absent)
-        units.setdefault(unit, []).append((j, name))
-    plotted = [u for u in units if u in ("mm", "mm/s", "N")]
-    rows = len(plotted) + 2
+        if unit == "0/1" or name.endswith("_program_state"):
+            states.append((name, r["signals"][:, j], unit))
+        elif name.endswith("_width_mm"):
+            units.setdefault("mm (line)", []).append((name, r["signals"][:, j], "-"))
+        elif unit in ("mm", "mm/s", "N") and not name.endswith("_s_mm"):
+            units.setdefault(unit, []).append((name, r["signals"][:, j], "-"))
+    other = []                                         # the controller's trace, by its names' units
+    for j, name in enumerate(r["trace_names"]):
+        col = r["trace"][:, j]
+        if not np.any(np.isfinite(col)):
+            continue
+        label = f"{name} (controller)"
+        if name.endswith("_N"):
+            units.setdefault("N", []).append((label, col, "--"))
+        elif name.endswith("_mm_s"):
+            units.setdefault("mm/s", []).append((label, col, "--"))
+        elif name.endswith("_mode"):
+            states.append((label, col, "0/1"))
+        else:
+            other.append((label, col))
+    plotted = [u for u in ("mm", "mm/s", "N", "mm (line)") if u in units]
+    rows = len(plotted) + 2 + bool(states) + bool(other)
     fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
     for ax, unit in zip(axes, plotted):
-        for j, name in units[unit]:
-            ax.plot(t, r["signals"][:, j], lw=1, label=name)
+        for name, col, ls in units[unit]:
+            ax.plot(t, col, lw=1, ls=ls, label=name)
         ax.set_ylabel(unit)
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
-    ax = axes[len(plotted)]
+    i = len(plotted)
+    if states:
+        ax = axes[i]
+        for n, (name, col, unit) in enumerate(states):
+            ax.step(t, col + 1.2 * n * (unit == "0/1"), where="post", lw=1, label=name)
+        ax.set_ylabel("state")
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+        ax.grid(alpha=0.3)
+        i += 1
+    if other:
+        ax = axes[i]
+        for name, col in other:
+            ax.plot(t, col, lw=0.8, label=name)
+        ax.set_ylabel("controller")
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    ax = axes[-2]
     for j, name in enumerate(r["output_names"]):
         ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied")
         ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", label=f"{name} requested")

@@ -388,7 +388,10 @@ class GatewayService:
             self.recorder.append(k, t, values, requested if requested is not None else [math.nan] * len(self.outputs),
                                  applied_q, self.safety.faults_word, clipped, requested is None and controlled,
                                  (time.monotonic_ns() / 1e9) - self._started, late_ns / 1000.0,
-                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs)
+                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs, self.link.trace)
+            if self.link.new_trace_names is not None:
+                self.recorder.trace_names(self.link.new_trace_names)
+                self.link.new_trace_names = None
             if self.safety.events:
                 for e in self.safety.events:
                     self.recorder.event(e.k, e.kind, e.detail, e.latched)

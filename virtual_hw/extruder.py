@@ -121,6 +121,9 @@ class ExtruderParams:
     l0_mm: float | None = setting(None, unit="mm", above=0.0, maxval=50.0, doc="air layer (default: the preset's)")
     load_cell_noise_N: float = setting(1.5, unit="N", minval=0.0, maxval=500.0, doc="1 sigma, before the 7 N quantisation")
     bead_bin_mm: float = setting(0.1, unit="mm", above=0.0, maxval=10.0, doc="bead width sampled every bin along the path")
+    initial_force_N: float | None = setting(None, unit="N", minval=0.0, maxval=800.0,
+                                            doc="the paste's force at the start, at rest (default: relaxed, F_fp; "
+                                                "a primed paste sits near its zero-flow force)")
     seed: int = setting(1, minval=0)
     bubbles: BubbleParams = field(default_factory=BubbleParams)
 
@@ -147,6 +150,8 @@ class Extruder:
         self._noise = random.Random(p.seed)
         self.flow_mm3_s = 0.0
         self.force_N = self.force_of(self.l_mm)
+        if p.initial_force_N is not None:
+            self.set_force(p.initial_force_N)
 
     # physics ------------------------------------------------------------------
     def force_of(self, l_mm: float) -> float:
@@ -234,15 +239,36 @@ class Bead:
     def end_dash(self) -> None:
         self._cur = None
 
-    def deposit(self, s_mm: float, volume_mm3: float) -> None:
+    def extrude_off(self, s_mm: float) -> None:
+        """The extrude bit went off at ``s_mm``: the dash's nominal end. What still flows (the
+        paste does not stop at once) is laid on along the path, in the dash's bins past its end."""
+        if self._cur is not None and "end_mm" not in self._cur:
+            self._cur["end_mm"] = s_mm
+
+    def deposit(self, s_mm: float, volume_mm3: float, s_end_mm: float | None = None) -> None:
+        """Lay ``volume_mm3`` at ``s_mm``, or spread evenly over the path from ``s_mm`` to
+        ``s_end_mm`` (what the table covered in the period), split across the bins it crosses: a
+        bin then holds the volume of exactly its length of path, not of however many whole
+        periods happened to start in it (16.9 mm/s lays 5.9 periods per 0.1 mm bin: counting whole
+        periods made every 12th bin 1/6 short, a 9 % dip in width every 1.2 mm)."""
         if volume_mm3 <= 0:
             return
         if self._cur is None:
             self.off_dash_volume_mm3 += volume_mm3
             return
-        i = int(math.floor((s_mm - self._cur["start_mm"]) / self.bin))
         v = self._cur["volumes"]
-        v[i] = v.get(i, 0.0) + volume_mm3
+        a = (s_mm - self._cur["start_mm"]) / self.bin
+        if s_end_mm is None or s_end_mm <= s_mm:
+            i = int(math.floor(a))
+            v[i] = v.get(i, 0.0) + volume_mm3
+            return
+        b = (s_end_mm - self._cur["start_mm"]) / self.bin
+        per = volume_mm3 / (b - a)
+        i = int(math.floor(a))
+        while a < b:
+            edge = min(b, i + 1.0)
+            v[i] = v.get(i, 0.0) + per * (edge - a)
+            a, i = edge, i + 1
 
     def widths(self, dash: int) -> list[tuple[float, float]]:
         """(position along the dash mm, width mm) per bin."""
@@ -253,14 +279,16 @@ class Bead:
         return [((i + 0.5) * self.bin, math.sqrt(4.0 * vol.get(i, 0.0) / (math.pi * self.bin))) for i in range(lo, hi + 1)]
 
     def summary(self, trim_mm: float = 1.0) -> list[dict]:
-        """Per dash: mean and spread of the width away from its ends (``trim_mm`` each side)."""
+        """Per dash: mean and spread of the width away from its ends (``trim_mm`` each side of its
+        nominal extent, from extrude on to extrude off; the tail laid after it is not the dash)."""
         out = []
         for k in range(len(self.dashes)):
             w = self.widths(k)
             if not w:
                 out.append({"dash": k, "length_mm": 0.0, "mean_width_mm": 0.0, "std_width_mm": 0.0, "min_width_mm": 0.0, "max_width_mm": 0.0})
                 continue
-            length = w[-1][0] + self.bin / 2
+            d = self.dashes[k]
+            length = d["end_mm"] - d["start_mm"] if "end_mm" in d else w[-1][0] + self.bin / 2
             core = [x for s, x in w if trim_mm <= s <= length - trim_mm] or [x for _, x in w]
             m = sum(core) / len(core)
             sd = math.sqrt(sum((x - m) ** 2 for x in core) / len(core))

@@ -106,9 +106,11 @@ class VirtualFef:
         if pm.extrude and pm.dash != self._dash:      # a new dash starts (extrude on)
             self._dash = pm.dash
             self.bead.start_dash(pm.s_mm)
-        s_mid = pm.s_mm + 0.5 * pm.feed_mm_s * self.T
+        elif not pm.extrude and self._dash >= 0:
+            self.bead.extrude_off(pm.s_mm)
+        s0 = pm.s_mm
         self.extruder.step(self.u)
-        self.bead.deposit(s_mid, self.extruder.flow_mm3_s * self.T)
+        self.bead.deposit(s0, self.extruder.flow_mm3_s * self.T, s0 + pm.feed_mm_s * self.T)
         pm.advance()
         if self.sensor is not None:
             self.sensor.look(pm.s_mm)
