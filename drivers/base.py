@@ -23,6 +23,8 @@ class InputDriver:
     """
 
     kind = "input"
+    #: A periodic input reports only at samples ``k % every_samples == 0`` (1: every sample).
+    every_samples = 1
 
     def __init__(self, name: str, codec: MessageCodec, signals: Sequence[str], stale_after_samples: int):
         if stale_after_samples < 1:
@@ -54,6 +56,10 @@ class InputDriver:
     def age(self, k: int) -> int | None:
         """Samples since the last good frame at sample ``k``; None if none ever came."""
         return None if self.last_k is None else k - self.last_k
+
+    def due(self, k: int) -> bool:
+        """Is a frame expected in answer to SYNC(k)?"""
+        return self.every_samples == 1 or k % self.every_samples == 0
 
     def is_stale(self, k: int) -> bool:
         """True when no good frame came for ``stale_after_samples`` samples (or never)."""

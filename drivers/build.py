@@ -111,10 +111,18 @@ class DriverSpecs:
         return DriverSet(schema, inputs, dacs, banks, nodes, dispatcher, input_nodes, starts[0] if starts else None)
 
     def sample_messages(self, schema: Schema) -> list[str]:
-        """Frames of one sample: SYNC, the command messages, the measurement messages."""
+        """Frames of every sample: SYNC, the command messages, the measurement messages (the
+        periodic ones are :meth:`periodic_messages`)."""
         cmds = sorted({s.config.message for s in self.specs if s.kind == "dac"})
-        meas = sorted({s.config.message for s in self.specs if s.kind not in OUTPUT_KINDS})
+        meas = sorted({s.config.message for s in self.specs
+                       if s.kind not in OUTPUT_KINDS and getattr(s.config, "every_samples", 1) == 1})
         return ["SYNC", *cmds, *meas]
+
+    def periodic_messages(self) -> list[tuple[str, int]]:
+        """(message, every_samples) of the measurements sent every few samples, in the samples no
+        heartbeat is due."""
+        return sorted({(s.config.message, s.config.every_samples) for s in self.specs
+                       if getattr(s.config, "every_samples", 1) > 1})
 
     def measurement_nodes(self, schema: Schema) -> list[str]:
         """Device nodes that send this rig's measurements (DBC senders), each sending a heartbeat."""
@@ -130,7 +138,7 @@ class DriverSpecs:
 
     def bus_load(self, schema: Schema, bitrate: int, sample_period_s: float) -> dict:
         return sample_load(schema, self.sample_messages(schema), len(self.measurement_nodes(schema)),
-                           self.heartbeat_every, bitrate, sample_period_s)
+                           self.heartbeat_every, bitrate, sample_period_s, self.periodic_messages())
 
 
 def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,

@@ -21,25 +21,33 @@ def frame_bits(dlc: int, worst_case: bool = True) -> int:
 
 
 def sample_load(schema: Schema, messages: Iterable[str], heartbeat_nodes: int, heartbeat_every: int,
-                bitrate: int = 1_000_000, sample_period_s: float = 1e-3) -> dict:
+                bitrate: int = 1_000_000, sample_period_s: float = 1e-3, periodic: Iterable[tuple[str, int]] = ()) -> dict:
     """Bits of one sample's frames and their share of the bus.
 
     ``messages`` are the frames sent every sample (SYNC, commands, measurements); NODE_STATUS is
     added for heartbeat samples: with ``heartbeat_every >= heartbeat_nodes`` the staggered
-    heartbeats never share a sample, so the worst sample carries one.
+    heartbeats never share a sample, so the worst sample carries one. ``periodic`` frames go in
+    the samples no heartbeat is due (counter % heartbeat period == 0): the worst sample carries
+    either the heartbeat or those.
     """
     msgs = list(messages)
+    per = list(periodic)                         # (message, every_samples)
+    per_bits = sum(frame_bits(schema.message(m).length) for m, _ in per)
+    per_nominal = sum(frame_bits(schema.message(m).length, False) for m, _ in per)
+    per_mean = sum(frame_bits(schema.message(m).length) / every for m, every in per)
     dlcs = [schema.message(m).length for m in msgs]
     hb = schema.message("NODE_STATUS_CNC_ENC").length   # every node's heartbeat has the same length
     per_hb_sample = 1 if heartbeat_every >= heartbeat_nodes else -(-heartbeat_nodes // heartbeat_every)
     if heartbeat_nodes == 0:
         per_hb_sample = 0
     budget = bitrate * sample_period_s
-    worst = sum(frame_bits(d) for d in dlcs) + per_hb_sample * frame_bits(hb)
-    nominal = sum(frame_bits(d, False) for d in dlcs) + per_hb_sample * frame_bits(hb, False)
-    mean = sum(frame_bits(d) for d in dlcs) + heartbeat_nodes / heartbeat_every * frame_bits(hb) if heartbeat_nodes else sum(frame_bits(d) for d in dlcs)
+    worst = sum(frame_bits(d) for d in dlcs) + max(per_hb_sample * frame_bits(hb), per_bits)
+    nominal = sum(frame_bits(d, False) for d in dlcs) + max(per_hb_sample * frame_bits(hb, False), per_nominal)
+    mean = per_mean + (sum(frame_bits(d) for d in dlcs) + heartbeat_nodes / heartbeat_every * frame_bits(hb) if heartbeat_nodes
+                       else sum(frame_bits(d) for d in dlcs))
     return {
         "frames": msgs + (["NODE_STATUS_<node>"] * per_hb_sample),
+        "periodic_frames": [m for m, _ in per],
         "bits_worst_sample": worst,
         "bits_nominal_sample": nominal,
         "bits_mean_worst_stuffing": round(mean, 1),

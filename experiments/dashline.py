@@ -54,6 +54,14 @@ DWELL_S = {"gypsum-run": 0.07, "alumina60-run": 0.2}
 _RIG_TABLES = ("devices.", "gateway.", "safety.", "drivers.", "transport.", "rig.")
 
 
+class _Program:
+    """The dash program's numbers the figures need (``hil virtual show``'s ``pmac``)."""
+
+    def __init__(self, dash_length_mm: float, feed_mm_s: float, dwell_s: float, ram_velocity_mm_s: float, **_):
+        self.dash_length_mm, self.feed_mm_s, self.dwell_s = dash_length_mm, feed_mm_s, dwell_s
+        self.ram_velocity_mm_s = ram_velocity_mm_s
+
+
 @dataclass
 class DashSpec:
     paste: str | None = "gypsum-run"
@@ -65,13 +73,26 @@ class DashSpec:
     record: str | None = None
 
 
-def process_data(paste: str, ram_mm_s: float) -> dict:
-    """The paste's extrusion force at the ram speed and its stop force, from its bulk-velocity line."""
-    from virtual_hw.extruder import PASTES
-    p = PASTES[paste]
-    zero_flow = -p.offset_um_s / p.slope_um_s_per_N
-    return {"extrusion_force_N": round(p.steady_force_N(ram_mm_s), 1), "zero_flow_force_N": round(zero_flow, 1),
+def process_data(preset: dict, ram_mm_s: float) -> dict:
+    """The paste's extrusion force at the ram speed and its stop force, from its bulk-velocity line
+    (``preset``: ``hil virtual show``'s ``paste_preset``)."""
+    slope, offset = preset["slope_um_s_per_N"], preset["offset_um_s"]
+    zero_flow = -offset / slope
+    return {"extrusion_force_N": round((ram_mm_s * 1e3 - offset) / slope, 1), "zero_flow_force_N": round(zero_flow, 1),
             "stop_force_N": round(zero_flow - RESOLUTION_N, 1)}
+
+
+def virtual_devices(rig_arg: str, over: list[str]) -> dict:
+    """The rig's virtual devices, resolved (``hil virtual show``: experiments never import
+    ``virtual_hw``); a bad value is a ValueError with the device's own message."""
+    import subprocess
+    cmd = [sys.executable, "-m", "virtual_hw", "show", "--rig", rig_arg]
+    for o in over:
+        cmd += ["--set", o]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        raise ValueError((r.stderr.strip().splitlines() or ["hil virtual show failed"])[-1].removeprefix("hil virtual: error: "))
+    return json.loads(r.stdout)
 
 
 def split_sets(sets) -> tuple[list, list]:
@@ -80,22 +101,14 @@ def split_sets(sets) -> tuple[list, list]:
 
 
 def run(spec: DashSpec) -> dict:
-    from virtual_hw.config import load_virtual_rig
-    from virtual_hw.extruder import PASTES
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
     rig_sets, ctl_sets = split_sets(spec.sets)
     over = list(rig_sets)
     if spec.paste is not None:
-        if spec.paste not in PASTES:
-            raise ValueError(f"paste {spec.paste!r} is not a preset; presets: {', '.join(PASTES)}")
         over.insert(0, f'devices.fef.paste="{spec.paste}"')
         if spec.paste in DWELL_S and not any(s.startswith("devices.pmac.dwell_s") for s in rig_sets):
             over.insert(1, f"devices.pmac.dwell_s={DWELL_S[spec.paste]}")
-        if not any(s.startswith("devices.fef.initial_force_N") for s in rig_sets):
-            # primed, as Paper III's runs were (its force measurement extrudes until the force
-            # settles): the paste starts at its stop force, not relaxed at the plunger friction
-            over.insert(1, f"devices.fef.initial_force_N={process_data(spec.paste, 0.01)['stop_force_N']}")
     if spec.dashes is not None:
         over.append(f"devices.pmac.dashes={spec.dashes}")
     rig, over = launch.load_private(spec.rig, over, "dashline")
@@ -108,9 +121,13 @@ def run(spec: DashSpec) -> dict:
     if not launch.is_virtual(rig):
         raise ValueError("a dash-line run starts the virtual FEF; on a real rig start the gateway and "
                          "`hil control hmpc|hgtc` yourself (the PMAC program starts at the controller's first command)")
-    vr = load_virtual_rig(spec.rig, over)
-    prog = vr.pmac
-    data = process_data(vr.fef.paste, prog.ram_velocity_mm_s)
+    dev = virtual_devices(spec.rig, over)
+    prog = _Program(**dev["pmac"])
+    data = process_data(dev["paste_preset"], prog.ram_velocity_mm_s)
+    if not any(s.startswith("devices.fef.initial_force_N") for s in rig_sets):
+        # primed, as Paper III's runs were (its force measurement extrudes until the force
+        # settles): the paste starts at its stop force, not relaxed at the plunger friction
+        over.append(f"devices.fef.initial_force_N={data['stop_force_N']}")
     given = {s.split("=", 1)[0] for s in ctl_sets}
     settings = [f"{k}={data[k]}" for k in ("extrusion_force_N", "stop_force_N") if k not in given] + ctl_sets
     F_ref = float(dict(s.split("=", 1) for s in settings)["extrusion_force_N"])
@@ -123,7 +140,7 @@ def run(spec: DashSpec) -> dict:
         record = f"{tmp}/dashline.h5"
     t0 = time.perf_counter()
     try:
-        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, prog.duration_s + 3.0, spec.controller,
+        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, dev["pmac_duration_s"] + 3.0, spec.controller,
                                      settings, start_devices=True, gateway_extra=["--stop-on-bye"])
         if gw.popen.returncode not in (0, 1):
             raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
@@ -136,7 +153,7 @@ def run(spec: DashSpec) -> dict:
         raise
     if tmp is not None:
         shutil.rmtree(tmp, ignore_errors=True)
-    m.update(controller=spec.controller, paste=vr.fef.paste, rig=spec.rig, mode=spec.mode, process=data,
+    m.update(controller=spec.controller, paste=dev["fef"]["paste"], rig=spec.rig, mode=spec.mode, process=data,
              dash_length_mm=prog.dash_length_mm, dwell_s=prog.dwell_s, feed_mm_s=prog.feed_mm_s,
              controller_settings=settings, controller_stats=ctl.last_json(),
              record=record if spec.record else None, wall_s=round(time.perf_counter() - t0, 2))
@@ -190,14 +207,16 @@ def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
         reach = _first(np.abs(Fd - F_ref) <= RESOLUTION_N)
         after = F[b:on[i + 1] if i + 1 < len(on) else len(F)]
         stop = _first(after <= zero_flow_N + RESOLUTION_N)
-        mine = dash_no == (i & 0xFF)          # the sensor over this dash's stretch of path
+        # the sensor over this dash's stretch of path (its number modulo 8 on the wire)
+        mine = (dash_no == (i & 7)) & (r["t_s"] >= r["t_s"][a])
+        if i + 8 < len(on):
+            mine &= r["t_s"] < r["t_s"][on[i + 8]]
         seen = valid & mine
         d = {"dash": i, "t_on_s": round(float(r["t_s"][a]), 3), "force_overshoot_N": round(float(Fd.max() - F_ref), 1),
              "time_to_force_s": None if reach is None else round(reach * T, 3),
              "stop_delay_s": None if stop is None else round(stop * T, 3)}
         if seen.any():
-            s0 = float(s_line[mine].min())     # where the dash starts, line or no line
-            rel = s_line[mine] - s0
+            rel = s_line[mine]                 # from where the dash starts, line or no line
             w = width[mine]                    # 0 where the sensor saw no line: a gap is a thickness of 0
             win = (rel >= TRIM_MM) & (rel <= prog.dash_length_mm - TRIM_MM)
             ww = w[win]

@@ -107,12 +107,11 @@ def _thickness_figure(results: dict, path: Path) -> Path:
         sig = {k: r["signals"][:, i] for i, k in enumerate(r["signal_names"])}
         valid = sig["line_valid"] > 0.5
         for d in m["dashes"]:
-            seen = valid & (sig["line_dash"] == d["dash"])
+            seen = valid & (sig["line_dash"] == (d["dash"] & 7)) & (r["t_s"] >= d["t_on_s"])
             if not seen.any():
                 continue
-            s = sig["line_s_mm"][seen]
-            rel = s - s.min()
-            order = np.argsort(rel)
+            rel = sig["line_s_mm"][seen]
+            order = np.argsort(rel, kind="stable")
             ax.plot(rel[order], sig["line_width_mm"][seen][order], lw=1, label=f"dash {d['dash']}")
         length = m["dash_length_mm"]
         ax.axvspan(TRIM_MM, length - TRIM_MM, color="0.9", zorder=0, label="window")

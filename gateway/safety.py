@@ -619,6 +619,8 @@ class SafetySupervisor:
                 if silent[name]:
                     self._returned(k, name, d, silent[name])
                 silent[name] = 0
+            elif d.every_samples > 1 and d.last_k is not None and k - d.last_k < d.every_samples:
+                continue                        # a periodic input between its reports: not silent
             else:
                 if silent[name] == 0 and d.last_k is not None and hasattr(d, "position_mm"):
                     self._went_silent[name] = (d.position_mm, d.velocity_mm_s)   # where it fell silent

@@ -300,7 +300,7 @@ class GatewayService:
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
-        live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n)]
+        live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n) and d.due(k)]
         before = [d.frames for d in live]
         self._send(*self.ds.sync_frame(k))
         return live, before

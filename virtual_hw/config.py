@@ -43,13 +43,15 @@ class VirtualRigConfig:
     faults: FaultInjection = FaultInjection()
     start_frame: bool = False                     # the rig has a pmac_start output
     line_sensor: LineSensorParams | None = None   # the rig has a line_profile input
+    line_every_samples: int = 10                  # ... reporting this often
 
     def build(self, schema: Schema | None = None):
         schema = schema or load_schema()
         T = self.header.sample_period_s
         if self.header.machine == "cnc":
             return VirtualCnc(self.cnc, schema, T)
-        return VirtualFef(self.fef, self.pmac, self.scales, schema, T, self.start_frame, self.line_sensor)
+        return VirtualFef(self.fef, self.pmac, self.scales, schema, T, self.start_frame, self.line_sensor,
+                          self.line_every_samples)
 
     def describe(self) -> dict:
         d = {"machine": self.header.machine, "sample_period_s": self.header.sample_period_s}
@@ -57,6 +59,11 @@ class VirtualRigConfig:
             v = getattr(self, k)
             if v is not None:
                 d[k] = asdict(v)
+        if self.fef is not None:                 # the paste preset's line, and the program's length
+            from .extruder import PASTES
+            d["paste_preset"] = asdict(PASTES[self.fef.paste])
+        if self.pmac is not None:
+            d["pmac_duration_s"] = self.pmac.duration_s
         return d
 
 
@@ -113,5 +120,7 @@ def _fef(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjectio
         raise ConfigError("devices.line_sensor.offset_mm", f"{ls.offset_mm} mm behind the nozzle, the sensor would not "
                           f"see the last {ls.offset_mm - prog.gap_mm:g} mm of a dash: the table travels only "
                           f"devices.pmac.gap_mm = {prog.gap_mm} mm past it (allowed: offset_mm <= gap_mm)")
+    line = _driver(drivers, "line_profile", "LINE_PROFILE") if "line_profile" in kinds else None
     return VirtualRigConfig(h, drivers, fef=fef, pmac=prog, scales=scales, faults=faults,
-                            start_frame="pmac_start" in kinds, line_sensor=ls if "line_profile" in kinds else None)
+                            start_frame="pmac_start" in kinds, line_sensor=ls if line else None,
+                            line_every_samples=line.every_samples if line else 10)

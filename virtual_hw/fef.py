@@ -31,25 +31,26 @@ class LineSensorParams:
 
 
 class LineSensor:
-    """The width of the line under a point ``offset_mm`` behind the nozzle, from the bead's bins."""
+    """The width of the line under a point ``offset_mm`` behind the nozzle, from the bead's bins;
+    ``s_mm`` is that point's distance from the start of the dash it lies in."""
 
-    def __init__(self, bead: Bead, p: LineSensorParams):
+    def __init__(self, bead: Bead, p: LineSensorParams, every_samples: int = 10):
         self.bead = bead
         self.offset = p.offset_mm
+        self.every = every_samples
         self.width_mm, self.s_mm, self.dash, self.valid = 0.0, 0.0, 0, False
 
     def look(self, s_nozzle_mm: float) -> None:
         s = s_nozzle_mm - self.offset
-        self.s_mm = max(0.0, s)
         b = self.bead
         for d in range(len(b.dashes) - 1, -1, -1):          # the latest dash that starts before s
             dash = b.dashes[d]
             if dash["start_mm"] <= s:
                 vol = dash["volumes"].get(int(math.floor((s - dash["start_mm"]) / b.bin)), 0.0)
-                self.dash, self.valid = d, vol > 0.0
+                self.dash, self.valid, self.s_mm = d, vol > 0.0, s - dash["start_mm"]
                 self.width_mm = math.sqrt(4.0 * vol / (math.pi * b.bin)) if vol > 0 else 0.0
                 return
-        self.width_mm, self.valid = 0.0, False
+        self.width_mm, self.valid, self.s_mm = 0.0, False, 0.0
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,8 @@ class VirtualFef:
     machine = "fef"
 
     def __init__(self, p: ExtruderParams, program: DashProgram, scales: FefScales, schema: Schema,
-                 period_s: float = 1e-3, start_frame: bool = False, line_sensor: LineSensorParams | None = None):
+                 period_s: float = 1e-3, start_frame: bool = False, line_sensor: LineSensorParams | None = None,
+                 line_every_samples: int = 10):
         """``start_frame``: the PMAC program waits for ``PMAC_START`` (else it starts at the first
         SYNC); ``line_sensor``: the LINE_SENSOR node is on the bus."""
         self.p = p
@@ -78,7 +80,8 @@ class VirtualFef:
         self.command_messages = ("RAM_DAC", "PMAC_START") if start_frame else ("RAM_DAC",)
         self.node_names = ("FEF_RAM", "FEF_LC", "PMAC_IO") + (("LINE_SENSOR",) if line_sensor else ())
         self._last_run = 0
-        self.sensor = LineSensor(self.bead, line_sensor) if line_sensor else None
+        self.sensor = LineSensor(self.bead, line_sensor, line_every_samples) if line_sensor else None
+        self._k = 0                      # periods stepped = the SYNC answered (for the periodic sensor)
         self._lp = schema.message("LINE_PROFILE") if line_sensor else None
         self.sc = scales
         self.u = 0.0
@@ -112,6 +115,7 @@ class VirtualFef:
         self.extruder.step(self.u)
         self.bead.deposit(s0, self.extruder.flow_mm3_s * self.T, s0 + pm.feed_mm_s * self.T)
         pm.advance()
+        self._k += 1
         if self.sensor is not None:
             self.sensor.look(pm.s_mm)
 
@@ -128,9 +132,9 @@ class VirtualFef:
             (self._pm.frame_id, self._pm.encode_raw((feed, ref, int(pm.extrude), pm.state))),
         ]
         ls = self.sensor
-        if ls is not None:
-            w = min(65535, round(ls.width_mm * 1e3))
-            out.append((self._lp.frame_id, self._lp.encode_raw((w, min(16777215, round(ls.s_mm * 100)), ls.dash & 0xFF,
+        if ls is not None and self._k % ls.every == 0:
+            w = min(4095, round(ls.width_mm * 1e3))
+            out.append((self._lp.frame_id, self._lp.encode_raw((w, min(65535, round(ls.s_mm * 100)), ls.dash & 7,
                                                                 int(ls.valid)))))
         return out
 

@@ -52,11 +52,18 @@ def test_another_process_reads_the_virtual_fef(schema, mcast):
     node = start_virtual("fef", "fef-virtual", group, port, "devices.pmac.start_delay_s=0.1")
     master = LockstepMaster(rig, ds, ["ram", "force", "pmac"])
     states = set()
+    widths = []
     try:
         for k in range(500):
+            if k == 1:                       # what the gateway sends when a run starts
+                st = ds.program_start
+                st.start(k)
+                master.bus.send(*st.frame())
             # a crude force loop, just to move the ram: push while the PMAC asks to extrude
             master.sample({"u_ram": 10.0 if ds.inputs["pmac"].extrude and ds.inputs["force"].force_N < 150 else 0.0})
             states.add(ds.inputs["pmac"].program_state_name)
+            if ds.inputs["line"].last_k is not None:
+                widths.append(ds.inputs["line"].last_k)
     finally:
         master.close()
         node.terminate()
@@ -65,5 +72,6 @@ def test_another_process_reads_the_virtual_fef(schema, mcast):
     assert ds.inputs["force"].force_N > 50.0
     assert ds.inputs["ram"].position_mm > 0.0
     assert not any(ds.stale(master.k - 1))
-    # heartbeats of all three FEF nodes were heard
-    assert set(ds.nodes.nodes) == {3, 4, 5}
+    # heartbeats of all four FEF nodes were heard; the line sensor reports every 10th sample
+    assert set(ds.nodes.nodes) == {3, 4, 5, 6}
+    assert widths and all(k % 10 == 0 for k in set(widths))

@@ -195,9 +195,9 @@ def test_a_whole_dash_program_lays_lines(schema):
     assert len(dashes) == 3
     # the sensor saw every dash whole, and its widths are the bead's
     for d in dashes:
-        seen = [w for k, s, w in widths if k == d["dash"] and 1.0 <= s - 30.0 * d["dash"] <= d["length_mm"] - 1.0]
+        seen = [w for k, s, w in widths if k == d["dash"] and 1.0 <= s <= d["length_mm"] - 1.0]
         assert seen and sum(seen) / len(seen) == pytest.approx(d["mean_width_mm"], rel=0.02), d
-        assert max(s for k, s, _ in widths if k == d["dash"]) >= 30.0 * d["dash"] + 19.8
+        assert max(s for k, s, _ in widths if k == d["dash"]) >= 19.8
     for d in dashes:
         # steady flow at V_r = 0.01 mm/s and 16.9 mm/s: w = d_n sqrt(V_n / V_t) = 1.18 d_n
         assert d["mean_width_over_nozzle"] == pytest.approx(math.sqrt(1 / 0.72), rel=0.1), d
