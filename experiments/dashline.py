@@ -254,7 +254,11 @@ def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
                    "min": min(t["min"] for t in th), "max": max(t["max"] for t in th),
                    "spread": round(max(t["max"] for t in th) - min(t["min"] for t in th), 4)}}
     wall = r["wall_s"]
-    return {"dashes": dashes, "summary": summary, "F_ref_N": F_ref, "samples": int(len(r["k"])),
+    turn = r["turnaround_us"][np.isfinite(r["turnaround_us"])]
+    timing = {"turnaround_p50_us": round(float(np.percentile(turn, 50)), 1) if len(turn) else None,
+              "turnaround_p99_us": round(float(np.percentile(turn, 99)), 1) if len(turn) else None,
+              "missed_commands": int(r["missed"].sum()), "skipped_slots": int(np.sum(r["overrun"]))}
+    return {"dashes": dashes, "summary": summary, "F_ref_N": F_ref, "samples": int(len(r["k"])), "timing": timing,
             "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),
             "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(wall[-1] - wall[0])), 2)}
 

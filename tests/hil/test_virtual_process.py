@@ -52,7 +52,6 @@ def test_another_process_reads_the_virtual_fef(schema, mcast):
     node = start_virtual("fef", "fef-virtual", group, port, "devices.pmac.start_delay_s=0.1")
     master = LockstepMaster(rig, ds, ["ram", "force", "pmac"])
     states = set()
-    widths = []
     try:
         for k in range(500):
             if k == 1:                       # what the gateway sends when a run starts
@@ -62,8 +61,6 @@ def test_another_process_reads_the_virtual_fef(schema, mcast):
             # a crude force loop, just to move the ram: push while the PMAC asks to extrude
             master.sample({"u_ram": 10.0 if ds.inputs["pmac"].extrude and ds.inputs["force"].force_N < 150 else 0.0})
             states.add(ds.inputs["pmac"].program_state_name)
-            if ds.inputs["line"].last_k is not None:
-                widths.append(ds.inputs["line"].last_k)
     finally:
         master.close()
         node.terminate()
@@ -74,4 +71,5 @@ def test_another_process_reads_the_virtual_fef(schema, mcast):
     assert not any(ds.stale(master.k - 1))
     # heartbeats of all four FEF nodes were heard; the line sensor reports every 10th sample
     assert set(ds.nodes.nodes) == {3, 4, 5, 6}
-    assert widths and all(k % 10 == 0 for k in set(widths))
+    # (this master does not wait for it, so a report may be taken a sample late: counted, not timed)
+    assert 49 <= ds.inputs["line"].frames <= 51, ds.inputs["line"].frames
