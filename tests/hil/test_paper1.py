@@ -5,6 +5,7 @@ fails; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
 """
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -19,12 +20,12 @@ REL_TOL, ABS_TOL_UM = 0.10, 0.05
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
-    out = {}
-    for c in CASES:
-        q, qb = CASES[c]
-        contour = "diamond" if c in DIAMOND_CASES else "freeform"
-        out[c] = run(RunSpec(contour=contour, q=q, q_b=qb))
-    return out
+    # two cases at a time (each its own three processes and private bus; lockstep, so the figures
+    # do not depend on it)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {c: pool.submit(run, RunSpec(contour="diamond" if c in DIAMOND_CASES else "freeform",
+                                               q=CASES[c][0], q_b=CASES[c][1])) for c in CASES}
+        return {c: f.result() for c, f in futures.items()}
 
 
 def figures(m: dict) -> dict:

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -36,7 +37,11 @@ def runs():
         "hgtc-alumina": DashSpec("alumina60-run", "hgtc"),
         "hmpc-gypsum-bubble": DashSpec("gypsum-run", "hmpc", sets=SMALL_SETS + BUBBLE),
     }
-    return {k: run(s) for k, s in cases.items()}
+    # two at a time (each its own three processes and private bus; lockstep, so the figures do not
+    # depend on it): ~40 s instead of ~70 s here
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {k: pool.submit(run, s) for k, s in cases.items()}
+        return {k: f.result() for k, f in futures.items()}
 
 
 def test_hmpc_prints_every_dash_in_the_band_on_both_pastes(runs):
