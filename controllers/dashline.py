@@ -115,6 +115,13 @@ class _DashController(Controller):
         self.ran = False                 # the PMAC program has been seen running
         self._trace = [float("nan")] * len(self.TRACE)
 
+    def resume(self, sample: Sample) -> None:
+        """After a reset: the controller's state starts afresh; the run's clock and whether the
+        PMAC program has run do not."""
+        k0, ran = self.k0, self.ran
+        self.reset(self.rig)
+        self.k0, self.ran = k0, ran
+
     def targets(self, sample: Sample) -> tuple[bool, float, float]:
         """(extruding, V_ref mm/s, F_ref N) from the PMAC's signals; marks done at the program's end."""
         s, io = self.settings, self.io
@@ -154,6 +161,14 @@ class HmpcSettings(ProcessSettings):
         if self.dF_inner_N >= self.dF_outer_N:
             raise SettingsError("dF_inner_N", f"{self.dF_inner_N} N is not below dF_outer_N = {self.dF_outer_N} N")
 
+    def empc_spec(self):
+        """The explicit MPC artifact these settings need (:class:`controllers.empc.EmpcSpec`)."""
+        from .empc import EmpcSpec
+        return EmpcSpec(model=ExtrusionModel(slope_um_s_per_N=self.slope_um_s_per_N, offset_um_s=self.offset_um_s,
+                                             l0_mm=self.l0_mm),
+                        points_per_axis=self.empc_points_per_axis, validation_points=self.empc_validation_points,
+                        train_scale=self.empc_train_scale)
+
 
 @controller
 class Hmpc(_DashController):
@@ -164,11 +179,10 @@ class Hmpc(_DashController):
 
     def __init__(self, settings=None):
         super().__init__(settings)
-        from .empc import EmpcSpec, ExplicitMpc
+        from .empc import ExplicitMpc
         s = self.settings
-        self.model = ExtrusionModel(slope_um_s_per_N=s.slope_um_s_per_N, offset_um_s=s.offset_um_s, l0_mm=s.l0_mm)
-        self.spec = EmpcSpec(model=self.model, points_per_axis=s.empc_points_per_axis,
-                             validation_points=s.empc_validation_points, train_scale=s.empc_train_scale)
+        self.spec = s.empc_spec()
+        self.model = self.spec.model
         self.empc = ExplicitMpc.for_spec(self.spec, s.network)      # refused here, before connecting
         self.nets = (self.empc.nets["velocity"], self.empc.nets["force"])
         self.clamped = 0
@@ -184,11 +198,6 @@ class Hmpc(_DashController):
         self.emphasis = VELOCITY
         self.d_hat_seen = [0.0, 0.0]
         self._x = [0.0] * 5
-
-    def resume(self, sample: Sample) -> None:
-        k0, ran = self.k0, self.ran
-        self.reset(self.rig)
-        self.k0, self.ran = k0, ran
 
     def step(self, sample: Sample) -> list[float]:
         s, io = self.settings, self.io
@@ -272,11 +281,6 @@ class Hgtc(_DashController):
         self.until_k = -1                 # force control until this sample
         self.was_extruding = None
         self._n_switch = max(1, round(self.settings.switch_s / self.T))
-
-    def resume(self, sample: Sample) -> None:
-        k0, ran = self.k0, self.ran
-        self.reset(self.rig)
-        self.k0, self.ran = k0, ran
 
     def step(self, sample: Sample) -> list[float]:
         s, io, m = self.settings, self.io, self.model

@@ -165,12 +165,9 @@ def _ensure_empc(settings: list[str]) -> None:
     ``hil run contour`` builds its gain table: the same build ``hil build empc`` does."""
     from controllers.base import parse_settings
     from controllers.dashline import Hmpc
-    from controllers.empc import EmpcSpec, artifact_path
-    from controllers.extrusion import ExtrusionModel
+    from controllers.empc import artifact_path
     s = parse_settings(Hmpc.Settings, settings)
-    spec = EmpcSpec(model=ExtrusionModel(slope_um_s_per_N=s.slope_um_s_per_N, offset_um_s=s.offset_um_s, l0_mm=s.l0_mm),
-                    points_per_axis=s.empc_points_per_axis, validation_points=s.empc_validation_points,
-                    train_scale=s.empc_train_scale)
+    spec = s.empc_spec()
     if not artifact_path(spec).is_file():
         from .empc import build
         print(f"hil run dashline: building the explicit MPC first ({spec.command()}; minutes)", file=sys.stderr)
