@@ -33,14 +33,13 @@ again for ``switch_s``. Its model and poles are tuned on Gypsum (README "The HGT
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 from gateway.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError
-from .extrusion import D_HAT_DOMAIN_N_S, DisturbanceObserver, ExtrusionModel, ObserverSettings
+from .extrusion import D_HAT_DOMAIN_N_S, DisturbanceObserver, ExtrusionModel, ObserverSettings, WindowVelocity
 from .registry import controller
 
 VELOCITY, FORCE = 0, 1
@@ -61,13 +60,7 @@ class RamInputs:
             raise ControllerError(f"{what} drives one output (the ram); rig {rig.name} has {', '.join(rig.output_names)}")
         self.force, self.x, self.extrude = force, f"{ram}_mm", f"{pmac}_extrude"
         self.ref, self.state = f"{pmac}_ram_ref_mm_s", f"{pmac}_program_state"
-        self.T = rig.sample_period_s
-        self._x: deque = deque(maxlen=window + 1)
-
-    def velocity_mm_s(self, x_mm: float) -> float:
-        buf = self._x
-        buf.append(x_mm)
-        return (buf[-1] - buf[0]) / ((len(buf) - 1) * self.T) if len(buf) > 1 else 0.0
+        self.velocity_mm_s = WindowVelocity(window, rig.sample_period_s).update
 
 
 @dataclass(frozen=True)
@@ -99,6 +92,9 @@ class _DashController(Controller):
     the velocity estimate it used, and ``d_hat_N_s`` (HMPC; NaN for the HGTC)."""
 
     TRACE = ("F_ref_N", "V_ref_mm_s", "force_mode", "V_r_est_mm_s", "d_hat_N_s")
+    START_MODE = VELOCITY
+    switches = 0                        # mode switches and samples in force mode, over the run
+    force_samples = 0
 
     def trace_names(self) -> tuple[str, ...]:
         return self.TRACE
@@ -114,6 +110,14 @@ class _DashController(Controller):
         self.k0 = None
         self.ran = False                 # the PMAC program has been seen running
         self._trace = [float("nan")] * len(self.TRACE)
+        self.mode = self.START_MODE
+
+    def _mode(self, mode: int) -> None:
+        """This sample's mode (FORCE or VELOCITY): counted, switches counted."""
+        if mode != self.mode:
+            self.switches += 1
+            self.mode = mode
+        self.force_samples += mode
 
     def resume(self, sample: Sample) -> None:
         """After a reset: the controller's state starts afresh; the run's clock and whether the
@@ -186,8 +190,6 @@ class Hmpc(_DashController):
         self.empc = ExplicitMpc.for_spec(self.spec, s.network)      # refused here, before connecting
         self.nets = (self.empc.nets["velocity"], self.empc.nets["force"])
         self.clamped = 0
-        self.switches = 0
-        self.force_samples = 0
 
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
@@ -195,7 +197,6 @@ class Hmpc(_DashController):
             raise ControllerError(f"the explicit MPC was built for a {self.spec.nmpc.dt_s} s step; rig {rig.name} "
                                   f"samples every {rig.sample_period_s} s")
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
-        self.emphasis = VELOCITY
         self.d_hat_seen = [0.0, 0.0]
         self._x = [0.0] * 5
 
@@ -215,11 +216,8 @@ class Hmpc(_DashController):
         elif e <= s.dF_inner_N:
             emph = VELOCITY
         else:
-            emph = self.emphasis
-        if emph != self.emphasis:
-            self.switches += 1
-            self.emphasis = emph
-        self.force_samples += emph
+            emph = self.mode
+        self._mode(emph)
         x = self._x
         x[0], x[1], x[2], x[3], x[4] = V - V_ref, F, V_ref, F_ref, d_hat
         ev = self.nets[emph](x)
@@ -263,6 +261,7 @@ class Hgtc(_DashController):
 
     name = "hgtc"
     Settings = HgtcSettings
+    START_MODE = FORCE
 
     def __init__(self, settings=None):
         super().__init__(settings)
@@ -270,14 +269,11 @@ class Hgtc(_DashController):
         self.model = ExtrusionModel(slope_um_s_per_N=s.slope_um_s_per_N, offset_um_s=s.offset_um_s, l0_mm=s.l0_mm,
                                     tau_r_s=s.tau_r_s, K_r_mm_s_per_V=s.K_r_mm_s_per_V)
         self.bubbles = 0
-        self.switches = 0
-        self.force_samples = 0
         # the force loop's gain, (mm/s)/N: the pole p_F placed on eq. (2) linearised at the design force
         self.K_F = s.pole_force_1_s / self.model.G_N_per_mm(s.design_force_N)
 
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
-        self.mode = FORCE
         self.until_k = -1                 # force control until this sample
         self.was_extruding = None
         self._n_switch = max(1, round(self.settings.switch_s / self.T))
@@ -295,10 +291,7 @@ class Hgtc(_DashController):
             self.bubbles += 1                            # a bubble release
             self.until_k = k + self._n_switch
         mode = FORCE if k < self.until_k else VELOCITY
-        if mode != self.mode:
-            self.switches += 1
-            self.mode = mode
-        self.force_samples += mode
+        self._mode(mode)
         if mode == FORCE:
             V_d = m.V_a_mm_s(F_ref) - self.K_F * (F - F_ref)
         else:

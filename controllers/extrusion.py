@@ -23,6 +23,7 @@ and the weights advance by forward Euler, the weights' leakage exactly (``exp(-G
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +74,21 @@ class ExtrusionModel:
     def steady_force_N(self, V_r_mm_s: float) -> float:
         """The force at which the nominal paste flows at ``V_r`` (> 0)."""
         return (V_r_mm_s * 1e3 - self.offset_um_s) / self.slope_um_s_per_N
+
+
+class WindowVelocity:
+    """The ram's velocity (mm/s) from its position over the last ``window`` periods of ``T_s``:
+    one encoder count per period (0.025 mm/s on the FEF rig) is more than the 0.01 mm/s extrusion
+    speed, so a single period's difference is mostly quantisation."""
+
+    def __init__(self, window: int, T_s: float):
+        self.T = T_s
+        self._x: deque = deque(maxlen=window + 1)
+
+    def update(self, x_mm: float) -> float:
+        buf = self._x
+        buf.append(x_mm)
+        return (buf[-1] - buf[0]) / ((len(buf) - 1) * self.T) if len(buf) > 1 else 0.0
 
 
 def basis(F_N: float, V_r_mm_s: float, out: np.ndarray) -> np.ndarray:

@@ -9,7 +9,6 @@ emphasis ``q_dF`` of the schedule's current row; the first control move is the c
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +17,7 @@ from gateway.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError
-from .extrusion import DisturbanceObserver, ExtrusionModel, ObserverSettings
+from .extrusion import DisturbanceObserver, ExtrusionModel, ObserverSettings, WindowVelocity
 from .nmpc import NmpcSettings
 from .registry import controller
 
@@ -92,7 +91,7 @@ class OnlineNmpc(Controller):
         check_ram_rig(rig, s.force, s.ram, "the NMPC")
         self.T = rig.sample_period_s
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
-        self._x: deque = deque(maxlen=self.settings.velocity_window + 1)
+        self.velocity = WindowVelocity(self.settings.velocity_window, self.T)
         self.k0 = None
         self.row = 0
         self.failed = 0
@@ -102,11 +101,6 @@ class OnlineNmpc(Controller):
         k0 = self.k0
         self.reset(self.rig)
         self.k0 = k0
-
-    def velocity_mm_s(self, x_mm: float) -> float:
-        buf = self._x
-        buf.append(x_mm)
-        return (buf[-1] - buf[0]) / ((len(buf) - 1) * self.T) if len(buf) > 1 else 0.0
 
     def step(self, sample: Sample) -> list[float]:
         s = self.settings
@@ -118,7 +112,7 @@ class OnlineNmpc(Controller):
             self.row += 1
         _, V_ref, F_ref, q_dF = rows[self.row]
         F = sample[s.force]
-        V = self.velocity_mm_s(sample[f"{s.ram}_mm"])
+        V = self.velocity.update(sample[f"{s.ram}_mm"])
         d_hat = self.obs.update(F, V) if s.observer else 0.0
         lo, hi = self.d_hat_seen
         self.d_hat_seen = [min(lo, d_hat), max(hi, d_hat)]

@@ -24,10 +24,7 @@ Windows (samples at T = 1 ms):
 """
 from __future__ import annotations
 
-import shutil
 import sys
-import tempfile
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,30 +102,14 @@ def run(spec: RunSpec) -> dict:
     if spec.controller == "hierarchical":             # the off-line artifact first, with progress
         from .build import ensure_gains
         ensure_gains(spec.controller_settings())
-    tmp = None
-    record = spec.record
-    if record is None:
-        tmp = tempfile.mkdtemp(prefix="hil-contour-")
-        record = f"{tmp}/contour.h5"
-    t0 = time.perf_counter()
-    try:
-        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
-                                     spec.controller_settings(), start_devices=launch.is_virtual(rig))
-        if gw.popen.returncode not in (0, 1):          # 1: a fault latched; the metrics say which
-            raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
-        if ctl.popen.returncode != 0:
-            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
-        wall = time.perf_counter() - t0
-        m = metrics(record, path, ref)
-    except BaseException:
-        if tmp is not None:
-            print(f"hil run contour: the run failed; its record is kept in {record}", file=sys.stderr)
-        raise
-    if tmp is not None:                                # a temporary record goes when the run is done
-        shutil.rmtree(tmp, ignore_errors=True)
+    m, _ = launch.recorded_run(
+        "contour", spec.record,
+        lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
+                                          spec.controller_settings(), start_devices=launch.is_virtual(rig)),
+        lambda record: metrics(record, path, ref))
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
-             record=record if spec.record else None, wall_s=round(wall, 2))
+             record=spec.record)
     return m
 
 

@@ -32,10 +32,7 @@ paste preset's bulk-velocity line; on a real rig give them with ``--set extrusio
 from __future__ import annotations
 
 import json
-import shutil
 import sys
-import tempfile
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,30 +130,15 @@ def run(spec: DashSpec) -> dict:
     F_ref = float(dict(s.split("=", 1) for s in settings)["extrusion_force_N"])
     if spec.controller == "hmpc":
         _ensure_empc(settings)
-    tmp = None
-    record = spec.record
-    if record is None:
-        tmp = tempfile.mkdtemp(prefix="hil-dashline-")
-        record = f"{tmp}/dashline.h5"
-    t0 = time.perf_counter()
-    try:
-        gw, ctl = launch.run_session(rig, spec.rig, over, spec.mode, record, dev["pmac_duration_s"] + 3.0, spec.controller,
-                                     settings, start_devices=True, gateway_extra=["--stop-on-bye"])
-        if gw.popen.returncode not in (0, 1):
-            raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
-        if ctl.popen.returncode != 0:
-            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
-        m = metrics(record, F_ref, data["zero_flow_force_N"], prog)
-    except BaseException:
-        if tmp is not None:
-            print(f"hil run dashline: the run failed; its record is kept in {record}", file=sys.stderr)
-        raise
-    if tmp is not None:
-        shutil.rmtree(tmp, ignore_errors=True)
+    m, ctl = launch.recorded_run(
+        "dashline", spec.record,
+        lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, dev["pmac_duration_s"] + 3.0,
+                                          spec.controller, settings, start_devices=True, gateway_extra=["--stop-on-bye"]),
+        lambda record: metrics(record, F_ref, data["zero_flow_force_N"], prog))
     m.update(controller=spec.controller, paste=dev["fef"]["paste"], rig=spec.rig, mode=spec.mode, process=data,
              dash_length_mm=prog.dash_length_mm, dwell_s=prog.dwell_s, feed_mm_s=prog.feed_mm_s,
              controller_settings=settings, controller_stats=ctl.last_json(),
-             record=record if spec.record else None, wall_s=round(time.perf_counter() - t0, 2))
+             record=spec.record)
     return m
 
 

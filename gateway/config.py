@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from drivers.build import DriverSpecs, parse_drivers
+from drivers.build import OUTPUT_KINDS, DriverSpecs, parse_drivers
 from drivers.config import Section
 from drivers.rigfile import (BUILTIN_RIGS_DIR, MACHINES, apply_overrides, list_rigs, parse_header,
                              parse_override, read_rig_data, rig_path)
@@ -108,7 +108,7 @@ def parse_rig(data: dict, source: str = "<memory>", schema: Schema | None = None
     top = Section(data, "")
     h = parse_header(top, source)
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
-    inputs = {s.name: s.kind for s in drivers.specs if s.kind not in ("dac", "pmac_start")}
+    inputs = {s.name: s.kind for s in drivers.specs if s.kind not in OUTPUT_KINDS}
     outputs = tuple(s.name for s in drivers.specs if s.kind == "dac")
     safety = SafetyConfig.from_section(top.get_section("safety", {}), inputs, outputs)
     gw = top.get_section("gateway", {}).load(GatewaySettings, h.name)

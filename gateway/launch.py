@@ -137,6 +137,38 @@ def load_private(rig_arg: str, overrides: list[str], tag: str = "") -> tuple[Rig
     return load_rig(rig_arg, over), over
 
 
+def recorded_run(what: str, record: str | None, session, metrics) -> tuple[dict, Proc]:
+    """One run whose figures come from its record: ``session(record)`` runs the processes
+    (:func:`run_session`'s (gateway, controller)), ``metrics(record)`` reads the figures. The record
+    goes to a temporary folder unless ``record`` names one; it is kept, and its path said, when the
+    run fails; a gateway that failed (exit other than 0, or 1: a fault latched) or a controller that
+    did not exit 0 is an error. Returns the figures with ``wall_s`` (the processes' run), and the
+    controller's process (its last JSON line: its own counts)."""
+    import shutil
+    import tempfile
+    tmp = None
+    if record is None:
+        tmp = tempfile.mkdtemp(prefix=f"hil-{what}-")
+        record = f"{tmp}/{what}.h5"
+    t0 = time.perf_counter()
+    try:
+        gw, ctl = session(record)
+        if gw.popen.returncode not in (0, 1):          # 1: a fault latched; the metrics say which
+            raise RuntimeError(f"the gateway failed (exit {gw.popen.returncode}): {''.join(gw.errors[-5:])}")
+        if ctl.popen.returncode != 0:
+            raise RuntimeError(f"the controller failed: {''.join(ctl.errors[-5:])}")
+        wall = time.perf_counter() - t0
+        m = metrics(record)
+    except BaseException:
+        if tmp is not None:
+            print(f"hil run {what}: the run failed; its record is kept in {record}", file=sys.stderr)
+        raise
+    if tmp is not None:                                # a temporary record goes when the run is done
+        shutil.rmtree(tmp, ignore_errors=True)
+    m["wall_s"] = round(wall, 2)
+    return m, ctl
+
+
 def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
                 duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
                 gateway_extra: list[str] | None = None, timeout_s: float = 600.0) -> tuple[Proc, Proc]:

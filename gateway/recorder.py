@@ -38,11 +38,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .protocol import MAX_TRACE
+
 log = logging.getLogger("gateway.recorder")
 
 EVENT_DTYPE = np.dtype([("k", "<i8"), ("kind", "S24"), ("detail", "S200"), ("latched", "u1")])
-#: Trace columns kept per sample (gateway.protocol.MAX_TRACE).
-TRACE_COLUMNS = 8
+#: Trace columns kept per sample: as many as a controller may send.
+TRACE_COLUMNS = MAX_TRACE
 
 
 class Recorder:
