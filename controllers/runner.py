@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 
 from gateway.protocol import ControllerLink
+from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
 from .base import Controller
@@ -22,6 +23,8 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     n = 0
     resumes = 0
     t_step = 0.0
+    cost = LoopCost()               # from the first sample to the last before going idle
+    profile = Profile("controller")
     try:
         rig = link.connect(connect_timeout_s)
         controller.reset(rig)
@@ -29,9 +32,16 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         while not stop.requested and not controller.done:
             s = link.next_sample(0.2)
             if s is None:
+                if cost.started and not cost.ended:
+                    cost.stop(n)
                 if time.monotonic() - last > idle_exit_s:
                     break
                 continue
+            if not cost.started:
+                profile.start()
+                cost.start(n)
+            elif cost.ended:
+                cost.resume()
             last = time.monotonic()
             t0 = time.perf_counter()
             if s.resumed:
@@ -44,9 +54,12 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             if max_samples is not None and n >= max_samples:
                 break
     finally:
+        if not cost.ended:
+            cost.stop(n)
+        profile.stop()
         link.close()
         stop.restore()
     return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
             "first_refusal": link.errors[0].get("reason") if link.errors else None,
             "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,
-            **controller.stats()}
+            "process": cost.report(), **controller.stats()}

@@ -8,6 +8,7 @@ what both need, so neither imports the other.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -111,6 +112,8 @@ def parse_header(top: Section, source: str) -> RigHeader:
     nodes = parse_nodes(rig)
     rig.finish()
     transport = TransportConfig.from_section(top.get_section("transport"))
+    if transport.carrier == "shm" and not transport.name:
+        transport = dataclasses.replace(transport, name=f"hil-{name}")
     return RigHeader(name, machine, description, period, heartbeat, transport, source, nodes)
 
 

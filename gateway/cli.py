@@ -70,11 +70,16 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority for the gateway")
     bl.add_argument("--cpu", type=int, default=None, help="pin the gateway to this CPU")
     bl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, CNC rig, three processes")
+    bl.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
+    bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, three processes")
     bk.add_argument("--json", action="store_true")
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     bk.add_argument("--rig", default="cnc-virtual")
     bk.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    bk.add_argument("--controller", default=None,
+                    help="default: the machine's reference (cnc: hierarchical, fef: hmpc); playback: no controller work")
+    bk.add_argument("--controller-set", action="append", default=[], metavar="KEY=VALUE", help="a controller setting")
+    bk.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
     # commands served by another package (``python -m PACKAGE``); their own parser reads the rest
     for name, pkg, text in DELEGATED:
         d = sub.add_parser(name, help=text, add_help=False)

@@ -26,8 +26,9 @@ VIRTUAL_INTERFACES = ("udp_multicast", "virtual")
 
 
 def is_virtual(rig: RigConfig) -> bool:
+    """A rig whose devices run on this host: a stand-in CAN bus or the shared-memory carrier."""
     t = rig.transport
-    return t.carrier == "can" and t.interface in VIRTUAL_INTERFACES and "devices" in rig.data
+    return (t.carrier == "shm" or (t.carrier == "can" and t.interface in VIRTUAL_INTERFACES)) and "devices" in rig.data
 
 
 def private_overrides(rig: RigConfig, tag: str = "") -> list[str]:
@@ -39,6 +40,8 @@ def private_overrides(rig: RigConfig, tag: str = "") -> list[str]:
         out += [f'transport.channel="239.77.{r.randint(1, 254)}.{r.randint(1, 254)}"', f"transport.port={r.randint(20000, 60000)}"]
     elif rig.transport.carrier == "can" and rig.transport.interface == "virtual":
         out += [f'transport.channel="hil-{r.randrange(1 << 30):x}"']
+    elif rig.transport.carrier == "shm":
+        out += [f'transport.name="hil-{rig.name}-{os.getpid()}-{r.randrange(1 << 30):x}"']
     return out
 
 
@@ -171,18 +174,26 @@ def recorded_run(what: str, record: str | None, session, metrics) -> tuple[dict,
 
 def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
                 duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
-                gateway_extra: list[str] | None = None, timeout_s: float = 600.0) -> tuple[Proc, Proc]:
+                gateway_extra: list[str] | None = None, timeout_s: float = 600.0,
+                during=None, keep: dict | None = None) -> tuple[Proc, Proc]:
     """One run of the three processes: the virtual rig (when ``start_devices``), the gateway for
     ``duration_s``, the controller. Waits for the gateway to finish (and the controller to leave),
-    stops whatever is left, and returns (gateway, controller) for their output."""
+    stops whatever is left, and returns (gateway, controller) for their output.
+
+    ``during(procs)``, if given, is called once all three are started (a bench measuring them);
+    ``keep``, if given, receives the device process as ``keep["virtual"]``."""
     procs: list[Proc] = []
     try:
         if start_devices:
             procs.append(start_virtual(rig, rig_arg, overrides))
+            if keep is not None:
+                keep["virtual"] = procs[-1]
         gw = start_gateway(rig_arg, overrides, mode, record, duration_s, gateway_extra)
         procs.append(gw)
         ctl = start_controller(controller, rig_arg, overrides, settings)
         procs.append(ctl)
+        if during is not None:
+            during(procs)
         gw.popen.wait(timeout=timeout_s)
         try:
             ctl.popen.wait(timeout=30)

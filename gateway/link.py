@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import time
 from collections.abc import Callable
@@ -18,9 +19,12 @@ from dataclasses import dataclass
 
 import zmq
 
-from .protocol import MAX_TRACE, ProtocolError, RigInfo, pack, unpack
+from .protocol import MAX_TRACE, Lane, ProtocolError, RigInfo, lane_possible, pack, unpack
 
 log = logging.getLogger("gateway.link")
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
+#: with a lane, the socket (hellos of other controllers, byes) is looked at every this many services
+SOCKET_EVERY = 8
 
 #: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
 #: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
@@ -53,6 +57,7 @@ class ControllerSlot:
     refused: int = 0
     trace: tuple[str, ...] = ()     # the names of the values it sends with each command
     bad_traces: int = 0
+    lane: Lane | None = None        # its shared-memory lane, when it asked for one and got it
 
 
 class ControllerLink:
@@ -78,13 +83,44 @@ class ControllerLink:
         self.published_ns = 0
         self.refused_messages = 0
         self.said_bye = False                # the controller left by saying bye (not by dying)
+        self._lanes = 0
+        self._services = 0
+        self.lane_base: str | None = None    # /dev/shm/<name>: lanes are <name>-lane-N (set at bind)
+        self.lane_spin_us = 300.0
 
     def bind(self, endpoint: str) -> None:
         self.sock.bind(endpoint)
         self._fd = self.sock.getsockopt(zmq.FD)
+        if endpoint.startswith("ipc://") and lane_possible(endpoint):
+            self.lane_base = "/dev/shm/" + "hil-lane-" + os.path.basename(endpoint[6:])
 
     def close(self) -> None:
+        self._drop_lane(self.slot)
         self.sock.close(0)
+
+    def _drop_lane(self, slot: ControllerSlot | None) -> None:
+        if slot is not None and slot.lane is not None:
+            slot.lane.close()
+            slot.lane = None
+
+    def _open_lane(self) -> Lane | None:
+        """A new lane for a controller session (None: none possible, the socket serves)."""
+        if self.lane_base is None:
+            return None
+        self._lanes += 1
+        try:
+            return Lane(f"{self.lane_base}-{os.getpid()}-{self._lanes}", create=True, spin_us=self.lane_spin_us)
+        except OSError as exc:
+            log.warning("no shared-memory lane for the controller (%s): the socket serves it", exc)
+            return None
+
+    def _send_to(self, identity: bytes, msg: dict) -> None:
+        """To a controller: through its lane when it has one (the socket when the message is too big)."""
+        s = self.slot
+        data = pack(msg)
+        if s is not None and s.lane is not None and s.identity == identity and s.lane.down.write(data):
+            return
+        self.sock.send_multipart((identity, data))
 
     @property
     def controlled(self) -> bool:
@@ -102,30 +138,58 @@ class ControllerLink:
         """The sample to the controller (if one is connected); the command slot is cleared."""
         self.command = None
         self.trace = None
-        if self.slot is not None:
+        s = self.slot
+        if s is not None:
             self.published_ns = time.monotonic_ns()
-            self.sock.send_multipart((self.slot.identity, pack(msg)))
+            data = pack(msg)
+            if s.lane is None or not s.lane.down.write(data):
+                self.sock.send_multipart((s.identity, data))
 
     def turnaround_ns(self) -> int:
         """Publish to command, ns; -1 without a command this sample."""
         return self.command_ns - self.published_ns if self.command is not None else -1
 
+    def _socket_ready(self) -> bool:
+        return bool(self.sock.getsockopt(_EVENTS) & _POLLIN)
+
     def _ready(self, timeout_s: float) -> bool:
-        """Is a message waiting? Waits up to ``timeout_s`` (us resolution: ZeroMQ's own poll counts
-        in whole ms, too coarse inside a 1 ms period)."""
-        if self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        """Is a message waiting (on the lane or the socket)? Waits up to ``timeout_s`` (us
+        resolution: ZeroMQ's own poll counts in whole ms, too coarse inside a 1 ms period)."""
+        s = self.slot
+        lane = s.lane if s is not None else None
+        if lane is not None:
+            self._services += 1
+            if lane.up.pending() or (self._services % SOCKET_EVERY == 0 and self._socket_ready()):
+                return True
+            return timeout_s > 0 and lane.up.wait(timeout_s, lane.spin_ns, self._socket_ready)
+        if self._socket_ready():
             return True
         if timeout_s <= 0:
             return False
         select.select([self._fd], [], [], timeout_s)
-        return bool(self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN)
+        return self._socket_ready()
 
     def service(self, timeout_s: float = 0.0, k: int | None = None) -> None:
         """Handle what arrived, waiting up to ``timeout_s`` for it; ``k``: the sample being served
         (None: none, so a command is refused)."""
         if not self._ready(timeout_s):
             return
-        while True:
+        s = self.slot
+        if s is not None and s.lane is not None:
+            while True:
+                data = s.lane.up.read()
+                if data is None:
+                    break
+                try:
+                    self._handle(s.identity, data, k)
+                except Exception as exc:   # one bad message must never stop the sample loop
+                    log.exception("controller message could not be handled")
+                    self._refuse(s.identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
+                if self.slot is not s or s.lane is None:
+                    break
+            if self._services % SOCKET_EVERY:
+                return
+        while self._socket_ready():
             try:
                 identity, data = self.sock.recv_multipart(zmq.NOBLOCK)[:2]
             except (zmq.Again, ValueError):
@@ -142,7 +206,7 @@ class ControllerLink:
         msg = {"type": "error", "reason": reason, "refused": refused}
         if k is not None:
             msg["k"] = k
-        self.sock.send_multipart((identity, pack(msg)))
+        self._send_to(identity, msg)
 
     def _handle(self, identity: bytes, data: bytes, k: int | None) -> None:
         try:
@@ -158,6 +222,7 @@ class ControllerLink:
         elif t == "bye":
             if self.slot is not None and self.slot.identity == identity:
                 self._event(self._k(), "controller", f"controller {self.slot.name!r} said bye")
+                self._drop_lane(self.slot)
                 self.slot = None
                 self.said_bye = True
         else:
@@ -194,12 +259,21 @@ class ControllerLink:
                                    f"{s.name!r} (connected since sample {s.since_k}); refused while it is connected", "hello")
             return
         if s is None or s.identity != identity:
+            self._drop_lane(s)
             self.slot = ControllerSlot(identity, name, tuple(outs), self._k(), trace=tuple(trace))
             self.new_trace_names = tuple(trace)
             self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
         else:
             s.lost = False
-        self.sock.send_multipart((identity, pack({"type": "welcome", "rig": self.rig_info.to_dict()})))
+        slot = self.slot
+        welcome = {"type": "welcome", "rig": self.rig_info.to_dict()}
+        if msg.get("lane") is True:
+            if slot.lane is None:                     # (a repeated hello keeps its lane)
+                slot.lane = self._open_lane()
+            if slot.lane is not None:
+                welcome["lane"] = slot.lane.path
+        # the welcome goes over the socket: the controller attaches to the lane on reading it
+        self.sock.send_multipart((identity, pack(welcome)))
 
     def _command(self, identity: bytes, msg: dict, k: int | None) -> None:
         s = self.slot

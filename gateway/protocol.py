@@ -9,15 +9,20 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
 
   controller -> gateway
     ``hello``    ``{name, role: "controller"|"observer", outputs: [names] (default: all),
-                 trace?: [names]}``: up to ``MAX_TRACE`` names (``[A-Za-z0-9_.]``, at most 40
-                 characters, units in the name) of the controller's own values it sends with each
-                 command, recorded beside the sample (``/controller`` in the record)
+                 trace?: [names], lane?: true}``: up to ``MAX_TRACE`` names (``[A-Za-z0-9_.]``, at
+                 most 40 characters, units in the name) of the controller's own values it sends
+                 with each command, recorded beside the sample (``/controller`` in the record);
+                 ``lane``: the controller runs on the gateway's host and asks for a shared-memory
+                 lane (:class:`Lane`)
     ``command``  ``{k, u: [volts in output order] | {name: volts}, d?: [one number per trace
                  name]}``: the answer to ``sample`` k; a bad ``d`` is refused (an ``error`` with
                  ``refused: "trace"``) without refusing the command
     ``bye``      ``{}``
   gateway -> controller
-    ``welcome``  ``{rig: RigInfo.to_dict()}``: signals and outputs with units and limits
+    ``welcome``  ``{rig: RigInfo.to_dict(), lane?: PATH}``: signals and outputs with units and
+                 limits; ``lane``: the shared-memory lane granted: from now on the samples (and
+                 the refusals of commands) come through it, and the commands go back through it;
+                 hello and bye stay on the socket
     ``sample``   ``{k, t, x: [values in signal order], faults: [latched fault names],
                  a: [the volts the DACs held over the previous period, output order],
                  age?: [per signal, samples since its value was measured: 0 = answered this
@@ -48,7 +53,10 @@ from pathlib import Path
 import msgpack
 import zmq
 
+from hilconf import shm
+
 PROTOCOL_VERSION = 1
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
 #: At most this many trace values per command (``hello.trace``, ``command.d``).
 MAX_TRACE = 8
 MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset", "start")
@@ -245,6 +253,36 @@ def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
     return endpoints_from_table(name, table)
 
 
+# ------------------------------------------------------------------------------ shared-memory lane
+class Lane:
+    """The controller link's shared-memory lane: the same msgpack messages as on the socket, in a
+    segment ``/dev/shm/...-lane-N`` the gateway creates for one controller session: ``down``
+    (samples and refusals, gateway -> controller) and ``up`` (commands), each a
+    :class:`hilconf.shm.MessageRing` of ``SLOTS`` messages of up to ``SLOT_BYTES - 4`` bytes.
+    No system call per message while the receiver spins (``spin_us``), one futex wake-up when it
+    slept. A message larger than a slot goes over the socket instead (both sides read both)."""
+
+    SLOTS = 16
+    SLOT_BYTES = 4096
+
+    def __init__(self, path: str, create: bool, spin_us: float = 300.0):
+        ring = shm.MessageRing.size(self.SLOTS, self.SLOT_BYTES)
+        self.path = path
+        self.seg = shm.Segment(path, 2 * ring, create)
+        futex = shm.Futex()
+        self.down = shm.MessageRing(self.seg, 0, self.SLOTS, self.SLOT_BYTES, futex)
+        self.up = shm.MessageRing(self.seg, ring, self.SLOTS, self.SLOT_BYTES, futex)
+        self.spin_ns = int(spin_us * 1000)
+
+    def close(self) -> None:
+        self.seg.close()
+
+
+def lane_possible(endpoint: str) -> bool:
+    """A lane needs the gateway on this host (an ipc:// endpoint) and shared memory here."""
+    return endpoint.startswith("ipc://") and shm.available() is None
+
+
 # ------------------------------------------------------------------------------ client side
 class GatewayError(Exception):
     """The gateway refused something or did not answer."""
@@ -262,8 +300,12 @@ class ControllerLink:
     """
 
     def __init__(self, endpoint: str, name: str, outputs: list[str] | None = None, role: str = "controller",
-                 context: zmq.Context | None = None, trace: list[str] | None = None):
+                 context: zmq.Context | None = None, trace: list[str] | None = None, lane: bool | None = None):
+        """``lane``: ask for a shared-memory lane (default: when the endpoint is ipc:// and this
+        host has shared memory; the gateway may still answer without one)."""
         self.endpoint = endpoint
+        self.want_lane = (lane_possible(endpoint) if lane is None else lane) and role == "controller"
+        self.lane: Lane | None = None
         self.name = name
         self.trace = list(trace) if trace else None
         self.role = role
@@ -285,12 +327,16 @@ class ControllerLink:
             hello["outputs"] = list(self.outputs)
         if self.trace:
             hello["trace"] = list(self.trace)
+        if self.want_lane:
+            hello["lane"] = True
         while True:
             self._sock.send(pack(dict(hello)))
             wait = min(0.5, max(0.0, deadline - time.monotonic()))
             if self._sock.poll(int(wait * 1000)):
                 msg = unpack(self._sock.recv())
                 if msg["type"] == "welcome":
+                    if msg.get("lane") and self.want_lane:
+                        self._attach_lane(str(msg["lane"]))
                     self.rig = RigInfo.from_dict(msg["rig"])
                     self._index = {n: i for i, n in enumerate(self.rig.signal_names)}
                     self._out_index = {n: i for i, n in enumerate(self.rig.output_names)}
@@ -300,20 +346,58 @@ class ControllerLink:
             if time.monotonic() >= deadline:
                 raise GatewayError(f"no gateway answered on {self.endpoint} within {timeout_s} s")
 
+    def _attach_lane(self, path: str) -> None:
+        if self.lane is not None:
+            self.lane.close()
+            self.lane = None
+        try:
+            self.lane = Lane(path, create=False)
+        except OSError as exc:
+            raise GatewayError(f"the gateway granted the lane {path}, which cannot be opened: {exc}") from None
+
+    def _socket_ready(self) -> bool:
+        return bool(self._sock.getsockopt(_EVENTS) & _POLLIN)
+
+    def _sample_from(self, msg: dict) -> Sample | None:
+        t = msg["type"]
+        if t == "sample":
+            return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"), msg.get("age"),
+                          msg.get("held"), msg.get("resumed", False))
+        if t == "error":
+            self.errors.append(msg)
+        return None
+
+    def _next_on_lane(self, timeout_s: float | None) -> Sample | None:
+        lane = self.lane
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        n = 0
+        while True:
+            data = lane.down.read()
+            n += 1
+            if data is None and n % 8 == 1 and self._socket_ready():   # an oversized sample
+                data = self._sock.recv()
+            if data is not None:
+                s = self._sample_from(unpack(data))
+                if s is not None:
+                    return s
+                continue
+            left = 1.0 if end is None else end - time.monotonic()
+            if left <= 0 or not lane.down.wait(min(left, 1.0), lane.spin_ns, self._socket_ready):
+                if end is not None and time.monotonic() >= end:
+                    return None
+
     def next_sample(self, timeout_s: float | None = 1.0) -> Sample | None:
         """The next sample, or None on time-out. Refusals from the gateway are kept in ``errors``."""
+        if self.lane is not None:
+            return self._next_on_lane(timeout_s)
         ms = -1 if timeout_s is None else int(timeout_s * 1000)
         while True:
             # EVENTS first: cheap when a message is already in (pyzmq's poll() builds a Poller)
-            if not (self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN) and not self._sock.poll(ms):
+            if not (self._sock.getsockopt(_EVENTS) & _POLLIN) and not self._sock.poll(ms):
                 return None
-            msg = unpack(self._sock.recv())
-            t = msg["type"]
-            if t == "sample":
-                return Sample(msg["k"], msg["t"], msg["x"], self._index, msg.get("faults"), msg.get("a"), msg.get("age"),
-                              msg.get("held"), msg.get("resumed", False))
-            if t == "error":
-                self.errors.append(msg)
+            s = self._sample_from(unpack(self._sock.recv()))
+            if s is not None:
+                return s
             ms = 0 if timeout_s is not None else -1
 
     def send_command(self, k: int, volts: dict[str, float] | list[float], trace: list[float] | None = None) -> None:
@@ -325,7 +409,9 @@ class ControllerLink:
         msg = {"type": "command", "k": k, "u": u}
         if trace is not None:
             msg["d"] = trace
-        self._sock.send(pack(msg))
+        data = pack(msg)
+        if self.lane is None or not self.lane.up.write(data):
+            self._sock.send(data)
 
     def send_raw(self, data: bytes) -> None:
         """Send arbitrary bytes (tests and fault injection)."""
@@ -343,6 +429,9 @@ class ControllerLink:
         except zmq.ZMQError:
             pass
         self._sock.close(linger=200)
+        if self.lane is not None:
+            self.lane.close()
+            self.lane = None
 
 
 def request(endpoint: str, msg: dict, timeout_s: float = 2.0) -> dict:

@@ -34,6 +34,7 @@ from drivers.errors import TransportError
 from drivers.schema import load_schema
 from drivers.transport import open_transport
 
+from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
 from . import __version__
@@ -45,6 +46,9 @@ from .protocol import OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpa
 from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
+#: the observer and status sockets are looked at every this many samples (~2 us a look)
+SIDE_SOCKETS_EVERY = 8
 MODES = ("realtime", "lockstep")
 @dataclass
 class LoopStats:
@@ -113,6 +117,8 @@ class GatewayService:
         self._start = self.ds.program_start        # the PMAC's program-start output, or None
         self._started_slot = None                  # the controller session the program was started for
         self._start_requested = False
+        self.cost = LoopCost()                     # CPU and wake-ups per sample over the loop
+        self._profile = Profile("gateway")
 
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
@@ -221,6 +227,8 @@ class GatewayService:
         clock = self.clock
         clock.start()
         k = 0
+        self._profile.start()
+        self.cost.start()
         while not self._done():
             k, late_ns, skipped = clock.next_slot(k)
             if skipped:
@@ -231,6 +239,8 @@ class GatewayService:
                 break
             self._sample(k, late_ns, skipped)
             k += 1
+        self.cost.stop(self.stats.samples)
+        self._profile.stop()
         self.k = k
 
     def _join_devices(self) -> None:
@@ -399,8 +409,9 @@ class GatewayService:
             self._recent_events(self.safety.events)
             self.safety.events.clear()
         # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
-        if self.obs.getsockopt(zmq.EVENTS) & zmq.POLLIN or self._observers:
-            while self.obs.getsockopt(zmq.EVENTS) & zmq.POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
+        side = k % SIDE_SOCKETS_EVERY == 0
+        if self._observers or (side and self.obs.getsockopt(_EVENTS) & _POLLIN):
+            while side and self.obs.getsockopt(_EVENTS) & _POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
                 msg = self.obs.recv()
                 self._observers += 1 if msg[:1] == b"\x01" else -1
             if self._observers > 0:
@@ -413,7 +424,7 @@ class GatewayService:
             self.stats.late_ns.append(late_ns)
         if turn >= 0:
             self.stats.turnaround_ns.append(turn)
-        if self.stat.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        if side and self.stat.getsockopt(_EVENTS) & _POLLIN:
             self._answer_status(k)
 
     def _ages(self, k: int) -> list:
@@ -496,6 +507,8 @@ class GatewayService:
             "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
             "realtime_setup": self.rt_got,
+            "process": self.cost.report(st.samples),
+            "carrier": self.rig.transport.describe(),
         }
 
     def summary(self) -> dict:

@@ -37,6 +37,7 @@ from drivers.node_status import ERROR_CODES, HEARTBEAT_BASE_ID, NODE_NUMBERS, NO
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
 from hilconf import SettingsError, setting
+from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
 log = logging.getLogger("virtual_hw.node")
@@ -111,6 +112,8 @@ class NodeHost:
         self.sync_gaps = 0
         self.missed_syncs = 0
         self.counts: Counter[str] = Counter()
+        self.cost = LoopCost()            # from the first SYNC to the last before going idle
+        self._profile = Profile("device")
 
     def handle(self, frame: Frame) -> list[tuple[int, bytes]]:
         """Process one received frame; returns the frames to send in answer (in order)."""
@@ -157,7 +160,7 @@ class NodeHost:
     def status(self) -> dict:
         return {"k": self.k, "syncs": self.counts["syncs"], "lost_answers": self.counts["lost_answers"], "sync_gaps": self.sync_gaps,
                 "missed_syncs": self.missed_syncs, "rejected": self.dispatcher.rejections(),
-                "plant": self.plant.status()}
+                "plant": self.plant.status(), "process": self.cost.report(self.counts["syncs"])}
 
     def serve(self, transport: Transport, duration_s: float | None = None, idle_exit_s: float | None = None,
               max_samples: int | None = None) -> dict:
@@ -175,6 +178,8 @@ class NodeHost:
                     break
                 f = transport.recv(0.05)
                 if f is None:
+                    if last_sync is not None and not self.cost.ended:
+                        self.cost.stop(self.counts["syncs"])    # idle: the loop's span ends here
                     continue
                 is_sync = f.arbitration_id == SYNC_ID and f.error is None
                 try:
@@ -184,15 +189,27 @@ class NodeHost:
                     self.pending_error = ERROR_CODES.index("INTERNAL")
                     continue
                 delay = self.faults.heartbeat_delay_s
-                for fid, data in out:
-                    if delay and fid >= HEARTBEAT_BASE_ID:
-                        time.sleep(delay)
-                        delay = 0.0
-                    transport.send(fid, data)
+                if not delay:
+                    if out:
+                        transport.send_many(out)     # one publication where the carrier allows
+                else:
+                    for fid, data in out:
+                        if delay and fid >= HEARTBEAT_BASE_ID:
+                            time.sleep(delay)
+                            delay = 0.0
+                        transport.send(fid, data)
                 if is_sync:
+                    if last_sync is None:
+                        self._profile.start()
+                        self.cost.start(self.counts["syncs"] - 1)
+                    elif self.cost.ended:
+                        self.cost.resume()
                     last_sync = time.monotonic()
                     if max_samples is not None and self.counts["syncs"] >= max_samples:
                         break
         finally:
+            if not self.cost.ended:
+                self.cost.stop(self.counts["syncs"])
+            self._profile.stop()
             stop.restore()
         return self.status()

@@ -12,6 +12,10 @@
     carrier = "zmq"
     down = "ipc:///tmp/hil-cnc-down"   # gateway -> nodes
     up = "ipc:///tmp/hil-cnc-up"       # nodes -> gateway
+
+    carrier = "shm"                 # device nodes on the gateway's host (virtual rigs), Linux x86-64
+    name = "hil-cnc"                # the segment /dev/shm/<name> (default: hil-<rig name>)
+    spin_us = 300                   # a receive spins (yielding its core) this long before it sleeps
 """
 from __future__ import annotations
 
@@ -22,9 +26,10 @@ from ..config import Section
 from ..errors import ConfigError
 from .base import Frame, Transport
 from .can import CanTransport
+from .shm import ShmTransport, check_name
 from .zmq import ZmqTransport
 
-CARRIERS = ("can", "zmq")
+CARRIERS = ("can", "zmq", "shm")
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,8 @@ class TransportConfig:
     down: str = ""
     up: str = ""
     options: dict[str, Any] = field(default_factory=dict)
+    name: str = ""
+    spin_us: float = 300.0
 
     @classmethod
     def from_section(cls, sec: Section) -> "TransportConfig":
@@ -53,6 +60,16 @@ class TransportConfig:
                 raise ConfigError(sec.key("options"), "expected a table of extra python-can arguments")
             sec.finish()
             return cls("can", interface, channel, port, mif, bitrate, options=dict(opts))
+        if carrier == "shm":
+            name = sec.get_str("name", "")        # default: hil-<rig name> (filled in by the rig loader)
+            try:
+                if name:
+                    check_name(name)
+            except ValueError as exc:
+                raise ConfigError(sec.key("name"), str(exc)) from None
+            spin = sec.get_float("spin_us", 300.0, minval=0.0, maxval=100_000.0)
+            sec.finish()
+            return cls("shm", interface="", channel="", bitrate=bitrate, name=name, spin_us=spin)
         down = sec.get_str("down")
         up = sec.get_str("up")
         for k, v in (("down", down), ("up", up)):
@@ -66,6 +83,8 @@ class TransportConfig:
     def describe(self) -> dict[str, Any]:
         if self.carrier == "zmq":
             return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate}
+        if self.carrier == "shm":
+            return {"carrier": "shm", "name": self.name, "spin_us": self.spin_us, "bitrate": self.bitrate}
         d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate}
         if self.port is not None:
             d["port"] = self.port
@@ -79,10 +98,12 @@ def open_transport(cfg: TransportConfig, role: str = "master") -> Transport:
     """Open the carrier ``cfg`` describes; ``role`` matters for ZeroMQ (master binds, node connects)."""
     if cfg.carrier == "zmq":
         return ZmqTransport(cfg.down, cfg.up, role=role)
+    if cfg.carrier == "shm":
+        return ShmTransport(cfg.name, role=role, spin_us=cfg.spin_us)
     opts = dict(cfg.options)
     if cfg.port is not None:
         opts["port"] = cfg.port
     return CanTransport(cfg.interface, cfg.channel, multicast_interface=cfg.multicast_interface or None, **opts)
 
 
-__all__ = ["Frame", "Transport", "CanTransport", "ZmqTransport", "TransportConfig", "open_transport", "CARRIERS"]
+__all__ = ["Frame", "Transport", "CanTransport", "ZmqTransport", "ShmTransport", "TransportConfig", "open_transport", "CARRIERS"]

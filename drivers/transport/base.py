@@ -39,6 +39,12 @@ class Transport(ABC):
     def send(self, arbitration_id: int, data: bytes) -> None:
         """Put one frame on the carrier."""
 
+    def send_many(self, frames) -> None:
+        """Several frames in order (``(id, data)`` pairs); a carrier that can publishes them as
+        one (the shared-memory carrier: one wake-up for a node's answers to a SYNC)."""
+        for fid, data in frames:
+            self.send(fid, data)
+
     @abstractmethod
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """The next frame, or None when none arrived within ``timeout_s`` (None: wait forever)."""
