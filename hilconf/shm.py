@@ -10,11 +10,14 @@ after it); counters are aligned 8-byte words read and written whole through a ``
 cast to ``"Q"`` (``struct.pack_into`` zero-fills a field before writing it, so a reader could
 see 0 in between).
 
-Waiting (:func:`wait_until`): spin for ``spin_ns`` calling ``sched_yield`` (the core goes to
-whichever process has work: on a 2-core VM three processes pass a message around in about 2 us
-a hop), then sleep on a futex word with a bounded timeout; the writer wakes sleepers it sees
-waiting. A wake-up lost to the reordering x86 allows between a writer's store and its next load
-costs at most that bound (:data:`WAIT_CAP_S`), never a hang.
+Waiting (:meth:`MessageRing.wait`, the frame carrier's receive): spin calling ``sched_yield``
+(the core goes to whichever process has work: on a 2-core VM three processes pass a message
+around in about 2 us a hop) for ``spin_ns``, then sleep on a futex word with a bounded timeout;
+the writer wakes sleepers it sees waiting. (A spin that adapts, short after a long wait, was
+tried: on this VM waking a sleeping process on an idle vCPU takes 50-500 us, and realtime
+lateness got worse; ``hil bench loop``, README.) A wake-up lost to the
+reordering x86 allows between a writer's store and its next load costs at most that bound
+(:data:`WAIT_CAP_S`), never a hang.
 """
 from __future__ import annotations
 

@@ -21,11 +21,11 @@ so a node's answers to one SYNC wake the gateway once). A reader that fell ``CAP
 behind (it stalled) has lost the oldest: it skips to the oldest slot still there and hands up one
 error :class:`~drivers.transport.base.Frame` saying how many were lost (the dispatcher counts it).
 
-Waiting: a reader checks ``seq``; while nothing is new it spins for ``spin_us`` calling
+Waiting: a reader checks ``seq``; while nothing is new it spins for up to ``spin_us`` calling
 ``sched_yield`` (so a spinning process gives its core to the one with work: on this 2-core VM three
-spinning processes pass a frame around in ~2 us a hop), then sets its ``waiting`` word and sleeps
-on the futex (``FUTEX_WAIT`` on ``seq``); a writer that sees a ``waiting`` word set wakes the ring's
-sleepers (``FUTEX_WAKE``). Each sleep is bounded (2 ms): a wake-up lost to the store/load reordering
+spinning processes pass a frame around in ~2 us a hop), then sets
+its ``waiting`` word and sleeps on the futex (``FUTEX_WAIT`` on ``seq``, on the up doorbell for
+the master); a writer that sees a ``waiting`` word set wakes the sleepers (``FUTEX_WAKE``). Each sleep is bounded (2 ms): a wake-up lost to the store/load reordering
 x86 allows between the writer's ``seq`` store and its ``waiting`` load costs at most that, never a
 hang.
 
