@@ -37,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--endpoint", default=None, help="the gateway's control endpoint (default: from the rig)")
     ap.add_argument("--idle-exit", type=float, default=5.0, help="stop after S seconds without a sample")
     ap.add_argument("--connect-timeout", type=float, default=30.0)
+    ap.add_argument("--no-lane", action="store_true",
+                    help="samples and commands over the socket only (default: a shared-memory lane when on the gateway's host)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     gw = [s for s in args.settings if s.startswith("gateway.") or s.startswith("rig.")]
@@ -46,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = parse_settings(cls.Settings, mine)
         endpoint = args.endpoint or rig_endpoints(args.rig, gw).control
         controller = cls(settings)          # heavy off-line work (gain tables) before connecting
-        res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout)
+        res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout,
+                  lane=False if args.no_lane else None)
     except (ControllerError, GatewayError, RegistryError, ValueError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2

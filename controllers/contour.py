@@ -162,6 +162,7 @@ class HierarchicalContour(PathFollower):
                 self.part_gain.setdefault(i, K0)
         self.ax, self.bx = self.mx.a, self.mx.b
         self.ay, self.by = self.my.a, self.my.b
+        self._lists()
 
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
@@ -177,23 +178,40 @@ class HierarchicalContour(PathFollower):
         return {"saturated_commands": self.saturated,
                 "predicted_positions": self.px.predicted + self.py.predicted}
 
+    def _lists(self) -> None:
+        """The reference as Python lists and the part gains as rows of floats: the per-sample
+        arithmetic on Python floats (numpy scalars cost ~10x as much per operation)."""
+        ref = self.ref
+        self._rx, self._ry = ref.x.tolist(), ref.y.tolist()
+        self._th, self._rho, self._part = ref.theta.tolist(), ref.rho.tolist(), [int(p) for p in ref.part]
+        self._part_rows = {i: (tuple(K[0].tolist()), tuple(K[1].tolist())) for i, K in self.part_gain.items()}
+
     def _r(self, i: int) -> tuple[float, float]:
-        n = len(self.ref.x)
+        n = len(self._rx)
         i = 0 if i < 0 else (n - 1 if i >= n else i)
-        return self.ref.x[i], self.ref.y[i]
+        return self._rx[i], self._ry[i]
 
     def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
-        n = len(self.ref.x)
+        n = len(self._rx)
         j = min(max(i, 0), n - 1)
-        th, rho = self.ref.theta[j], self.ref.rho[j]
+        th, rho = self._th[j], self._rho[j]
         if math.isinf(rho):
             return math.sin(th), -math.cos(th)
         return math.sin(th) + ex / (2 * rho), -(math.cos(th) + ey / (2 * rho))
 
     def gain(self, i: int, c: tuple[float, float]) -> np.ndarray:
-        j = min(max(i, 0), len(self.ref.part) - 1)
-        K = self.part_gain.get(int(self.ref.part[j]))
+        j = min(max(i, 0), len(self._part) - 1)
+        K = self.part_gain.get(self._part[j])
         return K if K is not None else self.table.lookup(*c)
+
+    def _gain_rows(self, i: int, c: tuple[float, float]) -> tuple:
+        """:meth:`gain` as two rows of floats."""
+        j = min(max(i, 0), len(self._part) - 1)
+        rows = self._part_rows.get(self._part[j])
+        if rows is None:
+            K = self.table.lookup(*c)
+            rows = (K[0].tolist(), K[1].tolist())
+        return rows
 
     def step(self, sample: Sample) -> list[float]:
         if self.k0 is None:
@@ -215,12 +233,14 @@ class HierarchicalContour(PathFollower):
         self.ey = [self.ey[1], self.ey[2], ey]
         c = self.aggregation(i, ex, ey)
         self.last_c = c
-        K = self.gain(i, c)
-        xb = np.array(self.ex + self.ey)
-        kx, ky = K @ xb
+        kr0, kr1 = self._gain_rows(i, c)
+        xb = self.ex + self.ey
+        kx = sum(a * b for a, b in zip(kr0, xb))            # K @ xb, row by row
+        ky = sum(a * b for a, b in zip(kr1, xb))
         u = []
+        refs = (self._r(i + 1), self._r(i), self._r(i - 1), self._r(i - 2))
         for (a1, a2, a3), (b1, b2, b3), hist, kv, axis in ((self.ax, self.bx, self.ux, kx, 0), (self.ay, self.by, self.uy, ky, 1)):
-            r1, r0, rm1, rm2 = (self._r(i + 1)[axis], self._r(i)[axis], self._r(i - 1)[axis], self._r(i - 2)[axis])
+            r1, r0, rm1, rm2 = (refs[0][axis], refs[1][axis], refs[2][axis], refs[3][axis])
             v = (r1 + a1 * r0 + a2 * rm1 + a3 * rm2 + kv - b2 * hist[0] - b3 * hist[1]) / b1
             lim = self.settings.limit_V
             if v > lim or v < -lim:
@@ -228,7 +248,7 @@ class HierarchicalContour(PathFollower):
                 self.saturated += 1
             hist[1], hist[0] = hist[0], v
             u.append(v)
-        if i >= len(self.ref.x) - 1:
+        if i >= len(self._rx) - 1:
             self.done = True
         return u
 

@@ -16,10 +16,12 @@ from .base import Controller
 
 
 def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
-        connect_timeout_s: float = 30.0, max_samples: int | None = None) -> dict:
+        connect_timeout_s: float = 30.0, max_samples: int | None = None, lane: bool | None = None) -> dict:
+    """``lane``: a shared-memory lane to the gateway (None: when the endpoint is ipc:// on this
+    host, :func:`gateway.protocol.lane_possible`; False: the socket only)."""
     stop = StopOnSignals().install()
     names = controller.trace_names()
-    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None)
+    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane)
     n = 0
     resumes = 0
     t_step = 0.0
@@ -62,4 +64,4 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
             "first_refusal": link.errors[0].get("reason") if link.errors else None,
             "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,
-            "process": cost.report(), **controller.stats()}
+            "lane": link.lane is not None if link.rig is not None else None, "process": cost.report(), **controller.stats()}

@@ -68,7 +68,12 @@ class DriverSet:
         return [(b.frame_id, b.encode_safe()) for b in self.banks]
 
     def sync_frame(self, k: int) -> tuple[int, bytes]:
-        return SYNC_ID, self.schema.message("SYNC").encode_raw((k & 0xFF,))
+        """SYNC(k) (counter k mod 256): the 256 frames are built once."""
+        frames = self.__dict__.get("_sync_frames")
+        if frames is None:
+            codec = self.schema.message("SYNC")
+            frames = self._sync_frames = tuple((SYNC_ID, codec.encode_raw((i,))) for i in range(256))
+        return frames[k & 0xFF]
 
     def stale(self, k: int) -> list[str]:
         return [n for n, d in self.inputs.items() if d.is_stale(k)]

@@ -74,6 +74,19 @@ class Dac:
         self.clipped = False
         self.clips = 0
         self.invalid = 0
+        self._inf = math.inf
+
+    def set(self, volts: float) -> int:
+        """:meth:`convert` without its result object (the per-sample path): the code."""
+        if volts.__class__ is float and volts == volts and -self._inf < volts < self._inf:
+            code = round(volts / self.volts_per_code)
+            if self._code_lo <= code <= self._code_hi:
+                self.code, self.clipped = code, False
+                v = code * self.volts_per_code
+                lim = self.limit_V
+                self.volts = lim if v > lim else (-lim if v < -lim else v)
+                return code
+        return self.convert(volts).code
 
     def convert(self, volts: float) -> DacOutput:
         """Saturate to +-limit_V and quantise to the nearest code; non-finite -> the safe value."""
@@ -119,8 +132,9 @@ class DacBank:
 
     def encode(self, volts: Sequence[float]) -> bytes:
         """Convert each channel (schema order) and pack the codes into one payload."""
-        codes = [d.convert(v).code for d, v in zip(self.dacs, volts, strict=True)]
-        return self.codec.encode_raw(codes)
+        if len(volts) != len(self.dacs):
+            raise ValueError(f"{self.codec.name}: {len(volts)} values for {len(self.dacs)} channels")
+        return self.codec.encode_raw([d.set(v) for d, v in zip(self.dacs, volts)])
 
     def encode_safe(self) -> bytes:
         return self.codec.encode_raw([d.safe_code for d in self.dacs])

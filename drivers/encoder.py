@@ -66,6 +66,12 @@ class Encoder(InputDriver):
     def _update(self, values: list, k: int) -> None:
         self.update_counts(values[0], k)
 
+    def on_frame(self, values: tuple, k: int) -> None:
+        """As :meth:`InputDriver.on_frame`, for its one signal (no list per frame)."""
+        self.update_counts(values[self.indices[0]], k)
+        self.last_k = k
+        self.frames += 1
+
     def update_counts(self, counts: int, k: int) -> None:
         """Take a raw counter value read in sample ``k`` (what :meth:`on_frame` does per frame)."""
         if self.counts is None:

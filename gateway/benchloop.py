@@ -39,6 +39,80 @@ LOCKSTEP_CONTROLLERS = {
 ROLES = ("gateway", "device", "controller")
 
 
+_STALL_SCRIPT = r"""
+import signal, sys, time
+period, limit, end = float(sys.argv[1]), float(sys.argv[2]), time.monotonic() + float(sys.argv[3])
+ns, sleep, out, stop = time.monotonic_ns, time.sleep, [], []
+signal.signal(signal.SIGUSR1, lambda *a: stop.append(1))
+prev = ns()
+while not stop:
+    sleep(period)
+    now = ns()
+    if (now - prev) / 1e9 > period + limit:
+        out.append((prev, now - prev))
+    prev = now
+    if now / 1e9 > end:
+        break
+print(len(out))
+for t, g in out:
+    print(t, g)
+"""
+
+
+class StallMonitor:
+    """A second process that sleeps ``period_s`` again and again and notes every wake-up later
+    than ``limit_s`` beyond it: the stalls of this machine (a VM descheduled, an interrupt storm)
+    seen from outside the loop. :meth:`stop` returns them as (start monotonic s, length s)."""
+
+    def __init__(self, duration_s: float, period_s: float = 0.0005, limit_s: float = 0.0004):
+        import sys
+        self.p = subprocess.Popen([sys.executable, "-c", _STALL_SCRIPT, str(period_s), str(limit_s), str(duration_s)],
+                                  stdout=subprocess.PIPE, text=True)
+
+    def stop_now(self, timeout_s: float = 10.0) -> list[tuple[float, float]]:
+        """End the watch (SIGUSR1) and return what it saw: (start monotonic s, length s) each."""
+        import signal
+        self.p.send_signal(signal.SIGUSR1)
+        try:
+            out, _ = self.p.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            return []
+        lines = out.split("\n")[1:]
+        return [(int(a) / 1e9, int(b) / 1e9) for a, b in (ln.split() for ln in lines if ln.strip())]
+
+    def kill(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait(5)
+
+
+def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
+    """Which of a realtime record's skipped slots fall in (or within ``margin_s`` of) a stall the
+    monitor saw: ``{"skips": n, "attributed": m, "unattributed_at_k": [...]}``."""
+    import h5py
+    import numpy as np
+    with h5py.File(rec, "r") as f:
+        origin = f.attrs.get("wall_origin_monotonic_s")
+        k = f["samples/k"][:]
+        skip = f["timing/overrun"][:]
+        wall = f["timing/wall_s"][:]
+    rows = np.nonzero(skip > 0)[0]
+    if origin is None:
+        return {"skips": int(skip.sum()), "attributed": None, "why": "the record has no wall origin"}
+    origin = float(origin)
+    attributed, left = 0, []
+    for i in rows:
+        t = origin + float(wall[i])
+        # the slot was skipped because the loop was late: the stall ended by this row's wake-up
+        hit = any(t0 - margin_s <= t <= t0 + g + margin_s + 0.001 * int(skip[i]) for t0, g in stalls)
+        if hit:
+            attributed += int(skip[i])
+        else:
+            left.append(int(k[i]))
+    return {"skips": int(skip.sum()), "attributed": attributed, "unattributed_at_k": left[:20]}
+
+
 def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> None:
     """System calls per sample of each process, counted by ``perf stat`` (raw_syscalls) over a
     ``window_s`` window once the loop runs; samples in the window from the gateway's status.
@@ -85,14 +159,46 @@ def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> 
         out["syscalls_unavailable"] = f"{type(exc).__name__}: {exc}"
 
 
+def placement(pin: bool) -> dict | None:
+    """Where the three processes run when pinned: the gateway alone on one CPU, the device node
+    and the controller together on another (they never work at the same time in lockstep: the
+    controller waits for the sample the device's answer makes). None: unpinned, or one CPU only."""
+    if not pin:
+        return None
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    if len(cpus) < 2:
+        return None
+    return {"gateway": [cpus[0]], "device": [cpus[1]], "controller": [cpus[1]]}
+
+
+def _pin(roles: dict, where: dict | None) -> dict | None:
+    if where is None:
+        return None
+    try:
+        for role, p in roles.items():
+            os.sched_setaffinity(p.popen.pid, set(where[role]))
+    except OSError as exc:
+        return {"error": f"could not pin: {exc}"}
+    return where
+
+
 def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None,
-         overrides=(), profile: str | None = None, syscall_window_s: float = 0.5) -> tuple[dict, dict, dict]:
+         overrides=(), profile: str | None = None, syscall_window_s: float = 0.5,
+         pin: bool = False, post=None) -> tuple[dict, dict, dict]:
+    """``post(record)``, if given, reads the record before it goes; its result is ``info["post"]``."""
     rig, over = launch.load_private(rig_arg, list(overrides), f"bench-{mode}")
     counted: dict = {}
     threads = []
+    pinned: dict = {}
 
     def during(procs):
         roles = dict(zip(ROLES, [procs[1], procs[0], procs[2]]))      # started: device, gateway, controller
+        pinned["placement"] = _pin(roles, placement(pin))
+        if profile:
+            return
         t = threading.Thread(target=_count_syscalls, args=(roles, rig.gateway.endpoints.status, syscall_window_s, counted),
                              daemon=True)
         t.start()
@@ -107,10 +213,11 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
             rec = f"{tmp}/bench.h5"
             gw, ctl = launch.run_session(rig, rig_arg, over, mode, rec, duration, controller, settings,
                                          gateway_extra=extra, timeout_s=duration * 20 + 60,
-                                         during=None if profile else during, keep=keep)
+                                         during=during, keep=keep)
             for t in threads:
                 t.join(5)
             res, s = gw.last_json() or {}, summary(rec)
+            posted = post(rec) if post is not None else None
     finally:
         if profile:
             if old is None:
@@ -123,11 +230,14 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
     for role, n in counted.get("syscalls", {}).items():
         if breakdown.get(role) is not None:
             breakdown[role]["syscalls"] = n
-    extra_info = {"carrier": res.get("carrier", rig.transport.describe()), "controller": controller}
+    extra_info = {"carrier": res.get("carrier", rig.transport.describe()), "controller": controller,
+                  "placement": pinned.get("placement")}
     if "syscalls_unavailable" in counted:
         extra_info["syscalls_unavailable"] = counted["syscalls_unavailable"]
     elif not profile:
         extra_info["syscalls_window_s"] = counted.get("syscalls_window_s")
+    if post is not None:
+        extra_info["post"] = posted
     if profile:
         extra_info["profiles"] = sorted(f"{profile}/{r}.txt" for r in ROLES if os.path.exists(f"{profile}/{r}.txt"))
     return res, s, {"breakdown": breakdown, **extra_info}
@@ -139,8 +249,19 @@ def bench_loop(args) -> dict:
         extra += ["--rt-priority", str(args.rt_priority)]
     if args.cpu is not None:
         extra += ["--cpu", str(args.cpu)]
-    res, s, info = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []),
-                        getattr(args, "profile", None), 2.0)
+    monitor = StallMonitor(args.duration + 60.0)
+    stalls: list = []
+
+    def post(rec):
+        stalls.extend(monitor.stop_now())
+        return attribute_skips(rec, stalls)
+
+    try:
+        res, s, info = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []),
+                            getattr(args, "profile", None), 2.0, pin=getattr(args, "pin", False), post=post)
+    finally:
+        monitor.kill()
+    skips = info.pop("post")
     t = s["timing"]
     return {
         "p50_late_us": t["p50_late_us"], "p99_late_us": t["p99_late_us"], "max_late_us": round(t["max_late_us"], 1),
@@ -149,7 +270,10 @@ def bench_loop(args) -> dict:
         "out_of_step_heartbeats": res.get("timing", {}).get("out_of_step_heartbeats"),
         "samples": s["samples"], "p50_turnaround_us": t["p50_turnaround_us"], "p99_turnaround_us": t["p99_turnaround_us"],
         "duration_s": args.duration, "faults": s["faults_seen"], "realtime_setup": res.get("realtime_setup"),
-        "aim_p99_late_us": 50.0, **info,
+        "aim_p99_late_us": 50.0,
+        "stalls": {"seen": len(stalls), "longest_ms": round(1e3 * max((g for _, g in stalls), default=0.0), 2),
+                   "over_ms": round(1e3 * sum(g for _, g in stalls), 1)},
+        "skipped_slots_in_stalls": skips, **info,
     }
 
 
@@ -165,7 +289,8 @@ def bench_lockstep(args) -> dict:
         settings = sets(args.duration) if controller == name and sets else []
     settings += list(getattr(args, "controller_set", []) or [])
     res, s, info = _run(args.rig, "lockstep", args.duration, controller, settings,
-                        overrides=getattr(args, "overrides", []), profile=getattr(args, "profile", None))
+                        overrides=getattr(args, "overrides", []), profile=getattr(args, "profile", None),
+                        pin=not getattr(args, "no_pin", False))
     # wall time from the first sample to the last (not the start-up: process launch, join, hello)
     return {"realtime_factor": round(s["duration_s"] / max(1e-9, s["wall_span_s"]), 2), "samples": s["samples"],
             "simulated_s": s["duration_s"], "wall_s": round(s["wall_span_s"], 3), "missed_commands": s["missed_commands"],

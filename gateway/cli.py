@@ -71,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--cpu", type=int, default=None, help="pin the gateway to this CPU")
     bl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     bl.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
+    bl.add_argument("--pin", action="store_true", help="gateway on one CPU, device node and controller on another")
     bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, three processes")
     bk.add_argument("--json", action="store_true")
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
@@ -80,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default: the machine's reference (cnc: hierarchical, fef: hmpc); playback: no controller work")
     bk.add_argument("--controller-set", action="append", default=[], metavar="KEY=VALUE", help="a controller setting")
     bk.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
+    bk.add_argument("--no-pin", action="store_true",
+                    help="leave the processes to the scheduler (default: gateway on one CPU, device and controller on another)")
     # commands served by another package (``python -m PACKAGE``); their own parser reads the rest
     for name, pkg, text in DELEGATED:
         d = sub.add_parser(name, help=text, add_help=False)
@@ -496,7 +499,8 @@ def _cmd_rigs(args) -> int:
         for name in list_rigs():
             r = load_rig(name)
             t = r.transport.describe()
-            where = f"{t['interface']}:{t['channel']}" if t["carrier"] == "can" else f"zmq:{t['down']}"
+            where = (f"{t['interface']}:{t['channel']}" if t["carrier"] == "can"
+                     else f"shm:{t['name']}" if t["carrier"] == "shm" else f"zmq:{t['down']}")
             print(f"{name:16s} {r.machine:4s} {where:28s} {r.description}")
         return 0
     r = load_rig(args.rig, args.overrides)

@@ -83,7 +83,17 @@ class LockstepSampleClock:
         # the heartbeats due this sample too (a node sends its NODE_STATUS after its measurements):
         # waited for, so none straggles into the next sample
         due = self.nodes.due(k)
-        while any(d.frames <= b for d, b in zip(live, before)) or any(s.last_k != k for s in due):
+        pairs = tuple(zip(live, before))
+        while True:
+            for d, b in pairs:
+                if d.frames <= b:
+                    break
+            else:
+                for s in due:
+                    if s.last_k != k:
+                        break
+                else:
+                    break                       # every live input and due heartbeat is in
             f = bus.recv(max(0.0, min(0.05, t_end - time.monotonic())))
             if f is not None:
                 disp.dispatch(f, k)

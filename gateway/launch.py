@@ -111,8 +111,10 @@ def start_virtual(rig: RigConfig, rig_arg: str, overrides: list[str]) -> Proc:
 
 
 def start_controller(name: str, rig_arg: str, overrides: list[str], settings: list[str],
-                     idle_exit_s: float = 3.0) -> Proc:
+                     idle_exit_s: float = 3.0, extra: list[str] | None = None) -> Proc:
+    """``extra``: more ``hil control`` arguments (``--no-lane``)."""
     cmd = [sys.executable, "-m", "controllers", name, "--rig", rig_arg, "--json", "--idle-exit", str(idle_exit_s)]
+    cmd += extra or []
     for o in overrides:
         if o.startswith(("gateway.", "rig.name")):
             cmd += ["--set", o]

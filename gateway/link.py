@@ -85,6 +85,8 @@ class ControllerLink:
         self.said_bye = False                # the controller left by saying bye (not by dying)
         self._lanes = 0
         self._services = 0
+        self._socket_hint = False
+        self._via_lane = False               # the message being handled came through the lane
         self.lane_base: str | None = None    # /dev/shm/<name>: lanes are <name>-lane-N (set at bind)
         self.lane_spin_us = 300.0
 
@@ -115,10 +117,11 @@ class ControllerLink:
             return None
 
     def _send_to(self, identity: bytes, msg: dict) -> None:
-        """To a controller: through its lane when it has one (the socket when the message is too big)."""
+        """An answer: through the lane when the message answered came through it (the socket
+        when the answer is too big for a slot), else over the socket."""
         s = self.slot
         data = pack(msg)
-        if s is not None and s.lane is not None and s.identity == identity and s.lane.down.write(data):
+        if self._via_lane and s is not None and s.lane is not None and s.identity == identity and s.lane.down.write(data):
             return
         self.sock.send_multipart((identity, data))
 
@@ -154,14 +157,23 @@ class ControllerLink:
 
     def _ready(self, timeout_s: float) -> bool:
         """Is a message waiting (on the lane or the socket)? Waits up to ``timeout_s`` (us
-        resolution: ZeroMQ's own poll counts in whole ms, too coarse inside a 1 ms period)."""
+        resolution: ZeroMQ's own poll counts in whole ms, too coarse inside a 1 ms period).
+        With a lane, the socket is looked at every ``SOCKET_EVERY`` calls and while waiting;
+        ``_socket_hint`` says it was seen ready."""
         s = self.slot
         lane = s.lane if s is not None else None
         if lane is not None:
             self._services += 1
-            if lane.up.pending() or (self._services % SOCKET_EVERY == 0 and self._socket_ready()):
+            if lane.up.pending():
                 return True
-            return timeout_s > 0 and lane.up.wait(timeout_s, lane.spin_ns, self._socket_ready)
+            if self._services % SOCKET_EVERY == 0 and self._socket_ready():
+                self._socket_hint = True
+                return True
+            if timeout_s > 0 and lane.up.wait(timeout_s, lane.spin_ns, self._socket_ready):
+                if not lane.up.pending():
+                    self._socket_hint = True
+                return True
+            return False
         if self._socket_ready():
             return True
         if timeout_s <= 0:
@@ -171,7 +183,8 @@ class ControllerLink:
 
     def service(self, timeout_s: float = 0.0, k: int | None = None) -> None:
         """Handle what arrived, waiting up to ``timeout_s`` for it; ``k``: the sample being served
-        (None: none, so a command is refused)."""
+        (None: none, so a command is refused). What came through a lane is answered through it,
+        what came over the socket over the socket."""
         if not self._ready(timeout_s):
             return
         s = self.slot
@@ -180,15 +193,19 @@ class ControllerLink:
                 data = s.lane.up.read()
                 if data is None:
                     break
+                self._via_lane = True
                 try:
                     self._handle(s.identity, data, k)
                 except Exception as exc:   # one bad message must never stop the sample loop
                     log.exception("controller message could not be handled")
                     self._refuse(s.identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
+                finally:
+                    self._via_lane = False
                 if self.slot is not s or s.lane is None:
                     break
-            if self._services % SOCKET_EVERY:
+            if not self._socket_hint and self._services % SOCKET_EVERY:
                 return
+            self._socket_hint = False
         while self._socket_ready():
             try:
                 identity, data = self.sock.recv_multipart(zmq.NOBLOCK)[:2]

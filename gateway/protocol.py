@@ -270,8 +270,10 @@ class Lane:
         self.path = path
         self.seg = shm.Segment(path, 2 * ring, create)
         futex = shm.Futex()
-        self.down = shm.MessageRing(self.seg, 0, self.SLOTS, self.SLOT_BYTES, futex)
-        self.up = shm.MessageRing(self.seg, ring, self.SLOTS, self.SLOT_BYTES, futex)
+        # a lane is made for one session: each end reads from its first message (the gateway may
+        # write sample 0 before the controller has read the welcome and attached)
+        self.down = shm.MessageRing(self.seg, 0, self.SLOTS, self.SLOT_BYTES, futex, from_start=True)
+        self.up = shm.MessageRing(self.seg, ring, self.SLOTS, self.SLOT_BYTES, futex, from_start=True)
         self.spin_ns = int(spin_us * 1000)
 
     def close(self) -> None:

@@ -47,8 +47,10 @@ from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
-#: the observer and status sockets are looked at every this many samples (~2 us a look)
+#: the observer and status sockets are looked at every this many samples (~2 us a look), and
+#: at least every SIDE_SOCKETS_NS (a lockstep loop waiting on a slow controller still answers)
 SIDE_SOCKETS_EVERY = 8
+SIDE_SOCKETS_NS = 2_000_000
 MODES = ("realtime", "lockstep")
 @dataclass
 class LoopStats:
@@ -76,6 +78,7 @@ class GatewayService:
         self.schema = load_schema()
         self.ds = rig.drivers.build(self.schema)
         self.inputs = list(self.ds.inputs.values())
+        self._input_items = tuple(self.ds.inputs.items())
         self.outputs = tuple(self.ds.dacs)
         self.signal_info = tuple(SignalInfo(n, u) for d in self.inputs for n, u in d.sample_signals())
         self._n_signals = tuple(len(d.sample_signals()) for d in self.inputs)   # per input, for the ages
@@ -118,6 +121,7 @@ class GatewayService:
         self._started_slot = None                  # the controller session the program was started for
         self._start_requested = False
         self.cost = LoopCost()                     # CPU and wake-ups per sample over the loop
+        self._side_ns = 0                          # when the observer and status sockets were last looked at
         self._profile = Profile("gateway")
 
     # ------------------------------------------------------------------ set-up
@@ -152,7 +156,8 @@ class GatewayService:
             self.recorder = Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
                                                     "mode": self.mode, "schema_version": self.schema.version,
-                                                    "sample_period_s": self.T, "rig_name": self.rig.name})
+                                                    "sample_period_s": self.T, "rig_name": self.rig.name,
+                                                    "wall_origin_monotonic_s": self._started})
         st = self.settings
         if self.mode == "realtime":
             self.clock = RealtimeSampleClock(self.T, self.bus, self.ds.dispatcher, self.link,
@@ -310,7 +315,9 @@ class GatewayService:
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
-        live = [d for n, d in self.ds.inputs.items() if self.safety.is_live(n) and d.due(k)]
+        silent = self.safety.silent        # (safety.is_live and InputDriver.due, inlined)
+        live = [d for n, d in self._input_items if silent[n] < d.stale_after_samples
+                and (d.every_samples == 1 or k % d.every_samples == 0)]
         before = [d.frames for d in live]
         self._send(*self.ds.sync_frame(k))
         return live, before
@@ -409,7 +416,10 @@ class GatewayService:
             self._recent_events(self.safety.events)
             self.safety.events.clear()
         # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
-        side = k % SIDE_SOCKETS_EVERY == 0
+        now = time.monotonic_ns()
+        side = k % SIDE_SOCKETS_EVERY == 0 or now - self._side_ns > SIDE_SOCKETS_NS
+        if side:
+            self._side_ns = now
         if self._observers or (side and self.obs.getsockopt(_EVENTS) & _POLLIN):
             while side and self.obs.getsockopt(_EVENTS) & _POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
                 msg = self.obs.recv()

@@ -21,7 +21,7 @@ import sys
 import time
 
 from drivers.schema import load_schema
-from drivers.transport import TransportConfig, open_transport
+from drivers.transport import TransportConfig, can_standin, open_transport
 
 #: Samples at which the scripted node injects each kind of bad frame (after its good frame).
 INJECT = {"unknown_id": 17, "bad_length": 29, "out_of_range": 41, "undecodable": 53}
@@ -79,7 +79,7 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
 
     group = f"239.74.{random.randint(170, 250)}.{random.randint(1, 250)}"
     port = random.randint(45000, 55000)
-    rig = load_rig("cnc-virtual", [f'transport.channel="{group}"', f"transport.port={port}"])
+    rig = load_rig("cnc-virtual", can_standin(group, port))
     schema = load_schema()
     ds = rig.drivers.build(schema)
     bus = open_transport(rig.transport)

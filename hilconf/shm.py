@@ -122,13 +122,15 @@ class MessageRing:
     The writer never waits: a reader more than ``slots`` messages behind has lost the oldest
     (:attr:`lost` counts them; the next read is the oldest still there)."""
 
-    def __init__(self, seg: Segment, base: int, slots: int, slot_bytes: int, futex: Futex):
+    def __init__(self, seg: Segment, base: int, slots: int, slot_bytes: int, futex: Futex, from_start: bool = False):
+        """``from_start``: the reader takes every message since the ring was made (a ring made
+        for one session, read from its first message); else from what is written next."""
         self.seg, self.slots, self.slot_bytes, self.futex = seg, slots, slot_bytes, futex
         self.seq_i = base // 8
         self.wait_off = base + LINE
         self.data_off = base + 2 * LINE
         self.word = seg.word(base)
-        self.r = seg.u64[self.seq_i]          # a reader starts at what is there now
+        self.r = 0 if from_start else seg.u64[self.seq_i]
         self.lost = 0
 
     @staticmethod

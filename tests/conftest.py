@@ -29,6 +29,21 @@ def mcast():
 
 
 @pytest.fixture
+def shm_name():
+    """A private shared-memory carrier name for one test."""
+    return f"hil-test-{os.getpid()}-{next(_ports)}"
+
+
+@pytest.fixture(params=["shm", "can"])
+def private_bus(request, mcast, shm_name):
+    """The --set values of a private bus for a virtual rig: its own shared-memory segment
+    (``shm``, the virtual rigs' carrier) or the CAN stand-in on its own udp_multicast group
+    (``can``, the python-can path a SocketCAN rig takes)."""
+    from drivers.transport import can_standin
+    return [f'transport.name="{shm_name}"'] if request.param == "shm" else can_standin(*mcast)
+
+
+@pytest.fixture
 def zmq_endpoints(tmp_path):
     return f"ipc://{tmp_path}/down", f"ipc://{tmp_path}/up"
 

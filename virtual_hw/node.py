@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from drivers.dispatch import FrameDispatcher
+from drivers.errors import TransportError
 from drivers.node_status import ERROR_CODES, HEARTBEAT_BASE_ID, NODE_NUMBERS, NODE_STATES, heartbeat_message
 from drivers.schema import SYNC_ID, Schema
 from drivers.transport.base import Frame, Transport
@@ -176,7 +177,14 @@ class NodeHost:
                     break
                 if idle_exit_s is not None and last_sync is not None and now - last_sync > idle_exit_s:
                     break
-                f = transport.recv(0.05)
+                try:
+                    f = transport.recv(0.05)
+                except TransportError as exc:        # the carrier, not one frame: say so, go on
+                    self.counts["transport_errors"] += 1
+                    if self.counts["transport_errors"] & (self.counts["transport_errors"] - 1) == 0:
+                        log.error("receive failed (%d so far): %s", self.counts["transport_errors"], exc)
+                    time.sleep(0.01)
+                    continue
                 if f is None:
                     if last_sync is not None and not self.cost.ended:
                         self.cost.stop(self.counts["syncs"])    # idle: the loop's span ends here

@@ -94,6 +94,14 @@ class TransportConfig:
         return d
 
 
+def can_standin(group: str, port: int) -> list[str]:
+    """``--set`` values that put a virtual rig's frames on the CAN stand-in (python-can's
+    udp_multicast on this host, ``group``:``port``) instead of its shared-memory carrier: the
+    python-can code path a real SocketCAN bus takes."""
+    return ['transport.carrier="can"', 'transport.interface="udp_multicast"', f'transport.channel="{group}"',
+            f"transport.port={port}", 'transport.multicast_interface="127.0.0.1"']
+
+
 def open_transport(cfg: TransportConfig, role: str = "master") -> Transport:
     """Open the carrier ``cfg`` describes; ``role`` matters for ZeroMQ (master binds, node connects)."""
     if cfg.carrier == "zmq":
@@ -106,4 +114,4 @@ def open_transport(cfg: TransportConfig, role: str = "master") -> Transport:
     return CanTransport(cfg.interface, cfg.channel, multicast_interface=cfg.multicast_interface or None, **opts)
 
 
-__all__ = ["Frame", "Transport", "CanTransport", "ZmqTransport", "ShmTransport", "TransportConfig", "open_transport", "CARRIERS"]
+__all__ = ["can_standin", "Frame", "Transport", "CanTransport", "ZmqTransport", "ShmTransport", "TransportConfig", "open_transport", "CARRIERS"]

@@ -130,6 +130,9 @@ class ShmTransport(Transport):
         self._locks: list[int] = []
         self._closed = False
         self._pending: deque = deque()   # frames read but not yet handed up, oldest first
+        self._r_up = [0] * UP_RINGS      # the master's read position in each up ring
+        self._r_down = 0
+        self._heard_ns = 0               # a node: when it last heard a frame (or last looked for a new segment)
         self.lost = 0
         if role == "master":
             self._create()
@@ -147,21 +150,23 @@ class ShmTransport(Transport):
         rs = _ring_size()
         self.down = _Ring(self._mm, LINE, addr)
         self.ups = [_Ring(self._mm, LINE + rs * (1 + i), addr) for i in range(UP_RINGS)]
+        self._down_only = ((self.down, -1),)
+        self._up_all = tuple((u, i) for i, u in enumerate(self.ups))
 
     def _create(self) -> None:
+        # made whole under a temporary name, then renamed into place (atomic): a node never
+        # attaches to a segment whose header is not written yet; a dead master's is replaced
+        tmp = f"{self.path}.new-{os.getpid()}"
         try:
-            if os.path.exists(self.path):
-                os.unlink(self.path)               # a dead master's segment (nodes re-attach)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
         except OSError as exc:
             raise TransportError(f"cannot create the shm segment {self.path}: {exc}") from exc
         self._fd = fd
         os.ftruncate(fd, segment_size())
         self._map(fd)
-        self._mm[LINE:segment_size()] = bytes(segment_size() - LINE)
         _HEADER.pack_into(self._mm, 0, MAGIC, VERSION, CAPACITY, UP_RINGS, READERS)
+        os.rename(tmp, self.path)
         self._ino = os.fstat(fd).st_ino
-        self._r_up = [0] * UP_RINGS              # the master's read position in each up ring
         self._reader = None
 
     def _attach(self, timeout_s: float) -> None:
@@ -292,11 +297,13 @@ class ShmTransport(Transport):
         if mm is None:
             return False
         if self.role == "node":
-            rings = ((self.down, self._r_down, -1),)
+            rings = self._down_only
         else:
-            rings = [(u, self._r_up[i], i) for i, u in enumerate(self.ups)]
+            rings = self._up_all
         got = False
-        for ring, r, i in rings:
+        r_up = self._r_up
+        for ring, i in rings:
+            r = self._r_down if i < 0 else r_up[i]
             w = u64[ring.seq_i]
             if w == r:
                 continue
@@ -346,6 +353,8 @@ class ShmTransport(Transport):
             return f if isinstance(f, Frame) else Frame(f[0], f[1])
         if timeout_s is not None and timeout_s <= 0:
             return None
+        if self.role == "node" and not self._heard_ns:
+            self._heard_ns = time.monotonic_ns()
         ns = time.monotonic_ns
         now = ns()
         end = None if timeout_s is None else now + int(timeout_s * 1e9)
@@ -353,6 +362,8 @@ class ShmTransport(Transport):
         yield_ = os.sched_yield
         while True:
             if pend or self._take():
+                if self.role == "node":
+                    self._heard_ns = ns()
                 f = pend.popleft()
                 return f if isinstance(f, Frame) else Frame(f[0], f[1])
             now = ns()
@@ -361,9 +372,9 @@ class ShmTransport(Transport):
             if now < spin_end:
                 yield_()
                 continue
-            if self.role == "node" and (self._mm is None or now - spin_end > _REATTACH_IDLE_S * 1e9):
+            if self.role == "node" and (self._mm is None or now - self._heard_ns > _REATTACH_IDLE_S * 1e9):
+                self._heard_ns = now                 # (looked again after another idle spell)
                 self._reattach_if_new()
-                spin_end = now
             left = _WAIT_CAP_S if end is None else (end - now) / 1e9
             self._sleep_on(left)
 

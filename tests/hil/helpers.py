@@ -8,10 +8,12 @@ import time
 from drivers.transport import open_transport
 
 
-def start_virtual(machine: str, rig: str, group: str, port: int, *overrides: str) -> subprocess.Popen:
-    """``hil virtual MACHINE --rig RIG`` on a private udp_multicast group; returns once it is READY."""
-    cmd = [sys.executable, "-m", "gateway.cli", "virtual", machine, "--rig", rig,
-           "--set", f'transport.channel="{group}"', "--set", f"transport.port={port}", "--idle-exit", "5"]
+def start_virtual(machine: str, rig: str, bus: list[str], *overrides: str) -> subprocess.Popen:
+    """``hil virtual MACHINE --rig RIG`` on a private bus (``bus``: the --set values that make it
+    private, see the ``private_bus`` fixture); returns once it is READY."""
+    cmd = [sys.executable, "-m", "gateway.cli", "virtual", machine, "--rig", rig, "--idle-exit", "5"]
+    for o in bus:
+        cmd += ["--set", o]
     for o in overrides:
         cmd += ["--set", o]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from drivers.transport import can_standin
 from gateway import launch, records
 from gateway.config import load_rig
 from gateway.protocol import ControllerLink, pack, request
@@ -38,7 +39,7 @@ def connected(st: dict, commands: int) -> bool:
 
 
 def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
-              overrides=(), virtual_rig=None):
+              overrides=(), virtual_rig=None, controller_extra=None):
     cfg, over = session(rig, *overrides)
     rec = str(tmp_path / f"{name}.h5")
     procs = []
@@ -47,7 +48,7 @@ def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, 
         procs.append(launch.start_virtual(vcfg, virtual_rig or rig, over))
         gw = launch.start_gateway(rig, over, mode, rec, duration)
         procs.append(gw)
-        procs.append(launch.start_controller(controller, rig, over, list(settings)))
+        procs.append(launch.start_controller(controller, rig, over, list(settings), extra=controller_extra))
         gw.popen.wait(timeout=120)
         time.sleep(0.05)
         out = gw.last_json()
@@ -84,6 +85,22 @@ def test_lockstep_runs_are_deterministic(tmp_path, rig):
     # and it did something: the axis or the ram moved
     x = ra["signals"][:, ra["signal_names"].index(moved)]
     assert x.max() - x.min() > 0.3 if rig.startswith("cnc") else x.max() - x.min() > 0.005
+
+
+def test_the_carrier_and_the_controller_path_do_not_change_the_record(tmp_path):
+    """The same lockstep run over shared memory with the controller's lane, and over the CAN
+    stand-in (python-can, udp_multicast) with the controller on the socket: the same frames in
+    the same order, so the same record, sample for sample."""
+    controller, sets, _ = DETERMINISM_CASES["cnc-virtual"]
+    fast = run_three(tmp_path, "fast", controller=controller, settings=sets)
+    slow = run_three(tmp_path, "slow", controller=controller, settings=sets, overrides=can_standin("239.79.1.1", 47001),
+                     controller_extra=["--no-lane"])
+    assert fast[0]["carrier"]["carrier"] == "shm" and slow[0]["carrier"]["interface"] == "udp_multicast"
+    ra, rb = records.load(fast[1]), records.load(slow[1])
+    assert len(ra["k"]) == 1000
+    for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
+        assert np.array_equal(ra[key], rb[key], equal_nan=True), key
+    assert [(e["k"], e["kind"]) for e in ra["events"]] == [(e["k"], e["kind"]) for e in rb["events"]]
 
 
 def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_path):
@@ -223,11 +240,14 @@ def test_observers_receive_samples_without_commanding(tmp_path):
 
 
 def test_swap_virtual_for_real_the_controller_cannot_tell(tmp_path):
-    """A socketcan rig whose bus is pointed at the udp_multicast group the virtual CNC runs on."""
-    cfg_v, over = session("cnc-virtual")
-    bus = [o for o in over if o.startswith("transport.")]
+    """A socketcan rig whose bus is pointed at the udp_multicast group the virtual CNC runs on
+    (the CAN stand-in: the python-can path, frame for frame what SocketCAN carries)."""
+    import random
+    port = random.Random(f"{os.getpid()}-{time.time_ns()}").randint(20000, 60000)
+    standin = can_standin(f"239.78.{port >> 8 & 0xFF}.{port & 0xFF or 1}", port)
+    cfg_v, over = session("cnc-virtual", *standin)
     eps = [o for o in over if o.startswith("gateway.")]
-    real_over = eps + bus + ['transport.interface="udp_multicast"', 'transport.multicast_interface="127.0.0.1"']
+    real_over = eps + [o for o in over if o.startswith("transport.") and not o.startswith("transport.carrier")]
     rec = str(tmp_path / "swap.h5")
     procs = []
     try:
@@ -346,7 +366,7 @@ def test_devices_bridged_over_zeromq(tmp_path):
 
     from gateway.config import rig_path
     text = rig_path("cnc-virtual").read_text()
-    text = re.sub(r"^\[transport\]\n.*?bitrate = 1000000\n",
+    text = re.sub(r"^\[transport\]\n.*?bitrate = 1000000[^\n]*\n",
                   f'[transport]\ncarrier = "zmq"\ndown = "ipc://{tmp_path}/down"\nup = "ipc://{tmp_path}/up"\n',
                   text, count=1, flags=re.S | re.M).replace('name = "cnc-virtual"', 'name = "cnc-zmq-test"')
     rigfile = tmp_path / "cnc-zmq.toml"
@@ -422,7 +442,10 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
         procs.append(gw)
         ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
         procs.append(ctl)
-        wait_status(eps, lambda st: st["samples"] > 300, "300 samples")
+        # killed away from 0 mm (where the restarted plant comes back): a lockstep loop runs
+        # several times real time, so "after 300 samples" alone could land on a zero crossing
+        wait_status(eps, lambda st: st["samples"] > 300 and abs(st["drivers"]["inputs"]["x"]["position_mm"]) > 0.35,
+                    "300 samples, x beyond 0.35 mm")
         os.kill(dev.popen.pid, signal.SIGKILL)
         dev.popen.wait(5)
         wait_status(eps, lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor")

@@ -11,12 +11,10 @@ from virtual_hw.config import load_virtual_rig
 pytestmark = pytest.mark.hil
 
 
-def test_another_process_drives_the_virtual_cnc_over_the_bus(schema, mcast):
-    group, port = mcast
-    over = [f'transport.channel="{group}"', f"transport.port={port}"]
-    rig = load_rig("cnc-virtual", over)
+def test_another_process_drives_the_virtual_cnc_over_the_bus(schema, private_bus):
+    rig = load_rig("cnc-virtual", private_bus)
     ds = rig.drivers.build(schema)
-    node = start_virtual("cnc", "cnc-virtual", group, port)
+    node = start_virtual("cnc", "cnc-virtual", private_bus)
     master = LockstepMaster(rig, ds, ["x", "y"])
     rng = np.random.default_rng(5)
     volts = [(float(a), float(b)) for a, b in rng.uniform(-5, 5, size=(50, 2)).repeat(20, axis=0)]
@@ -44,12 +42,11 @@ def test_another_process_drives_the_virtual_cnc_over_the_bus(schema, mcast):
     assert ds.dispatcher.total_rejected == 0
 
 
-def test_another_process_reads_the_virtual_fef(schema, mcast):
-    group, port = mcast
-    over = [f'transport.channel="{group}"', f"transport.port={port}"]
+def test_another_process_reads_the_virtual_fef(schema, shm_name):
+    over = [f'transport.name="{shm_name}"']
     rig = load_rig("fef-virtual", over)
     ds = rig.drivers.build(schema)
-    node = start_virtual("fef", "fef-virtual", group, port, "devices.pmac.start_delay_s=0.1")
+    node = start_virtual("fef", "fef-virtual", over, "devices.pmac.start_delay_s=0.1")
     master = LockstepMaster(rig, ds, ["ram", "force", "pmac"])
     states = set()
     try:

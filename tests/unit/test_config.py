@@ -8,7 +8,7 @@ def test_builtin_rigs_load():
     assert {"cnc-virtual", "cnc-socketcan", "fef-virtual", "fef-socketcan"} <= set(list_rigs())
     r = load_rig("cnc-virtual")
     assert r.machine == "cnc" and r.sample_period_s == 1e-3
-    assert r.transport.interface == "udp_multicast" and r.transport.multicast_interface == "127.0.0.1"
+    assert r.transport.carrier == "shm" and r.transport.name == "hil-cnc-virtual" and r.transport.spin_us == 300.0
     assert load_rig("cnc-socketcan").transport.describe() == {
         "carrier": "can", "interface": "socketcan", "channel": "can0", "bitrate": 1_000_000}
 
@@ -25,9 +25,16 @@ def test_virtual_and_socketcan_rigs_differ_only_in_transport(machine):
 
 
 def test_set_overrides_a_value():
-    r = load_rig("cnc-virtual", ["drivers.x.resolution_mm=2e-4", 'transport.channel="239.1.2.3"'])
+    r = load_rig("cnc-virtual", ["drivers.x.resolution_mm=2e-4", 'transport.name="hil-x"'])
     assert r.drivers.specs[0].config.resolution_mm == 2e-4
-    assert r.transport.channel == "239.1.2.3"
+    assert r.transport.name == "hil-x"
+
+
+def test_the_can_standin_is_a_few_overrides_away():
+    from drivers.transport import can_standin
+    r = load_rig("cnc-virtual", can_standin("239.1.2.3", 45000))
+    assert (r.transport.carrier, r.transport.interface, r.transport.channel, r.transport.port) == (
+        "can", "udp_multicast", "239.1.2.3", 45000)
 
 
 @pytest.mark.parametrize("override,key,words", [
@@ -37,7 +44,9 @@ def test_set_overrides_a_value():
     ("drivers.x.signal=z_counts", "drivers.x.signal", "x_counts, y_counts"),
     ("drivers.x.kind=encodr", "drivers.x.kind", "allowed: encoder"),
     ("drivers.zz.kind=encoder", "drivers.zz", "no such table"),
-    ("transport.port=80", "transport.port", "below the minimum 1024"),
+    ("transport.spin_us=-1", "transport.spin_us", "below the minimum 0.0"),
+    ('transport.name="../etc"', "transport.name", "letters, digits"),
+    ("transport.port=80", "transport.port", "unknown key"),
     ("rig.machine=lathe", "rig.machine", "allowed: cnc, fef"),
     ("drivers.force.gain_N_per_count=0", "drivers.force.gain_N_per_count", "must not be 0"),
 ])
