@@ -313,11 +313,23 @@ class ControllerLink:
                 self._refuse(identity, f"unknown outputs {brief(sorted(map(str, extra)))}; outputs: {', '.join(self.outputs)}", "command", k)
                 return
             u = [u.get(o, math.nan) for o in self.outputs]
-        if not isinstance(u, list) or len(u) != n or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in u):
+        ok = isinstance(u, list) and len(u) == n
+        if ok:
+            cmd = []
+            for v in u:                          # (a loop, not any(): this runs every sample)
+                c = v.__class__
+                if c is float:
+                    cmd.append(v)
+                elif c is int or (c is not bool and isinstance(v, (int, float))):
+                    cmd.append(float(v))
+                else:
+                    ok = False
+                    break
+        if not ok:
             s.refused += 1
             self._refuse(identity, f"command 'u' must be {n} numbers (V) in the order {', '.join(self.outputs)}; got {brief(u)}", "command", k)
             return
-        self.command = [float(v) for v in u]
+        self.command = cmd
         self.command_ns = time.monotonic_ns()
         s.commands += 1
         d = msg.get("d")

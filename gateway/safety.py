@@ -393,7 +393,10 @@ class SpeedLimit(Interlock):
     def check(self, k: int) -> None:
         s = self.s
         if self._axes:
-            v = math.sqrt(sum(a.velocity_mm_s ** 2 for a in self._axes))
+            v2 = 0.0
+            for a in self._axes:
+                v2 += a.velocity_mm_s * a.velocity_mm_s
+            v = math.sqrt(v2)
             if v > s.max_mm_s:
                 self.sup.latch(k, self, "", f"table speed {v:.2f} mm/s above {s.max_mm_s:g} mm/s", s.outputs)
         p = self._feed

@@ -13,7 +13,10 @@ One sample k (DESIGN.md), :meth:`GatewayService._sample`, reads as its steps:
    until ``command_deadline``, else the previous command holds and the miss is counted);
 5. the safety supervisor decides what is applied (:meth:`_safety`);
 6. the DAC frames go out (:meth:`_apply`); the nodes hold them for the next period;
-7. one row to the record, the observers and status (:meth:`_record`).
+7. one row to the record, the observers and status (:meth:`_record`): taken at the end of the
+   sample (:meth:`_row`), written during the next sample's wait for its command, so it costs the
+   loop nothing while the controller computes (the row is the same; the last one is written when
+   the loop ends).
 
 The realtime/lockstep differences are in two clock objects (:mod:`gateway.clock`), the
 controller's socket and protocol in :class:`gateway.link.ControllerLink`. Nothing on this path
@@ -122,6 +125,7 @@ class GatewayService:
         self._start_requested = False
         self.cost = LoopCost()                     # CPU and wake-ups per sample over the loop
         self._side_ns = 0                          # when the observer and status sockets were last looked at
+        self._pending_row: tuple | None = None     # the last sample's record row, not yet written
         self._profile = Profile("gateway")
 
     # ------------------------------------------------------------------ set-up
@@ -209,6 +213,10 @@ class GatewayService:
                     self.bus.send(fid, data)
         except Exception:  # the bus may be what failed
             log.exception("could not send the safe outputs at shutdown")
+        try:
+            self._flush_row()                      # (the loop ended by an exception: its last row)
+        except Exception:
+            log.exception("the last record row could not be written")
         if self.recorder is not None:
             for e in self.safety.events:
                 self.recorder.event(e.k, e.kind, e.detail, e.latched)
@@ -244,6 +252,7 @@ class GatewayService:
                 break
             self._sample(k, late_ns, skipped)
             k += 1
+        self._flush_row()
         self.cost.stop(self.stats.samples)
         self._profile.stop()
         self.k = k
@@ -303,6 +312,7 @@ class GatewayService:
         values, ages, late_inputs = self._measurements(k)
         faults = list(self.safety.latched)
         self._publish(k, values, ages, faults)
+        self._flush_row()                       # the previous sample's row, while the controller works
         self.clock.await_command(k)
         requested = self.link.command
         controlled = self.link.controlled
@@ -311,7 +321,7 @@ class GatewayService:
             self._program_start(k, requested is not None and controlled)
         self._apply(applied)
         self.clock.after_apply(k)
-        self._record(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
+        self._pending_row = self._row(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
@@ -392,20 +402,31 @@ class GatewayService:
                 self._send(*f)
         self._applied_prev = [d.volts for d in self._dac_list]    # as quantised by the DACs
 
+    def _row(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
+             skipped: int, late_inputs: int) -> tuple:
+        """What sample ``k`` leaves for its record row, taken when the sample ends (the row is
+        written during the next sample's wait for its command: :meth:`_sample`)."""
+        clipped = 0
+        for i, c in enumerate(self.safety.clipped):
+            if c:
+                clipped |= 1 << i
+        return (k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs, self._applied_prev,
+                self.link.turnaround_ns(), self.link.trace, self.safety.faults_word, clipped, time.monotonic_ns())
+
+    def _flush_row(self) -> None:
+        row, self._pending_row = self._pending_row, None
+        if row is not None:
+            self._record(*row)
+
     def _record(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
-                skipped: int, late_inputs: int) -> None:
+                skipped: int, late_inputs: int, applied_q: list, turn: int, trace, faults_word: int, clipped: int,
+                wall_ns: int) -> None:
         t = k * self.T
-        applied_q = self._applied_prev
-        turn = self.link.turnaround_ns()
         if self.recorder is not None:
-            clipped = 0
-            for i, c in enumerate(self.safety.clipped):
-                if c:
-                    clipped |= 1 << i
             self.recorder.append(k, t, values, requested if requested is not None else [math.nan] * len(self.outputs),
-                                 applied_q, self.safety.faults_word, clipped, requested is None and controlled,
-                                 (time.monotonic_ns() / 1e9) - self._started, late_ns / 1000.0,
-                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs, self.link.trace)
+                                 applied_q, faults_word, clipped, requested is None and controlled,
+                                 (wall_ns / 1e9) - self._started, late_ns / 1000.0,
+                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs, trace)
             if self.link.new_trace_names is not None:
                 self.recorder.trace_names(self.link.new_trace_names)
                 self.link.new_trace_names = None
