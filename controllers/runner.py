@@ -6,6 +6,7 @@ the gateway stops sending samples for ``idle_exit_s``, or SIGTERM/Ctrl-C.
 """
 from __future__ import annotations
 
+import gc
 import time
 
 from gateway.protocol import ControllerLink
@@ -30,6 +31,10 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     try:
         rig = link.connect(connect_timeout_s)
         controller.reset(rig)
+        # what exists now (imports: torch, numpy; the controller's tables) is never scanned again
+        # by the cyclic collector: a full collection of it took ~10 ms, a late command each time
+        gc.collect()
+        gc.freeze()
         last = time.monotonic()
         while not stop.requested and not controller.done:
             s = link.next_sample(0.2)
@@ -56,6 +61,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             if max_samples is not None and n >= max_samples:
                 break
     finally:
+        gc.unfreeze()
         if not cost.ended:
             cost.stop(n)
         profile.stop()

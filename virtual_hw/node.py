@@ -26,6 +26,7 @@ the lockstep race of a first heartbeat taken in the next sample was reproduced.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from collections import Counter
@@ -168,6 +169,8 @@ class NodeHost:
         """Answer on ``transport`` until SIGTERM/SIGINT, ``duration_s``, ``idle_exit_s`` without a
         SYNC after the first, or ``max_samples`` SYNCs. Returns :meth:`status`."""
         stop = StopOnSignals().install()
+        gc.collect()
+        gc.freeze()                       # the plant and the imports: never scanned by the collector again
         t_end = None if duration_s is None else time.monotonic() + duration_s
         last_sync = None
         try:
@@ -219,5 +222,6 @@ class NodeHost:
             if not self.cost.ended:
                 self.cost.stop(self.counts["syncs"])
             self._profile.stop()
+            gc.unfreeze()
             stop.restore()
         return self.status()
