@@ -1,7 +1,9 @@
 """ZeroMQ carrier, for device nodes bridged over Ethernet.
 
 A frame travels as a two-part message ``[id, payload]``: ``id`` is the 11-bit arbitration id as a
-4-byte big-endian unsigned integer, ``payload`` the same 0-8 bytes as on CAN.
+4-byte big-endian unsigned integer, ``payload`` the same 0-8 bytes as on CAN. Several frames sent
+together (:meth:`ZmqTransport.send_many`: a node's answers to one SYNC) travel as one message of
+``[id, payload]`` pairs, received in order as separate frames: one message, one wake-up.
 
 Topology is a star around the gateway (the *master*): it binds a PUB socket on ``down`` (SYNC and
 commands) and a SUB socket on ``up`` (measurements); every node connects the other way round.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import struct
 import time
+from collections import deque
 
 import zmq
 
@@ -51,6 +54,7 @@ class ZmqTransport(Transport):
         self._poller = zmq.Poller()
         self._poller.register(self._sub, zmq.POLLIN)
         self._peers = 0
+        self._queued: deque = deque()        # the rest of a batch received
         self._closed = False
 
     def poll_ready(self) -> bool:
@@ -83,7 +87,22 @@ class ZmqTransport(Transport):
         except zmq.ZMQError as exc:
             raise TransportError(f"send on {self.description} failed: {exc}") from exc
 
+    def send_many(self, frames) -> None:
+        parts = []
+        for fid, data in frames:
+            check_outgoing(fid, data)
+            parts.append(_ID.pack(fid))
+            parts.append(data)
+        if not parts:
+            return
+        try:
+            self._pub.send_multipart(parts, copy=True)
+        except zmq.ZMQError as exc:
+            raise TransportError(f"send on {self.description} failed: {exc}") from exc
+
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        if self._queued:
+            return self._queued.popleft()
         if timeout_s is None:
             ms = -1
         else:
@@ -93,10 +112,15 @@ class ZmqTransport(Transport):
             return None
         parts = self._sub.recv_multipart(copy=True)
         now = time.time()
-        if len(parts) != 2:
+        if len(parts) < 2 or len(parts) % 2:
             return Frame(-1, b"".join(parts)[:16], now, False,
-                         f"ZeroMQ message has {len(parts)} parts; a frame is [4-byte id, payload]")
-        head, data = parts
+                         f"ZeroMQ message has {len(parts)} parts; a frame is [4-byte id, payload] (pairs of them)")
+        if len(parts) > 2:                   # a batch: the first now, the rest in order after it
+            self._queued.extend(self._frame(parts[i], parts[i + 1], now) for i in range(2, len(parts), 2))
+        return self._frame(parts[0], parts[1], now)
+
+    @staticmethod
+    def _frame(head: bytes, data: bytes, now: float) -> Frame:
         if len(head) != 4:
             return Frame(-1, data, now, False, f"ZeroMQ frame id part has {len(head)} bytes, expected 4")
         (fid,) = _ID.unpack(head)

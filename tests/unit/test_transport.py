@@ -127,3 +127,18 @@ def test_a_frame_sent_by_another_process_over_udp_multicast_is_decoded(schema, m
         rx.close()
         if p.poll() is None:
             p.kill()
+
+
+def test_a_batch_travels_as_one_zeromq_message_and_arrives_as_frames(zmq_endpoints):
+    down, up = zmq_endpoints
+    master = ZmqTransport(down, up, role="master")
+    node = ZmqTransport(down, up, role="node")
+    with master, node:
+        assert wait_both(master, node)
+        node.send_many([(0x181, b"\x01\x02"), (0x182, b""), (0x704, bytes(4))])
+        got = [_recv(master) for _ in range(3)]
+        assert [(f.arbitration_id, f.data, f.error) for f in got] == [
+            (0x181, b"\x01\x02", None), (0x182, b"", None), (0x704, bytes(4), None)]
+        node.send_raw_parts([b"\x00\x00\x01\x81", b"\x01", b"\x00\x00\x01"])      # an odd part count
+        bad = _recv(master)
+        assert bad.error is not None and "3 parts" in bad.error
