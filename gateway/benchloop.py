@@ -89,7 +89,9 @@ class StallMonitor:
 
 def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
     """Which of a realtime record's skipped slots fall in (or within ``margin_s`` of) a stall the
-    monitor saw: ``{"skips": n, "attributed": m, "unattributed_at_k": [...]}``."""
+    monitor saw; those before the controller connected (its process starting beside the loop: CPU
+    contention, not a stall) are counted apart: ``{"skips", "before_the_controller_connected",
+    "attributed", "unattributed", "unattributed_at_k"}``."""
     import h5py
     import numpy as np
     with h5py.File(rec, "r") as f:
@@ -97,12 +99,18 @@ def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
         k = f["samples/k"][:]
         skip = f["timing/overrun"][:]
         wall = f["timing/wall_s"][:]
+        ev = f["events"][:] if "events" in f else []
+    connected = [int(e["k"]) for e in ev if e["kind"].decode() == "controller" and b"connected" in e["detail"]]
+    k_ctl = connected[0] if connected else None
     rows = np.nonzero(skip > 0)[0]
     if origin is None:
         return {"skips": int(skip.sum()), "attributed": None, "why": "the record has no wall origin"}
     origin = float(origin)
-    attributed, left = 0, []
+    attributed, left, before = 0, [], 0
     for i in rows:
+        if k_ctl is not None and k[i] <= k_ctl:
+            before += int(skip[i])              # the controller process was still starting beside the loop
+            continue
         t = origin + float(wall[i])
         # the slot was skipped because the loop was late: the stall ended by this row's wake-up
         hit = any(t0 - margin_s <= t <= t0 + g + margin_s + 0.001 * int(skip[i]) for t0, g in stalls)
@@ -110,7 +118,8 @@ def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
             attributed += int(skip[i])
         else:
             left.append(int(k[i]))
-    return {"skips": int(skip.sum()), "attributed": attributed, "unattributed_at_k": left[:20]}
+    return {"skips": int(skip.sum()), "before_the_controller_connected": before, "controller_connected_at_k": k_ctl,
+            "attributed": attributed, "unattributed": int(skip.sum()) - before - attributed, "unattributed_at_k": left[:20]}
 
 
 def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> None:
