@@ -154,3 +154,22 @@ def test_stop_on_signals_asks_the_loop_to_stop_and_restores_the_handlers():
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.requested and called == [1]
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_loop_cost_reports_per_sample_figures_over_its_span():
+    import time
+
+    from hilconf.procstats import LoopCost
+    c = LoopCost()
+    assert c.report(10) is None and not c.started
+    c.start(0)
+    t_end = time.process_time() + 0.02
+    while time.process_time() < t_end:         # 20 ms of CPU over "100 samples"
+        pass
+    c.stop(100)
+    r = c.report()
+    assert c.ended and r["samples"] == 100
+    assert 150 <= r["cpu_us"] <= 2000 and r["cpu_us"] == pytest.approx(r["user_us"] + r["sys_us"], abs=0.2)
+    assert r["wall_us"] >= 150 and r["wakeups"] >= 0 and r["preempted"] >= 0
+    c.resume()                                    # samples came again: the span goes on
+    assert not c.ended and c.report(200)["samples"] == 200
