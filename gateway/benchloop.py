@@ -6,8 +6,9 @@ both axes; prints the SYNC wake-up lateness (p50, p99, max, us), the slots skipp
 (``missed``), the commands that missed their deadline, and the samples run.
 
 ``lockstep``: ``--duration`` simulated seconds in lockstep with the rig's reference controller
-(the CNC: Paper I's hierarchical contour controller; the FEF: Paper III's HMPC); prints
-``realtime_factor`` = simulated seconds per wall second (three processes, 2 cores here).
+(the CNC: Paper I's hierarchical contour controller; the FEF: Paper III's HMPC, whose run ends
+with the PMAC program, ~6 s); prints ``realtime_factor`` = simulated seconds per wall second
+(three processes, 2 cores here).
 
 Both print a ``breakdown``: per process (gateway, device node, controller), per sample, what each
 measured of itself over its loop (:mod:`hilconf.procstats`: CPU us, user and system apart,
@@ -297,7 +298,9 @@ def bench_lockstep(args) -> dict:
     else:
         settings = sets(args.duration) if controller == name and sets else []
     settings += list(getattr(args, "controller_set", []) or [])
-    res, s, info = _run(args.rig, "lockstep", args.duration, controller, settings,
+    # the run ends when the controller leaves (the HMPC is done when the PMAC program is): the
+    # samples measured are the ones a controller served
+    res, s, info = _run(args.rig, "lockstep", args.duration, controller, settings, extra=["--stop-on-bye"],
                         overrides=getattr(args, "overrides", []), profile=getattr(args, "profile", None),
                         pin=not getattr(args, "no_pin", False))
     # wall time from the first sample to the last (not the start-up: process launch, join, hello)

@@ -107,7 +107,8 @@ class LockstepSampleClock:
             link.service(0.0, k)
             return
         t_end = time.monotonic() + self.timeout_s
-        while link.command is None and not self.stopped():
+        # (a controller that says bye while it is waited for is not waited for any longer)
+        while link.command is None and link.controlled and not self.stopped():
             left = t_end - time.monotonic()
             if left <= 0:
                 break
