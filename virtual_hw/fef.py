@@ -116,8 +116,9 @@ class VirtualFef:
         self.bead.deposit(s0, self.extruder.flow_mm3_s * self.T, s0 + pm.feed_mm_s * self.T)
         pm.advance()
         self._k += 1
-        if self.sensor is not None:
-            self.sensor.look(pm.s_mm)
+        ls = self.sensor
+        if ls is not None and self._k % ls.every == 0:     # only when it reports (measurements)
+            ls.look(pm.s_mm)
 
     def measurements(self) -> list[tuple[int, bytes]]:
         sc, pm = self.sc, self.pmac
