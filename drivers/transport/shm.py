@@ -387,7 +387,12 @@ class ShmTransport(Transport):
             os.close(lk)
         self._locks = []
         if self.role == "master":
-            for p in [self.path] + [f"{self.path}.{w}{i}" for w in ("up", "rd") for i in range(max(UP_RINGS, READERS))]:
+            try:                                     # ours still (not a newer master's that replaced it)
+                mine = os.stat(self.path).st_ino == self._ino
+            except FileNotFoundError:
+                mine = False
+            paths = [f"{self.path}.{w}{i}" for w in ("up", "rd") for i in range(max(UP_RINGS, READERS))]
+            for p in ([self.path] + paths) if mine else []:
                 try:
                     os.unlink(p)
                 except FileNotFoundError:

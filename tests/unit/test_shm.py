@@ -173,3 +173,18 @@ def test_wait_times_out_and_wakes(ring):
     assert time.monotonic() - t0 < 1.0
     seen = []
     assert r.wait(0.5, 10_000, also=lambda: seen.append(1) or True) and seen   # another source ends it
+
+
+def test_a_master_closing_late_leaves_a_newer_masters_segment(shm_name):
+    old = ShmTransport(shm_name, "master")
+    new = ShmTransport(shm_name, "master")          # replaced it (a restarted gateway)
+    old.close()
+    assert os.path.exists(shm_path(shm_name))
+    n = ShmTransport(shm_name, "node")
+    try:
+        new.send(0x80, b"\x07")
+        assert n.recv(1.0).data == b"\x07"
+    finally:
+        n.close()
+        new.close()
+    assert not os.path.exists(shm_path(shm_name))
