@@ -36,7 +36,9 @@ import zmq
 from drivers.errors import TransportError
 from drivers.schema import load_schema
 from drivers.transport import open_transport
+from drivers.transport.shm import reap_stale
 
+from hilconf import shm
 from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
@@ -135,6 +137,10 @@ class GatewayService:
         self.lock.acquire()                        # one gateway per rig: refused before anything is bound
         for p in self.lock.cleaned:
             log.info("removed a dead gateway's endpoint %s", p)
+        if shm.available() is None:
+            # shared-memory carrier segments and controller lanes of dead processes (SIGKILL)
+            for p in reap_stale():
+                log.info("removed a dead process's shared memory %s", p)
         try:
             self.bus = open_transport(self.rig.transport, role="master")
         except Exception:

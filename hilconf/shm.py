@@ -44,6 +44,52 @@ def available() -> str | None:
     return None
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # someone else's process: alive
+        return True
+    return True
+
+
+def reap_dead(owner_of, directory: str = "/dev/shm", prefix: str = "hil-") -> list[str]:
+    """Remove the segments (and their ``.upN``/``.rdN`` lock files) in ``directory`` whose
+    creating process is dead (a gateway killed with SIGKILL leaves its segments behind).
+    ``owner_of(path, name)`` says which process made a segment (None: not ours to judge).
+    Returns the paths removed. Run when a gateway starts, as its stale ipc endpoints are."""
+    try:
+        names = set(os.listdir(directory))
+    except OSError:
+        return []
+    removed = []
+    for name in sorted(names):
+        if not name.startswith(prefix):
+            continue
+        base, dot, suffix = name.rpartition(".")
+        path = os.path.join(directory, name)
+        if dot and suffix[:2] in ("up", "rd") and suffix[2:].isdigit():
+            if base not in names:                    # a lock file whose segment is gone
+                pid = None
+                try:
+                    os.unlink(path)
+                    removed.append(path)
+                except OSError:
+                    pass
+            continue
+        pid = owner_of(path, name)
+        if pid is None or _alive(pid):
+            continue
+        for p in [path] + [f"{path}.{w}{i}" for w in ("up", "rd") for i in range(8)]:
+            try:
+                os.unlink(p)
+                removed.append(p)
+            except OSError:
+                pass
+    return removed
+
+
 class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 

@@ -70,7 +70,7 @@ SLOT = 16
 _REATTACH_IDLE_S = 0.5       # a node that heard nothing this long checks for a new segment
 
 _SLOT = struct.Struct("<HBx8s")
-_HEADER = struct.Struct("<8sIIII")
+_HEADER = struct.Struct("<8sIIIIi")     # magic, version, capacity, up rings, readers, creator pid
 _DOORBELL = 32               # in the header line: the up doorbell, then the master's waiting byte
 _MASTER_WAITING = 40
 
@@ -84,6 +84,31 @@ def segment_size() -> int:
 
 def shm_path(name: str) -> str:
     return f"/dev/shm/{name}"
+
+
+def segment_owner(path: str, name: str) -> int | None:
+    """The pid that made a segment of this carrier or a controller lane (for :func:`reap_stale`)."""
+    if ".new-" in name:                                  # a segment still being made
+        tail = name.rsplit("-", 1)[1]
+        return int(tail) if tail.isdigit() else None
+    if name.startswith("hil-lane-"):                     # hil-lane-<endpoint>-<pid>-<n>
+        parts = name.rsplit("-", 2)
+        return int(parts[1]) if len(parts) == 3 and parts[1].isdigit() else None
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_HEADER.size)
+    except OSError:
+        return None
+    if len(head) < _HEADER.size or head[:8] != MAGIC:
+        return None
+    return _HEADER.unpack(head)[5] or None
+
+
+def reap_stale() -> list[str]:
+    """Remove the carrier segments and controller lanes of processes that died without closing
+    them (a gateway killed with SIGKILL); the gateway runs it when it starts."""
+    from hilconf.shm import reap_dead
+    return reap_dead(segment_owner)
 
 
 def check_name(name: str) -> str:
@@ -164,7 +189,7 @@ class ShmTransport(Transport):
         self._fd = fd
         os.ftruncate(fd, segment_size())
         self._map(fd)
-        _HEADER.pack_into(self._mm, 0, MAGIC, VERSION, CAPACITY, UP_RINGS, READERS)
+        _HEADER.pack_into(self._mm, 0, MAGIC, VERSION, CAPACITY, UP_RINGS, READERS, os.getpid())
         os.rename(tmp, self.path)
         self._ino = os.fstat(fd).st_ino
         self._reader = None
@@ -188,7 +213,7 @@ class ShmTransport(Transport):
                 return                              # not there yet: recv looks again when idle
             time.sleep(0.01)
         hdr = _HEADER.unpack_from(os.pread(fd, _HEADER.size, 0))
-        if hdr != (MAGIC, VERSION, CAPACITY, UP_RINGS, READERS):
+        if hdr[:5] != (MAGIC, VERSION, CAPACITY, UP_RINGS, READERS):
             os.close(fd)
             raise TransportError(f"{self.path} is not a HIL shm segment of this version ({hdr[0]!r} v{hdr[1]})")
         self._fd = fd

@@ -188,3 +188,25 @@ def test_a_master_closing_late_leaves_a_newer_masters_segment(shm_name):
         n.close()
         new.close()
     assert not os.path.exists(shm_path(shm_name))
+
+
+def test_the_segments_of_a_dead_gateway_are_reaped_and_a_live_ones_kept(shm_name):
+    from drivers.transport.shm import reap_stale
+    dead = shm_name + "-dead"
+    pid = os.fork()
+    if pid == 0:                                      # a gateway that dies without closing
+        ShmTransport(dead, "master")
+        ShmTransport(dead, "node")                    # its node's lock files
+        lane = shm.Segment(f"/dev/shm/hil-lane-x-{os.getpid()}-1", 4096, create=True)
+        assert lane
+        os._exit(0)
+    os.waitpid(pid, 0)
+    live = ShmTransport(shm_name, "master")
+    try:
+        assert os.path.exists(shm_path(dead)) and os.path.exists(shm_path(dead) + ".up0")
+        removed = reap_stale()
+        assert shm_path(dead) in removed and shm_path(dead) + ".up0" in removed
+        assert f"/dev/shm/hil-lane-x-{pid}-1" in removed
+        assert not os.path.exists(shm_path(dead)) and os.path.exists(shm_path(shm_name))
+    finally:
+        live.close()
