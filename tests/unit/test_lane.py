@@ -1,0 +1,89 @@
+"""The controller link's shared-memory lane, both ends in one process (gateway.link, gateway.protocol)."""
+import os
+import threading
+import time
+
+import pytest
+import zmq
+
+from gateway.link import ControllerLink as GatewayLink
+from gateway.protocol import ControllerLink, pack
+from hilconf import shm
+from tests.unit.inprocess import RIG
+
+pytestmark = pytest.mark.skipif(shm.available() is not None, reason=str(shm.available()))
+
+
+@pytest.fixture
+def ends(tmp_path):
+    ep = f"ipc://{tmp_path}/control"
+    events = []
+    gw = GatewayLink(zmq.Context.instance(), RIG.output_names, RIG, f"ipc://{tmp_path}/observe",
+                     lambda k, kind, detail: events.append((k, kind, detail)), lambda: 0)
+    gw.bind(ep)
+    stop = threading.Event()
+
+    def serve():                                  # the gateway answers hellos while the client connects
+        while not stop.is_set() and gw.slot is None:
+            gw.service(0.01)
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    yield gw, ep, events
+    stop.set()
+    t.join(2)
+    gw.close()
+
+
+def _connect(gw, ep, **kw):
+    c = ControllerLink(ep, "lane-test", **kw)
+    c.connect(5.0)
+    deadline = time.monotonic() + 2
+    while gw.slot is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return c
+
+
+def test_samples_and_commands_go_through_the_lane_and_refusals_come_back_through_it(ends):
+    gw, ep, _ = ends
+    c = _connect(gw, ep)
+    try:
+        assert c.lane is not None and gw.slot.lane is not None and os.path.exists(c.lane.path)
+        gw.publish({"type": "sample", "k": 0, "t": 0.0, "x": [0.5, -0.5], "faults": [], "a": [0.0, 0.0]})
+        s = c.next_sample(2.0)
+        assert s.k == 0 and s["x_mm"] == 0.5
+        c.send_command(1, [0.0, 0.0])                 # the wrong sample: refused, through the lane
+        gw.service(0.5, k=0)
+        assert gw.command is None and gw.slot.refused == 1
+        assert c.next_sample(0.3) is None and c.errors and "answers sample 1" in c.errors[0]["reason"]
+        c.send_command(0, [1.5, -2.5])
+        deadline = time.monotonic() + 2
+        while gw.command is None and time.monotonic() < deadline:
+            gw.service(0.1, k=0)
+        assert gw.command == [1.5, -2.5]
+        c.send_raw(pack({"type": "command", "k": 0, "u": [0.0]}))   # over the socket: answered over it
+        for _ in range(20):
+            gw.service(0.05, k=0)
+        reply = c.recv_raw(2.0)
+        assert reply is not None and reply["type"] == "error" and "already commanded" in reply["reason"]
+    finally:
+        path = c.lane.path
+        c.close()
+    for _ in range(20):                                # its bye: the lane goes with the slot
+        gw.service(0.05)
+    assert gw.slot is None and not os.path.exists(path)
+
+
+def test_a_controller_without_a_lane_is_served_over_the_socket(ends):
+    gw, ep, _ = ends
+    c = _connect(gw, ep, lane=False)
+    try:
+        assert c.lane is None and gw.slot.lane is None
+        gw.publish({"type": "sample", "k": 3, "t": 0.003, "x": [0.0, 0.0], "faults": [], "a": [0.0, 0.0]})
+        assert c.next_sample(2.0).k == 3
+        c.send_command(3, [0.25, 0.0])
+        deadline = time.monotonic() + 2
+        while gw.command is None and time.monotonic() < deadline:
+            gw.service(0.1, k=3)
+        assert gw.command == [0.25, 0.0]
+    finally:
+        c.close()
