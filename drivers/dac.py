@@ -18,6 +18,8 @@ from .schema import MessageCodec
 #: The DAC range of both rigs, V.
 FULL_SCALE_V = 10.0
 
+_INF = math.inf
+
 
 @dataclass(frozen=True)
 class DacConfig:
@@ -74,11 +76,10 @@ class Dac:
         self.clipped = False
         self.clips = 0
         self.invalid = 0
-        self._inf = math.inf
 
     def set(self, volts: float) -> int:
         """:meth:`convert` without its result object (the per-sample path): the code."""
-        if volts.__class__ is float and volts == volts and -self._inf < volts < self._inf:
+        if volts.__class__ is float and -_INF < volts < _INF:      # (NaN fails the comparison too)
             code = round(volts / self.volts_per_code)
             if self._code_lo <= code <= self._code_hi:
                 self.code, self.clipped = code, False

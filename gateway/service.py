@@ -413,9 +413,10 @@ class GatewayService:
         """What sample ``k`` leaves for its record row, taken when the sample ends (the row is
         written during the next sample's wait for its command: :meth:`_sample`)."""
         clipped = 0
-        for i, c in enumerate(self.safety.clipped):
-            if c:
-                clipped |= 1 << i
+        if self.recorder is not None:          # (only a record keeps it)
+            for i, c in enumerate(self.safety.clipped):
+                if c:
+                    clipped |= 1 << i
         return (k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs, self._applied_prev,
                 self.link.turnaround_ns(), self.link.trace, self.safety.faults_word, clipped, time.monotonic_ns())
 
@@ -443,10 +444,9 @@ class GatewayService:
             self._recent_events(self.safety.events)
             self.safety.events.clear()
         # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
-        now = time.monotonic_ns()
-        side = k % SIDE_SOCKETS_EVERY == 0 or now - self._side_ns > SIDE_SOCKETS_NS
+        side = k % SIDE_SOCKETS_EVERY == 0 or wall_ns - self._side_ns > SIDE_SOCKETS_NS
         if side:
-            self._side_ns = now
+            self._side_ns = wall_ns
         if self._observers or (side and self.obs.getsockopt(_EVENTS) & _POLLIN):
             while side and self.obs.getsockopt(_EVENTS) & _POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
                 msg = self.obs.recv()

@@ -71,7 +71,6 @@ def reap_dead(owner_of, directory: str = "/dev/shm", prefix: str = "hil-") -> li
         path = os.path.join(directory, name)
         if dot and suffix[:2] in ("up", "rd") and suffix[2:].isdigit():
             if base not in names:                    # a lock file whose segment is gone
-                pid = None
                 try:
                     os.unlink(path)
                     removed.append(path)
