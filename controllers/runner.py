@@ -32,7 +32,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         rig = link.connect(connect_timeout_s)
         controller.reset(rig)
         # what exists now (imports: torch, numpy; the controller's tables) is never scanned again
-        # by the cyclic collector: a full collection of it took ~10 ms, a late command each time
+        # by the cyclic collector (a full collection would scan all of it: a late command)
         gc.collect()
         gc.freeze()
         last = time.monotonic()
