@@ -26,6 +26,11 @@ clock's. Attributes: the resolved rig (JSON), software version, mode, schema ver
 
 The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
 thread appends what is new to the file and flushes at least every 100 ms (every ``flush_s``).
+
+Memory is bounded whatever the run's length: the ring is touched when it is made (its pages are
+resident from the start, not taken one by one over the first minutes), and HDF5's chunk cache is
+limited to ``CHUNK_CACHE_BYTES`` per dataset (with h5py's default of 1 MiB a recording gateway
+grew ~4 MB a minute, for 30 minutes and more; measured in the README, issue 15).
 """
 from __future__ import annotations
 
@@ -45,11 +50,22 @@ log = logging.getLogger("gateway.recorder")
 EVENT_DTYPE = np.dtype([("k", "<i8"), ("kind", "S24"), ("detail", "S200"), ("latched", "u1")])
 #: Trace columns kept per sample: as many as a controller may send.
 TRACE_COLUMNS = MAX_TRACE
+#: Rows per HDF5 chunk, and the chunk cache of each dataset: two chunks of the widest one
+#: (the trace, 1024 x 8 float64 = 64 KiB), so the chunk being appended to stays cached. Larger
+#: chunks cost resident memory that grows for minutes (heap fragmentation by HDF5's chunk
+#: buffers): measured over 600 000 rows after the first 60 000, +3.0 MB with 4096-row chunks,
+#: +6.6 MB with 16384, +0.5 MB with 1024.
+CHUNK_ROWS = 1024
+CHUNK_CACHE_BYTES = 2 * CHUNK_ROWS * TRACE_COLUMNS * 8
+#: HDF5's metadata cache (the chunk indexes), bytes (its default may grow to 32 MiB).
+METADATA_CACHE_BYTES = 1 << 20
+#: Rows the ring holds (the writer may fall this far behind, ~65 s at 1 kHz, before rows are lost).
+RING_ROWS = 1 << 16
 
 
 class Recorder:
     def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
-                 capacity: int = 1 << 17, flush_s: float = 0.05):
+                 capacity: int = RING_ROWS, flush_s: float = 0.05):
         self.path = Path(path)
         self.S, self.O = len(signal_names), len(output_names)
         self.C = capacity
@@ -69,6 +85,9 @@ class Recorder:
         self.late_in = np.zeros(capacity, np.uint8)
         self.trace = np.full((capacity, TRACE_COLUMNS), np.nan)
         self._nan_trace = np.full(TRACE_COLUMNS, np.nan)
+        for a in (self.k, self.t, self.sig, self.req, self.app, self.faults, self.clipped, self.missed, self.wall,
+                  self.late, self.turn, self.overrun, self.late_in):
+            a.fill(0)               # (np.zeros maps pages lazily: touch them now, not during the run)
         self._names: list | None = None
         self.n = 0                  # rows appended by the loop
         self.written = 0            # rows in the file
@@ -76,10 +95,14 @@ class Recorder:
         self._events: list = []
         self._stop = threading.Event()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = h5py.File(self.path, "w", libver="latest")
+        self.f = h5py.File(self.path, "w", libver="latest", rdcc_nbytes=CHUNK_CACHE_BYTES)
+        mdc = self.f.id.get_mdc_config()          # the metadata cache: at most METADATA_CACHE_BYTES
+        mdc.set_initial_size, mdc.initial_size = True, METADATA_CACHE_BYTES // 2
+        mdc.min_size, mdc.max_size = METADATA_CACHE_BYTES // 4, METADATA_CACHE_BYTES
+        self.f.id.set_mdc_config(mdc)
         g = self.f.create_group("samples")
         tg = self.f.create_group("timing")
-        ch = 4096
+        ch = CHUNK_ROWS
 
         def ds(grp, name, dtype, cols=None):
             shape, maxshape, chunks = ((0,), (None,), (ch,)) if cols is None else ((0, cols), (None, cols), (ch, max(cols, 1)))

@@ -76,3 +76,32 @@ def test_plot_writes_a_png(tmp_path):
     rec.close()
     out = records.plot(path, tmp_path / "p.png")
     assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _anonymous_MB() -> float:
+    with open("/proc/self/smaps_rollup") as f:
+        for line in f:
+            if line.startswith("Anonymous:"):
+                return int(line.split()[1]) / 1024
+    raise AssertionError("no Anonymous line in /proc/self/smaps_rollup")
+
+
+def test_recorder_memory_is_bounded_whatever_the_run_length(tmp_path):
+    """Rows written in the writer's 50-row blocks, as at 1 kHz with a 50 ms flush: after the first
+    minute's rows the process's anonymous memory stays flat (h5py's default 1 MiB chunk cache with
+    4096-row chunks grew ~2.5 MB over these 160 s of' rows and ~4 MB a minute in a gateway)."""
+    rec = Recorder(tmp_path / "long.h5", [f"s{i}" for i in range(7)], ["mm"] * 7, ["u_x", "u_y"], {}, flush_s=1e6)
+    sig, u = [0.1] * 7, [0.0, 0.0]
+    start = None
+    try:
+        for k in range(200_000):
+            rec.append(k, k * 1e-3, sig, u, u, 0, 0, 0, 0.0, 1.0, 1.0, 0, 0, (1.0, 2.0))
+            if k % 50 == 49:
+                rec._write_new()                 # (the writer thread's step, in this thread: no timing)
+            if k == 40_000:
+                start = _anonymous_MB()
+        growth = _anonymous_MB() - start
+    finally:
+        rec.close()
+    assert rec.written == 200_000 and rec.lost == 0
+    assert growth < 1.0, f"the recorder's memory grew {growth:.2f} MB over 160 000 rows after warm-up"
