@@ -75,6 +75,13 @@ class DriverSet:
             frames = self._sync_frames = tuple((SYNC_ID, codec.encode_raw((i,))) for i in range(256))
         return frames[k & 0xFF]
 
+    def sent_ids(self) -> list[int]:
+        """The ids this end sends: SYNC, the DAC banks' commands, the program start."""
+        ids = [SYNC_ID, *(b.frame_id for b in self.banks)]
+        if self.program_start is not None:
+            ids.append(self.program_start.frame_id)
+        return ids
+
     def stale(self, k: int) -> list[str]:
         return [n for n, d in self.inputs.items() if d.is_stale(k)]
 

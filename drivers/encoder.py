@@ -10,6 +10,10 @@ from .schema import MessageCodec
 
 #: The table-top CNC's linear resolution (Paper I): 0.1075 um per count, in mm.
 CNC_RESOLUTION_MM = 1.075e-4
+#: Default ``max_speed_mm_s``: 1 m/s, faster than any table-top axis (rig files state their own).
+DEFAULT_MAX_SPEED_MM_S = 1000.0
+#: Counts a step may exceed ``max_speed_mm_s * samples * T`` by (quantisation of both readings).
+PLAUSIBLE_SLACK_COUNTS = 2
 
 
 @dataclass(frozen=True)
@@ -26,6 +30,9 @@ class EncoderConfig:
     resolution_mm: float = setting(unit="mm/count", above=0.0, maxval=1.0, doc="travel per count")
     invert: bool = setting(False, doc="count direction opposite to the axis")
     stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
+    max_speed_mm_s: float = setting(DEFAULT_MAX_SPEED_MM_S, unit="mm/s", above=0.0, maxval=1e5,
+                                    doc="the fastest the axis can physically move, margin included: a larger step "
+                                        "between two frames is refused as implausible")
     sample_period_s: float = derived(1e-3, doc="the SYNC period (the rig's), s, for velocity")
 
     def check(self, sample_period_s: float, path: str) -> "EncoderConfig":
@@ -42,6 +49,12 @@ class Encoder(InputDriver):
     ``position_mm`` is relative to counter zero (or to :meth:`home`). ``velocity_mm_s`` is the
     backward difference over the samples since the previous frame (a missed frame widens the step,
     it does not double the speed).
+
+    Plausibility (:meth:`plausible`): a step from the last accepted count larger than
+    ``max_speed_mm_s`` allows over the samples since it (plus 2 counts) is refused as
+    ``implausible``; the last value holds and the refused frame counts towards staleness. A device
+    that really restarted at another count is taken once the samples since its last accepted frame
+    allow the step (by then it is stale, and the safety supervisor's ``input_jump`` holds it).
     """
 
     kind = "encoder"
@@ -62,13 +75,29 @@ class Encoder(InputDriver):
         self.position_mm = 0.0
         self.velocity_mm_s = 0.0
         self.wraps = 0
+        self._max_step = cfg.max_speed_mm_s * cfg.sample_period_s / cfg.resolution_mm   # counts per sample
+        self._i = self.indices[0]
+
+    def plausible(self, values: tuple, k: int) -> str | None:
+        """None when the count is a step the axis can make since the last accepted one, else why not."""
+        last = self.counts
+        if last is None:
+            return None
+        delta = ((values[self._i] - last + self._half) % self._modulus) - self._half
+        dk = k - self.last_k
+        if dk < 1:
+            dk = 1
+        if abs(delta) > self._max_step * dk + PLAUSIBLE_SLACK_COUNTS:
+            return (f"{self.name} stepped {delta * self.resolution_mm:+.4f} mm in {dk} sample(s); at most "
+                    f"{self._max_step * dk * self.resolution_mm:.4f} mm at max_speed_mm_s = {self.cfg.max_speed_mm_s:g}")
+        return None
 
     def _update(self, values: list, k: int) -> None:
         self.update_counts(values[0], k)
 
     def on_frame(self, values: tuple, k: int) -> None:
         """As :meth:`InputDriver.on_frame`, for its one signal (no list per frame)."""
-        self.update_counts(values[self.indices[0]], k)
+        self.update_counts(values[self._i], k)
         self.last_k = k
         self.frames += 1
 

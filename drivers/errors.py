@@ -31,8 +31,12 @@ class EncodeError(DriverError, ValueError):
     """A value cannot be put on the wire (outside its signal's range, or not a number)."""
 
 
-#: Reasons a received frame is dropped; the keys of every rejection counter.
-REJECT_REASONS = ("unknown_id", "bad_length", "out_of_range", "undecodable")
+#: Reasons a received frame is dropped; the keys of every rejection counter. ``implausible``: a
+#: well-formed frame no physical device could send (an encoder step beyond the axis's speed, a
+#: force step beyond the rig's rate, a second answer of one message to one SYNC, a heartbeat of a
+#: node the rig does not declare); ``intrusion``: a frame on an id only the gateway sends (SYNC, a
+#: command) that the gateway did not send.
+REJECT_REASONS = ("unknown_id", "bad_length", "out_of_range", "undecodable", "implausible", "intrusion")
 
 
 class FrameError(DriverError):

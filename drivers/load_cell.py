@@ -3,7 +3,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hilconf import SettingsError, setting
+from dataclasses import replace
+
+from hilconf import SettingsError, derived, setting
 
 from .base import DEFAULT_STALE_AFTER, InputDriver
 from .schema import MessageCodec
@@ -12,6 +14,8 @@ from .schema import MessageCodec
 LC305_RATED_N = 4448.0
 #: The FEF force measurement resolution (Paper III), N.
 FEF_RESOLUTION_N = 7.0
+#: Default ``max_rate_N_per_s``: 1000 N in one millisecond (rig files state their own).
+DEFAULT_MAX_RATE_N_PER_S = 1e6
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,13 @@ class LoadCellConfig:
     rated_N: float = setting(LC305_RATED_N, unit="N", above=0.0, maxval=1e6, doc="rated load; above it: overloaded")
     tare_N: float = setting(0.0, unit="N", minval=-1e6, maxval=1e6, doc="subtracted from the reading")
     stale_after_samples: int = setting(DEFAULT_STALE_AFTER, unit="samples", minval=1, maxval=10_000, doc="samples without a frame before the input is stale")
+    max_rate_N_per_s: float = setting(DEFAULT_MAX_RATE_N_PER_S, unit="N/s", above=0.0, maxval=1e9,
+                                      doc="the fastest the force can change, margin included: a larger step between "
+                                          "two frames (beyond two counts) is refused as implausible")
+    sample_period_s: float = derived(1e-3, doc="the SYNC period (the rig's), s")
+
+    def check(self, sample_period_s: float, path: str) -> "LoadCellConfig":
+        return replace(self, sample_period_s=sample_period_s)
 
     def __post_init__(self):
         if self.gain_N_per_count == 0:
@@ -45,6 +56,8 @@ class LoadCell(InputDriver):
     ``gross_N = gain * (raw - offset)``; ``force_N = gross_N - tare_N``. The reading moves in steps
     of ``resolution_N = |gain|`` (7 N on the FEF rig). ``overload`` is set while the gross load
     exceeds the rating or the ADC sits at either end of its range (the true load is unknown there).
+    A step from the last accepted reading beyond ``max_rate_N_per_s`` over the samples since it
+    (plus two counts) is refused as ``implausible`` (:meth:`plausible`); the last value holds.
     """
 
     kind = "load_cell"
@@ -63,6 +76,20 @@ class LoadCell(InputDriver):
         self.force_N = 0.0
         self.overload = False
         self.overloads = 0
+        self._max_step_N = cfg.max_rate_N_per_s * cfg.sample_period_s
+        self._slack_N = 2 * abs(cfg.gain_N_per_count)
+        self._i = self.indices[0]
+
+    def plausible(self, values: tuple, k: int) -> str | None:
+        """None when the force step since the last accepted reading is one the rig can make."""
+        if self.raw is None:
+            return None
+        step = self.gain * (values[self._i] - self.raw)
+        dk = max(1, k - self.last_k)
+        if abs(step) > self._max_step_N * dk + self._slack_N:
+            return (f"{self.name} stepped {step:+.0f} N in {dk} sample(s); at most {self._max_step_N * dk + self._slack_N:.0f} N "
+                    f"at max_rate_N_per_s = {self.cfg.max_rate_N_per_s:g}")
+        return None
 
     @property
     def resolution_N(self) -> float:

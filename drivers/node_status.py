@@ -26,7 +26,11 @@ from .errors import REJECT_REASONS, FrameError
 from .schema import Schema
 
 NODE_STATES = ("BOOT", "PRE_OPERATIONAL", "OPERATIONAL", "STOPPED", "FAULT")
-ERROR_CODES = ("NONE", "SYNC_GAP", "BAD_COMMAND", "SENSOR_FAULT", "OVERLOAD", "OVERRUN", "CONFIG", "INTERNAL")
+#: A node's heartbeat error code. SECOND_SENDER: SYNC or command frames came from a sender other than
+#: the one the node joined (seen where the carrier tells senders apart: the CAN stand-in);
+#: SYNC_REFUSED: a SYNC whose counter jumped further than the rig allows was refused, not advanced through.
+ERROR_CODES = ("NONE", "SYNC_GAP", "BAD_COMMAND", "SENSOR_FAULT", "OVERLOAD", "OVERRUN", "CONFIG", "INTERNAL",
+               "SECOND_SENDER", "SYNC_REFUSED")
 
 #: Node numbers of the device nodes (the DBC's node comments); heartbeat id = 0x700 + number.
 NODE_NUMBERS = {"CNC_ENC": 1, "CNC_DYN": 2, "FEF_RAM": 3, "FEF_LC": 4, "PMAC_IO": 5, "LINE_SENSOR": 6}

@@ -16,6 +16,9 @@ Every sample, after the measurements are in and before the command goes out, the
                      would drive that axis further out is refused until it is back inside;
    ``stale_inputs``  an input silent for its ``stale_after_samples``: the outputs it feeds go safe;
    ``watchdog``      no valid command for ``samples`` samples: every output safe;
+   ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
+                     send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
+                     the same sample; a reset clears it after ``quiet_samples`` without one;
 
 3. checks the command: a non-finite value is refused and the safe value applied; values are clamped
    to the DAC limits (+-10 V); below the watchdog's limit a missing command holds the last one;
@@ -40,7 +43,7 @@ from drivers.errors import ConfigError
 
 log = logging.getLogger("gateway.safety")
 
-FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit")
+FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion")
 EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
                              "out_of_step", "retract", "resumed", "input_jump", "program_start")
 #: Event kinds that are routine (recorded, logged at INFO, not WARNING).
@@ -98,6 +101,15 @@ class WatchdogSettings:
 
     samples: int = setting(DEFAULT_WATCHDOG_SAMPLES, unit="samples", minval=1, maxval=100_000,
                            doc="consecutive samples without a valid command before every output goes safe")
+
+
+@dataclass(frozen=True)
+class BusIntrusionSettings:
+    """A frame on an id only the gateway sends (SYNC, a command) that it did not send: every
+    output safe, latched; a reset clears it once ``quiet_samples`` passed without another."""
+
+    quiet_samples: int = setting(1000, unit="samples", minval=1, maxval=10_000_000,
+                                 doc="samples without a foreign frame before a reset may clear the fault")
 
 
 @dataclass(frozen=True)
@@ -302,6 +314,34 @@ class Watchdog(Interlock):
             sup.missed = 0
 
 
+class BusIntrusion(Interlock):
+    """Reads the dispatcher's count of frames on gateway-only ids (:meth:`SafetySupervisor.watch_bus`)."""
+
+    fault = "bus_intrusion"
+
+    def __init__(self, name, settings, sup):
+        super().__init__(name, settings, sup)
+        self.disp = None
+        self._seen = 0
+
+    def check(self, k: int) -> None:
+        d = self.disp
+        if d is None or d.foreign_total == self._seen:
+            return
+        self._seen = d.foreign_total
+        sup = self.sup
+        if "bus_intrusion" not in sup.latched:
+            sup.latch(k, self, "", f"{d.foreign_total} frame(s) on ids only this gateway sends came from another "
+                                   f"sender: {d.foreign_ids()}", sup.outputs)
+
+    def still_present(self, f, k):
+        d = self.disp
+        if d is not None and d.foreign_last_k is not None and k - d.foreign_last_k < self.s.quiet_samples:
+            return (f"a foreign frame came {k - d.foreign_last_k} samples ago (quiet for {self.s.quiet_samples} "
+                    f"samples first); so far {d.foreign_ids()}")
+        return None
+
+
 class StaleInputs(Interlock):
     fault = "stale_sensor"
 
@@ -448,6 +488,7 @@ INTERLOCKS = {
     "force_limit": (ForceLimitSettings, ForceLimit),
     "speed_limit": (SpeedLimitSettings, SpeedLimit),
     "soft_limits": (SoftLimitsSettings, SoftLimits),
+    "bus_intrusion": (BusIntrusionSettings, BusIntrusion),
 }
 
 
@@ -462,7 +503,8 @@ class InterlockSpec:
 class SafetyConfig:
     """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s`` and one
     ``[safety.<name>]`` table per interlock (``kind`` one of :data:`INTERLOCKS`; a table named
-    after its kind may leave ``kind`` out). A rig always has a watchdog and a stale-input rule."""
+    after its kind may leave ``kind`` out). A rig always has a watchdog, a stale-input rule and a
+    bus-intrusion rule."""
 
     interlocks: tuple = ()
     resettable: tuple = FAULT_KINDS
@@ -493,13 +535,16 @@ class SafetyConfig:
             specs.append(InterlockSpec(name, kind, t.load(settings_cls, io, skip=("kind",))))
         sec.finish()
         kinds = [s.kind for s in specs]
-        for once in ("watchdog", "stale_inputs"):
+        for once in ("watchdog", "stale_inputs", "bus_intrusion"):
             if kinds.count(once) > 1:
                 raise ConfigError(sec.path, f"a rig has one {once} interlock, got {kinds.count(once)}")
         if "watchdog" not in kinds:
             specs.insert(0, InterlockSpec("watchdog", "watchdog", load(WatchdogSettings, {}, "safety.watchdog", io)))
         if "stale_inputs" not in kinds:
             specs.insert(1, InterlockSpec("stale_inputs", "stale_inputs", load(StaleInputsSettings, {}, "safety.stale_inputs", io)))
+        if "bus_intrusion" not in kinds:
+            specs.insert(2, InterlockSpec("bus_intrusion", "bus_intrusion",
+                                          load(BusIntrusionSettings, {}, "safety.bus_intrusion", io)))
         return cls(tuple(specs), tuple(res), slew)
 
     def of_kind(self, kind: str) -> list:
@@ -572,6 +617,7 @@ class SafetySupervisor:
         self.watchdog = next(i for i in self.interlocks if isinstance(i, Watchdog))
         self._checks = [i for i in self.interlocks if not isinstance(i, Watchdog)]
         self._soft = [i for i in self.interlocks if isinstance(i, SoftLimits)]
+        self._bus = next(i for i in self.interlocks if isinstance(i, BusIntrusion))
         # bumpless resume: per output, slewing from what was applied towards the request
         slew = cfg.resume_slew_V_per_s * sample_period_s
         q = quantum_V or {}
@@ -653,6 +699,10 @@ class SafetySupervisor:
             if stale is not None:
                 self.latch(k, stale, name, f"{name} jumped {jump:+.4f} mm after {gap} silent samples", outs)
             self._untrusted.add(name)
+
+    def watch_bus(self, dispatcher) -> None:
+        """The ``bus_intrusion`` interlock reads ``dispatcher``'s foreign-frame counts."""
+        self._bus.disp = dispatcher
 
     def mark_absent(self, name: str) -> None:
         """An input that did not answer the join: stale from the start (not waited for)."""

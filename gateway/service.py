@@ -98,6 +98,9 @@ class GatewayService:
         self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
                                        {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T,
                                        {n: d.volts_per_code for n, d in dacs.items()})
+        # the ids only the gateway sends: received, they are another sender's (bus_intrusion)
+        self.ds.dispatcher.guard(self.ds.sent_ids())
+        self.safety.watch_bus(self.ds.dispatcher)
         self.max_samples = max_samples if max_samples is not None else (
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
@@ -310,6 +313,8 @@ class GatewayService:
                 log.warning("node %d (%s) did not answer SYNC(0): its heartbeats are not waited for", node, st.name)
         if not live:
             log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
+        # from the loop's SYNC(0) on, a device answers each SYNC once (the join repeats SYNC(0))
+        self.ds.dispatcher.answer_once_per_sample()
 
     # ------------------------------------------------------------------ one sample
     def _sample(self, k: int, late_ns: int, skipped: int) -> None:
@@ -541,12 +546,18 @@ class GatewayService:
                        "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
             "drivers": self.ds.status(self.k),
+            "bus": self._bus_status(),
             "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
             "realtime_setup": self.rt_got,
             "process": self.cost.report(st.samples),
             "carrier": self.rig.transport.describe(),
         }
+
+    def _bus_status(self) -> dict:
+        d = self.ds.dispatcher
+        return {"foreign_frames": d.foreign_total, "foreign_ids": d.foreign_ids(), "first_foreign_k": d.foreign_first_k,
+                "last_foreign_k": d.foreign_last_k, "rejected": d.rejections()}
 
     def summary(self) -> dict:
         st = self.status()

@@ -98,7 +98,7 @@ def _run(args) -> int:
     cfg = load_virtual_rig(args.rig, args.overrides, machine=args.cmd)
     schema = load_schema()
     plant = cfg.build(schema)
-    host = NodeHost(plant, schema, cfg.header.heartbeat_every, cfg.faults)
+    host = NodeHost(plant, schema, cfg.header.heartbeat_every, cfg.faults, cfg.sync)
     transport = open_transport(cfg.header.transport, role="node")
     try:
         print(f"READY {cfg.header.name} {transport.description} nodes={','.join(plant.node_names)}", flush=True)

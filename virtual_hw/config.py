@@ -5,14 +5,14 @@ the rig's ``[drivers.*]`` tables: a rig states its instruments once, and the vir
 produces exactly the counts the real one would for the gateway's drivers.
 
 ``[devices.cnc]`` (+ ``.friction``), ``[devices.milling]``, ``[devices.fef]`` (+ ``.friction``,
-``.bubbles``), ``[devices.pmac]``, ``[devices.line_sensor]`` and ``[devices.faults]``: every key is optional and range-checked;
+``.bubbles``), ``[devices.pmac]``, ``[devices.line_sensor]``, ``[devices.faults]`` and ``[devices.sync]``: every key is optional and range-checked;
 the defaults are in :mod:`virtual_hw.cnc`, :mod:`virtual_hw.milling`, :mod:`virtual_hw.extruder`,
-:mod:`virtual_hw.pmac`, :mod:`virtual_hw.node` (fault injection).
+:mod:`virtual_hw.pmac`, :mod:`virtual_hw.node` (fault injection, the SYNC policy).
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from drivers.build import DriverSpecs, parse_drivers
@@ -28,7 +28,7 @@ from .extruder import ExtruderParams
 from .milling import MillingParams
 from .fef import FefScales, LineSensorParams, VirtualFef
 from .machines import VIRTUAL, virtual_machine
-from .node import FaultInjection
+from .node import FaultInjection, SyncPolicy
 from .pmac import DashProgram
 
 
@@ -41,6 +41,7 @@ class VirtualRigConfig:
     pmac: DashProgram | None = None
     scales: FefScales | None = None
     faults: FaultInjection = FaultInjection()
+    sync: SyncPolicy = SyncPolicy()
     start_frame: bool = False                     # the rig has a pmac_start output
     line_sensor: LineSensorParams | None = None   # the rig has a line_profile input
     line_every_samples: int = 10                  # ... reporting this often
@@ -55,7 +56,7 @@ class VirtualRigConfig:
 
     def describe(self) -> dict:
         d = {"machine": self.header.machine, "sample_period_s": self.header.sample_period_s}
-        for k in ("cnc", "fef", "pmac", "scales", "faults", "line_sensor"):
+        for k in ("cnc", "fef", "pmac", "scales", "faults", "sync", "line_sensor"):
             v = getattr(self, k)
             if v is not None:
                 d[k] = asdict(v)
@@ -85,6 +86,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
     drivers = parse_drivers(top.get_section("drivers"), schema, h.sample_period_s, h.heartbeat_every, h.nodes)
     dev = top.get_section("devices", {})
     faults = dev.get_section("faults", {}).load(FaultInjection)
+    sync = dev.get_section("sync", {}).load(SyncPolicy)
     top.get_any("gateway", None)   # the gateway's tables: read and checked by the gateway
     top.get_any("safety", None)
     top.finish()
@@ -93,7 +95,7 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
                                          f"virtual machines: {', '.join(VIRTUAL.names())}")
     cfg = VIRTUAL.get(h.machine)(h, drivers, dev, faults)
     dev.finish()
-    return cfg
+    return replace(cfg, sync=sync)
 
 
 @virtual_machine("cnc", "the two-axis table-top CNC (+ micro end milling and its dynamometer)")

@@ -14,7 +14,14 @@ Per frame received:
   SYNC), then every node answers with its measurement frames, and the nodes whose heartbeat slot
   this is send their heartbeats. A SYNC counter that skips ahead means SYNCs were lost: the plant
   advances by the missed periods too (time passed for the real machine) and the nodes report
-  ``SYNC_GAP``;
+  ``SYNC_GAP``. Only up to ``[devices.sync] max_gap_samples`` (:class:`SyncPolicy`): a SYNC whose
+  counter jumps further is refused, not advanced through (``SYNC_REFUSED``), unless the next SYNC
+  follows it in sequence (the gateway really stalled that long: the node re-locks, advancing by the
+  gap); a random forged counter rarely has its successor next;
+- where the carrier says who sent a frame (the CAN stand-in), the node takes SYNC and its commands
+  from the sender of the first SYNC only; any other sender's SYNC or command is counted, not used,
+  and reported as ``SECOND_SENDER`` in the next heartbeat. On a real CAN bus nothing tells senders
+  apart: there a forged command reaches the device (README, "What the gateway cannot protect");
 - anything else (other nodes' frames) is ignored.
 
 Fault injection (``[devices.faults]`` in the rig file, :class:`FaultInjection`): ``lost_answers``
@@ -49,6 +56,8 @@ PRE_OPERATIONAL = NODE_STATES.index("PRE_OPERATIONAL")
 ERR_NONE = ERROR_CODES.index("NONE")
 ERR_SYNC_GAP = ERROR_CODES.index("SYNC_GAP")
 ERR_BAD_COMMAND = ERROR_CODES.index("BAD_COMMAND")
+ERR_SECOND_SENDER = ERROR_CODES.index("SECOND_SENDER")
+ERR_SYNC_REFUSED = ERROR_CODES.index("SYNC_REFUSED")
 
 
 class Plant(Protocol):
@@ -77,6 +86,15 @@ class FaultInjection:
 
 
 
+@dataclass(frozen=True)
+class SyncPolicy:
+    """``[devices.sync]``: how far a SYNC counter may jump ahead and still be advanced through."""
+
+    max_gap_samples: int = setting(32, unit="samples", minval=1, maxval=127,
+                                   doc="SYNCs that may be missing before one (a gateway stall); a larger jump is "
+                                       "refused unless the next SYNC follows it in sequence")
+
+
 class _CommandSink:
     """Receives one command message for the plant through the dispatcher (schema checks included)."""
 
@@ -96,8 +114,13 @@ class _CommandSink:
 
 class NodeHost:
     def __init__(self, plant: Plant, schema: Schema, heartbeat_every: int = 10,
-                 faults: FaultInjection | None = None):
+                 faults: FaultInjection | None = None, sync: SyncPolicy | None = None):
         self.plant = plant
+        self.sync_policy = sync or SyncPolicy()
+        self._max_gap = self.sync_policy.max_gap_samples
+        self._refused_counter: int | None = None     # the last SYNC counter refused as a jump
+        self.master: str | None = None               # the sender of the first SYNC (where the carrier tells)
+        self.foreign: Counter[str] = Counter()       # frames from a second sender, by message
         self.faults = faults or FaultInjection()
         self._lost = frozenset(self.faults.lost_answers)
         self.schema = schema
@@ -105,6 +128,7 @@ class NodeHost:
         self.sinks = [_CommandSink(self, m) for m in plant.command_messages]
         self.dispatcher = FrameDispatcher(schema, self.sinks, logger=log)
         self._sync = schema.message("SYNC")
+        self._guarded = frozenset([SYNC_ID, *(schema.message(m).frame_id for m in plant.command_messages)])
         self.node_numbers = tuple(NODE_NUMBERS[n] for n in plant.node_names)
         # each node its own heartbeat id, 0x700 + node (as CANopen)
         self._heartbeats = tuple((NODE_NUMBERS[n], schema.message(heartbeat_message(n))) for n in plant.node_names)
@@ -119,6 +143,15 @@ class NodeHost:
 
     def handle(self, frame: Frame) -> list[tuple[int, bytes]]:
         """Process one received frame; returns the frames to send in answer (in order)."""
+        sender = frame.sender
+        if sender is not None and frame.arbitration_id in self._guarded:
+            if self.master is None and frame.arbitration_id == SYNC_ID:
+                self.master = sender
+            elif sender != self.master:              # SYNC or a command from a second sender
+                codec = self.schema.by_id(frame.arbitration_id)
+                self.foreign[codec.name if codec is not None else "?"] += 1
+                self.pending_error = ERR_SECOND_SENDER
+                return []
         if frame.error is None and frame.arbitration_id == SYNC_ID and not frame.is_extended_id:
             try:
                 (counter,) = self._sync.decode(frame.data)
@@ -136,6 +169,14 @@ class NodeHost:
         else:
             expected = (self.k + 1) & 0xFF
             gap = (counter - expected) & 0xFF
+            if self._max_gap <= gap < 128:              # a jump further than the rig allows
+                relock = self._refused_counter is not None and counter == (self._refused_counter + 1) & 0xFF
+                if not relock:
+                    self._refused_counter = counter
+                    self.counts["refused_syncs"] += 1
+                    self.pending_error = ERR_SYNC_REFUSED
+                    return []
+            self._refused_counter = None
             if gap and gap < 128:                       # SYNCs lost on the way: time went on
                 self.sync_gaps += 1
                 self.missed_syncs += gap
@@ -161,7 +202,8 @@ class NodeHost:
 
     def status(self) -> dict:
         return {"k": self.k, "syncs": self.counts["syncs"], "lost_answers": self.counts["lost_answers"], "sync_gaps": self.sync_gaps,
-                "missed_syncs": self.missed_syncs, "rejected": self.dispatcher.rejections(),
+                "missed_syncs": self.missed_syncs, "refused_syncs": self.counts["refused_syncs"],
+                "second_sender": dict(self.foreign), "rejected": self.dispatcher.rejections(),
                 "plant": self.plant.status(), "process": self.cost.report(self.counts["syncs"])}
 
     def serve(self, transport: Transport, duration_s: float | None = None, idle_exit_s: float | None = None,

@@ -12,13 +12,17 @@ from typing import NamedTuple
 
 
 class Frame(NamedTuple):
-    """One received frame. ``timestamp`` is in seconds (carrier clock); ``error`` is None when usable."""
+    """One received frame. ``timestamp`` is in seconds (carrier clock); ``error`` is None when usable.
+    ``sender``: who sent it, where the carrier says (the CAN stand-in's per-bus token); None where it
+    cannot (CAN itself has no sender identity; on shared memory and ZeroMQ the down channel has one
+    writer, the gateway)."""
 
     arbitration_id: int
     data: bytes
     timestamp: float = 0.0
     is_extended_id: bool = False
     error: str | None = None
+    sender: str | None = None
 
 
 #: Classic CAN payload limit, bytes.

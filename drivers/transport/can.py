@@ -112,7 +112,8 @@ class CanTransport(Transport):
             if msg.is_fd or len(data) > 8:
                 return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id,
                              f"CAN FD frame of {len(data)} bytes on a classic-CAN schema")
-            return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id, None)
+            return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id, None,
+                         msg.channel if self._mc is not None else None)
 
     def fileno(self) -> int:
         return self._bus.fileno()

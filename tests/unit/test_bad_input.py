@@ -162,10 +162,11 @@ def test_a_heartbeat_whose_node_is_not_its_id_is_rejected(cnc, schema):
     assert cnc.dispatcher.rejections() == {"node:CNC_ENC": {"out_of_range": 1}}
 
 
-def test_a_heartbeat_of_an_undeclared_node_is_ignored(cnc, schema):
+def test_a_heartbeat_of_an_undeclared_node_is_refused_as_implausible(cnc, schema):
     ns = schema.message("NODE_STATUS_FEF_LC")                                    # not a CNC node
-    cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((4, 2, 0, 4))), 4)
-    assert 4 not in cnc.nodes.nodes and cnc.dispatcher.ignored == {"NODE_STATUS_FEF_LC": 1}
+    assert not cnc.dispatcher.dispatch(Frame(ns.frame_id, ns.encode((4, 2, 0, 4))), 4)
+    assert 4 not in cnc.nodes.nodes and cnc.dispatcher.ignored == {}
+    assert cnc.dispatcher.rejections() == {"nodes": {"implausible": 1}}
 
 
 def test_an_expected_node_is_due_from_its_first_slot(cnc):
