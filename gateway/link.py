@@ -256,7 +256,8 @@ class ControllerLink:
             self._refuse(identity, f"role {brief(role)} is not allowed; allowed: controller, observer", "hello")
             return
         outs = msg.get("outputs", list(self.outputs))
-        if not isinstance(outs, list) or not outs or any(o not in self._out_set for o in outs):
+        if (not isinstance(outs, list) or not outs
+                or any(not isinstance(o, str) or o not in self._out_set for o in outs)):
             self._refuse(identity, f"outputs {brief(outs)}: this rig's outputs are {', '.join(self.outputs)}", "hello")
             return
         if set(outs) != self._out_set:
