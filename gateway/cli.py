@@ -83,6 +83,29 @@ def build_parser() -> argparse.ArgumentParser:
     bk.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
     bk.add_argument("--no-pin", action="store_true",
                     help="leave the processes to the scheduler (default: gateway on one CPU, device and controller on another)")
+    bs = bsub.add_parser("soak", help="realtime gateway, virtual rig and controller for M minutes: memory, faults, record")
+    bs.add_argument("--json", action="store_true")
+    bs.add_argument("--minutes", type=float, default=10.0, help="minutes of realtime run (default 10)")
+    bs.add_argument("--rig", default="cnc-virtual")
+    bs.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    bs.add_argument("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)")
+    bs.add_argument("--no-record", action="store_true", help="run without a record")
+    bs.add_argument("--every", type=float, default=10.0, help="seconds between memory readings (default 10)")
+    fz = sub.add_parser("fuzz", help="a hostile bus or client against a virtual rig (never a real one)")
+    fzsub = fz.add_subparsers(dest="fuzz_cmd", required=True)
+    for name, text in (("bus", "flood the rig's bus with random and forged frames during a realtime run"),
+                       ("protocol", "send random msgpack messages to the gateway's control and status endpoints")):
+        f = fzsub.add_parser(name, help=text)
+        _add_rig(f, required=False)
+        f.add_argument("--seed", type=int, default=1, help="the random seed (default 1)")
+        f.add_argument("--duration", type=float, default=6.0, help="seconds of realtime run (default 6)")
+        f.add_argument("--json", action="store_true")
+        f.add_argument("--out", default=None, metavar="FILE", help="write the report (JSON) here too")
+        if name == "bus":
+            f.add_argument("--frames", type=int, default=30_000, help="frames in the flood (default 30000)")
+            f.add_argument("--record", default=None, metavar="FILE", help="keep the run's record here")
+        else:
+            f.add_argument("--messages", type=int, default=2000, help="messages (default 2000)")
     # commands served by another package (``python -m PACKAGE``); their own parser reads the rest
     for name, pkg, text in DELEGATED:
         d = sub.add_parser(name, help=text, add_help=False)
@@ -228,8 +251,10 @@ def _run(args) -> int:
         return _cmd_record(args)
     if args.cmd == "identify":
         return _cmd_identify(args)
-    if args.cmd == "bench" and args.bench_cmd in ("loop", "lockstep"):
+    if args.cmd == "bench" and args.bench_cmd in ("loop", "lockstep", "soak"):
         return _cmd_bench(args)
+    if args.cmd == "fuzz":
+        return _cmd_fuzz(args)
     if args.cmd == "bench":
         from gateway.bench import bench_codec
 
@@ -484,9 +509,43 @@ def _plot_paste(res: dict, path: str) -> None:
     plt.close(fig)
 
 
+def _cmd_fuzz(args) -> int:
+    from gateway import fuzz
+
+    n = args.frames if args.fuzz_cmd == "bus" else args.messages
+    if not 1 <= n <= 10_000_000:
+        print(f"hil: error: --{'frames' if args.fuzz_cmd == 'bus' else 'messages'} must be 1..10000000, got {n}", file=sys.stderr)
+        return 2
+
+    def progress(i, total):
+        print(f"hil fuzz {args.fuzz_cmd}: {i}/{total} sent", file=sys.stderr, flush=True)
+
+    try:
+        if args.fuzz_cmd == "bus":
+            rep = fuzz.run_bus(args.rig, args.overrides, args.frames, args.seed, args.duration, args.record, progress)
+        else:
+            rep = fuzz.run_protocol(args.rig, args.overrides, args.messages, args.seed, args.duration, progress)
+    except fuzz.NotLocal as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+    fuzz.dump(rep, args.out)
+    if args.json:
+        print(json.dumps(rep, indent=2, default=str))
+    else:
+        for name, ok in rep["checks"].items():
+            print(f"{'PASS' if ok else 'FAIL'}  {name}")
+        print(f"hil fuzz {args.fuzz_cmd}: {'all checks passed' if rep['ok'] else 'FAILED'} ({rep['rig']}, seed {rep['seed']})")
+    return 0 if rep["ok"] else 1
+
+
 def _cmd_bench(args) -> int:
     from gateway import benchloop
 
+    if args.bench_cmd == "soak":
+        from gateway import soak
+        res = soak.bench_soak(args)
+        print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
+        return 0
     res = benchloop.bench_loop(args) if args.bench_cmd == "loop" else benchloop.bench_lockstep(args)
     print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
     return 0

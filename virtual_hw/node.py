@@ -144,7 +144,7 @@ class NodeHost:
     def handle(self, frame: Frame) -> list[tuple[int, bytes]]:
         """Process one received frame; returns the frames to send in answer (in order)."""
         sender = frame.sender
-        if sender is not None and frame.arbitration_id in self._guarded:
+        if (sender is not None or self.master is not None) and frame.arbitration_id in self._guarded:
             if self.master is None and frame.arbitration_id == SYNC_ID:
                 self.master = sender
             elif sender != self.master:              # SYNC or a command from a second sender
