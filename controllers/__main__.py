@@ -46,11 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     cls = registry.get(args.name)
     try:
         settings = parse_settings(cls.Settings, mine)
-        endpoint = args.endpoint or rig_endpoints(args.rig, gw).control
+        eps = rig_endpoints(args.rig, gw)
+        endpoint = args.endpoint or eps.control
         controller = cls(settings)          # heavy off-line work (gain tables) before connecting
         res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout,
-                  lane=False if args.no_lane else None)
-    except (ControllerError, GatewayError, RegistryError, ValueError) as exc:
+                  lane=False if args.no_lane else None, curve=eps.curve)
+    except (ControllerError, GatewayError, RegistryError, ValueError, RuntimeError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(res) if args.json else f"{res['controller']}: {res['samples']} samples, {res['refusals']} refusals")

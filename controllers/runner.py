@@ -17,12 +17,14 @@ from .base import Controller
 
 
 def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
-        connect_timeout_s: float = 30.0, max_samples: int | None = None, lane: bool | None = None) -> dict:
+        connect_timeout_s: float = 30.0, max_samples: int | None = None, lane: bool | None = None,
+        curve=None) -> dict:
     """``lane``: a shared-memory lane to the gateway (None: when the endpoint is ipc:// on this
-    host, :func:`gateway.protocol.lane_possible`; False: the socket only)."""
+    host, :func:`gateway.protocol.lane_possible`; False: the socket only). ``curve``: the CURVE
+    keys of a TCP endpoint (``Endpoints.curve``)."""
     stop = StopOnSignals().install()
     names = controller.trace_names()
-    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane)
+    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
     n = 0
     resumes = 0
     t_step = 0.0
@@ -67,7 +69,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         profile.stop()
         link.close()
         stop.restore()
-    return {"controller": controller.name, "samples": n, "refusals": len(link.errors),
-            "first_refusal": link.errors[0].get("reason") if link.errors else None,
+    return {"controller": controller.name, "samples": n, "refusals": link.refusals,
+            "first_refusal": link.first_error.get("reason") if link.first_error else None,
             "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,
             "lane": link.lane is not None if link.rig is not None else None, "process": cost.report(), **controller.stats()}

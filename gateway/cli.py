@@ -91,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)")
     bs.add_argument("--no-record", action="store_true", help="run without a record")
     bs.add_argument("--every", type=float, default=10.0, help="seconds between memory readings (default 10)")
+    ky = sub.add_parser("keys", help="CURVE keys for TCP endpoints (authenticated remote clients)")
+    kysub = ky.add_subparsers(dest="keys_cmd", required=True)
+    ki = kysub.add_parser("init", help="make the gateway's key pair, a client's, and the allowed-clients directory")
+    ki.add_argument("--dir", default=None, help="key directory (default $HIL_KEYS or ~/.config/hil/keys)")
+    ki.add_argument("--client", action="append", default=[], metavar="NAME",
+                    help="a client key pair NAME (repeatable; default one named 'client')")
+    ki.add_argument("--force", action="store_true", help="replace existing keys (locks out clients that know the old ones)")
+    ki.add_argument("--json", action="store_true")
     fz = sub.add_parser("fuzz", help="a hostile bus or client against a virtual rig (never a real one)")
     fzsub = fz.add_subparsers(dest="fuzz_cmd", required=True)
     for name, text in (("bus", "flood the rig's bus with random and forged frames during a realtime run"),
@@ -255,6 +263,8 @@ def _run(args) -> int:
         return _cmd_bench(args)
     if args.cmd == "fuzz":
         return _cmd_fuzz(args)
+    if args.cmd == "keys":
+        return _cmd_keys(args)
     if args.cmd == "bench":
         from gateway.bench import bench_codec
 
@@ -328,7 +338,8 @@ def _cmd_status(args, reset: bool = False, start: bool = False) -> int:
 
     rig = load_rig(args.rig, args.overrides)
     try:
-        reply = request(rig.gateway.endpoints.status, {"type": "start" if start else "reset" if reset else "status"})
+        reply = request(rig.gateway.endpoints.status, {"type": "start" if start else "reset" if reset else "status"},
+                        curve=rig.gateway.endpoints.curve)
     except GatewayError as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return 1
@@ -507,6 +518,26 @@ def _plot_paste(res: dict, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _cmd_keys(args) -> int:
+    from gateway.curve import init_keys
+
+    res = init_keys(args.dir, tuple(args.client) or ("client",), args.force)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    d = res["directory"]
+    print(f"keys in {d} (mode 0700){' (the existing gateway keys were kept; --force replaces them)' if res['gateway_kept'] else ''}")
+    print(f"  gateway: {d}/gateway.key_secret (secret), public key {res['gateway_public_key']}")
+    for name, key in res["clients"].items():
+        print(f"  client {name}: {d}/{name}.key_secret (secret; give it to that client), public key {key}, allowed in {res['clients_dir']}")
+    print("In the rig file's [gateway] table (TCP endpoints are served only with CURVE):")
+    print(f'  curve_public_key = "{res["gateway_public_key"]}"')
+    if args.dir:
+        print(f'  curve_secret_file = "{d}/gateway.key_secret"\n  curve_clients_dir = "{res["clients_dir"]}"')
+        print(f'  client_secret_file = "{d}/client.key_secret"    # on the client\'s machine: its own key')
+    return 0
 
 
 def _cmd_fuzz(args) -> int:

@@ -71,6 +71,10 @@ class GatewaySettings:
     observe: str | None = setting(None, doc="the observers' endpoint")
     status: str | None = setting(None, doc="the status endpoint")
     tcp_port: int | None = setting(None, minval=1024, maxval=65533, doc="serve the three on TCP ports from this one")
+    curve_public_key: str | None = setting(None, doc="the gateway's CURVE public key (`hil keys init`): required for TCP endpoints")
+    curve_secret_file: str | None = setting(None, doc="the gateway's secret key file (default: the key directory's gateway.key_secret)")
+    curve_clients_dir: str | None = setting(None, doc="the allowed clients' public keys (default: the key directory's clients/)")
+    client_secret_file: str | None = setting(None, doc="a client's secret key file (default: the key directory's client.key_secret)")
     lockstep_timeout_s: float = setting(1.0, unit="s", above=0.0, maxval=600.0,
                                         doc="lockstep: the longest wait for a device answer or a command")
     measure_budget: float = setting(0.4, unit="period", above=0.0, maxval=0.9,
@@ -88,7 +92,8 @@ class GatewaySettings:
             raise SettingsError("command_deadline", f"{self.command_deadline} must be later than measure_budget = {self.measure_budget}")
 
     def check(self, rig_name: str, path: str) -> "GatewaySettings":
-        table = {k: getattr(self, k) for k in ("control", "observe", "status", "tcp_port") if getattr(self, k) is not None}
+        table = {k: getattr(self, k) for k in ("control", "observe", "status", "tcp_port", "curve_public_key",
+                                               "client_secret_file") if getattr(self, k) is not None}
         try:
             eps = endpoints_from_table(rig_name, table)
         except ValueError as exc:

@@ -47,7 +47,8 @@ import os
 import tempfile
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import msgpack
@@ -55,7 +56,11 @@ import zmq
 
 from hilconf import shm
 
+from .curve import CurveClient, check_key, keys_dir, secure_client
+
 PROTOCOL_VERSION = 1
+#: Refusals a controller's link keeps (their count is kept whole).
+ERRORS_KEPT = 100
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
 #: At most this many trace values per command (``hello.trace``, ``command.d``).
 MAX_TRACE = 8
@@ -193,10 +198,27 @@ class Endpoints:
     control: str
     observe: str
     status: str
+    #: a client's CURVE keys when the endpoints are TCP (:mod:`gateway.curve`); None on ipc
+    curve: CurveClient | None = None
+
+    @property
+    def tcp(self) -> bool:
+        return any(e.startswith("tcp://") for e in (self.control, self.observe, self.status))
 
 
 def runtime_dir() -> str:
-    return os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
+    """The user's private directory for ipc endpoints and locks: ``<XDG_RUNTIME_DIR or the temp
+    directory>/hil-<uid>``, made with mode 0700 (others cannot connect to what is inside)."""
+    d = os.path.join(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir(), f"hil-{os.getuid()}")
+    try:
+        os.mkdir(d, 0o700)
+    except FileExistsError:
+        st = os.stat(d)
+        if st.st_uid != os.getuid():
+            raise RuntimeError(f"{d} belongs to another user (uid {st.st_uid}); set XDG_RUNTIME_DIR to a directory of your own")
+        if st.st_mode & 0o077:
+            os.chmod(d, 0o700)
+    return d
 
 
 def default_endpoints(rig_name: str) -> Endpoints:
@@ -213,7 +235,9 @@ def check_endpoint(key: str, ep: str) -> str:
 
 
 def endpoints_from_table(rig_name: str, table: dict | None) -> Endpoints:
-    """Endpoints from a rig's ``[gateway]`` table (``control``, ``observe``, ``status``; or ``tcp_port``)."""
+    """Endpoints from a rig's ``[gateway]`` table (``control``, ``observe``, ``status``; or
+    ``tcp_port``). TCP endpoints need ``curve_public_key`` (the gateway's, ``hil keys init``);
+    ``client_secret_file`` is this client's key (default: the key directory's ``client.key_secret``)."""
     d = default_endpoints(rig_name)
     table = table or {}
     port = table.get("tcp_port")
@@ -221,7 +245,16 @@ def endpoints_from_table(rig_name: str, table: dict | None) -> Endpoints:
         if isinstance(port, bool) or not isinstance(port, int) or not 1024 <= port <= 65533:
             raise ValueError(f"gateway.tcp_port: {port!r} must be an integer in 1024..65533 (three ports from it)")
         d = Endpoints(f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}", f"tcp://127.0.0.1:{port + 2}")
-    return Endpoints(*(check_endpoint(f"gateway.{k}", table.get(k, getattr(d, k))) for k in ("control", "observe", "status")))
+    eps = Endpoints(*(check_endpoint(f"gateway.{k}", table.get(k, getattr(d, k))) for k in ("control", "observe", "status")))
+    if not eps.tcp:
+        return eps
+    key = table.get("curve_public_key")
+    if key is None:
+        raise ValueError("gateway.curve_public_key: the gateway serves TCP endpoints only with CURVE; run `hil keys init` "
+                         "and put the gateway public key it prints here (ipc endpoints need none)")
+    check_key(key, "gateway.curve_public_key")
+    secret = str(table.get("client_secret_file") or keys_dir() / "client.key_secret")
+    return replace(eps, curve=CurveClient(key, secret))
 
 
 def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
@@ -302,9 +335,11 @@ class ControllerLink:
     """
 
     def __init__(self, endpoint: str, name: str, outputs: list[str] | None = None, role: str = "controller",
-                 context: zmq.Context | None = None, trace: list[str] | None = None, lane: bool | None = None):
+                 context: zmq.Context | None = None, trace: list[str] | None = None, lane: bool | None = None,
+                 curve: CurveClient | None = None):
         """``lane``: ask for a shared-memory lane (default: when the endpoint is ipc:// and this
-        host has shared memory; the gateway may still answer without one)."""
+        host has shared memory; the gateway may still answer without one). ``curve``: the keys
+        for a TCP endpoint (``Endpoints.curve``)."""
         self.endpoint = endpoint
         self.want_lane = (lane_possible(endpoint) if lane is None else lane) and role == "controller"
         self.lane: Lane | None = None
@@ -315,11 +350,17 @@ class ControllerLink:
         self._ctx = context or zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.DEALER)
         self._sock.setsockopt(zmq.LINGER, 0)
+        if curve is not None and endpoint.startswith("tcp://"):
+            secure_client(self._sock, curve)
         self._sock.connect(endpoint)
         self.rig: RigInfo | None = None
         self._index: dict[str, int] = {}
         self._out_index: dict[str, int] = {}
-        self.errors: list[dict] = []
+        #: the gateway's refusals: the last ERRORS_KEPT of them (a controller runs for hours, and
+        #: in realtime every late command is refused), their count, and the first one
+        self.errors: deque = deque(maxlen=ERRORS_KEPT)
+        self.refusals = 0
+        self.first_error: dict | None = None
 
     def connect(self, timeout_s: float = 10.0) -> RigInfo:
         """Say hello until the gateway answers (it may not be up yet); returns the rig."""
@@ -367,6 +408,9 @@ class ControllerLink:
                           msg.get("held"), msg.get("resumed", False))
         if t == "error":
             self.errors.append(msg)
+            self.refusals += 1
+            if self.first_error is None:
+                self.first_error = msg
         return None
 
     def _next_on_lane(self, timeout_s: float | None) -> Sample | None:
@@ -389,7 +433,8 @@ class ControllerLink:
                     return None
 
     def next_sample(self, timeout_s: float | None = 1.0) -> Sample | None:
-        """The next sample, or None on time-out. Refusals from the gateway are kept in ``errors``."""
+        """The next sample, or None on time-out. Refusals from the gateway are counted in
+        ``refusals`` (the last ``ERRORS_KEPT`` kept in ``errors``, the first in ``first_error``)."""
         if self.lane is not None:
             return self._next_on_lane(timeout_s)
         ms = -1 if timeout_s is None else int(timeout_s * 1000)
@@ -436,11 +481,14 @@ class ControllerLink:
             self.lane = None
 
 
-def request(endpoint: str, msg: dict, timeout_s: float = 2.0) -> dict:
-    """One request to a gateway's status socket (``hil status``, ``hil reset``)."""
+def request(endpoint: str, msg: dict, timeout_s: float = 2.0, curve: CurveClient | None = None) -> dict:
+    """One request to a gateway's status socket (``hil status``, ``hil reset``); ``curve``: the
+    keys for a TCP endpoint."""
     ctx = zmq.Context.instance()
     s = ctx.socket(zmq.REQ)
     s.setsockopt(zmq.LINGER, 0)
+    if curve is not None and endpoint.startswith("tcp://"):
+        secure_client(s, curve)
     s.connect(endpoint)
     try:
         s.send(pack(dict(msg)))

@@ -132,6 +132,7 @@ class GatewayService:
         self._side_ns = 0                          # when the observer and status sockets were last looked at
         self._pending_row: tuple | None = None     # the last sample's record row, not yet written
         self._profile = Profile("gateway")
+        self.curve = None                          # the CURVE server of TCP endpoints (gateway.curve)
 
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
@@ -154,10 +155,11 @@ class GatewayService:
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = bounded_socket(self._ctx, zmq.REP)
         try:
+            self._secure(eps)
             self.link.bind(eps.control)
             self.obs.bind(eps.observe)
             self.stat.bind(eps.status)
-        except zmq.ZMQError as exc:
+        except (zmq.ZMQError, RuntimeError) as exc:
             self._close_sockets()
             self.bus.close()
             self.lock.release()
@@ -179,7 +181,26 @@ class GatewayService:
             self.clock = LockstepSampleClock(self.bus, self.ds.dispatcher, self.ds.nodes, self.link,
                                              st.lockstep_timeout_s, lambda: self._stop)
 
+    def _secure(self, eps) -> None:
+        """TCP endpoints: CURVE (gateway.curve); ipc endpoints: a directory only this user opens."""
+        from .curve import CurveServer, check_private_ipc, keys_dir
+        for ep in (eps.control, eps.observe, eps.status):
+            check_private_ipc(ep)
+        tcp = [(ep, s) for ep, s in ((eps.control, self.link.sock), (eps.observe, self.obs), (eps.status, self.stat))
+               if ep.startswith("tcp://")]
+        if not tcp:
+            return
+        st = self.settings
+        self.curve = CurveServer(self._ctx, st.curve_public_key, st.curve_secret_file or str(keys_dir() / "gateway.key_secret"),
+                                 st.curve_clients_dir or str(keys_dir() / "clients"))
+        for _, sock in tcp:
+            self.curve.secure(sock)
+        self.curve.start()
+
     def _close_sockets(self) -> None:
+        if self.curve is not None:
+            self.curve.stop([self.link.sock, self.obs, self.stat] if self.link is not None else [])
+            self.curve = None
         if self.link is not None:
             self.link.close()
         for name in ("obs", "stat"):
@@ -339,6 +360,7 @@ class GatewayService:
         silent = self.safety.silent        # (safety.is_live and InputDriver.due, inlined)
         live = [d for n, d in self._input_items if silent[n] < d.stale_after_samples
                 and (d.every_samples == 1 or k % d.every_samples == 0)]
+        self.clock.before_sync(k)
         before = [d.frames for d in live]
         self._send(*self.ds.sync_frame(k))
         return live, before
@@ -547,6 +569,7 @@ class GatewayService:
                        "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
             "drivers": self.ds.status(self.k),
             "bus": self._bus_status(),
+            "security": self.curve.status() if self.curve is not None else {"curve": False},
             "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
             "realtime_setup": self.rt_got,

@@ -31,7 +31,13 @@ def test_bad_envelopes_are_refused_with_a_reason(data, words):
 def test_endpoints_default_to_ipc_and_never_all_interfaces(tmp_path):
     eps = endpoints_from_table("cnc-virtual", {})
     assert all(e.startswith("ipc://") for e in (eps.control, eps.observe, eps.status))
-    assert endpoints_from_table("r", {"tcp_port": 5600}).control == "tcp://127.0.0.1:5600"
+    key = "8L>[i36UCMlFY^!y]GUm71/qX}N(Bf[fJilQp%U@"
+    eps = endpoints_from_table("r", {"tcp_port": 5600, "curve_public_key": key})
+    assert eps.control == "tcp://127.0.0.1:5600" and eps.curve.server_public_key == key
+    with pytest.raises(ValueError, match="curve_public_key"):              # TCP only with CURVE
+        endpoints_from_table("r", {"tcp_port": 5600})
+    with pytest.raises(ValueError, match="not a CURVE public key"):
+        endpoints_from_table("r", {"tcp_port": 5600, "curve_public_key": "short"})
     with pytest.raises(ValueError, match="all interfaces"):
         endpoints_from_table("r", {"control": "tcp://*:5555"})
     assert rig_endpoints("cnc-virtual", ['gateway.control="ipc:///tmp/x"']).control == "ipc:///tmp/x"
