@@ -117,6 +117,7 @@ class DriverSpecs:
         banks = tuple(DacBank(schema.message(m), ds) for m, ds in by_msg.items())
         nodes = NodeMonitor(schema, self.nodes, self.heartbeat_every)
         dispatcher = FrameDispatcher(schema, [*inputs.values(), *nodes.inputs])
+        dispatcher.refuse_undeclared_heartbeats = True      # the rig declares its nodes (rig.nodes)
         node_of = {n: NODE_NUMBERS[n] for n in self.nodes}
         input_nodes = {name: tuple(node_of[s] for s in schema.message(d.message).senders if s in node_of)
                        for name, d in inputs.items()}

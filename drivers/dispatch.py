@@ -64,6 +64,9 @@ class FrameDispatcher:
         self._answered = {fid: -1 for fid in self._routes}    # the sample each message last answered
         #: refuse a second frame of one message in one sample (the gateway turns it on after the join)
         self.one_answer_per_sample = False
+        #: a heartbeat of a node the rig does not declare is implausible (the gateway's, which knows
+        #: the rig's nodes; a device node hears other nodes' heartbeats and ignores them)
+        self.refuse_undeclared_heartbeats = False
         self._guarded: frozenset = frozenset()
         self.foreign: Counter[int] = Counter()     # id -> frames on a gateway-only id it did not send
         self.foreign_total = 0
@@ -91,7 +94,7 @@ class FrameDispatcher:
                 kind = "extended " if frame.is_extended_id else ""
                 self._reject(BUS_SCOPE, "unknown_id",
                              f"{kind}frame id 0x{fid:03X} is not in the wire schema ({len(frame.data)} bytes: {frame.data.hex()})", ())
-            elif fid in _HEARTBEAT_IDS:
+            elif fid in _HEARTBEAT_IDS and self.refuse_undeclared_heartbeats:
                 self._reject(NODES_SCOPE, "implausible", f"{codec.name}: a heartbeat of a node this rig does not declare "
                                                          "(rig.nodes)", ())
             else:

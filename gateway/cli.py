@@ -365,6 +365,13 @@ def _cmd_status(args, reset: bool = False, start: bool = False) -> int:
     print(f"  faults      {', '.join(st['faults']) or 'none'}")
     print(f"  timing      late p50 {t['p50_late_us']} us, p99 {t['p99_late_us']} us, max {t['max_late_us']} us; "
           f"{t['missed_commands']} missed commands, {t['skipped_slots']} skipped slots")
+    bus = st.get("bus") or {}
+    refused = sum(n for reasons in (bus.get("rejected") or {}).values() for n in reasons.values())
+    print(f"  bus         {refused} frames refused" + (f", {bus['foreign_frames']} from another sender on the gateway's "
+          f"ids {bus['foreign_ids']} (samples {bus['first_foreign_k']}-{bus['last_foreign_k']})" if bus.get("foreign_frames") else ""))
+    sec = st.get("security") or {}
+    if sec.get("curve"):
+        print(f"  security    CURVE: {sec['accepted']} clients accepted, refused {sec['refused']}")
     for e in st["recent_events"][-5:]:
         print(f"  event       k={e['k']} {e['kind']}: {e['detail']}")
     return 0

@@ -7,7 +7,6 @@ import stat
 import tempfile
 
 import pytest
-import zmq
 
 from gateway import launch
 from gateway.curve import CurveClient, check_private_ipc, init_keys
