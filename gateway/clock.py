@@ -77,9 +77,6 @@ class LockstepSampleClock:
         """(k, lateness ns, slots skipped): lockstep never skips."""
         return k, 0, 0
 
-    def before_sync(self, k: int) -> None:
-        pass
-
     def collect(self, k: int, live: list, before: list) -> None:
         bus, disp = self.bus, self.disp
         t_end = time.monotonic() + self.timeout_s
@@ -136,7 +133,6 @@ class RealtimeSampleClock:
         self.measure_ns = round(measure_budget * T_ns)
         self.command_ns = round(command_deadline * T_ns)
         self._slot_ns = 0
-        self._last_k: int | None = None
 
     @property
     def skipped(self) -> int:
@@ -149,14 +145,6 @@ class RealtimeSampleClock:
         k, late_ns, skipped = self.clock.wait(k)
         self._slot_ns = self.clock.slot_start_ns(k)
         return k, late_ns, skipped
-
-    def before_sync(self, k: int) -> None:
-        """What is waiting before SYNC(k) goes out answered an earlier SYNC (a node late by more
-        than the previous sample's window): taken for the previous sample served, so it is not
-        taken for SYNC(k)'s answer, nor refused as a second one."""
-        if self._last_k is not None:
-            self.disp.poll(self.bus, self._last_k)
-        self._last_k = k
 
     def collect(self, k: int, live: list, before: list) -> None:
         bus, disp = self.bus, self.disp

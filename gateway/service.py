@@ -360,7 +360,6 @@ class GatewayService:
         silent = self.safety.silent        # (safety.is_live and InputDriver.due, inlined)
         live = [d for n, d in self._input_items if silent[n] < d.stale_after_samples
                 and (d.every_samples == 1 or k % d.every_samples == 0)]
-        self.clock.before_sync(k)
         before = [d.frames for d in live]
         self._send(*self.ds.sync_frame(k))
         return live, before

@@ -208,7 +208,7 @@ def test_malformed_controller_messages_are_refused_with_reasons(tmp_path):
         # nothing changed: sample 0 is still waiting for its command, which is then taken
         good.send_command(0, {"u_x": 0.5, "u_y": -0.5})
         s1 = good.next_sample(5)
-        assert s1.k == 1 and good.errors == []
+        assert s1.k == 1 and list(good.errors) == []
         st = request(cfg.gateway.endpoints.status, {"type": "status"})["status"]
         assert st["controller"]["name"] == "good" and st["controller"]["refused"] == 4
         other.close()
