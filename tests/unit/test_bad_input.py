@@ -10,16 +10,6 @@ from drivers.transport.base import Frame
 from gateway.config import load_rig
 
 
-@pytest.fixture
-def cnc(schema):
-    return load_rig("cnc-virtual").drivers.build(schema)
-
-
-@pytest.fixture
-def fef(schema):
-    return load_rig("fef-virtual").drivers.build(schema)
-
-
 def good_encoder(schema, x, y):
     c = schema.message("CNC_ENCODER")
     return Frame(c.frame_id, c.encode((x, y)))

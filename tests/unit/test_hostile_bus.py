@@ -13,16 +13,6 @@ from virtual_hw.node import NodeHost, SyncPolicy
 RES = 1.075e-4      # the CNC encoders' mm per count
 
 
-@pytest.fixture
-def cnc(schema):
-    return load_rig("cnc-virtual").drivers.build(schema)
-
-
-@pytest.fixture
-def fef(schema):
-    return load_rig("fef-virtual").drivers.build(schema)
-
-
 def enc(schema, x, y):
     c = schema.message("CNC_ENCODER")
     return Frame(c.frame_id, c.encode((x, y)))
