@@ -84,6 +84,10 @@ def _spawn(name: str, cmd: list[str], ready_prefix: str | None, timeout_s: float
     if ready_prefix is not None:
         line = p.stdout.readline()
         if not line.startswith(ready_prefix):
+            try:                    # (its stdout closed: it is exiting; its stderr says why)
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
             err = p.stderr.read() if p.poll() is not None else ""
             p.kill()
             raise RuntimeError(f"{name} did not start ({' '.join(cmd)}): {line.strip()!r} {err.strip()}")
