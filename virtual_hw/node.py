@@ -57,6 +57,8 @@ ERR_NONE = ERROR_CODES.index("NONE")
 ERR_SYNC_GAP = ERROR_CODES.index("SYNC_GAP")
 ERR_BAD_COMMAND = ERROR_CODES.index("BAD_COMMAND")
 ERR_SECOND_SENDER = ERROR_CODES.index("SECOND_SENDER")
+#: With --idle-exit, how long a node waits at most for its first SYNC, s.
+FIRST_SYNC_WAIT_S = 60.0
 ERR_SYNC_REFUSED = ERROR_CODES.index("SYNC_REFUSED")
 
 
@@ -207,13 +209,19 @@ class NodeHost:
                 "plant": self.plant.status(), "process": self.cost.report(self.counts["syncs"])}
 
     def serve(self, transport: Transport, duration_s: float | None = None, idle_exit_s: float | None = None,
-              max_samples: int | None = None) -> dict:
+              max_samples: int | None = None, first_sync_s: float | None = None) -> dict:
         """Answer on ``transport`` until SIGTERM/SIGINT, ``duration_s``, ``idle_exit_s`` without a
-        SYNC after the first, or ``max_samples`` SYNCs. Returns :meth:`status`."""
+        SYNC after the first, or ``max_samples`` SYNCs. With ``idle_exit_s``, a node that never
+        hears a first SYNC gives up after ``first_sync_s`` (default max(60 s, idle_exit_s): a
+        gateway that died before its join must not leave the node running for ever). Returns
+        :meth:`status`."""
         stop = StopOnSignals().install()
         gc.collect()
         gc.freeze()                       # the plant and the imports: never scanned by the collector again
         t_end = None if duration_s is None else time.monotonic() + duration_s
+        if idle_exit_s is not None:
+            first_sync_s = max(FIRST_SYNC_WAIT_S, idle_exit_s) if first_sync_s is None else first_sync_s
+        join_by = None if first_sync_s is None else time.monotonic() + first_sync_s
         last_sync = None
         try:
             while not stop.requested:
@@ -221,6 +229,10 @@ class NodeHost:
                 if t_end is not None and now >= t_end:
                     break
                 if idle_exit_s is not None and last_sync is not None and now - last_sync > idle_exit_s:
+                    break
+                if last_sync is None and join_by is not None and now > join_by:
+                    self.counts["no_first_sync"] += 1
+                    log.warning("no SYNC within %.0f s of starting: giving up (is the gateway running?)", first_sync_s)
                     break
                 try:
                     f = transport.recv(0.05)

@@ -101,3 +101,18 @@ def test_bad_lost_answers_are_refused(value, words):
     with pytest.raises(ConfigError, match="devices.faults.lost_answers") as e:
         load_virtual_rig("cnc-virtual", [f"devices.faults.lost_answers={value}"])
     assert words in str(e.value)
+
+
+def test_a_node_with_idle_exit_that_never_hears_a_sync_gives_up(host):
+    """A gateway that died before its join must not leave an orchestrated node running for ever."""
+    import time
+
+    class Silent:
+        def recv(self, timeout_s):
+            time.sleep(min(timeout_s, 0.01))
+            return None
+
+    t0 = time.monotonic()
+    st = host.serve(Silent(), idle_exit_s=0.1, first_sync_s=0.3)
+    assert 0.3 <= time.monotonic() - t0 < 5.0 and st["syncs"] == 0
+    assert host.counts["no_first_sync"] == 1
