@@ -77,18 +77,35 @@ def bottom_level(x: AxisModel, y: AxisModel) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def contour_row(c_x: float, c_y: float) -> np.ndarray:
+#: How ``(c_x, c_y)`` enter the aggregation row ``C(k)`` over ``x_b = [e_x(k-2), e_x(k-1), e_x(k), e_y(k-2), ...]``:
+#: ``contour``: ``[0 0 c_x 0 0 c_y]``, the contour error of Paper I (eq. 26-28);
+#: ``force``: ``[0 -c_x c_x 0 -c_y c_y]``, the machining-force error of Paper II (eq. 23-24), which
+#: weighs the change of each axis error over one sample (the axis feed error).
+AGGREGATION_FORMS = ("contour", "force")
+
+
+def contour_row(c_x: float, c_y: float, form: str = "contour") -> np.ndarray:
     C = np.zeros((1, 6))
     C[0, 2], C[0, 5] = c_x, c_y
+    if form == "force":
+        C[0, 1], C[0, 4] = -c_x, -c_y
+    elif form != "contour":
+        raise ValueError(f"aggregation form {form!r} is not one of {AGGREGATION_FORMS}")
     return C
 
 
-def exact_gain(A: np.ndarray, B: np.ndarray, w: Weights, c_x: float, c_y: float) -> np.ndarray:
-    """K_b (2x6) from the steady-state Riccati solution for ``C' q C + Q_b``, ``R_b`` (eq. 22-24)."""
-    C = contour_row(c_x, c_y)
+def exact_gain(A: np.ndarray, B: np.ndarray, w: Weights, c_x: float, c_y: float, form: str = "contour") -> np.ndarray:
+    """K_b (2x6) from the steady-state Riccati solution for ``C' q C + Q_b``, ``R_b`` (eq. 22-24 of
+    Paper I, eq. 33-35 of Paper II); ``form`` says how c_x, c_y enter ``C`` (:data:`AGGREGATION_FORMS`)."""
+    C = contour_row(c_x, c_y, form)
     Q = w.q * (C.T @ C) + w.q_b * np.eye(6)
     R = w.r_b * np.eye(2)
-    P = solve_discrete_are(A, B, Q, R)
+    try:
+        P = solve_discrete_are(A, B, Q, R)
+    except (ValueError, np.linalg.LinAlgError):
+        # a handful of Paper II's nodes (q c^2 ~ 1e7 against q_b = 1e-3) defeat the balanced QZ
+        # reordering; without balancing they solve (the gain is checked by the table's accuracy test)
+        P = solve_discrete_are(A, B, Q, R, balanced=False)
     return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
 
 

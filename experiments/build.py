@@ -19,29 +19,42 @@ def ensure_gains(settings: list[str] | object, progress: bool = True) -> dict:
     ``ContourSettings``); what was done, as a dict."""
     from controllers.base import parse_settings
     from controllers.contour import ContourSettings, table_inputs
-    from controllers.gains import GainTable
 
     s = settings if isinstance(settings, ContourSettings) else parse_settings(ContourSettings, list(settings))
     if s.q <= 0:
         return {"needed": False, "why": "q = 0: the gain does not depend on the contour direction"}
+    from controllers.gains import CONTOUR
     x, y, w, n = table_inputs(s)
+    return _cached_table(x, y, w, n, CONTOUR, progress, f"gain table q={s.q:g} q_b={s.q_b:g}") | {
+        "q": s.q, "q_b": s.q_b, "r_b": s.r_b}
+
+
+def ensure_milling_gains(settings, progress: bool = True) -> dict:
+    """The milling controller's gain table (form ``force``) for ``MillingSettings`` or ``--set`` pairs."""
+    from controllers.base import parse_settings
+    from controllers.milling import MillingSettings, load_model, table_inputs
+
+    s = settings if isinstance(settings, MillingSettings) else parse_settings(MillingSettings, list(settings))
+    if s.q <= 0:
+        return {"needed": False, "why": "q = 0: the gain does not depend on the force aggregation"}
+    x, y, w, n, agg = table_inputs(s, load_model(s))
+    return _cached_table(x, y, w, n, agg, progress, f"milling gain table q={s.q:g} q_b={s.q_b:g}") | {
+        "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale}
+
+
+def _cached_table(x, y, w, n, agg, progress: bool, desc: str) -> dict:
+    from controllers.gains import GainTable
     bar = None
-    if GainTable.load(x, y, w, n) is None and progress:
+    if GainTable.load(x, y, w, n, agg) is None and progress:
         from tqdm import tqdm
-        bar = tqdm(total=n + 2, desc=f"gain table q={s.q:g} q_b={s.q_b:g} ({n + 2}x{n + 2} DAREs)", unit="row",
-                   file=sys.stderr, leave=False)
-
-    def step(i, total):
-        if bar is not None:
-            bar.update(1)
-
+        bar = tqdm(total=n + 2, desc=f"{desc} ({n + 2}x{n + 2} DAREs)", unit="row", file=sys.stderr, leave=False)
     try:
-        t = GainTable.cached(x, y, w, n, progress=step)
+        t = GainTable.cached(x, y, w, n, progress=(lambda i, total: bar.update(1)) if bar is not None else None, agg=agg)
     finally:
         if bar is not None:
             bar.close()
     return {"needed": True, "path": t.meta["path"], "cached": t.meta["cached"], "grid": t.n,
-            "build_s": t.meta.get("build_s"), "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "version": t.meta["version"]}
+            "build_s": t.meta.get("build_s"), "version": t.meta["version"]}
 
 
 @experiment
@@ -54,21 +67,40 @@ class BuildGains(Experiment):
         p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                        help="hierarchical-controller settings the table depends on: q, q_b, r_b, tau_x_s, tau_y_s, "
                             "K_x, K_y, T, grid (hil control hierarchical --help lists them)")
+        p.add_argument("--controller", choices=("hierarchical", "milling"), default="hierarchical",
+                       help="hierarchical: Paper I's contour table; milling: Paper II's force table (it needs the "
+                            "force model of hil identify milling)")
         p.add_argument("--paper1", action="store_true", help="the tables of Paper I's cases VI-X (the freeform)")
+        p.add_argument("--paper2", action="store_true", help="the tables of Paper II's cases I-IX (with --controller milling)")
         p.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
         from controllers.contour import TABLE_SETTINGS
-        bad = [kv for kv in args.settings if kv.partition("=")[0].strip() not in TABLE_SETTINGS]
+        from controllers.milling import MILLING_TABLE_SETTINGS
+        milling = args.controller == "milling"
+        allowed = MILLING_TABLE_SETTINGS if milling else TABLE_SETTINGS
+        bad = [kv for kv in args.settings if kv.partition("=")[0].strip() not in allowed]
         if bad:
-            print(f"hil build gains: error: --set {bad[0]}: the table depends only on {', '.join(TABLE_SETTINGS)}",
+            print(f"hil build gains: error: --set {bad[0]}: the {args.controller} table depends only on {', '.join(allowed)}",
+                  file=sys.stderr)
+            return 2
+        if args.paper1 and milling or args.paper2 and not milling:
+            print("hil build gains: error: --paper1 goes with --controller hierarchical, --paper2 with --controller milling",
                   file=sys.stderr)
             return 2
         sets = [args.settings]
         if args.paper1:
             from .contour import CASES, FREEFORM_CASES
             sets = [[*args.settings, f"q={CASES[c][0]}", f"q_b={CASES[c][1]}"] for c in FREEFORM_CASES]
-        out = [ensure_gains(s) for s in sets]
+        if args.paper2:
+            from .milling import HIER_CASES
+            sets = [[*args.settings, f"q={q}", f"q_b={qb}"] for q, qb in HIER_CASES.values()]
+        from controllers.base import ControllerError
+        try:
+            out = [ensure_milling_gains(s) if milling else ensure_gains(s) for s in sets]
+        except ControllerError as exc:
+            print(f"hil build gains: error: {exc}", file=sys.stderr)
+            return 2
         for r in out:
             if args.json:
                 continue
@@ -78,5 +110,5 @@ class BuildGains(Experiment):
                 how = "found" if r["cached"] else f"built in {r['build_s']} s:"
                 print(f"{how} {r['path']} (q={r['q']:g}, q_b={r['q_b']:g}, r_b={r['r_b']:g}, grid {r['grid']})")
         if args.json:
-            print(json.dumps(out if args.paper1 else out[0], indent=2))
+            print(json.dumps(out if args.paper1 or args.paper2 else out[0], indent=2))
         return 0

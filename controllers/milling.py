@@ -1,0 +1,197 @@
+"""Paper II: hierarchical optimal force-position control of micro end milling, and its
+decentralized special case (q = 0).
+
+Supervisory level: the reference feed from the desired maximum normal force per spindle
+revolution ``force_ref_N`` at the spindle speed and depth of cut, by the identified force model
+(eq. 18-20, :mod:`controllers.forcemodel`), fed to the constant-velocity interpolator.
+
+Process level: the error-space law of Paper I (eq. 36 here, eq. 25 there; the same IMP model,
+:mod:`controllers.errorspace`) with the force aggregation ``C(k) = [0 -c_x c_x 0 -c_y c_y]``
+(eq. 24): ``c_x, c_y`` from the *measured* axis feeds of this sample (one-sample differences of the
+positions, eq. 22), so the gain ``K_b(c_x, c_y)`` changes every sample and is read from the cached
+gain table of ``hil build gains --controller milling`` (form ``force``, nodes uniform in
+``asinh(c / c_scale)``: :class:`controllers.gains.Aggregation`). With q = 0 the gain does not
+depend on C: one exact gain, no table.
+
+The measured force is not an input: like the paper, the controller regulates the force through
+the model and the axis feeds; the dynamometer is for the record (the metrics) and the tool-breakage
+interlock. Paper II's weights: ``R_b = 1e3 I2``, ``Q_b = q_b I6``; its axis models (tau 9.94e-3 /
+1.04e-2 s, K 1.88 / 1.76 (mm/s)/V).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from gateway.protocol import RigInfo
+from hilconf import derived, setting
+
+from .base import ControllerError
+from .contour import HierarchicalContour, PathFollower
+from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
+from .forcemodel import ForceModel, ForceModelError
+from .gains import Aggregation, GainTable
+from .registry import controller
+
+PAPER2 = {"tau_x_s": 9.94e-3, "tau_y_s": 1.04e-2, "K_x": 1.88, "K_y": 1.76}
+#: The table's c range covers the aggregation at this multiple of the drive's top speed (10 V * K).
+C_MAX_MARGIN = 1.0
+#: c_scale = |c| at the reference feed / this: nodes dense below ~5 % of the working value.
+C_SCALE_DIVISOR = 20.0
+#: Below this speed (mm/min) the tool is taken to stand still: c = 0.
+V_MIN_MM_MIN = 1e-3
+
+
+@dataclass(frozen=True)
+class MillingSettings:
+    """contour: ``diamond`` or a G-code file; force_ref_N: the desired maximum normal force per
+    revolution (Paper II: 30 N); spindle_rpm, depth_of_cut_mm: the cut (must be the rig's); model:
+    the force model (a rig name: its ``hil identify milling`` artifact, or a .json file); q, q_b,
+    r_b: the weights (Paper II: R_b = 1e3 I2); the axis models (default Paper II's); grid: gain-table
+    nodes per side."""
+
+    contour: str = setting("diamond", doc="diamond, or a G-code file")
+    size_mm: float = setting(4.0, unit="mm", above=0.0, maxval=1000.0, doc="the diamond's size (left-right diagonal)")
+    force_ref_N: float = setting(30.0, unit="N", above=0.0, maxval=1000.0, doc="desired max normal force per revolution")
+    spindle_rpm: float = setting(7000.0, unit="rpm", above=0.0, maxval=200_000.0, doc="spindle speed (the rig's)")
+    depth_of_cut_mm: float = setting(0.5, unit="mm", above=0.0, maxval=20.0, doc="depth of cut (the rig's)")
+    model: str = setting("cnc-milling-virtual", doc="force model: a rig name (hil identify milling --rig) or a .json file")
+    settle_s: float = setting(0.3, unit="s", minval=0.0, maxval=600.0, doc="time held at the path's end")
+    q: float = setting(1e-3, minval=0.0, maxval=1e6, doc="weight of the force error (0: decentralized)")
+    q_b: float = setting(1.0, above=0.0, maxval=1e6, doc="weight of the axis errors, Q_b = q_b I6")
+    r_b: float = setting(1e3, above=0.0, maxval=1e9, doc="weight of the inputs, R_b = r_b I2 (Paper II: 1e3)")
+    tau_x_s: float = setting(PAPER2["tau_x_s"], unit="s", above=0.0, maxval=10.0, doc="x axis time constant")
+    tau_y_s: float = setting(PAPER2["tau_y_s"], unit="s", above=0.0, maxval=10.0, doc="y axis time constant")
+    K_x: float = setting(PAPER2["K_x"], unit="mm/s/V", above=0.0, maxval=1e4, doc="x axis gain")
+    K_y: float = setting(PAPER2["K_y"], unit="mm/s/V", above=0.0, maxval=1e4, doc="y axis gain")
+    T: float = setting(1e-3, unit="s", above=0.0, maxval=1.0, doc="sample period (must be the rig's)")
+    grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
+    limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
+    predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
+    speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
+
+
+#: the settings a milling gain table depends on (with the force model, through c_max and c_scale)
+MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "model",
+                          "force_ref_N", "spindle_rpm", "depth_of_cut_mm")
+
+
+def load_model(s: MillingSettings) -> ForceModel:
+    try:
+        m = ForceModel.load(s.model)
+        m.check_process(s.spindle_rpm, s.depth_of_cut_mm)
+    except ForceModelError as exc:
+        raise ControllerError(str(exc)) from None
+    return m
+
+
+def reference_feed_mm_s(s: MillingSettings, m: ForceModel) -> float:
+    """The interpolator's feed (mm/s) for ``force_ref_N`` (eq. 18-20)."""
+    try:
+        return m.feed_for(s.force_ref_N, s.spindle_rpm, s.depth_of_cut_mm) / 60.0
+    except ForceModelError as exc:
+        raise ControllerError(str(exc)) from None
+
+
+def table_inputs(s: MillingSettings, m: ForceModel) -> tuple[AxisModel, AxisModel, Weights, int, Aggregation]:
+    """What the milling gain table is built from: the axis models, the weights, the grid, and the
+    aggregation's range (the model's |c| at the drive's top speed, 10 V * K)."""
+    mx, my = AxisModel(s.tau_x_s, s.K_x, s.T), AxisModel(s.tau_y_s, s.K_y, s.T)
+    v_top = C_MAX_MARGIN * s.limit_V * max(s.K_x, s.K_y) * 60.0                      # mm/min
+    c_max = m.c_at(v_top, s.spindle_rpm, s.depth_of_cut_mm, s.T)
+    c_ref = m.c_at(reference_feed_mm_s(s, m) * 60.0, s.spindle_rpm, s.depth_of_cut_mm, s.T)
+    agg = Aggregation("force", float(f"{c_max:.6g}"), float(f"{c_ref / C_SCALE_DIVISOR:.6g}"))
+    return mx, my, Weights(s.q, s.q_b, s.r_b), s.grid, agg
+
+
+def build_command(s: MillingSettings) -> str:
+    d = MillingSettings()
+    sets = " ".join(f"--set {k}={getattr(s, k)!r}" for k in MILLING_TABLE_SETTINGS if getattr(s, k) != getattr(d, k))
+    return f"hil build gains --controller milling {sets}".rstrip()
+
+
+@controller
+class HierarchicalMilling(HierarchicalContour):
+    """Paper II: hierarchical force-position control of micro end milling (force and axis errors weighed by q, q_b)"""
+
+    name = "milling"
+    Settings = MillingSettings
+    force_q_zero = False
+
+    def __init__(self, settings=None):
+        s = settings if settings is not None else MillingSettings()
+        if s.q_b <= 0 or s.r_b <= 0 or s.q < 0:
+            raise ControllerError("q >= 0, q_b > 0 and r_b > 0 are needed for the DARE")
+        self.model = load_model(s)
+        s = replace(s, speed_mm_s=reference_feed_mm_s(s, self.model))
+        PathFollower.__init__(self, s)
+        self.q = 0.0 if self.force_q_zero else s.q
+        mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
+        self.mx, self.my, self.w = mx, my, w
+        self.table = None
+        if self.q > 0:
+            self.table = GainTable.load(mx, my, w, n, agg)
+            if self.table is None:
+                raise ControllerError(f"no milling gain table for these settings in {GainTable.path_for(mx, my, w, n, agg).parent}; "
+                                      f"build it first: {build_command(s)}")
+            self.part_gain = {}
+        else:
+            A, B = bottom_level(mx, my)
+            K0 = exact_gain(A, B, w, 0.0, 0.0, "force")        # q = 0: the gain does not depend on C
+            self.part_gain = {i: K0 for i in range(len(self.path.parts))}
+        self._G = self.model.aggregation_gain(s.spindle_rpm, s.depth_of_cut_mm, s.T)
+        self._b1m1 = self.model.b1 - 1.0
+        self._vk = 60.0 / s.T                       # mm per sample -> mm/min
+        self._F1 = self.model.K1 * self.model.spindle_factor(s.spindle_rpm) * self.model.depth_factor(s.depth_of_cut_mm)
+        self._trace = [0.0, 0.0, 0.0]
+        self.ax, self.bx = mx.a, mx.b
+        self.ay, self.by = my.a, my.b
+        self._lists()
+
+    def reset(self, rig: RigInfo) -> None:
+        super().reset(rig)
+        self.feed = (0.0, 0.0)
+
+    def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
+        """(c_x, c_y) of eq. (24), N/mm, from this sample's measured axis feeds:
+        ``x(k) - x(k-1) = r(k) - r(k-1) - (e(k) - e(k-1))`` (eq. 22)."""
+        r0x, r0y = self._r(i)
+        r1x, r1y = self._r(i - 1)
+        vx = (r0x - r1x - (self.ex[2] - self.ex[1])) * self._vk     # mm/min
+        vy = (r0y - r1y - (self.ey[2] - self.ey[1])) * self._vk
+        self.feed = (vx, vy)
+        V = math.sqrt(vx * vx + vy * vy)
+        if V < V_MIN_MM_MIN:
+            return 0.0, 0.0
+        g = self._G * V ** self._b1m1 / V
+        return g * vx, g * vy
+
+    def _gain_rows(self, i: int, c: tuple[float, float]) -> tuple:
+        if self.table is None:
+            return super()._gain_rows(i, c)
+        K = self.table.lookup(c[0], c[1])
+        return K[0].tolist(), K[1].tolist()
+
+    def trace_names(self) -> tuple[str, ...]:
+        return ("c_x_N_per_mm", "c_y_N_per_mm", "model_force_N")
+
+    def trace(self) -> list[float]:
+        """c_x, c_y (N/mm) and the model's F_n^max (N) at this sample's measured feed."""
+        vx, vy = self.feed
+        V = math.sqrt(vx * vx + vy * vy)
+        self._trace[0], self._trace[1] = self.last_c
+        self._trace[2] = self._F1 * V ** self.model.b1
+        return self._trace
+
+    def stats(self) -> dict:
+        d = super().stats()
+        d["reference_feed_mm_s"] = round(self.settings.speed_mm_s, 6)
+        return d
+
+
+@controller
+class DecentralizedMilling(HierarchicalMilling):
+    """The baseline of Paper II: the same optimal milling controller with q = 0 (no force aggregation)"""
+
+    name = "milling-decentralized"
+    force_q_zero = True

@@ -1,0 +1,360 @@
+"""Paper II on the milling rig: ``hil identify milling`` (the force model, eq. 18) and
+``hil run milling`` (one hierarchical or decentralized run, metrics from the record).
+
+**Identification.** For each (spindle speed, depth of cut) of a grid, one run through the gateway:
+x is driven open loop along a straight slot, one constant voltage per feed per tooth
+(``f_t = V / (N_s N_f)``, :data:`IDENT_GAIN_MM_S_PER_V`), the virtual dynamometer measures. Per segment, after
+``SEGMENT_SKIP_S`` of transient: the measured feed (encoder positions) and ``F_n^max``, the
+largest lateral force ``|(f_x, f_y)|`` over each trailing spindle revolution, averaged over the
+segment. The dynamometer samples at 1 kHz, a few samples per tooth pass: a revolution's largest
+*sample* is below the continuous peak (by ~0.5 % on the Paper II cut, measured on the virtual
+model), and the same estimator is used for the model and for the metrics, so what the model
+predicts is what the metrics read. Eq. (18) is fitted to all points (:func:`controllers.forcemodel.fit`).
+The spindle speed and the depth of cut are not on the wire (the spindle and the z axis are not
+part of the rig's I/O yet), so identification runs on a virtual rig, which is told them with
+``--set devices.milling.*``.
+
+**Metrics** (``hil run milling``), from the record:
+
+- ``ex``, ``ey``, ``contour`` (um): as ``hil run contour`` (:func:`experiments.contour.metrics`),
+  against the reference at the feed the force model gives;
+- ``force_error_N``: ``F_n^max(k) - force_ref_N``, with ``F_n^max(k)`` the largest lateral force
+  the dynamometer measured over the revolution before k (so a stopped tool reads ``-force_ref_N``);
+  ``model_force_error_N``: the same from the controller's model at the measured feed (its trace):
+  Paper II's ``e_F``, what the controller regulates;
+- ``right`` corner: maxima over ``CORNER_WINDOW_S`` from the sample the reference turns it;
+  ``steady_rms``: as for Paper I (the first 0.3 s, each corner's window and the end excluded);
+  ``max_force_N``: the largest lateral force sampled in the run.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gateway import launch
+
+from .registry import Experiment, experiment
+
+IDENT_SPINDLES_RPM = (5000.0, 6000.0, 7000.0, 8000.0)
+IDENT_DEPTHS_MM = (0.3, 0.4, 0.5, 0.6)
+IDENT_FEEDS_PER_TOOTH_MM = (0.002, 0.004, 0.006, 0.008)
+#: The identification runs are open loop (``hil control playback``): one constant voltage per feed,
+#: ``(feed + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V`` (Paper II's nominal x drive), and the feed
+#: that results is measured. Closed loop, the error-space law chatters at the Nyquist rate on the
+#: encoder's quantisation (its model inverse has a pole at the ZOH zero, z ~ -0.97): ~2-4 V RMS,
+#: +-10 % of the feed, +-20 % of the chip load, and the fit would model the chatter.
+IDENT_GAIN_MM_S_PER_V = 1.88
+IDENT_FRICTION_MM_S = 0.12
+SEGMENT_S = 0.45
+SEGMENT_SKIP_S = 0.15
+CORNER_WINDOW_S = 0.5
+CONTROLLERS = {"hierarchical": "milling", "decentralized": "milling-decentralized"}
+
+#: Paper II's cases: I-IX hierarchical (q, q_b), X-XIX decentralized (q = 0, q_b).
+HIER_CASES = {"I": (1e-3, 5.0), "II": (1e-3, 2.0), "III": (1e-3, 1.0), "IV": (1e-3, 0.5), "V": (1e-3, 1e-2),
+              "VI": (1e-3, 5e-3), "VII": (1e-3, 1e-3), "VIII": (2e-3, 1e-3), "IX": (5e-3, 1e-3)}
+DEC_CASES = {"X": 10.0, "XI": 8.0, "XII": 5.0, "XIII": 2.0, "XIV": 1.0, "XV": 0.5, "XVI": 0.2, "XVII": 0.1,
+             "XVIII": 1e-3, "XIX": 1e-4}
+
+
+def rev_samples(spindle_rpm: float, T: float) -> int:
+    """Samples that cover one spindle revolution (rounded up)."""
+    return max(1, math.ceil(60.0 / (spindle_rpm * T) - 1e-9))
+
+
+def per_rev_max(f: np.ndarray, w: int) -> np.ndarray:
+    """The largest value over the ``w`` samples up to each sample (fewer at the start)."""
+    from scipy.ndimage import maximum_filter1d
+    if len(f) == 0:
+        return f
+    # origin shifts the window to end at the sample: [k - w + 1, k]
+    return maximum_filter1d(f, size=w, origin=(w - 1) // 2, mode="nearest")
+
+
+def lateral_force(r: dict, driver: str = "forces") -> np.ndarray:
+    names = r["signal_names"]
+    fx = r["signals"][:, names.index(f"{driver}_x_N")]
+    fy = r["signals"][:, names.index(f"{driver}_y_N")]
+    return np.hypot(fx, fy)
+
+
+def _need_milling_rig(rig, what: str) -> str:
+    """The rig's dynamometer driver name; refuse a rig without one (before anything moves)."""
+    from drivers.machines import need
+    kinds = {s.name: s.kind for s in rig.drivers.specs}
+    try:
+        need("cnc", kinds, what)
+    except ValueError as exc:
+        raise ValueError(f"rig {rig.name} ({rig.machine}): {exc}") from None
+    dyn = [n for n, k in kinds.items() if k == "dynamometer"]
+    if not dyn:
+        raise ValueError(f"rig {rig.name} has no dynamometer driver: {what} measures the cutting force "
+                         f"(use cnc-milling-virtual or a rig with a [drivers.NAME] kind = \"dynamometer\")")
+    if launch.is_virtual(rig) and not rig.data.get("devices", {}).get("milling", {}).get("enabled", False):
+        raise ValueError(f"rig {rig.name}: the virtual milling process is off ([devices.milling] enabled = false): "
+                         f"nothing is cut; use cnc-milling-virtual or --set devices.milling.enabled=true")
+    return dyn[0]
+
+
+# ------------------------------------------------------------------------------ identification
+def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, depths=IDENT_DEPTHS_MM,
+             feeds_per_tooth=IDENT_FEEDS_PER_TOOTH_MM, mode: str = "lockstep", out: str | None = None,
+             progress: bool = True) -> dict:
+    from controllers.forcemodel import fit, model_path
+    from gateway.config import load_rig
+    from gateway.records import load
+
+    base = load_rig(rig_arg, overrides)
+    rig, over = launch.load_private(rig_arg, overrides, "millid")
+    dyn = _need_milling_rig(rig, "hil identify milling")
+    if not launch.is_virtual(rig):
+        raise ValueError(f"rig {rig.name} is not virtual: the spindle speed and the depth of cut are not on the wire, so "
+                         f"the runs at several of them cannot be made from here; identify on the virtual twin, or fit "
+                         f"points measured on the machine with controllers.forcemodel.fit")
+    for what, vals, lo, hi in (("spindle speed", spindles, 100.0, 200_000.0), ("depth of cut", depths, 1e-3, 20.0),
+                               ("feed per tooth", feeds_per_tooth, 1e-5, 1.0)):
+        if len(set(vals)) < (3 if what != "feed per tooth" else 2):
+            raise ValueError(f"{what}: {len(set(vals))} distinct values; eq. (18) needs at least "
+                             f"{3 if what != 'feed per tooth' else 2}")
+        bad = [v for v in vals if not lo <= v <= hi]
+        if bad:
+            raise ValueError(f"{what} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
+    outs = [sp.name for sp in rig.drivers.specs if sp.kind == "dac"]       # the gateway's output order
+    flutes = int(rig.data.get("devices", {}).get("milling", {}).get("flutes", 4))
+    T = rig.sample_period_s
+    runs = [(N, d) for N in spindles for d in depths]
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=len(runs), desc="identify milling", unit="run", file=sys.stderr, leave=False)
+    points = []
+    with tempfile.TemporaryDirectory(prefix="hil-millid-") as tmp:
+        for j, (N, d) in enumerate(runs):
+            feeds = [ft * N * flutes / 60.0 for ft in feeds_per_tooth]
+            volts = Path(tmp) / f"steps-{j}.csv"
+            n_seg = int(round(SEGMENT_S / T))
+            seq = np.zeros((n_seg * len(feeds), len(outs)))
+            for s, v in enumerate(feeds):          # x only, open loop: the nominal volts for the feed
+                seq[s * n_seg:(s + 1) * n_seg, outs.index("u_x")] = (v + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V
+            np.savetxt(volts, seq, delimiter=",")
+            record = f"{tmp}/run-{j}.h5"
+            ov = over + [f"devices.milling.spindle_rpm={N}", f"devices.milling.depth_of_cut_mm={d}"]
+            launch.run_session(rig, rig_arg, ov, mode, record, len(seq) * T + 0.05, "playback", [f'file="{volts}"'],
+                               start_devices=True)
+            r = load(record)
+            faults = sorted({e["kind"] for e in r["events"] if e["latched"]})
+            if faults:
+                raise RuntimeError(f"identification run at {N:g} rpm, {d:g} mm latched {', '.join(faults)}")
+            commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
+            i0 = int(commanded[0]) if len(commanded) else 0
+            k = r["k"][i0:] - r["k"][i0]
+            F = per_rev_max(lateral_force(r, dyn)[i0:], rev_samples(N, T))
+            x = r["signals"][i0:, r["signal_names"].index("x_mm")]
+            for s, v in enumerate(feeds):
+                idx = np.nonzero((k >= s * n_seg + int(SEGMENT_SKIP_S / T)) & (k < (s + 1) * n_seg))[0]
+                if len(idx) < 20:
+                    raise RuntimeError(f"segment {s} at {N:g} rpm, {d:g} mm has {len(idx)} steady samples")
+                v_meas = float(np.polyfit(k[idx] * T, x[idx], 1)[0])
+                points.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
+                               "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
+                               "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    P = {k: np.array([p[k] for p in points]) for k in ("measured_feed_mm_s", "spindle_rpm", "depth_mm", "force_N")}
+    model = fit(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"], P["force_N"])
+    pred = model.force_N(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"])
+    for p, f in zip(points, pred):
+        p["model_N"] = round(float(f), 5)
+        p["error_pct"] = round(float(100.0 * (f / p["force_N"] - 1.0)), 4)
+    target = Path(out) if out else model_path(base.name)
+    model.save(target)
+    res = {"rig": base.name, "model": target.as_posix(), "rms_pct": round(model.rms_pct, 4),
+           "max_abs_error_pct": round(max(abs(p["error_pct"]) for p in points), 4), "points": points,
+           "parameters": {k: v for k, v in model.to_json().items() if k in ("K1", "b1", "kc1", "kc2", "kc3", "kd1", "kd2", "kd3")},
+           "ranges": {"feed_mm_min": model.feed_mm_min, "spindle_rpm": model.spindle_rpm, "depth_mm": model.depth_mm},
+           "paper2_rms_pct": 0.26}
+    if 7000.0 >= model.spindle_rpm[0] and 7000.0 <= model.spindle_rpm[1] and model.depth_mm[0] <= 0.5 <= model.depth_mm[1]:
+        res["feed_for_30N_at_7000rpm_0.5mm_mm_s"] = round(model.feed_for(30.0, 7000.0, 0.5) / 60.0, 5)
+    return res
+
+
+# ------------------------------------------------------------------------------ one run
+@dataclass
+class MillingSpec:
+    contour: str = "diamond"
+    controller: str = "hierarchical"
+    q: float | None = None
+    q_b: float = 1.0
+    r_b: float = 1e3
+    force_ref_N: float = 30.0
+    size_mm: float = 4.0
+    spindle_rpm: float = 7000.0
+    depth_mm: float = 0.5
+    model: str | None = None            # default: the rig's identified model
+    rig: str = "cnc-milling-virtual"
+    mode: str = "lockstep"
+    overrides: tuple = ()
+    record: str | None = None
+
+    def controller_name(self) -> str:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller {self.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
+        return CONTROLLERS[self.controller]
+
+    def controller_settings(self, model: str) -> list[str]:
+        s = [f'contour="{self.contour}"', f"size_mm={self.size_mm}", f"force_ref_N={self.force_ref_N}",
+             f"spindle_rpm={self.spindle_rpm}", f"depth_of_cut_mm={self.depth_mm}", f'model="{model}"',
+             f"q_b={self.q_b}", f"r_b={self.r_b}"]
+        if self.controller == "hierarchical":
+            s.append(f"q={self.q if self.q is not None else 1e-3}")
+        return s
+
+
+def run(spec: MillingSpec) -> dict:
+    from controllers.base import parse_settings
+    from controllers.milling import MillingSettings, load_model, reference_feed_mm_s
+    from controllers.trajectories import interpolate, load_path
+    from gateway.config import load_rig
+
+    name = spec.controller_name()
+    base = load_rig(spec.rig, list(spec.overrides))
+    model_ref = spec.model or base.name
+    settings = parse_settings(MillingSettings, spec.controller_settings(model_ref))
+    model = load_model(settings)                      # a missing model is refused before anything starts
+    feed = reference_feed_mm_s(settings, model)
+    path = load_path(spec.contour, spec.size_mm, feed)
+    ref = interpolate(path, settings.T, settings.settle_s)
+    rig, over = launch.load_private(spec.rig, list(spec.overrides), "milling")
+    dyn = _need_milling_rig(rig, "hil run milling")
+    from .contour import check_path_fits
+    check_path_fits(rig, ref)
+    if launch.is_virtual(rig):                        # the virtual cut is the one the controller expects
+        over = over + [f"devices.milling.spindle_rpm={spec.spindle_rpm}", f"devices.milling.depth_of_cut_mm={spec.depth_mm}"]
+    if spec.controller == "hierarchical":
+        from .build import ensure_milling_gains
+        ensure_milling_gains(settings)
+    csets = spec.controller_settings(model_ref)
+    m, _ = launch.recorded_run(
+        "milling", spec.record,
+        lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, name, csets,
+                                          start_devices=launch.is_virtual(rig)),
+        lambda record: metrics(record, path, ref, spec.force_ref_N, spec.spindle_rpm, dyn))
+    m.update(controller=spec.controller, contour=spec.contour, q=(spec.q if spec.q is not None else 1e-3)
+             if spec.controller == "hierarchical" else 0.0, q_b=spec.q_b, r_b=spec.r_b, force_ref_N=spec.force_ref_N,
+             reference_feed_mm_s=round(feed, 5), spindle_rpm=spec.spindle_rpm, depth_mm=spec.depth_mm,
+             size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record)
+    return m
+
+
+def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn: str = "forces") -> dict:
+    from gateway.records import load
+
+    from .contour import _windows
+    from .contour import metrics as contour_metrics
+
+    m = contour_metrics(record, path, ref)
+    r = load(record)
+    commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
+    i0 = int(commanded[0]) if len(commanded) else 0
+    k = r["k"][i0:] - r["k"][i0]
+    lat = lateral_force(r, dyn)[i0:]
+    ferr = per_rev_max(lat, rev_samples(spindle_rpm, ref.T)) - force_ref_N
+    merr = None
+    if "model_force_N" in r["trace_names"]:
+        merr = r["trace"][i0:, r["trace_names"].index("model_force_N")] - force_ref_N
+    events, steady = _windows(ref, k)
+    # the force is measured from the first revolution of the cut on: its start (the tool at rest,
+    # no chip) is not an error of the controller's
+    moving = (k * ref.T >= 0.3) & (k < ref.moving_samples)
+
+    def mx(a, w):
+        a = np.abs(a[w]) if a is not None else np.zeros(0)
+        return round(float(a.max()), 4) if len(a) else None
+
+    def rms(a, w):
+        a = a[w] if a is not None else np.zeros(0)
+        return round(float(np.sqrt(np.mean(a * a))), 4) if len(a) else None
+
+    for name, kc in events.items():
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        c = m["corners"].setdefault(name, {})
+        c["force_error_N"] = mx(ferr, w)
+        c["model_force_error_N"] = mx(merr, w)
+    # the contour metrics' corner windows are Paper I's 0.3 s; recompute ex, ey, contour over this one
+    x = r["signals"][i0:, r["signal_names"].index("x_mm")]
+    y = r["signals"][i0:, r["signal_names"].index("y_mm")]
+    idx = np.clip(k, 0, len(ref.x) - 1)
+    ex, ey = ref.x[idx] - x, ref.y[idx] - y
+    cont = path.distance(np.c_[x, y])
+    for name, kc in events.items():
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        m["corners"][name].update(ex=mx(ex * 1e3, w), ey=mx(ey * 1e3, w), contour=mx(cont * 1e3, w))
+    m["steady_rms"] = {"ex_um": m["steady_rms_um"]["ex"], "ey_um": m["steady_rms_um"]["ey"],
+                       "contour_um": m["steady_rms_um"]["contour"], "force_error_N": rms(ferr, steady),
+                       "model_force_error_N": rms(merr, steady)}
+    m["steady_mean_force_error_N"] = round(float(ferr[steady].mean()), 4) if steady.any() else None
+    m["max_force_N"] = round(float(lat.max()), 3) if len(lat) else None
+    m["max_force_error_N"] = mx(ferr, moving)
+    m["corner_window_s"] = CORNER_WINDOW_S
+    return m
+
+
+# ------------------------------------------------------------------------------ commands
+@experiment
+class RunMilling(Experiment):
+    """One Paper II run: gateway, virtual milling CNC and controller as three processes; metrics from the record"""
+
+    verb, name = "run", "milling"
+
+    def add_arguments(self, r):
+        r.add_argument("--contour", default="diamond", help="diamond or a G-code file (default diamond)")
+        r.add_argument("--controller", default="hierarchical", choices=tuple(CONTROLLERS))
+        r.add_argument("--q", type=float, default=None, help="force-error weight (default 1e-3; decentralized: 0)")
+        r.add_argument("--qb", type=float, default=1.0, help="axial weight q_b (default 1)")
+        r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
+        r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
+        r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
+        r.add_argument("--spindle", type=float, default=7000.0, help="spindle speed, rpm (default 7000)")
+        r.add_argument("--depth", type=float, default=0.5, help="depth of cut, mm (default 0.5)")
+        r.add_argument("--model", default=None, help="force model (.json or a rig name; default the rig's)")
+        r.add_argument("--rig", default="cnc-milling-virtual")
+        r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+        r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        if args.controller == "decentralized" and args.q not in (None, 0.0):
+            print("hil run milling: error: --q: the decentralized controller has q = 0", file=sys.stderr)
+            return 2
+        m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
+                            args.spindle, args.depth, args.model, args.rig, args.mode, tuple(args.overrides), args.record))
+        if args.json:
+            print(json.dumps(m, indent=2, default=str))
+        else:
+            print_run(m)
+        if m["faults"]:
+            print(f"hil run milling: faults latched during the run: {', '.join(m['faults'])}", file=sys.stderr)
+            return 1
+        return 0
+
+
+def print_run(m: dict) -> None:
+    s = m["steady_rms"]
+    print(f"{m['controller']} milling on {m['contour']} (q = {m['q']:g}, q_b = {m['q_b']:g}, r_b = {m['r_b']:g}): "
+          f"F_ref {m['force_ref_N']:g} N -> feed {m['reference_feed_mm_s']:.4f} mm/s at {m['spindle_rpm']:g} rpm, "
+          f"{m['depth_mm']:g} mm; {m['samples']} samples, {m['realtime_factor']}x real time, faults {m['faults'] or 'none'}")
+    for name, c in m["corners"].items():
+        print(f"  {name:7s} corner  ex {c['ex']} um, ey {c['ey']} um, contour {c['contour']} um, "
+              f"force error {c.get('force_error_N')} N (model {c.get('model_force_error_N')} N)")
+    print(f"  steady RMS     ex {s['ex_um']} um, ey {s['ey_um']} um, contour {s['contour_um']} um, "
+          f"force error {s['force_error_N']} N (mean {m['steady_mean_force_error_N']} N)")
+    print(f"  max lateral force {m['max_force_N']} N")
