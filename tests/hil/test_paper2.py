@@ -1,0 +1,109 @@
+"""Paper II through the gateway: the force model identified on the virtual milling rig, then
+hierarchical and decentralized runs of the diamond (lockstep, three processes each).
+
+What holds and what does not (README, "Paper II"): the axis errors rise with q/q_b, and at matched
+emphasis the hierarchical controller's right-corner force error is below the decentralized one's;
+the right-corner force error does *not* fall with q/q_b (it is the force's dip while x reverses,
+~22-28 N in every case I-IX), and the stiffest decentralized cases overshoot the tool-breakage
+limit at the right corner, where the interlock stops them (pinned here as the safety test it is).
+The figures are compared with ``golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make test`` rewrites it).
+"""
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from experiments.milling import DEC_CASES, HIER_CASES, MillingSpec, identify, run
+
+pytestmark = pytest.mark.hil
+GOLDEN = Path(__file__).with_name("golden") / "paper2.json"
+REL_TOL, ABS_TOL = 0.10, 0.5            # 10 % or 0.5 (um, N)
+RIG = "cnc-milling-virtual"
+CASES = ("I", "VII", "IX", "XIV", "XVI")
+
+
+@pytest.fixture(scope="module")
+def ident(tmp_path_factory):
+    out = tmp_path_factory.mktemp("millid") / "model.json"
+    return identify(RIG, [], spindles=(6000.0, 7000.0, 8000.0), depths=(0.4, 0.5, 0.6), out=str(out), progress=False)
+
+
+@pytest.fixture(scope="module")
+def results(ident):
+    def spec(c):
+        if c in HIER_CASES:
+            q, qb = HIER_CASES[c]
+            return MillingSpec(controller="hierarchical", q=q, q_b=qb, model=ident["model"])
+        return MillingSpec(controller="decentralized", q_b=DEC_CASES[c], model=ident["model"])
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {c: pool.submit(run, spec(c)) for c in CASES}
+        return {c: f.result() for c, f in futures.items()}
+
+
+def test_identified_model(ident):
+    """Eq. (18) from the dynamometer's record of 36 open-loop cuts (Paper II: 0.26 % RMS)."""
+    assert ident["rms_pct"] < 0.5 and ident["max_abs_error_pct"] < 1.5, ident
+    assert len(ident["points"]) == 36
+    assert all(p["force_std_N"] < 0.02 * p["force_N"] + 0.05 for p in ident["points"])   # steady, open-loop cuts
+    assert 2.9 < ident["feed_for_30N_at_7000rpm_0.5mm_mm_s"] < 3.1
+
+
+def test_axis_errors_rise_with_force_emphasis(results):
+    I, IX = results["I"]["corners"]["right"], results["IX"]["corners"]["right"]
+    assert IX["ex"] > 3 * I["ex"] and IX["ey"] > I["ey"]
+    for c in ("I", "VII", "IX"):
+        assert results[c]["faults"] == [] and results[c]["max_force_N"] < 100.0, (c, results[c]["max_force_N"])
+
+
+def test_hierarchical_force_error_below_decentralized_at_matched_emphasis(results):
+    """Paper II Fig. 8: q/q_b of the hierarchical against 1/q_b of the decentralized (VII-XIV at 1, IX-XVI at 5)."""
+    for h, d in (("VII", "XIV"), ("IX", "XVI")):
+        fh = results[h]["corners"]["right"]["force_error_N"]
+        fd = results[d]["corners"]["right"]["force_error_N"]
+        assert fh < 0.6 * fd, (h, fh, d, fd)
+
+
+def test_tool_breakage_interlock_stops_an_overshooting_cut(results):
+    """Decentralized XIV (q_b = 1) overspeeds x ~1.8x after the saturated reversal at the right
+    corner: the lateral force passes 100 N and the interlock latches and stops both axes."""
+    m = results["XIV"]
+    assert m["faults"] == ["force_limit"]
+    assert 100.0 < m["max_force_N"] < 130.0
+    # XVI (q_b = 0.2) stays below the limit
+    assert results["XVI"]["faults"] == [] and results["XVI"]["max_force_N"] < 100.0
+
+
+def figures(m: dict) -> dict:
+    r = m["corners"]["right"]
+    f = {f"right.{k}": r[k] for k in ("ex", "ey", "contour", "force_error_N", "model_force_error_N")}
+    f.update({f"steady.{k}": v for k, v in m["steady_rms"].items()})
+    f["max_force_N"] = m["max_force_N"]
+    f["reference_feed_mm_s"] = m["reference_feed_mm_s"]
+    return f
+
+
+def test_figures_match_the_golden_file(results):
+    got = {c: figures(m) for c, m in results.items()}
+    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(json.dumps({"tolerance": {"relative": REL_TOL, "absolute": ABS_TOL}, "cases": got},
+                                     indent=1, sort_keys=True))
+        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
+            pytest.fail(f"no golden file: wrote {GOLDEN}; check it in after review")
+    want = json.loads(GOLDEN.read_text())["cases"]
+    bad = []
+    for c, figs in want.items():
+        for key, v in figs.items():
+            g = got[c].get(key)
+            if g is None or v is None:
+                if g != v:
+                    bad.append(f"{c} {key}: {g} != {v}")
+                continue
+            if c == "XIV" and key.startswith("steady"):
+                continue                     # after the interlock stopped it: not a controller figure
+            tol = ABS_TOL + REL_TOL * abs(v)
+            if abs(g - v) > tol:
+                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
+    assert not bad, "\n".join(bad)

@@ -1,0 +1,115 @@
+"""Paper II's pieces off line: the force model (eq. 18-20), the force aggregation (eq. 21-24) and
+its gain table, the milling controller's refusals."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from controllers.base import ControllerError
+from controllers.errorspace import AxisModel, Weights, bottom_level, contour_row, exact_gain
+from controllers.forcemodel import ForceModel, ForceModelError, fit, model_path
+from controllers.gains import CONTOUR, Aggregation, GainTable, _key, accuracy
+from controllers.milling import DecentralizedMilling, HierarchicalMilling, MillingSettings, table_inputs
+from experiments.milling import per_rev_max, rev_samples
+from virtual_hw.milling import MillingParams, MillingProcess
+
+X, Y = AxisModel(9.94e-3, 1.88), AxisModel(1.04e-2, 1.76)
+
+
+def _virtual_points(spindles=(6000, 7000, 8000), depths=(0.4, 0.5, 0.6), fts=(0.002, 0.004, 0.006, 0.008)):
+    pts = []
+    for N in spindles:
+        for d in depths:
+            p = MillingProcess(MillingParams(enabled=True, spindle_rpm=N, depth_of_cut_mm=d))
+            for ft in fts:
+                v = ft * N * 4 / 60
+                pts.append((v * 60, N, d, p.max_normal_force_per_rev(v, samples=240)))
+    return np.array(pts)
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    a = _virtual_points()
+    m = fit(a[:, 0], a[:, 1], a[:, 2], a[:, 3])
+    m.save(model_path("unit-milling"))
+    return m
+
+
+def test_eq18_fits_the_virtual_process(model):
+    """Fitted to the virtual process's own F_n^max (no gateway): Paper II reports 0.26 % RMS."""
+    assert model.rms_pct < 0.26
+    assert model.spindle_rpm == (6000.0, 8000.0) and model.depth_mm == (0.4, 0.6)
+    # the chip load is dominated by the cutting force: F ~ V^(alpha_C + 1)
+    assert 1.8 < model.b1 < 2.1
+
+
+def test_reference_feed_inverts_the_model(model):
+    V = model.feed_for(30.0, 7000.0, 0.5)                       # mm/min
+    assert float(model.force_N(V, 7000.0, 0.5)) == pytest.approx(30.0, rel=1e-9)
+    p = MillingProcess(MillingParams(enabled=True))
+    assert p.max_normal_force_per_rev(V / 60.0) == pytest.approx(30.0, rel=0.01)   # the process agrees
+    with pytest.raises(ForceModelError, match="spindle speed 12000 rpm is outside"):
+        model.feed_for(30.0, 12000.0, 0.5)
+    with pytest.raises(ForceModelError, match="depth of cut 0.1 mm is outside"):
+        model.feed_for(30.0, 7000.0, 0.1)
+
+
+def test_aggregation_is_the_force_linearisation(model):
+    """c (eq. 24) is dF/dV_x in N per mm of axis error change over one sample (60/T mm/min per mm)."""
+    T, N, d = 1e-3, 7000.0, 0.5
+    vx, vy = 150.0, 60.0                                          # mm/min
+    V = math.hypot(vx, vy)
+    c = model.c_at(V, N, d, T)
+    h = 1e-4
+    dF = (model.force_N(math.hypot(vx + h, vy), N, d) - model.force_N(math.hypot(vx - h, vy), N, d)) / (2 * h)
+    assert c * vx / V == pytest.approx(60.0 / T * float(dF), rel=1e-5)
+
+
+def test_force_row_and_gain():
+    assert contour_row(2.0, 3.0, "force").tolist() == [[0, -2.0, 2.0, 0, -3.0, 3.0]]
+    with pytest.raises(ValueError, match="aggregation form"):
+        contour_row(1.0, 1.0, "torque")
+    A, B = bottom_level(X, Y)
+    K0 = exact_gain(A, B, Weights(0.0, 1.0, 1e3), 0.0, 0.0, "force")
+    Kf = exact_gain(A, B, Weights(1e-3, 1.0, 1e3), 2e4, 5e3, "force")
+    assert not np.allclose(K0, Kf)
+    # the q c^2 ~ 1e7 against q_b = 1e-3 nodes that defeat the balanced solver still solve
+    Kh = exact_gain(A, B, Weights(1e-3, 1e-3, 1e3), -1289.0, -94615.0, "force")
+    assert np.all(np.isfinite(Kh))
+
+
+def test_force_table_accuracy_and_keys(model):
+    s = MillingSettings(q=1e-3, q_b=1e-3, model="unit-milling")
+    x, y, w, n, agg = table_inputs(s, model)
+    assert agg.form == "force" and agg.c_max > 1e4 and agg.c_scale > 0
+    t = GainTable.cached(x, y, w, 41, agg=agg)
+    acc = accuracy(t, x, y, w, samples=60)
+    assert acc["max_rel_err"] < 3e-3, acc
+    # Paper I's keys did not move (its cached tables stay valid); another form is another key
+    assert _key(x, y, w, 61) == _key(x, y, w, 61, CONTOUR)
+    assert _key(x, y, w, 61, agg) != _key(x, y, w, 61)
+    with pytest.raises(ValueError, match="aggregation form"):
+        Aggregation("torque")
+
+
+def test_controller_refuses_missing_model_and_table(model, tmp_path):
+    with pytest.raises(ControllerError, match="hil identify milling --rig nowhere"):
+        HierarchicalMilling(MillingSettings(model="nowhere"))
+    with pytest.raises(ControllerError, match="hil build gains --controller milling"):
+        HierarchicalMilling(MillingSettings(model="unit-milling", q=3e-3, q_b=0.7))
+    with pytest.raises(ControllerError, match="spindle speed 9000 rpm is outside"):
+        DecentralizedMilling(MillingSettings(model="unit-milling", spindle_rpm=9000.0))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"version": 99}))
+    with pytest.raises(ControllerError, match="version"):
+        DecentralizedMilling(MillingSettings(model=str(bad)))
+    # q = 0 needs no table; the feed comes from the model
+    c = DecentralizedMilling(MillingSettings(model="unit-milling"))
+    assert c.settings.speed_mm_s == pytest.approx(model.feed_for(30.0, 7000.0, 0.5) / 60.0)
+
+
+def test_per_revolution_maximum():
+    assert rev_samples(7000.0, 1e-3) == 9 and rev_samples(6000.0, 1e-3) == 10
+    f = np.array([0.0, 5.0, 1.0, 0.0, 0.0, 0.0, 2.0])
+    assert per_rev_max(f, 3).tolist() == [0.0, 5.0, 5.0, 5.0, 1.0, 0.0, 2.0]
