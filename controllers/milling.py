@@ -28,7 +28,7 @@ from hilconf import derived, setting
 
 from .base import ControllerError
 from .contour import HierarchicalContour, PathFollower
-from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
+from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable
 from .registry import controller

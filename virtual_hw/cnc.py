@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 from drivers.schema import Schema
@@ -66,6 +67,13 @@ class VirtualCnc:
         self._rx, self._ry = p.resolution_x_mm, p.resolution_y_mm
         self._noise = random.Random(p.seed)
         self.forces_N = (0.0, 0.0, 0.0)
+        if self.milling is not None:
+            # the tool's positions at the last samples, newest last: the advance over one tooth
+            # period is read from them (linear between samples)
+            back = self.milling.tooth_period_s / period_s
+            self._back_i = int(back)
+            self._back_f = back - self._back_i
+            self._hist = deque([(self.x.x_mm, self.y.x_mm)] * (self._back_i + 2), maxlen=self._back_i + 2)
 
     # node side ----------------------------------------------------------------
     def apply_command(self, message: str, values: tuple) -> None:
@@ -78,6 +86,16 @@ class VirtualCnc:
         self.x.step(self.u[0])
         self.y.step(self.u[1])
         self.t_s += self.T
+        if self.milling is not None:
+            self._hist.append((self.x.x_mm, self.y.x_mm))
+
+    def tooth_advance_mm(self) -> tuple[float, float]:
+        """The tool's advance (dx, dy) mm over the last tooth period."""
+        h, i, f = self._hist, self._back_i, self._back_f
+        (xa, ya), (xb, yb) = h[-1 - i], h[-2 - i]           # p(t - i T), p(t - (i + 1) T)
+        x0, y0 = xa + f * (xb - xa), ya + f * (yb - ya)
+        x1, y1 = h[-1]
+        return x1 - x0, y1 - y0
 
     def counts(self) -> tuple[int, int]:
         off = self.p.encoder_offset_counts
@@ -92,7 +110,7 @@ class VirtualCnc:
     def measurements(self) -> list[tuple[int, bytes]]:
         out = [(self._enc.frame_id, self._enc.encode_raw(self.counts()))]
         if self.milling is not None:
-            fx, fy, fz = self.milling.forces(self.t_s, self.x.v_mm_s, self.y.v_mm_s)
+            fx, fy, fz = self.milling.forces_advance(self.t_s, *self.tooth_advance_mm())
             n = self.p.milling.noise_N
             if n > 0:
                 fx += self._noise.gauss(0.0, n)

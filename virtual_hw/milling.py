@@ -16,7 +16,13 @@ For flute i in slice j at angle ``theta`` from the tool's direction of travel (P
 
 (x', y') is the frame of the direction of travel; the forces are rotated into machine x, y. They are
 the forces on the tool (Paper II's sign convention), in N. The chip load uses the tool's *actual*
-velocity, so the force follows what the axes do, not what the interpolator asked.
+motion, so the force follows what the axes do, not what the interpolator asked: the feed per tooth
+is the tool's advance over the last tooth period, ``|p(t) - p(t - 60 / (N_s N_f))|``, along its
+direction (:meth:`MillingProcess.forces_advance`), which is eq. (7)'s ``V_r / (N_s N_f)`` at a
+constant feed and, when the feed varies, what a flute really removes (the material the previous
+flute left). A velocity ripple faster than the tooth period (the error-space law's voltage
+alternates at the Nyquist rate on the encoder's quantisation) averages out of the chip, as it does
+on a machine; an instantaneous-velocity chip would turn it into a force ripple no cut has.
 
 Two readings of the printed text, chosen here and stated:
 - eq. (8) prints ``V = (D_t/2) N_s``; eq. (19) uses ``2 pi R_t N_s``, the cutting speed. We use the latter.
@@ -82,11 +88,21 @@ class MillingProcess:
     def feed_per_tooth_mm(self, speed_mm_s: float) -> float:
         return speed_mm_s * self._tooth_s
 
+    @property
+    def tooth_period_s(self) -> float:
+        return self._tooth_s
+
     def forces(self, t_s: float, vx: float, vy: float) -> tuple[float, float, float]:
-        """(F_x, F_y, F_z) on the tool, N. No motion, no chip, no force."""
-        speed = math.hypot(vx, vy)
-        if speed < 1e-9:
+        """(F_x, F_y, F_z) on the tool, N, at a constant feed (vx, vy) mm/s."""
+        return self.forces_advance(t_s, vx * self._tooth_s, vy * self._tooth_s)
+
+    def forces_advance(self, t_s: float, dx_mm: float, dy_mm: float) -> tuple[float, float, float]:
+        """(F_x, F_y, F_z) on the tool, N, for an advance (dx, dy) mm over the last tooth period
+        (the feed per tooth and its direction). No motion, no chip, no force."""
+        f_t = math.hypot(dx_mm, dy_mm)
+        if f_t < 1e-12:
             return 0.0, 0.0, 0.0
+        vx, vy, speed = dx_mm, dy_mm, f_t
         psi = math.atan2(vy, vx)
         theta = self._base + (self._omega * t_s - psi)
         c = np.cos(theta)
@@ -95,7 +111,7 @@ class MillingProcess:
             return 0.0, 0.0, 0.0
         c = c[engaged]
         s = np.sin(theta[engaged])
-        h = self.feed_per_tooth_mm(speed) * c
+        h = f_t * c
         FC = self._k["C"] * h ** self._e["C"]
         FT = self._k["T"] * h ** self._e["T"]
         FL = self._k["L"] * h ** self._e["L"]

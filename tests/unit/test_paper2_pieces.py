@@ -8,7 +8,7 @@ import pytest
 
 from controllers.base import ControllerError
 from controllers.errorspace import AxisModel, Weights, bottom_level, contour_row, exact_gain
-from controllers.forcemodel import ForceModel, ForceModelError, fit, model_path
+from controllers.forcemodel import ForceModelError, fit, model_path
 from controllers.gains import CONTOUR, Aggregation, GainTable, _key, accuracy
 from controllers.milling import DecentralizedMilling, HierarchicalMilling, MillingSettings, table_inputs
 from experiments.milling import per_rev_max, rev_samples

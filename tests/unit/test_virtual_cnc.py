@@ -173,3 +173,27 @@ def test_dynamometer_node_reports_forces_when_milling():
     fx, fy, fz = load_schema().message("DYNAMOMETER").decode(frames[0x182])
     assert 5.0 < math.hypot(fx, fy) < 60.0
     assert (fx, fy, fz) == pytest.approx(p.forces_N, abs=0.006)
+
+
+def test_chip_is_the_advance_over_one_tooth_period():
+    """The feed per tooth is the tool's advance since the previous flute (not its instantaneous
+    speed): a +-1 V alternation at the Nyquist rate (the error-space law's chatter) about the
+    volts of a steady 3 mm/s feed leaves the per-revolution force within 2 % of the steady one,
+    where an instantaneous-speed chip would swing it by ~10 %."""
+    def run(alternate: float) -> tuple[float, float]:
+        p = cnc("devices.milling.enabled=true", "devices.milling.noise_N=0.0", "devices.cnc.friction.enabled=false")
+        F, v = [], []
+        for k in range(400):
+            p.apply_command("CNC_DAC", (3.0 / 1.882 + (alternate if k % 2 else -alternate), 0.0))
+            p.step()
+            p.measurements()
+            if k >= 200:
+                F.append(math.hypot(*p.forces_N[:2]))
+                v.append(abs(p.x.v_mm_s))
+        return max(F), (max(v) - min(v)) / 3.0
+    steady, _ = run(0.0)
+    chatter, swing = run(1.0)
+    assert swing > 0.05                              # the speed does swing ~+-5 % at 500 Hz
+    assert chatter == pytest.approx(steady, rel=0.02)
+    p = cnc("devices.milling.enabled=true")
+    assert p.tooth_advance_mm() == (0.0, 0.0)        # at rest: no chip
