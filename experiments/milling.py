@@ -358,3 +358,172 @@ def print_run(m: dict) -> None:
     print(f"  steady RMS     ex {s['ex_um']} um, ey {s['ey_um']} um, contour {s['contour_um']} um, "
           f"force error {s['force_error_N']} N (mean {m['steady_mean_force_error_N']} N)")
     print(f"  max lateral force {m['max_force_N']} N")
+
+
+# ------------------------------------------------------------------------------ the report
+FIG4_CASES = ("I", "III", "V", "VI", "IX")
+FIG7_CASES = ("X", "XIV", "XVIII", "XIX")
+
+
+def case_spec(case: str, model: str | None = None, **kw) -> MillingSpec:
+    """Paper II's case ``case`` (I-XIX) as a run."""
+    if case in HIER_CASES:
+        q, qb = HIER_CASES[case]
+        return MillingSpec(controller="hierarchical", q=q, q_b=qb, model=model, **kw)
+    if case in DEC_CASES:
+        return MillingSpec(controller="decentralized", q_b=DEC_CASES[case], model=model, **kw)
+    raise ValueError(f"case {case!r}: Paper II's cases are {', '.join([*HIER_CASES, *DEC_CASES])}")
+
+
+def emphasis(case: str) -> float:
+    """The x axis of Paper II's Fig. 8: q/q_b (hierarchical) or 1/q_b (decentralized)."""
+    if case in HIER_CASES:
+        q, qb = HIER_CASES[case]
+        return q / qb
+    return 1.0 / DEC_CASES[case]
+
+
+def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = None, workers: int = 2,
+              progress: bool = True) -> dict:
+    """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
+    so the figures do not depend on it); the records are kept in ``out``."""
+    from concurrent.futures import ThreadPoolExecutor
+    out.mkdir(parents=True, exist_ok=True)
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=len(cases), desc="Paper II cases", unit="run", file=sys.stderr, leave=False)
+
+    def one(c):
+        m = run(case_spec(c, model, record=str(out / f"case_{c}.h5")))
+        if bar is not None:
+            bar.update(1)
+        return m
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        res = dict(zip(cases, pool.map(one, cases)))
+    if bar is not None:
+        bar.close()
+    return res
+
+
+def write_report(results: dict, out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from controllers.trajectories import diamond, interpolate
+    from gateway.records import load
+
+    files = []
+    any_m = next(iter(results.values()))
+    ref = interpolate(diamond(any_m["size_mm"], any_m["reference_feed_mm_s"]))
+    kc = ref.corner_k["right"]
+    F_ref = any_m["force_ref_N"]
+    # --- Fig. 4 / Fig. 7: right-corner transients
+    for fname, group, title in (("right_corner_hierarchical.png", FIG4_CASES, "hierarchical (Fig. 4)"),
+                                ("right_corner_decentralized.png", FIG7_CASES, "decentralized (Fig. 7)")):
+        cs = [c for c in group if c in results]
+        if not cs:
+            continue
+        fig, axes = plt.subplots(1, 4, figsize=(19, 4.6))
+        for c in cs:
+            r = load(results[c]["record"])
+            x, y = r["signals"][:, 0], r["signals"][:, 2]
+            k = r["k"] - r["k"][0]
+            w = (k >= kc - 30) & (k <= kc + 400)
+            lab = f"{c} ({'q/q_b' if c in HIER_CASES else '1/q_b'} = {emphasis(c):g})" + (" tripped" if results[c]["faults"] else "")
+            F = per_rev_max(lateral_force(r), rev_samples(results[c]["spindle_rpm"], ref.T))
+            axes[0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
+            axes[1].plot(k[w] - kc, (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
+            axes[2].plot(k[w] - kc, (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
+            axes[3].plot(k[w] - kc, F[w] - F_ref, lw=1, label=lab)
+        kk = np.arange(kc - 300, min(len(ref.x), kc + 300))
+        axes[0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
+        axes[0].set_xlim(-150, 60)
+        axes[0].set_ylim(-120, 120)
+        for a, t in zip(axes, ("x-y near the right corner (um)", "e_x (um) vs samples after the corner",
+                               "e_y (um)", f"force error: per-revolution max - {F_ref:g} N")):
+            a.set_title(f"{title}: {t}", fontsize=9)
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        files.append(p)
+    # --- Fig. 8: maximum right-corner errors against the emphasis
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.4))
+    for group, label, mk in ((HIER_CASES, "hierarchical (q/q_b)", "o-"), (DEC_CASES, "decentralized (1/q_b)", "s--")):
+        cs = [c for c in group if c in results]
+        if not cs:
+            continue
+        xs = [emphasis(c) for c in cs]
+        for a, key in zip(axes, ("ex", "ey", "contour", "force_error_N")):
+            a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
+            tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
+            if tripped:
+                a.plot(*zip(*tripped), "rx", ms=10, label="tool-breakage interlock tripped" if group is DEC_CASES else None)
+    for a, t in zip(axes, ("max e_x (um)", "max e_y (um)", "max contour error (um)", "max force error (N)")):
+        a.set_xscale("log")
+        a.set_yscale("log")
+        a.set_xlabel("emphasis on force: q/q_b or 1/q_b")
+        a.set_title(f"right corner: {t} (Fig. 8)", fontsize=9)
+        a.grid(alpha=0.3, which="both")
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    p = out / "fig8_max_errors.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    files.append(p)
+    # --- Tables 1 and 2 with the figures measured here
+    head = ("| case | q | q_b | emphasis | right ex (um) | right ey (um) | right contour (um) | right force error (N) | "
+            "steady ex (um) | steady ey (um) | steady force error (N) | max force (N) | faults |")
+    rule = "|" + "---|" * 13
+    lines = ["# Paper II through the gateway: hierarchical force-position control of micro end milling", "",
+             f"Diamond {any_m['size_mm']:g} mm, F_ref {F_ref:g} N -> feed {any_m['reference_feed_mm_s']:.4f} mm/s at "
+             f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
+             f"R_b = {any_m['r_b']:g} I2. Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
+             "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]
+    for title, group in (("Table 1: hierarchical (emphasis q/q_b)", HIER_CASES), ("Table 2: decentralized, q = 0 (emphasis 1/q_b)", DEC_CASES)):
+        cs = [c for c in group if c in results]
+        if not cs:
+            continue
+        lines += [f"## {title}", "", head, rule]
+        for c in cs:
+            m = results[c]
+            rc, s = m["corners"]["right"], m["steady_rms"]
+            lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {rc['ex']} | {rc['ey']} | {rc['contour']} | "
+                         f"{rc['force_error_N']} | {s['ex_um']} | {s['ey_um']} | {s['force_error_N']} | {m['max_force_N']} | "
+                         f"{', '.join(m['faults']) or 'none'} |")
+        lines.append("")
+    lines += ["Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
+    md = out / "report.md"
+    md.write_text("\n".join(lines) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return files + [md]
+
+
+@experiment
+class ReportMilling(Experiment):
+    """Paper II's cases I-XIX through the gateway: Fig. 4, 7 and 8 equivalents, Tables 1-2 (PNG + Markdown)"""
+
+    verb, name = "report", "milling"
+
+    def add_arguments(self, p):
+        p.add_argument("--out", default="out/report-milling")
+        p.add_argument("--cases", default=None, metavar="I,II,...", help="a subset of I-XIX (default all)")
+        p.add_argument("--model", default=None, help="force model (.json or a rig name; default cnc-milling-virtual's)")
+        p.add_argument("--workers", type=int, default=2, help="runs at a time (default 2)")
+
+    def main(self, args) -> int:
+        cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)
+        bad = [c for c in cases if c not in HIER_CASES and c not in DEC_CASES]
+        if bad:
+            print(f"hil report milling: error: case {bad[0]!r}; allowed: {', '.join([*HIER_CASES, *DEC_CASES])}", file=sys.stderr)
+            return 2
+        out = Path(args.out)
+        res = run_cases(out, cases, args.model, args.workers)
+        for f in write_report(res, out):
+            print(f"wrote {f}")
+        return 0

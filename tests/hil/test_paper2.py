@@ -118,3 +118,13 @@ def test_figures_match_the_golden_file(results):
             if abs(g - v) > tol:
                 bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
     assert not bad, "\n".join(bad)
+
+
+def test_report_from_the_runs(results, tmp_path):
+    from experiments.milling import write_report
+    files = write_report(results, tmp_path)
+    names = {f.name for f in files}
+    assert {"right_corner_hierarchical.png", "right_corner_decentralized.png", "fig8_max_errors.png", "report.md"} <= names
+    md = (tmp_path / "report.md").read_text()
+    assert "Table 1: hierarchical" in md and "Table 2: decentralized" in md and "| XIV |" in md
+    assert all((tmp_path / n).stat().st_size > 10_000 for n in names if n.endswith(".png"))
