@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.milling import DEC_CASES, HIER_CASES, MillingSpec, identify, run
+from experiments.milling import case_spec, identify, run
 
 pytestmark = pytest.mark.hil
 GOLDEN = Path(__file__).with_name("golden") / "paper2.json"
@@ -32,12 +32,11 @@ def ident(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def results(ident):
+def results(ident, tmp_path_factory):
+    rec = tmp_path_factory.mktemp("milling")
+
     def spec(c):
-        if c in HIER_CASES:
-            q, qb = HIER_CASES[c]
-            return MillingSpec(controller="hierarchical", q=q, q_b=qb, model=ident["model"])
-        return MillingSpec(controller="decentralized", q_b=DEC_CASES[c], model=ident["model"])
+        return case_spec(c, ident["model"], record=str(rec / f"case_{c}.h5"))
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = {c: pool.submit(run, spec(c)) for c in CASES}
         return {c: f.result() for c, f in futures.items()}
