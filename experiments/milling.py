@@ -41,7 +41,10 @@ from gateway import launch
 
 from .registry import Experiment, experiment
 
-IDENT_SPINDLES_RPM = (5000.0, 6000.0, 7000.0, 8000.0)
+#: Spindle speeds whose tooth period is not a whole number of samples: at 5000 rpm (4 flutes: 3.000
+#: ms) the 1 kHz dynamometer sees only 3 phases of each tooth pass, and the per-revolution maximum
+#: reads up to 2.5 % low (measured); 5500 rpm (2.727 ms) sweeps the phases.
+IDENT_SPINDLES_RPM = (5500.0, 6500.0, 7000.0, 8000.0)
 IDENT_DEPTHS_MM = (0.3, 0.4, 0.5, 0.6)
 IDENT_FEEDS_PER_TOOTH_MM = (0.002, 0.004, 0.006, 0.008)
 #: The identification runs are open loop (``hil control playback``): one constant voltage per feed,
@@ -105,13 +108,16 @@ def _need_milling_rig(rig, what: str) -> str:
 # ------------------------------------------------------------------------------ identification
 def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, depths=IDENT_DEPTHS_MM,
              feeds_per_tooth=IDENT_FEEDS_PER_TOOTH_MM, mode: str = "lockstep", out: str | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, workers: int = 2) -> dict:
+    """Eq. (18) identified on ``rig_arg``: one open-loop run per (spindle, depth), ``workers`` at a
+    time, each on its own private bus; the model is saved (``out``, or the rig's cache entry) and
+    the points, the fit and its errors returned."""
     from controllers.forcemodel import fit, model_path
     from gateway.config import load_rig
     from gateway.records import load
 
     base = load_rig(rig_arg, overrides)
-    rig, over = launch.load_private(rig_arg, overrides, "millid")
+    rig = base
     dyn = _need_milling_rig(rig, "hil identify milling")
     if not launch.is_virtual(rig):
         raise ValueError(f"rig {rig.name} is not virtual: the spindle speed and the depth of cut are not on the wire, so "
@@ -135,7 +141,9 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
         bar = tqdm(total=len(runs), desc="identify milling", unit="run", file=sys.stderr, leave=False)
     points = []
     with tempfile.TemporaryDirectory(prefix="hil-millid-") as tmp:
-        for j, (N, d) in enumerate(runs):
+        def one(j: int, N: float, d: float) -> list[dict]:
+            """One run on its own private bus and endpoints (runs go ``workers`` at a time)."""
+            rig_j, over_j = launch.load_private(rig_arg, overrides, f"millid-{j}")
             feeds = [ft * N * flutes / 60.0 for ft in feeds_per_tooth]
             volts = Path(tmp) / f"steps-{j}.csv"
             n_seg = int(round(SEGMENT_S / T))
@@ -144,8 +152,8 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
                 seq[s * n_seg:(s + 1) * n_seg, outs.index("u_x")] = (v + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V
             np.savetxt(volts, seq, delimiter=",")
             record = f"{tmp}/run-{j}.h5"
-            ov = over + [f"devices.milling.spindle_rpm={N}", f"devices.milling.depth_of_cut_mm={d}"]
-            launch.run_session(rig, rig_arg, ov, mode, record, len(seq) * T + 0.05, "playback", [f'file="{volts}"'],
+            ov = over_j + [f"devices.milling.spindle_rpm={N}", f"devices.milling.depth_of_cut_mm={d}"]
+            launch.run_session(rig_j, rig_arg, ov, mode, record, len(seq) * T + 0.05, "playback", [f'file="{volts}"'],
                                start_devices=True)
             r = load(record)
             faults = sorted({e["kind"] for e in r["events"] if e["latched"]})
@@ -156,16 +164,24 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
             k = r["k"][i0:] - r["k"][i0]
             F = per_rev_max(lateral_force(r, dyn)[i0:], rev_samples(N, T))
             x = r["signals"][i0:, r["signal_names"].index("x_mm")]
+            pts = []
             for s, v in enumerate(feeds):
                 idx = np.nonzero((k >= s * n_seg + int(SEGMENT_SKIP_S / T)) & (k < (s + 1) * n_seg))[0]
                 if len(idx) < 20:
                     raise RuntimeError(f"segment {s} at {N:g} rpm, {d:g} mm has {len(idx)} steady samples")
                 v_meas = float(np.polyfit(k[idx] * T, x[idx], 1)[0])
-                points.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
-                               "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
-                               "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
+                pts.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
+                            "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
+                            "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
             if bar is not None:
                 bar.update(1)
+            return pts
+
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            futures = [pool.submit(one, j, N, d) for j, (N, d) in enumerate(runs)]
+            for f in futures:                      # in run order: the points (and the fit) do not depend on timing
+                points.extend(f.result())
     if bar is not None:
         bar.close()
     P = {k: np.array([p[k] for p in points]) for k in ("measured_feed_mm_s", "spindle_rpm", "depth_mm", "force_N")}
@@ -358,6 +374,59 @@ def print_run(m: dict) -> None:
     print(f"  steady RMS     ex {s['ex_um']} um, ey {s['ey_um']} um, contour {s['contour_um']} um, "
           f"force error {s['force_error_N']} N (mean {m['steady_mean_force_error_N']} N)")
     print(f"  max lateral force {m['max_force_N']} N")
+
+
+# ------------------------------------------------------------------------------ hil identify milling
+def _floats(text: str) -> tuple[float, ...]:
+    import argparse
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected numbers separated by commas") from None
+    if not vals:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return vals
+
+
+@experiment
+class IdentifyMilling(Experiment):
+    """Paper II's force model, eq. (18), from open-loop cuts on a virtual milling rig through the gateway"""
+
+    verb, name = "identify", "milling"
+
+    def add_arguments(self, p):
+        p.add_argument("--rig", default="cnc-milling-virtual")
+        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+        p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        p.add_argument("--spindles", type=_floats, default=IDENT_SPINDLES_RPM, metavar="RPM,...",
+                       help="spindle speeds (default 5500,6500,7000,8000)")
+        p.add_argument("--depths", type=_floats, default=IDENT_DEPTHS_MM, metavar="MM,...",
+                       help="depths of cut (default 0.3,0.4,0.5,0.6)")
+        p.add_argument("--feeds-per-tooth", type=_floats, default=IDENT_FEEDS_PER_TOOTH_MM, metavar="MM,...",
+                       help="feeds per tooth (default 0.002,0.004,0.006,0.008)")
+        p.add_argument("--out", default=None, metavar="JSON", help="write the model here (default: the rig's, in the cache)")
+        p.add_argument("--workers", type=int, default=2, help="runs at a time, each on its own bus (default 2)")
+        p.add_argument("--json", action="store_true")
+
+    def main(self, args) -> int:
+        try:
+            res = identify(args.rig, args.overrides, args.spindles, args.depths, args.feeds_per_tooth, args.mode, args.out,
+                           workers=args.workers)
+        except RuntimeError as exc:
+            print(f"hil identify milling: error: {exc}", file=sys.stderr)
+            return 1
+        if args.json:
+            print(json.dumps(res, indent=2))
+            return 0
+        p = res["parameters"]
+        print(f"F_n^max = {p['K1']:.5g} V^{p['b1']:.4f} (n^{p['kc1']:.4f} (n^2 {p['kc2']:+.4g} n {p['kc3']:+.4g})) "
+              f"(d^{p['kd1']:.4f} (d^2 {p['kd2']:+.4g} d {p['kd3']:+.4g}))  [N; V mm/min, n 1000 rpm, d mm]")
+        print(f"  {len(res['points'])} points, RMS error {res['rms_pct']:.3f} % (Paper II: 0.26 %), "
+              f"worst {res['max_abs_error_pct']:.3f} %")
+        if "feed_for_30N_at_7000rpm_0.5mm_mm_s" in res:
+            print(f"  30 N at 7000 rpm, 0.5 mm: feed {res['feed_for_30N_at_7000rpm_0.5mm_mm_s']:.4f} mm/s")
+        print(f"  model written to {res['model']}")
+        return 0
 
 
 # ------------------------------------------------------------------------------ the report

@@ -15,7 +15,7 @@ from hilconf import Registry
 EXPERIMENTS = Registry("experiment")
 VERBS = {"run": "one run through the gateway", "report": "an experiment's cases through the gateway, as figures",
          "demo": "a short demonstration", "build": "an off-line artifact, cached by its inputs",
-         "bench": "benchmarks that print JSON"}
+         "bench": "benchmarks that print JSON", "identify": "a process model identified through the gateway"}
 
 
 class Experiment:

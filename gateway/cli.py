@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     idn = sub.add_parser("identify", help="identify a rig's dynamics through the gateway")
     idn.add_argument("machine", choices=("cnc", "paste", "milling"),
                      help="cnc: tau and K of both feed axes; paste: the bulk-velocity line (Paper III); "
-                          "milling: the force model, eq. (18) of Paper II (virtual rigs)")
+                          "milling: the force model, eq. (18) of Paper II (hil identify milling --help)")
     _add_rig(idn)
     idn.add_argument("--mode", choices=("realtime", "lockstep"), default="lockstep")
     idn.add_argument("--duration", type=float, default=6.0, help="seconds of excitation (default 6)")
@@ -166,12 +166,6 @@ def build_parser() -> argparse.ArgumentParser:
     idn.add_argument("--json", action="store_true")
     idn.add_argument("--plot", default=None, metavar="PNG", help="paste: the points and the fitted line")
     idn.add_argument("--points", type=int, default=5, help="paste: steady points over 350-700 N (default 5)")
-    idn.add_argument("--spindles", type=_floats, default=None, metavar="RPM,...",
-                     help="milling: spindle speeds (default 5000,6000,7000,8000)")
-    idn.add_argument("--depths", type=_floats, default=None, metavar="MM,...", help="milling: depths of cut (default 0.3,0.4,0.5,0.6)")
-    idn.add_argument("--feeds-per-tooth", type=_floats, default=None, metavar="MM,...",
-                     help="milling: feeds per tooth (default 0.002,0.004,0.006,0.008)")
-    idn.add_argument("--out", default=None, metavar="JSON", help="milling: write the model here (default: the rig's, in the cache)")
 
     wire = sub.add_parser("wire", help="look at the wire")
     wsub = wire.add_subparsers(dest="wire_cmd", required=True)
@@ -210,8 +204,16 @@ def _handover(args, argv: list[str]) -> None:
     os.execv(sys.executable, [sys.executable, "-m", args.delegate, *args.delegate_prefix, *rest])
 
 
+#: (command words): served by ``python -m experiments`` with the same words (its own parser reads the rest)
+DELEGATED_WORDS = (("identify", "milling"),)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    for words in DELEGATED_WORDS:
+        if tuple(argv[:len(words)]) == words:
+            sys.stdout.flush()
+            os.execv(sys.executable, [sys.executable, "-m", "experiments", *argv])
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if getattr(args, "delegate", None):
@@ -412,8 +414,6 @@ def _cmd_identify(args) -> int:
     from gateway import launch
     from gateway.identify import identify_record
 
-    if args.machine == "milling":
-        return _identify_milling(args)
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
     if args.machine == "paste":
         return _identify_paste(args, rig, over)
@@ -438,39 +438,6 @@ def _cmd_identify(args) -> int:
         for a, v in res.items():
             print(f"{a}: tau = {v['tau_s'] * 1e3:.3f} ms, K = {v['K']:.4f} (mm/s)/V "
                   f"(Coulomb {v['coulomb_mm_s']:.3f} mm/s, {v['samples_used']} samples, rms {v['fit_rms_um']:.3f} um)")
-    return 0
-
-
-def _floats(text: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected numbers separated by commas") from None
-    if not vals:
-        raise argparse.ArgumentTypeError("expected at least one number")
-    return vals
-
-
-def _identify_milling(args) -> int:
-    from experiments import milling
-
-    kw = {k: v for k, v in (("spindles", args.spindles), ("depths", args.depths),
-                            ("feeds_per_tooth", args.feeds_per_tooth)) if v is not None}
-    try:
-        res = milling.identify(args.rig, args.overrides, mode=args.mode, out=args.out, **kw)
-    except (ValueError, RuntimeError) as exc:
-        print(f"hil: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ValueError) else 1
-    if args.json:
-        print(json.dumps(res, indent=2))
-    else:
-        p = res["parameters"]
-        print(f"F_n^max = {p['K1']:.5g} V^{p['b1']:.4f} (n^{p['kc1']:.4f} (n^2 {p['kc2']:+.4g} n {p['kc3']:+.4g})) "
-              f"(d^{p['kd1']:.4f} (d^2 {p['kd2']:+.4g} d {p['kd3']:+.4g}))  [N; V mm/min, n 1000 rpm, d mm]")
-        print(f"  {len(res['points'])} points, RMS error {res['rms_pct']:.3f} % (Paper II: 0.26 %), worst {res['max_abs_error_pct']:.3f} %")
-        if "feed_for_30N_at_7000rpm_0.5mm_mm_s" in res:
-            print(f"  30 N at 7000 rpm, 0.5 mm: feed {res['feed_for_30N_at_7000rpm_0.5mm_mm_s']:.4f} mm/s")
-        print(f"  model written to {res['model']}")
     return 0
 
 

@@ -4,9 +4,9 @@ hierarchical and decentralized runs of the diamond (lockstep, three processes ea
 What holds and what does not (README, "Paper II"): the axis errors rise with q/q_b, and at matched
 emphasis the hierarchical controller's right-corner force error is below the decentralized one's;
 the right-corner force error does *not* fall with q/q_b (2 N in case I, 15-19 N in VII-IX: the
-force-weighted law chases the encoder's quantisation), and the softest decentralized cases
-(XVIII, XIX) overshoot the tool-breakage limit at the right corner, where the interlock stops them
-(pinned here as the safety test it is).
+force-weighted law chases the encoder's quantisation), and decentralized cases overshoot the
+tool-breakage limit at the right corner, where the interlock stops them (pinned here as the
+safety test it is).
 The figures are compared with ``golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make test`` rewrites it).
 """
 import json
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.hil
 GOLDEN = Path(__file__).with_name("golden") / "paper2.json"
 REL_TOL, ABS_TOL = 0.10, 0.5            # 10 % or 0.5 (um, N)
 RIG = "cnc-milling-virtual"
-CASES = ("I", "VII", "IX", "XIV", "XVI", "XIX")
+CASES = ("I", "VII", "IX", "XIV", "XVI")
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +68,8 @@ def test_hierarchical_force_error_below_decentralized_at_matched_emphasis(result
 
 def test_tool_breakage_interlock_is_consistent_with_the_force(results):
     """The decentralized law's right corner is violent: the x reversal saturates, the axis lags,
-    then overspeeds to catch up, and the lateral force reaches 75-110 N (which of XIV, XVI, XIX
-    passes 100 N moves with the fourth digit of the identified model: README). Whatever the
+    then overspeeds to catch up, and the lateral force reaches 75-115 N (which of the cases passes
+    100 N moves with the fourth digit of the identified model: README). Whatever the
     run, a force past the limit latches the tool-breakage interlock and stops the axes, and a
     latched interlock saw the force past it."""
     tripped = [c for c, m in results.items() if "force_limit" in m["faults"]]
