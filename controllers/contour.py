@@ -36,7 +36,7 @@ from .base import Controller, ControllerError
 from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
 from .gains import GainTable
 from .registry import controller
-from .trajectories import Line, interpolate, load_path
+from .trajectories import Dwell, Line, interpolate, load_path
 
 PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
 
@@ -64,6 +64,15 @@ class ContourSettings:
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
+    work_offsets_mm: dict = setting({}, unit="mm", doc="G-code work offsets, G54-G59 -> [x, y] (default all zero)")
+    surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
+                                  doc="G-code: Z of the part's top; moves at or above it are travel")
+    tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
+
+
+def gcode_options(s) -> dict:
+    """The G-code reader's options from a controller's settings (:func:`controllers.gcode.read`)."""
+    return {"work_offsets_mm": dict(s.work_offsets_mm), "surface_z_mm": s.surface_z_mm, "tool_change_s": s.tool_change_s}
 
 
 class PathFollower(Controller):
@@ -73,7 +82,7 @@ class PathFollower(Controller):
     def __init__(self, settings=None):
         super().__init__(settings)
         s = self.settings
-        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s)
+        self.path = load_path(s.contour, s.size_mm, s.speed_mm_s, **gcode_options(s))
         self.ref = interpolate(self.path, s.T, s.settle_s)
 
     @property
@@ -109,7 +118,8 @@ def table_inputs(s: ContourSettings) -> tuple[AxisModel, AxisModel, Weights, int
 
 def needs_table(s: ContourSettings, q_zero: bool = False) -> bool:
     """Whether a controller with these settings reads the gain table: q > 0 and a path with arcs or curves."""
-    return not q_zero and s.q > 0 and any(not isinstance(p, Line) for p in load_path(s.contour, s.size_mm, s.speed_mm_s).parts)
+    return not q_zero and s.q > 0 and any(not isinstance(p, (Line, Dwell))
+                                          for p in load_path(s.contour, s.size_mm, s.speed_mm_s, **gcode_options(s)).parts)
 
 
 def build_command(s: ContourSettings) -> str:
@@ -144,12 +154,16 @@ class HierarchicalContour(PathFollower):
         # off line: one exact gain per straight part; the table for arcs and curves
         self.part_gain: dict[int, np.ndarray] = {}
         needs_table = False
+        th = 0.0
         for i, p in enumerate(self.path.parts):
             if isinstance(p, Line):
                 th = math.atan2(p.p1[1] - p.p0[1], p.p1[0] - p.p0[0])
                 self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
+            elif isinstance(p, Dwell):         # the reference holds; its direction is the last move's
+                self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
             else:
                 needs_table = True
+                th = p.at(p.length)[2]
         self.table = None
         if needs_table and self.q > 0:
             self.table = GainTable.load(self.mx, self.my, self.w, s.grid)

@@ -32,6 +32,7 @@ from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable
 from .registry import controller
+from .trajectories import interpolate, with_cut_feed
 
 PAPER2 = {"tau_x_s": 9.94e-3, "tau_y_s": 1.04e-2, "K_x": 1.88, "K_y": 1.76}
 #: The table's c range covers the aggregation at this multiple of the drive's top speed (10 V * K).
@@ -68,12 +69,28 @@ class MillingSettings:
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
+    work_offsets_mm: dict = setting({}, unit="mm", doc="G-code work offsets, G54-G59 -> [x, y] (default all zero)")
+    surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
+                                  doc="G-code: Z of the part's top; moves at or above it are travel")
+    tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 
 #: the settings a milling gain table depends on (with the force model, through c_max and c_scale)
 MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "model",
                           "force_ref_N", "spindle_rpm", "depth_of_cut_mm")
+
+
+def check_program_spindle(path, spindle_rpm: float) -> None:
+    """A G-code program's spindle speed (M3 S...) must be the one the cut runs at: the spindle is
+    not on the wire, so one speed per program, told to the controller (and to a virtual rig)."""
+    prog = getattr(path, "program", None)
+    speeds = prog.spindle_speeds() if prog is not None else set()
+    if len(speeds) > 1:
+        raise ControllerError(f"the program runs the spindle at {', '.join(f'{v:g}' for v in sorted(speeds))} rpm: "
+                              f"the milling rig takes one speed per program (the spindle is not on the wire yet)")
+    if speeds and abs(next(iter(speeds)) - spindle_rpm) > 1e-6:
+        raise ControllerError(f"the program's spindle speed S{next(iter(speeds)):g} is not spindle_rpm = {spindle_rpm:g}")
 
 
 def load_model(s: MillingSettings) -> ForceModel:
@@ -125,6 +142,10 @@ class HierarchicalMilling(HierarchicalContour):
         self.model = load_model(s)
         s = replace(s, speed_mm_s=reference_feed_mm_s(s, self.model))
         PathFollower.__init__(self, s)
+        check_program_spindle(self.path, s.spindle_rpm)
+        # the supervisory level sets the feed of every cut (a program's F on cutting moves is overridden)
+        self.path = with_cut_feed(self.path, s.speed_mm_s)
+        self.ref = interpolate(self.path, s.T, s.settle_s)
         self.q = 0.0 if self.force_q_zero else s.q
         mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
         self.mx, self.my, self.w = mx, my, w

@@ -18,20 +18,22 @@ Paths:
   curvature of 0.375 R at the three lobes' tips through six inflection points (straight for an
   instant) between them, and the axes reverse direction at different places along it (x three
   times, y twice a lap).
-- **G-code** files: ``G00``, ``G01``, ``G02``, ``G03`` (with ``I``/``J`` or ``R``), ``F`` (mm/min),
-  ``G90``/``G91``, ``G20``/``G21``; ``X``/``Y`` words; ``N`` line numbers and ``(...)``/``;``
-  comments. Anything else is refused with its line number.
+- **G-code** files, as CAM software writes them (:mod:`controllers.gcode`): moves, arcs, units,
+  work offsets, dwells, tool changes, the spindle, and Z: moves with the tool above the part are
+  *travel* (``Path.travel``), on the reference but not part of the contour that is measured.
 """
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 
 import numpy as np
 
 MAX_FEED_MM_S = 25.4
+#: G00's feed: ~64 % of the table-top CNC's top speed (K * 10 V = 18.8 mm/s), leaving the feedback
+#: volts to follow; at 20 mm/s the reference outran the axes and a plunge after a rapid began 0.2 mm off.
+RAPID_MM_S = 12.0
 
 
 class PathError(ValueError):
@@ -73,6 +75,23 @@ class Arc:
         y = self.center[1] + self.radius * math.sin(a)
         th = a + math.copysign(math.pi / 2, self.sweep)
         return x, y, th, self.radius
+
+
+@dataclass(frozen=True)
+class Dwell:
+    """The reference holds ``at`` for ``duration_s`` (G4, a tool change, a Z move): no length."""
+
+    at_xy: tuple[float, float]
+    duration_s: float
+    why: str = "dwell"
+    feed: float = 1.0          # unused: the interpolator holds for duration_s
+
+    @property
+    def length(self) -> float:
+        return 0.0
+
+    def at(self, s: float):
+        return self.at_xy[0], self.at_xy[1], 0.0, math.inf
 
 
 @dataclass(frozen=True)
@@ -135,6 +154,12 @@ class Path:
     parts: list
     kind: str = "segments"       # "segments" (lines/arcs) or "curve"
     corners: list = field(default_factory=list)   # (name, index of the part that starts there)
+    travel: set = field(default_factory=set)      # indices of parts with the tool above the part
+    program: object = None                        # what a G-code program said besides its moves
+
+    def cut_parts(self) -> list:
+        """The parts that cut (not travel, not dwells): the contour the metrics measure against."""
+        return [p for i, p in enumerate(self.parts) if i not in self.travel and not isinstance(p, Dwell)]
 
     @property
     def length(self) -> float:
@@ -143,7 +168,7 @@ class Path:
     def dense(self, step_mm: float = 0.002) -> np.ndarray:
         """Points along the path every ``step_mm`` (for distances and plots)."""
         pts = []
-        for p in self.parts:
+        for p in self.cut_parts():
             n = max(2, int(math.ceil(p.length / step_mm)) + 1)
             for s in np.linspace(0.0, p.length, n):
                 x, y, _, _ = p.at(float(s))
@@ -158,7 +183,7 @@ class Path:
         xy = np.asarray(xy, float)
         if self.kind == "segments":
             d = np.full(len(xy), np.inf)
-            for p in self.parts:
+            for p in self.cut_parts():
                 d = np.minimum(d, _dist_primitive(p, xy))
             return d
         from scipy.spatial import cKDTree
@@ -220,110 +245,23 @@ def freeform(size_mm: float = 10.0, speed_mm_s: float = 8.0, eps: float = 0.25, 
     return Path("freeform", [PolarCurve(size_mm / 2, eps, lobes, speed_mm_s)], "curve")
 
 
-_WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
 
 
-def gcode(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = 20.0) -> Path:
-    """Parse the 2-axis subset (see the module docstring); refuse anything else with its line."""
-    _check_feed(default_feed_mm_s)
-    _check_feed(rapid_mm_s)
-    pos = (0.0, 0.0)
-    absolute, scale, feed, mode = True, 1.0, default_feed_mm_s, None
-    parts: list = []
-    for ln, raw in enumerate(text.splitlines(), 1):
-        line = re.sub(r"\(.*?\)", "", raw.split(";")[0]).strip()
-        if not line or line.startswith("%"):
-            continue
-        rest = _WORD.sub("", line).strip()
-        if rest:
-            raise PathError(f"line {ln}: cannot read {rest!r} in {raw.strip()!r}")
-        words = [(w.upper(), float(v)) for w, v in _WORD.findall(line)]
-        vals: dict[str, float] = {}
-        for w, v in words:
-            if w == "G":
-                g = int(v) if v == int(v) else v
-                if g in (0, 1, 2, 3):
-                    mode = g
-                elif g == 90:
-                    absolute = True
-                elif g == 91:
-                    absolute = False
-                elif g == 20:
-                    scale = 25.4
-                elif g == 21:
-                    scale = 1.0
-                else:
-                    raise PathError(f"line {ln}: G{v:g} is not supported (supported: G00 G01 G02 G03 G20 G21 G90 G91)")
-            elif w == "M":
-                raise PathError(f"line {ln}: M{v:g} is not supported: this interpreter draws 2-axis contours only")
-            elif w in ("X", "Y", "I", "J", "R", "F", "N"):
-                if w in vals:
-                    raise PathError(f"line {ln}: {w} given twice")
-                vals[w] = v
-            else:
-                raise PathError(f"line {ln}: word {w}{v:g} is not supported (supported: G X Y I J R F N)")
-        if "F" in vals:
-            feed = vals["F"] * scale / 60.0
-            if not 0 < feed <= MAX_FEED_MM_S:
-                raise PathError(f"line {ln}: feed F{vals['F']:g} is {feed:.2f} mm/s; allowed (0, {MAX_FEED_MM_S}] mm/s")
-        if "X" not in vals and "Y" not in vals:
-            if any(k in vals for k in ("I", "J", "R")):
-                raise PathError(f"line {ln}: an arc needs an end point (X/Y)")
-            continue
-        if mode is None:
-            raise PathError(f"line {ln}: a move before any G00/G01/G02/G03")
-        tx = vals.get("X", None)
-        ty = vals.get("Y", None)
-        if absolute:
-            end = (tx * scale if tx is not None else pos[0], ty * scale if ty is not None else pos[1])
-        else:
-            end = (pos[0] + (tx or 0.0) * scale, pos[1] + (ty or 0.0) * scale)
-        if math.dist(pos, end) < 1e-9 and mode in (0, 1):
-            continue
-        if mode in (0, 1):
-            parts.append(Line(pos, end, rapid_mm_s if mode == 0 else feed))
-        else:
-            parts.append(_arc(ln, pos, end, vals, scale, mode == 3, feed))
-        pos = end
-    if not parts:
-        raise PathError("the G-code has no moves")
-    corners = [(f"move {i}", i) for i in range(1, len(parts))
-               if abs(_turn(parts[i - 1], parts[i])) > math.radians(5)]
-    return Path(name, parts, "segments", corners)
+def gcode(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = RAPID_MM_S, **kw) -> Path:
+    """A G-code program as a path (:func:`controllers.gcode.read`)."""
+    from .gcode import read
+    return read(text, name, default_feed_mm_s, rapid_mm_s, **kw)
 
 
-def _arc(ln, p0, p1, vals, scale, ccw, feed) -> Arc:
-    if "R" in vals:
-        r = abs(vals["R"] * scale)
-        d = math.dist(p0, p1)
-        if d > 2 * r + 1e-9 or d == 0:
-            raise PathError(f"line {ln}: R{vals['R']:g} cannot join the two points ({d:.4f} mm apart)")
-        m = ((p0[0] + p1[0]) / 2, (p0[1] + p1[1]) / 2)
-        hgt = math.sqrt(max(0.0, r * r - (d / 2) ** 2))
-        ux, uy = (p1[0] - p0[0]) / d, (p1[1] - p0[1]) / d
-        left = (m[0] - uy * hgt, m[1] + ux * hgt)
-        right = (m[0] + uy * hgt, m[1] - ux * hgt)
-        small = vals["R"] > 0              # R > 0: the shorter arc
-        c = (right if ccw else left) if small else (left if ccw else right)
-    else:
-        if "I" not in vals and "J" not in vals:
-            raise PathError(f"line {ln}: G0{3 if ccw else 2} needs I/J (centre offset) or R")
-        c = (p0[0] + vals.get("I", 0.0) * scale, p0[1] + vals.get("J", 0.0) * scale)
-    r0, r1 = math.dist(c, p0), math.dist(c, p1)
-    if abs(r0 - r1) > 1e-3 * max(r0, 1e-3) + 1e-6:
-        raise PathError(f"line {ln}: the arc's end is not on its circle (radii {r0:.4f} and {r1:.4f} mm)")
-    a0 = math.atan2(p0[1] - c[1], p0[0] - c[0])
-    a1 = math.atan2(p1[1] - c[1], p1[0] - c[0])
-    sweep = (a1 - a0) % (2 * math.pi) if ccw else -((a0 - a1) % (2 * math.pi))
-    if abs(sweep) < 1e-12:
-        sweep = 2 * math.pi if ccw else -2 * math.pi       # a full circle
-    return Arc(c, r0, a0, sweep, feed)
-
-
-def _turn(a, b) -> float:
-    ta = a.at(a.length)[2]
-    tb = b.at(0.0)[2]
-    return (tb - ta + math.pi) % (2 * math.pi) - math.pi
+def with_cut_feed(path: Path, feed_mm_s: float) -> Path:
+    """The path with every cutting move at ``feed_mm_s`` (travel and dwells as they were): what a
+    supervisory level that sets the feed (Paper II's eq. 19-20) makes of a program's F words."""
+    from dataclasses import replace as _replace
+    _check_feed(feed_mm_s)
+    parts = [p if (i in path.travel or isinstance(p, Dwell)) else _replace(p, feed=feed_mm_s)
+             for i, p in enumerate(path.parts)]
+    out = Path(path.name, parts, path.kind, list(path.corners), set(path.travel), path.program)
+    return out
 
 
 def _check_feed(v: float) -> None:
@@ -331,8 +269,9 @@ def _check_feed(v: float) -> None:
         raise PathError(f"feed {v} mm/s is outside (0, {MAX_FEED_MM_S}] mm/s (the table's limit)")
 
 
-def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0) -> Path:
-    """``diamond``, ``freeform`` or a G-code file."""
+def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0, **gcode_kw) -> Path:
+    """``diamond``, ``freeform`` or a G-code file (``gcode_kw``: :func:`controllers.gcode.read`'s
+    work_offsets_mm, surface_z_mm, tool_change_s)."""
     if spec == "diamond":
         return diamond(size_mm, speed_mm_s)
     if spec == "freeform":
@@ -344,7 +283,7 @@ def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0) -> Path
         text = p.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise PathError(f"contour {spec!r} is not a text file (G-code is plain text)") from None
-    return gcode(text, p.stem, speed_mm_s)
+    return gcode(text, p.stem, speed_mm_s, **gcode_kw)
 
 
 # ------------------------------------------------------------------------------ interpolator
@@ -360,6 +299,7 @@ class Reference:
     T: float
     moving_samples: int           # samples while the path is travelled (then it holds the end)
     corner_k: dict                # corner name -> sample at which the new part starts
+    cutting: np.ndarray | None = None   # per sample: the tool cuts (not travel); None: all
 
     def __len__(self) -> int:
         return len(self.x)
@@ -375,6 +315,14 @@ def interpolate(path: Path, T: float = 1e-3, settle_s: float = 0.3) -> Reference
     for i, p in enumerate(path.parts):
         if i in starts:
             corner_k[starts[i]] = k
+        if isinstance(p, Dwell):                 # the reference holds; the next part starts at rest
+            x, y, _, _ = p.at(0.0)
+            th = ths[-1] if ths else 0.0
+            for _ in range(int(round(p.duration_s / T))):
+                xs.append(x); ys.append(y); ths.append(th); rhos.append(math.inf); parts.append(i)
+                k += 1
+            s_in = 0.0
+            continue
         L = p.length
         step = p.feed * T
         while s_in <= L:
@@ -384,7 +332,7 @@ def interpolate(path: Path, T: float = 1e-3, settle_s: float = 0.3) -> Reference
             k += 1
         # carry the remaining travel into the next part, at that part's feed
         nxt = path.parts[i + 1] if i + 1 < len(path.parts) else None
-        s_in = (s_in - L) * (nxt.feed / p.feed) if nxt is not None else 0.0
+        s_in = (s_in - L) * (nxt.feed / p.feed) if nxt is not None and not isinstance(nxt, Dwell) else 0.0
     if "left" in starts.values():
         corner_k.setdefault("left", k)
     moving = k
@@ -392,4 +340,8 @@ def interpolate(path: Path, T: float = 1e-3, settle_s: float = 0.3) -> Reference
     xe, ye, the, rhoe = last.at(last.length)
     for _ in range(int(round(settle_s / T))):
         xs.append(xe); ys.append(ye); ths.append(the); rhos.append(rhoe); parts.append(len(path.parts) - 1)
-    return Reference(np.array(xs), np.array(ys), np.array(ths), np.array(rhos), np.array(parts), T, moving, corner_k)
+    part = np.array(parts)
+    cutting = None
+    if path.travel:
+        cutting = ~np.isin(part, sorted(path.travel))
+    return Reference(np.array(xs), np.array(ys), np.array(ths), np.array(rhos), part, T, moving, corner_k, cutting)

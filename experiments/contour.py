@@ -64,8 +64,10 @@ class RunSpec:
     overrides: tuple = ()
     record: str | None = None
 
-    def controller_settings(self) -> list[str]:
+    def controller_settings(self, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
+        if offsets:
+            s.append("work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}")
         if self.controller != "ccc":
             if self.q is not None:
                 s.append(f"q={self.q}")
@@ -73,6 +75,24 @@ class RunSpec:
                 s.append(f"q_b={self.q_b}")
             s.append(f"r_b={self.r_b}")
         return s
+
+
+def gcode_offsets(rig) -> dict:
+    """The rig's G-code work offsets (``[gcode] work_offsets_mm = { G54 = [x, y], ... }``), checked."""
+    table = rig.data.get("gcode", {})
+    bad = set(table) - {"work_offsets_mm"}
+    if bad:
+        raise ValueError(f"rig {rig.name}: [gcode] {sorted(bad)[0]}: unknown key; allowed: work_offsets_mm")
+    offsets = table.get("work_offsets_mm", {})
+    allowed = {f"G{n}" for n in range(54, 60)}
+    out = {}
+    for k, v in offsets.items():
+        if k not in allowed:
+            raise ValueError(f"rig {rig.name}: [gcode] work_offsets_mm.{k}: allowed G54-G59")
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(c, (int, float)) for c in v)):
+            raise ValueError(f"rig {rig.name}: [gcode] work_offsets_mm.{k} = {v!r}: expected [x_mm, y_mm]")
+        out[k] = (float(v[0]), float(v[1]))
+    return out
 
 
 def check_path_fits(rig, ref) -> None:
@@ -95,9 +115,10 @@ def check_path_fits(rig, ref) -> None:
 def run(spec: RunSpec) -> dict:
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
-    path = load_path(spec.contour, spec.size_mm, spec.speed_mm_s)       # refuse a bad path before starting anything
-    ref = interpolate(path)
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
+    offsets = gcode_offsets(rig)
+    path = load_path(spec.contour, spec.size_mm, spec.speed_mm_s, work_offsets_mm=offsets)   # refused before anything starts
+    ref = interpolate(path)
     check_path_fits(rig, ref)
     if spec.controller == "hierarchical":             # the off-line artifact first, with progress
         from .build import ensure_gains
@@ -105,7 +126,7 @@ def run(spec: RunSpec) -> dict:
     m, _ = launch.recorded_run(
         "contour", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
-                                          spec.controller_settings(), start_devices=launch.is_virtual(rig)),
+                                          spec.controller_settings(offsets), start_devices=launch.is_virtual(rig)),
         lambda record: metrics(record, path, ref))
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
@@ -153,6 +174,9 @@ def metrics(record: str, path, ref) -> dict:
         inv = np.where(np.isinf(rho), 0.0, 1.0 / rho)
     est = (np.sin(th) + ex * inv / 2) * ex - (np.cos(th) + ey * inv / 2) * ey      # eq. (26)-(27)
     events, steady = _windows(ref, k)
+    # a G-code program's travel (the tool above the part) is not contour: it is left out of every figure
+    cut = ref.cutting[idx] if ref.cutting is not None else np.ones(len(k), bool)
+    steady &= cut
     um = 1e3
 
     def mx(a, mask=None):
@@ -165,16 +189,17 @@ def metrics(record: str, path, ref) -> dict:
 
     corners = {}
     for name, kc in events.items():
-        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T) & cut
         corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w), "contour_estimate": mx(est, w)}
     u = r["applied"]
     sat = np.any(np.abs(u) >= 9.999, axis=1)
     return {
-        "max_transient_um": {"ex": mx(ex), "ey": mx(ey), "contour": mx(cont), "contour_estimate": mx(est)},
+        "max_transient_um": {"ex": mx(ex, cut), "ey": mx(ey, cut), "contour": mx(cont, cut), "contour_estimate": mx(est, cut)},
         "corners": corners,
         "steady_rms_um": {"ex": rms(ex, steady), "ey": rms(ey, steady), "contour": rms(cont, steady),
                           "contour_estimate": rms(est, steady)},
         "steady_samples": int(steady.sum()),
+        "travel_samples": int((~cut).sum()),
         "saturated_fraction": round(float(sat.mean()), 5),
         "samples": int(len(k)),
         "missed_commands": int(r["missed"].sum()),

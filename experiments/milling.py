@@ -219,34 +219,58 @@ class MillingSpec:
     mode: str = "lockstep"
     overrides: tuple = ()
     record: str | None = None
+    spindle_rpm_given: float | None = None      # --spindle as given (None: the program's S, else 7000)
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller {self.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
         return CONTROLLERS[self.controller]
 
-    def controller_settings(self, model: str) -> list[str]:
+    def controller_settings(self, model: str, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"size_mm={self.size_mm}", f"force_ref_N={self.force_ref_N}",
              f"spindle_rpm={self.spindle_rpm}", f"depth_of_cut_mm={self.depth_mm}", f'model="{model}"',
              f"q_b={self.q_b}", f"r_b={self.r_b}"]
+        if offsets:
+            s.append("work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}")
         if self.controller == "hierarchical":
             s.append(f"q={self.q if self.q is not None else 1e-3}")
         return s
 
 
+def _first_travel_line(path, parts) -> str:
+    prog = path.program
+    if prog is None or not prog.part_lines:
+        return "?"
+    return str(prog.part_lines[min(parts)])
+
+
 def run(spec: MillingSpec) -> dict:
     from controllers.base import parse_settings
-    from controllers.milling import MillingSettings, load_model, reference_feed_mm_s
-    from controllers.trajectories import interpolate, load_path
+    from controllers.milling import MillingSettings, check_program_spindle, load_model, reference_feed_mm_s
+    from controllers.trajectories import Dwell, interpolate, load_path, with_cut_feed
     from gateway.config import load_rig
 
     name = spec.controller_name()
     base = load_rig(spec.rig, list(spec.overrides))
     model_ref = spec.model or base.name
-    settings = parse_settings(MillingSettings, spec.controller_settings(model_ref))
+    from .contour import gcode_offsets
+    offsets = gcode_offsets(base)
+    program_path = load_path(spec.contour, spec.size_mm, 1.0, work_offsets_mm=offsets)   # refused before anything starts
+    moving_travel = [i for i in program_path.travel if not isinstance(program_path.parts[i], Dwell)]
+    if moving_travel:
+        ln = _first_travel_line(program_path, moving_travel)
+        raise ValueError(f"{spec.contour}: the program moves with the tool above the part (an x-y move in "
+                         f"travel, line {ln}); the milling rig has no Z and no spindle on the wire yet, so a virtual cut would go "
+                         f"on through the travel: run it with hil run contour, or give hil run milling a program that "
+                         f"stays in the cut")
+    speeds = program_path.program.spindle_speeds() if program_path.program is not None else set()
+    if len(speeds) == 1 and spec.spindle_rpm_given is None:
+        spec.spindle_rpm = next(iter(speeds))           # the program's M3 S sets the spindle
+    settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
     model = load_model(settings)                      # a missing model is refused before anything starts
     feed = reference_feed_mm_s(settings, model)
-    path = load_path(spec.contour, spec.size_mm, feed)
+    check_program_spindle(program_path, settings.spindle_rpm)
+    path = with_cut_feed(load_path(spec.contour, spec.size_mm, feed, work_offsets_mm=offsets), feed)
     ref = interpolate(path, settings.T, settings.settle_s)
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "milling")
     dyn = _need_milling_rig(rig, "hil run milling")
@@ -257,7 +281,7 @@ def run(spec: MillingSpec) -> dict:
     if spec.controller == "hierarchical":
         from .build import ensure_milling_gains
         ensure_milling_gains(settings)
-    csets = spec.controller_settings(model_ref)
+    csets = spec.controller_settings(model_ref, offsets)
     m, _ = launch.recorded_run(
         "milling", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, name, csets,
@@ -287,9 +311,24 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
     if "model_force_N" in r["trace_names"]:
         merr = r["trace"][i0:, r["trace_names"].index("model_force_N")] - force_ref_N
     events, steady = _windows(ref, k)
+    idx = np.clip(k, 0, len(ref.x) - 1)
+    cut = ref.cutting[idx] if ref.cutting is not None else np.ones(len(k), bool)
+    steady &= cut
     # the force is measured from the first revolution of the cut on: its start (the tool at rest,
-    # no chip) is not an error of the controller's
-    moving = (k * ref.T >= 0.3) & (k < ref.moving_samples)
+    # no chip) is not an error of the controller's; nor is travel (the tool above the part)
+    moving = (k * ref.T >= 0.3) & (k < ref.moving_samples) & cut
+    # nor a dwell, a pause or a Z move (the tool stands: no chip), nor the 0.3 s after one (it starts again from rest)
+    from controllers.trajectories import Dwell
+    dwells = [i for i, p in enumerate(path.parts) if isinstance(p, Dwell)]
+    if dwells:
+        held = np.isin(ref.part, dwells)
+        ends = np.nonzero(held[:-1] & ~held[1:])[0] + 1
+        for e in ends:
+            held[e:e + int(round(0.3 / ref.T))] = True
+        feeding = ~held[idx]
+        moving &= feeding
+    else:
+        feeding = np.ones(len(k), bool)
 
     def mx(a, w):
         a = np.abs(a[w]) if a is not None else np.zeros(0)
@@ -300,24 +339,24 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
         return round(float(np.sqrt(np.mean(a * a))), 4) if len(a) else None
 
     for name, kc in events.items():
-        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T) & cut
         c = m["corners"].setdefault(name, {})
         c["force_error_N"] = mx(ferr, w)
         c["model_force_error_N"] = mx(merr, w)
     # the contour metrics' corner windows are Paper I's 0.3 s; recompute ex, ey, contour over this one
     x = r["signals"][i0:, r["signal_names"].index("x_mm")]
     y = r["signals"][i0:, r["signal_names"].index("y_mm")]
-    idx = np.clip(k, 0, len(ref.x) - 1)
     ex, ey = ref.x[idx] - x, ref.y[idx] - y
     cont = path.distance(np.c_[x, y])
     for name, kc in events.items():
-        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T)
+        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T) & cut
         m["corners"][name].update(ex=mx(ex * 1e3, w), ey=mx(ey * 1e3, w), contour=mx(cont * 1e3, w))
+    fsteady = steady & feeding
     m["steady_rms"] = {"ex_um": m["steady_rms_um"]["ex"], "ey_um": m["steady_rms_um"]["ey"],
-                       "contour_um": m["steady_rms_um"]["contour"], "force_error_N": rms(ferr, steady),
-                       "model_force_error_N": rms(merr, steady)}
-    m["steady_mean_force_error_N"] = round(float(ferr[steady].mean()), 4) if steady.any() else None
-    m["max_force_N"] = round(float(lat.max()), 3) if len(lat) else None
+                       "contour_um": m["steady_rms_um"]["contour"], "force_error_N": rms(ferr, fsteady),
+                       "model_force_error_N": rms(merr, fsteady)}
+    m["steady_mean_force_error_N"] = round(float(ferr[fsteady].mean()), 4) if fsteady.any() else None
+    m["max_force_N"] = round(float(lat.max()), 3) if len(lat) else None     # travel included: the tool's load
     m["max_force_error_N"] = mx(ferr, moving)
     m["corner_window_s"] = CORNER_WINDOW_S
     return m
@@ -338,7 +377,8 @@ class RunMilling(Experiment):
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
-        r.add_argument("--spindle", type=float, default=7000.0, help="spindle speed, rpm (default 7000)")
+        r.add_argument("--spindle", type=float, default=None,
+                       help="spindle speed, rpm (default: the program's M3 S, else 7000)")
         r.add_argument("--depth", type=float, default=0.5, help="depth of cut, mm (default 0.5)")
         r.add_argument("--model", default=None, help="force model (.json or a rig name; default the rig's)")
         r.add_argument("--rig", default="cnc-milling-virtual")
@@ -352,7 +392,8 @@ class RunMilling(Experiment):
             print("hil run milling: error: --q: the decentralized controller has q = 0", file=sys.stderr)
             return 2
         m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
-                            args.spindle, args.depth, args.model, args.rig, args.mode, tuple(args.overrides), args.record))
+                            args.spindle if args.spindle is not None else 7000.0, args.depth, args.model, args.rig,
+                            args.mode, tuple(args.overrides), args.record, args.spindle))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -104,7 +104,19 @@ def test_malformed_gcode_is_refused_by_the_run_command(tmp_path):
     import subprocess
     import sys
     nc = tmp_path / "bad.nc"
-    nc.write_text("G21\nG01 X1 Y0 F480\nG01 X2 Z-0.5\n")
+    nc.write_text("G21\nG01 X1 Y0 F480\nG28 X2\n")
     r = subprocess.run([sys.executable, "-m", "gateway.cli", "run", "contour", "--contour", str(nc)],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "line 3" in r.stderr and "Z" in r.stderr, r.stderr
+    assert r.returncode == 2 and "line 3" in r.stderr and "G28" in r.stderr, r.stderr
+
+
+def test_a_cam_program_with_travel_runs(tmp_path):
+    """A program as CAM software posts it (header, tool change, spindle, coolant, work offset,
+    plunges, a dwell, rapids at Z5, M30 and lines after it): it runs; the travel above the part is
+    on the reference but left out of every figure (it passes ~1 mm from the cut contour)."""
+    from pathlib import Path
+    cam = Path(__file__).parent.parent / "data" / "cam_pocket.nc"
+    m = run(RunSpec(contour=str(cam), q=1e-3, q_b=0.1))
+    assert m["faults"] == [] and m["travel_samples"] > 500
+    assert m["max_transient_um"]["contour"] < 50.0, m["max_transient_um"]
+    assert all(v <= TWO_RESOLUTIONS_UM for v in (m["steady_rms_um"]["ex"], m["steady_rms_um"]["ey"], m["steady_rms_um"]["contour"])), m

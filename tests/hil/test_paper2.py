@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.milling import case_spec, identify, run
+from experiments.milling import MillingSpec, case_spec, identify, run
 
 pytestmark = pytest.mark.hil
 GOLDEN = Path(__file__).with_name("golden") / "paper2.json"
@@ -127,3 +127,21 @@ def test_report_from_the_runs(results, tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "Table 1: hierarchical" in md and "Table 2: decentralized" in md and "| XIV |" in md
     assert all((tmp_path / n).stat().st_size > 10_000 for n in names if n.endswith(".png"))
+
+
+CAM = Path(__file__).parent.parent / "data"
+
+
+def test_a_cam_program_runs_on_the_milling_rig(ident):
+    """A CAM-style program that stays in the cut: its M3 S sets the spindle (controller and virtual
+    cut), the plunge, the dwell and the tool change hold the reference, the force model sets the
+    feed of every cut; the dwells are left out of the force figures."""
+    m = run(MillingSpec(contour=str(CAM / "cam_slot.nc"), controller="hierarchical", q=1e-3, q_b=5.0, model=ident["model"]))
+    assert m["faults"] == [] and m["spindle_rpm"] == 7000.0
+    assert m["steady_rms"]["force_error_N"] < 1.5 and m["max_force_N"] < 40.0, m
+    assert m["steady_rms"]["contour_um"] < 1.0
+
+
+def test_a_program_with_travel_is_refused_by_the_milling_run(ident):
+    with pytest.raises(ValueError, match="line 24.*no Z and no spindle on the wire"):
+        run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), model=ident["model"]))

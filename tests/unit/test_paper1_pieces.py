@@ -105,7 +105,7 @@ def test_gcode_lines_and_arcs():
 
 @pytest.mark.parametrize("text,line,words", [
     ("G01 X1\nG05 X2\n", 2, "G5 is not supported"),
-    ("G01 X1 F480\nG01 X2 Y1 Z3\n", 2, "Z3 is not supported"),
+    ("G01 X1 F480\nG01 X2 Y1 A3\n", 2, "A3 is not supported"),
     ("G01 X1\nM03\n", 2, "M3"),
     ("G00 X0 Y0\nG01 X1\nG02 X5 Y0\n", 3, "needs I/J"),
     ("G01 X1 F9000\n", 1, "mm/s"),
