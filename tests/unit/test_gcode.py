@@ -16,7 +16,7 @@ def test_a_cam_program_reads_whole():
     assert prog.ended_at == 31 and prog.ignored_after_end == 1          # N135 after M30: not read
     assert prog.tools == [(10, 1)] and prog.spindle_speeds() == {7000.0}
     assert (13, "G43 H1") in prog.modes and (14, "M8") in prog.modes and (17, "G64") in prog.modes
-    lines = [q for q in p.parts if isinstance(q, Line)]
+    assert sum(isinstance(q, Line) for q in p.parts) == 6          # 4 diamond edges, 2 rapids at Z5
     arcs = [q for q in p.parts if isinstance(q, Arc)]
     dwells = [q for q in p.parts if isinstance(q, Dwell)]
     assert len(arcs) == 1 and {d.why for d in dwells} == {"pause", "Z move", "dwell"}
