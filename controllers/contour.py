@@ -38,6 +38,13 @@ from .gains import GainTable
 from .registry import controller
 from .trajectories import Dwell, Line, interpolate, load_path
 
+#: How the contour error is aggregated past a sharp corner between two lines: ``eq26`` as Paper I
+#: (the distance to the line of the edge the reference is on), ``apex`` the distance to the corner
+#: itself while the tool is past it (:meth:`HierarchicalContour.aggregation`).
+CORNER_LAWS = ("eq26", "apex")
+#: A joint between two lines turning more than this is a corner for the apex law, rad.
+APEX_MIN_TURN = math.radians(5.0)
+
 PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
 
 
@@ -68,6 +75,8 @@ class ContourSettings:
     surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
                                   doc="G-code: Z of the part's top; moves at or above it are travel")
     tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
+    corner_law: str = setting("eq26", choices=CORNER_LAWS,
+                              doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (README)")
 
 
 def gcode_options(s) -> dict:
@@ -164,6 +173,27 @@ class HierarchicalContour(PathFollower):
             else:
                 needs_table = True
                 th = p.at(p.length)[2]
+        # the apex law: for each line that starts at a sharp corner, the apex and both edges' directions
+        self._apex: dict[int, tuple] = {}
+        self._end: tuple | None = None
+        self._apex_on = False
+        self.apex_samples = 0
+        if s.corner_law == "apex" and self.q > 0:
+            parts = self.path.parts
+            for i in range(1, len(parts)):
+                a, b = parts[i - 1], parts[i]
+                if isinstance(a, Line) and isinstance(b, Line) and a.length > 0 and b.length > 0:
+                    t1 = ((a.p1[0] - a.p0[0]) / a.length, (a.p1[1] - a.p0[1]) / a.length)
+                    t2 = ((b.p1[0] - b.p0[0]) / b.length, (b.p1[1] - b.p0[1]) / b.length)
+                    turn = math.atan2(t1[0] * t2[1] - t1[1] * t2[0], t1[0] * t2[0] + t1[1] * t2[1])
+                    if abs(turn) > APEX_MIN_TURN:
+                        self._apex[i] = (b.p0[0], b.p0[1], t1[0], t1[1], t2[0], t2[1])
+            last = parts[-1]
+            if self._apex and isinstance(last, Line) and last.length > 0:
+                # the path's end is an apex too: past it, the nearest point of the path is the end point
+                t = ((last.p1[0] - last.p0[0]) / last.length, (last.p1[1] - last.p0[1]) / last.length)
+                self._end = (len(parts) - 1, last.p1[0], last.p1[1], t[0], t[1])
+            needs_table = needs_table or bool(self._apex)
         self.table = None
         if needs_table and self.q > 0:
             self.table = GainTable.load(self.mx, self.my, self.w, s.grid)
@@ -189,7 +219,7 @@ class HierarchicalContour(PathFollower):
         self.px, self.py = PositionPredictor(self.mx), PositionPredictor(self.my)
 
     def stats(self) -> dict:
-        return {"saturated_commands": self.saturated,
+        return {"saturated_commands": self.saturated, "apex_samples": self.apex_samples,
                 "predicted_positions": self.px.predicted + self.py.predicted}
 
     def _lists(self) -> None:
@@ -208,6 +238,31 @@ class HierarchicalContour(PathFollower):
     def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
         n = len(self._rx)
         j = min(max(i, 0), n - 1)
+        if self._apex:
+            corner = self._apex.get(self._part[j])
+            self._apex_on = False
+            if corner is not None:
+                # the tool p = r - e is past the corner when it is beyond the end of the edge it
+                # left and short of the start of the next: its nearest point of the path is the
+                # apex A, and the contour error is |p - A|. Linearised: eps = n.(p - A), n the unit
+                # vector from A to the tool, so c = -n on e = r - p (|c| = 1, the table's range)
+                ax, ay, t1x, t1y, t2x, t2y = corner
+                dx, dy = self._rx[j] - ex - ax, self._ry[j] - ey - ay
+                if dx * t1x + dy * t1y > 0.0 and dx * t2x + dy * t2y < 0.0:
+                    d = math.sqrt(dx * dx + dy * dy)
+                    if d > 1e-9:
+                        self._apex_on = True
+                        self.apex_samples += 1
+                        return -dx / d, -dy / d
+            end = self._end
+            if end is not None and self._part[j] == end[0]:
+                dx, dy = self._rx[j] - ex - end[1], self._ry[j] - ey - end[2]
+                if dx * end[3] + dy * end[4] > 0.0:
+                    d = math.sqrt(dx * dx + dy * dy)
+                    if d > 1e-9:
+                        self._apex_on = True
+                        self.apex_samples += 1
+                        return -dx / d, -dy / d
         th, rho = self._th[j], self._rho[j]
         if math.isinf(rho):
             return math.sin(th), -math.cos(th)
@@ -220,6 +275,9 @@ class HierarchicalContour(PathFollower):
 
     def _gain_rows(self, i: int, c: tuple[float, float]) -> tuple:
         """:meth:`gain` as two rows of floats."""
+        if self._apex_on:
+            K = self.table.lookup(*c)
+            return K[0].tolist(), K[1].tolist()
         j = min(max(i, 0), len(self._part) - 1)
         rows = self._part_rows.get(self._part[j])
         if rows is None:

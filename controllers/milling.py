@@ -160,6 +160,7 @@ class HierarchicalMilling(HierarchicalContour):
             A, B = bottom_level(mx, my)
             K0 = exact_gain(A, B, w, 0.0, 0.0, "force")        # q = 0: the gain does not depend on C
             self.part_gain = {i: K0 for i in range(len(self.path.parts))}
+        self._apex, self._end, self._apex_on, self.apex_samples = {}, None, False, 0   # Paper I's corner law: not here
         self._G = self.model.aggregation_gain(s.spindle_rpm, s.depth_of_cut_mm, s.T)
         self._b1m1 = self.model.b1 - 1.0
         self._vk = 60.0 / s.T                       # mm per sample -> mm/min

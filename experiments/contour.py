@@ -63,9 +63,12 @@ class RunSpec:
     mode: str = "lockstep"
     overrides: tuple = ()
     record: str | None = None
+    corner_law: str = "eq26"
 
     def controller_settings(self, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
+        if self.controller == "hierarchical" and self.corner_law != "eq26":
+            s.append(f'corner_law="{self.corner_law}"')
         if offsets:
             s.append("work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}")
         if self.controller != "ccc":
@@ -129,6 +132,7 @@ def run(spec: RunSpec) -> dict:
                                           spec.controller_settings(offsets), start_devices=launch.is_virtual(rig)),
         lambda record: metrics(record, path, ref))
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
+             corner_law=spec.corner_law if spec.controller == "hierarchical" else None,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
              record=spec.record)
     return m
@@ -221,6 +225,9 @@ class RunContour(Experiment):
         r.add_argument("--q", type=float, default=None, help="contour weight (default: case I, 1e-3; 0 for decentralized)")
         r.add_argument("--qb", type=float, default=None, help="axial weight q_b (default 0.1)")
         r.add_argument("--rb", type=float, default=8.0, help="control weight r_b (default 8, Paper I)")
+        r.add_argument("--corner-law", choices=("eq26", "apex"), default="eq26",
+                       help="eq26: Paper I's aggregation (the reproduction); apex: the distance to a sharp corner's "
+                            "apex while the tool is past it (README)")
         r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
         r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
         r.add_argument("--rig", default="cnc-virtual")
@@ -236,7 +243,7 @@ class RunContour(Experiment):
             q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)
         qb = args.qb if args.qb is not None else (0.1 if args.controller != "ccc" else None)
         m = run(RunSpec(args.contour, args.controller, q, qb, args.rb, args.speed, args.size, args.rig, args.mode,
-                        tuple(args.overrides), args.record))
+                        tuple(args.overrides), args.record, args.corner_law))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -25,6 +25,9 @@ def results(tmp_path_factory):
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = {c: pool.submit(run, RunSpec(contour="diamond" if c in DIAMOND_CASES else "freeform",
                                                q=CASES[c][0], q_b=CASES[c][1])) for c in CASES}
+        # the corner law beyond the paper (issue 12): cases I and V with the apex aggregation
+        futures.update({f"{c}-apex": pool.submit(run, RunSpec(contour="diamond", q=CASES[c][0], q_b=CASES[c][1],
+                                                               corner_law="apex")) for c in ("I", "V")})
         return {c: f.result() for c, f in futures.items()}
 
 
@@ -58,6 +61,20 @@ def test_diamond_right_corner_trend(results):
     assert results["IV"]["corners"]["right"]["contour_estimate"] < I["contour_estimate"]
     assert V["ex"] > I["ex"] and V["ey"] > I["ey"]
     assert V["contour"] >= I["contour"]                  # the true distance: see the docstring
+
+
+def test_the_apex_law_keeps_paper1s_promise_at_the_right_corner(results):
+    """Beyond the paper (issue 12): with the contour error past a sharp corner taken as the
+    distance to its apex, case V's right-corner true contour error is at most 0.7 x case I's (with
+    eq. 26: 1.13 x), its x overshoot is smaller than with eq. 26, and the whole diamond's largest
+    true error falls from I to V. The freeform has no corner between lines: the law is eq. 26
+    there, so its figures are the eq. 26 ones."""
+    I, V = results["I-apex"], results["V-apex"]
+    assert V["corners"]["right"]["contour"] <= 0.7 * I["corners"]["right"]["contour"]
+    assert V["corners"]["right"]["ex"] < results["V"]["corners"]["right"]["ex"]
+    assert V["max_transient_um"]["contour"] < I["max_transient_um"]["contour"]
+    for m in (I, V):
+        assert m["faults"] == [] and all(m["steady_rms_um"][k] <= TWO_RESOLUTIONS_UM for k in ("ex", "ey", "contour")), m
 
 
 def test_freeform_axial_errors_rise_with_contour_emphasis(results):
