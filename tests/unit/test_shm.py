@@ -101,28 +101,34 @@ def test_at_most_four_node_processes_attach(shm_name):
 
 
 def test_a_frame_from_another_process_wakes_a_sleeping_reader(shm_name):
-    """With no spin, the receive sleeps on the futex; the other process's frame wakes it."""
+    """With no spin, the receive sleeps on the futex; the other process's frame wakes it. The node
+    says when it is attached (a frame sent before that is not for it): on a loaded machine its
+    start took longer than any fixed wait (a flake, fixed by the handshake)."""
+    import select
     m = ShmTransport(shm_name, "master", spin_us=0)
     code = textwrap.dedent(f"""
-        import time
+        import sys, time
         from drivers.transport.shm import ShmTransport
-        n = ShmTransport({shm_name!r}, "node", spin_us=0, attach_timeout_s=5)
-        f = n.recv(5.0)
+        n = ShmTransport({shm_name!r}, "node", spin_us=0, attach_timeout_s=30)
+        print("ATTACHED", flush=True)
+        f = n.recv(10.0)
         time.sleep(0.2)
         n.send(0x181, f.data[::-1])
         time.sleep(0.2)
         n.close()
     """)
-    p = subprocess.Popen([sys.executable, "-c", code], cwd=os.getcwd())
+    p = subprocess.Popen([sys.executable, "-c", code], cwd=os.getcwd(), stdout=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.5)
+        ready, _, _ = select.select([p.stdout], [], [], 60.0)
+        assert ready and p.stdout.readline().strip() == "ATTACHED"
+        time.sleep(0.2)                      # the node is asleep in its receive
         m.send(0x80, b"\x01\x02")
         t0 = time.monotonic()
         f = m.recv(5.0)
         assert f is not None and f.arbitration_id == 0x181 and f.data == b"\x02\x01"
         assert time.monotonic() - t0 < 2.0
     finally:
-        p.wait(10)
+        p.wait(20)
         m.close()
     assert p.returncode == 0
 
