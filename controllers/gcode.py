@@ -115,6 +115,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
     absolute, scale, feed, mode = True, 1.0, default_feed_mm_s, None
     offset = offsets["G54"]
     spindle, pending_tool = 0.0, None
+    s_word: float | None = None  # the last S seen (an S on its own line, before its M3, is common)
     any_spindle_word = False
     parts: list = []
     travel: set[int] = set()
@@ -198,15 +199,17 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             P.add(ln, "G4 with a move on the same line: put the dwell on its own line")
             continue
         # M words: spindle, end, tool change, coolant
+        if "S" in vals:
+            s_word = abs(vals["S"])
         pause_s = 0.0
         for m in ms:
             mi = int(m) if m == int(m) else None
             if mi in (3, 4):
-                if "S" not in vals and spindle <= 0 and not prog.spindle:
-                    P.add(ln, f"M{mi} without a spindle speed S")
+                if s_word is None:
+                    P.add(ln, f"M{mi} without a spindle speed S (on its line or before it)")
                     bad = True
                 any_spindle_word = True
-                spindle = abs(vals.get("S", spindle or 0.0))
+                spindle = s_word or 0.0
                 prog.spindle.append((ln, len(parts), spindle))
             elif mi == 5:
                 any_spindle_word = True
@@ -235,7 +238,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             pending_tool = vals["T"]
         if "S" in vals and not any(int(m) in (3, 4) for m in ms if m == int(m)):
             if spindle > 0:                              # a new speed while it turns
-                spindle = abs(vals["S"])
+                spindle = s_word
                 prog.spindle.append((ln, len(parts), spindle))
         if "F" in vals:
             f = vals["F"] * scale / 60.0

@@ -80,3 +80,10 @@ def test_each_part_knows_its_line():
     assert len(lines) == len(p.parts)
     first_travel = min(p.travel)
     assert lines[first_travel] == 15                      # N50 G0 Z1.: from Z5 down to Z1, above the part
+
+
+def test_the_spindle_speed_word_before_its_m3_and_after_an_m5():
+    p = read("S6500\nM3\nG1 Z-0.5 F60\nG1 X1\nM5\nG0 Z5\nM3\nG1 Z-0.5\nG1 X2\nS7000\nG1 X3\nM30\n")
+    assert [rpm for _, _, rpm in p.program.spindle] == [6500.0, 0.0, 6500.0, 7000.0]
+    with pytest.raises(PathError, match="line 1: M3 without a spindle speed"):
+        read("M3\nG1 X1 F60\n")
