@@ -45,7 +45,7 @@ def ensure_milling_gains(settings, progress: bool = True) -> dict:
 def _cached_table(x, y, w, n, agg, progress: bool, desc: str) -> dict:
     from controllers.gains import GainTable
     bar = None
-    if GainTable.load(x, y, w, n, agg) is None and progress:
+    if GainTable.load(x, y, w, n, agg) is None and progress and sys.stderr.isatty():   # no bar in a log
         from tqdm import tqdm
         bar = tqdm(total=n + 2, desc=f"{desc} ({n + 2}x{n + 2} DAREs)", unit="row", file=sys.stderr, leave=False)
     try:

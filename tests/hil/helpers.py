@@ -57,3 +57,35 @@ class LockstepMaster:
 
     def close(self):
         self.bus.close()
+
+
+def check_golden(path, got: dict, tolerance: dict, tol) -> None:
+    """Compare the figures ``got`` (case -> figure -> value) with the golden file ``path``.
+
+    ``HIL_UPDATE_GOLDEN=1`` (or no file yet) writes ``{"tolerance": tolerance, "cases": got}``
+    first; a missing file also fails the test, to be checked in after review. ``tol(case, key,
+    golden_value)`` gives the allowed difference, or None to skip that figure. A figure that is
+    None on either side must be None on both."""
+    import json
+    import os
+
+    import pytest
+
+    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not path.exists():
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(json.dumps({"tolerance": tolerance, "cases": got}, indent=1, sort_keys=True))
+        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
+            pytest.fail(f"no golden file: wrote {path}; check it in after review")
+    want = json.loads(path.read_text())["cases"]
+    bad = []
+    for c, figs in want.items():
+        for key, v in figs.items():
+            g = got[c].get(key)
+            if g is None or v is None:
+                if g != v:
+                    bad.append(f"{c} {key}: {g} != {v}")
+                continue
+            t = tol(c, key, v)
+            if t is not None and abs(g - v) > t:
+                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {t:.3g})")
+    assert not bad, "\n".join(bad)

@@ -3,8 +3,6 @@
 The figures are compared with a golden file (``golden/paper1.json``), so a change that moves them
 fails; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
 """
-import json
-import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -85,26 +83,10 @@ def test_freeform_axial_errors_rise_with_contour_emphasis(results):
 
 
 def test_figures_match_the_golden_file(results):
-    got = {c: figures(m) for c, m in results.items()}
-    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
-        GOLDEN.parent.mkdir(exist_ok=True)
-        GOLDEN.write_text(json.dumps({"tolerance": {"relative": REL_TOL, "absolute_um": ABS_TOL_UM}, "cases": got},
-                                     indent=1, sort_keys=True))
-        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
-            pytest.fail(f"no golden file: wrote {GOLDEN}; check it in after review")
-    want = json.loads(GOLDEN.read_text())["cases"]
-    bad = []
-    for c, figs in want.items():
-        for key, v in figs.items():
-            g = got[c].get(key)
-            if g is None or v is None:
-                if g != v:
-                    bad.append(f"{c} {key}: {g} != {v}")
-                continue
-            tol = ABS_TOL_UM + REL_TOL * abs(v) if key != "saturated_fraction" else 0.01 + REL_TOL * v
-            if abs(g - v) > tol:
-                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
-    assert not bad, "\n".join(bad)
+    from .helpers import check_golden
+    check_golden(GOLDEN, {c: figures(m) for c, m in results.items()},
+                 {"relative": REL_TOL, "absolute_um": ABS_TOL_UM},
+                 lambda c, key, v: ABS_TOL_UM + REL_TOL * abs(v) if key != "saturated_fraction" else 0.01 + REL_TOL * v)
 
 
 def test_a_gcode_path_with_arcs_runs(tmp_path):

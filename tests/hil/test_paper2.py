@@ -9,8 +9,6 @@ tool-breakage limit at the right corner, where the interlock stops them (pinned 
 safety test it is).
 The figures are compared with ``golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make test`` rewrites it).
 """
-import json
-import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -94,29 +92,11 @@ def figures(m: dict) -> dict:
 
 
 def test_figures_match_the_golden_file(results):
-    """Lockstep runs are deterministic: the figures are the golden file's within 10 % (or 0.5)."""
-    got = {c: figures(m) for c, m in results.items()}
-    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
-        GOLDEN.parent.mkdir(exist_ok=True)
-        GOLDEN.write_text(json.dumps({"tolerance": {"relative": REL_TOL, "absolute": ABS_TOL}, "cases": got},
-                                     indent=1, sort_keys=True))
-        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
-            pytest.fail(f"no golden file: wrote {GOLDEN}; check it in after review")
-    want = json.loads(GOLDEN.read_text())["cases"]
-    bad = []
-    for c, figs in want.items():
-        for key, v in figs.items():
-            g = got[c].get(key)
-            if g is None or v is None:
-                if g != v:
-                    bad.append(f"{c} {key}: {g} != {v}")
-                continue
-            if results[c]["faults"] and key.startswith("steady"):
-                continue                     # after the interlock stopped it: not a controller figure
-            tol = ABS_TOL + REL_TOL * abs(v)
-            if abs(g - v) > tol:
-                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
-    assert not bad, "\n".join(bad)
+    """Lockstep runs are deterministic: the figures are the golden file's within 10 % (or 0.5);
+    the steady figures of a run the interlock stopped are not a controller's and are skipped."""
+    from .helpers import check_golden
+    check_golden(GOLDEN, {c: figures(m) for c, m in results.items()}, {"relative": REL_TOL, "absolute": ABS_TOL},
+                 lambda c, key, v: None if results[c]["faults"] and key.startswith("steady") else ABS_TOL + REL_TOL * abs(v))
 
 
 def test_report_from_the_runs(results, tmp_path):

@@ -5,8 +5,6 @@ The HMPC uses the suite's small explicit MPC (``hil build empc --points-per-axis
 builds); the full artifact's runs are quoted in the README. The figures are compared with a golden
 file (``golden/paper3_dashline.json``); regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
 """
-import json
-import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -86,21 +84,9 @@ def figures(m: dict) -> dict:
 
 
 def test_figures_match_the_golden_file(runs):
-    got = {c: figures(m) for c, m in runs.items()}
-    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not GOLDEN.exists():
-        GOLDEN.write_text(json.dumps({"tolerance": {"relative": REL_TOL, "absolute": ABS_TOL}, "cases": got},
-                                     indent=1, sort_keys=True))
-        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
-            pytest.fail(f"no golden file: wrote {GOLDEN}; check it in after review")
-    want = json.loads(GOLDEN.read_text())["cases"]
-    bad = []
-    for c, figs in want.items():
-        for key, v in figs.items():
-            g = got[c].get(key)
-            tol = ABS_TOL[key.rsplit("_", 1)[-1]] + REL_TOL * abs(v)
-            if g is None or abs(g - v) > tol:
-                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {tol:.3g})")
-    assert not bad, "\n".join(bad)
+    from .helpers import check_golden
+    check_golden(GOLDEN, {c: figures(m) for c, m in runs.items()}, {"relative": REL_TOL, "absolute": ABS_TOL},
+                 lambda c, key, v: ABS_TOL[key.rsplit("_", 1)[-1]] + REL_TOL * abs(v))
 
 
 def test_a_rig_without_the_pmac_is_refused_before_anything_starts():
