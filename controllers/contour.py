@@ -239,34 +239,41 @@ class HierarchicalContour(PathFollower):
         n = len(self._rx)
         j = min(max(i, 0), n - 1)
         if self._apex:
-            corner = self._apex.get(self._part[j])
+            # the tool p = r - e is past a corner when it is beyond the end of the edge it left and
+            # short of the start of the next (or past the path's end): its nearest point of the path
+            # is the apex A, and the contour error is |p - A|. Linearised: eps = n.(p - A), n the
+            # unit vector from A to the tool, so c = -n on e = r - p (|c| = 1, the table's range)
             self._apex_on = False
+            part = self._part[j]
+            px, py = self._rx[j] - ex, self._ry[j] - ey
+            corner = self._apex.get(part)
             if corner is not None:
-                # the tool p = r - e is past the corner when it is beyond the end of the edge it
-                # left and short of the start of the next: its nearest point of the path is the
-                # apex A, and the contour error is |p - A|. Linearised: eps = n.(p - A), n the unit
-                # vector from A to the tool, so c = -n on e = r - p (|c| = 1, the table's range)
                 ax, ay, t1x, t1y, t2x, t2y = corner
-                dx, dy = self._rx[j] - ex - ax, self._ry[j] - ey - ay
+                dx, dy = px - ax, py - ay
                 if dx * t1x + dy * t1y > 0.0 and dx * t2x + dy * t2y < 0.0:
-                    d = math.sqrt(dx * dx + dy * dy)
-                    if d > 1e-9:
-                        self._apex_on = True
-                        self.apex_samples += 1
-                        return -dx / d, -dy / d
+                    c = self._toward_apex(dx, dy)
+                    if c is not None:
+                        return c
             end = self._end
-            if end is not None and self._part[j] == end[0]:
-                dx, dy = self._rx[j] - ex - end[1], self._ry[j] - ey - end[2]
+            if end is not None and part == end[0]:
+                dx, dy = px - end[1], py - end[2]
                 if dx * end[3] + dy * end[4] > 0.0:
-                    d = math.sqrt(dx * dx + dy * dy)
-                    if d > 1e-9:
-                        self._apex_on = True
-                        self.apex_samples += 1
-                        return -dx / d, -dy / d
+                    c = self._toward_apex(dx, dy)
+                    if c is not None:
+                        return c
         th, rho = self._th[j], self._rho[j]
         if math.isinf(rho):
             return math.sin(th), -math.cos(th)
         return math.sin(th) + ex / (2 * rho), -(math.cos(th) + ey / (2 * rho))
+
+    def _toward_apex(self, dx: float, dy: float) -> tuple[float, float] | None:
+        """The apex law's c for the tool at (dx, dy) from the apex (None on the apex itself)."""
+        d = math.sqrt(dx * dx + dy * dy)
+        if d <= 1e-9:
+            return None
+        self._apex_on = True
+        self.apex_samples += 1
+        return -dx / d, -dy / d
 
     def gain(self, i: int, c: tuple[float, float]) -> np.ndarray:
         j = min(max(i, 0), len(self._part) - 1)

@@ -119,6 +119,13 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
     any_spindle_word = False
     parts: list = []
     travel: set[int] = set()
+
+    def above(z_from, z_to) -> bool:
+        """Whether a part from Z ``z_from`` to ``z_to`` stays at or above the surface (travel); a
+        program without Z words cuts everywhere."""
+        if z_to is None:
+            return False
+        return min(z_to, z_from if z_from is not None else z_to) >= surface_z_mm
     prev_ln = 0
     for ln, raw in enumerate(text.splitlines(), 1):
         prog.part_lines.extend([prev_ln] * (len(parts) - len(prog.part_lines)))
@@ -234,9 +241,10 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                 bad = True
         if bad:
             continue
-        if "T" in vals and 6 not in [int(m) for m in ms if m == int(m)]:
+        m_ints = {int(m) for m in ms if m == int(m)}
+        if "T" in vals and 6 not in m_ints:
             pending_tool = vals["T"]
-        if "S" in vals and not any(int(m) in (3, 4) for m in ms if m == int(m)):
+        if "S" in vals and not m_ints & {3, 4}:
             if spindle > 0:                              # a new speed while it turns
                 spindle = s_word
                 prog.spindle.append((ln, len(parts), spindle))
@@ -246,11 +254,10 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                 P.add(ln, f"feed F{vals['F']:g} is {f:.2f} mm/s; allowed (0, {MAX_FEED_MM_S}] mm/s")
                 continue
             feed = f
-        here = parts[-1].at(parts[-1].length)[:2] if parts else pos
         for what, secs in (("dwell", dwell_s), ("pause", pause_s or None)):
-            if secs:
-                parts.append(Dwell(here, secs, what))
-                if z is not None and z >= surface_z_mm:
+            if secs:                                     # at the tool's position: every part ends at pos
+                parts.append(Dwell(pos, secs, what))
+                if above(z, z):
                     travel.add(len(parts) - 1)
         has_xy = "X" in vals or "Y" in vals
         if not has_xy and "Z" not in vals:
@@ -268,7 +275,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             dz = abs(z - (z0 if z0 is not None else z))
             if dz > 0:
                 parts.append(Dwell(pos, dz / rate, "Z move"))
-                if min(z, z0 if z0 is not None else z) >= surface_z_mm:
+                if above(z0, z):
                     travel.add(len(parts) - 1)
             continue
         tx, ty = vals.get("X"), vals.get("Y")
@@ -287,8 +294,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                 P.add(ln, str(exc))
                 pos = end
                 continue
-        cutting = z is None or min(z, z0 if z0 is not None else z) < surface_z_mm
-        if not cutting:
+        if above(z0, z):
             travel.add(len(parts) - 1)
         elif mode != 0 and any_spindle_word and spindle <= 0:
             P.add(ln, "a cut below the surface with the spindle off (M5 or no M3)")

@@ -260,8 +260,7 @@ def with_cut_feed(path: Path, feed_mm_s: float) -> Path:
     _check_feed(feed_mm_s)
     parts = [p if (i in path.travel or isinstance(p, Dwell)) else _replace(p, feed=feed_mm_s)
              for i, p in enumerate(path.parts)]
-    out = Path(path.name, parts, path.kind, list(path.corners), set(path.travel), path.program)
-    return out
+    return Path(path.name, parts, path.kind, list(path.corners), set(path.travel), path.program)
 
 
 def _check_feed(v: float) -> None:

@@ -157,7 +157,7 @@ def _windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
     return events, steady
 
 
-def metrics(record: str, path, ref) -> dict:
+def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) -> dict:
     r = load(record)
     # the controller's reference starts at the first sample it commanded (in realtime the gateway
     # may run, outputs safe, before the controller connects): judge from there
@@ -193,7 +193,7 @@ def metrics(record: str, path, ref) -> dict:
 
     corners = {}
     for name, kc in events.items():
-        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T) & cut
+        w = (k >= kc) & (k <= kc + corner_window_s / ref.T) & cut
         corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w), "contour_estimate": mx(est, w)}
     u = r["applied"]
     sat = np.any(np.abs(u) >= 9.999, axis=1)

@@ -300,7 +300,7 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
     from .contour import _windows
     from .contour import metrics as contour_metrics
 
-    m = contour_metrics(record, path, ref)
+    m = contour_metrics(record, path, ref, CORNER_WINDOW_S)
     r = load(record)
     commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
     i0 = int(commanded[0]) if len(commanded) else 0
@@ -343,14 +343,6 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
         c = m["corners"].setdefault(name, {})
         c["force_error_N"] = mx(ferr, w)
         c["model_force_error_N"] = mx(merr, w)
-    # the contour metrics' corner windows are Paper I's 0.3 s; recompute ex, ey, contour over this one
-    x = r["signals"][i0:, r["signal_names"].index("x_mm")]
-    y = r["signals"][i0:, r["signal_names"].index("y_mm")]
-    ex, ey = ref.x[idx] - x, ref.y[idx] - y
-    cont = path.distance(np.c_[x, y])
-    for name, kc in events.items():
-        w = (k >= kc) & (k <= kc + CORNER_WINDOW_S / ref.T) & cut
-        m["corners"][name].update(ex=mx(ex * 1e3, w), ey=mx(ey * 1e3, w), contour=mx(cont * 1e3, w))
     fsteady = steady & feeding
     m["steady_rms"] = {"ex_um": m["steady_rms_um"]["ex"], "ey_um": m["steady_rms_um"]["ey"],
                        "contour_um": m["steady_rms_um"]["contour"], "force_error_N": rms(ferr, fsteady),
