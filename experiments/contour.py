@@ -64,6 +64,7 @@ class RunSpec:
     overrides: tuple = ()
     record: str | None = None
     corner_law: str = "eq26"
+    bus_log: str | None = None
 
     def controller_settings(self, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
@@ -120,6 +121,7 @@ def run(spec: RunSpec) -> dict:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
     offsets = gcode_offsets(rig)
+    gw_extra = launch.bus_log_args(spec.bus_log)
     path = load_path(spec.contour, spec.size_mm, spec.speed_mm_s, work_offsets_mm=offsets)   # refused before anything starts
     ref = interpolate(path)
     check_path_fits(rig, ref)
@@ -129,12 +131,13 @@ def run(spec: RunSpec) -> dict:
     m, _ = launch.recorded_run(
         "contour", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, spec.controller,
-                                          spec.controller_settings(offsets), start_devices=launch.is_virtual(rig)),
+                                          spec.controller_settings(offsets), start_devices=launch.is_virtual(rig),
+                                          gateway_extra=gw_extra),
         lambda record: metrics(record, path, ref))
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              corner_law=spec.corner_law if spec.controller == "hierarchical" else None,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
-             record=spec.record)
+             record=spec.record, bus_log=spec.bus_log)
     return m
 
 
@@ -234,6 +237,8 @@ class RunContour(Experiment):
         r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--bus-log", default=None, metavar="FILE",
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
@@ -243,7 +248,7 @@ class RunContour(Experiment):
             q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)
         qb = args.qb if args.qb is not None else (0.1 if args.controller != "ccc" else None)
         m = run(RunSpec(args.contour, args.controller, q, qb, args.rb, args.speed, args.size, args.rig, args.mode,
-                        tuple(args.overrides), args.record, args.corner_law))
+                        tuple(args.overrides), args.record, args.corner_law, args.bus_log))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -68,6 +68,7 @@ class DashSpec:
     sets: tuple = ()
     mode: str = "lockstep"
     record: str | None = None
+    bus_log: str | None = None
 
 
 def process_data(preset: dict, ram_mm_s: float) -> dict:
@@ -100,6 +101,7 @@ def split_sets(sets) -> tuple[list, list]:
 def run(spec: DashSpec) -> dict:
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
+    gw_extra = ["--stop-on-bye", *launch.bus_log_args(spec.bus_log)]
     rig_sets, ctl_sets = split_sets(spec.sets)
     over = list(rig_sets)
     if spec.paste is not None:
@@ -133,12 +135,13 @@ def run(spec: DashSpec) -> dict:
     m, ctl = launch.recorded_run(
         "dashline", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, dev["pmac_duration_s"] + 3.0,
-                                          spec.controller, settings, start_devices=True, gateway_extra=["--stop-on-bye"]),
+                                          spec.controller, settings, start_devices=True,
+                                          gateway_extra=gw_extra),
         lambda record: metrics(record, F_ref, data["zero_flow_force_N"], prog))
     m.update(controller=spec.controller, paste=dev["fef"]["paste"], rig=spec.rig, mode=spec.mode, process=data,
              dash_length_mm=prog.dash_length_mm, dwell_s=prog.dwell_s, feed_mm_s=prog.feed_mm_s,
              controller_settings=settings, controller_stats=ctl.last_json(),
-             record=spec.record)
+             record=spec.record, bus_log=spec.bus_log)
     return m
 
 
@@ -257,13 +260,16 @@ class RunDashline(Experiment):
                        help="a rig value (devices.*, gateway.*, safety.*, ...) or a controller setting")
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--bus-log", default=None, metavar="FILE",
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
         from controllers.base import ControllerError
         from controllers.empc import EmpcArtifactError
         try:
-            m = run(DashSpec(args.paste, args.controller, args.dashes, args.rig, tuple(args.sets), args.mode, args.record))
+            m = run(DashSpec(args.paste, args.controller, args.dashes, args.rig, tuple(args.sets), args.mode, args.record,
+                             args.bus_log))
         except (ValueError, ControllerError, EmpcArtifactError) as exc:
             print(f"hil run dashline: error: {exc}", file=sys.stderr)
             return 2

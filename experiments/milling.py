@@ -220,6 +220,7 @@ class MillingSpec:
     overrides: tuple = ()
     record: str | None = None
     spindle_rpm_given: float | None = None      # --spindle as given (None: the program's S, else 7000)
+    bus_log: str | None = None
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
@@ -282,15 +283,17 @@ def run(spec: MillingSpec) -> dict:
         from .build import ensure_milling_gains
         ensure_milling_gains(settings)
     csets = spec.controller_settings(model_ref, offsets)
+    gw_extra = launch.bus_log_args(spec.bus_log)
     m, _ = launch.recorded_run(
         "milling", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, name, csets,
-                                          start_devices=launch.is_virtual(rig)),
+                                          start_devices=launch.is_virtual(rig), gateway_extra=gw_extra),
         lambda record: metrics(record, path, ref, spec.force_ref_N, spec.spindle_rpm, dyn))
     m.update(controller=spec.controller, contour=spec.contour, q=(spec.q if spec.q is not None else 1e-3)
              if spec.controller == "hierarchical" else 0.0, q_b=spec.q_b, r_b=spec.r_b, force_ref_N=spec.force_ref_N,
              reference_feed_mm_s=round(feed, 5), spindle_rpm=spec.spindle_rpm, depth_mm=spec.depth_mm,
-             size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record)
+             size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record,
+             bus_log=spec.bus_log)
     return m
 
 
@@ -377,6 +380,8 @@ class RunMilling(Experiment):
         r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
+        r.add_argument("--bus-log", default=None, metavar="FILE",
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
@@ -385,7 +390,7 @@ class RunMilling(Experiment):
             return 2
         m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
                             args.spindle if args.spindle is not None else 7000.0, args.depth, args.model, args.rig,
-                            args.mode, tuple(args.overrides), args.record, args.spindle))
+                            args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -6,6 +6,7 @@
     hil bench codec [--json]          encode+decode cost of one sample's frames
     hil wire selftest [--json]        two-process check of the wire through the drivers
     hil wire listen --rig RIG         decode a rig's bus through its drivers
+    hil wire replay LOG --rig RIG     decode a bus log (hil gateway --bus-log, candump -L) through them
     hil virtual cnc|fef --rig RIG     serve a virtual rig's device nodes on its bus
     hil bench plant [--json]          cost of one period of each virtual plant
     hil gateway --rig RIG [--mode realtime|lockstep] [--duration S] [--record FILE]
@@ -128,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     gw.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
     gw.add_argument("--duration", type=float, default=None, help="stop after S seconds of samples")
     gw.add_argument("--record", default=None, help="write an HDF5 record to FILE")
+    gw.add_argument("--bus-log", default=None, metavar="FILE",
+                    help="write every frame the gateway sends and receives to FILE (.log candump -L, .asc, .blf)")
     gw.add_argument("--rt-priority", type=int, default=None, help="ask for SCHED_FIFO at this priority")
     gw.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     gw.add_argument("--wait-controller", type=float, default=None, help="lockstep: wait S s for a controller first")
@@ -175,6 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
     ls = wsub.add_parser("listen", help="decode a rig's bus through its drivers")
     _add_rig(ls)
     ls.add_argument("--duration", type=float, default=5.0, help="seconds to listen (default 5)")
+    rp = wsub.add_parser("replay", help="decode a bus log (--bus-log, candump -L, .asc, .blf) through a rig's drivers")
+    rp.add_argument("log", help="the bus log: .log (candump -L), .asc or .blf")
+    _add_rig(rp)
+    rp.add_argument("--every", type=int, default=1, help="print every N-th sample (default 1: all)")
+    rp.add_argument("--json", action="store_true", help="one JSON object: the rows, the counts, the rejections")
     return ap
 
 
@@ -301,7 +309,29 @@ def _run(args) -> int:
         if args.wire_cmd == "listen":
             wirecheck.print_json(wirecheck.listen(args.rig, args.overrides, args.duration))
             return 0
+        if args.wire_cmd == "replay":
+            res = wirecheck.replay(args.log, args.rig, args.overrides, args.every)
+            if args.json:
+                print(json.dumps(res))
+            else:
+                _print_replay(res)
+            return 0
     raise AssertionError(args)
+
+
+def _print_replay(res: dict) -> None:
+    cols = ["k", "t_s", *res["signals"], *res["outputs"]]
+    print(" ".join(f"{c:>12s}" for c in cols))
+    for row in res["rows"]:
+        cells = []
+        for c in cols:
+            v = row.get(c)
+            cells.append(f"{'-':>12s}" if v is None else f"{v:12d}" if isinstance(v, int) else f"{v:12.6g}")
+        print(" ".join(cells))
+    rej = sum(n for per in res["rejected"].values() for n in per.values())
+    print(f"{res['log']}: {res['frames']} frames, {res['samples']} samples on rig {res['rig']}, "
+          f"{res['skipped_slots']} skipped slots, {rej} frames rejected"
+          + (f" ({json.dumps(res['rejected'])})" if rej else ""))
 
 
 def _cmd_gateway(args) -> int:
@@ -314,7 +344,7 @@ def _cmd_gateway(args) -> int:
         print(f"hil: error: --duration {args.duration}: must be > 0 s (leave it out to run until Ctrl-C)", file=sys.stderr)
         return 2
     svc = GatewayService(rig, args.mode, args.record, args.duration, rt_priority=args.rt_priority, cpu=args.cpu,
-                         wait_controller_s=args.wait_controller, stop_on_bye=args.stop_on_bye)
+                         wait_controller_s=args.wait_controller, stop_on_bye=args.stop_on_bye, bus_log=args.bus_log)
 
     def ready(s):
         eps = s.settings.endpoints
@@ -334,7 +364,8 @@ def _cmd_gateway(args) -> int:
         t = res["timing"]
         print(f"gateway {rig.name} ({args.mode}): {res['samples']} samples, {t['missed_commands']} missed commands, "
               f"{t['skipped_slots']} skipped slots, faults: {', '.join(res['faults']) or 'none'}"
-              + (f", record {args.record}" if args.record else ""))
+              + (f", record {args.record}" if args.record else "")
+              + (f", bus log {args.bus_log} ({res['bus_log']['frames']} frames)" if res.get("bus_log") else ""))
     if latched:       # exit 1: a fault latched during the run (README, exit codes)
         print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
         return 1

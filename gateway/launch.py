@@ -140,6 +140,14 @@ def start_gateway(rig_arg: str, overrides: list[str], mode: str, record: str | N
     return _spawn("gateway", cmd, "READY")
 
 
+def bus_log_args(path: str | None) -> list[str]:
+    """The gateway's ``--bus-log`` for a run command (its name checked before anything starts)."""
+    if not path:
+        return []
+    from drivers.transport.buslog import check_path
+    return ["--bus-log", str(check_path(path).resolve())]
+
+
 def load_private(rig_arg: str, overrides: list[str], tag: str = "") -> tuple[RigConfig, list[str]]:
     rig = load_rig(rig_arg, overrides)
     over = list(overrides) + private_overrides(rig, tag)

@@ -36,6 +36,8 @@ import zmq
 from drivers.errors import TransportError
 from drivers.schema import load_schema
 from drivers.transport import open_transport
+from drivers.transport.buslog import BusLog, LoggedTransport
+from drivers.transport.buslog import check_path as check_bus_log
 from drivers.transport.shm import reap_stale
 
 from hilconf import shm
@@ -73,7 +75,7 @@ class GatewayService:
     def __init__(self, rig: RigConfig, mode: str = "lockstep", record: str | None = None,
                  duration_s: float | None = None, max_samples: int | None = None,
                  rt_priority: int | None = None, cpu: int | None = None, wait_controller_s: float | None = None,
-                 context: zmq.Context | None = None, stop_on_bye: bool = False):
+                 context: zmq.Context | None = None, stop_on_bye: bool = False, bus_log: str | None = None):
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not allowed; allowed: {', '.join(MODES)}")
         self.rig = rig
@@ -104,6 +106,8 @@ class GatewayService:
         self.max_samples = max_samples if max_samples is not None else (
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
+        self.bus_log_path = str(check_bus_log(bus_log)) if bus_log else None   # refused before anything opens
+        self.buslog: BusLog | None = None
         self.rt = (rt_priority, cpu)
         self.stop_on_bye = stop_on_bye
         self.wait_controller_s = self.settings.wait_controller_s if wait_controller_s is None else wait_controller_s
@@ -150,6 +154,15 @@ class GatewayService:
         except Exception:
             self.lock.release()
             raise
+        if self.bus_log_path:
+            t = self.rig.transport
+            try:
+                self.buslog = BusLog(self.bus_log_path, t.channel if t.carrier == "can" else t.carrier)
+            except Exception:
+                self.bus.close()
+                self.lock.release()
+                raise
+            self.bus = LoggedTransport(self.bus, self.buslog)
         self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k)
         # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
@@ -469,6 +482,8 @@ class GatewayService:
         if self.safety.events:
             self._recent_events(self.safety.events)
             self.safety.events.clear()
+        if self.buslog is not None:
+            self.buslog.flush()
         # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
         side = k % SIDE_SOCKETS_EVERY == 0 or wall_ns - self._side_ns > SIDE_SOCKETS_NS
         if side:
@@ -571,6 +586,7 @@ class GatewayService:
             "security": self.curve.status() if self.curve is not None else {"curve": False},
             "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
+            "bus_log": None if self.buslog is None else {"path": self.bus_log_path, "frames": self.buslog.frames},
             "realtime_setup": self.rt_got,
             "process": self.cost.report(st.samples),
             "carrier": self.rig.transport.describe(),

@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from drivers.schema import load_schema
 from drivers.transport import TransportConfig, can_standin, open_transport
@@ -175,6 +176,92 @@ def listen(rig_name: str, overrides, duration_s: float) -> dict:
     out = {"rig": rig.name, "transport": rig.transport.describe(), "frames": frames, "syncs": k}
     out.update(ds.status(k))
     return out
+
+
+def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
+    """Decode a bus log (``hil gateway --bus-log``, or candump -L / .asc / .blf from a real rig's
+    bus) through the rig's drivers, as the gateway did: samples follow the SYNC frames (the
+    counter is k mod 256; a jump is a skipped slot), the answers before the loop's SYNC(0) are
+    the join's (dispatched at k = 0, as the gateway does), and each sample's row holds the inputs
+    in engineering units and the commands the gateway sent in it (volts, decoded from its DAC
+    frames; the safe values sent at shutdown are not a sample's). ``every``: keep every N-th sample's row (the counts cover all of them)."""
+    import can
+
+    from drivers.transport.base import Frame
+    from gateway.config import load_rig
+
+    path = Path(log_path)
+    if not path.is_file():
+        raise RuntimeError(f"bus log {log_path!r} does not exist")
+    if every < 1:
+        raise RuntimeError(f"--every {every}: must be at least 1 (every N-th sample)")
+    rig = load_rig(rig_name, list(overrides))
+    schema = load_schema()
+    ds = rig.drivers.build(schema)
+    sync_id = schema.message("SYNC").frame_id
+    banks = {b.frame_id: b for b in ds.banks}
+    sent = set(ds.sent_ids())
+    try:
+        msgs = list(can.LogReader(str(path)))
+    except (ValueError, OSError) as exc:       # (an unknown extension, an unreadable file)
+        raise RuntimeError(f"bus log {log_path!r} cannot be read: {exc}") from None
+    syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == sync_id and not m.is_error_frame and len(m.data) == 1]
+    if not syncs:
+        raise RuntimeError(f"bus log {log_path!r} holds {len(msgs)} frames and no SYNC ({sync_id:#x}): "
+                           "not a log of this schema's bus")
+    first_loop = syncs[0]                      # the loop's SYNC(0): the last SYNC(0) before the first other SYNC
+    for i in syncs:
+        if msgs[i].data[0] != 0:
+            break
+        first_loop = i
+    sync_set = set(syncs)
+    names = [n for d in ds.inputs.values() for n, _u in d.sample_signals()]
+    inputs = list(ds.inputs.values())
+    rows, k, t0, n_rows, skipped = [], None, msgs[0].timestamp, 0, 0
+    cmd: dict = {}
+
+    def emit():
+        nonlocal n_rows
+        n_rows += 1
+        if k % every == 0:
+            vals = [None if d.last_k is None else v for d in inputs for v in d.sample_values()]
+            rows.append({"k": k, "t_s": round(msgs[i_sync].timestamp - t0, 6), **dict(zip(names, vals)), **cmd})
+
+    i_sync = first_loop
+    for i, m in enumerate(msgs):
+        if m.arbitration_id == sync_id and i >= first_loop and i in sync_set:
+            if k is not None:
+                emit()
+            c = m.data[0]
+            if k is None:
+                k = 0
+                ds.dispatcher.answer_once_per_sample()
+            else:
+                step = (c - k) % 256 or 256
+                skipped += step - 1
+                k += step
+            i_sync, cmd = i, {}
+            continue
+        if m.arbitration_id in banks and not m.is_rx:
+            b = banks[m.arbitration_id]
+            if b.dacs[0].name + "_V" in cmd:
+                continue                       # one command per bank and sample; more: the shutdown's safe values
+            try:
+                cmd.update({f"{d.name}_V": code * d.volts_per_code
+                            for d, code in zip(b.dacs, b.codec.decode_raw(bytes(m.data)))})
+            except Exception:
+                pass
+            continue
+        if not m.is_rx and m.arbitration_id in sent:
+            continue                           # the gateway's own frames (SYNC of the join, the program start)
+        f = Frame(m.arbitration_id, bytes(m.data), m.timestamp, m.is_extended_id,
+                  "CAN error frame" if m.is_error_frame else None)
+        ds.dispatcher.dispatch(f, 0 if k is None else k)
+    if k is not None:
+        emit()
+    return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": skipped,
+            "signals": names, "outputs": [f"{d}_V" for d in ds.dacs], "every": every, "rows": rows,
+            "rejected": ds.dispatcher.rejections(), "drivers": ds.status(k or 0)["inputs"]}
 
 
 def print_json(obj) -> None:

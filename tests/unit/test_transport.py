@@ -142,3 +142,39 @@ def test_a_batch_travels_as_one_zeromq_message_and_arrives_as_frames(zmq_endpoin
         node.send_raw_parts([b"\x00\x00\x01\x81", b"\x01", b"\x00\x00\x01"])      # an odd part count
         bad = _recv(master)
         assert bad.error is not None and "3 parts" in bad.error
+
+
+@pytest.mark.parametrize("ext", [".log", ".asc", ".blf"])
+def test_the_bus_log_keeps_every_frame_sent_and_received(tmp_path, ext):
+    """LoggedTransport (``--bus-log``): the frames in order, direction marked, written by
+    python-can's writer for the extension and read back by its LogReader."""
+    import can
+
+    from drivers.transport.buslog import BusLog, LoggedTransport
+    path = tmp_path / f"bus{ext}"
+    log = BusLog(path, "can0")
+    a = LoggedTransport(CanTransport("virtual", f"hil-buslog{ext}"), log)
+    b = CanTransport("virtual", f"hil-buslog{ext}")
+    with a, b:
+        a.send(0x080, b"\x07")
+        b.send(0x181, bytes(range(8)))
+        assert _recv(a) is not None
+        a.send_many([(0x101, b"\x01\x02\x03\x04"), (0x102, b"\xff\x7f")])
+        assert log.frames == 0                           # nothing written on the sample path
+        log.flush()
+        assert log.frames == 4
+    got = [(m.arbitration_id, bytes(m.data), m.is_rx) for m in can.LogReader(str(path))]
+    assert got == [(0x080, b"\x07", False), (0x181, bytes(range(8)), True),
+                   (0x101, b"\x01\x02\x03\x04", False), (0x102, b"\xff\x7f", False)]
+
+
+def test_a_bus_log_of_no_known_format_is_refused_before_anything_opens(tmp_path):
+    from drivers.transport.buslog import BusLogError, check_path
+    with pytest.raises(BusLogError, match=r"'\.txt' names no format; allowed: \.log"):
+        check_path(tmp_path / "bus.txt")
+    with pytest.raises(BusLogError, match="does not exist"):
+        check_path(tmp_path / "missing" / "bus.log")
+    r = subprocess.run([sys.executable, "-m", "gateway.cli", "gateway", "--rig", "cnc-virtual", "--mode", "lockstep",
+                        "--bus-log", str(tmp_path / "bus.csv"), "--duration", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "names no format" in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
