@@ -9,12 +9,13 @@
     hil wire replay LOG --rig RIG     decode a bus log (hil gateway --bus-log, candump -L) through them
     hil virtual cnc|fef --rig RIG     serve a virtual rig's device nodes on its bus
     hil bench plant [--json]          cost of one period of each virtual plant
-    hil gateway --rig RIG [--mode realtime|lockstep] [--duration S] [--record FILE]
+    hil gateway --rig RIG [--mode realtime|lockstep] [--duration S] [--record FILE] [--bus-log FILE]
     hil status --rig RIG [--json]     ask a running gateway for its state
     hil reset --rig RIG               clear the latched faults the rig allows
     hil control NAME --rig RIG        run a controller (playback, pid) against the gateway
     hil record summary FILE [--json]  what is in a record
     hil record plot FILE --out PNG    draw it
+    hil record export FILE --to csv|mat|mf4   the record for spreadsheets, MATLAB, MDF tools (with units)
     hil identify cnc --rig RIG        fit tau and K of both axes through the gateway
     hil bench loop|lockstep [--json]  realtime lateness; lockstep speed (three processes)
     hil run contour ...               a Paper I run: gateway, virtual CNC, controller; metrics
@@ -156,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     rpl = rsub.add_parser("plot", help="draw a record")
     rpl.add_argument("file")
     rpl.add_argument("--out", required=True, help="PNG file to write")
+    rex = rsub.add_parser("export", help="write a record as CSV, MATLAB .mat or ASAM MDF 4 (.mf4), with units")
+    rex.add_argument("file")
+    rex.add_argument("--to", required=True, choices=("csv", "mat", "mf4"))
+    rex.add_argument("--out", default=None, help="the file to write (default: beside the record, new extension)")
     idn = sub.add_parser("identify", help="identify a rig's dynamics through the gateway")
     idn.add_argument("machine", choices=("cnc", "paste", "milling"),
                      help="cnc: tau and K of both feed axes; paste: the bulk-velocity line (Paper III); "
@@ -432,6 +437,16 @@ def _cmd_record(args) -> int:
                       f"faults {', '.join(s['faults_seen']) or 'none'}, {s['events']} events {s['event_kinds']}")
                 for n, v in s["signals"].items():
                     print(f"  {n:24s} [{v['min']}, {v['max']}] {v['unit']}")
+            return 0
+        if args.record_cmd == "export":
+            from gateway.export import ExportError, export
+            try:
+                out = export(args.file, args.to, args.out)
+            except ExportError as exc:
+                print(f"hil: error: {exc}", file=sys.stderr)
+                return 2
+            print(f"wrote {out}" + (f" (and {out.with_suffix('.events.csv').name}, {out.with_suffix('.meta.json').name})"
+                                    if args.to == "csv" else ""))
             return 0
         out = records.plot(args.file, args.out)
         print(f"wrote {out}")
