@@ -7,6 +7,7 @@
     hil demo contour [--out DIR]
     hil build gains [--set q=0.1 --set q_b=1e-3 ...] [--paper1] [--json]
     hil bench gains [--json]
+    hil regress --rig RIG [--suite NAME ...] [--workers N] [--out DIR]
 
 Exit codes: 0 success, 1 a check failed (a fault latched), 2 bad usage or configuration.
 """
@@ -37,6 +38,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["regress"]:                  # hil regress: its own command line (experiments.regress)
+        from .regress import main as regress_main
+        return regress_main(argv[1:])
     args = _parser().parse_args(argv)
     from controllers.base import ControllerError
     from controllers.trajectories import PathError

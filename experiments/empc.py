@@ -31,7 +31,6 @@ import os
 import socket
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -39,16 +38,10 @@ import numpy as np
 
 from hilconf import artifacts
 
+from .cluster import SchedulerError, dask_client
 from .registry import Experiment, experiment
 
 _SOLVERS: dict = {}          # per worker process: the NMPC built once for a grid key
-SCHEDULER_TIMEOUT_S = 10.0
-
-
-class SchedulerError(Exception):
-    """The Dask scheduler named by --scheduler cannot be reached."""
-
-
 def _solver(spec):
     key = spec.grid_key()
     if key not in _SOLVERS:
@@ -99,27 +92,6 @@ def validation_inputs(spec) -> np.ndarray:
     lo = np.array([DOMAIN[k][0] for k in INPUTS])
     hi = np.array([DOMAIN[k][1] for k in INPUTS])
     return lo + (hi - lo) * rng.random((spec.validation_points, len(INPUTS)))
-
-
-@contextmanager
-def dask_client(workers: int, scheduler: str | None):
-    """A ``distributed.Client``: on the scheduler at ``scheduler``, or on a private ``LocalCluster``
-    of ``workers`` single-threaded processes."""
-    import logging
-
-    from distributed import Client, LocalCluster
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
-        except (OSError, TimeoutError) as e:
-            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler} within {SCHEDULER_TIMEOUT_S:g} s "
-                                 f"({type(e).__name__}: {e})") from None
-        with client as c:
-            yield c
-        return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as c:
-        yield c
 
 
 class Solved:

@@ -23,6 +23,7 @@
     hil build gains [--set k=v]       the hierarchical controller's gain table, a cached artifact
     hil bench gains [--json]          the gain table against the exact DARE
     hil demo contour                  cases I and V side by side
+    hil regress --rig RIG [--suite S] the regression suites against a rig: report.md, junit.xml
 
 Every command that takes ``--rig`` takes ``--set dotted.key=value`` (repeatable).
 Exit codes: 0 success, 1 a check failed, 2 bad usage or configuration.
@@ -199,6 +200,7 @@ DELEGATED = (
     ("run", "experiments", "hil run contour ...: a Paper I run through the gateway"),
     ("report", "experiments", "hil report contour: Paper I's cases as figures"),
     ("demo", "experiments", "hil demo contour: cases I and V side by side"),
+    ("regress", "experiments", "hil regress --rig RIG: the HIL regression suites against a rig; report and JUnit"),
     ("build", "experiments", "hil build gains|weights|empc: an off-line artifact (gain table, NMPC weights, "
                              "explicit MPC), cached"),
 )

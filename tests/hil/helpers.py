@@ -59,33 +59,20 @@ class LockstepMaster:
         self.bus.close()
 
 
-def check_golden(path, got: dict, tolerance: dict, tol) -> None:
-    """Compare the figures ``got`` (case -> figure -> value) with the golden file ``path``.
-
-    ``HIL_UPDATE_GOLDEN=1`` (or no file yet) writes ``{"tolerance": tolerance, "cases": got}``
-    first; a missing file also fails the test, to be checked in after review. ``tol(case, key,
-    golden_value)`` gives the allowed difference, or None to skip that figure. A figure that is
-    None on either side must be None on both."""
-    import json
+def check_golden(suite, results: dict) -> None:
+    """Compare each case's figures (``results``: case -> the run's metrics) with ``suite``'s golden
+    file (``experiments/golden/<suite>.json``), by the suite's own tolerances: the comparison
+    ``hil regress`` makes. ``HIL_UPDATE_GOLDEN=1`` (or no file yet) writes the file first; a
+    missing file also fails the test, to be checked in after review."""
     import os
 
     import pytest
 
+    path = suite.golden_path()
     if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not path.exists():
-        path.parent.mkdir(exist_ok=True)
-        path.write_text(json.dumps({"tolerance": tolerance, "cases": got}, indent=1, sort_keys=True))
+        suite.write_golden(results, path.parent)
         if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
             pytest.fail(f"no golden file: wrote {path}; check it in after review")
-    want = json.loads(path.read_text())["cases"]
-    bad = []
-    for c, figs in want.items():
-        for key, v in figs.items():
-            g = got[c].get(key)
-            if g is None or v is None:
-                if g != v:
-                    bad.append(f"{c} {key}: {g} != {v}")
-                continue
-            t = tol(c, key, v)
-            if t is not None and abs(g - v) > t:
-                bad.append(f"{c} {key}: {g} vs golden {v} (tolerance {t:.3g})")
+    want = suite.golden()
+    bad = [f"{c} {f.describe()}" for c, m in results.items() for f in suite.compare(c, m, want.get(c)) if f.ok is False]
     assert not bad, "\n".join(bad)

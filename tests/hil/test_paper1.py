@@ -1,41 +1,45 @@
 """Paper I through the gateway: cases I-X (lockstep, friction on, controller in its own process).
 
-The figures are compared with a golden file (``golden/paper1.json``), so a change that moves them
-fails; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
+The cases run through ``hil regress --rig cnc-virtual`` (the suite ``experiments.suites.Paper1``,
+the same definition a lab reruns on its real rig): its report and JUnit file are checked here,
+and its verdict is the golden-file comparison (``experiments/golden/paper1.json``), so a change
+that moves a figure fails; regenerate the file deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
 """
-from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
+import json
+import os
+import subprocess
+import sys
+from xml.etree import ElementTree as ET
 
 import pytest
 
-from experiments.contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
+from experiments.contour import FREEFORM_CASES, RunSpec, run
+from experiments.suites import GOLDEN_DIR
 
 pytestmark = pytest.mark.hil
-GOLDEN = Path(__file__).with_name("golden") / "paper1.json"
 TWO_RESOLUTIONS_UM = 0.215
-REL_TOL, ABS_TOL_UM = 0.10, 0.05
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
-    # two cases at a time (each its own three processes and private bus; lockstep, so the figures
-    # do not depend on it)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {c: pool.submit(run, RunSpec(contour="diamond" if c in DIAMOND_CASES else "freeform",
-                                               q=CASES[c][0], q_b=CASES[c][1])) for c in CASES}
-        # the corner law beyond the paper (issue 12): cases I and V with the apex aggregation
-        futures.update({f"{c}-apex": pool.submit(run, RunSpec(contour="diamond", q=CASES[c][0], q_b=CASES[c][1],
-                                                               corner_law="apex")) for c in ("I", "V")})
-        return {c: f.result() for c, f in futures.items()}
+def regressed(tmp_path_factory):
+    """``hil regress --rig cnc-virtual``: Paper I's twelve cases two at a time (each its own three
+    processes and private bus; lockstep, so the figures do not depend on it); Papers II and III
+    are skipped on this rig (no cut, no ram)."""
+    out = tmp_path_factory.mktemp("regress")
+    cmd = [sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--out", str(out), "--no-plots", "--json"]
+    if os.environ.get("HIL_UPDATE_GOLDEN") == "1":
+        cmd += ["--write-golden", str(GOLDEN_DIR)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    return r, out, json.loads((out / "results.json").read_text())
 
 
-def figures(m: dict) -> dict:
-    f = {f"max.{k}": v for k, v in m["max_transient_um"].items()}
-    f.update({f"steady.{k}": v for k, v in m["steady_rms_um"].items()})
-    for corner, vals in m["corners"].items():
-        f.update({f"{corner}.{k}": v for k, v in vals.items()})
-    f["saturated_fraction"] = m["saturated_fraction"]
-    return f
+@pytest.fixture(scope="module")
+def results(regressed):
+    cases = regressed[2]["suites"]["paper1"]["cases"]
+    bad = {c: v["error"] for c, v in cases.items() if v["error"]}
+    assert not bad, bad
+    return {c: v["metrics"] for c, v in cases.items()}
 
 
 def test_steady_state_within_two_encoder_resolutions(results):
@@ -82,11 +86,27 @@ def test_freeform_axial_errors_rise_with_contour_emphasis(results):
     assert all(results[c]["max_transient_um"]["contour"] < 1.0 for c in FREEFORM_CASES)
 
 
-def test_figures_match_the_golden_file(results):
-    from .helpers import check_golden
-    check_golden(GOLDEN, {c: figures(m) for c, m in results.items()},
-                 {"relative": REL_TOL, "absolute_um": ABS_TOL_UM},
-                 lambda c, key, v: ABS_TOL_UM + REL_TOL * abs(v) if key != "saturated_fraction" else 0.01 + REL_TOL * v)
+def test_figures_match_the_golden_file(regressed):
+    """hil regress's verdict: every figure of every case within its tolerance of the golden file."""
+    r, out, res = regressed
+    failed = {c: v["failed"] for c, v in res["suites"]["paper1"]["cases"].items() if not v["passed"]}
+    assert r.returncode == 0 and res["passed"] and not failed, failed
+
+
+def test_hil_regress_writes_its_report_and_junit_file(regressed):
+    r, out, res = regressed
+    assert res["suites_skipped"] == ["paper2", "paper3"] and res["cases_run"] == 12
+    assert "nothing is cut" in res["suites"]["paper2"]["skipped"] and "lacks ram" in res["suites"]["paper3"]["skipped"]
+    md = (out / "report.md").read_text()
+    assert "**PASSED**: 12 of 12 cases passed" in md and "| paper1 | V-apex | pass |" in md
+    assert "| right.contour_estimate |" in md and "software version" in md and "records/paper1_V.h5" in md
+    root = ET.parse(out / "junit.xml").getroot()
+    assert (root.get("tests"), root.get("failures"), root.get("skipped")) == ("14", "0", "2")
+    cases = root.findall("./testsuite[@name='paper1']/testcase")
+    assert [c.get("name") for c in cases] == list(res["suites"]["paper1"]["cases"])
+    assert all(c.find("failure") is None and "ran on" in c.find("system-out").text for c in cases)
+    assert root.find("./testsuite[@name='paper2']/testcase/skipped") is not None
+    assert all((out / "records" / f"paper1_{c}.h5").is_file() for c in res["suites"]["paper1"]["cases"])
 
 
 def test_a_gcode_path_with_arcs_runs(tmp_path):

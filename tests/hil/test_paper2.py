@@ -7,36 +7,39 @@ the right-corner force error does *not* fall with q/q_b (2 N in case I, 15-19 N 
 force-weighted law chases the encoder's quantisation), and decentralized cases overshoot the
 tool-breakage limit at the right corner, where the interlock stops them (pinned here as the
 safety test it is).
-The figures are compared with ``golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make test`` rewrites it).
+The cases, figures and tolerances are the suite ``experiments.suites.Paper2`` (what ``hil regress``
+runs); the figures are compared with ``experiments/golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make
+test`` rewrites it).
 """
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
-from experiments.milling import MillingSpec, case_spec, identify, run
+from experiments.milling import MillingSpec, run
+from experiments.suites import Context, suite
 
 pytestmark = pytest.mark.hil
-GOLDEN = Path(__file__).with_name("golden") / "paper2.json"
-REL_TOL, ABS_TOL = 0.10, 0.5            # 10 % or 0.5 (um, N)
-RIG = "cnc-milling-virtual"
-CASES = ("I", "VII", "IX", "XIV", "XVI")
+SUITE = suite("paper2")
+RIG = SUITE.default_rig
 
 
 @pytest.fixture(scope="module")
-def ident(tmp_path_factory):
-    out = tmp_path_factory.mktemp("millid") / "model.json"
-    return identify(RIG, [], spindles=(6000.0, 7000.0, 8000.0), depths=(0.4, 0.5, 0.6), out=str(out), progress=False)
+def prepared(tmp_path_factory):
+    return SUITE.prepare(Context(RIG, workdir=str(tmp_path_factory.mktemp("millid"))))
 
 
 @pytest.fixture(scope="module")
-def results(ident, tmp_path_factory):
+def ident(prepared):
+    return prepared["identification"]
+
+
+@pytest.fixture(scope="module")
+def results(prepared, tmp_path_factory):
     rec = tmp_path_factory.mktemp("milling")
-
-    def spec(c):
-        return case_spec(c, ident["model"], record=str(rec / f"case_{c}.h5"))
     with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {c: pool.submit(run, spec(c)) for c in CASES}
+        futures = {c: pool.submit(SUITE.run_case, c, Context(RIG, record=str(rec / f"case_{c}.h5"), prepared=prepared))
+                   for c in SUITE.cases}
         return {c: f.result() for c, f in futures.items()}
 
 
@@ -82,21 +85,11 @@ def test_tool_breakage_interlock_is_consistent_with_the_force(results):
     assert all(results[c]["max_force_N"] < 40.0 for c in ("I", "VII", "IX"))
 
 
-def figures(m: dict) -> dict:
-    r = m["corners"]["right"]
-    f = {f"right.{k}": r[k] for k in ("ex", "ey", "contour", "force_error_N", "model_force_error_N")}
-    f.update({f"steady.{k}": v for k, v in m["steady_rms"].items()})
-    f["max_force_N"] = m["max_force_N"]
-    f["reference_feed_mm_s"] = m["reference_feed_mm_s"]
-    return f
-
-
 def test_figures_match_the_golden_file(results):
     """Lockstep runs are deterministic: the figures are the golden file's within 10 % (or 0.5);
     the steady figures of a run the interlock stopped are not a controller's and are skipped."""
     from .helpers import check_golden
-    check_golden(GOLDEN, {c: figures(m) for c, m in results.items()}, {"relative": REL_TOL, "absolute": ABS_TOL},
-                 lambda c, key, v: None if results[c]["faults"] and key.startswith("steady") else ABS_TOL + REL_TOL * abs(v))
+    check_golden(SUITE, results)
 
 
 def test_report_from_the_runs(results, tmp_path):

@@ -2,44 +2,30 @@
 
 The HMPC uses the suite's small explicit MPC (``hil build empc --points-per-axis 3
 --validation-points 200 --train-scale 0.2``, ~25 s, the same one tests/unit/test_paper3_empc.py
-builds); the full artifact's runs are quoted in the README. The figures are compared with a golden
-file (``golden/paper3_dashline.json``); regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
+builds); the full artifact's runs are quoted in the README. The cases, figures and tolerances are
+the suite ``experiments.suites.Paper3`` (what ``hil regress`` runs); the figures are compared with
+``experiments/golden/paper3.json``; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
 """
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import pytest
 
 from experiments.dashline import DashSpec, run
+from experiments.suites import Context, suite
 
 pytestmark = pytest.mark.hil
-GOLDEN = Path(__file__).with_name("golden") / "paper3_dashline.json"
-SMALL = ["--points-per-axis", "3", "--validation-points", "200", "--train-scale", "0.2"]
-SMALL_SETS = ("empc_points_per_axis=3", "empc_validation_points=200", "empc_train_scale=0.2")
+SUITE = suite("paper3")
 BAND_MM = (0.6, 0.75)                 # Paper III: 0.6-0.7 mm; the issue's band for the 0.609 mm nozzle
-BUBBLE = ("devices.fef.bubbles.times_s=[3.0]", "devices.fef.bubbles.sizes_N=[60.0]")   # in the second dash
-REL_TOL, ABS_TOL = 0.10, {"N": 10.0, "mm": 0.02, "s": 0.03}
 
 
 @pytest.fixture(scope="module")
-def runs():
-    r = subprocess.run([sys.executable, "-m", "experiments", "build", "empc", *SMALL, "--json"],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    cases = {
-        "hmpc-gypsum": DashSpec("gypsum-run", "hmpc", sets=SMALL_SETS),
-        "hmpc-alumina": DashSpec("alumina60-run", "hmpc", sets=SMALL_SETS),
-        "hgtc-gypsum": DashSpec("gypsum-run", "hgtc"),
-        "hgtc-alumina": DashSpec("alumina60-run", "hgtc"),
-        "hmpc-gypsum-bubble": DashSpec("gypsum-run", "hmpc", sets=SMALL_SETS + BUBBLE),
-    }
+def runs(tmp_path_factory):
+    prepared = SUITE.prepare(Context(SUITE.default_rig))           # the suite's small explicit MPC
     # two at a time (each its own three processes and private bus; lockstep, so the figures do not
     # depend on it): ~40 s instead of ~70 s here
     with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {k: pool.submit(run, s) for k, s in cases.items()}
-        return {k: f.result() for k, f in futures.items()}
+        futures = {c: pool.submit(SUITE.run_case, c, Context(SUITE.default_rig, prepared=prepared)) for c in SUITE.cases}
+        return {c: f.result() for c, f in futures.items()}
 
 
 def test_hmpc_prints_every_dash_in_the_band_on_both_pastes(runs):
@@ -71,22 +57,9 @@ def test_hmpc_recovers_from_a_bubble_release(runs):
     assert m["dashes"][0] == runs["hmpc-gypsum"]["dashes"][0]
 
 
-def figures(m: dict) -> dict:
-    f = {}
-    for d in m["dashes"]:
-        i = d["dash"]
-        for k, v in d.get("thickness_mm", {}).items():
-            f[f"dash{i}.thickness_{k}_mm"] = v
-        for k in ("force_overshoot_N", "time_to_force_s", "start_delay_s", "stop_delay_s", "bubble_recovery_s"):
-            if d.get(k) is not None:
-                f[f"dash{i}.{k}"] = d[k]
-    return f
-
-
 def test_figures_match_the_golden_file(runs):
     from .helpers import check_golden
-    check_golden(GOLDEN, {c: figures(m) for c, m in runs.items()}, {"relative": REL_TOL, "absolute": ABS_TOL},
-                 lambda c, key, v: ABS_TOL[key.rsplit("_", 1)[-1]] + REL_TOL * abs(v))
+    check_golden(SUITE, runs)
 
 
 def test_a_rig_without_the_pmac_is_refused_before_anything_starts():
