@@ -157,22 +157,27 @@ class Pid(Controller):
         if bad:
             raise ControllerError(f"setpoints_mm: unknown axes {sorted(bad)}; axes: {', '.join(self.axes)}")
         self.sp = None
+        self.t0 = 0.0
         self.integral = [0.0] * len(self.axes)
         self.prev_e = [0.0] * len(self.axes)
         self.T = rig.sample_period_s
 
     def target(self, j: int, t: float) -> float:
+        """The set point at time ``t`` (s since this controller's first sample: the sine starts at
+        its zero crossing, where the axis is, whatever the gateway's clock says when it connects)."""
         s = self.settings
         return self.sp[j] + s.amplitude_mm * math.sin(2 * math.pi * s.frequency_hz * t)
 
     def step(self, sample: Sample) -> list[float]:
         s = self.settings
         if self.sp is None:
+            self.t0 = sample.t
             self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
-            self.prev_e = [self.target(j, sample.t) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
+            self.prev_e = [self.target(j, 0.0) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
         u = []
+        t = sample.t - self.t0
         for j, a in enumerate(self.axes):
-            e = self.target(j, sample.t) - sample[f"{a}_mm"]
+            e = self.target(j, t) - sample[f"{a}_mm"]
             d = (e - self.prev_e[j]) / self.T
             self.prev_e[j] = e
             v = s.kp * e + s.ki * self.integral[j] + s.kd * d

@@ -11,6 +11,7 @@
     hil bench plant [--json]          cost of one period of each virtual plant
     hil gateway --rig RIG [--mode realtime|lockstep] [--duration S] [--record FILE] [--bus-log FILE]
     hil status --rig RIG [--json]     ask a running gateway for its state
+    hil scope --rig RIG [--port P]    a live scope of a running gateway in the browser
     hil reset --rig RIG               clear the latched faults the rig allows
     hil control NAME --rig RIG        run a controller (playback, pid) against the gateway
     hil record summary FILE [--json]  what is in a record
@@ -139,6 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
     gw.add_argument("--stop-on-bye", action="store_true",
                     help="stop when the controller says bye (a run whose length the controller decides)")
     gw.add_argument("--json", action="store_true", help="print the final summary as JSON")
+    sc = sub.add_parser("scope", help="a live scope of a running gateway in the browser (127.0.0.1)")
+    _add_rig(sc)
+    sc.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (default 8765; 0: any free one)")
+    sc.add_argument("--rate", type=float, default=25.0, help="page updates a second (default 25)")
+    sc.add_argument("--signals", default=None, help="signals shown first, comma-separated (default: the positions)")
+    sc.add_argument("--window", type=float, default=5.0, help="seconds of signal shown (default 5)")
     st = sub.add_parser("status", help="ask a running gateway for its state")
     _add_rig(st)
     st.add_argument("--json", action="store_true")
@@ -275,6 +282,17 @@ def _run(args) -> int:
         return _cmd_schema(args)
     if args.cmd == "gateway":
         return _cmd_gateway(args)
+    if args.cmd == "scope":
+        from gateway.scope import run_scope
+        if not 0 <= args.port <= 65535:
+            print(f"hil: error: --port {args.port}: allowed 0-65535", file=sys.stderr)
+            return 2
+        try:
+            return run_scope(args.rig, args.overrides, args.port, args.rate,
+                             [s for s in (args.signals or "").split(",") if s], args.window)
+        except ValueError as exc:
+            print(f"hil: error: {exc}", file=sys.stderr)
+            return 2
     if args.cmd in ("status", "reset"):
         return _cmd_status(args, reset=args.cmd == "reset")
     if args.cmd == "pmac":

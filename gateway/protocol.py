@@ -31,7 +31,9 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
     ``error``    ``{reason, refused: the offending message's type, k?}``: nothing was changed
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
-  ``sample`` messages with the applied outputs added (``a``), without commanding anything.
+  ``sample`` messages (``a``: the outputs applied over the sample, after the safety supervisor;
+  ``r``: what the controller requested, nil when no command came), without commanding anything
+  (``hil scope`` is one).
 - ``status``: the gateway binds a REP; ``{"type": "status"}``, ``{"type": "reset"}`` and
   ``{"type": "start"}`` (``hil status``, ``hil reset``, ``hil pmac start``: start the PMAC program
   at the next sample, on a rig with a ``pmac_start`` output).

@@ -493,7 +493,7 @@ class GatewayService:
                 msg = self.obs.recv()
                 self._observers += 1 if msg[:1] == b"\x01" else -1
             if self._observers > 0:
-                msg = {"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "faults": faults}
+                msg = {"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "r": requested, "faults": faults}
                 if ages is not None:
                     msg["age"] = ages
                 self.obs.send(pack(msg), zmq.NOBLOCK)

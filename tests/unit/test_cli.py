@@ -91,3 +91,18 @@ def test_pastes_table():
     assert by["alumina60-run"]["steady_force_N"] == pytest.approx(585.0, abs=0.5)
     assert by["gypsum12"]["steady_force_N"] == pytest.approx(250.5, abs=0.5)   # Table 1 vs the 190 N measured
     assert all(r["startup_full_ram_s"] < 0.5 for r in rows)                    # within HGTC's 0.5 s switch
+
+
+def test_the_pid_sine_starts_where_the_axis_is_whatever_the_gateways_clock():
+    """Connected to a gateway that has run for 123.4 s, the PID's sine starts at its zero crossing
+    at the axis' position (it used the gateway's clock: a ~0.155 mm jump, an 8 V kick)."""
+    from controllers.simple import Pid, PidSettings
+    from gateway.protocol import Sample
+    from tests.unit.inprocess import RIG
+    pid = Pid(PidSettings(amplitude_mm=0.2, frequency_hz=1.0))
+    pid.reset(RIG)
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+    u0 = pid.step(Sample(123_400, 123.4, [1.0, -2.0], index))
+    u1 = pid.step(Sample(123_401, 123.401, [1.0, -2.0], index))
+    assert all(abs(v) < 1e-9 for v in u0), u0                     # no kick at connect
+    assert 0.0 < u1[0] < 1.0 and 0.0 < u1[1] < 1.0, u1            # the sine rises from there, 1.26 um in 1 ms
