@@ -81,7 +81,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
             axes[row, 3].set_xlim(-5, 40)
             for a in axes[row]:
                 a.grid(alpha=0.3)
-            axes[row, 0].legend(fontsize=7)
+                a.legend(fontsize=7)                  # every panel: the cases are told apart in each
         fig.tight_layout()
         p = out / "corners_diamond.png"
         fig.savefig(p, dpi=100)
@@ -90,11 +90,13 @@ def write_report(results: dict, out: Path) -> list[Path]:
     # --- maximum transient and steady-state errors (Fig. 4, 8, 11, 12)
     for what, fname, title in (("max_transient_um", "max_transient.png", "maximum transient error (um)"),
                                ("steady_rms_um", "steady_state.png", "steady-state RMS error (um)")):
-        fig, axes = plt.subplots(1, 2, figsize=(14, 4.5))
-        for ax, group, label in ((axes[0], DIAMOND_CASES, "diamond"), (axes[1], FREEFORM_CASES, "freeform")):
+        groups = [(g, label) for g, label in ((DIAMOND_CASES, "diamond"), (FREEFORM_CASES, "freeform"))
+                  if any(c in results for c in g)]           # a panel per path that ran (no empty axes)
+        if not groups:
+            continue
+        fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.5), squeeze=False)
+        for ax, (group, label) in zip(axes[0], groups):
             cs = [c for c in group if c in results]
-            if not cs:
-                continue
             keys = ("ex", "ey", "contour", "contour_estimate")
             xs = np.arange(len(cs))
             for i, key in enumerate(keys):

@@ -197,16 +197,21 @@ def _pin(roles: dict, where: dict | None) -> dict | None:
 
 def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None,
          overrides=(), profile: str | None = None, syscall_window_s: float = 0.5,
-         pin: bool = False, post=None) -> tuple[dict, dict, dict]:
-    """``post(record)``, if given, reads the record before it goes; its result is ``info["post"]``."""
+         pin: bool = False, post=None, attach=None) -> tuple[dict, dict, dict]:
+    """``post(record)``, if given, reads the record before it goes; its result is ``info["post"]``.
+    ``attach(over)``, if given, is started with the processes (``over``: the run's private ``--set``
+    values) and returns a function that stops it and says what it saw (``info["attached"]``)."""
     rig, over = launch.load_private(rig_arg, list(overrides), f"bench-{mode}")
     counted: dict = {}
     threads = []
     pinned: dict = {}
+    attached: dict = {}
 
     def during(procs):
         roles = dict(zip(ROLES, [procs[1], procs[0], procs[2]]))      # started: device, gateway, controller
         pinned["placement"] = _pin(roles, placement(pin))
+        if attach is not None:
+            attached["stop"] = attach(over)
         if profile:
             return
         t = threading.Thread(target=_count_syscalls, args=(roles, rig.gateway.endpoints.status, syscall_window_s, counted),
@@ -226,6 +231,8 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
                                          during=during, keep=keep)
             for t in threads:
                 t.join(5)
+            if "stop" in attached:
+                attached["seen"] = attached.pop("stop")()
             res, s = gw.last_json() or {}, summary(rec)
             posted = post(rec) if post is not None else None
     finally:
@@ -248,12 +255,78 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
         extra_info["syscalls_window_s"] = counted.get("syscalls_window_s")
     if post is not None:
         extra_info["post"] = posted
+    if attach is not None:
+        extra_info["attached"] = attached.get("seen")
     if profile:
         extra_info["profiles"] = sorted(f"{profile}/{r}.txt" for r in ROLES if os.path.exists(f"{profile}/{r}.txt"))
     return res, s, {"breakdown": breakdown, **extra_info}
 
 
+def attach_scope(over: list[str], rig_arg: str):
+    """``hil scope`` on the run's gateway with one page connected (a WebSocket client in a thread
+    of this process, reading what a browser would): returns its stopper for :func:`_run`."""
+    import json
+    import sys
+
+    from websockets.sync.client import connect
+    cmd = [sys.executable, "-m", "gateway.cli", "scope", "--rig", rig_arg, "--port", "0"]
+    for o in over:
+        cmd += ["--set", o]
+    scope = launch._spawn("scope", cmd, "SCOPE")
+    url = scope.ready_line.split()[1].replace("http://", "ws://") + "ws"
+    seen = {"updates": 0, "points": 0, "states": {}}
+    done = threading.Event()
+
+    def page():
+        try:
+            with connect(url, max_size=1 << 24, open_timeout=10) as ws:
+                t0 = time.monotonic()
+                while not done.is_set():
+                    try:
+                        m = json.loads(ws.recv(timeout=1.0))
+                    except TimeoutError:
+                        continue
+                    seen["updates"] += 1
+                    seen["points"] += len(m.get("k", ()))
+                    seen["states"][m["state"]] = seen["states"].get(m["state"], 0) + 1
+                seen["updates_per_s"] = round(seen["updates"] / (time.monotonic() - t0), 1)
+        except Exception as exc:
+            seen["error"] = f"{type(exc).__name__}: {exc}"
+    t = threading.Thread(target=page, daemon=True)
+    t.start()
+
+    def stop():
+        done.set()
+        t.join(5)
+        scope.stop()
+        return seen
+    return stop
+
+
 def bench_loop(args) -> dict:
+    if getattr(args, "scope", False):
+        return _bench_loop_with_scope(args)
+    return _bench_loop(args)
+
+
+def _bench_loop_with_scope(args) -> dict:
+    """The realtime loop twice in one command, without and then with ``hil scope`` attached (one
+    page connected): the figures of each and their ratios (with / without)."""
+    import copy
+    plain = copy.copy(args)
+    plain.scope = False
+    without = _bench_loop(plain)
+    with_scope = _bench_loop(args, attach=lambda over: attach_scope(over, args.rig))
+    keys = ("p50_late_us", "p99_late_us", "late_commands", "missed", "p50_turnaround_us", "p99_turnaround_us")
+    ratio = {k: (round(with_scope[k] / without[k], 2) if without.get(k) else None) for k in keys}
+    cpu = [(r.get("breakdown") or {}).get("gateway") or {} for r in (without, with_scope)]
+    if cpu[0].get("cpu_us") and cpu[1].get("cpu_us"):
+        ratio["gateway_cpu_us_per_sample"] = round(cpu[1]["cpu_us"] / cpu[0]["cpu_us"], 2)
+    return {"without_scope": without, "with_scope": with_scope, "ratio_with_to_without": ratio,
+            "scope_page": with_scope.get("attached")}
+
+
+def _bench_loop(args, attach=None) -> dict:
     extra = []
     if args.rt_priority is not None:
         extra += ["--rt-priority", str(args.rt_priority)]
@@ -268,7 +341,8 @@ def bench_loop(args) -> dict:
 
     try:
         res, s, info = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []),
-                            getattr(args, "profile", None), 2.0, pin=getattr(args, "pin", False), post=post)
+                            getattr(args, "profile", None), 2.0, pin=getattr(args, "pin", False), post=post,
+                            attach=attach)
     finally:
         monitor.kill()
     skips = info.pop("post")

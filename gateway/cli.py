@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     bl.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
     bl.add_argument("--pin", action="store_true", help="gateway on one CPU, device node and controller on another")
+    bl.add_argument("--scope", action="store_true",
+                    help="run it twice, without and with `hil scope` attached (one page connected): the ratio")
     bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, three processes")
     bk.add_argument("--json", action="store_true")
     bk.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")

@@ -15,12 +15,16 @@ the ``websockets`` library) that shows, live, from a running gateway:
 
 How it works: a feed thread is an observer of the gateway (``hello`` with ``role = "observer"`` on
 the control socket for the signal names and units, then a SUB on the observe endpoint) and asks the
-status socket twice a second. It keeps every ``stride``-th sample (decimation for the browser: at
-most ``MAX_POINTS_PER_S`` points a second whatever the gateway's rate, lockstep included) in a
-ring, and the server pushes what is new to each browser ``--rate`` times a second (25 by default).
-The gateway's cost is one msgpack'd observer message per sample, published without blocking
-(``zmq.NOBLOCK``: a slow scope drops samples, never the loop); ``hil bench loop --scope`` measures
-it (README).
+status socket twice a second. The SUB is *conflating* (``zmq.CONFLATE``: it holds only the newest
+sample), and the feed takes it ``MAX_POINTS_PER_S`` times a second: the decimation for the browser
+costs nothing per sample (ZeroMQ's I/O thread drops the rest unread; unpacking every sample of a
+5 kHz lockstep gateway took a core's worth of the scope's CPU away from the loop's processes on
+2 cores), whatever the gateway's rate. The points go to a ring, and the server pushes what is new
+to each browser ``--rate`` times a second (25 by default). A point is the sample that was newest
+when taken, so the trace is a sampling of the signal at ~250 points a second (a one-sample spike
+may fall between two points: the record has every sample). The gateway's cost is one msgpack'd
+observer message per sample, published without blocking (``zmq.NOBLOCK``: a slow scope drops
+samples, never the loop); ``hil bench loop --scope`` measures it (README).
 
 It survives the gateway: a gateway that stops, restarts (even with other signals) or never came
 is re-joined by the feed, which says hello again every second until one answers.
@@ -105,13 +109,11 @@ class Feed(threading.Thread):
                 next_hello = now + 1.0
                 if rig is not None:
                     sub = self._socket(zmq.SUB)
+                    sub.setsockopt(zmq.CONFLATE, 1)        # only the newest sample is kept
                     sub.setsockopt(zmq.SUBSCRIBE, b"")
-                    sub.setsockopt(zmq.RCVHWM, 20_000)
                     sub.connect(self.eps.observe)
-                    T = float(rig.get("sample_period_s") or 1e-3)
                     with self.lock:
                         self.rig, self.rig_seq = rig, self.rig_seq + 1
-                        self.stride = max(1, math.ceil(1.0 / (T * MAX_POINTS_PER_S)))
                         self.points.clear()
                         self.last_answer_wall = now
             if now >= next_status:
@@ -122,6 +124,7 @@ class Feed(threading.Thread):
                 continue
             if sub.poll(50):
                 self._take(sub)
+                self._stop.wait(1.0 / MAX_POINTS_PER_S)    # the decimation: the next point a period on
             now = time.monotonic()
             if self.last_answer_wall and now - max(self.last_answer_wall, self.last_sample_wall) > STOPPED_S * 0.8:
                 rig = self._hello()                        # quiet: is it still there (a lockstep gateway waiting)?
@@ -135,32 +138,25 @@ class Feed(threading.Thread):
             sub.close(0)
 
     def _take(self, sub) -> None:
-        got = []
-        while True:
-            try:
-                data = sub.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            try:
-                msg = unpack(data)
-            except Exception:
-                continue
-            if msg.get("type") == "sample":
-                got.append(msg)
-        if not got:
+        try:
+            m = unpack(sub.recv(zmq.NOBLOCK))
+        except zmq.Again:
+            return
+        except Exception:               # not a message of the protocol: skipped
+            return
+        if m.get("type") != "sample":
             return
         now = time.monotonic()
         with self.lock:
-            for m in got:
-                k = m.get("k", -1)
-                if k < self.last_k:                        # a new run of the gateway (k from 0 again)
-                    self.points.clear()
-                self.last_k = k
-                self.samples_seen += 1
-                if k % self.stride == 0:
-                    self.seq += 1
-                    self.points.append((self.seq, k, m.get("t"), _finite(m.get("x")), _finite(m.get("a")),
-                                        _finite(m.get("r"))))
+            k = m.get("k", -1)
+            if k < self.last_k:                            # a new run of the gateway (k from 0 again)
+                self.points.clear()
+            elif self.last_k >= 0 and k > self.last_k:
+                self.stride = k - self.last_k              # samples per point, as it goes
+            self.last_k = k
+            self.samples_seen += 1
+            self.seq += 1
+            self.points.append((self.seq, k, m.get("t"), _finite(m.get("x")), _finite(m.get("a")), _finite(m.get("r"))))
             self.last_sample_wall = now
 
     def _ask_status(self) -> None:

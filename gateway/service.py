@@ -28,7 +28,6 @@ import gc
 import logging
 import math
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import zmq
@@ -66,9 +65,49 @@ class LoopStats:
     missed_commands: int = 0
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     bus_errors: int = 0
-    # the last 10 000 of each (a gateway runs for hours: a list would grow ~100 MB an hour)
-    late_ns: deque = field(default_factory=lambda: deque(maxlen=10_000))
-    turnaround_ns: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    # the last 10 000 of each (a gateway runs for hours: a list would grow ~100 MB an hour), in
+    # numpy rings: a status request takes their percentiles in ~0.1 ms (sorting two 10 000-long
+    # deques took ~4 ms inside the sample loop: a `hil status` or a scope cost skipped slots)
+    late_ns: "Ring" = field(default_factory=lambda: Ring(10_000))
+    turnaround_ns: "Ring" = field(default_factory=lambda: Ring(10_000))
+
+
+class Ring:
+    """The last ``n`` values appended (int64 ns), and their percentiles."""
+
+    __slots__ = ("buf", "i", "full")
+
+    def __init__(self, n: int):
+        from array import array
+        self.buf = array("q", bytes(8 * n))     # (an array's item store is ~10x cheaper than numpy's)
+        self.i = 0
+        self.full = False
+
+    def append(self, v: int) -> None:
+        self.buf[self.i] = v
+        self.i += 1
+        if self.i == len(self.buf):
+            self.i, self.full = 0, True
+
+    def __len__(self) -> int:
+        return len(self.buf) if self.full else self.i
+
+    def values(self):
+        import numpy as np
+        v = np.frombuffer(self.buf, np.int64)                # (no copy)
+        return v if self.full else v[:self.i]
+
+    def percentiles_us(self, ps) -> list:
+        """``ps`` (fractions) of what is held, us at 0.1 (None each when empty); the order
+        statistic at ``int(p * (n - 1))``, as before."""
+        import numpy as np
+        v = self.values()
+        n = len(v)
+        if not n:
+            return [None] * len(ps)
+        idx = sorted({int(p * (n - 1)) for p in ps})
+        part = np.partition(v, idx)
+        return [round(float(part[int(p * (n - 1))]) / 1000.0, 1) for p in ps]
 
 
 class GatewayService:
@@ -561,11 +600,8 @@ class GatewayService:
     def status(self) -> dict:
         s = self.link.slot if self.link is not None else None
         st = self.stats
-        lat = sorted(st.late_ns)
-        turn = sorted(st.turnaround_ns)
-
-        def pct(xs, p):
-            return round(xs[int(p * (len(xs) - 1))] / 1000.0, 1) if xs else None
+        p50_late, p99_late, max_late = st.late_ns.percentiles_us((0.5, 0.99, 1.0))
+        p50_turn, p99_turn = st.turnaround_ns.percentiles_us((0.5, 0.99))
 
         return {
             "rig": self.rig.name, "machine": self.rig.machine, "mode": self.mode, "sample": self.k,
@@ -579,8 +615,8 @@ class GatewayService:
                        "refused_messages": self.link.refused_messages if self.link is not None else 0, "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
                        "out_of_step_heartbeats": self.ds.nodes.out_of_step,
-                       "p50_late_us": pct(lat, 0.5), "p99_late_us": pct(lat, 0.99), "max_late_us": pct(lat, 1.0),
-                       "p50_turnaround_us": pct(turn, 0.5), "p99_turnaround_us": pct(turn, 0.99)},
+                       "p50_late_us": p50_late, "p99_late_us": p99_late, "max_late_us": max_late,
+                       "p50_turnaround_us": p50_turn, "p99_turnaround_us": p99_turn},
             "drivers": self.ds.status(self.k),
             "bus": self._bus_status(),
             "security": self.curve.status() if self.curve is not None else {"curve": False},
