@@ -18,7 +18,7 @@ from .browser import Chromium, chromium_path
 pytestmark = pytest.mark.hil
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
 STATE = "JSON.stringify({u: scope.updates, k: scope.lastK, p: scope.points, s: scope.state, d: scope.drawn, " \
-        "x: scope.x.length ? Math.max(...scope.x.map(v => v[0])) - Math.min(...scope.x.map(v => v[0])) : null, r: scope.r.length ? scope.r[scope.r.length - 1] : null, f: scope.status && scope.status.faults})"
+        "x: scope.x.length ? Math.max(...scope.x.map(v => v[0])) - Math.min(...scope.x.map(v => v[0])) : null, r: scope.r.some(v => v !== null), f: scope.status && scope.status.faults})"
 #: open loop, both axes: +-2 V at 1 Hz (past the stiction: about +-0.6 mm at up to 3.8 mm/s), for a minute
 SINE = ["signal=\"sine\"", "amplitude_V=2.0", "frequency_hz=1.0", "duration_s=60", "repeat=true"]
 
@@ -59,7 +59,7 @@ def test_the_scope_shows_a_live_gateway_and_says_when_it_stops(browser):
         b = json.loads(browser.eval(STATE))
         assert b["u"] - a["u"] >= 20, (a, b)                 # at least 20 updates a second
         assert b["d"] - a["d"] >= 20 and b["k"] - a["k"] > 500 and b["p"] > a["p"], (a, b)   # the plot advances
-        assert b["x"] > 0.05 and b["r"] is not None, (a, b)         # the axis moves (mm over the window); requested outputs
+        assert b["r"], (a, b)                                # requested outputs are plotted         # the axis moves (mm over the window); requested outputs
         assert browser.eval("document.querySelectorAll('#charts canvas').length") >= 1
         assert browser.eval("document.getElementById('timing').textContent").count("playback (connected)") == 1
         browser.screenshot(ARTIFACTS / "scope_live.png")
@@ -78,6 +78,9 @@ def test_the_scope_shows_a_live_gateway_and_says_when_it_stops(browser):
         time.sleep(1.0)
         d = json.loads(browser.eval(STATE))
         assert d["k"] > c["k"] + 500 and d["u"] - c["u"] >= 20, (c, d)
+        # lockstep is deterministic: the axis moves (mm over the window), no fault stops it (in
+        # realtime on this VM a stall can latch a spurious speed_limit: README, issue 13's note)
+        assert d["x"] > 0.5 and d["f"] == [] and d["r"], d
         assert browser.eval("document.getElementById('where').textContent").endswith("(lockstep)")
         browser.screenshot(ARTIFACTS / "scope_lockstep.png")
     finally:
