@@ -11,7 +11,7 @@ from hilconf import RegistryError, help_text
 
 from .base import ControllerError, parse_settings
 from .registry import discover
-from .runner import run
+from .runner import describe, run
 
 
 def settings_help(cls) -> str:
@@ -49,12 +49,16 @@ def main(argv: list[str] | None = None) -> int:
         eps = rig_endpoints(args.rig, gw)
         endpoint = args.endpoint or eps.control
         controller = cls(settings)          # heavy off-line work (gain tables) before connecting
+        says = None
+        if not args.json and sys.stderr.isatty():
+            print(f"hil control {args.name}: connecting to {endpoint} ...", file=sys.stderr, flush=True)
+            says = lambda text: print(text, file=sys.stderr, flush=True)       # noqa: E731
         res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout,
-                  lane=False if args.no_lane else None, curve=eps.curve)
+                  lane=False if args.no_lane else None, curve=eps.curve, status=says)
     except (ControllerError, GatewayError, RegistryError, ValueError, RuntimeError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(res) if args.json else f"{res['controller']}: {res['samples']} samples, {res['refusals']} refusals")
+    print(json.dumps(res) if args.json else describe(res))
     return 0
 
 

@@ -16,12 +16,36 @@ from hilconf.signals import StopOnSignals
 from .base import Controller
 
 
+#: samples between two looks at the clock for the status line (the loop never looks per sample)
+STATUS_CHECK_EVERY = 512
+
+
+def describe(res: dict) -> str:
+    """The runner's counts in words (the status line and the last line of ``hil control``)."""
+    n, refused = res["samples"], res["refusals"]
+    s = f"{res['controller']}: {n} samples answered"
+    if refused:
+        why = res.get("first_refusal") or ""
+        late = "answers" in why and "serving" in why
+        s += (f", {refused} of its commands refused by the gateway" +
+              (" as late (they answered a sample the gateway had already served; it held the previous command)"
+               if late else f" (the first: {why})"))
+    else:
+        s += ", every command taken"
+    if res.get("us_per_step") is not None:
+        s += f", {res['us_per_step']:.1f} us per step"
+    if res.get("resumes"):
+        s += f", resumed {res['resumes']} time(s) after a reset"
+    return s
+
+
 def run(controller: Controller, endpoint: str, name: str | None = None, idle_exit_s: float = 5.0,
         connect_timeout_s: float = 30.0, max_samples: int | None = None, lane: bool | None = None,
-        curve=None) -> dict:
+        curve=None, status=None, status_every_s: float = 5.0) -> dict:
     """``lane``: a shared-memory lane to the gateway (None: when the endpoint is ipc:// on this
     host, :func:`gateway.protocol.lane_possible`; False: the socket only). ``curve``: the CURVE
-    keys of a TCP endpoint (``Endpoints.curve``)."""
+    keys of a TCP endpoint (``Endpoints.curve``). ``status(text)``, if given, gets a line in words
+    every ``status_every_s`` while samples come (``hil control`` on a terminal prints it)."""
     stop = StopOnSignals().install()
     names = controller.trace_names()
     link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
@@ -38,6 +62,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         gc.collect()
         gc.freeze()
         last = time.monotonic()
+        next_status = last + status_every_s
         while not stop.requested and not controller.done:
             s = link.next_sample(0.2)
             if s is None:
@@ -62,6 +87,11 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             n += 1
             if max_samples is not None and n >= max_samples:
                 break
+            if status is not None and n % STATUS_CHECK_EVERY == 0 and time.monotonic() >= next_status:
+                next_status = time.monotonic() + status_every_s
+                status(describe({"controller": controller.name, "samples": n, "refusals": link.refusals,
+                                 "first_refusal": link.first_error.get("reason") if link.first_error else None,
+                                 "us_per_step": 1e6 * t_step / n, "resumes": resumes}) + f" (at sample {s.k})")
     finally:
         gc.unfreeze()
         if not cost.ended:

@@ -243,6 +243,7 @@ class RunContour(Experiment):
 
     def main(self, args) -> int:
         import json
+        launch.show_progress(not args.json, "hil run contour")
         q = args.q
         if q is None:
             q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)

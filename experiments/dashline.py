@@ -267,6 +267,7 @@ class RunDashline(Experiment):
     def main(self, args) -> int:
         from controllers.base import ControllerError
         from controllers.empc import EmpcArtifactError
+        launch.show_progress(not args.json, "hil run dashline")
         try:
             m = run(DashSpec(args.paste, args.controller, args.dashes, args.rig, tuple(args.sets), args.mode, args.record,
                              args.bus_log))

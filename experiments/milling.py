@@ -388,6 +388,7 @@ class RunMilling(Experiment):
         if args.controller == "decentralized" and args.q not in (None, 0.0):
             print("hil run milling: error: --q: the decentralized controller has q = 0", file=sys.stderr)
             return 2
+        launch.show_progress(not args.json, "hil run milling")
         m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
                             args.spindle if args.spindle is not None else 7000.0, args.depth, args.model, args.rig,
                             args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log))

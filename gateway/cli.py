@@ -377,6 +377,14 @@ def _cmd_gateway(args) -> int:
         eps = s.settings.endpoints
         print(f"READY {rig.name} mode={s.mode} bus={s.bus.description} control={eps.control} "
               f"observe={eps.observe} status={eps.status}", flush=True)
+        if sys.stderr.isatty() and not args.json:      # (a person at a terminal: say what it waits for)
+            if s.mode == "lockstep":
+                print(f"hil gateway: lockstep, waiting up to {s.wait_controller_s:g} s for a controller "
+                      f"(hil control NAME --rig {args.rig}), then for the devices' first answers ...",
+                      file=sys.stderr, flush=True)
+            else:
+                print(f"hil gateway: realtime at {1 / s.T:g} Hz; Ctrl-C stops (outputs safe, record closed)",
+                      file=sys.stderr, flush=True)
 
     try:
         res = svc.run(on_ready=ready)
@@ -482,6 +490,7 @@ def _cmd_identify(args) -> int:
     from gateway import launch
     from gateway.identify import identify_record
 
+    launch.show_progress(not args.json, f"hil identify {args.machine}")
     rig, over = launch.load_private(args.rig, args.overrides, "identify")
     if args.machine == "paste":
         return _identify_paste(args, rig, over)
@@ -661,6 +670,8 @@ def _cmd_bench(args) -> int:
         res = soak.bench_soak(args)
         print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
         return 0
+    from gateway import launch
+    launch.show_progress(not args.json, f"hil bench {args.bench_cmd}")
     res = benchloop.bench_loop(args) if args.bench_cmd == "loop" else benchloop.bench_lockstep(args)
     print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
     return 0

@@ -186,6 +186,52 @@ def recorded_run(what: str, record: str | None, session, metrics) -> tuple[dict,
     return m, ctl
 
 
+#: Set by a command that runs one session and prints for a person (not --json): each
+#: :func:`run_session` then shows a progress bar of the gateway's samples on a terminal.
+PROGRESS = {"on": False, "desc": ""}
+
+
+def show_progress(on: bool, desc: str = "") -> None:
+    """Progress bars for this command's sessions (only where stderr is a terminal)."""
+    PROGRESS["on"], PROGRESS["desc"] = bool(on) and sys.stderr.isatty(), desc
+
+
+class SessionProgress:
+    """A tqdm bar of a running gateway's samples against ``total``, from its status socket
+    (asked twice a second: ~0.2 ms of the gateway's loop each)."""
+
+    def __init__(self, rig: RigConfig, total: int, desc: str):
+        from tqdm import tqdm
+        self.rig, self.total = rig, total
+        self.bar = tqdm(total=total, desc=desc or rig.name, unit="sample", unit_scale=True, file=sys.stderr,
+                        leave=False, dynamic_ncols=True)
+        self.done = threading.Event()
+        self.t = threading.Thread(target=self._poll, daemon=True)
+        self.t.start()
+
+    def _poll(self) -> None:
+        from .protocol import GatewayError, request
+        shown = 0
+        while not self.done.wait(0.5):
+            try:
+                st = request(self.rig.gateway.endpoints.status, {"type": "status"}, timeout_s=0.4,
+                             curve=self.rig.gateway.endpoints.curve)["status"]
+            except (GatewayError, KeyError):
+                continue
+            k = min(int(st.get("sample") or 0), self.total)
+            if k > shown:
+                self.bar.update(k - shown)
+                shown = k
+            c = st.get("controller")
+            self.bar.set_postfix_str(f"{st.get('mode')}, controller {c['name'] if c else 'not yet connected'}, "
+                                     f"faults {', '.join(st.get('faults') or []) or 'none'}", refresh=False)
+
+    def close(self) -> None:
+        self.done.set()
+        self.t.join(2)
+        self.bar.close()
+
+
 def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
                 duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
                 gateway_extra: list[str] | None = None, timeout_s: float = 600.0,
@@ -197,6 +243,7 @@ def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, r
     ``during(procs)``, if given, is called once all three are started (a bench measuring them);
     ``keep``, if given, receives the device process as ``keep["virtual"]``."""
     procs: list[Proc] = []
+    bar = None
     try:
         if start_devices:
             procs.append(start_virtual(rig, rig_arg, overrides))
@@ -208,6 +255,8 @@ def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, r
         procs.append(ctl)
         if during is not None:
             during(procs)
+        if PROGRESS["on"] and duration_s:
+            bar = SessionProgress(rig, int(round(duration_s / rig.sample_period_s)), PROGRESS["desc"])
         gw.popen.wait(timeout=timeout_s)
         try:
             ctl.popen.wait(timeout=30)
@@ -215,6 +264,8 @@ def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, r
             pass
         time.sleep(0.05)            # let the output readers catch the last lines
     finally:
+        if bar is not None:
+            bar.close()
         for p in reversed(procs):
             p.stop()
     return gw, ctl

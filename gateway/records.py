@@ -74,9 +74,10 @@ def summary(path: str | Path) -> dict:
         "samples": n,
         "first_k": int(r["k"][0]) if n else None,
         "last_k": int(r["k"][-1]) if n else None,
-        "duration_s": _f(r["t_s"][-1] - r["t_s"][0]) if n else 0.0,
-        "wall_s": _f(r["wall_s"][-1]) if n else 0.0,
-        "wall_span_s": _f(r["wall_s"][-1] - r["wall_s"][0]) if n else 0.0,   # first to last sample
+        # at their resolution: sample times to 1 us (k*T in floating point read 5.9990000000000006 s)
+        "duration_s": _f(r["t_s"][-1] - r["t_s"][0], 6) if n else 0.0,
+        "wall_s": _f(r["wall_s"][-1], 3) if n else 0.0,
+        "wall_span_s": _f(r["wall_s"][-1] - r["wall_s"][0], 3) if n else 0.0,   # first to last sample
         "skipped_samples": gaps,
         "missed_commands": int(r["missed"].sum()) if n else 0,
         "samples_with_late_inputs": int(np.count_nonzero(r["late_inputs"])) if n else 0,
@@ -90,9 +91,11 @@ def summary(path: str | Path) -> dict:
     }
 
 
-def _f(x) -> float:
+def _f(x, digits: int | None = None) -> float:
     x = float(x)
-    return x if math.isfinite(x) else None
+    if not math.isfinite(x):
+        return None
+    return x if digits is None else round(x, digits)
 
 
 def _pct(a, p):
@@ -110,8 +113,9 @@ def plot(path: str | Path, out: str | Path) -> Path:
     units: dict = {}
     states = []                                        # bits and program states: a step panel
     for j, (name, unit) in enumerate(zip(r["signal_names"], r["signal_units"])):
-        if len(t) and not np.any(r["signals"][:, j]):
-            continue                                   # an input that never read anything (absent)
+        col = r["signals"][:, j]
+        if len(t) and not np.any(np.isfinite(col) & (col != 0)):
+            continue                                   # an input that never read anything (absent: NaN, or all 0)
         if unit == "0/1" or name.endswith("_program_state"):
             states.append((name, r["signals"][:, j], unit))
         elif name.endswith("_width_mm"):

@@ -47,7 +47,6 @@ FAULT_KINDS = ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_l
 EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
                              "out_of_step", "retract", "resumed", "input_jump", "program_start")
 #: Event kinds that are routine (recorded, logged at INFO, not WARNING).
-ROUTINE_KINDS = ("program_start",)
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
@@ -638,11 +637,14 @@ class SafetySupervisor:
         self.events.append(Event(k, kind, detail, latched))
         self.event_counts[kind] += 1
         n = self.event_counts[kind]
+        # a fault (latched) is a WARNING; the routine events (a controller connected, an overrun, a
+        # heartbeat out of step, a reset) are INFO: counted, in the record and `hil status`, shown with -v
+        say = log.warning if latched else log.info
         if kind in QUIET_KINDS and n > 1:
             if n & (n - 1) == 0:            # the 2nd, 4th, 8th, ... so a stalling VM cannot flood the log
-                log.warning("safety [%s]: %d so far (latest at sample %d: %s)", kind, n, k, detail)
+                say("safety [%s]: %d so far (latest at sample %d: %s)", kind, n, k, detail)
             return
-        (log.info if kind in ROUTINE_KINDS else log.warning)("safety [%s] at sample %d: %s", kind, k, detail)
+        say("safety [%s] at sample %d: %s", kind, k, detail)
 
     def latch(self, k: int, interlock: Interlock, source: str, detail: str, outputs) -> bool:
         """Latch ``interlock``'s fault (once); True when it is new."""
