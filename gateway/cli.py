@@ -666,7 +666,8 @@ def _cmd_bench(args) -> int:
     from gateway import benchloop
 
     if args.bench_cmd == "soak":
-        from gateway import soak
+        from gateway import launch, soak
+        launch.show_progress(not args.json, "hil bench soak")
         res = soak.bench_soak(args)
         print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
         return 0

@@ -35,7 +35,9 @@ def test_a_plain_install_runs_a_contour_outside_the_checkout(tmp_path):
                            cwd=tmp_path)
     assert build.returncode == 0, build.stderr[-2000:]
     assert "warning" not in build.stderr.lower(), build.stderr[-2000:]
-    for data in ("drivers/rig.dbc", "gateway/rigs/cnc-virtual.toml", "gateway/rigs/fef-virtual.toml"):
+    for data in ("drivers/rig.dbc", "gateway/rigs/cnc-virtual.toml", "gateway/rigs/fef-virtual.toml",
+                 "gateway/scope.html", "experiments/golden/paper1.json", "experiments/golden/paper2.json",
+                 "experiments/golden/paper3.json"):
         assert (target / data).is_file(), data
     # a fresh interpreter environment: the installed packages, then this one's dependencies
     # (its site-packages as a plain path: the checkout's editable-install hook is not run)
