@@ -3,7 +3,11 @@
 Imports only python-can, cantools and pyzmq (and the standard library). Units at this layer's
 edges: counts and codes on the wire, mm, mm/s, N and V above it.
 """
-from .build import DRIVER_KINDS, DriverSet, DriverSpecs, parse_drivers
+from hilconf.deferred import keep_out
+
+keep_out()              # before python-can is imported: its MF4 support would import asammdf (~1.2 s)
+
+from .build import DRIVER_KINDS, DriverSet, DriverSpecs, parse_drivers  # noqa: E402
 from .dac import Dac, DacBank, DacConfig, DacOutput
 from .dispatch import BUS_SCOPE, FrameDispatcher
 from .dynamometer import Dynamometer, DynamometerConfig

@@ -153,7 +153,9 @@ def _mat(tmp: Path, cols, meta: dict, events: list, dest: Path) -> None:
 
 
 def _mf4(tmp: Path, cols, meta: dict, events: list, dest: Path) -> None:
-    from asammdf import MDF, Signal
+    from hilconf import deferred
+    asammdf = deferred.load("asammdf")   # (kept out of python-can's import: hilconf.deferred)
+    MDF, Signal = asammdf.MDF, asammdf.Signal
 
     t = np.asarray(cols[1][2], dtype=np.float64)
     mdf = MDF(version="4.10")

@@ -73,7 +73,8 @@ def test_mat_loads_with_scipy_with_the_records_values_and_units(record, tmp_path
 
 
 def test_mf4_loads_with_asammdf_with_the_records_values_and_units(record, tmp_path):
-    from asammdf import MDF
+    from hilconf import deferred
+    MDF = deferred.load("asammdf").MDF            # (kept out of python-can's import)
     out = export(record, "mf4")
     r = load(record)
     with MDF(out) as mdf:

@@ -76,3 +76,18 @@ def test_controllers_import_only_the_gateway_protocol():
                 bad.append(f"{p.relative_to(ROOT)} imports {m}")
     assert bad == []
     assert gateway_modules("from gateway.config import load_rig\nimport gateway.protocol\n") == {"gateway.config", "gateway.protocol"}
+
+
+def test_the_drivers_keep_python_cans_mf4_support_and_its_pandas_out():
+    """python-can imports asammdf (pandas, sympy: ~1.2 s) at `import can` for an MF4 log format
+    the project does not write; every gateway and device process would pay it (hilconf.deferred).
+    The record export still gets the real asammdf."""
+    import subprocess
+    import sys
+    code = ("import sys, drivers, can, cantools; heavy = [m for m in ('pandas', 'sympy') if m in sys.modules];"
+            "print(heavy, sys.modules.get('asammdf', 0) is None)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.strip() == "[] True", out
+    code = "import drivers; from hilconf import deferred; print(deferred.load('asammdf').MDF.__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.strip() == "MDF", out
