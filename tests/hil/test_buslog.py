@@ -92,19 +92,17 @@ def test_cantools_reads_the_records_encoder_counts(logged_run):
     assert f"x_counts: {want[-1, 0]} counts" in cli.stdout
 
 
-def test_wire_replay_decodes_the_log_to_the_record(logged_run):
+def test_wire_replay_decodes_the_log_to_the_record(logged_run, capsys):
+    from gateway.cli import main
     record, log = logged_run
-    out = subprocess.run([sys.executable, "-m", "gateway.cli", "wire", "replay", str(log), "--rig", "cnc-virtual",
-                          "--json"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    res = json.loads(out.stdout)
+    assert main(["wire", "replay", str(log), "--rig", "cnc-virtual", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
     r = load(record)
     names = r["signal_names"]
     assert res["samples"] == len(r["k"]) and res["rejected"] == {} and res["skipped_slots"] == 0
     for col in ("x_mm", "y_mm", "x_mm_s", "y_mm_s"):
         np.testing.assert_array_equal([row[col] for row in res["rows"]], r["signals"][:, names.index(col)])
     np.testing.assert_allclose([[row["u_x_V"], row["u_y_V"]] for row in res["rows"]], r["applied"], atol=1e-12)
-    plain = subprocess.run([sys.executable, "-m", "gateway.cli", "wire", "replay", str(log), "--rig", "cnc-virtual",
-                            "--every", "100"], capture_output=True, text=True, timeout=120)
-    assert plain.returncode == 0 and "x_mm" in plain.stdout.splitlines()[0]
-    assert f"{len(r['k'])} samples on rig cnc-virtual" in plain.stdout
+    assert main(["wire", "replay", str(log), "--rig", "cnc-virtual", "--every", "100"]) == 0
+    plain = capsys.readouterr().out
+    assert "x_mm" in plain.splitlines()[0] and f"{len(r['k'])} samples on rig cnc-virtual" in plain

@@ -37,11 +37,12 @@ def test_a_figure_outside_its_tolerance_fails_hil_regress_naming_it(tmp_path):
     assert (out / "plots" / "paper1_V.png").stat().st_size > 20_000
 
 
-def test_bad_usage_is_refused_before_anything_runs(tmp_path):
+def test_bad_usage_is_refused_before_anything_runs(tmp_path, capsys):
+    from experiments.regress import main
     for args, msg in ((["--suite", "paper9"], "no regression suite 'paper9'; known: paper1, paper2, paper3"),
                       (["--case", "XXV"], "--case XXV: not a case"),
                       (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "exclude each other")):
-        r = subprocess.run([sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--out",
-                            str(tmp_path / "o"), *args], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
+        rc = main(["--rig", "cnc-virtual", "--out", str(tmp_path / "o"), *args])
+        err = capsys.readouterr().err
+        assert rc == 2 and msg in err, (args, err)
     assert not (tmp_path / "o").exists()
