@@ -92,8 +92,10 @@ def test_cantools_reads_the_records_encoder_counts(logged_run):
     assert f"x_counts: {want[-1, 0]} counts" in cli.stdout
 
 
-def test_wire_replay_decodes_the_log_to_the_record(logged_run, capsys):
-    from gateway.cli import main
+def test_wire_replay_decodes_the_log_to_the_record(logged_run, capsys, monkeypatch):
+    from gateway import cli
+    monkeypatch.setattr(cli, "_setup_logging", lambda verbose: None)   # (the process's logging stays pytest's)
+    main = cli.main
     record, log = logged_run
     assert main(["wire", "replay", str(log), "--rig", "cnc-virtual", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
