@@ -53,6 +53,11 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     resumes = 0
     t_step = 0.0
     cost = LoopCost()               # from the first sample to the last before going idle
+
+    def counts() -> dict:           # (the status line's and the result's: one place)
+        return {"controller": controller.name, "samples": n, "refusals": link.refusals,
+                "first_refusal": link.first_error.get("reason") if link.first_error else None,
+                "us_per_step": round(1e6 * t_step / n, 2) if n else None, "resumes": resumes}
     profile = Profile("controller")
     try:
         rig = link.connect(connect_timeout_s)
@@ -89,9 +94,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 break
             if status is not None and n % STATUS_CHECK_EVERY == 0 and time.monotonic() >= next_status:
                 next_status = time.monotonic() + status_every_s
-                status(describe({"controller": controller.name, "samples": n, "refusals": link.refusals,
-                                 "first_refusal": link.first_error.get("reason") if link.first_error else None,
-                                 "us_per_step": 1e6 * t_step / n, "resumes": resumes}) + f" (at sample {s.k})")
+                status(describe(counts()) + f" (at sample {s.k})")
     finally:
         gc.unfreeze()
         if not cost.ended:
@@ -99,7 +102,5 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         profile.stop()
         link.close()
         stop.restore()
-    return {"controller": controller.name, "samples": n, "refusals": link.refusals,
-            "first_refusal": link.first_error.get("reason") if link.first_error else None,
-            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "done": controller.done, "resumes": resumes,
-            "lane": link.lane is not None if link.rig is not None else None, "process": cost.report(), **controller.stats()}
+    return {**counts(), "done": controller.done, "lane": link.lane is not None if link.rig is not None else None,
+            "process": cost.report(), **controller.stats()}

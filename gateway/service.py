@@ -66,7 +66,7 @@ class LoopStats:
     late_inputs: int = 0        # samples sent to the controller with a live input's frame missing
     bus_errors: int = 0
     # the last 10 000 of each (a gateway runs for hours: a list would grow ~100 MB an hour), in
-    # numpy rings: a status request takes their percentiles in ~0.1 ms (sorting two 10 000-long
+    # array rings: a status request takes their percentiles in ~0.2 ms (sorting two 10 000-long
     # deques took ~4 ms inside the sample loop: a `hil status` or a scope cost skipped slots)
     late_ns: "Ring" = field(default_factory=lambda: Ring(10_000))
     turnaround_ns: "Ring" = field(default_factory=lambda: Ring(10_000))
@@ -88,9 +88,6 @@ class Ring:
         self.i += 1
         if self.i == len(self.buf):
             self.i, self.full = 0, True
-
-    def __len__(self) -> int:
-        return len(self.buf) if self.full else self.i
 
     def values(self):
         import numpy as np
