@@ -75,18 +75,24 @@ class ContourSettings:
     surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
                                   doc="G-code: Z of the part's top; moves at or above it are travel")
     tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
+    spindle_wait_s: float = setting(0.3, unit="s", minval=0.0, maxval=60.0,
+                                    doc="G-code: the hold after a spindle start or speed change (spindle-at-speed)")
     corner_law: str = setting("eq26", choices=CORNER_LAWS,
                               doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (README)")
 
 
 def gcode_options(s) -> dict:
     """The G-code reader's options from a controller's settings (:func:`controllers.gcode.read`)."""
-    return {"work_offsets_mm": dict(s.work_offsets_mm), "surface_z_mm": s.surface_z_mm, "tool_change_s": s.tool_change_s}
+    return {"work_offsets_mm": dict(s.work_offsets_mm), "surface_z_mm": s.surface_z_mm, "tool_change_s": s.tool_change_s,
+            "spindle_wait_s": s.spindle_wait_s}
 
 
 class PathFollower(Controller):
     """A controller that follows a reference path on the two CNC axes (settings: contour,
     size_mm, speed_mm_s, settle_s, T): builds the reference and checks the rig at reset."""
+
+    #: the rig outputs beyond u_x, u_y this controller commands (the milling controllers: the spindle and Z)
+    toolhead_outputs: tuple[str, ...] = ()
 
     def __init__(self, settings=None):
         super().__init__(settings)
@@ -107,6 +113,12 @@ class PathFollower(Controller):
                 raise ControllerError(f"rig {rig.name} has no input {n}")
         if rig.output_names[:2] != ("u_x", "u_y"):
             raise ControllerError(f"rig {rig.name} outputs are {rig.output_names}, expected u_x, u_y")
+        other = [o for o in rig.output_names[2:] if o not in self.toolhead_outputs]
+        if other:
+            raise ControllerError(f"rig {rig.name} has the outputs {', '.join(other)} besides u_x, u_y, which the "
+                                  f"{self.name} controller does not command"
+                                  + ("; the milling controllers command a spindle and Z (milling, milling-decentralized)"
+                                     if set(other) & {"u_spindle", "u_z"} else ""))
         self.k0 = None
         self.saturated = 0
 

@@ -17,7 +17,8 @@ What it reads (the whole file is checked at once; every problem is listed with i
   G00). A program without any Z word cuts everywhere (a 2-D contour file);
 - ``M3/M4`` with ``S`` (spindle on, rpm), ``M5`` (off): recorded per move (the milling rig sets
   its spindle from them); ``M30``/``M2`` end the program (anything after is ignored and said);
-  ``T`` with ``M6``: a tool change, a pause of ``tool_change_s`` with the reference held; ``M0``/``M1``
+  after a spindle start or speed change the reference holds ``spindle_wait_s`` (a machine's wait for
+  spindle-at-speed); ``T`` with ``M6``: a tool change, a pause of ``tool_change_s`` with the reference held; ``M0``/``M1``
   a pause of the same length; ``G4 P`` a dwell of P *seconds* (LinuxCNC's reading; Fanuc's P is
   milliseconds: ``G4 X`` seconds is accepted too); ``M7/M8/M9`` coolant: recorded.
 
@@ -34,6 +35,11 @@ from dataclasses import dataclass, field
 from .trajectories import MAX_FEED_MM_S, RAPID_MM_S, Arc, Dwell, Line, Path, PathError
 
 MAX_DWELL_S = 60.0
+#: After a spindle start or speed change the reference holds this long (a dwell "spindle"), as a
+#: machine controller waits for its spindle-at-speed signal before it feeds: a cut started on a
+#: spindle still ramping up takes a thicker chip than the force model's. 0.3 s covers a 15 000 rpm
+#: change at the milling rig's 50 000 rpm/s drive ramp.
+SPINDLE_WAIT_S = 0.3
 _WORD = re.compile(r"([A-Za-z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
 _OFFSETS = ("G54", "G55", "G56", "G57", "G58", "G59")
 SUPPORTED = ("G00 G01 G02 G03 G04 G17 G20 G21 G40 G43 G49 G54-G59 G61 G64 G80 G90 G91 G94; "
@@ -94,7 +100,8 @@ def _strip_comments(raw: str) -> tuple[str, str | None]:
 
 
 def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = RAPID_MM_S,
-         work_offsets_mm: dict | None = None, surface_z_mm: float = 0.0, tool_change_s: float = 1.0) -> Path:
+         work_offsets_mm: dict | None = None, surface_z_mm: float = 0.0, tool_change_s: float = 1.0,
+         spindle_wait_s: float = SPINDLE_WAIT_S) -> Path:
     """Read a part program into a :class:`Path` (its :class:`Program` on ``path.program``)."""
     for v, what in ((default_feed_mm_s, "default feed"), (rapid_mm_s, "rapid feed")):
         if not 0 < v <= MAX_FEED_MM_S:
@@ -118,6 +125,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
     s_word: float | None = None  # the last S seen (an S on its own line, before its M3, is common)
     any_spindle_word = False
     parts: list = []
+    zs: list = []             # per part: the program Z (mm) at its start and end; None before any Z word
     travel: set[int] = set()
 
     def above(z_from, z_to) -> bool:
@@ -209,6 +217,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
         if "S" in vals:
             s_word = abs(vals["S"])
         pause_s = 0.0
+        spin_wait = 0.0
         for m in ms:
             mi = int(m) if m == int(m) else None
             if mi in (3, 4):
@@ -216,6 +225,8 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                     P.add(ln, f"M{mi} without a spindle speed S (on its line or before it)")
                     bad = True
                 any_spindle_word = True
+                if (s_word or 0.0) != spindle:
+                    spin_wait = spindle_wait_s
                 spindle = s_word or 0.0
                 prog.spindle.append((ln, len(parts), spindle))
             elif mi == 5:
@@ -246,6 +257,8 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             pending_tool = vals["T"]
         if "S" in vals and not m_ints & {3, 4}:
             if spindle > 0:                              # a new speed while it turns
+                if s_word != spindle:
+                    spin_wait = spindle_wait_s
                 spindle = s_word
                 prog.spindle.append((ln, len(parts), spindle))
         if "F" in vals:
@@ -254,9 +267,10 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                 P.add(ln, f"feed F{vals['F']:g} is {f:.2f} mm/s; allowed (0, {MAX_FEED_MM_S}] mm/s")
                 continue
             feed = f
-        for what, secs in (("dwell", dwell_s), ("pause", pause_s or None)):
+        for what, secs in (("dwell", dwell_s), ("pause", pause_s or None), ("spindle", spin_wait or None)):
             if secs:                                     # at the tool's position: every part ends at pos
                 parts.append(Dwell(pos, secs, what))
+                zs.append((z, z))
                 if above(z, z):
                     travel.add(len(parts) - 1)
         has_xy = "X" in vals or "Y" in vals
@@ -275,6 +289,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             dz = abs(z - (z0 if z0 is not None else z))
             if dz > 0:
                 parts.append(Dwell(pos, dz / rate, "Z move"))
+                zs.append((z0 if z0 is not None else z, z))
                 if above(z0, z):
                     travel.add(len(parts) - 1)
             continue
@@ -294,6 +309,7 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
                 P.add(ln, str(exc))
                 pos = end
                 continue
+        zs.append((z0 if z0 is not None else z, z))
         if above(z0, z):
             travel.add(len(parts) - 1)
         elif mode != 0 and any_spindle_word and spindle <= 0:
@@ -301,6 +317,14 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
         pos = end
     prog.part_lines.extend([prev_ln] * (len(parts) - len(prog.part_lines)))
     P.raise_if_any(name)
+    first = next((zz for zz in zs if zz[1] is not None), None)
+    if first is not None:               # before the first Z word the tool is where that word finds it
+        for j, zz in enumerate(zs):
+            if zz[1] is not None:
+                break
+            zs[j] = (first[0], first[0])
+            if above(first[0], first[0]):
+                travel.add(j)
     if not any(not isinstance(p, Dwell) for p in parts):
         raise PathError("the G-code has no moves")
     if all(i in travel for i, p in enumerate(parts) if not isinstance(p, Dwell)):
@@ -313,7 +337,8 @@ def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_m
             continue
         if abs(_turn(parts[a], parts[b])) > math.radians(5):
             corners.append((f"move {b}", b))
-    path = Path(name, parts, "segments", corners, travel=travel)
+    path = Path(name, parts, "segments", corners, travel=travel,
+                z_mm=zs if any(z1 is not None for _, z1 in zs) else None)
     path.program = prog
     return path
 

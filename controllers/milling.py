@@ -32,7 +32,7 @@ from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable
 from .registry import controller
-from .trajectories import interpolate, with_cut_feed
+from .trajectories import interpolate, tool_profile, with_cut_feed
 
 PAPER2 = {"tau_x_s": 9.94e-3, "tau_y_s": 1.04e-2, "K_x": 1.88, "K_y": 1.76}
 #: The table's c range covers the aggregation at this multiple of the drive's top speed (10 V * K).
@@ -73,6 +73,8 @@ class MillingSettings:
     surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
                                   doc="G-code: Z of the part's top; moves at or above it are travel")
     tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
+    spindle_wait_s: float = setting(0.3, unit="s", minval=0.0, maxval=60.0,
+                                    doc="G-code: the hold after a spindle start or speed change (spindle-at-speed)")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 
@@ -81,16 +83,43 @@ MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y",
                           "force_ref_N", "spindle_rpm", "depth_of_cut_mm")
 
 
+#: The outputs of a milling rig besides u_x, u_y (``CNC_SPINDLE``): the spindle drive and the Z stage.
+TOOLHEAD_OUTPUTS = ("u_spindle", "u_z")
+
+
 def check_program_spindle(path, spindle_rpm: float) -> None:
-    """A G-code program's spindle speed (M3 S...) must be the one the cut runs at: the spindle is
-    not on the wire, so one speed per program, told to the controller (and to a virtual rig)."""
+    """A G-code program's spindle speed (M3 S...) must be the one the cut runs at: the force model
+    and the gain table are for one speed, so one speed per program, told to the controller (and to
+    a virtual rig)."""
     prog = getattr(path, "program", None)
     speeds = prog.spindle_speeds() if prog is not None else set()
     if len(speeds) > 1:
         raise ControllerError(f"the program runs the spindle at {', '.join(f'{v:g}' for v in sorted(speeds))} rpm: "
-                              f"the milling rig takes one speed per program (the spindle is not on the wire yet)")
+                              f"the milling controller takes one speed per program (its force model's feed and "
+                              f"its gain table are for one cut)")
     if speeds and abs(next(iter(speeds)) - spindle_rpm) > 1e-6:
         raise ControllerError(f"the program's spindle speed S{next(iter(speeds)):g} is not spindle_rpm = {spindle_rpm:g}")
+
+
+def program_depth(path, surface_z_mm: float) -> float | None:
+    """The depth of cut (mm below ``surface_z_mm``) of a program's level cuts (None: no Z words,
+    or no level cut); several depths are refused, naming their lines: the force model's feed and
+    the gain table are for one depth per run. A ramp (a cut whose Z changes along it) is cut at the
+    feed of the full depth: less chip than the reference force's, never more."""
+    if path.z_mm is None:
+        return None
+    from .trajectories import Dwell
+    depths: dict[float, int] = {}
+    lines = getattr(path.program, "part_lines", None) or []
+    for i, (p, (z0, z1)) in enumerate(zip(path.parts, path.z_mm)):
+        if i in path.travel or isinstance(p, Dwell) or z1 is None or z0 != z1:
+            continue
+        depths.setdefault(round(surface_z_mm - z1, 9), lines[i] if i < len(lines) else 0)
+    if len(depths) > 1:
+        raise ControllerError("the program cuts at " + ", ".join(f"{d:g} mm (line {ln})" for d, ln in sorted(depths.items()))
+                              + " deep: the milling controller takes one depth per program (its force model's feed "
+                                "and its gain table are for one cut)")
+    return next(iter(depths)) if depths else None
 
 
 def load_model(s: MillingSettings) -> ForceModel:
@@ -143,9 +172,16 @@ class HierarchicalMilling(HierarchicalContour):
         s = replace(s, speed_mm_s=reference_feed_mm_s(s, self.model))
         PathFollower.__init__(self, s)
         check_program_spindle(self.path, s.spindle_rpm)
+        depth = program_depth(self.path, s.surface_z_mm)
+        if depth is not None and abs(depth - s.depth_of_cut_mm) > 1e-9:
+            raise ControllerError(f"the program cuts {depth:g} mm deep (Z{s.surface_z_mm - depth:g}); "
+                                  f"depth_of_cut_mm = {s.depth_of_cut_mm:g}")
         # the supervisory level sets the feed of every cut (a program's F on cutting moves is overridden)
         self.path = with_cut_feed(self.path, s.speed_mm_s)
         self.ref = interpolate(self.path, s.T, s.settle_s)
+        # what the program asks of the spindle and Z, per sample (commanded where the rig has them)
+        self.z_ref_mm, self.rpm_ref = tool_profile(self.path, self.ref, s.surface_z_mm - s.depth_of_cut_mm, s.spindle_rpm)
+        self._cut = self.ref.cutting.tolist() if self.ref.cutting is not None else None
         self.q = 0.0 if self.force_q_zero else s.q
         mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
         self.mx, self.my, self.w = mx, my, w
@@ -170,13 +206,62 @@ class HierarchicalMilling(HierarchicalContour):
         self.ay, self.by = my.a, my.b
         self._lists()
 
+    toolhead_outputs = TOOLHEAD_OUTPUTS
+
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)
         self.feed = (0.0, 0.0)
+        self._tool_cols = self._toolhead_columns(rig)
+
+    def _toolhead_columns(self, rig: RigInfo) -> list[list[float]]:
+        """The spindle and Z commands per sample, V, in the rig's output order (none on a rig
+        without them: the spindle and the depth are then the rig's own, as in Paper II)."""
+        extra = rig.output_names[2:]
+        if not extra:
+            return []
+        if sorted(extra) != sorted(TOOLHEAD_OUTPUTS):
+            raise ControllerError(f"rig {rig.name}: a milling rig commands both {' and '.join(TOOLHEAD_OUTPUTS)} or "
+                                  f"neither; it has {', '.join(extra)}")
+        scales = rig.parameters.get("output_scales", {})
+        s = self.settings
+        want = {"u_spindle": ("rpm", self.rpm_ref, 0.0), "u_z": ("mm", self.z_ref_mm, s.surface_z_mm)}
+        cols = []
+        for name in extra:
+            unit, values, zero = want[name]
+            sc = scales.get(name)
+            if not sc or sc.get("unit") != unit or not sc.get("per_V"):
+                raise ControllerError(f"rig {rig.name}: output {name} has no scale in {unit} per V (its dac driver's "
+                                      f"per_V and per_V_unit = \"{unit}\")")
+            out = rig.output(name)
+            v = (values - zero) / float(sc["per_V"])
+            lo, hi = float(v.min()), float(v.max())
+            if lo < out.minimum - 1e-9 or hi > out.maximum + 1e-9:
+                what = "spindle speed" if unit == "rpm" else "Z"
+                raise ControllerError(f"the program's {what} reaches {(lo if lo < out.minimum else hi) * sc['per_V']:g} "
+                                      f"{unit}; {name} spans [{out.minimum * sc['per_V']:g}, {out.maximum * sc['per_V']:g}] {unit} "
+                                      f"on rig {rig.name}")
+            cols.append(v.tolist())
+        return cols
+
+    def step(self, sample) -> list[float]:
+        u = super().step(sample)
+        cols = self._tool_cols
+        if cols:
+            n = len(cols[0])
+            i = sample.k - self.k0
+            i = 0 if i < 0 else (n - 1 if i >= n else i)
+            for c in cols:
+                u.append(c[i])
+        return u
 
     def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
         """(c_x, c_y) of eq. (24), N/mm, from this sample's measured axis feeds:
-        ``x(k) - x(k-1) = r(k) - r(k-1) - (e(k) - e(k-1))`` (eq. 22)."""
+        ``x(k) - x(k-1) = r(k) - r(k-1) - (e(k) - e(k-1))`` (eq. 22). Zero in travel (the tool
+        above the part: no chip, no force to weigh)."""
+        cut = self._cut
+        if cut is not None and not cut[0 if i < 0 else (len(cut) - 1 if i >= len(cut) else i)]:
+            self.feed = (0.0, 0.0)
+            return 0.0, 0.0
         r0x, r0y = self._r(i)
         r1x, r1y = self._r(i - 1)
         vx = (r0x - r1x - (self.ex[2] - self.ex[1])) * self._vk     # mm/min

@@ -156,6 +156,7 @@ class Path:
     corners: list = field(default_factory=list)   # (name, index of the part that starts there)
     travel: set = field(default_factory=set)      # indices of parts with the tool above the part
     program: object = None                        # what a G-code program said besides its moves
+    z_mm: list | None = None                      # per part (Z at its start, at its end), mm; None: no Z words
 
     def cut_parts(self) -> list:
         """The parts that cut (not travel, not dwells): the contour the metrics measure against."""
@@ -260,7 +261,7 @@ def with_cut_feed(path: Path, feed_mm_s: float) -> Path:
     _check_feed(feed_mm_s)
     parts = [p if (i in path.travel or isinstance(p, Dwell)) else _replace(p, feed=feed_mm_s)
              for i, p in enumerate(path.parts)]
-    return Path(path.name, parts, path.kind, list(path.corners), set(path.travel), path.program)
+    return Path(path.name, parts, path.kind, list(path.corners), set(path.travel), path.program, path.z_mm)
 
 
 def _check_feed(v: float) -> None:
@@ -344,3 +345,34 @@ def interpolate(path: Path, T: float = 1e-3, settle_s: float = 0.3) -> Reference
     if path.travel:
         cutting = ~np.isin(part, sorted(path.travel))
     return Reference(np.array(xs), np.array(ys), np.array(ths), np.array(rhos), part, T, moving, corner_k, cutting)
+
+
+def tool_profile(path: Path, ref: Reference, cut_z_mm: float, default_rpm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per reference sample, what a part program asks of the tool: its Z (mm, program coordinates;
+    a Z move goes linearly over its part, the settle holds the last) and the spindle speed (rpm;
+    ``M3 S`` from its part on, ``M5`` 0, the state after the last move during the settle). A
+    path without Z words is at ``cut_z_mm`` throughout (in the cut, a 2-D contour), and before a
+    program's first Z word too (the reader takes those moves as cuts); a path without spindle words
+    runs at ``default_rpm``, a program with them starts with the spindle stopped."""
+    n, part = len(ref), ref.part
+    z = np.full(n, float(cut_z_mm))
+    if path.z_mm is not None:
+        cuts = np.r_[0, np.nonzero(np.diff(part))[0] + 1]
+        for a, b in zip(cuts, np.r_[cuts[1:], n]):
+            z0, z1 = path.z_mm[int(part[a])]
+            if z1 is None:
+                continue
+            m = max(0, min(b, ref.moving_samples) - a)      # (the settle after the path's end holds z1)
+            if m:
+                z[a:a + m] = z0 + (z1 - z0) * (np.arange(1, m + 1) / m)
+            z[a + m:b] = z1
+    prog = path.program
+    events = sorted((i, rpm) for _, i, rpm in prog.spindle) if prog is not None and prog.spindle else None
+    if events is None:
+        return z, np.full(n, float(default_rpm))
+    part_rpm = np.zeros(len(path.parts) + 1)
+    for i, rpm in events:                                   # (in program order: a later word wins)
+        part_rpm[min(i, len(path.parts)):] = rpm
+    rpm = part_rpm[part]
+    rpm[ref.moving_samples:] = part_rpm[-1]
+    return z, rpm

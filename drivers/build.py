@@ -126,14 +126,14 @@ class DriverSpecs:
     def sample_messages(self, schema: Schema) -> list[str]:
         """Frames of every sample: SYNC, the command messages, the measurement messages (the
         periodic ones are :meth:`periodic_messages`)."""
-        cmds = sorted({s.config.message for s in self.specs if s.kind == "dac"})
+        cmds = sorted({s.config.message for s in self.specs if s.kind == "dac" and s.config.every_samples == 1})
         meas = sorted({s.config.message for s in self.specs
                        if s.kind not in OUTPUT_KINDS and getattr(s.config, "every_samples", 1) == 1})
         return ["SYNC", *cmds, *meas]
 
     def periodic_messages(self) -> list[tuple[str, int]]:
-        """(message, every_samples) of the measurements sent every few samples, in the samples no
-        heartbeat is due."""
+        """(message, every_samples) of the measurements and commands sent every few samples, in the
+        samples no heartbeat is due."""
         return sorted({(s.config.message, s.config.every_samples) for s in self.specs
                        if getattr(s.config, "every_samples", 1) > 1})
 
@@ -181,6 +181,16 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         want = schema.message(m).signal_names
         if sorted(sigs) != sorted(want):
             raise ConfigError(f"{sec.path}", f"DAC message {m} needs exactly one channel per signal {list(want)}, got {sigs}")
+    for s in specs:          # a periodic command goes where no heartbeat is (counter % heartbeat period == 0)
+        every = getattr(s.config, "every_samples", 1) if s.kind == "dac" else 1
+        if every > 1 and every % heartbeat_every:
+            raise ConfigError(sec.key(s.name) + ".every_samples", f"{every} is not a multiple of rig.heartbeat_every_samples "
+                                                                 f"= {heartbeat_every} (allowed: 1, or {heartbeat_every}, "
+                                                                 f"{2 * heartbeat_every}, ...: a periodic frame goes in the "
+                                                                 f"samples no heartbeat is due)")
+        if every > 1 and len({sp.config.every_samples for sp in specs if sp.kind == "dac" and sp.config.message == s.config.message}) > 1:
+            raise ConfigError(sec.key(s.name) + ".every_samples", f"the channels of {s.config.message} share one frame: "
+                                                                 f"give them the same every_samples")
     spec = DriverSpecs(tuple(specs), heartbeat_every)
     if nodes is None:        # not declared: the senders of the rig's measurements
         return DriverSpecs(tuple(specs), heartbeat_every, tuple(spec.measurement_nodes(schema)))

@@ -26,7 +26,10 @@ class DacConfig:
     """``[drivers.NAME]`` with ``kind = "dac"``.
 
     limit_V: saturation magnitude, V (0 < limit <= the schema's range, 10 V). safe_V: the value
-    applied for a non-finite request, V (inside +-limit_V).
+    applied for a non-finite request, V (inside +-limit_V). per_V, per_V_unit: what one volt
+    means at the device (a spindle drive's rpm per V, a Z stage's mm per V), stated once here and
+    told to the controller (``RigInfo.parameters["output_scales"]``) and to a virtual twin; none
+    for a drive whose volts are the command (the feed drives).
     """
 
     message: str = setting(doc="the DBC message carrying the code")
@@ -34,10 +37,18 @@ class DacConfig:
     limit_V: float = setting(FULL_SCALE_V, unit="V", above=0.0, maxval=FULL_SCALE_V, doc="saturation magnitude")
     safe_V: float = setting(0.0, unit="V", minval=-FULL_SCALE_V, maxval=FULL_SCALE_V,
                             doc="applied when an output is held safe (inside +-limit_V)")
+    every_samples: int = setting(1, unit="samples", minval=1, maxval=1000,
+                                 doc="the command frame goes out every this many samples (1: every sample; else a "
+                                     "multiple of the heartbeat period, at counter % every == 0); the node holds it between")
+    per_V: float | None = setting(None, above=0.0, maxval=1e6, doc="engineering units per volt at the device (with per_V_unit)")
+    per_V_unit: str | None = setting(None, choices=("rpm", "mm"), doc="the unit of per_V: rpm (a spindle drive), mm (a Z stage)")
 
     def __post_init__(self):
         if abs(self.safe_V) > self.limit_V:
             raise SettingsError("safe_V", f"{self.safe_V} V is outside +-limit_V = {self.limit_V} V")
+        if (self.per_V is None) != (self.per_V_unit is None):
+            raise SettingsError("per_V" if self.per_V is None else "per_V_unit",
+                                "per_V and per_V_unit go together (e.g. per_V = 1000.0, per_V_unit = \"rpm\")")
 
 
 
@@ -67,7 +78,11 @@ class Dac:
         self.signal = cfg.signal
         self.index = codec.index(cfg.signal)
         self.volts_per_code = float(spec.scale)
-        self.limit_V = min(cfg.limit_V, spec.maximum, -spec.minimum)
+        unipolar = spec.minimum >= 0            # (a 0-10 V input: a VFD's speed)
+        self.limit_V = min(cfg.limit_V, spec.maximum, spec.maximum if unipolar else -spec.minimum)
+        self.min_V = 0.0 if unipolar else -self.limit_V
+        if not self.min_V <= cfg.safe_V <= self.limit_V:
+            raise SchemaError(f"{codec.name}.{cfg.signal} spans [{self.min_V:g}, {self.limit_V:g}] V; safe_V = {cfg.safe_V} V is outside it")
         self._code_hi = min(spec.raw_hi, math.floor(self.limit_V / self.volts_per_code + 1e-9))
         self._code_lo = max(spec.raw_lo, -self._code_hi)
         self.safe_code = round(cfg.safe_V / self.volts_per_code)
@@ -130,6 +145,11 @@ class DacBank:
         self.frame_id = codec.frame_id
         self.dacs = tuple(by_index[i] for i in range(len(codec.signal_names)))
         self.names = tuple(d.name for d in self.dacs)
+        every = {d.cfg.every_samples for d in self.dacs}
+        if len(every) > 1:
+            raise SchemaError(f"{codec.name}: its channels {', '.join(self.names)} share one frame; their every_samples "
+                              f"differ ({', '.join(map(str, sorted(every)))})")
+        self.every_samples = every.pop()
 
     def encode(self, volts: Sequence[float]) -> bytes:
         """Convert each channel (schema order) and pack the codes into one payload."""

@@ -132,6 +132,7 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
         if bad:
             raise ValueError(f"{what} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
     outs = [sp.name for sp in rig.drivers.specs if sp.kind == "dac"]       # the gateway's output order
+    per_V = {sp.name: sp.config.per_V for sp in rig.drivers.specs if sp.kind == "dac"}
     flutes = int(rig.data.get("devices", {}).get("milling", {}).get("flutes", 4))
     T = rig.sample_period_s
     runs = [(N, d) for N in spindles for d in depths]
@@ -150,6 +151,9 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
             seq = np.zeros((n_seg * len(feeds), len(outs)))
             for s, v in enumerate(feeds):          # x only, open loop: the nominal volts for the feed
                 seq[s * n_seg:(s + 1) * n_seg, outs.index("u_x")] = (v + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V
+            for name, value in (("u_spindle", N), ("u_z", -d)):     # the spindle and the depth over the wire, where it has them
+                if name in outs:
+                    seq[:, outs.index(name)] = value / per_V[name]
             np.savetxt(volts, seq, delimiter=",")
             record = f"{tmp}/run-{j}.h5"
             ov = over_j + [f"devices.milling.spindle_rpm={N}", f"devices.milling.depth_of_cut_mm={d}"]
@@ -221,6 +225,7 @@ class MillingSpec:
     record: str | None = None
     spindle_rpm_given: float | None = None      # --spindle as given (None: the program's S, else 7000)
     bus_log: str | None = None
+    depth_mm_given: float | None = None         # --depth as given (None: the program's Z, else 0.5)
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
@@ -247,7 +252,8 @@ def _first_travel_line(path, parts) -> str:
 
 def run(spec: MillingSpec) -> dict:
     from controllers.base import parse_settings
-    from controllers.milling import MillingSettings, check_program_spindle, load_model, reference_feed_mm_s
+    from controllers.milling import (TOOLHEAD_OUTPUTS, MillingSettings, check_program_spindle, load_model,
+                                     program_depth, reference_feed_mm_s)
     from controllers.trajectories import Dwell, interpolate, load_path, with_cut_feed
     from gateway.config import load_rig
 
@@ -257,16 +263,22 @@ def run(spec: MillingSpec) -> dict:
     from .contour import gcode_offsets
     offsets = gcode_offsets(base)
     program_path = load_path(spec.contour, spec.size_mm, 1.0, work_offsets_mm=offsets)   # refused before anything starts
+    toolhead = set(TOOLHEAD_OUTPUTS) <= {sp.name for sp in base.drivers.specs if sp.kind == "dac"}
     moving_travel = [i for i in program_path.travel if not isinstance(program_path.parts[i], Dwell)]
-    if moving_travel:
+    if moving_travel and not toolhead:
         ln = _first_travel_line(program_path, moving_travel)
         raise ValueError(f"{spec.contour}: the program moves with the tool above the part (an x-y move in "
-                         f"travel, line {ln}); the milling rig has no Z and no spindle on the wire yet, so a virtual cut would go "
-                         f"on through the travel: run it with hil run contour, or give hil run milling a program that "
-                         f"stays in the cut")
+                         f"travel, line {ln}); rig {base.name} has no spindle and Z outputs ({', '.join(TOOLHEAD_OUTPUTS)} "
+                         f"on CNC_SPINDLE), so a cut would go on through the travel: use cnc-milling-virtual, run it "
+                         f"with hil run contour, or give hil run milling a program that stays in the cut")
     speeds = program_path.program.spindle_speeds() if program_path.program is not None else set()
     if len(speeds) == 1 and spec.spindle_rpm_given is None:
         spec.spindle_rpm = next(iter(speeds))           # the program's M3 S sets the spindle
+    depth = program_depth(program_path, 0.0)
+    if depth is not None:                               # the program's Z sets the depth
+        if spec.depth_mm_given is not None and abs(spec.depth_mm_given - depth) > 1e-9:
+            raise ValueError(f"--depth {spec.depth_mm_given:g}: the program cuts {depth:g} mm deep (its Z words)")
+        spec.depth_mm = depth
     settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
     model = load_model(settings)                      # a missing model is refused before anything starts
     feed = reference_feed_mm_s(settings, model)
@@ -279,6 +291,8 @@ def run(spec: MillingSpec) -> dict:
     check_path_fits(rig, ref)
     if launch.is_virtual(rig):                        # the virtual cut is the one the controller expects
         over = over + [f"devices.milling.spindle_rpm={spec.spindle_rpm}", f"devices.milling.depth_of_cut_mm={spec.depth_mm}"]
+        if toolhead and program_path.z_mm is not None and program_path.z_mm[0][0] >= 0.0:
+            over.append('devices.milling.start="up"')   # a program that starts above the stock: the tool lifted, spindle stopped
     if spec.controller == "hierarchical":
         from .build import ensure_milling_gains
         ensure_milling_gains(settings)
@@ -374,7 +388,7 @@ class RunMilling(Experiment):
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
                        help="spindle speed, rpm (default: the program's M3 S, else 7000)")
-        r.add_argument("--depth", type=float, default=0.5, help="depth of cut, mm (default 0.5)")
+        r.add_argument("--depth", type=float, default=None, help="depth of cut, mm (default: the program's Z, else 0.5)")
         r.add_argument("--model", default=None, help="force model (.json or a rig name; default the rig's)")
         r.add_argument("--rig", default="cnc-milling-virtual")
         r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -390,8 +404,9 @@ class RunMilling(Experiment):
             return 2
         launch.show_progress(not args.json, "hil run milling")
         m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
-                            args.spindle if args.spindle is not None else 7000.0, args.depth, args.model, args.rig,
-                            args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log))
+                            args.spindle if args.spindle is not None else 7000.0,
+                            args.depth if args.depth is not None else 0.5, args.model, args.rig,
+                            args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log, args.depth))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -130,9 +130,11 @@ class GatewayService:
         self._absent_n = 0
         dacs = self.ds.dacs
         self.rig_info = RigInfo(rig.name, rig.machine, self.T, mode, self.signal_info,
-                                tuple(OutputInfo(n, "V", -d.limit_V, d.limit_V, d.safe_code * d.volts_per_code)
+                                tuple(OutputInfo(n, "V", d.min_V, d.limit_V, d.safe_code * d.volts_per_code)
                                       for n, d in dacs.items()),
-                                {"schema_version": self.schema.version})
+                                {"schema_version": self.schema.version,
+                                 "output_scales": {n: {"per_V": d.cfg.per_V, "unit": d.cfg.per_V_unit}
+                                                   for n, d in dacs.items() if d.cfg.per_V is not None}})
         self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
                                        {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T,
                                        {n: d.volts_per_code for n, d in dacs.items()})
@@ -157,7 +159,7 @@ class GatewayService:
         self._started = time.monotonic()
         index = {n: i for i, n in enumerate(self.outputs)}
         # per DAC bank, the indices of its channels in the output order; the DACs in output order
-        self._bank_outputs = [(b, [index[d.name] for d in b.dacs]) for b in self.ds.banks]
+        self._bank_outputs = [(b, [index[d.name] for d in b.dacs], b.every_samples) for b in self.ds.banks]
         self._dac_list = [self.ds.dacs[n] for n in self.outputs]
         # what the DACs held over the previous period (they start at their safe values)
         self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
@@ -400,7 +402,7 @@ class GatewayService:
         applied = self._safety(k, requested, controlled)
         if self._start is not None:
             self._program_start(k, requested is not None and controlled)
-        self._apply(applied)
+        self._apply(applied, k)
         self.clock.after_apply(k)
         self._pending_row = self._row(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
 
@@ -474,9 +476,10 @@ class GatewayService:
             run = st.start(k)
             self.safety.event(k, "program_start", f"PMAC program run {run} ({why})")
 
-    def _apply(self, applied: list) -> None:
-        for bank, where in self._bank_outputs:
-            self._send(bank.frame_id, bank.encode([applied[i] for i in where]))
+    def _apply(self, applied: list, k: int) -> None:
+        for bank, where, every in self._bank_outputs:
+            if every == 1 or k % every == 0:       # (a periodic bank between its frames: the node holds the last)
+                self._send(bank.frame_id, bank.encode([applied[i] for i in where]))
         if self._start is not None:
             f = self._start.frame()
             if f is not None:

@@ -102,7 +102,9 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
 def _cnc(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjection) -> VirtualRigConfig:
     ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
     ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
-    milling = dev.get_section("milling", {}).load(MillingParams)
+    head = [next((sp.config for sp in drivers.specs if sp.kind == "dac" and sp.config.message == "CNC_SPINDLE"
+                  and sp.config.signal == sig), None) for sig in ("u_spindle", "u_z")]
+    milling = dev.get_section("milling", {}).load(MillingParams, tuple(head))
     cnc = dev.get_section("cnc", {}).load(CncParams, (ex.resolution_mm, ey.resolution_mm, milling))
     return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
 

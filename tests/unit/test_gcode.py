@@ -19,7 +19,7 @@ def test_a_cam_program_reads_whole():
     assert sum(isinstance(q, Line) for q in p.parts) == 6          # 4 diamond edges, 2 rapids at Z5
     arcs = [q for q in p.parts if isinstance(q, Arc)]
     dwells = [q for q in p.parts if isinstance(q, Dwell)]
-    assert len(arcs) == 1 and {d.why for d in dwells} == {"pause", "Z move", "dwell"}
+    assert len(arcs) == 1 and {d.why for d in dwells} == {"pause", "Z move", "dwell", "spindle"}
     assert any(d.why == "dwell" and d.duration_s == pytest.approx(0.2) for d in dwells)
     # the cut: the diamond (four lines) and the arc; the G0 moves at Z5 are travel
     cut = p.cut_parts()
@@ -78,8 +78,29 @@ def test_each_part_knows_its_line():
     p = load_path(str(CAM))
     lines = p.program.part_lines
     assert len(lines) == len(p.parts)
-    first_travel = min(p.travel)
-    assert lines[first_travel] == 15                      # N50 G0 Z1.: from Z5 down to Z1, above the part
+    travel = sorted(p.travel)
+    # N25 T1 M6: the tool change, with the tool where the program's first Z word (N40 Z5.) finds it
+    assert lines[travel[0]] == 10
+    assert lines[travel[1]] == 11                         # N30 S7000 M3: the wait for the spindle, lifted
+    assert lines[travel[2]] == 15                         # N50 G0 Z1.: from Z5 down to Z1, above the part
+
+
+def test_each_part_knows_its_z_and_a_program_its_tool_profile():
+    from controllers.trajectories import interpolate, tool_profile
+    p = load_path(str(CAM), 4.0, 3.0)
+    assert p.z_mm[:5] == [(5.0, 5.0), (5.0, 5.0), (5.0, 1.0), (1.0, -0.5), (-0.5, -0.5)]   # M6, M3 at Z5, two Z moves, a cut
+    ref = interpolate(p)
+    z, rpm = tool_profile(p, ref, -0.25, 7000.0)
+    plunge = ref.part == 3                                # G1 Z-0.5 from Z1: linear over its samples
+    assert z[plunge][0] < 1.0 and z[plunge][-1] == -0.5 and np.all(np.diff(z[plunge]) < 0)
+    assert z[0] == 5.0 and z[-1] == 5.0                   # the program starts and ends lifted
+    spin = [i for i, q in enumerate(p.parts) if isinstance(q, Dwell) and q.why == "spindle"]
+    assert len(spin) == 1 and p.parts[spin[0]].duration_s == 0.3    # the wait for spindle-at-speed after M3
+    assert rpm[0] == 0.0 and rpm[ref.part == spin[0]][0] == 7000.0 and rpm[-1] == 0.0   # M3 S7000 ... M5
+    # a 2-D contour (no Z words, no spindle words): in the cut at cut_z, at the default speed throughout
+    q = read("G1 X1 F60\nG1 Y1\n")
+    zq, rq = tool_profile(q, interpolate(q), -0.25, 6500.0)
+    assert q.z_mm is None and set(zq) == {-0.25} and set(rq) == {6500.0}
 
 
 def test_the_spindle_speed_word_before_its_m3_and_after_an_m5():
