@@ -115,6 +115,46 @@ def test_a_cam_program_runs_on_the_milling_rig(ident):
     assert m["steady_rms"]["contour_um"] < 1.0
 
 
-def test_a_program_with_travel_is_refused_by_the_milling_run(ident):
-    with pytest.raises(ValueError, match="line 24.*no Z and no spindle on the wire"):
-        run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), model=ident["model"]))
+def test_a_cam_program_with_travel_runs_on_the_milling_rig(ident, tmp_path):
+    """The CAM pocket (tool change, M3 S7000, rapids at Z5, plunges, a dwell, an arc, M5, M30): the
+    milling controller commands the spindle and Z over CNC_SPINDLE from the program's S and Z; the
+    virtual Z stage lifts the tool out of the stock for the travel (no force there), and the
+    metrics leave the travel out (it passes ~1 mm from the cut contour)."""
+    import numpy as np
+
+    from gateway.records import load
+
+    rec = tmp_path / "pocket.h5"
+    m = run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), controller="hierarchical", q=1e-3, q_b=5.0,
+                        model=ident["model"], record=str(rec)))
+    assert m["faults"] == [] and m["depth_mm"] == 0.5 and m["spindle_rpm"] == 7000.0, m
+    assert m["travel_samples"] > 2000 and m["max_force_N"] < 40.0, m
+    assert m["steady_rms"]["force_error_N"] < 1.5 and m["max_transient_um"]["contour"] < 30.0, m
+    r = load(str(rec))
+    outs, names = r["output_names"], r["signal_names"]
+    z = r["applied"][:, outs.index("u_z")] * 0.8191                     # the rig's mm per V
+    rpm = r["applied"][:, outs.index("u_spindle")] * 1023.0
+    lat = np.hypot(r["signals"][:, names.index("forces_x_N")], r["signals"][:, names.index("forces_y_N")])
+    assert abs(z.max() - 5.0) < 1e-3 and abs(z.min() + 0.5) < 1e-3      # lifted to Z5, down to Z-0.5
+    assert np.all(lat[z > 0.05] < 1.0)                                  # out of the stock: no chip (noise only)
+    assert lat[z < -0.4].max() > 25.0                                   # in it: the force model's 30 N cut
+    assert set(np.round(rpm)) == {0.0, 7000.0} and round(rpm[-1]) == 0.0   # M3 S7000, then M5
+    # the travel is on the reference (the axes move) but not in the figures: measured against the cut
+    # contour, the travel samples would be ~1 mm off
+    from controllers.trajectories import interpolate, load_path, with_cut_feed
+    path = with_cut_feed(load_path(str(CAM / "cam_pocket.nc"), 4.0, 3.0), m["reference_feed_mm_s"])
+    ref = interpolate(path)
+    travel = ~ref.cutting
+    pts = np.column_stack([ref.x[travel], ref.y[travel]])
+    assert path.distance(pts).max() > 0.5
+
+
+def test_a_program_with_travel_is_refused_on_a_rig_without_spindle_and_z(ident, tmp_path):
+    """Without the CNC_SPINDLE outputs the tool cannot leave the stock: travel would be cut."""
+    text = (Path(__file__).parents[2] / "gateway" / "rigs" / "cnc-milling-virtual.toml").read_text()
+    a, b = text.index("[drivers.u_spindle]"), text.index("# ---- the gateway")
+    text = (text[:a] + text[b:]).replace('"u_spindle", "u_z"]', "]").replace(', ]', "]")
+    rig = tmp_path / "no-toolhead.toml"
+    rig.write_text(text.replace('name = "cnc-milling-virtual"', 'name = "no-toolhead"'))
+    with pytest.raises(ValueError, match="line 24.*no spindle and Z outputs"):
+        run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), model=ident["model"], rig=str(rig)))
