@@ -10,9 +10,10 @@ segment. The dynamometer samples at 1 kHz, a few samples per tooth pass: a revol
 *sample* is below the continuous peak (by ~0.5 % on the Paper II cut, measured on the virtual
 model), and the same estimator is used for the model and for the metrics, so what the model
 predicts is what the metrics read. Eq. (18) is fitted to all points (:func:`controllers.forcemodel.fit`).
-The spindle speed and the depth of cut are not on the wire (the spindle and the z axis are not
-part of the rig's I/O yet), so identification runs on a virtual rig, which is told them with
-``--set devices.milling.*``.
+Each run commands its spindle speed and depth of cut over the wire where the rig has the
+``CNC_SPINDLE`` outputs (a constant ``u_spindle`` and ``u_z`` column of the playback), and the
+virtual rig starts in the cut at them (``--set devices.milling.*``). Identification stays on a
+virtual rig: on a machine each run would need its own fresh slot in the stock.
 
 **Metrics** (``hil run milling``), from the record:
 
@@ -120,8 +121,8 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
     rig = base
     dyn = _need_milling_rig(rig, "hil identify milling")
     if not launch.is_virtual(rig):
-        raise ValueError(f"rig {rig.name} is not virtual: the spindle speed and the depth of cut are not on the wire, so "
-                         f"the runs at several of them cannot be made from here; identify on the virtual twin, or fit "
+        raise ValueError(f"rig {rig.name} is not virtual: each identification run slots the stock open loop from a "
+                         f"start in the cut, which a machine cannot do from here; identify on the virtual twin, or fit "
                          f"points measured on the machine with controllers.forcemodel.fit")
     for what, vals, lo, hi in (("spindle speed", spindles, 100.0, 200_000.0), ("depth of cut", depths, 1e-3, 20.0),
                                ("feed per tooth", feeds_per_tooth, 1e-5, 1.0)):

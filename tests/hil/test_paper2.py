@@ -1,5 +1,6 @@
 """Paper II through the gateway: the force model identified on the virtual milling rig, then
-hierarchical and decentralized runs of the diamond (lockstep, three processes each).
+hierarchical and decentralized runs of the diamond (lockstep, three processes each), and CAM
+programs: one that stays in the cut, one with travel (the spindle and Z over CNC_SPINDLE).
 
 What holds and what does not (README, "Paper II"): the axis errors rise with q/q_b, and at matched
 emphasis the hierarchical controller's right-corner force error is below the decentralized one's;

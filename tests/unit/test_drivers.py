@@ -124,6 +124,31 @@ def cell(schema, **kw):
     return LoadCell("force", LoadCellConfig(**kw), schema.message("LOAD_CELL"))
 
 
+def test_a_unipolar_dac_channel_and_the_periodic_spindle_frame(schema):
+    """CNC_SPINDLE.u_spindle is a 0-10 V input (10 bits): a negative request clips to 0 V; the
+    frame goes every 10th sample (a multiple of the heartbeat period), and its scale in rpm and
+    mm per V reaches the controller from the driver table."""
+    codec = schema.message("CNC_SPINDLE")
+    sp = Dac("u_spindle", DacConfig("CNC_SPINDLE", "u_spindle", per_V=1023.0, per_V_unit="rpm", every_samples=10), codec)
+    assert (sp.min_V, sp.limit_V) == (0.0, 10.0)
+    assert sp.convert(-3.0).clipped and sp.code == 0 and sp.volts == 0.0
+    assert sp.set(7000.0 / 1023.0) == 700                        # one code is 10 rpm at 1023 rpm/V
+    with pytest.raises(Exception, match="safe_V = -1.0 V is outside"):
+        Dac("u_spindle", DacConfig("CNC_SPINDLE", "u_spindle", safe_V=-1.0), codec)
+    z = Dac("u_z", DacConfig("CNC_SPINDLE", "u_z", per_V=0.8191, per_V_unit="mm", every_samples=20), codec)
+    with pytest.raises(Exception, match="every_samples differ"):
+        DacBank(codec, [sp, z])
+    from hilconf import SettingsError
+    with pytest.raises(SettingsError, match="per_V and per_V_unit go together"):
+        DacConfig("CNC_SPINDLE", "u_z", per_V=1.0)
+    from drivers.errors import ConfigError
+    from gateway.config import load_rig
+    with pytest.raises(ConfigError, match="every_samples.*not a multiple of rig.heartbeat_every_samples"):
+        load_rig("cnc-milling-virtual", ["drivers.u_z.every_samples=5", "drivers.u_spindle.every_samples=5"])
+    rig = load_rig("cnc-milling-virtual")
+    assert rig.drivers.periodic_messages() == [("CNC_SPINDLE", 10)] and rig.bus_load(schema)["bits_worst_sample"] == 495
+
+
 def test_load_cell_gain_offset_and_7N_resolution(schema):
     c = cell(schema, gain_N_per_count=7.0, offset_counts=3)
     c.on_frame((30,), 0)

@@ -197,3 +197,63 @@ def test_chip_is_the_advance_over_one_tooth_period():
     assert chatter == pytest.approx(steady, rel=0.02)
     p = cnc("devices.milling.enabled=true")
     assert p.tooth_advance_mm() == (0.0, 0.0)        # at rest: no chip
+
+
+# ---- the spindle drive and the Z stage (CNC_SPINDLE, milling rigs) -----------------------------------
+def milling_rig(*overrides):
+    return load_virtual_rig("cnc-milling-virtual", ["devices.milling.noise_N=0.0", *overrides]).build()
+
+
+def feed_x(p, volts: float, samples: int, u_spindle: float, u_z: float) -> list[float]:
+    """Drive x at ``volts`` with the spindle and Z commanded; the lateral force of each sample, N."""
+    out = []
+    for _ in range(samples):
+        p.apply_command("CNC_DAC", (volts, 0.0))
+        p.apply_command("CNC_SPINDLE", (u_z, u_spindle))      # (the DBC's order: u_z, u_spindle)
+        p.step()
+        p.measurements()
+        out.append(math.hypot(*p.forces_N[:2]))
+    return out
+
+
+def test_the_milling_rig_takes_the_spindle_and_z_from_the_wire():
+    p = milling_rig()
+    assert p.command_messages == ("CNC_DAC", "CNC_SPINDLE")
+    assert (p.head.rpm, p.head.z_mm) == (7000.0, -0.5)        # start = "in_cut": Paper II's runs begin in the slot
+    # Z: first order at 5 ms, at most 20 mm/s, standing on its 1 um target; the spindle ramps at 50 000 rpm/s
+    feed_x(p, 0.0, 1, 8000.0 / 1023.0, 5.0 / 0.8191)
+    assert p.head.rpm_cmd == 8000.0 and p.head.z_cmd == 5.0
+    assert p.head.rpm == 7050.0 and p.head.z_mm == pytest.approx(-0.5 + 0.02)   # speed-limited, not a jump
+    feed_x(p, 0.0, 400, 8000.0 / 1023.0, 5.0 / 0.8191)
+    assert p.head.rpm == 8000.0 and p.head.z_mm == 5.0
+    p.apply_command("CNC_SPINDLE", (0.0, -3.0))                # a negative speed input reads as 0 V
+    assert p.head.rpm_cmd == 0.0
+
+
+def test_no_force_with_the_tool_above_the_stock_and_the_cut_follows_the_depth():
+    p = milling_rig()
+    s = 7000.0 / 1023.0
+    deep = feed_x(p, 1.6, 300, s, -0.5 / 0.8191)[-50:]        # ~3 mm/s in the slot, 0.5 mm deep
+    assert 20.0 < max(deep) < 60.0
+    lifted = feed_x(p, 1.6, 300, s, 1.0 / 0.8191)[-50:]       # the tool 1 mm above the stock
+    assert max(lifted) == 0.0
+    shallow = feed_x(p, 1.6, 300, s, -0.3 / 0.8191)[-50:]     # back in, 0.3 mm deep
+    assert 0.3 * max(deep) < max(shallow) < 0.9 * max(deep)
+
+
+def test_a_tool_moving_in_the_stock_without_cutting_speed_reads_full_scale():
+    p = milling_rig()
+    f = feed_x(p, 1.6, 300, 0.0, -0.5 / 0.8191)               # the spindle stops, the table keeps feeding
+    # ramping down the chip thickens (past the dynamometer's 250 N), then below 1000 rpm: full scale
+    assert max(f[:130]) > 250.0 and f[-1] == pytest.approx(250.0) and p.crash_samples > 100
+    still = milling_rig()
+    assert max(feed_x(still, 0.0, 300, 0.0, -0.5 / 0.8191)) == 0.0   # standing still: nothing
+    assert still.crash_samples == 0
+
+
+def test_start_up_lifts_the_tool_to_the_z_outputs_safe_position():
+    p = milling_rig('devices.milling.start="up"')
+    assert (p.head.rpm, p.head.z_mm) == (0.0, 5.0)            # safe_V 6.1043 V x 0.8191 mm/V, on the 1 um step
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match="'up' needs the CNC_SPINDLE outputs"):
+        load_virtual_rig("cnc-virtual", ["devices.milling.enabled=true", 'devices.milling.start="up"'])
