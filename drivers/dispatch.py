@@ -104,6 +104,8 @@ class FrameDispatcher:
         if self.one_answer_per_sample and self._answered[fid] == k:
             self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
                                                          "(a device answers each SYNC once)")
+            for d in drivers:
+                d.answered_again(k)
             return False
         try:
             values = codec.decode(frame.data)

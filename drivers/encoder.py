@@ -12,6 +12,9 @@ from .schema import MessageCodec
 CNC_RESOLUTION_MM = 1.075e-4
 #: Default ``max_speed_mm_s``: 1 m/s, faster than any table-top axis (rig files state their own).
 DEFAULT_MAX_SPEED_MM_S = 1000.0
+#: The most refused second frames one step is taken to cover (a node catching up after a stall:
+#: the virtual nodes advance through at most 32 missing SYNCs, ``[devices.sync] max_gap_samples``).
+MAX_CATCH_UP = 32
 #: Counts a step may exceed ``max_speed_mm_s * samples * T`` by (quantisation of both readings).
 PLAUSIBLE_SLACK_COUNTS = 2
 
@@ -48,7 +51,10 @@ class Encoder(InputDriver):
     continuous across the wrap as long as fewer than 2**31 counts pass between two frames.
     ``position_mm`` is relative to counter zero (or to :meth:`home`). ``velocity_mm_s`` is the
     backward difference over the samples since the previous frame (a missed frame widens the step,
-    it does not double the speed).
+    it does not double the speed), or over the answers since it, where a lagging node answered two
+    SYNCs in one sample and the second was refused (:meth:`answered_again`): its next step covers
+    both periods, and read over one it would have been twice the speed (a spurious ``speed_limit``
+    in realtime; ``caught_up`` counts these steps).
 
     Plausibility (:meth:`plausible`): a step from the last accepted count larger than
     ``max_speed_mm_s`` allows over the samples since it (plus 2 counts) is refused as
@@ -77,6 +83,21 @@ class Encoder(InputDriver):
         self.wraps = 0
         self._max_step = cfg.max_speed_mm_s * cfg.sample_period_s / cfg.resolution_mm   # counts per sample
         self._i = self.indices[0]
+        self._again = 0                      # second frames refused since the last accepted one
+        self.caught_up = 0                   # accepted frames whose step covered such refused answers
+
+    def answered_again(self, k: int) -> None:
+        """A refused second frame in one sample is, from a lagging node, one more SYNC answered: the
+        next accepted step covers its period too (at most :data:`MAX_CATCH_UP` of them)."""
+        if self._again < MAX_CATCH_UP:
+            self._again += 1
+
+    def _periods(self, k: int) -> int:
+        """SYNC periods the step from the last accepted frame covers: the samples since it, or the
+        answers since it (each refused second frame one), whichever is more."""
+        dk = k - self.last_k
+        n = 1 + self._again
+        return dk if dk >= n else n
 
     def plausible(self, values: tuple, k: int) -> str | None:
         """None when the count is a step the axis can make since the last accepted one, else why not."""
@@ -84,9 +105,7 @@ class Encoder(InputDriver):
         if last is None:
             return None
         delta = ((values[self._i] - last + self._half) % self._modulus) - self._half
-        dk = k - self.last_k
-        if dk < 1:
-            dk = 1
+        dk = self._periods(k)
         if abs(delta) > self._max_step * dk + PLAUSIBLE_SLACK_COUNTS:
             return (f"{self.name} stepped {delta * self.resolution_mm:+.4f} mm in {dk} sample(s); at most "
                     f"{self._max_step * dk * self.resolution_mm:.4f} mm at max_speed_mm_s = {self.cfg.max_speed_mm_s:g}")
@@ -112,9 +131,11 @@ class Encoder(InputDriver):
             if raw_delta != delta:
                 self.wraps += 1
             self.unwrapped += delta
-            dk = k - self.last_k if self.last_k is not None else 1
-            if dk > 0:
-                self.velocity_mm_s = self._sign * delta * self.resolution_mm / (dk * self._T)
+            dk = self._periods(k) if self.last_k is not None else 1
+            if self._again:
+                self._again = 0
+                self.caught_up += 1
+            self.velocity_mm_s = self._sign * delta * self.resolution_mm / (dk * self._T)
         self.counts = counts
         self.position_mm = self._sign * (self.unwrapped - self._home) * self.resolution_mm
 
@@ -132,5 +153,6 @@ class Encoder(InputDriver):
 
     def status(self, k: int) -> dict:
         d = super().status(k)
-        d.update(position_mm=self.position_mm, velocity_mm_s=self.velocity_mm_s, counts=self.counts, wraps=self.wraps)
+        d.update(position_mm=self.position_mm, velocity_mm_s=self.velocity_mm_s, counts=self.counts, wraps=self.wraps,
+                 caught_up=self.caught_up)
         return d

@@ -31,6 +31,36 @@ def test_encoder_velocity_by_differencing_over_missed_frames(schema):
     assert e.velocity_mm_s == pytest.approx(74 * CNC_RESOLUTION_MM / 1e-3)
 
 
+def test_a_lagging_nodes_catch_up_does_not_read_as_twice_the_speed(schema):
+    """In realtime a node that fell behind answers two SYNCs in one sample; the dispatcher refuses
+    the second frame (a device answers each SYNC once), so the next accepted step covers two
+    periods. Read over the one sample between them it was twice the speed (a spurious
+    speed_limit); it is read over the answers."""
+    from drivers.dispatch import FrameDispatcher
+    from drivers.transport.base import Frame
+    e = Encoder("x", EncoderConfig("CNC_ENCODER", "x_counts", resolution_mm=CNC_RESOLUTION_MM, max_speed_mm_s=40.0,
+                                   sample_period_s=1e-3), schema.message("CNC_ENCODER"))
+    d = FrameDispatcher(schema, [e])
+    d.answer_once_per_sample(True)
+    codec = schema.message("CNC_ENCODER")
+    step = 200                                          # counts per period: 21.5 mm/s, under the 25.4 limit
+    v = step * CNC_RESOLUTION_MM / 1e-3
+
+    def frame(c):
+        return Frame(codec.frame_id, codec.encode_raw((c, 0)))
+    assert d.dispatch(frame(0), 0) and d.dispatch(frame(step), 1)
+    assert d.dispatch(frame(2 * step), 2)
+    assert not d.dispatch(frame(3 * step), 2)          # the caught-up answer, refused
+    assert d.dispatch(frame(4 * step), 3)               # covers two periods
+    assert e.velocity_mm_s == pytest.approx(v) and e.caught_up == 1
+    assert d.dispatch(frame(5 * step), 4) and e.velocity_mm_s == pytest.approx(v)
+    # and the step is plausible: at 30 mm/s (279 counts a period) two periods are more than one
+    # sample allows at max_speed_mm_s = 40, not more than two
+    assert not d.dispatch(frame(5 * step + 279), 4)     # a second caught-up answer
+    assert e.plausible((5 * step + 2 * 279, 0), 5) is None
+    assert d.dispatch(frame(5 * step + 2 * 279), 5) and e.velocity_mm_s == pytest.approx(279 * CNC_RESOLUTION_MM / 1e-3)
+
+
 @pytest.mark.parametrize("step", [+1000, -1000])
 def test_encoder_unwraps_the_32_bit_counter(schema, step):
     e = enc(schema)
