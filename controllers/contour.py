@@ -49,7 +49,20 @@ PAPER1 = {"tau_x_s": 9.943e-3, "tau_y_s": 1.044e-2, "K_x": 1.882, "K_y": 1.764}
 
 
 @dataclass(frozen=True)
-class ContourSettings:
+class GcodeSettings:
+    """How a path follower reads a G-code file (:func:`controllers.gcode.read`): shared by the
+    contour and the milling controllers."""
+
+    work_offsets_mm: dict = setting({}, unit="mm", doc="G-code work offsets, G54-G59 -> [x, y] (default all zero)")
+    surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
+                                  doc="G-code: Z of the part's top; moves at or above it are travel")
+    tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
+    spindle_wait_s: float = setting(0.3, unit="s", minval=0.0, maxval=60.0,
+                                    doc="G-code: the hold after a spindle start or speed change (spindle-at-speed)")
+
+
+@dataclass(frozen=True)
+class ContourSettings(GcodeSettings):
     """contour: ``diamond``, ``freeform`` or a G-code file; size_mm, speed_mm_s (the
     interpolator's feed); q, q_b, r_b: the weights (Paper I: R_b = 8 I2, Q_b = q_b I6); the axis
     models (default Paper I's); grid: gain-table nodes per side; settle_s: time held at the end;
@@ -71,12 +84,6 @@ class ContourSettings:
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
-    work_offsets_mm: dict = setting({}, unit="mm", doc="G-code work offsets, G54-G59 -> [x, y] (default all zero)")
-    surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
-                                  doc="G-code: Z of the part's top; moves at or above it are travel")
-    tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
-    spindle_wait_s: float = setting(0.3, unit="s", minval=0.0, maxval=60.0,
-                                    doc="G-code: the hold after a spindle start or speed change (spindle-at-speed)")
     corner_law: str = setting("eq26", choices=CORNER_LAWS,
                               doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (README)")
 

@@ -27,7 +27,7 @@ from gateway.protocol import RigInfo
 from hilconf import derived, setting
 
 from .base import ControllerError
-from .contour import HierarchicalContour, PathFollower
+from .contour import GcodeSettings, HierarchicalContour, PathFollower
 from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable
@@ -44,7 +44,7 @@ V_MIN_MM_MIN = 1e-3
 
 
 @dataclass(frozen=True)
-class MillingSettings:
+class MillingSettings(GcodeSettings):
     """contour: ``diamond`` or a G-code file; force_ref_N: the desired maximum normal force per
     revolution (Paper II: 30 N); spindle_rpm, depth_of_cut_mm: the cut (must be the rig's); model:
     the force model (a rig name: its ``hil identify milling`` artifact, or a .json file); q, q_b,
@@ -69,12 +69,6 @@ class MillingSettings:
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
-    work_offsets_mm: dict = setting({}, unit="mm", doc="G-code work offsets, G54-G59 -> [x, y] (default all zero)")
-    surface_z_mm: float = setting(0.0, unit="mm", minval=-1000.0, maxval=1000.0,
-                                  doc="G-code: Z of the part's top; moves at or above it are travel")
-    tool_change_s: float = setting(1.0, unit="s", minval=0.0, maxval=600.0, doc="G-code: the pause of an M6 or M0/M1")
-    spindle_wait_s: float = setting(0.3, unit="s", minval=0.0, maxval=60.0,
-                                    doc="G-code: the hold after a spindle start or speed change (spindle-at-speed)")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 

@@ -429,6 +429,8 @@ def print_run(m: dict) -> None:
     print(f"  steady RMS     ex {s['ex_um']} um, ey {s['ey_um']} um, contour {s['contour_um']} um, "
           f"force error {s['force_error_N']} N (mean {m['steady_mean_force_error_N']} N)")
     print(f"  max lateral force {m['max_force_N']} N")
+    if m.get("travel_samples"):
+        print(f"  travel (the tool above the stock): {m['travel_samples']} samples, left out of the figures")
 
 
 # ------------------------------------------------------------------------------ hil identify milling
