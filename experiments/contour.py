@@ -71,7 +71,7 @@ class RunSpec:
         if self.controller == "hierarchical" and self.corner_law != "eq26":
             s.append(f'corner_law="{self.corner_law}"')
         if offsets:
-            s.append("work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}")
+            s.append(offsets_setting(offsets))
         if self.controller != "ccc":
             if self.q is not None:
                 s.append(f"q={self.q}")
@@ -79,6 +79,11 @@ class RunSpec:
                 s.append(f"q_b={self.q_b}")
             s.append(f"r_b={self.r_b}")
         return s
+
+
+def offsets_setting(offsets: dict) -> str:
+    """The work offsets as a controller's ``--set`` value (an inline TOML table)."""
+    return "work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}"
 
 
 def gcode_offsets(rig) -> dict:

@@ -238,7 +238,8 @@ class MillingSpec:
              f"spindle_rpm={self.spindle_rpm}", f"depth_of_cut_mm={self.depth_mm}", f'model="{model}"',
              f"q_b={self.q_b}", f"r_b={self.r_b}"]
         if offsets:
-            s.append("work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}")
+            from .contour import offsets_setting
+            s.append(offsets_setting(offsets))
         if self.controller == "hierarchical":
             s.append(f"q={self.q if self.q is not None else 1e-3}")
         return s
