@@ -30,3 +30,27 @@ def dask_client(workers: int, scheduler: str | None):
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as c:
         yield c
+
+
+def fan_out(fn, items: list, workers: int, desc: str, progress: bool = True) -> list:
+    """``[fn(i) for i in items]``, ``workers`` at a time on threads (each item a run of its own
+    processes: the threads only wait), results in the items' order, so what is made of them does
+    not depend on timing; a progress bar on stderr when it is a terminal."""
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(total=len(items), desc=desc, unit="run", file=sys.stderr, leave=False)
+
+    def one(item):
+        r = fn(item)
+        if bar is not None:
+            bar.update(1)
+        return r
+    try:
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            return list(pool.map(one, items))
+    finally:
+        if bar is not None:
+            bar.close()

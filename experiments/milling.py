@@ -136,15 +136,12 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
     per_V = {sp.name: sp.config.per_V for sp in rig.drivers.specs if sp.kind == "dac"}
     flutes = int(rig.data.get("devices", {}).get("milling", {}).get("flutes", 4))
     T = rig.sample_period_s
-    runs = [(N, d) for N in spindles for d in depths]
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-        bar = tqdm(total=len(runs), desc="identify milling", unit="run", file=sys.stderr, leave=False)
+    runs = [(j, N, d) for j, (N, d) in enumerate((N, d) for N in spindles for d in depths)]
     points = []
     with tempfile.TemporaryDirectory(prefix="hil-millid-") as tmp:
-        def one(j: int, N: float, d: float) -> list[dict]:
+        def one(run: tuple) -> list[dict]:
             """One run on its own private bus and endpoints (runs go ``workers`` at a time)."""
+            j, N, d = run
             rig_j, over_j = launch.load_private(rig_arg, overrides, f"millid-{j}")
             feeds = [ft * N * flutes / 60.0 for ft in feeds_per_tooth]
             volts = Path(tmp) / f"steps-{j}.csv"
@@ -178,17 +175,11 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
                 pts.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
                             "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
                             "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
-            if bar is not None:
-                bar.update(1)
             return pts
 
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            futures = [pool.submit(one, j, N, d) for j, (N, d) in enumerate(runs)]
-            for f in futures:                      # in run order: the points (and the fit) do not depend on timing
-                points.extend(f.result())
-    if bar is not None:
-        bar.close()
+        from .cluster import fan_out
+        for pts in fan_out(one, runs, workers, "identify milling", progress):   # in run order: the fit does not depend on timing
+            points.extend(pts)
     P = {k: np.array([p[k] for p in points]) for k in ("measured_feed_mm_s", "spindle_rpm", "depth_mm", "force_N")}
     model = fit(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"], P["force_N"])
     pred = model.force_N(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"])
@@ -514,24 +505,11 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
               progress: bool = True) -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
     so the figures do not depend on it); the records are kept in ``out``."""
-    from concurrent.futures import ThreadPoolExecutor
+    from .cluster import fan_out
     out.mkdir(parents=True, exist_ok=True)
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-        bar = tqdm(total=len(cases), desc="Paper II cases", unit="run", file=sys.stderr, leave=False)
-
-    def one(c):
-        m = run(case_spec(c, model, record=str(out / f"case_{c}.h5")))
-        if bar is not None:
-            bar.update(1)
-        return m
-
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        res = dict(zip(cases, pool.map(one, cases)))
-    if bar is not None:
-        bar.close()
-    return res
+    ms = fan_out(lambda c: run(case_spec(c, model, record=str(out / f"case_{c}.h5"))), list(cases), workers,
+                 "Paper II cases", progress)
+    return dict(zip(cases, ms))
 
 
 def write_report(results: dict, out: Path) -> list[Path]:
