@@ -49,11 +49,6 @@ class InputDriver:
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
 
-    def answered_again(self, k: int) -> None:
-        """A second frame of this driver's message came in sample ``k`` and was refused (a device
-        answers each SYNC once): a lagging node catching up answers two SYNCs in one sample. A
-        driver whose value is a difference over SYNC periods counts it (:class:`drivers.encoder.Encoder`)."""
-
     def _update(self, values: list, k: int) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 

@@ -61,6 +61,10 @@ class FrameDispatcher:
         # k)``: None when the values are possible, else why not)
         self._routes = {fid: (codec, tuple(ds), tuple(d.plausible for d in ds if getattr(d, "plausible", None)))
                         for fid, (codec, ds) in routes.items()}
+        # per id: the drivers told of a refused second frame in one sample (``answered_again(k)``:
+        # a lagging node's caught-up answer, which a difference over SYNC periods must count)
+        self._again = {fid: tuple(d.answered_again for d in ds if getattr(d, "answered_again", None))
+                       for fid, (codec, ds) in routes.items()}
         self._answered = {fid: -1 for fid in self._routes}    # the sample each message last answered
         #: refuse a second frame of one message in one sample (the gateway turns it on after the join)
         self.one_answer_per_sample = False
@@ -104,8 +108,11 @@ class FrameDispatcher:
         if self.one_answer_per_sample and self._answered[fid] == k:
             self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
                                                          "(a device answers each SYNC once)")
-            for d in drivers:
-                d.answered_again(k)
+            for again in self._again[fid]:
+                try:
+                    again(k)
+                except Exception as exc:  # a driver bug must not stop the loop
+                    self._reject(BUS_SCOPE, "undecodable", f"{codec.name}: answered_again: {type(exc).__name__}: {exc}", ())
             return False
         try:
             values = codec.decode(frame.data)

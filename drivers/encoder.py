@@ -87,8 +87,9 @@ class Encoder(InputDriver):
         self.caught_up = 0                   # accepted frames whose step covered such refused answers
 
     def answered_again(self, k: int) -> None:
-        """A refused second frame in one sample is, from a lagging node, one more SYNC answered: the
-        next accepted step covers its period too (at most :data:`MAX_CATCH_UP` of them)."""
+        """Told by the dispatcher of a refused second frame of this message in sample ``k`` (a device
+        answers each SYNC once): from a lagging node catching up, it is one more SYNC answered, and
+        the next accepted step covers its period too (at most :data:`MAX_CATCH_UP` of them)."""
         if self._again < MAX_CATCH_UP:
             self._again += 1
 

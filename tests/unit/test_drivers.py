@@ -61,6 +61,21 @@ def test_a_lagging_nodes_catch_up_does_not_read_as_twice_the_speed(schema):
     assert d.dispatch(frame(5 * step + 2 * 279), 5) and e.velocity_mm_s == pytest.approx(279 * CNC_RESOLUTION_MM / 1e-3)
 
 
+def test_a_second_frame_in_one_sample_to_drivers_without_a_period_count_is_only_refused(schema):
+    """Heartbeat inputs have no ``answered_again``: the dispatcher must not ask them (an exception
+    there stopped the gateway's loop under a bus flood)."""
+    from drivers.dispatch import FrameDispatcher
+    from drivers.node_status import NodeMonitor
+    from drivers.transport.base import Frame
+    mon = NodeMonitor(schema, ("CNC_ENC",), 10)
+    d = FrameDispatcher(schema, list(mon.inputs))
+    d.answer_once_per_sample(True)
+    codec = schema.message("NODE_STATUS_CNC_ENC")
+    hb = Frame(codec.frame_id, codec.encode_raw((1, 2, 0, 5)))
+    assert d.dispatch(hb, 5) and not d.dispatch(hb, 5)
+    assert d.rejections()
+
+
 @pytest.mark.parametrize("step", [+1000, -1000])
 def test_encoder_unwraps_the_32_bit_counter(schema, step):
     e = enc(schema)
