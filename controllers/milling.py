@@ -175,7 +175,11 @@ class HierarchicalMilling(HierarchicalContour):
         self.ref = interpolate(self.path, s.T, s.settle_s)
         # what the program asks of the spindle and Z, per sample (commanded where the rig has them)
         self.z_ref_mm, self.rpm_ref = tool_profile(self.path, self.ref, s.surface_z_mm - s.depth_of_cut_mm, s.spindle_rpm)
-        self._cut = self.ref.cutting.tolist() if self.ref.cutting is not None else None
+        # the force is weighed only where the reference cuts: not in travel, nor while a plunge or a
+        # retract has the tool above the stock (the axes may still be slowing from a rapid there)
+        below = self.z_ref_mm < s.surface_z_mm
+        cut = below if self.ref.cutting is None else (self.ref.cutting & below)
+        self._cut = None if cut.all() else cut.tolist()
         self.q = 0.0 if self.force_q_zero else s.q
         mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
         self.mx, self.my, self.w = mx, my, w

@@ -136,8 +136,18 @@ def plot(path: str | Path, out: str | Path) -> Path:
             states.append((label, col, "0/1"))
         else:
             other.append((label, col))
+    # outputs with an engineering scale (a spindle drive's rpm, a Z stage's mm: the dac driver's
+    # per_V) are drawn in their units, on a panel of their own: beside the feed drives' +-10 V they
+    # would be flat lines
+    try:
+        drivers = json.loads(r["attrs"].get("rig", "{}")).get("drivers", {})
+    except (TypeError, ValueError):
+        drivers = {}
+    scaled = [(j, name, drivers[name]["per_V"], drivers[name]["per_V_unit"]) for j, name in enumerate(r["output_names"])
+              if isinstance(drivers.get(name), dict) and drivers[name].get("per_V")]
+    volts = [(j, name) for j, name in enumerate(r["output_names"]) if j not in {sj for sj, *_ in scaled}]
     plotted = [u for u in ("mm", "mm/s", "N", "mm (line)") if u in units]
-    rows = len(plotted) + 2 + bool(states) + bool(other)
+    rows = len(plotted) + 2 + bool(states) + bool(other) + bool(scaled)
     fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
     for ax, unit in zip(axes, plotted):
         for name, col, ls in units[unit]:
@@ -161,8 +171,17 @@ def plot(path: str | Path, out: str | Path) -> Path:
         ax.set_ylabel("controller")
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
+    if scaled:
+        ax = axes[-3]
+        for j, name, per_V, unit in scaled:
+            f, shown = (per_V / 1000.0, "krpm") if unit == "rpm" else (per_V, unit)
+            ax.plot(t, r["applied"][:, j] * f, lw=1, label=f"{name} applied ({shown})")
+            ax.plot(t, r["requested"][:, j] * f, lw=0.8, ls="--", label=f"{name} requested ({shown})")
+        ax.set_ylabel(" / ".join(dict.fromkeys("krpm" if u == "rpm" else u for *_, u in scaled)))
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+        ax.grid(alpha=0.3)
     ax = axes[-2]
-    for j, name in enumerate(r["output_names"]):
+    for j, name in volts:
         ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied")
         ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", label=f"{name} requested")
     ax.set_ylabel("V")

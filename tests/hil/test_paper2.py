@@ -148,6 +148,10 @@ def test_a_cam_program_with_travel_runs_on_the_milling_rig(ident, tmp_path):
     travel = ~ref.cutting
     pts = np.column_stack([ref.x[travel], ref.y[travel]])
     assert path.distance(pts).max() > 0.5
+    # the record's picture: the spindle (krpm) and Z (mm) on a panel of their own, in their units
+    from gateway.records import plot
+    png = plot(str(rec), Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "cam_pocket_milling.png")
+    assert png.stat().st_size > 50_000
 
 
 def test_a_program_with_travel_is_refused_on_a_rig_without_spindle_and_z(ident, tmp_path):
