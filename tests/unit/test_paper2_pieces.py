@@ -113,3 +113,41 @@ def test_per_revolution_maximum():
     assert rev_samples(7000.0, 1e-3) == 9 and rev_samples(6000.0, 1e-3) == 10
     f = np.array([0.0, 5.0, 1.0, 0.0, 0.0, 0.0, 2.0])
     assert per_rev_max(f, 3).tolist() == [0.0, 5.0, 5.0, 5.0, 1.0, 0.0, 2.0]
+
+
+def test_the_milling_controller_commands_the_spindle_and_z_of_its_program(model, tmp_path):
+    """On a rig with u_spindle and u_z (their scales in RigInfo.parameters) the controller sends the
+    program's S and Z as volts in the rig's output order; a scale missing, a program beyond an
+    output's range, and a program cutting at two depths are refused; the contour controllers refuse
+    a rig with outputs they do not command."""
+    from controllers.contour import HierarchicalContour
+    from gateway.protocol import OutputInfo, RigInfo, Sample, SignalInfo
+    prog = tmp_path / "p.nc"
+    prog.write_text("G21 G90\nS6500 M3\nG0 Z2\nG1 Z-0.5 F60\nG1 X1 F120\nG0 Z2\nM5\nM30\n")
+    sigs = (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm"))
+    outs = (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0),
+            OutputInfo("u_z", "V", -10, 10, 6.1043), OutputInfo("u_spindle", "V", 0, 10, 0))
+    scales = {"u_spindle": {"per_V": 1023.0, "unit": "rpm"}, "u_z": {"per_V": 0.8191, "unit": "mm"}}
+    rig = RigInfo("r", "cnc", 1e-3, "lockstep", sigs, outs, {"output_scales": scales})
+    c = DecentralizedMilling(MillingSettings(model="unit-milling", contour=str(prog), spindle_rpm=6500.0))
+    c.reset(rig)
+    index = {"x_mm": 0, "y_mm": 1}
+    u = c.step(Sample(0, 0.0, [0.0, 0.0], index))
+    assert len(u) == 4 and u[2] == pytest.approx(2.0 / 0.8191) and u[3] == pytest.approx(6500.0 / 1023.0)  # Z2, S6500
+    i = int(np.argmin(c.z_ref_mm))
+    assert c.step(Sample(i, i * 1e-3, [0.0, 0.0], index))[2] == pytest.approx(-0.5 / 0.8191)    # in the cut
+    n = len(c.ref) - 1
+    assert c.step(Sample(n, n * 1e-3, [1.0, 0.0], index))[2:] == [pytest.approx(2.0 / 0.8191), 0.0]   # lifted, M5
+    with pytest.raises(ControllerError, match="has no scale in mm per V"):
+        c.reset(RigInfo("r", "cnc", 1e-3, "lockstep", sigs, outs, {"output_scales": {"u_spindle": scales["u_spindle"]}}))
+    fast = tmp_path / "fast.nc"
+    fast.write_text(prog.read_text().replace("S6500", "S12000"))
+    hi = DecentralizedMilling.__new__(DecentralizedMilling)
+    with pytest.raises(ControllerError, match="spindle speed 12000 rpm is outside"):   # the force model's range first
+        hi.__init__(MillingSettings(model="unit-milling", contour=str(fast), spindle_rpm=12000.0))
+    two = tmp_path / "two.nc"
+    two.write_text("G21 G90\nS7000 M3\nG0 Z2\nG1 Z-0.5 F60\nG1 X1 F120\nG1 Z-0.3\nG1 X2\nM30\n")
+    with pytest.raises(ControllerError, match=r"cuts at 0.3 mm \(line 7\), 0.5 mm \(line 5\) deep"):
+        DecentralizedMilling(MillingSettings(model="unit-milling", contour=str(two)))
+    with pytest.raises(ControllerError, match="does not command.*milling controllers"):
+        HierarchicalContour(__import__("controllers.contour", fromlist=["ContourSettings"]).ContourSettings(q=0.0)).reset(rig)
