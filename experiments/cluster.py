@@ -4,7 +4,23 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+#: How long to try a lab's scheduler (``--scheduler``) before saying it cannot be reached, s;
+#: ``HIL_SCHEDULER_TIMEOUT_S`` sets it (a scheduler across a slow network may want more).
 SCHEDULER_TIMEOUT_S = 10.0
+
+
+def scheduler_timeout_s() -> float:
+    import os
+    raw = os.environ.get("HIL_SCHEDULER_TIMEOUT_S")
+    if raw is None:
+        return SCHEDULER_TIMEOUT_S
+    try:
+        v = float(raw)
+    except ValueError:
+        v = -1.0
+    if not 0 < v <= 600:
+        raise SchedulerError(f"HIL_SCHEDULER_TIMEOUT_S = {raw!r}: expected seconds in (0, 600]")
+    return v
 
 
 class SchedulerError(Exception):
@@ -20,9 +36,10 @@ def dask_client(workers: int, scheduler: str | None):
     from distributed import Client, LocalCluster
     if scheduler:
         try:
-            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+            timeout = scheduler_timeout_s()
+            client = Client(scheduler, timeout=timeout)
         except (OSError, TimeoutError) as e:
-            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler} within {SCHEDULER_TIMEOUT_S:g} s "
+            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler} within {timeout:g} s "
                                  f"({type(e).__name__}: {e})") from None
         with client as c:
             yield c

@@ -173,8 +173,9 @@ def test_bench_prints_the_figures_it_promises(built):
 
 def test_an_unreachable_scheduler_is_a_clear_error(tmp_path):
     import os
-    env = {**os.environ, "HIL_CACHE": str(tmp_path)}            # nothing cached: the build needs the cluster
+    env = {**os.environ, "HIL_CACHE": str(tmp_path),            # nothing cached: the build needs the cluster
+           "HIL_SCHEDULER_TIMEOUT_S": "1"}                         # (10 s by default)
     r = subprocess.run([sys.executable, "-m", "experiments", "build", "empc", "--points-per-axis", "2",
                         "--scheduler", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 1
-    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in r.stderr, r.stderr[-1500:]
+    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9 within 1 s" in r.stderr, r.stderr[-1500:]
