@@ -116,6 +116,18 @@ def program_depth(path, surface_z_mm: float) -> float | None:
     return next(iter(depths)) if depths else None
 
 
+def toolhead_volts(name: str, values, zero: float, per_V: float, unit: str, lo_V: float, hi_V: float, rig: str):
+    """An output of the toolhead in volts, ``(values - zero) / per_V``: the program's spindle speed
+    (rpm) or Z (mm, ``zero`` the stock's top); refused when it leaves the output's [lo_V, hi_V]."""
+    v = (values - zero) / per_V
+    lo, hi = float(v.min()), float(v.max())
+    if lo < lo_V - 1e-9 or hi > hi_V + 1e-9:
+        what = "spindle speed" if unit == "rpm" else "Z"
+        raise ControllerError(f"the program's {what} reaches {(lo if lo < lo_V - 1e-9 else hi) * per_V + zero:g} {unit}; "
+                              f"{name} spans [{lo_V * per_V + zero:g}, {hi_V * per_V + zero:g}] {unit} on rig {rig}")
+    return v
+
+
 def load_model(s: MillingSettings) -> ForceModel:
     try:
         m = ForceModel.load(s.model)
@@ -231,14 +243,7 @@ class HierarchicalMilling(HierarchicalContour):
                 raise ControllerError(f"rig {rig.name}: output {name} has no scale in {unit} per V (its dac driver's "
                                       f"per_V and per_V_unit = \"{unit}\")")
             out = rig.output(name)
-            v = (values - zero) / float(sc["per_V"])
-            lo, hi = float(v.min()), float(v.max())
-            if lo < out.minimum - 1e-9 or hi > out.maximum + 1e-9:
-                what = "spindle speed" if unit == "rpm" else "Z"
-                raise ControllerError(f"the program's {what} reaches {(lo if lo < out.minimum else hi) * sc['per_V']:g} "
-                                      f"{unit}; {name} spans [{out.minimum * sc['per_V']:g}, {out.maximum * sc['per_V']:g}] {unit} "
-                                      f"on rig {rig.name}")
-            cols.append(v.tolist())
+            cols.append(toolhead_volts(name, values, zero, float(sc["per_V"]), unit, out.minimum, out.maximum, rig.name).tolist())
         return cols
 
     def step(self, sample) -> list[float]:

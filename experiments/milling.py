@@ -243,6 +243,19 @@ def _first_travel_line(path, parts) -> str:
     return str(prog.part_lines[min(parts)])
 
 
+def check_toolhead_fits(rig, path, ref, spindle_rpm: float, depth_mm: float) -> None:
+    """Refuse a program whose spindle speed or Z leaves the rig's u_spindle or u_z (their dac
+    drivers' range times per_V), as the controller would at its start, before anything starts."""
+    from controllers.milling import toolhead_volts
+    from controllers.trajectories import tool_profile
+    from drivers.schema import load_schema
+    dacs = rig.drivers.build(load_schema()).dacs
+    z, rpm = tool_profile(path, ref, -depth_mm, spindle_rpm)
+    for name, values, unit in (("u_spindle", rpm, "rpm"), ("u_z", z, "mm")):
+        d = dacs[name]
+        toolhead_volts(name, values, 0.0, d.cfg.per_V, unit, d.min_V, d.limit_V, rig.name)
+
+
 def run(spec: MillingSpec) -> dict:
     from controllers.base import parse_settings
     from controllers.milling import (TOOLHEAD_OUTPUTS, MillingSettings, check_program_spindle, load_model,
@@ -282,6 +295,8 @@ def run(spec: MillingSpec) -> dict:
     dyn = _need_milling_rig(rig, "hil run milling")
     from .contour import check_path_fits
     check_path_fits(rig, ref)
+    if toolhead:                                      # the program's spindle and Z within their outputs, before anything starts
+        check_toolhead_fits(rig, path, ref, spec.spindle_rpm, spec.depth_mm)
     if launch.is_virtual(rig):                        # the virtual cut is the one the controller expects
         over = over + [f"devices.milling.spindle_rpm={spec.spindle_rpm}", f"devices.milling.depth_of_cut_mm={spec.depth_mm}"]
         if toolhead and program_path.z_mm is not None and program_path.z_mm[0][0] >= 0.0:

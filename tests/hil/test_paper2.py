@@ -163,3 +163,10 @@ def test_a_program_with_travel_is_refused_on_a_rig_without_spindle_and_z(ident, 
     rig.write_text(text.replace('name = "cnc-milling-virtual"', 'name = "no-toolhead"'))
     with pytest.raises(ValueError, match="line 24.*no spindle and Z outputs"):
         run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), model=ident["model"], rig=str(rig)))
+
+
+def test_a_program_beyond_the_z_stage_is_refused_before_anything_starts(ident, tmp_path):
+    high = tmp_path / "high.nc"
+    high.write_text((CAM / "cam_pocket.nc").read_text().replace("G0 Z5.", "G0 Z10."))
+    with pytest.raises(ValueError, match=r"Z reaches 10 mm; u_z spans \[-8.191, 8.191\] mm"):
+        run(MillingSpec(contour=str(high), model=ident["model"]))
