@@ -173,24 +173,25 @@ def parse_drivers(sec: Section, schema: Schema, sample_period_s: float,
         raise ConfigError(sec.path, "a rig has at most one pmac_start driver (one program to start), got "
                                     f"{[s.name for s in specs if s.kind == 'pmac_start']}")
     # two DAC channels on one signal, or a DAC message with an unbound signal, is a config error
-    by_msg: dict[str, list[str]] = {}
+    by_msg: dict[str, list[DriverSpec]] = {}
     for s in specs:
         if s.kind == "dac":
-            by_msg.setdefault(s.config.message, []).append(s.config.signal)
-    for m, sigs in by_msg.items():
-        want = schema.message(m).signal_names
+            by_msg.setdefault(s.config.message, []).append(s)
+    for m, chans in by_msg.items():
+        want, sigs = schema.message(m).signal_names, [c.config.signal for c in chans]
         if sorted(sigs) != sorted(want):
             raise ConfigError(f"{sec.path}", f"DAC message {m} needs exactly one channel per signal {list(want)}, got {sigs}")
-    for s in specs:          # a periodic command goes where no heartbeat is (counter % heartbeat period == 0)
-        every = getattr(s.config, "every_samples", 1) if s.kind == "dac" else 1
+        # the channels of one frame go together; a periodic frame goes where no heartbeat is
+        # (counter % heartbeat period == 0)
+        every = {c.config.every_samples for c in chans}
+        key = sec.key(chans[-1].name) + ".every_samples"
+        if len(every) > 1:
+            raise ConfigError(key, f"the channels of {m} share one frame: give them the same every_samples")
+        every = every.pop()
         if every > 1 and every % heartbeat_every:
-            raise ConfigError(sec.key(s.name) + ".every_samples", f"{every} is not a multiple of rig.heartbeat_every_samples "
-                                                                 f"= {heartbeat_every} (allowed: 1, or {heartbeat_every}, "
-                                                                 f"{2 * heartbeat_every}, ...: a periodic frame goes in the "
-                                                                 f"samples no heartbeat is due)")
-        if every > 1 and len({sp.config.every_samples for sp in specs if sp.kind == "dac" and sp.config.message == s.config.message}) > 1:
-            raise ConfigError(sec.key(s.name) + ".every_samples", f"the channels of {s.config.message} share one frame: "
-                                                                 f"give them the same every_samples")
+            raise ConfigError(key, f"{every} is not a multiple of rig.heartbeat_every_samples = {heartbeat_every} "
+                                   f"(allowed: 1, or {heartbeat_every}, {2 * heartbeat_every}, ...: a periodic frame "
+                                   f"goes in the samples no heartbeat is due)")
     spec = DriverSpecs(tuple(specs), heartbeat_every)
     if nodes is None:        # not declared: the senders of the rig's measurements
         return DriverSpecs(tuple(specs), heartbeat_every, tuple(spec.measurement_nodes(schema)))

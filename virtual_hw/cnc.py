@@ -62,7 +62,6 @@ class Toolhead:
 
     def __init__(self, p: MillingParams, period_s: float):
         self.p = p
-        self.T = period_s
         self._E = math.exp(-period_s / p.z_tau_s)
         self._dz_max = p.z_max_mm_s * period_s
         self._drpm_max = p.spindle_accel_rpm_s * period_s

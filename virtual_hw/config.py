@@ -68,10 +68,12 @@ class VirtualRigConfig:
         return d
 
 
-def _driver(specs: DriverSpecs, kind: str, message: str, signal: str | None = None):
+def _driver(specs: DriverSpecs, kind: str, message: str, signal: str | None = None, required: bool = True):
     for s in specs.specs:
         if s.kind == kind and s.config.message == message and (signal is None or getattr(s.config, "signal", None) == signal):
             return s.config
+    if not required:
+        return None
     raise ConfigError("drivers", f"a virtual rig needs a {kind} driver on {message}{'.' + signal if signal else ''} for its scale")
 
 
@@ -102,9 +104,8 @@ def load_virtual_rig(name_or_path: str | Path, overrides: Sequence[str] = (), ma
 def _cnc(h: RigHeader, drivers: DriverSpecs, dev: Section, faults: FaultInjection) -> VirtualRigConfig:
     ex = _driver(drivers, "encoder", "CNC_ENCODER", "x_counts")
     ey = _driver(drivers, "encoder", "CNC_ENCODER", "y_counts")
-    head = [next((sp.config for sp in drivers.specs if sp.kind == "dac" and sp.config.message == "CNC_SPINDLE"
-                  and sp.config.signal == sig), None) for sig in ("u_spindle", "u_z")]
-    milling = dev.get_section("milling", {}).load(MillingParams, tuple(head))
+    head = tuple(_driver(drivers, "dac", "CNC_SPINDLE", sig, required=False) for sig in ("u_spindle", "u_z"))
+    milling = dev.get_section("milling", {}).load(MillingParams, head)
     cnc = dev.get_section("cnc", {}).load(CncParams, (ex.resolution_mm, ey.resolution_mm, milling))
     return VirtualRigConfig(h, drivers, cnc=cnc, faults=faults)
 
