@@ -351,9 +351,9 @@ def tool_profile(path: Path, ref: Reference, cut_z_mm: float, default_rpm: float
     """Per reference sample, what a part program asks of the tool: its Z (mm, program coordinates;
     a Z move goes linearly over its part, the settle holds the last) and the spindle speed (rpm;
     ``M3 S`` from its part on, ``M5`` 0, the state after the last move during the settle). A
-    path without Z words is at ``cut_z_mm`` throughout (in the cut, a 2-D contour), and before a
-    program's first Z word too (the reader takes those moves as cuts); a path without spindle words
-    runs at ``default_rpm``, a program with them starts with the spindle stopped."""
+    path without Z words is at ``cut_z_mm`` throughout (in the cut, a 2-D contour; the reader gives
+    a program's parts before its first Z word that word's Z); a path without spindle words runs at
+    ``default_rpm``, a program with them starts with the spindle stopped."""
     n, part = len(ref), ref.part
     z = np.full(n, float(cut_z_mm))
     if path.z_mm is not None:
@@ -367,11 +367,10 @@ def tool_profile(path: Path, ref: Reference, cut_z_mm: float, default_rpm: float
                 z[a:a + m] = z0 + (z1 - z0) * (np.arange(1, m + 1) / m)
             z[a + m:b] = z1
     prog = path.program
-    events = sorted((i, rpm) for _, i, rpm in prog.spindle) if prog is not None and prog.spindle else None
-    if events is None:
+    if prog is None or not prog.spindle:
         return z, np.full(n, float(default_rpm))
     part_rpm = np.zeros(len(path.parts) + 1)
-    for i, rpm in events:                                   # (in program order: a later word wins)
+    for _, i, rpm in prog.spindle:                          # in program order (their parts do not go back): a later word wins
         part_rpm[min(i, len(path.parts)):] = rpm
     rpm = part_rpm[part]
     rpm[ref.moving_samples:] = part_rpm[-1]

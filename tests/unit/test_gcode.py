@@ -97,6 +97,9 @@ def test_each_part_knows_its_z_and_a_program_its_tool_profile():
     spin = [i for i, q in enumerate(p.parts) if isinstance(q, Dwell) and q.why == "spindle"]
     assert len(spin) == 1 and p.parts[spin[0]].duration_s == 0.3    # the wait for spindle-at-speed after M3
     assert rpm[0] == 0.0 and rpm[ref.part == spin[0]][0] == 7000.0 and rpm[-1] == 0.0   # M3 S7000 ... M5
+    # spindle words before one part (no wait between them): the last one wins, not the fastest
+    last = read("G1 Z1 F60\nS7000 M3\nM5\nS6000 M3\nG1 Z-0.5\nG1 X1\n", spindle_wait_s=0.0)
+    assert set(tool_profile(last, interpolate(last), -0.25, 6500.0)[1]) == {6000.0}
     # a 2-D contour (no Z words, no spindle words): in the cut at cut_z, at the default speed throughout
     q = read("G1 X1 F60\nG1 Y1\n")
     zq, rq = tool_profile(q, interpolate(q), -0.25, 6500.0)
