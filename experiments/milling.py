@@ -139,9 +139,9 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
     runs = [(j, N, d) for j, (N, d) in enumerate((N, d) for N in spindles for d in depths)]
     points = []
     with tempfile.TemporaryDirectory(prefix="hil-millid-") as tmp:
-        def one(run: tuple) -> list[dict]:
+        def one(job: tuple) -> list[dict]:
             """One run on its own private bus and endpoints (runs go ``workers`` at a time)."""
-            j, N, d = run
+            j, N, d = job
             rig_j, over_j = launch.load_private(rig_arg, overrides, f"millid-{j}")
             feeds = [ft * N * flutes / 60.0 for ft in feeds_per_tooth]
             volts = Path(tmp) / f"steps-{j}.csv"
