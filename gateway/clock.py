@@ -23,8 +23,15 @@ import time
 from collections.abc import Callable
 
 
+#: how long before a slot the realtime clock stops sleeping and spins (``transport.wait = "sleep"``)
+CLOCK_SPIN_S = 200e-6
+
+
 class RealtimeClock:
-    def __init__(self, period_s: float, spin_s: float = 200e-6, max_late_fraction: float = 0.5):
+    """``spin_s``: the last part of the wait for a slot spent spinning, not asleep (a period or
+    more: it never sleeps)."""
+
+    def __init__(self, period_s: float, spin_s: float = CLOCK_SPIN_S, max_late_fraction: float = 0.5):
         self.T_ns = round(period_s * 1e9)
         self.spin_ns = round(spin_s * 1e9)
         self.max_late_ns = round(max_late_fraction * self.T_ns)
@@ -126,8 +133,9 @@ class RealtimeSampleClock:
 
     mode = "realtime"
 
-    def __init__(self, period_s: float, bus, dispatcher, link, measure_budget: float, command_deadline: float):
-        self.clock = RealtimeClock(period_s)
+    def __init__(self, period_s: float, bus, dispatcher, link, measure_budget: float, command_deadline: float,
+                 spin_s: float = CLOCK_SPIN_S):
+        self.clock = RealtimeClock(period_s, spin_s)
         self.bus, self.disp, self.link = bus, dispatcher, link
         T_ns = self.clock.T_ns
         self.measure_ns = round(measure_budget * T_ns)

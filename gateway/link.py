@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import zmq
 
-from .protocol import MAX_TRACE, Lane, ProtocolError, RigInfo, lane_possible, pack, unpack
+from .protocol import LANE_SPIN_US, MAX_TRACE, Lane, ProtocolError, RigInfo, lane_possible, pack, unpack
 
 log = logging.getLogger("gateway.link")
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
@@ -88,7 +88,7 @@ class ControllerLink:
         self._socket_hint = False
         self._via_lane = False               # the message being handled came through the lane
         self.lane_base: str | None = None    # /dev/shm/<name>: lanes are <name>-lane-N (set at bind)
-        self.lane_spin_us = 300.0
+        self.lane_spin_us = LANE_SPIN_US     # LANE_SPIN_ALWAYS_US with transport.wait = "spin"
 
     def bind(self, endpoint: str) -> None:
         self.sock.bind(endpoint)
@@ -290,6 +290,7 @@ class ControllerLink:
                 slot.lane = self._open_lane()
             if slot.lane is not None:
                 welcome["lane"] = slot.lane.path
+                welcome["lane_spin_us"] = self.lane_spin_us     # (the controller's end spins as long)
         # the welcome goes over the socket: the controller attaches to the lane on reading it
         self.sock.send_multipart((identity, pack(welcome)))
 

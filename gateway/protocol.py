@@ -289,6 +289,12 @@ def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
 
 
 # ------------------------------------------------------------------------------ shared-memory lane
+#: how long an end of the lane spins before it sleeps, us; the welcome says (``lane_spin_us``)
+LANE_SPIN_US = 300.0
+#: with ``transport.wait = "spin"``: longer than any wait (each wait is bounded by its time-out)
+LANE_SPIN_ALWAYS_US = 3_600e6
+
+
 class Lane:
     """The controller link's shared-memory lane: the same msgpack messages as on the socket, in a
     segment ``/dev/shm/...-lane-N`` the gateway creates for one controller session: ``down``
@@ -300,7 +306,7 @@ class Lane:
     SLOTS = 16
     SLOT_BYTES = 4096
 
-    def __init__(self, path: str, create: bool, spin_us: float = 300.0):
+    def __init__(self, path: str, create: bool, spin_us: float = LANE_SPIN_US):
         ring = shm.MessageRing.size(self.SLOTS, self.SLOT_BYTES)
         self.path = path
         self.seg = shm.Segment(path, 2 * ring, create)
@@ -381,7 +387,7 @@ class ControllerLink:
                 msg = unpack(self._sock.recv())
                 if msg["type"] == "welcome":
                     if msg.get("lane") and self.want_lane:
-                        self._attach_lane(str(msg["lane"]))
+                        self._attach_lane(str(msg["lane"]), msg.get("lane_spin_us", LANE_SPIN_US))
                     self.rig = RigInfo.from_dict(msg["rig"])
                     self._index = {n: i for i, n in enumerate(self.rig.signal_names)}
                     self._out_index = {n: i for i, n in enumerate(self.rig.output_names)}
@@ -391,12 +397,15 @@ class ControllerLink:
             if time.monotonic() >= deadline:
                 raise GatewayError(f"no gateway answered on {self.endpoint} within {timeout_s} s")
 
-    def _attach_lane(self, path: str) -> None:
+    def _attach_lane(self, path: str, spin_us=LANE_SPIN_US) -> None:
+        if not (isinstance(spin_us, (int, float)) and 0 <= spin_us <= LANE_SPIN_ALWAYS_US):
+            raise GatewayError(f"the gateway's welcome gave lane_spin_us = {spin_us!r}; allowed: a number of us in "
+                               f"[0, {LANE_SPIN_ALWAYS_US:g}]")
         if self.lane is not None:
             self.lane.close()
             self.lane = None
         try:
-            self.lane = Lane(path, create=False)
+            self.lane = Lane(path, create=False, spin_us=float(spin_us))
         except OSError as exc:
             raise GatewayError(f"the gateway granted the lane {path}, which cannot be opened: {exc}") from None
 

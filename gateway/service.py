@@ -44,11 +44,11 @@ from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
 from . import __version__
-from .clock import LockstepSampleClock, RealtimeSampleClock, realtime_setup
+from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup
 from .config import RigConfig
 from .instance import InstanceLock
 from .link import ControllerLink, bounded_socket, brief
-from .protocol import OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
+from .protocol import LANE_SPIN_ALWAYS_US, OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
 from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
@@ -202,6 +202,8 @@ class GatewayService:
                 raise
             self.bus = LoggedTransport(self.bus, self.buslog)
         self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k)
+        if self.rig.transport.spinning:       # (transport.wait = "spin": the lane's ends never sleep)
+            self.link.lane_spin_us = LANE_SPIN_ALWAYS_US
         # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = bounded_socket(self._ctx, zmq.REP)
@@ -226,8 +228,10 @@ class GatewayService:
                                                     "wall_origin_monotonic_s": self._started})
         st = self.settings
         if self.mode == "realtime":
+            # (transport.wait = "spin": the clock spins the whole period, it never sleeps)
             self.clock = RealtimeSampleClock(self.T, self.bus, self.ds.dispatcher, self.link,
-                                             st.measure_budget, st.command_deadline)
+                                             st.measure_budget, st.command_deadline,
+                                             spin_s=self.T if self.rig.transport.spinning else CLOCK_SPIN_S)
         else:
             self.clock = LockstepSampleClock(self.bus, self.ds.dispatcher, self.ds.nodes, self.link,
                                              st.lockstep_timeout_s, lambda: self._stop)

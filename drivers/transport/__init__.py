@@ -16,6 +16,18 @@
     carrier = "shm"                 # device nodes on the gateway's host (virtual rigs), Linux x86-64
     name = "hil-cnc"                # the segment /dev/shm/<name> (default: hil-<rig name>)
     spin_us = 300                   # a receive spins (yielding its core) this long before it sleeps
+
+Any carrier::
+
+    wait = "sleep"                  # how the processes on this host wait (the default), or "spin"
+
+``wait``: ``"sleep"`` (the default, a shared machine): a waiting process spins briefly (the shm
+carrier's ``spin_us``, the controller lane's 300 us, the realtime clock's last 200 us before a
+slot), then sleeps, and waking it costs 50-500 us on a VM. ``"spin"``: none of them ever sleeps;
+the gateway's realtime clock, the shm carrier's readers (gateway and nodes: ``spin_us`` is then
+:data:`SPIN_ALWAYS_US`) and both ends of the controller's lane each keep a core busy, yielding it
+to whatever else is runnable. For cores given to the loop (``hil bench loop --pin``: the gateway
+on one, the node and the controller on another).
 """
 from __future__ import annotations
 
@@ -30,6 +42,9 @@ from .shm import ShmTransport, check_name
 from .zmq import ZmqTransport
 
 CARRIERS = ("can", "zmq", "shm")
+WAITS = ("sleep", "spin")
+#: the shm carrier's spin with ``wait = "spin"`` (its range's top: longer than any receive waits)
+SPIN_ALWAYS_US = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -45,10 +60,17 @@ class TransportConfig:
     options: dict[str, Any] = field(default_factory=dict)
     name: str = ""
     spin_us: float = 300.0
+    wait: str = "sleep"
+
+    @property
+    def spinning(self) -> bool:
+        """``wait = "spin"``: no process of the loop sleeps while it waits (module docstring)."""
+        return self.wait == "spin"
 
     @classmethod
     def from_section(cls, sec: Section) -> "TransportConfig":
         carrier = sec.get_str("carrier", "can", choices=CARRIERS)
+        wait = sec.get_str("wait", "sleep", choices=WAITS)
         bitrate = sec.get_int("bitrate", 1_000_000, minval=10_000, maxval=8_000_000)
         if carrier == "can":
             interface = sec.get_str("interface")
@@ -59,7 +81,7 @@ class TransportConfig:
             if not isinstance(opts, dict):
                 raise ConfigError(sec.key("options"), "expected a table of extra python-can arguments")
             sec.finish()
-            return cls("can", interface, channel, port, mif, bitrate, options=dict(opts))
+            return cls("can", interface, channel, port, mif, bitrate, options=dict(opts), wait=wait)
         if carrier == "shm":
             name = sec.get_str("name", "")        # default: hil-<rig name> (filled in by the rig loader)
             try:
@@ -67,9 +89,13 @@ class TransportConfig:
                     check_name(name)
             except ValueError as exc:
                 raise ConfigError(sec.key("name"), str(exc)) from None
-            spin = sec.get_float("spin_us", 300.0, minval=0.0, maxval=100_000.0)
+            spin = sec.get_float("spin_us", 300.0, minval=0.0, maxval=SPIN_ALWAYS_US)
+            if wait == "spin" and sec.has("spin_us"):
+                raise ConfigError(sec.key("spin_us"), f"{spin:g} us is not used with wait = \"spin\" (the readers never sleep); "
+                                                      "give one of them")
             sec.finish()
-            return cls("shm", interface="", channel="", bitrate=bitrate, name=name, spin_us=spin)
+            return cls("shm", interface="", channel="", bitrate=bitrate, name=name,
+                       spin_us=SPIN_ALWAYS_US if wait == "spin" else spin, wait=wait)
         down = sec.get_str("down")
         up = sec.get_str("up")
         for k, v in (("down", down), ("up", up)):
@@ -78,14 +104,15 @@ class TransportConfig:
             if v.startswith("tcp://*") or v.startswith("tcp://0.0.0.0"):
                 raise ConfigError(sec.key(k), f"{v!r} listens on all interfaces; name an address (tcp://127.0.0.1:PORT)")
         sec.finish()
-        return cls("zmq", bitrate=bitrate, down=down, up=up)
+        return cls("zmq", bitrate=bitrate, down=down, up=up, wait=wait)
 
     def describe(self) -> dict[str, Any]:
+        w = {"wait": self.wait} if self.spinning else {}
         if self.carrier == "zmq":
-            return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate}
+            return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate, **w}
         if self.carrier == "shm":
-            return {"carrier": "shm", "name": self.name, "spin_us": self.spin_us, "bitrate": self.bitrate}
-        d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate}
+            return {"carrier": "shm", "name": self.name, "spin_us": self.spin_us, "bitrate": self.bitrate, **w}
+        d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate, **w}
         if self.port is not None:
             d["port"] = self.port
             d["multicast_interface"] = self.multicast_interface
@@ -114,4 +141,4 @@ def open_transport(cfg: TransportConfig, role: str = "master") -> Transport:
     return CanTransport(cfg.interface, cfg.channel, multicast_interface=cfg.multicast_interface or None, **opts)
 
 
-__all__ = ["can_standin", "Frame", "Transport", "CanTransport", "ZmqTransport", "ShmTransport", "TransportConfig", "open_transport", "CARRIERS"]
+__all__ = ["SPIN_ALWAYS_US", "WAITS", "can_standin", "Frame", "Transport", "CanTransport", "ZmqTransport", "ShmTransport", "TransportConfig", "open_transport", "CARRIERS"]

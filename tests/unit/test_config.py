@@ -37,6 +37,21 @@ def test_the_can_standin_is_a_few_overrides_away():
         "can", "udp_multicast", "239.1.2.3", 45000)
 
 
+def test_wait_spin_keeps_every_reader_spinning_and_refuses_a_spin_us_beside_it():
+    from drivers.transport import SPIN_ALWAYS_US
+    from virtual_hw.config import load_virtual_rig
+    over = ['transport.wait="spin"']
+    r = load_rig("cnc-virtual", over)
+    assert r.transport.spinning and r.transport.spin_us == SPIN_ALWAYS_US
+    assert r.transport.describe()["wait"] == "spin"
+    assert load_virtual_rig("cnc-virtual", over).header.transport == r.transport   # the node reads the same
+    assert load_rig("cnc-socketcan", over).transport.spinning                      # (the clock and the lane)
+    assert not load_rig("cnc-virtual").transport.spinning
+    with pytest.raises(ConfigError, match="not used with wait") as e:
+        load_rig("cnc-virtual", over + ["transport.spin_us=50"])
+    assert e.value.key == "transport.spin_us"
+
+
 @pytest.mark.parametrize("override,key,words", [
     ("drivers.x.resolution_mm=-1", "drivers.x.resolution_mm", "greater than 0"),
     ("drivers.x.resolutoin_mm=1e-4", "drivers.x.resolutoin_mm", "unknown key"),
@@ -47,6 +62,7 @@ def test_the_can_standin_is_a_few_overrides_away():
     ("transport.spin_us=-1", "transport.spin_us", "below the minimum 0.0"),
     ('transport.name="../etc"', "transport.name", "letters, digits"),
     ("transport.port=80", "transport.port", "unknown key"),
+    ('transport.wait="busy"', "transport.wait", "allowed: sleep, spin"),
     ("rig.machine=lathe", "rig.machine", "allowed: cnc, fef"),
     ("drivers.force.gain_N_per_count=0", "drivers.force.gain_N_per_count", "must not be 0"),
 ])

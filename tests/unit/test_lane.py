@@ -7,7 +7,7 @@ import pytest
 import zmq
 
 from gateway.link import ControllerLink as GatewayLink
-from gateway.protocol import ControllerLink, pack
+from gateway.protocol import ControllerLink, GatewayError, pack
 from hilconf import shm
 from tests.unit.inprocess import RIG
 
@@ -87,3 +87,24 @@ def test_a_controller_without_a_lane_is_served_over_the_socket(ends):
         assert gw.command == [0.25, 0.0]
     finally:
         c.close()
+
+
+def test_the_welcome_tells_the_controller_how_long_its_end_of_the_lane_spins(ends):
+    """transport.wait = "spin" (the gateway sets lane_spin_us): both ends of the lane never sleep;
+    by default both spin LANE_SPIN_US, then sleep."""
+    from gateway.protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US
+    gw, ep, _ = ends
+    gw.lane_spin_us = LANE_SPIN_ALWAYS_US
+    c = _connect(gw, ep)
+    try:
+        assert gw.slot.lane.spin_ns == c.lane.spin_ns == int(LANE_SPIN_ALWAYS_US * 1000)
+        gw.publish({"type": "sample", "k": 0, "t": 0.0, "x": [0.5, -0.5], "faults": [], "a": [0.0, 0.0]})
+        assert c.next_sample(2.0).k == 0              # a spinning wait still ends when the sample is there
+        t0 = time.monotonic()
+        assert c.next_sample(0.05) is None            # ... and at its time-out when none comes
+        assert time.monotonic() - t0 < 0.5
+        with pytest.raises(GatewayError, match="lane_spin_us"):
+            c._attach_lane(c.lane.path, "forever")
+    finally:
+        c.close()
+    assert LANE_SPIN_US == 300.0
