@@ -50,6 +50,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     names = controller.trace_names()
     link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
     n = 0
+    on_lane = None
     resumes = 0
     t_step = 0.0
     cost = LoopCost()               # from the first sample to the last before going idle
@@ -61,6 +62,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     profile = Profile("controller")
     try:
         rig = link.connect(connect_timeout_s)
+        on_lane = link.lane is not None         # (said in the result: the link is closed by then)
         controller.reset(rig)
         # what exists now (imports: torch, numpy; the controller's tables) is never scanned again
         # by the cyclic collector (a full collection would scan all of it: a late command)
@@ -102,5 +104,5 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         profile.stop()
         link.close()
         stop.restore()
-    return {**counts(), "done": controller.done, "lane": link.lane is not None if link.rig is not None else None,
+    return {**counts(), "done": controller.done, "lane": on_lane,
             "process": cost.report(), **controller.stats()}

@@ -169,47 +169,20 @@ def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> 
         out["syscalls_unavailable"] = f"{type(exc).__name__}: {exc}"
 
 
-def placement(pin: bool) -> dict | None:
-    """Where the three processes run when pinned: the gateway alone on one CPU, the device node
-    and the controller together on another (they never work at the same time in lockstep: the
-    controller waits for the sample the device's answer makes). None: unpinned, or one CPU only."""
-    if not pin:
-        return None
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return None
-    if len(cpus) < 2:
-        return None
-    return {"gateway": [cpus[0]], "device": [cpus[1]], "controller": [cpus[1]]}
-
-
-def _pin(roles: dict, where: dict | None) -> dict | None:
-    if where is None:
-        return None
-    try:
-        for role, p in roles.items():
-            os.sched_setaffinity(p.popen.pid, set(where[role]))
-    except OSError as exc:
-        return {"error": f"could not pin: {exc}"}
-    return where
-
-
 def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: list[str], extra=None,
          overrides=(), profile: str | None = None, syscall_window_s: float = 0.5,
-         pin: bool = False, post=None, attach=None) -> tuple[dict, dict, dict]:
-    """``post(record)``, if given, reads the record before it goes; its result is ``info["post"]``.
+         pin: bool | None = None, post=None, attach=None) -> tuple[dict, dict, dict]:
+    """``pin``: :func:`launch.run_session`'s (None: pinned when the rig's processes spin).
+    ``post(record)``, if given, reads the record before it goes; its result is ``info["post"]``.
     ``attach(over)``, if given, is started with the processes (``over``: the run's private ``--set``
     values) and returns a function that stops it and says what it saw (``info["attached"]``)."""
     rig, over = launch.load_private(rig_arg, list(overrides), f"bench-{mode}")
     counted: dict = {}
     threads = []
-    pinned: dict = {}
     attached: dict = {}
 
     def during(procs):
         roles = dict(zip(ROLES, [procs[1], procs[0], procs[2]]))      # started: device, gateway, controller
-        pinned["placement"] = _pin(roles, placement(pin))
         if attach is not None:
             attached["stop"] = attach(over)
         if profile:
@@ -228,7 +201,7 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
             rec = f"{tmp}/bench.h5"
             gw, ctl = launch.run_session(rig, rig_arg, over, mode, rec, duration, controller, settings,
                                          gateway_extra=extra, timeout_s=duration * 20 + 60,
-                                         during=during, keep=keep)
+                                         during=during, keep=keep, pin=pin)
             for t in threads:
                 t.join(5)
             if "stop" in attached:
@@ -248,7 +221,7 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
         if breakdown.get(role) is not None:
             breakdown[role]["syscalls"] = n
     extra_info = {"carrier": res.get("carrier", rig.transport.describe()), "controller": controller,
-                  "placement": pinned.get("placement")}
+                  "placement": keep.get("placement")}
     if "syscalls_unavailable" in counted:
         extra_info["syscalls_unavailable"] = counted["syscalls_unavailable"]
     elif not profile:
@@ -341,7 +314,7 @@ def _bench_loop(args, attach=None) -> dict:
 
     try:
         res, s, info = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []),
-                            getattr(args, "profile", None), 2.0, pin=getattr(args, "pin", False), post=post,
+                            getattr(args, "profile", None), 2.0, pin=True if getattr(args, "pin", False) else None, post=post,
                             attach=attach)
     finally:
         monitor.kill()

@@ -138,7 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write every frame the gateway sends and receives to FILE (.log candump -L, .asc, .blf)")
     gw.add_argument("--rt-priority", type=int, default=None, help="ask for SCHED_FIFO at this priority")
     gw.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    gw.add_argument("--wait-controller", type=float, default=None, help="lockstep: wait S s for a controller first")
+    gw.add_argument("--wait-controller", type=float, default=None,
+                    help="wait S s for a controller before the first sample (lockstep: always, default "
+                         "gateway.wait_controller_s; realtime: only with this)")
     gw.add_argument("--stop-on-bye", action="store_true",
                     help="stop when the controller says bye (a run whose length the controller decides)")
     gw.add_argument("--json", action="store_true", help="print the final summary as JSON")

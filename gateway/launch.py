@@ -232,16 +232,47 @@ class SessionProgress:
         self.bar.close()
 
 
+def placement(pin: bool) -> dict | None:
+    """Where the three processes run when pinned: the gateway alone on one CPU, the device node
+    and the controller together on another (they never work at the same time in lockstep: the
+    controller waits for the sample the device's answer makes; in realtime the node answers
+    in the first part of a period, the controller after it). None: unpinned, or one CPU only."""
+    if not pin:
+        return None
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    if len(cpus) < 2:
+        return None
+    return {"gateway": [cpus[0]], "device": [cpus[1]], "controller": [cpus[1]]}
+
+
+def pin_processes(roles: dict[str, "Proc"], where: dict | None) -> dict | None:
+    """Pin each role's process (``where``: :func:`placement`); what took effect, or why not."""
+    if where is None:
+        return None
+    try:
+        for role, p in roles.items():
+            os.sched_setaffinity(p.popen.pid, set(where[role]))
+    except OSError as exc:
+        return {"error": f"could not pin: {exc}"}
+    return where
+
+
 def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
                 duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
                 gateway_extra: list[str] | None = None, timeout_s: float = 600.0,
-                during=None, keep: dict | None = None) -> tuple[Proc, Proc]:
+                during=None, keep: dict | None = None, pin: bool | None = None) -> tuple[Proc, Proc]:
     """One run of the three processes: the virtual rig (when ``start_devices``), the gateway for
     ``duration_s``, the controller. Waits for the gateway to finish (and the controller to leave),
     stops whatever is left, and returns (gateway, controller) for their output.
 
     ``during(procs)``, if given, is called once all three are started (a bench measuring them);
-    ``keep``, if given, receives the device process as ``keep["virtual"]``."""
+    ``keep``, if given, receives the device process as ``keep["virtual"]`` and where they ran
+    as ``keep["placement"]``. ``pin``: the gateway on one CPU, the node and the controller on
+    another (:func:`placement`); None: when the rig's processes spin (``transport.wait =
+    "spin"``: three spinners left to the scheduler on two cores preempt each other)."""
     procs: list[Proc] = []
     bar = None
     try:
@@ -249,10 +280,17 @@ def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, r
             procs.append(start_virtual(rig, rig_arg, overrides))
             if keep is not None:
                 keep["virtual"] = procs[-1]
-        gw = start_gateway(rig_arg, overrides, mode, record, duration_s, gateway_extra)
+        # realtime: the gateway's loop starts once the controller said hello, after its imports
+        # (torch: ~1 s of CPU, which beside the loop starved a node pinned with it for 50 ms)
+        wait = ["--wait-controller", "30"] if mode == "realtime" and "--wait-controller" not in (gateway_extra or []) else []
+        gw = start_gateway(rig_arg, overrides, mode, record, duration_s, (gateway_extra or []) + wait)
         procs.append(gw)
         ctl = start_controller(controller, rig_arg, overrides, settings)
         procs.append(ctl)
+        roles = {"gateway": gw, "controller": ctl, **({"device": procs[0]} if start_devices else {})}
+        where = pin_processes(roles, placement(rig.transport.spinning if pin is None else pin))
+        if keep is not None:
+            keep["placement"] = where
         if during is not None:
             during(procs)
         if PROGRESS["on"] and duration_s:

@@ -149,6 +149,10 @@ class GatewayService:
         self.rt = (rt_priority, cpu)
         self.stop_on_bye = stop_on_bye
         self.wait_controller_s = self.settings.wait_controller_s if wait_controller_s is None else wait_controller_s
+        # lockstep always waits for a controller first; realtime when asked (a launcher starting the
+        # controller beside it: its start-up, importing torch say, then runs before the loop, not
+        # beside it on a core a node needs)
+        self.wait_first = mode == "lockstep" or wait_controller_s is not None
         self._ctx = context or zmq.Context.instance()
         self.link: ControllerLink | None = None
         self.clock = None
@@ -280,7 +284,7 @@ class GatewayService:
         try:
             if self.mode == "realtime":
                 self.rt_got = realtime_setup(*self.rt)
-            else:
+            if self.wait_first:
                 self._wait_for_controller()
             self._join_devices()
             self._loop()
@@ -316,7 +320,8 @@ class GatewayService:
                 or (self.stop_on_bye and self.link.said_bye))
 
     def _wait_for_controller(self) -> None:
-        """Lockstep: wait for a controller first (the run is deterministic only with one from sample 0)."""
+        """Wait for a controller first: lockstep (the run is deterministic only with one from sample
+        0), and realtime when asked (``wait_controller_s`` given: :attr:`wait_first`)."""
         deadline = time.monotonic() + self.wait_controller_s
         while self.link.slot is None and time.monotonic() < deadline and not self._stop:
             self.link.service(0.02)

@@ -394,12 +394,15 @@ class ShmTransport(Transport):
             now = ns()
             if end is not None and now >= end:
                 return None
-            if now < spin_end:
-                yield_()
-                continue
+            # a node with no segment, or idle this long, looks for a (new) master's segment before
+            # it spins on (a spin longer than the receive's time-out, transport.wait = "spin",
+            # would otherwise never look); with none, there is nothing to spin for: it sleeps
             if self.role == "node" and (self._mm is None or now - self._heard_ns > _REATTACH_IDLE_S * 1e9):
                 self._heard_ns = now                 # (looked again after another idle spell)
                 self._reattach_if_new()
+            if now < spin_end and self._mm is not None:
+                yield_()
+                continue
             left = _WAIT_CAP_S if end is None else (end - now) / 1e9
             self._sleep_on(left)
 

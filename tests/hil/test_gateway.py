@@ -550,3 +550,26 @@ def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def test_a_realtime_session_whose_processes_spin_is_pinned_served_and_answered(tmp_path):
+    """transport.wait = "spin" (no process of the loop sleeps): the launcher pins the gateway to
+    one CPU and the node and the controller to another, the gateway's loop waits for the
+    controller's hello (its imports are not beside the loop), the node attaches and answers (a
+    spin longer than its receive's time-out once kept it from ever looking for the segment), and
+    the controller takes its lane (said in its result: the result once read the closed link)."""
+    cfg, over = session("cnc-virtual", 'transport.wait="spin"')
+    rec = str(tmp_path / "spin.h5")
+    keep: dict = {}
+    gw, ctl = launch.run_session(cfg, "cnc-virtual", over, "realtime", rec, 1.0, "pid", ["amplitude_mm=0.2"], keep=keep)
+    summ, c = gw.last_json(), ctl.last_json()
+    dev = keep["virtual"].last_json()
+    assert summ["carrier"]["wait"] == "spin" and summ["carrier"]["spin_us"] == 100_000.0
+    if len(os.sched_getaffinity(0)) >= 2:
+        cpus = sorted(os.sched_getaffinity(0))
+        assert keep["placement"] == {"gateway": [cpus[0]], "device": [cpus[1]], "controller": [cpus[1]]}
+    assert c["lane"] is True and c["samples"] > 500
+    assert dev["syncs"] > 0.9 * summ["samples"], dev
+    r = records.load(rec)
+    connected = [e["k"] for e in r["events"] if e["kind"] == "controller" and "connected" in e["detail"]]
+    assert connected and connected[0] <= 1                 # the loop started with the controller there
