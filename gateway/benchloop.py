@@ -61,36 +61,57 @@ for t, g in out:
 
 
 class StallMonitor:
-    """A second process that sleeps ``period_s`` again and again and notes every wake-up later
-    than ``limit_s`` beyond it: the stalls of this machine (a VM descheduled, an interrupt storm)
-    seen from outside the loop. :meth:`stop` returns them as (start monotonic s, length s)."""
+    """One process per CPU (pinned to it) that sleeps ``period_s`` again and again and notes every
+    wake-up later than ``limit_s`` beyond it: the stalls of this machine (a vCPU descheduled by
+    the host, an interrupt storm) seen from outside the loop, on the CPU they hit (one monitor
+    for the whole machine missed a stall of the gateway's CPU while it ran on the other).
+    :meth:`stop_now` returns them as (start monotonic s, length s, cpu)."""
 
-    def __init__(self, duration_s: float, period_s: float = 0.0005, limit_s: float = 0.0004):
+    def __init__(self, duration_s: float, period_s: float = 0.0005, limit_s: float = 0.0004, cpus=None):
         import sys
-        self.p = subprocess.Popen([sys.executable, "-c", _STALL_SCRIPT, str(period_s), str(limit_s), str(duration_s)],
-                                  stdout=subprocess.PIPE, text=True)
+        if cpus is None:
+            try:
+                cpus = sorted(os.sched_getaffinity(0))
+            except (AttributeError, OSError):
+                cpus = [None]
+        self.procs = []
+        for cpu in cpus:
+            p = subprocess.Popen([sys.executable, "-c", _STALL_SCRIPT, str(period_s), str(limit_s), str(duration_s)],
+                                 stdout=subprocess.PIPE, text=True)
+            if cpu is not None:
+                try:
+                    os.sched_setaffinity(p.pid, {cpu})
+                except OSError:
+                    cpu = None
+            self.procs.append((cpu, p))
 
-    def stop_now(self, timeout_s: float = 10.0) -> list[tuple[float, float]]:
-        """End the watch (SIGUSR1) and return what it saw: (start monotonic s, length s) each."""
+    def stop_now(self, timeout_s: float = 10.0) -> list[tuple[float, float, int | None]]:
+        """End the watch (SIGUSR1) and return what it saw: (start monotonic s, length s, cpu) each."""
         import signal
-        self.p.send_signal(signal.SIGUSR1)
-        try:
-            out, _ = self.p.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.p.kill()
-            return []
-        lines = out.split("\n")[1:]
-        return [(int(a) / 1e9, int(b) / 1e9) for a, b in (ln.split() for ln in lines if ln.strip())]
+        seen = []
+        for cpu, p in self.procs:
+            p.send_signal(signal.SIGUSR1)
+        for cpu, p in self.procs:
+            try:
+                out, _ = p.communicate(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                continue
+            lines = out.split("\n")[1:]
+            seen += [(int(a) / 1e9, int(b) / 1e9, cpu) for a, b in (ln.split() for ln in lines if ln.strip())]
+        return sorted(seen)
 
     def kill(self) -> None:
-        if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait(5)
+        for _, p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
 
 
 def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
-    """Which of a realtime record's skipped slots fall in (or within ``margin_s`` of) a stall the
-    monitor saw; those before the controller connected (its process starting beside the loop: CPU
+    """Which of a realtime record's skipped slots fall in (or within ``margin_s`` of) a stall a
+    monitor saw (on any CPU: a monitor delayed on the gateway's CPU is the same host stall the
+    gateway's late slot is); those before the controller connected (its process starting beside the loop: CPU
     contention, not a stall) are counted apart: ``{"skips", "before_the_controller_connected",
     "attributed", "unattributed", "unattributed_at_k"}``."""
     import h5py
@@ -114,7 +135,7 @@ def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
             continue
         t = origin + float(wall[i])
         # the slot was skipped because the loop was late: the stall ended by this row's wake-up
-        hit = any(t0 - margin_s <= t <= t0 + g + margin_s + 0.001 * int(skip[i]) for t0, g in stalls)
+        hit = any(t0 - margin_s <= t <= t0 + g + margin_s + 0.001 * int(skip[i]) for t0, g, *_ in stalls)
         if hit:
             attributed += int(skip[i])
         else:
@@ -328,8 +349,9 @@ def _bench_loop(args, attach=None) -> dict:
         "samples": s["samples"], "p50_turnaround_us": t["p50_turnaround_us"], "p99_turnaround_us": t["p99_turnaround_us"],
         "duration_s": args.duration, "faults": s["faults_seen"], "realtime_setup": res.get("realtime_setup"),
         "aim_p99_late_us": 50.0,
-        "stalls": {"seen": len(stalls), "longest_ms": round(1e3 * max((g for _, g in stalls), default=0.0), 2),
-                   "over_ms": round(1e3 * sum(g for _, g in stalls), 1)},
+        "stalls": {"seen": len(stalls), "longest_ms": round(1e3 * max((g for _, g, _ in stalls), default=0.0), 2),
+                   "over_ms": round(1e3 * sum(g for _, g, _ in stalls), 1),
+                   "seen_per_cpu": {str(c): sum(1 for *_, cc in stalls if cc == c) for c in sorted({c for *_, c in stalls}, key=str)}},
         "skipped_slots_in_stalls": skips, **info,
     }
 
