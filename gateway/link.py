@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import zmq
 
-from .protocol import LANE_SPIN_US, MAX_TRACE, Lane, ProtocolError, RigInfo, lane_possible, pack, unpack
+from .protocol import LANE_SPIN_US, MAX_TRACE, Lane, Packer, ProtocolError, RigInfo, lane_possible, pack, unpack
 
 log = logging.getLogger("gateway.link")
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
@@ -89,6 +89,7 @@ class ControllerLink:
         self._via_lane = False               # the message being handled came through the lane
         self.lane_base: str | None = None    # /dev/shm/<name>: lanes are <name>-lane-N (set at bind)
         self.lane_spin_us = LANE_SPIN_US     # LANE_SPIN_ALWAYS_US with transport.wait = "spin"
+        self._pack = Packer()                # (the loop thread's: the samples)
 
     def bind(self, endpoint: str) -> None:
         self.sock.bind(endpoint)
@@ -144,7 +145,7 @@ class ControllerLink:
         s = self.slot
         if s is not None:
             self.published_ns = time.monotonic_ns()
-            data = pack(msg)
+            data = self._pack(msg)
             if s.lane is None or not s.lane.down.write(data):
                 self.sock.send_multipart((s.identity, data))
 
