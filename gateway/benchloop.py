@@ -144,6 +144,36 @@ def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
             "attributed": attributed, "unattributed": int(skip.sum()) - before - attributed, "unattributed_at_k": left[:20]}
 
 
+def attribute_late_commands(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
+    """Which of a realtime record's late commands (the previous one held) came in a sample that
+    ended in (or within ``margin_s`` of) a stall a monitor saw, or in the sample right after a
+    skipped slot (the controller was answering the sample before the jump): ``{"late",
+    "in_stalls", "after_a_skip", "neither", "neither_at_k"}``."""
+    import h5py
+    import numpy as np
+    with h5py.File(rec, "r") as f:
+        origin = f.attrs.get("wall_origin_monotonic_s")
+        k = f["samples/k"][:]
+        missed = f["samples/missed"][:]
+        skip = f["timing/overrun"][:]
+        wall = f["timing/wall_s"][:]
+    rows = np.nonzero(missed > 0)[0]
+    if origin is None:
+        return {"late": int(len(rows)), "in_stalls": None, "why": "the record has no wall origin"}
+    origin = float(origin)
+    in_stalls, after_skip, left = 0, 0, []
+    for i in rows:
+        t = origin + float(wall[i])
+        if any(t0 - margin_s <= t <= t0 + g + margin_s for t0, g, *_ in stalls):
+            in_stalls += 1
+        elif skip[i] > 0 or (i > 0 and skip[i - 1] > 0):
+            after_skip += 1
+        else:
+            left.append(int(k[i]))
+    return {"late": int(len(rows)), "in_stalls": in_stalls, "after_a_skip": after_skip, "neither": len(left),
+            "neither_at_k": left[:20]}
+
+
 def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> None:
     """System calls per sample of each process, counted by ``perf stat`` (raw_syscalls) over a
     ``window_s`` window once the loop runs; samples in the window from the gateway's status.
@@ -331,7 +361,7 @@ def _bench_loop(args, attach=None) -> dict:
 
     def post(rec):
         stalls.extend(monitor.stop_now())
-        return attribute_skips(rec, stalls)
+        return attribute_skips(rec, stalls), attribute_late_commands(rec, stalls)
 
     try:
         res, s, info = _run(args.rig, "realtime", args.duration, "pid", [], extra, getattr(args, "overrides", []),
@@ -339,7 +369,7 @@ def _bench_loop(args, attach=None) -> dict:
                             attach=attach)
     finally:
         monitor.kill()
-    skips = info.pop("post")
+    skips, late = info.pop("post")
     t = s["timing"]
     return {
         "p50_late_us": t["p50_late_us"], "p99_late_us": t["p99_late_us"], "max_late_us": round(t["max_late_us"], 1),
@@ -352,7 +382,7 @@ def _bench_loop(args, attach=None) -> dict:
         "stalls": {"seen": len(stalls), "longest_ms": round(1e3 * max((g for _, g, _ in stalls), default=0.0), 2),
                    "over_ms": round(1e3 * sum(g for _, g, _ in stalls), 1),
                    "seen_per_cpu": {str(c): sum(1 for *_, cc in stalls if cc == c) for c in sorted({c for *_, c in stalls}, key=str)}},
-        "skipped_slots_in_stalls": skips, **info,
+        "skipped_slots_in_stalls": skips, "late_commands_in_stalls": late, **info,
     }
 
 
