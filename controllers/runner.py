@@ -22,15 +22,14 @@ STATUS_CHECK_EVERY = 512
 
 def describe(res: dict) -> str:
     """The runner's counts in words (the status line and the last line of ``hil control``)."""
-    n, refused = res["samples"], res["refusals"]
+    n, refused, late = res["samples"], res["refusals"], res.get("late_refusals", 0)
     s = f"{res['controller']}: {n} samples answered"
-    if refused:
-        why = res.get("first_refusal") or ""
-        late = "answers" in why and "serving" in why
-        s += (f", {refused} of its commands refused by the gateway" +
-              (" as late (they answered a sample the gateway had already served; it held the previous command)"
-               if late else f" (the first: {why})"))
-    else:
+    if late:
+        s += (f", {late} of its commands refused by the gateway as late (they answered a sample the gateway "
+              "had already served; it held the previous command)")
+    if refused - late:
+        s += f", {refused - late} {'other ' if late else ''}refusal(s) from the gateway (the first: {res.get('first_refusal')})"
+    if not refused:
         s += ", every command taken"
     if res.get("us_per_step") is not None:
         s += f", {res['us_per_step']:.1f} us per step"
@@ -56,7 +55,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     cost = LoopCost()               # from the first sample to the last before going idle
 
     def counts() -> dict:           # (the status line's and the result's: one place)
-        return {"controller": controller.name, "samples": n, "refusals": link.refusals,
+        return {"controller": controller.name, "samples": n, "refusals": link.refusals, "late_refusals": link.late_refusals,
                 "first_refusal": link.first_error.get("reason") if link.first_error else None,
                 "us_per_step": round(1e6 * t_step / n, 2) if n else None, "resumes": resumes}
     profile = Profile("controller")

@@ -219,11 +219,14 @@ class ControllerLink:
                 self._refuse(identity, f"message could not be handled: {type(exc).__name__}: {exc}"[:300])
 
     # ------------------------------------------------------------------ protocol
-    def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None) -> None:
+    def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None,
+                code: str | None = None) -> None:
         self.refused_messages += 1
         msg = {"type": "error", "reason": reason, "refused": refused}
         if k is not None:
             msg["k"] = k
+        if code is not None:
+            msg["code"] = code
         self._send_to(identity, msg)
 
     def _handle(self, identity: bytes, data: bytes, k: int | None) -> None:
@@ -305,7 +308,9 @@ class ControllerLink:
             what = "no sample is being served" if k is None else (
                 f"sample {k} is already commanded" if ck == k else f"it answers sample {brief(ck)}, the gateway is serving sample {k}")
             s.refused += 1
-            self._refuse(identity, f"command refused: {what}", "command", ck if isinstance(ck, int) else None)
+            late = k is not None and isinstance(ck, int) and ck < k    # (it came after its sample was served)
+            self._refuse(identity, f"command refused: {what}", "command", ck if isinstance(ck, int) else None,
+                         "late" if late else None)
             return
         u = msg.get("u")
         n = len(self.outputs)

@@ -28,7 +28,10 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
                  age?: [per signal, samples since its value was measured: 0 = answered this
                  SYNC, nil = never]}``; ``age`` is there only when some input did not answer
                  this SYNC in time (its value is then the last one received)
-    ``error``    ``{reason, refused: the offending message's type, k?}``: nothing was changed
+    ``error``    ``{reason, refused: the offending message's type, k?, code?}``: nothing was
+                 changed; ``code: "late"``: a command that answered a sample the gateway had
+                 already served (it held the previous command), the one refusal a working
+                 controller meets on a loaded host
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
   ``sample`` messages (``a``: the outputs applied over the sample, after the safety supervisor;
@@ -384,6 +387,7 @@ class ControllerLink:
         #: in realtime every late command is refused), their count, and the first one
         self.errors: deque = deque(maxlen=ERRORS_KEPT)
         self.refusals = 0
+        self.late_refusals = 0               # of them, commands that came after their sample (code "late")
         self.first_error: dict | None = None
 
     def connect(self, timeout_s: float = 10.0) -> RigInfo:
@@ -436,7 +440,9 @@ class ControllerLink:
         if t == "error":
             self.errors.append(msg)
             self.refusals += 1
-            if self.first_error is None:
+            if msg.get("code") == "late":
+                self.late_refusals += 1
+            elif self.first_error is None:
                 self.first_error = msg
         return None
 

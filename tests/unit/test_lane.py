@@ -108,3 +108,28 @@ def test_the_welcome_tells_the_controller_how_long_its_end_of_the_lane_spins(end
     finally:
         c.close()
     assert LANE_SPIN_US == 300.0
+
+
+def test_a_late_command_is_refused_with_code_late_and_counted_apart(ends):
+    """A command answering a sample the gateway already served: ``code: "late"``; the runner's
+    words say so from the count, not from the refusal's text."""
+    from controllers.runner import describe
+    gw, ep, _ = ends
+    c = _connect(gw, ep)
+    try:
+        gw.publish({"type": "sample", "k": 5, "t": 0.005, "x": [0.0, 0.0], "faults": [], "a": [0.0, 0.0]})
+        assert c.next_sample(2.0).k == 5
+        c.send_command(4, [0.0, 0.0])                 # late: the gateway serves 5
+        c.send_command(6, [0.0, 0.0])                 # early: not late, another refusal
+        for _ in range(20):
+            gw.service(0.05, k=5)
+        assert c.next_sample(0.5) is None
+        assert c.refusals == 2 and c.late_refusals == 1
+        assert [e.get("code") for e in c.errors] == ["late", None]
+        assert c.first_error["reason"].endswith("it answers sample 6, the gateway is serving sample 5")
+    finally:
+        c.close()
+    words = describe({"controller": "pid", "samples": 10, "refusals": 2, "late_refusals": 1,
+                      "first_refusal": c.first_error["reason"]})
+    assert "1 of its commands refused by the gateway as late" in words and "1 other refusal(s)" in words
+    assert describe({"controller": "pid", "samples": 10, "refusals": 0, "late_refusals": 0}).endswith("every command taken")
