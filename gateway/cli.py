@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--cpu", type=int, default=None, help="pin the gateway to this CPU")
     bl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     bl.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
-    bl.add_argument("--pin", action="store_true", help="gateway on one CPU, device node and controller on another")
+    bl.add_argument("--pin", action="store_true", help="gateway on one CPU, device node and controller on another (always with transport.wait=\"spin\")")
     bl.add_argument("--scope", action="store_true",
                     help="run it twice, without and with `hil scope` attached (one page connected): the ratio")
     bk = bsub.add_parser("lockstep", help="simulated seconds per wall second, three processes")
