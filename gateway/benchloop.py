@@ -29,7 +29,7 @@ import time
 from hilconf.procstats import PROFILE_ENV
 
 from . import launch
-from .protocol import GatewayError, request
+from .protocol import GatewayError, request, wait_status
 from .records import summary
 
 #: the reference controller of each machine for ``hil bench lockstep``, with its settings
@@ -183,17 +183,8 @@ def _count_syscalls(procs: dict, status_ep: str, window_s: float, out: dict) -> 
         out["syscalls_unavailable"] = "perf is not installed"
         return
     try:
-        t_end = time.monotonic() + 60.0
-        k0 = 0
-        while time.monotonic() < t_end:               # wait until the loop is well under way
-            try:
-                k0 = request(status_ep, {"type": "status"}, 0.5)["status"]["samples"]
-            except (GatewayError, KeyError):
-                k0 = 0
-            if k0 >= 300:
-                break
-            time.sleep(0.05)
-        else:
+        _, started = wait_status(status_ep, lambda st: st["samples"] >= 300, 60.0, 0.05, 0.5)   # well under way
+        if not started:
             out["syscalls_unavailable"] = "the loop did not start within 60 s"
             return
         runs = {}

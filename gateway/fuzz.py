@@ -102,20 +102,11 @@ class _Flooder:
 
 
 def _wait_controller(endpoint: str, timeout_s: float = 20.0) -> dict:
-    from .protocol import GatewayError, request
-    end = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < end:
-        try:
-            st = request(endpoint, {"type": "status"}, 1.0)["status"]
-            c = st.get("controller")
-            if c and c.get("commands", 0) > 200:
-                return st
-            last = st
-        except GatewayError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError(f"no controller commanded the gateway within {timeout_s} s (last status: {str(last)[:300]})")
+    from .protocol import wait_status
+    st, ok = wait_status(endpoint, lambda st: (st.get("controller") or {}).get("commands", 0) > 200, timeout_s, 0.1)
+    if not ok:
+        raise RuntimeError(f"no controller commanded the gateway within {timeout_s} s (last status: {str(st)[:300]})")
+    return st
 
 
 class _StatusPoller(threading.Thread):

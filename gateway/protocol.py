@@ -530,3 +530,23 @@ def request(endpoint: str, msg: dict, timeout_s: float = 2.0, curve: CurveClient
         return unpack(s.recv())
     finally:
         s.close(0)
+
+
+def wait_status(endpoint: str, pred, timeout_s: float = 20.0, every_s: float = 0.05, ask_timeout_s: float = 1.0,
+                curve: CurveClient | None = None) -> tuple[dict | None, bool]:
+    """Ask a gateway's status every ``every_s`` (each ask waiting up to ``ask_timeout_s``) until
+    ``pred(status)`` holds or ``timeout_s`` passed: (the last status answered, None if none was;
+    whether ``pred`` held). A gateway not answering yet is asked again; ``pred`` sees the
+    ``status`` object of :func:`request`'s reply."""
+    end = time.monotonic() + timeout_s
+    last = None
+    while True:
+        try:
+            last = request(endpoint, {"type": "status"}, ask_timeout_s, curve)["status"]
+            if pred(last):
+                return last, True
+        except GatewayError:
+            pass
+        if time.monotonic() >= end:
+            return last, False
+        time.sleep(every_s)

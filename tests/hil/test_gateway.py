@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.transport import can_standin
-from gateway import launch, records
+from gateway import launch, protocol, records
 from gateway.config import load_rig
 from gateway.protocol import ControllerLink, pack, request
 
@@ -24,13 +24,10 @@ def session(rig="cnc-virtual", *overrides):
 
 def wait_status(eps, pred, what="", timeout_s=20.0) -> dict:
     """Poll the gateway's status until ``pred(status)``; the last status either way."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        # a loaded 2-core machine can keep a realtime gateway from answering for a while: 10 s
-        st = request(eps.status, {"type": "status"}, timeout_s=10.0)["status"]
-        if pred(st) or time.monotonic() >= deadline:
-            return st
-        time.sleep(0.05)
+    # a loaded 2-core machine can keep a realtime gateway from answering for a while: 10 s an ask
+    st, _ = protocol.wait_status(eps.status, pred, timeout_s, 0.05, 10.0)
+    assert st is not None, f"the gateway never answered its status ({what})"
+    return st
 
 
 def connected(st: dict, commands: int) -> bool:

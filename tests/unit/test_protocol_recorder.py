@@ -111,3 +111,12 @@ def test_recorder_memory_is_bounded_whatever_the_run_length(tmp_path):
         rec.close()
     assert rec.written == 200_000 and rec.lost == 0
     assert growth < 1.0, f"the recorder's memory grew {growth:.2f} MB over 160 000 rows after warm-up"
+
+
+def test_wait_status_without_a_gateway_gives_up_at_its_time_out(tmp_path):
+    import time
+
+    from gateway.protocol import wait_status
+    t0 = time.monotonic()
+    st, ok = wait_status(f"ipc://{tmp_path}/nobody", lambda st: True, timeout_s=0.3, every_s=0.05, ask_timeout_s=0.1)
+    assert (st, ok) == (None, False) and 0.3 <= time.monotonic() - t0 < 2.0
