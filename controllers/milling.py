@@ -43,6 +43,20 @@ C_SCALE_DIVISOR = 20.0
 V_MIN_MM_MIN = 1e-3
 
 
+#: ``weights_unit``: the unit of the axis errors in ``x_b' Q_b x_b``. The force term (N) and the
+#: input term (V) do not depend on it, so weights stated for errors in um are, in this project's
+#: mm, ``q 1e-6, q_b, r_b 1e-6`` (the cost divided by 1e6: the same minimiser): :func:`weights`
+WEIGHTS_UNITS = ("mm", "um")
+_COST_SCALE = {"mm": 1.0, "um": 1e-6}
+
+
+def weights(s: "MillingSettings") -> Weights:
+    """The bottom level's weights in this project's units (mm) for ``s``'s q, q_b, r_b as stated
+    in ``s.weights_unit``."""
+    k = _COST_SCALE[s.weights_unit]
+    return Weights(s.q * k, s.q_b, s.r_b * k)
+
+
 @dataclass(frozen=True)
 class MillingSettings(GcodeSettings):
     """contour: ``diamond`` or a G-code file; force_ref_N: the desired maximum normal force per
@@ -61,6 +75,10 @@ class MillingSettings(GcodeSettings):
     q: float = setting(1e-3, minval=0.0, maxval=1e6, doc="weight of the force error (0: decentralized)")
     q_b: float = setting(1.0, above=0.0, maxval=1e6, doc="weight of the axis errors, Q_b = q_b I6")
     r_b: float = setting(1e3, above=0.0, maxval=1e9, doc="weight of the inputs, R_b = r_b I2 (Paper II: 1e3)")
+    weights_unit: str = setting("mm", choices=WEIGHTS_UNITS,
+                                doc="the position unit q_b weighs the axis errors in: mm (this project's) or um "
+                                    "(a reading of Paper II's unstated units, README: the force-error trend of "
+                                    "its Table 1)")
     tau_x_s: float = setting(PAPER2["tau_x_s"], unit="s", above=0.0, maxval=10.0, doc="x axis time constant")
     tau_y_s: float = setting(PAPER2["tau_y_s"], unit="s", above=0.0, maxval=10.0, doc="y axis time constant")
     K_x: float = setting(PAPER2["K_x"], unit="mm/s/V", above=0.0, maxval=1e4, doc="x axis gain")
@@ -73,7 +91,7 @@ class MillingSettings(GcodeSettings):
 
 
 #: the settings a milling gain table depends on (with the force model, through c_max and c_scale)
-MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "model",
+MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "weights_unit", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "model",
                           "force_ref_N", "spindle_rpm", "depth_of_cut_mm")
 
 
@@ -153,7 +171,7 @@ def table_inputs(s: MillingSettings, m: ForceModel) -> tuple[AxisModel, AxisMode
     c_max = m.c_at(v_top, s.spindle_rpm, s.depth_of_cut_mm, s.T)
     c_ref = m.c_at(reference_feed_mm_s(s, m) * 60.0, s.spindle_rpm, s.depth_of_cut_mm, s.T)
     agg = Aggregation("force", float(f"{c_max:.6g}"), float(f"{c_ref / C_SCALE_DIVISOR:.6g}"))
-    return mx, my, Weights(s.q, s.q_b, s.r_b), s.grid, agg
+    return mx, my, weights(s), s.grid, agg
 
 
 def build_command(s: MillingSettings) -> str:

@@ -218,6 +218,7 @@ class MillingSpec:
     spindle_rpm_given: float | None = None      # --spindle as given (None: the program's S, else 7000)
     bus_log: str | None = None
     depth_mm_given: float | None = None         # --depth as given (None: the program's Z, else 0.5)
+    weights_unit: str = "mm"                    # the unit q_b weighs the axis errors in (controllers.milling)
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
@@ -228,6 +229,8 @@ class MillingSpec:
         s = [f'contour="{self.contour}"', f"size_mm={self.size_mm}", f"force_ref_N={self.force_ref_N}",
              f"spindle_rpm={self.spindle_rpm}", f"depth_of_cut_mm={self.depth_mm}", f'model="{model}"',
              f"q_b={self.q_b}", f"r_b={self.r_b}"]
+        if self.weights_unit != "mm":
+            s.append(f'weights_unit="{self.weights_unit}"')
         if offsets:
             from .contour import offsets_setting
             s.append(offsets_setting(offsets))
@@ -315,7 +318,7 @@ def run(spec: MillingSpec) -> dict:
              if spec.controller == "hierarchical" else 0.0, q_b=spec.q_b, r_b=spec.r_b, force_ref_N=spec.force_ref_N,
              reference_feed_mm_s=round(feed, 5), spindle_rpm=spec.spindle_rpm, depth_mm=spec.depth_mm,
              size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record,
-             bus_log=spec.bus_log)
+             bus_log=spec.bus_log, weights_unit=spec.weights_unit)
     return m
 
 
@@ -392,6 +395,8 @@ class RunMilling(Experiment):
         r.add_argument("--q", type=float, default=None, help="force-error weight (default 1e-3; decentralized: 0)")
         r.add_argument("--qb", type=float, default=1.0, help="axial weight q_b (default 1)")
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
+        r.add_argument("--weights-unit", default="mm", metavar="mm|um",
+                       help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
@@ -414,7 +419,8 @@ class RunMilling(Experiment):
         m = run(MillingSpec(args.contour, args.controller, args.q, args.qb, args.rb, args.force_ref, args.size,
                             args.spindle if args.spindle is not None else 7000.0,
                             args.depth if args.depth is not None else 0.5, args.model, args.rig,
-                            args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log, args.depth))
+                            args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log, args.depth,
+                            args.weights_unit))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:
@@ -517,13 +523,13 @@ def emphasis(case: str) -> float:
 
 
 def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = None, workers: int = 2,
-              progress: bool = True) -> dict:
+              progress: bool = True, weights_unit: str = "mm") -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
     so the figures do not depend on it); the records are kept in ``out``."""
     from .cluster import fan_out
     out.mkdir(parents=True, exist_ok=True)
-    ms = fan_out(lambda c: run(case_spec(c, model, record=str(out / f"case_{c}.h5"))), list(cases), workers,
-                 "Paper II cases", progress)
+    ms = fan_out(lambda c: run(case_spec(c, model, record=str(out / f"case_{c}.h5"), weights_unit=weights_unit)),
+                 list(cases), workers, "Paper II cases", progress)
     return dict(zip(cases, ms))
 
 
@@ -603,7 +609,9 @@ def write_report(results: dict, out: Path) -> list[Path]:
     lines = ["# Paper II through the gateway: hierarchical force-position control of micro end milling", "",
              f"Diamond {any_m['size_mm']:g} mm, F_ref {F_ref:g} N -> feed {any_m['reference_feed_mm_s']:.4f} mm/s at "
              f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
-             f"R_b = {any_m['r_b']:g} I2. Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
+             f"R_b = {any_m['r_b']:g} I2, the weights for axis errors in {any_m.get('weights_unit', 'mm')}"
+             f"{' (--weights-unit um: README Paper II)' if any_m.get('weights_unit') == 'um' else ''}. "
+             f"Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
              "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]
     for title, group in (("Table 1: hierarchical (emphasis q/q_b)", HIER_CASES), ("Table 2: decentralized, q = 0 (emphasis 1/q_b)", DEC_CASES)):
         cs = [c for c in group if c in results]
@@ -635,6 +643,8 @@ class ReportMilling(Experiment):
         p.add_argument("--cases", default=None, metavar="I,II,...", help="a subset of I-XIX (default all)")
         p.add_argument("--model", default=None, help="force model (.json or a rig name; default cnc-milling-virtual's)")
         p.add_argument("--workers", type=int, default=2, help="runs at a time (default 2)")
+        p.add_argument("--weights-unit", default="mm", metavar="mm|um",
+                       help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
 
     def main(self, args) -> int:
         cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)
@@ -643,7 +653,7 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: case {bad[0]!r}; allowed: {', '.join([*HIER_CASES, *DEC_CASES])}", file=sys.stderr)
             return 2
         out = Path(args.out)
-        res = run_cases(out, cases, args.model, args.workers)
+        res = run_cases(out, cases, args.model, args.workers, weights_unit=args.weights_unit)
         for f in write_report(res, out):
             print(f"wrote {f}")
         return 0

@@ -1,16 +1,17 @@
 """Paper II's pieces off line: the force model (eq. 18-20), the force aggregation (eq. 21-24) and
 its gain table, the milling controller's refusals."""
 import json
+from dataclasses import replace
 import math
 
 import numpy as np
 import pytest
 
-from controllers.base import ControllerError
+from controllers.base import ControllerError, parse_settings
 from controllers.errorspace import AxisModel, Weights, bottom_level, contour_row, exact_gain
 from controllers.forcemodel import ForceModelError, fit, model_path
 from controllers.gains import CONTOUR, Aggregation, GainTable, _key, accuracy
-from controllers.milling import DecentralizedMilling, HierarchicalMilling, MillingSettings, table_inputs
+from controllers.milling import DecentralizedMilling, HierarchicalMilling, MillingSettings, build_command, table_inputs
 from experiments.milling import per_rev_max, rev_samples
 from virtual_hw.milling import MillingParams, MillingProcess
 
@@ -77,6 +78,27 @@ def test_force_row_and_gain():
     # the q c^2 ~ 1e7 against q_b = 1e-3 nodes that defeat the balanced solver still solve
     Kh = exact_gain(A, B, Weights(1e-3, 1e-3, 1e3), -1289.0, -94615.0, "force")
     assert np.all(np.isfinite(Kh))
+
+
+def test_weights_stated_for_axis_errors_in_um_are_the_same_minimiser_scaled(model):
+    """weights_unit = "um": x_um' Q_b x_um = 1e6 x_mm' Q_b x_mm, and the force (N) and input (V)
+    terms do not change, so the gain is the one of q 1e-6, q_b, r_b 1e-6 in mm, and it is
+    another gain (and another table) than the mm reading's."""
+    from controllers.milling import weights
+    um = MillingSettings(q=1e-3, q_b=5.0, weights_unit="um", model="unit-milling")
+    w = weights(um)
+    assert (w.q, w.q_b, w.r_b) == pytest.approx((1e-9, 5.0, 1e-3))
+    A, B = bottom_level(X, Y)
+    c = (2e4, 5e3)
+    K_um = exact_gain(A, B, w, *c, "force")
+    # the same cost with Q_b scaled up by 1e6 instead (q_b = 5e6 in mm: past the setting's range)
+    K_big = exact_gain(A, B, Weights(1e-3, 5e6, 1e3), *c, "force")
+    assert np.allclose(K_um, K_big, rtol=1e-6, atol=1e-9)
+    assert not np.allclose(K_um, exact_gain(A, B, weights(replace(um, weights_unit="mm")), *c, "force"))
+    x, y, w2, n, agg = table_inputs(um, model)
+    assert w2 == w and "weights_unit='um'" in build_command(um)
+    with pytest.raises(ControllerError, match="allowed: mm, um"):
+        parse_settings(MillingSettings, ['weights_unit="cm"'])
 
 
 def test_force_table_accuracy_and_keys(model):
