@@ -378,6 +378,20 @@ def _bench_loop(args, attach=None) -> dict:
 
 
 def bench_lockstep(args) -> dict:
+    """One lockstep run, or ``args.repeat`` of them one after another: then the median run's figures
+    (by ``realtime_factor``) with every run's factor beside them (``runs``), since this VM's
+    neighbours move one run's figure by 15-30 %."""
+    n = max(1, getattr(args, "repeat", 1) or 1)
+    results = [_bench_lockstep_once(args) for _ in range(n)]
+    if n == 1:
+        return results[0]
+    factors = [r["realtime_factor"] for r in results]
+    median = sorted(results, key=lambda r: r["realtime_factor"])[(n - 1) // 2]
+    return {**median, "runs": factors, "median_of": n, "min_realtime_factor": min(factors),
+            "max_realtime_factor": max(factors)}
+
+
+def _bench_lockstep_once(args) -> dict:
     from .config import load_rig
 
     machine = load_rig(args.rig, getattr(args, "overrides", [])).machine

@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     bk.add_argument("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
     bk.add_argument("--no-pin", action="store_true",
                     help="leave the processes to the scheduler (default: gateway on one CPU, device and controller on another)")
+    bk.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="N runs one after another: the median run's figures, every run's realtime_factor in 'runs'")
     bs = bsub.add_parser("soak", help="realtime gateway, virtual rig and controller for M minutes: memory, faults, record")
     bs.add_argument("--json", action="store_true")
     bs.add_argument("--minutes", type=float, default=10.0, help="minutes of realtime run (default 10)")
@@ -674,6 +676,9 @@ def _cmd_bench(args) -> int:
         print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
         return 0
     from gateway import launch
+    if args.bench_cmd == "lockstep" and args.repeat < 1:
+        print(f"hil bench lockstep: error: --repeat {args.repeat}: at least 1", file=sys.stderr)
+        return 2
     launch.show_progress(not args.json, f"hil bench {args.bench_cmd}")
     res = benchloop.bench_loop(args) if args.bench_cmd == "loop" else benchloop.bench_lockstep(args)
     print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))

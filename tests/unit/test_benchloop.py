@@ -36,3 +36,24 @@ def test_late_commands_are_told_apart_by_the_stalls_and_skips_around_them(tmp_pa
     stalls = [(100.0015, 0.0005, 0)]             # covers sample 1's end (and, with the margin, 3's)
     got = attribute_late_commands(str(rec), stalls, margin_s=0.0025)
     assert got == {"late": 4, "in_stalls": 2, "after_a_skip": 1, "neither": 1, "neither_at_k": [9]}
+
+
+def test_a_repeated_lockstep_bench_reports_the_median_run_and_every_runs_factor(monkeypatch):
+    import types
+
+    from gateway import benchloop
+    factors = iter([9.1, 12.3, 10.7, 11.0, 8.4])
+    monkeypatch.setattr(benchloop, "_bench_lockstep_once",
+                        lambda args: (lambda f: {"realtime_factor": f, "breakdown": {"gateway": {"cpu_us": 100 / f}}})(next(factors)))
+    res = benchloop.bench_lockstep(types.SimpleNamespace(repeat=5))
+    assert res["realtime_factor"] == 10.7 and res["breakdown"]["gateway"]["cpu_us"] == 100 / 10.7
+    assert res["runs"] == [9.1, 12.3, 10.7, 11.0, 8.4] and res["median_of"] == 5
+    assert (res["min_realtime_factor"], res["max_realtime_factor"]) == (8.4, 12.3)
+
+
+def test_bench_lockstep_refuses_a_repeat_below_one():
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "gateway.cli", "bench", "lockstep", "--repeat", "0"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "--repeat 0: at least 1" in r.stderr
