@@ -46,8 +46,8 @@ V_MIN_MM_MIN = 1e-3
 #: ``weights_unit``: the unit of the axis errors in ``x_b' Q_b x_b``. The force term (N) and the
 #: input term (V) do not depend on it, so weights stated for errors in um are, in this project's
 #: mm, ``q 1e-6, q_b, r_b 1e-6`` (the cost divided by 1e6: the same minimiser): :func:`weights`
-WEIGHTS_UNITS = ("mm", "um")
 _COST_SCALE = {"mm": 1.0, "um": 1e-6}
+WEIGHTS_UNITS = tuple(_COST_SCALE)
 
 
 def weights(s: "MillingSettings") -> Weights:

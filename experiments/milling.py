@@ -199,6 +199,13 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
 
 
 # ------------------------------------------------------------------------------ one run
+def _weights_unit_argument(p) -> None:
+    """``--weights-unit`` of ``hil run milling`` and ``hil report milling`` (checked by the
+    controller's settings: ``controllers.milling.WEIGHTS_UNITS``)."""
+    p.add_argument("--weights-unit", default="mm", metavar="mm|um",
+                   help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
+
+
 @dataclass
 class MillingSpec:
     contour: str = "diamond"
@@ -395,8 +402,7 @@ class RunMilling(Experiment):
         r.add_argument("--q", type=float, default=None, help="force-error weight (default 1e-3; decentralized: 0)")
         r.add_argument("--qb", type=float, default=1.0, help="axial weight q_b (default 1)")
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
-        r.add_argument("--weights-unit", default="mm", metavar="mm|um",
-                       help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
+        _weights_unit_argument(r)
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
@@ -643,8 +649,7 @@ class ReportMilling(Experiment):
         p.add_argument("--cases", default=None, metavar="I,II,...", help="a subset of I-XIX (default all)")
         p.add_argument("--model", default=None, help="force model (.json or a rig name; default cnc-milling-virtual's)")
         p.add_argument("--workers", type=int, default=2, help="runs at a time (default 2)")
-        p.add_argument("--weights-unit", default="mm", metavar="mm|um",
-                       help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
+        _weights_unit_argument(p)
 
     def main(self, args) -> int:
         cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)

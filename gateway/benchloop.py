@@ -108,35 +108,45 @@ class StallMonitor:
                 p.wait(5)
 
 
+def _timing(rec: str) -> dict:
+    """What the attributions read of a realtime record: its wall origin (monotonic s, None in an
+    older record), and per row k, the skipped slots, the missed command, the wall time (s) and
+    the controller-connected events' samples."""
+    import h5py
+    with h5py.File(rec, "r") as f:
+        ev = f["events"][:] if "events" in f else []
+        origin = f.attrs.get("wall_origin_monotonic_s")
+        return {"origin": None if origin is None else float(origin), "k": f["samples/k"][:],
+                "missed": f["samples/missed"][:], "skip": f["timing/overrun"][:], "wall": f["timing/wall_s"][:],
+                "connected": [int(e["k"]) for e in ev if e["kind"].decode() == "controller" and b"connected" in e["detail"]]}
+
+
+def _in_a_stall(t: float, stalls: list, margin_s: float, after_s: float = 0.0) -> bool:
+    """``t`` (monotonic s) in a stall a monitor saw, within ``margin_s`` of it (and ``after_s`` more
+    after its end)."""
+    return any(t0 - margin_s <= t <= t0 + g + margin_s + after_s for t0, g, *_ in stalls)
+
+
 def attribute_skips(rec: str, stalls: list, margin_s: float = 0.002) -> dict:
     """Which of a realtime record's skipped slots fall in (or within ``margin_s`` of) a stall a
     monitor saw (on any CPU: a monitor delayed on the gateway's CPU is the same host stall the
     gateway's late slot is); those before the controller connected (its process starting beside the loop: CPU
     contention, not a stall) are counted apart: ``{"skips", "before_the_controller_connected",
     "attributed", "unattributed", "unattributed_at_k"}``."""
-    import h5py
     import numpy as np
-    with h5py.File(rec, "r") as f:
-        origin = f.attrs.get("wall_origin_monotonic_s")
-        k = f["samples/k"][:]
-        skip = f["timing/overrun"][:]
-        wall = f["timing/wall_s"][:]
-        ev = f["events"][:] if "events" in f else []
-    connected = [int(e["k"]) for e in ev if e["kind"].decode() == "controller" and b"connected" in e["detail"]]
-    k_ctl = connected[0] if connected else None
+    r = _timing(rec)
+    k, skip, wall, origin = r["k"], r["skip"], r["wall"], r["origin"]
+    k_ctl = r["connected"][0] if r["connected"] else None
     rows = np.nonzero(skip > 0)[0]
     if origin is None:
         return {"skips": int(skip.sum()), "attributed": None, "why": "the record has no wall origin"}
-    origin = float(origin)
     attributed, left, before = 0, [], 0
     for i in rows:
         if k_ctl is not None and k[i] <= k_ctl:
             before += int(skip[i])              # the controller process was still starting beside the loop
             continue
-        t = origin + float(wall[i])
         # the slot was skipped because the loop was late: the stall ended by this row's wake-up
-        hit = any(t0 - margin_s <= t <= t0 + g + margin_s + 0.001 * int(skip[i]) for t0, g, *_ in stalls)
-        if hit:
+        if _in_a_stall(origin + float(wall[i]), stalls, margin_s, 0.001 * int(skip[i])):
             attributed += int(skip[i])
         else:
             left.append(int(k[i]))
@@ -149,22 +159,15 @@ def attribute_late_commands(rec: str, stalls: list, margin_s: float = 0.002) -> 
     ended in (or within ``margin_s`` of) a stall a monitor saw, or in the sample right after a
     skipped slot (the controller was answering the sample before the jump): ``{"late",
     "in_stalls", "after_a_skip", "neither", "neither_at_k"}``."""
-    import h5py
     import numpy as np
-    with h5py.File(rec, "r") as f:
-        origin = f.attrs.get("wall_origin_monotonic_s")
-        k = f["samples/k"][:]
-        missed = f["samples/missed"][:]
-        skip = f["timing/overrun"][:]
-        wall = f["timing/wall_s"][:]
-    rows = np.nonzero(missed > 0)[0]
+    r = _timing(rec)
+    k, skip, wall, origin = r["k"], r["skip"], r["wall"], r["origin"]
+    rows = np.nonzero(r["missed"] > 0)[0]
     if origin is None:
         return {"late": int(len(rows)), "in_stalls": None, "why": "the record has no wall origin"}
-    origin = float(origin)
     in_stalls, after_skip, left = 0, 0, []
     for i in rows:
-        t = origin + float(wall[i])
-        if any(t0 - margin_s <= t <= t0 + g + margin_s for t0, g, *_ in stalls):
+        if _in_a_stall(origin + float(wall[i]), stalls, margin_s):
             in_stalls += 1
         elif skip[i] > 0 or (i > 0 and skip[i - 1] > 0):
             after_skip += 1

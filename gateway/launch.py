@@ -127,13 +127,20 @@ def start_controller(name: str, rig_arg: str, overrides: list[str], settings: li
     return _spawn(f"controller {name}", cmd, None)
 
 
+#: how long a launched realtime gateway waits for its controller's hello before its first sample, s
+REALTIME_WAIT_CONTROLLER_S = 30.0
+
+
 def start_gateway(rig_arg: str, overrides: list[str], mode: str, record: str | None, duration_s: float | None,
-                  extra: list[str] | None = None) -> Proc:
+                  extra: list[str] | None = None, wait_controller_s: float | None = None) -> Proc:
+    """``wait_controller_s``: the gateway's ``--wait-controller`` (lockstep waits anyway)."""
     cmd = [sys.executable, "-m", "gateway.cli", "gateway", "--rig", rig_arg, "--mode", mode, "--json"]
     if record:
         cmd += ["--record", record]
     if duration_s is not None:
         cmd += ["--duration", str(duration_s)]
+    if wait_controller_s is not None:
+        cmd += ["--wait-controller", str(wait_controller_s)]
     for o in overrides:
         cmd += ["--set", o]
     cmd += extra or []
@@ -282,8 +289,8 @@ def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, r
                 keep["virtual"] = procs[-1]
         # realtime: the gateway's loop starts once the controller said hello, after its imports
         # (torch: ~1 s of CPU, which beside the loop starved a node pinned with it for 50 ms)
-        wait = ["--wait-controller", "30"] if mode == "realtime" and "--wait-controller" not in (gateway_extra or []) else []
-        gw = start_gateway(rig_arg, overrides, mode, record, duration_s, (gateway_extra or []) + wait)
+        gw = start_gateway(rig_arg, overrides, mode, record, duration_s, gateway_extra,
+                           REALTIME_WAIT_CONTROLLER_S if mode == "realtime" else None)
         procs.append(gw)
         ctl = start_controller(controller, rig_arg, overrides, settings)
         procs.append(ctl)

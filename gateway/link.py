@@ -65,7 +65,9 @@ class ControllerLink:
     ``current_k()`` is the sample being served (for those events)."""
 
     def __init__(self, ctx: zmq.Context, outputs: tuple[str, ...], rig_info: RigInfo, observe_endpoint: str,
-                 event: Callable[[int, str, str], None], current_k: Callable[[], int]):
+                 event: Callable[[int, str, str], None], current_k: Callable[[], int], lane_spin_us: float = LANE_SPIN_US):
+        """``lane_spin_us``: how long both ends of a lane spin before they sleep (the welcome tells
+        the controller; ``LANE_SPIN_ALWAYS_US`` with ``transport.wait = "spin"``)."""
         self.outputs = outputs
         self._out_set = frozenset(outputs)
         self.rig_info = rig_info
@@ -88,7 +90,7 @@ class ControllerLink:
         self._socket_hint = False
         self._via_lane = False               # the message being handled came through the lane
         self.lane_base: str | None = None    # /dev/shm/<name>: lanes are <name>-lane-N (set at bind)
-        self.lane_spin_us = LANE_SPIN_US     # LANE_SPIN_ALWAYS_US with transport.wait = "spin"
+        self.lane_spin_us = lane_spin_us
         self._pack = Packer()                # (the loop thread's: the samples)
 
     def bind(self, endpoint: str) -> None:

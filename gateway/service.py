@@ -48,7 +48,7 @@ from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realt
 from .config import RigConfig
 from .instance import InstanceLock
 from .link import ControllerLink, bounded_socket, brief
-from .protocol import LANE_SPIN_ALWAYS_US, OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
+from .protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US, OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
 from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
@@ -205,9 +205,9 @@ class GatewayService:
                 self.lock.release()
                 raise
             self.bus = LoggedTransport(self.bus, self.buslog)
-        self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k)
-        if self.rig.transport.spinning:       # (transport.wait = "spin": the lane's ends never sleep)
-            self.link.lane_spin_us = LANE_SPIN_ALWAYS_US
+        # (transport.wait = "spin": the lane's ends never sleep)
+        self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k,
+                                   LANE_SPIN_ALWAYS_US if self.rig.transport.spinning else LANE_SPIN_US)
         # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = bounded_socket(self._ctx, zmq.REP)
