@@ -528,15 +528,84 @@ def emphasis(case: str) -> float:
     return 1.0 / DEC_CASES[case]
 
 
+#: The diamond's half angle (controllers.trajectories.diamond): the right corner is two edges from
+#: the start, ``size / cos(20 deg)`` of path.
+DIAMOND_HALF_ANGLE_DEG = 20.0
+
+
+def reference_feed_of(spec: MillingSpec) -> float:
+    """The feed (mm/s) the supervisory level gives ``spec``'s cut (its force model, eq. 18-20)."""
+    from controllers.base import parse_settings
+    from controllers.milling import MillingSettings, load_model, reference_feed_mm_s
+    from gateway.config import load_rig
+    name = load_rig(spec.rig, list(spec.overrides)).name
+    st = parse_settings(MillingSettings, spec.controller_settings(spec.model or name))
+    return reference_feed_mm_s(st, load_model(st))
+
+
+def corner_phase_sizes(spec: MillingSpec, phases: int) -> tuple[list[float], float]:
+    """Diamond sizes (mm) whose right corner comes ``j / phases`` of a span later (j = 0 ..
+    phases - 1), and the span (s): one tooth period where the rig's virtual cut states its flutes
+    (the corner's phase against the sample instants and against the flutes both sweep), else one
+    sample period. Figures of one run are one draw of that phase: a run a thousandth of a
+    millimetre larger turns its corner at another instant (README 'Paper II', the corner's phase)."""
+    from gateway.config import load_rig
+    if phases < 1:
+        raise ValueError(f"--corner-phases {phases}: at least 1")
+    rig = load_rig(spec.rig, list(spec.overrides))
+    T = rig.sample_period_s
+    flutes = rig.data.get("devices", {}).get("milling", {}).get("flutes")
+    span = 60.0 / (spec.spindle_rpm * flutes) if flutes else T
+    step = span * reference_feed_of(spec) * math.cos(math.radians(DIAMOND_HALF_ANGLE_DEG)) / phases
+    return [spec.size_mm + j * step for j in range(phases)], span
+
+
+def phase_summary(m: dict, shift_s: float) -> dict:
+    """What a corner-phase run adds to its case: the right corner's figures and the force's."""
+    rc = m["corners"]["right"]
+    return {"corner_shift_ms": round(shift_s * 1e3, 4), "size_mm": m["size_mm"], "right_force_error_N": rc["force_error_N"],
+            "right_ex_um": rc["ex"], "right_ey_um": rc["ey"], "right_contour_um": rc["contour"],
+            "max_force_N": m["max_force_N"], "faults": m["faults"]}
+
+
 def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = None, workers: int = 2,
-              progress: bool = True, weights_unit: str = "mm") -> dict:
+              progress: bool = True, weights_unit: str = "mm", overrides: tuple = (), corner_phases: int = 1) -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
-    so the figures do not depend on it); the records are kept in ``out``."""
+    so the figures do not depend on it); the records are kept in ``out``. ``overrides``: the
+    rig's ``--set KEY=VALUE`` for every run (e.g. a finer encoder: README 'Paper II').
+    ``corner_phases`` N > 1: each case N times, its right corner moved over one tooth period
+    (:func:`corner_phase_sizes`); the case's figures are the first run's (the diamond as given),
+    and ``corner_phases`` lists every run's (only the first run's record is kept)."""
     from .cluster import fan_out
     out.mkdir(parents=True, exist_ok=True)
-    ms = fan_out(lambda c: run(case_spec(c, model, record=str(out / f"case_{c}.h5"), weights_unit=weights_unit)),
-                 list(cases), workers, "Paper II cases", progress)
-    return dict(zip(cases, ms))
+    cases = list(cases)
+    kw = dict(weights_unit=weights_unit, overrides=tuple(overrides))
+    sizes, span = corner_phase_sizes(case_spec(cases[0], model, **kw), corner_phases) if corner_phases > 1 else ([None], 0.0)
+    jobs = [(c, j) for c in cases for j in range(len(sizes))]
+
+    def one(job):
+        c, j = job
+        extra = {} if sizes[j] is None else {"size_mm": sizes[j]}
+        return run(case_spec(c, model, record=str(out / f"case_{c}.h5") if j == 0 else None, **kw, **extra))
+    ms = fan_out(one, jobs, workers, "Paper II cases", progress)
+    res = {}
+    for (c, j), m in zip(jobs, ms):
+        if j == 0:
+            res[c] = m
+        if len(sizes) > 1:
+            res[c].setdefault("corner_phases", []).append(phase_summary(m, j * span / len(sizes)))
+    return res
+
+
+def phase_range(m: dict, key: str) -> str:
+    """``value`` of the case, with ``[min-max]`` over its corner phases where it has them."""
+    ph = m.get("corner_phases")
+    v = {"right_force_error_N": m["corners"]["right"]["force_error_N"], "max_force_N": m["max_force_N"],
+         "right_ex_um": m["corners"]["right"]["ex"]}[key]
+    if not ph:
+        return f"{v}"
+    vals = [p[key] for p in ph]
+    return f"{v} [{min(vals):.1f}-{max(vals):.1f}]"
 
 
 def write_report(results: dict, out: Path) -> list[Path]:
@@ -593,6 +662,12 @@ def write_report(results: dict, out: Path) -> list[Path]:
         xs = [emphasis(c) for c in cs]
         for a, key in zip(axes, ("ex", "ey", "contour", "force_error_N")):
             a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
+            pkey = {"ex": "right_ex_um", "force_error_N": "right_force_error_N"}.get(key)
+            if pkey and all(results[c].get("corner_phases") for c in cs):       # the spread over the corner's phase
+                lo = [min(p[pkey] for p in results[c]["corner_phases"]) for c in cs]
+                hi = [max(p[pkey] for p in results[c]["corner_phases"]) for c in cs]
+                a.fill_between(xs, lo, hi, alpha=0.15, color=a.lines[-1].get_color(),
+                               label=f"{label.split()[0]}: range over {len(results[cs[0]]['corner_phases'])} corner phases")
             tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
             if tripped:
                 a.plot(*zip(*tripped), "rx", ms=10, label="tool-breakage interlock tripped" if group is DEC_CASES else None)
@@ -619,6 +694,12 @@ def write_report(results: dict, out: Path) -> list[Path]:
              f"{' (--weights-unit um: README Paper II)' if any_m.get('weights_unit') == 'um' else ''}. "
              f"Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
              "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]
+    nph = len(any_m.get("corner_phases") or ())
+    if nph:
+        lines += [f"Each case was also run with its right corner moved over one tooth period in {nph} steps "
+                  f"(--corner-phases {nph}: diamond sizes {any_m['corner_phases'][0]['size_mm']:g}-"
+                  f"{any_m['corner_phases'][-1]['size_mm']:.5f} mm); [min-max] over those runs beside the "
+                  "first run's figure, and the faults column counts the runs that tripped.", ""]
     for title, group in (("Table 1: hierarchical (emphasis q/q_b)", HIER_CASES), ("Table 2: decentralized, q = 0 (emphasis 1/q_b)", DEC_CASES)):
         cs = [c for c in group if c in results]
         if not cs:
@@ -627,9 +708,13 @@ def write_report(results: dict, out: Path) -> list[Path]:
         for c in cs:
             m = results[c]
             rc, s = m["corners"]["right"], m["steady_rms"]
-            lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {rc['ex']} | {rc['ey']} | {rc['contour']} | "
-                         f"{rc['force_error_N']} | {s['ex_um']} | {s['ey_um']} | {s['force_error_N']} | {m['max_force_N']} | "
-                         f"{', '.join(m['faults']) or 'none'} |")
+            faults = ", ".join(m["faults"]) or "none"
+            if m.get("corner_phases"):
+                trips = sum(bool(p["faults"]) for p in m["corner_phases"])
+                faults = f"{faults}; {trips}/{len(m['corner_phases'])} phases tripped"
+            lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {phase_range(m, 'right_ex_um')} | {rc['ey']} | "
+                         f"{rc['contour']} | {phase_range(m, 'right_force_error_N')} | {s['ex_um']} | {s['ey_um']} | "
+                         f"{s['force_error_N']} | {phase_range(m, 'max_force_N')} | {faults} |")
         lines.append("")
     lines += ["Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
     md = out / "report.md"
@@ -649,6 +734,10 @@ class ReportMilling(Experiment):
         p.add_argument("--cases", default=None, metavar="I,II,...", help="a subset of I-XIX (default all)")
         p.add_argument("--model", default=None, help="force model (.json or a rig name; default cnc-milling-virtual's)")
         p.add_argument("--workers", type=int, default=2, help="runs at a time (default 2)")
+        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="a rig setting for every run (cnc-milling-virtual's), e.g. drivers.x.resolution_mm=1.075e-6")
+        p.add_argument("--corner-phases", type=int, default=1, metavar="N",
+                       help="run each case N times, its right corner moved over one tooth period (default 1: once)")
         _weights_unit_argument(p)
 
     def main(self, args) -> int:
@@ -658,7 +747,14 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: case {bad[0]!r}; allowed: {', '.join([*HIER_CASES, *DEC_CASES])}", file=sys.stderr)
             return 2
         out = Path(args.out)
-        res = run_cases(out, cases, args.model, args.workers, weights_unit=args.weights_unit)
+        if args.overrides:          # a bad key or value is refused before any run starts
+            from gateway.config import load_rig
+            load_rig(MillingSpec.rig, list(args.overrides))
+        if not 1 <= args.corner_phases <= 64:
+            print(f"hil report milling: error: --corner-phases {args.corner_phases}: allowed 1-64", file=sys.stderr)
+            return 2
+        res = run_cases(out, cases, args.model, args.workers, weights_unit=args.weights_unit, overrides=tuple(args.overrides),
+                        corner_phases=args.corner_phases)
         for f in write_report(res, out):
             print(f"wrote {f}")
         return 0

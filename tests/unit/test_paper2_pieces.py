@@ -173,3 +173,34 @@ def test_the_milling_controller_commands_the_spindle_and_z_of_its_program(model,
         DecentralizedMilling(MillingSettings(model="unit-milling", contour=str(two)))
     with pytest.raises(ControllerError, match="does not command.*milling controllers"):
         HierarchicalContour(__import__("controllers.contour", fromlist=["ContourSettings"]).ContourSettings(q=0.0)).reset(rig)
+
+
+def test_corner_phase_sizes_move_the_right_corner_over_one_tooth_period(model):
+    """``hil report milling --corner-phases N``: N diamonds whose right corner (two edges, size /
+    cos 20 deg of path, at the model's feed) comes j/N of a tooth period later; the interpolator
+    turns it at that instant."""
+    from controllers.trajectories import diamond, interpolate
+    from experiments.milling import MillingSpec, corner_phase_sizes, reference_feed_of
+    spec = MillingSpec(controller="decentralized", q_b=10.0, model="unit-milling")
+    feed = reference_feed_of(spec)
+    assert feed == pytest.approx(model.feed_for(30.0, 7000.0, 0.5) / 60.0)
+    sizes, span = corner_phase_sizes(spec, 8)
+    assert span == pytest.approx(60.0 / (7000.0 * 4))                    # the virtual cut's 4 flutes
+    t = [s / math.cos(math.radians(20.0)) / feed for s in sizes]
+    assert sizes[0] == 4.0 and np.allclose(np.diff(t), span / 8, rtol=1e-9, atol=0.0)
+    ks = [interpolate(diamond(s, feed)).corner_k["right"] for s in sizes]
+    assert ks[-1] - ks[0] in (1, 2) and ks == sorted(ks)                 # 1.9 ms of corner: one or two samples later
+    assert corner_phase_sizes(spec, 1)[0] == [4.0]
+    with pytest.raises(ValueError, match="at least 1"):
+        corner_phase_sizes(spec, 0)
+    no_cut = MillingSpec(controller="decentralized", model="unit-milling", overrides=("devices.milling.enabled=false",))
+    assert corner_phase_sizes(no_cut, 4)[1] in (pytest.approx(60.0 / 28000.0), 1e-3)
+
+
+def test_report_milling_refuses_a_bad_rig_setting_and_phase_count_before_running(tmp_path, capsys):
+    from experiments.__main__ import main
+    out = tmp_path / "rep"
+    assert main(["report", "milling", "--corner-phases", "0", "--out", str(out)]) == 2
+    assert "allowed 1-64" in capsys.readouterr().err and not out.exists()
+    assert main(["report", "milling", "--set", "drivers.x.resolutio=1", "--out", str(out)]) != 0
+    assert "drivers.x.resolutio: unknown key" in capsys.readouterr().err and not out.exists()
