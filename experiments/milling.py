@@ -598,14 +598,16 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
 
 
 def phase_range(m: dict, key: str) -> str:
-    """``value`` of the case, with ``[min-max]`` over its corner phases where it has them."""
+    """``value`` of the case, with ``[min-max]`` over its corner phases where it has them (an axis
+    error over the runs the interlock did not stop: after a stop the axes stand and the reference
+    goes on; the force over all of them)."""
     ph = m.get("corner_phases")
     v = {"right_force_error_N": m["corners"]["right"]["force_error_N"], "max_force_N": m["max_force_N"],
          "right_ex_um": m["corners"]["right"]["ex"]}[key]
     if not ph:
         return f"{v}"
-    vals = [p[key] for p in ph]
-    return f"{v} [{min(vals):.1f}-{max(vals):.1f}]"
+    vals = [p[key] for p in ph if not (key.endswith("_um") and p["faults"])]
+    return f"{v} [{min(vals):.1f}-{max(vals):.1f}]" if vals else f"{v}"
 
 
 def write_report(results: dict, out: Path) -> list[Path]:
@@ -664,8 +666,11 @@ def write_report(results: dict, out: Path) -> list[Path]:
             a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
             pkey = {"ex": "right_ex_um", "force_error_N": "right_force_error_N"}.get(key)
             if pkey and all(results[c].get("corner_phases") for c in cs):       # the spread over the corner's phase
-                lo = [min(p[pkey] for p in results[c]["corner_phases"]) for c in cs]
-                hi = [max(p[pkey] for p in results[c]["corner_phases"]) for c in cs]
+                def vals(c):    # an axis error over the runs the interlock did not stop (phase_range)
+                    v = [p[pkey] for p in results[c]["corner_phases"] if not (key == "ex" and p["faults"])]
+                    return v or [results[c]["corners"]["right"][key]]
+                lo = [min(vals(c)) for c in cs]
+                hi = [max(vals(c)) for c in cs]
                 a.fill_between(xs, lo, hi, alpha=0.15, color=a.lines[-1].get_color(),
                                label=f"{label.split()[0]}: range over {len(results[cs[0]]['corner_phases'])} corner phases")
             tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
