@@ -151,13 +151,35 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
     return res
 
 
+class SyncCounter:
+    """The sample a listener is in, from the SYNC frames on the bus: each carries ``k mod 256``, so
+    a jump of more than one is a slot the gateway's clock skipped (counted, and the sample count
+    moves past it, as the gateway's does), not one SYNC later. A SYNC(0) again while still at the
+    first sample is the join's (the gateway repeats SYNC(0) until its nodes answer), not 256 samples."""
+
+    def __init__(self):
+        self.k: int | None = None       # None: no SYNC seen yet
+        self.syncs = 0
+        self.skipped = 0
+
+    def sync(self, counter: int) -> int:
+        self.syncs += 1
+        if self.k is None:
+            self.k = 0
+        elif not (self.k == 0 and counter == 0):
+            step = (counter - self.k) % 256 or 256
+            self.skipped += step - 1
+            self.k += step
+        return self.k
+
+
 def listen(rig_name: str, overrides, duration_s: float) -> dict:
     from gateway.config import load_rig
 
     rig = load_rig(rig_name, overrides)
     ds = rig.drivers.build(load_schema())
     bus = open_transport(rig.transport)
-    k = 0
+    clock = SyncCounter()
     sync_id = load_schema().message("SYNC").frame_id
     frames = 0
     try:
@@ -168,12 +190,14 @@ def listen(rig_name: str, overrides, duration_s: float) -> dict:
                 continue
             frames += 1
             if f.arbitration_id == sync_id and f.error is None and len(f.data) == 1:
-                k += 1  # follow the bus's own sample clock
+                clock.sync(f.data[0])       # follow the bus's own sample clock
                 continue
-            ds.dispatcher.dispatch(f, k)
+            ds.dispatcher.dispatch(f, clock.k or 0)
     finally:
         bus.close()
-    out = {"rig": rig.name, "transport": rig.transport.describe(), "frames": frames, "syncs": k}
+    k = clock.k or 0
+    out = {"rig": rig.name, "transport": rig.transport.describe(), "frames": frames, "syncs": clock.syncs,
+           "samples": 0 if clock.k is None else k + 1, "skipped_slots": clock.skipped}
     out.update(ds.status(k))
     return out
 
@@ -217,7 +241,9 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
     sync_set = set(syncs)
     names = [n for d in ds.inputs.values() for n, _u in d.sample_signals()]
     inputs = list(ds.inputs.values())
-    rows, k, t0, n_rows, skipped = [], None, msgs[0].timestamp, 0, 0
+    rows, t0, n_rows = [], msgs[0].timestamp, 0
+    clock = SyncCounter()
+    k = None
     cmd: dict = {}
 
     def emit():
@@ -232,14 +258,9 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
         if m.arbitration_id == sync_id and i >= first_loop and i in sync_set:
             if k is not None:
                 emit()
-            c = m.data[0]
             if k is None:
-                k = 0
                 ds.dispatcher.answer_once_per_sample()
-            else:
-                step = (c - k) % 256 or 256
-                skipped += step - 1
-                k += step
+            k = clock.sync(m.data[0])
             i_sync, cmd = i, {}
             continue
         if m.arbitration_id in banks and not m.is_rx:
@@ -259,7 +280,7 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
         ds.dispatcher.dispatch(f, 0 if k is None else k)
     if k is not None:
         emit()
-    return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": skipped,
+    return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": clock.skipped,
             "signals": names, "outputs": [f"{d}_V" for d in ds.dacs], "every": every, "rows": rows,
             "rejected": ds.dispatcher.rejections(), "drivers": ds.status(k or 0)["inputs"]}
 
