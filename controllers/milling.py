@@ -13,6 +13,15 @@ gain table of ``hil build gains --controller milling`` (form ``force``, nodes un
 ``asinh(c / c_scale)``: :class:`controllers.gains.Aggregation`). With q = 0 the gain does not
 depend on C: one exact gain, no table.
 
+A force cap (``force_cap_N``, off by default: not Paper II's). Where a stiff law saturates an
+axis reversal, the axis lags and then overspeeds to catch up, and the force per tooth follows the
+feed (``F ~ V^1.96``): at some instants of the corner past the 100 N a 1 mm end mill breaks at.
+With a cap, the supervisory level also bounds each axis's command so that the axis model's speed
+at the next sample keeps the vector feed at or below the model's feed for ``force_cap_N``
+(``v' = p v + K (1 - p) u`` per axis, ``p = exp(-T / tau)``, the measured feeds of this sample);
+only while the tool cuts. The commanded (capped) voltage goes into the law's history, as a clipped
+one does. README "Paper II", the force cap.
+
 The measured force is not an input: like the paper, the controller regulates the force through
 the model and the axis feeds; the dynamometer is for the record (the metrics) and the tool-breakage
 interlock. Paper II's weights: ``R_b = 1e3 I2``, ``Q_b = q_b I6``; its axis models (tau 9.94e-3 /
@@ -68,6 +77,9 @@ class MillingSettings(GcodeSettings):
     contour: str = setting("diamond", doc="diamond, or a G-code file")
     size_mm: float = setting(4.0, unit="mm", above=0.0, maxval=1000.0, doc="the diamond's size (left-right diagonal)")
     force_ref_N: float = setting(30.0, unit="N", above=0.0, maxval=1000.0, doc="desired max normal force per revolution")
+    force_cap_N: float = setting(0.0, unit="N", minval=0.0, maxval=1000.0,
+                                 doc="bound the feed so the model's force stays below this (0: off, Paper II; "
+                                     "above force_ref_N)")
     spindle_rpm: float = setting(7000.0, unit="rpm", above=0.0, maxval=200_000.0, doc="spindle speed (the rig's)")
     depth_of_cut_mm: float = setting(0.5, unit="mm", above=0.0, maxval=20.0, doc="depth of cut (the rig's)")
     model: str = setting("cnc-milling-virtual", doc="force model: a rig name (hil identify milling --rig) or a .json file")
@@ -144,6 +156,14 @@ def toolhead_volts(name: str, values, zero: float, per_V: float, unit: str, lo_V
         raise ControllerError(f"the program's {what} reaches {(lo if lo < lo_V - 1e-9 else hi) * per_V + zero:g} {unit}; "
                               f"{name} spans [{lo_V * per_V + zero:g}, {hi_V * per_V + zero:g}] {unit} on rig {rig}")
     return v
+
+
+def check_force_cap(s: MillingSettings) -> None:
+    """A force cap is 0 (off) or above the reference: below it the cap would hold the feed under
+    the reference feed, a force error for good."""
+    if s.force_cap_N and s.force_cap_N <= s.force_ref_N:
+        raise ControllerError(f"force_cap_N = {s.force_cap_N:g} N: must be above force_ref_N = {s.force_ref_N:g} N "
+                              "(or 0: no cap)")
 
 
 def load_model(s: MillingSettings) -> ForceModel:
@@ -230,6 +250,12 @@ class HierarchicalMilling(HierarchicalContour):
         self._vk = 60.0 / s.T                       # mm per sample -> mm/min
         self._F1 = self.model.K1 * self.model.spindle_factor(s.spindle_rpm) * self.model.depth_factor(s.depth_of_cut_mm)
         self._trace = [0.0, 0.0, 0.0]
+        # the force cap: the feed (mm/s) at force_cap_N, and per axis (p, K (1 - p)) of v' = p v + K (1 - p) u
+        check_force_cap(s)
+        self._v_cap = self.model.feed_for(s.force_cap_N, s.spindle_rpm, s.depth_of_cut_mm) / 60.0 if s.force_cap_N else 0.0
+        self._drive = tuple((m.p, m.K * (1.0 - m.p)) for m in (mx, my))
+        self._cutting = True
+        self.capped = 0
         self.ax, self.bx = mx.a, mx.b
         self.ay, self.by = my.a, my.b
         self._lists()
@@ -266,6 +292,8 @@ class HierarchicalMilling(HierarchicalContour):
 
     def step(self, sample) -> list[float]:
         u = super().step(sample)
+        if self._v_cap and self._cutting:
+            self._cap(u)
         cols = self._tool_cols
         if cols:
             n = len(cols[0])
@@ -275,6 +303,24 @@ class HierarchicalMilling(HierarchicalContour):
                 u.append(c[i])
         return u
 
+    def _cap(self, u: list[float]) -> None:
+        """Bound u_x, u_y (in place, and in the law's history) so the axis model's speed at the next
+        sample keeps the vector feed within the cap's: each axis gets what the other's measured
+        speed leaves of it."""
+        vx, vy = self.feed[0] / 60.0, self.feed[1] / 60.0          # mm/s, this sample's measured feeds
+        cap2 = self._v_cap * self._v_cap
+        for axis, v, other, hist in ((0, vx, vy, self.ux), (1, vy, vx, self.uy)):
+            p, g = self._drive[axis]
+            room = cap2 - other * other
+            vm = math.sqrt(room) if room > 0.0 else 0.0
+            hi = (vm - p * v) / g
+            lo = (-vm - p * v) / g
+            w = u[axis]
+            if w > hi or w < lo:
+                w = hi if w > hi else lo
+                u[axis] = hist[0] = w
+                self.capped += 1
+
     def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
         """(c_x, c_y) of eq. (24), N/mm, from this sample's measured axis feeds:
         ``x(k) - x(k-1) = r(k) - r(k-1) - (e(k) - e(k-1))`` (eq. 22). Zero in travel (the tool
@@ -282,7 +328,9 @@ class HierarchicalMilling(HierarchicalContour):
         cut = self._cut
         if cut is not None and not cut[0 if i < 0 else (len(cut) - 1 if i >= len(cut) else i)]:
             self.feed = (0.0, 0.0)
+            self._cutting = False
             return 0.0, 0.0
+        self._cutting = True
         r0x, r0y = self._r(i)
         r1x, r1y = self._r(i - 1)
         vx = (r0x - r1x - (self.ex[2] - self.ex[1])) * self._vk     # mm/min
@@ -314,6 +362,9 @@ class HierarchicalMilling(HierarchicalContour):
     def stats(self) -> dict:
         d = super().stats()
         d["reference_feed_mm_s"] = round(self.settings.speed_mm_s, 6)
+        if self._v_cap:
+            d["force_cap_feed_mm_s"] = round(self._v_cap, 6)
+            d["capped_commands"] = self.capped
         return d
 
 

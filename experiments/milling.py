@@ -199,6 +199,13 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
 
 
 # ------------------------------------------------------------------------------ one run
+def _force_cap_argument(p) -> None:
+    """``--force-cap`` of ``hil run milling`` and ``hil report milling`` (checked by the controller)."""
+    p.add_argument("--force-cap", type=float, default=0.0, metavar="N",
+                   help="bound the feed so the force model stays below N newtons (default 0: off, as Paper II; "
+                        "above --force-ref; README 'Paper II', the force cap)")
+
+
 def _weights_unit_argument(p) -> None:
     """``--weights-unit`` of ``hil run milling`` and ``hil report milling`` (checked by the
     controller's settings: ``controllers.milling.WEIGHTS_UNITS``)."""
@@ -226,6 +233,7 @@ class MillingSpec:
     bus_log: str | None = None
     depth_mm_given: float | None = None         # --depth as given (None: the program's Z, else 0.5)
     weights_unit: str = "mm"                    # the unit q_b weighs the axis errors in (controllers.milling)
+    force_cap_N: float = 0.0                    # the controller's force cap (0: off, Paper II; controllers.milling)
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
@@ -238,6 +246,8 @@ class MillingSpec:
              f"q_b={self.q_b}", f"r_b={self.r_b}"]
         if self.weights_unit != "mm":
             s.append(f'weights_unit="{self.weights_unit}"')
+        if self.force_cap_N:
+            s.append(f"force_cap_N={self.force_cap_N}")
         if offsets:
             from .contour import offsets_setting
             s.append(offsets_setting(offsets))
@@ -268,8 +278,8 @@ def check_toolhead_fits(rig, path, ref, spindle_rpm: float, depth_mm: float) -> 
 
 def run(spec: MillingSpec) -> dict:
     from controllers.base import parse_settings
-    from controllers.milling import (TOOLHEAD_OUTPUTS, MillingSettings, check_program_spindle, load_model,
-                                     program_depth, reference_feed_mm_s)
+    from controllers.milling import (TOOLHEAD_OUTPUTS, MillingSettings, check_force_cap, check_program_spindle,
+                                     load_model, program_depth, reference_feed_mm_s)
     from controllers.trajectories import Dwell, interpolate, load_path, with_cut_feed
     from gateway.config import load_rig
 
@@ -296,6 +306,7 @@ def run(spec: MillingSpec) -> dict:
             raise ValueError(f"--depth {spec.depth_mm_given:g}: the program cuts {depth:g} mm deep (its Z words)")
         spec.depth_mm = depth
     settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
+    check_force_cap(settings)                         # refused before anything starts
     model = load_model(settings)                      # a missing model is refused before anything starts
     feed = reference_feed_mm_s(settings, model)
     check_program_spindle(program_path, settings.spindle_rpm)
@@ -316,7 +327,7 @@ def run(spec: MillingSpec) -> dict:
         ensure_milling_gains(settings)
     csets = spec.controller_settings(model_ref, offsets)
     gw_extra = launch.bus_log_args(spec.bus_log)
-    m, _ = launch.recorded_run(
+    m, ctl = launch.recorded_run(
         "milling", spec.record,
         lambda record: launch.run_session(rig, spec.rig, over, spec.mode, record, len(ref) * ref.T, name, csets,
                                           start_devices=launch.is_virtual(rig), gateway_extra=gw_extra),
@@ -325,7 +336,10 @@ def run(spec: MillingSpec) -> dict:
              if spec.controller == "hierarchical" else 0.0, q_b=spec.q_b, r_b=spec.r_b, force_ref_N=spec.force_ref_N,
              reference_feed_mm_s=round(feed, 5), spindle_rpm=spec.spindle_rpm, depth_mm=spec.depth_mm,
              size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record,
-             bus_log=spec.bus_log, weights_unit=spec.weights_unit)
+             bus_log=spec.bus_log, weights_unit=spec.weights_unit, force_cap_N=spec.force_cap_N)
+    stats = ctl.last_json() or {}
+    if spec.force_cap_N:
+        m["capped_commands"] = stats.get("capped_commands")
     return m
 
 
@@ -403,6 +417,7 @@ class RunMilling(Experiment):
         r.add_argument("--qb", type=float, default=1.0, help="axial weight q_b (default 1)")
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
         _weights_unit_argument(r)
+        _force_cap_argument(r)
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
@@ -426,7 +441,7 @@ class RunMilling(Experiment):
                             args.spindle if args.spindle is not None else 7000.0,
                             args.depth if args.depth is not None else 0.5, args.model, args.rig,
                             args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log, args.depth,
-                            args.weights_unit))
+                            args.weights_unit, args.force_cap))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:
@@ -448,6 +463,8 @@ def print_run(m: dict) -> None:
     print(f"  steady RMS     ex {s['ex_um']} um, ey {s['ey_um']} um, contour {s['contour_um']} um, "
           f"force error {s['force_error_N']} N (mean {m['steady_mean_force_error_N']} N)")
     print(f"  max lateral force {m['max_force_N']} N")
+    if m.get("force_cap_N"):
+        print(f"  force cap {m['force_cap_N']:g} N: {m.get('capped_commands')} axis commands bounded")
     if m.get("travel_samples"):
         print(f"  travel (the tool above the stock): {m['travel_samples']} samples, left out of the figures")
 
@@ -569,7 +586,8 @@ def phase_summary(m: dict, shift_s: float) -> dict:
 
 
 def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = None, workers: int = 2,
-              progress: bool = True, weights_unit: str = "mm", overrides: tuple = (), corner_phases: int = 1) -> dict:
+              progress: bool = True, weights_unit: str = "mm", overrides: tuple = (), corner_phases: int = 1,
+              force_cap_N: float = 0.0) -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
     so the figures do not depend on it); the records are kept in ``out``. ``overrides``: the
     rig's ``--set KEY=VALUE`` for every run (e.g. a finer encoder: README 'Paper II').
@@ -579,7 +597,7 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
     from .cluster import fan_out
     out.mkdir(parents=True, exist_ok=True)
     cases = list(cases)
-    kw = dict(weights_unit=weights_unit, overrides=tuple(overrides))
+    kw = dict(weights_unit=weights_unit, overrides=tuple(overrides), force_cap_N=force_cap_N)
     sizes, span = corner_phase_sizes(case_spec(cases[0], model, **kw), corner_phases) if corner_phases > 1 else ([None], 0.0)
     jobs = [(c, j) for c in cases for j in range(len(sizes))]
 
@@ -696,7 +714,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
              f"Diamond {any_m['size_mm']:g} mm, F_ref {F_ref:g} N -> feed {any_m['reference_feed_mm_s']:.4f} mm/s at "
              f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
              f"R_b = {any_m['r_b']:g} I2, the weights for axis errors in {any_m.get('weights_unit', 'mm')}"
-             f"{' (--weights-unit um: README Paper II)' if any_m.get('weights_unit') == 'um' else ''}. "
+             f"{' (--weights-unit um: README Paper II)' if any_m.get('weights_unit') == 'um' else ''}"
+             f"{'; the force cap at ' + format(any_m['force_cap_N'], 'g') + ' N (--force-cap)' if any_m.get('force_cap_N') else ''}. "
              f"Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
              "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]
     nph = len(any_m.get("corner_phases") or ())
@@ -744,6 +763,7 @@ class ReportMilling(Experiment):
         p.add_argument("--corner-phases", type=int, default=1, metavar="N",
                        help="run each case N times, its right corner moved over one tooth period (default 1: once)")
         _weights_unit_argument(p)
+        _force_cap_argument(p)
 
     def main(self, args) -> int:
         cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)
@@ -752,6 +772,8 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: case {bad[0]!r}; allowed: {', '.join([*HIER_CASES, *DEC_CASES])}", file=sys.stderr)
             return 2
         out = Path(args.out)
+        from controllers.milling import MillingSettings, check_force_cap
+        check_force_cap(MillingSettings(force_cap_N=args.force_cap))     # at the cases' 30 N, before any run starts
         if args.overrides:          # a bad key or value is refused before any run starts
             from gateway.config import load_rig
             load_rig(MillingSpec.rig, list(args.overrides))
@@ -759,6 +781,7 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: --corner-phases {args.corner_phases}: allowed 1-64", file=sys.stderr)
             return 2
         res = run_cases(out, cases, args.model, args.workers, weights_unit=args.weights_unit, overrides=tuple(args.overrides),
+                        force_cap_N=args.force_cap,
                         corner_phases=args.corner_phases)
         for f in write_report(res, out):
             print(f"wrote {f}")

@@ -86,6 +86,20 @@ def test_tool_breakage_interlock_is_consistent_with_the_force(results):
     assert all(results[c]["max_force_N"] < 40.0 for c in ("I", "VII", "IX"))
 
 
+def test_the_force_cap_keeps_stiff_corners_below_the_breakage_limit(ident):
+    """The force cap (not Paper II's; off in the cases above): the decentralized case XIV, whose
+    right corner reaches 100-115 N at some corner phases, and case I with its weights read for
+    errors in um (near-deadbeat axes) stay well below the 100 N limit, with the cap bounding a few
+    commands at the corner and nothing else."""
+    for spec in (MillingSpec(controller="decentralized", q_b=1.0, force_cap_N=70.0, model=ident["model"]),
+                 MillingSpec(controller="hierarchical", q=1e-3, q_b=5.0, weights_unit="um", force_cap_N=70.0,
+                             model=ident["model"])):
+        m = run(spec)
+        assert m["faults"] == [] and m["max_force_N"] < 85.0, (spec, m["max_force_N"], m["faults"])
+        assert 0 < m["capped_commands"] < 100, m["capped_commands"]
+        assert m["steady_rms"]["force_error_N"] < 3.5, m["steady_rms"]
+
+
 def test_figures_match_the_golden_file(results):
     """Lockstep runs are deterministic: the figures are the golden file's within 10 % (or 0.5);
     the steady figures of a run the interlock stopped are not a controller's and are skipped."""

@@ -204,3 +204,35 @@ def test_report_milling_refuses_a_bad_rig_setting_and_phase_count_before_running
     assert "allowed 1-64" in capsys.readouterr().err and not out.exists()
     assert main(["report", "milling", "--set", "drivers.x.resolutio=1", "--out", str(out)]) != 0
     assert "drivers.x.resolutio: unknown key" in capsys.readouterr().err and not out.exists()
+
+
+def test_the_force_cap_bounds_the_next_samples_feed(model):
+    """``force_cap_N``: each axis's command is bounded so the axis model's speed at the next sample
+    (v' = p v + K (1 - p) u) keeps the vector feed within the model's feed for the cap; the bounded
+    voltage goes into the law's history; a command within the bound is left alone."""
+    from gateway.protocol import OutputInfo, RigInfo, SignalInfo
+    c = DecentralizedMilling(MillingSettings(model="unit-milling", force_cap_N=70.0))
+    c.reset(RigInfo("r", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm")),
+                    (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0)), {}))
+    v_cap = model.feed_for(70.0, 7000.0, 0.5) / 60.0
+    assert c._v_cap == pytest.approx(v_cap) and 4.0 < v_cap < 6.0          # ~1.5x the 30 N feed (F ~ V^1.96)
+    (px, gx), (py, gy) = c._drive
+    for vx, vy in ((-4.5, -1.0), (3.0, 1.0), (0.0, 5.9), (-6.5, 0.5)):
+        c.feed = (vx * 60.0, vy * 60.0)                                     # mm/min, as the aggregation leaves it
+        u = [-10.0, 10.0]
+        c.ux[0] = c.uy[0] = 99.0
+        c._cap(u)
+        nx, ny = px * vx + gx * u[0], py * vy + gy * u[1]
+        assert abs(nx) <= math.sqrt(max(v_cap**2 - vy**2, 0.0)) + 1e-9
+        assert abs(ny) <= math.sqrt(max(v_cap**2 - vx**2, 0.0)) + 1e-9
+        for hist, w, asked in ((c.ux, u[0], -10.0), (c.uy, u[1], 10.0)):    # a bounded command: the history holds it
+            assert hist[0] == (w if w != asked else 99.0)
+    n = c.capped
+    assert n >= 4                                                           # every case above overspeeds an axis
+    c.feed = (3.0 * 60.0, 1.0 * 60.0)
+    u = [0.5, 0.2]
+    c._cap(u)
+    assert u == [0.5, 0.2] and c.capped == n
+    with pytest.raises(ControllerError, match="must be above force_ref_N = 30 N"):
+        DecentralizedMilling(MillingSettings(model="unit-milling", force_cap_N=30.0))
+    assert DecentralizedMilling(MillingSettings(model="unit-milling"))._v_cap == 0.0    # off by default (Paper II)
