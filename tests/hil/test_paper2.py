@@ -8,6 +8,8 @@ the right-corner force error does *not* fall with q/q_b (2 N in case I, 15-19 N 
 force-weighted law chases the encoder's quantisation), and decentralized cases overshoot the
 tool-breakage limit at the right corner, where the interlock stops them (pinned here as the
 safety test it is).
+Two runs beyond the suite: the force cap (not Paper II's) on the stiff corners, and the weights
+read for axis errors in um with the cap, whose force trend is Paper II's (README, "Paper II").
 The cases, figures and tolerances are the suite ``experiments.suites.Paper2`` (what ``hil regress``
 runs); the figures are compared with ``experiments/golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make
 test`` rewrites it).
@@ -98,6 +100,27 @@ def test_the_force_cap_keeps_stiff_corners_below_the_breakage_limit(ident):
         assert m["faults"] == [] and m["max_force_N"] < 85.0, (spec, m["max_force_N"], m["faults"])
         assert 0 < m["capped_commands"] < 100, m["capped_commands"]
         assert m["steady_rms"]["force_error_N"] < 3.5, m["steady_rms"]
+
+
+def test_weights_read_in_um_with_the_force_cap(ident):
+    """Paper II's weights read for axis errors in um (``--weights-unit um``) with the force cap at
+    70 N (README "Paper II": the reading whose force trend is Paper II's, the cap that keeps its
+    near-deadbeat corners off the breakage limit): over Table 1 the right-corner force error falls
+    as q/q_b rises and the axes settle slower; at matched emphasis the hierarchical force error is
+    below the decentralized one's; no run trips."""
+    from experiments.milling import case_spec
+    cases = ("I", "V", "VII", "IX", "X", "XIV", "XVI")
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        runs = dict(zip(cases, pool.map(lambda c: run(case_spec(c, ident["model"], weights_unit="um", force_cap_N=70.0)),
+                                        cases)))
+    f = {c: m["corners"]["right"]["force_error_N"] for c, m in runs.items()}
+    assert all(m["faults"] == [] and m["max_force_N"] < 90.0 for m in runs.values()), \
+        {c: (m["faults"], m["max_force_N"]) for c, m in runs.items()}
+    assert f["I"] > f["V"] > f["VII"] > f["IX"] and f["IX"] < 0.25 * f["I"], f
+    for h, d in (("V", "X"), ("VII", "XIV"), ("IX", "XVI")):          # q/q_b = 1/q_b = 0.1, 1, 5
+        assert f[h] < 0.6 * f[d], (h, d, f)
+    steady = {c: runs[c]["steady_rms"]["ex_um"] for c in ("I", "VII", "IX")}
+    assert steady["I"] < steady["VII"] < steady["IX"] and steady["IX"] > 2 * steady["I"], steady
 
 
 def test_figures_match_the_golden_file(results):
