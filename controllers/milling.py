@@ -15,7 +15,8 @@ depend on C: one exact gain, no table.
 
 A force cap (``force_cap_N``, off by default: not Paper II's). Where a stiff law saturates an
 axis reversal, the axis lags and then overspeeds to catch up, and the force per tooth follows the
-feed (``F ~ V^1.96``): at some instants of the corner past the 100 N a 1 mm end mill breaks at.
+feed (``F ~ V^1.96``): depending on the instant the corner is turned, past the 100 N at which a
+1 mm end mill breaks.
 With a cap, the supervisory level also bounds each axis's command so that the axis model's speed
 at the next sample keeps the vector feed at or below the model's feed for ``force_cap_N``
 (``v' = p v + K (1 - p) u`` per axis, ``p = exp(-T / tau)``, the measured feeds of this sample);
@@ -309,17 +310,20 @@ class HierarchicalMilling(HierarchicalContour):
         speed leaves of it."""
         vx, vy = self.feed[0] / 60.0, self.feed[1] / 60.0          # mm/s, this sample's measured feeds
         cap2 = self._v_cap * self._v_cap
-        for axis, v, other, hist in ((0, vx, vy, self.ux), (1, vy, vx, self.uy)):
-            p, g = self._drive[axis]
-            room = cap2 - other * other
-            vm = math.sqrt(room) if room > 0.0 else 0.0
-            hi = (vm - p * v) / g
-            lo = (-vm - p * v) / g
-            w = u[axis]
-            if w > hi or w < lo:
-                w = hi if w > hi else lo
-                u[axis] = hist[0] = w
-                self.capped += 1
+        u[0] = self._bound(u[0], vx, cap2 - vy * vy, self._drive[0], self.ux)
+        u[1] = self._bound(u[1], vy, cap2 - vx * vx, self._drive[1], self.uy)
+
+    def _bound(self, w: float, v: float, room: float, drive: tuple, hist: list) -> float:
+        """One axis's command ``w`` (V) bounded so that ``|p v + g w| <= sqrt(room)`` (mm/s)."""
+        p, g = drive
+        vm = math.sqrt(room) if room > 0.0 else 0.0
+        hi = (vm - p * v) / g
+        lo = (-vm - p * v) / g
+        if w > hi or w < lo:
+            w = hi if w > hi else lo
+            hist[0] = w
+            self.capped += 1
+        return w
 
     def aggregation(self, i: int, ex: float, ey: float) -> tuple[float, float]:
         """(c_x, c_y) of eq. (24), N/mm, from this sample's measured axis feeds:
