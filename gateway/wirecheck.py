@@ -243,24 +243,23 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
     inputs = list(ds.inputs.values())
     rows, t0, n_rows = [], msgs[0].timestamp, 0
     clock = SyncCounter()
-    k = None
     cmd: dict = {}
 
     def emit():
         nonlocal n_rows
         n_rows += 1
-        if k % every == 0:
+        if clock.k % every == 0:
             vals = [None if d.last_k is None else v for d in inputs for v in d.sample_values()]
-            rows.append({"k": k, "t_s": round(msgs[i_sync].timestamp - t0, 6), **dict(zip(names, vals)), **cmd})
+            rows.append({"k": clock.k, "t_s": round(msgs[i_sync].timestamp - t0, 6), **dict(zip(names, vals)), **cmd})
 
     i_sync = first_loop
     for i, m in enumerate(msgs):
         if m.arbitration_id == sync_id and i >= first_loop and i in sync_set:
-            if k is not None:
+            if clock.k is not None:
                 emit()
-            if k is None:
+            else:
                 ds.dispatcher.answer_once_per_sample()
-            k = clock.sync(m.data[0])
+            clock.sync(m.data[0])
             i_sync, cmd = i, {}
             continue
         if m.arbitration_id in banks and not m.is_rx:
@@ -277,12 +276,12 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
             continue                           # the gateway's own frames (SYNC of the join, the program start)
         f = Frame(m.arbitration_id, bytes(m.data), m.timestamp, m.is_extended_id,
                   "CAN error frame" if m.is_error_frame else None)
-        ds.dispatcher.dispatch(f, 0 if k is None else k)
-    if k is not None:
+        ds.dispatcher.dispatch(f, clock.k or 0)
+    if clock.k is not None:
         emit()
     return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": clock.skipped,
             "signals": names, "outputs": [f"{d}_V" for d in ds.dacs], "every": every, "rows": rows,
-            "rejected": ds.dispatcher.rejections(), "drivers": ds.status(k or 0)["inputs"]}
+            "rejected": ds.dispatcher.rejections(), "drivers": ds.status(clock.k or 0)["inputs"]}
 
 
 def print_json(obj) -> None:
