@@ -276,10 +276,27 @@ def check_toolhead_fits(rig, path, ref, spindle_rpm: float, depth_mm: float) -> 
         toolhead_volts(name, values, 0.0, d.cfg.per_V, unit, d.min_V, d.limit_V, rig.name)
 
 
-def run(spec: MillingSpec) -> dict:
+def settings_and_feed(spec: MillingSpec, model_ref: str, offsets: dict | None = None):
+    """``spec``'s controller settings (the cap checked) and the feed (mm/s) the supervisory level
+    gives its cut (its force model, eq. 18-20): a bad cap or a missing model is refused here,
+    before anything starts."""
     from controllers.base import parse_settings
-    from controllers.milling import (TOOLHEAD_OUTPUTS, MillingSettings, check_force_cap, check_program_spindle,
-                                     load_model, program_depth, reference_feed_mm_s)
+    from controllers.milling import MillingSettings, check_force_cap, load_model, reference_feed_mm_s
+    settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
+    check_force_cap(settings)
+    return settings, reference_feed_mm_s(settings, load_model(settings))
+
+
+def reference_feed_of(spec: MillingSpec, rig_name: str | None = None) -> float:
+    """The feed (mm/s) of ``spec``'s cut, its model the rig's where ``spec`` names none."""
+    if rig_name is None:
+        from gateway.config import load_rig
+        rig_name = load_rig(spec.rig, list(spec.overrides)).name
+    return settings_and_feed(spec, spec.model or rig_name)[1]
+
+
+def run(spec: MillingSpec) -> dict:
+    from controllers.milling import TOOLHEAD_OUTPUTS, check_program_spindle, program_depth
     from controllers.trajectories import Dwell, interpolate, load_path, with_cut_feed
     from gateway.config import load_rig
 
@@ -305,10 +322,7 @@ def run(spec: MillingSpec) -> dict:
         if spec.depth_mm_given is not None and abs(spec.depth_mm_given - depth) > 1e-9:
             raise ValueError(f"--depth {spec.depth_mm_given:g}: the program cuts {depth:g} mm deep (its Z words)")
         spec.depth_mm = depth
-    settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
-    check_force_cap(settings)                         # refused before anything starts
-    model = load_model(settings)                      # a missing model is refused before anything starts
-    feed = reference_feed_mm_s(settings, model)
+    settings, feed = settings_and_feed(spec, model_ref, offsets)      # a bad cap or no model: refused here
     check_program_spindle(program_path, settings.spindle_rpm)
     path = with_cut_feed(load_path(spec.contour, spec.size_mm, feed, work_offsets_mm=offsets), feed)
     ref = interpolate(path, settings.T, settings.settle_s)
@@ -550,16 +564,6 @@ def emphasis(case: str) -> float:
 DIAMOND_HALF_ANGLE_DEG = 20.0
 
 
-def reference_feed_of(spec: MillingSpec) -> float:
-    """The feed (mm/s) the supervisory level gives ``spec``'s cut (its force model, eq. 18-20)."""
-    from controllers.base import parse_settings
-    from controllers.milling import MillingSettings, load_model, reference_feed_mm_s
-    from gateway.config import load_rig
-    name = load_rig(spec.rig, list(spec.overrides)).name
-    st = parse_settings(MillingSettings, spec.controller_settings(spec.model or name))
-    return reference_feed_mm_s(st, load_model(st))
-
-
 def corner_phase_sizes(spec: MillingSpec, phases: int) -> tuple[list[float], float]:
     """Diamond sizes (mm) whose right corner comes ``j / phases`` of a span later (j = 0 ..
     phases - 1), and the span (s): one tooth period where the rig's virtual cut states its flutes
@@ -573,7 +577,7 @@ def corner_phase_sizes(spec: MillingSpec, phases: int) -> tuple[list[float], flo
     T = rig.sample_period_s
     flutes = rig.data.get("devices", {}).get("milling", {}).get("flutes")
     span = 60.0 / (spec.spindle_rpm * flutes) if flutes else T
-    step = span * reference_feed_of(spec) * math.cos(math.radians(DIAMOND_HALF_ANGLE_DEG)) / phases
+    step = span * reference_feed_of(spec, rig.name) * math.cos(math.radians(DIAMOND_HALF_ANGLE_DEG)) / phases
     return [spec.size_mm + j * step for j in range(phases)], span
 
 
@@ -615,16 +619,18 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
     return res
 
 
+def phase_values(m: dict, key: str) -> list[float]:
+    """A case's ``key`` (a :func:`phase_summary` name) over its corner phases: an axis error over
+    the runs the interlock did not stop (after a stop the axes stand and the reference goes on),
+    the force over all of them."""
+    return [p[key] for p in m.get("corner_phases") or () if not (key.endswith("_um") and p["faults"])]
+
+
 def phase_range(m: dict, key: str) -> str:
-    """``value`` of the case, with ``[min-max]`` over its corner phases where it has them (an axis
-    error over the runs the interlock did not stop: after a stop the axes stand and the reference
-    goes on; the force over all of them)."""
-    ph = m.get("corner_phases")
+    """``value`` of the case, with ``[min-max]`` over its corner phases where it has them."""
     v = {"right_force_error_N": m["corners"]["right"]["force_error_N"], "max_force_N": m["max_force_N"],
          "right_ex_um": m["corners"]["right"]["ex"]}[key]
-    if not ph:
-        return f"{v}"
-    vals = [p[key] for p in ph if not (key.endswith("_um") and p["faults"])]
+    vals = phase_values(m, key)
     return f"{v} [{min(vals):.1f}-{max(vals):.1f}]" if vals else f"{v}"
 
 
@@ -684,11 +690,8 @@ def write_report(results: dict, out: Path) -> list[Path]:
             a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
             pkey = {"ex": "right_ex_um", "force_error_N": "right_force_error_N"}.get(key)
             if pkey and all(results[c].get("corner_phases") for c in cs):       # the spread over the corner's phase
-                def vals(c):    # an axis error over the runs the interlock did not stop (phase_range)
-                    v = [p[pkey] for p in results[c]["corner_phases"] if not (key == "ex" and p["faults"])]
-                    return v or [results[c]["corners"]["right"][key]]
-                lo = [min(vals(c)) for c in cs]
-                hi = [max(vals(c)) for c in cs]
+                vals = [phase_values(results[c], pkey) or [results[c]["corners"]["right"][key]] for c in cs]
+                lo, hi = [min(v) for v in vals], [max(v) for v in vals]
                 a.fill_between(xs, lo, hi, alpha=0.15, color=a.lines[-1].get_color(),
                                label=f"{label.split()[0]}: range over {len(results[cs[0]]['corner_phases'])} corner phases")
             tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
