@@ -6,18 +6,33 @@ from gateway.benchloop import StallMonitor
 
 
 def test_the_stall_monitor_watches_each_cpu_from_a_process_pinned_to_it():
+    """Each CPU's watcher reports a stall made on purpose (the watcher stopped for 20 ms), with
+    its start, its length and its CPU; the stalls come back in time order across the CPUs (the
+    last CPU's watcher is stopped first, so the watchers' own order is not time order)."""
+    import signal
     cpus = sorted(os.sched_getaffinity(0))
     m = StallMonitor(30.0)
+    made = {}
     try:
         assert [c for c, _ in m.procs] == cpus
         for cpu, p in m.procs:
             assert os.sched_getaffinity(p.pid) == {cpu}
-        time.sleep(0.3)
+        time.sleep(0.3)                               # the watchers are up and sleeping
+        for cpu, p in reversed(m.procs):
+            made[cpu] = time.monotonic()
+            p.send_signal(signal.SIGSTOP)
+            time.sleep(0.02)
+            p.send_signal(signal.SIGCONT)
+            time.sleep(0.02)
         seen = m.stop_now()
     finally:
         m.kill()
     assert all(len(s) == 3 and s[1] > 0.0004 and s[2] in cpus for s in seen)
-    assert seen == sorted(seen)
+    for cpu, t in made.items():
+        assert any(s[2] == cpu and s[1] >= 0.015 and t - 0.01 <= s[0] <= t + 0.001 for s in seen), (cpu, t, seen)
+    assert [s[0] for s in seen] == sorted(s[0] for s in seen)
+    if len(cpus) > 1:
+        assert made[cpus[0]] > made[cpus[-1]]       # made in the reverse of the watchers' order
     assert all(p.poll() is not None for _, p in m.procs)      # stopped when asked, not at 30 s
 
 

@@ -162,14 +162,33 @@ def test_loop_cost_reports_per_sample_figures_over_its_span():
     from hilconf.procstats import LoopCost
     c = LoopCost()
     assert c.report(10) is None and not c.started
-    c.start(0)
-    t_end = time.process_time() + 0.02
-    while time.process_time() < t_end:         # 20 ms of CPU over "100 samples"
-        pass
-    c.stop(100)
+    import os
+    import subprocess
+    import sys
+    cpu = min(os.sched_getaffinity(0))
+    mask = os.sched_getaffinity(0)
+    # a busy sibling on our CPU: the kernel must preempt one of us for the other while we spin
+    sibling = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        os.sched_setaffinity(sibling.pid, {cpu})
+        time.sleep(0.05)                          # the sibling is up and spinning
+        os.sched_setaffinity(0, {cpu})
+        c.start(0)
+        for _ in range(30):                       # 30 blocking waits: each one voluntary switch
+            time.sleep(0.001)
+        t_end = time.process_time() + 0.02
+        while time.process_time() < t_end:        # 20 ms of CPU over "100 samples", sharing the CPU
+            pass
+        c.stop(100)
+    finally:
+        os.sched_setaffinity(0, mask)
+        sibling.kill()
+        sibling.wait(5)
     r = c.report()
     assert c.ended and r["samples"] == 100
     assert 150 <= r["cpu_us"] <= 2000 and r["cpu_us"] == pytest.approx(r["user_us"] + r["sys_us"], abs=0.2)
-    assert r["wall_us"] >= 150 and r["wakeups"] >= 0 and r["preempted"] >= 0
+    assert r["wall_us"] >= 200 + r["cpu_us"] * 0.5          # the sleeps' 30 ms and the shared CPU
+    assert r["wakeups"] >= 0.3                                 # 30 sleeps over 100 samples, at least
+    assert r["preempted"] > 0                                  # the sibling took the CPU from us
     c.resume()                                    # samples came again: the span goes on
     assert not c.ended and c.report(200)["samples"] == 200
