@@ -129,6 +129,10 @@ class Recorder:
         self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
         self.f.swmr_mode = True
         self.f.flush()
+        self._rings = (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
+                       ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
+                       ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
+                       ("trace", self.trace))
         self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
         self._thread.start()
 
@@ -179,17 +183,23 @@ class Recorder:
             self.lost += n - lo - self.C
             lo = n - self.C
         if n > lo:
-            m = n - lo
             i0, i1 = lo % self.C, n % self.C
             idx = np.arange(lo, n) % self.C if i1 <= i0 else slice(i0, i1)
-            base = self._ds["k"].shape[0]
-            for key, arr in (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
-                             ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed),
-                             ("wall", self.wall), ("late", self.late), ("turn", self.turn), ("overrun", self.overrun),
-                             ("late_in", self.late_in), ("trace", self.trace)):
-                d = self._ds[key]
-                d.resize(base + m, axis=0)
-                d[base:base + m] = arr[idx]
+            rows = [(key, arr[idx].copy()) for key, arr in self._rings]
+            # the loop went on appending while the rows were copied: a row whose slot it reached again
+            # (row r's slot is reused by row r + C, begun once n reached r + C) may be half new; such
+            # rows are dropped and counted, never written torn
+            first = max(lo, self.n - self.C + 1)
+            if first > lo:
+                self.lost += min(first, n) - lo
+                rows = [(key, a[first - lo:]) for key, a in rows]
+            m = n - max(first, lo)
+            if m > 0:
+                base = self._ds["k"].shape[0]
+                for key, a in rows:
+                    d = self._ds[key]
+                    d.resize(base + m, axis=0)
+                    d[base:base + m] = a
             self.written = n
         if self._names is not None:
             names, self._names = self._names, None

@@ -57,16 +57,25 @@ def test_gain_is_stabilising_and_q_zero_decouples():
     assert np.max(np.abs(Kq[0, 3:])) > 1e-3                                     # coupling at q > 0
 
 
-def test_gain_table_accuracy_within_1e3(tmp_path, monkeypatch):
-    monkeypatch.setenv("HIL_CACHE", str(tmp_path))
-    w = Weights(0.1, 1e-3)                      # the most contour-weighted case: the hardest
+def test_gain_table_accuracy_within_1e3():
+    """The most contour-weighted case's table (Paper I case V's, the hardest), from the suite's
+    shared cache: the HIL runs of case V build the same artifact (the same key), so it is built
+    once per test session (~70 s), not once more here."""
+    w = Weights(0.1, 1e-3)
     t = GainTable.cached(X, Y, w, n=61)
     assert accuracy(t, X, Y, w, 150)["max_rel_err"] < 1e-3
-    again = GainTable.cached(X, Y, w, n=61)     # from the artifact
-    assert np.array_equal(again.table, t.table)
-    assert list((tmp_path / "gains").glob("gains-*.npz"))
-    other = GainTable.cached(X, Y, Weights(0.1, 1e-2), n=21)
-    assert len(list((tmp_path / "gains").glob("gains-*.npz"))) == 2 and other.n == 21
+
+
+def test_a_gain_table_is_cached_by_its_inputs(tmp_path, monkeypatch):
+    monkeypatch.setenv("HIL_CACHE", str(tmp_path))
+    w = Weights(0.1, 1e-3)
+    t = GainTable.cached(X, Y, w, n=11)
+    assert t.meta["cached"] is False
+    again = GainTable.cached(X, Y, w, n=11)     # from the artifact
+    assert again.meta["cached"] is True and np.array_equal(again.table, t.table)
+    assert len(list((tmp_path / "gains").glob("gains-*.npz"))) == 1
+    other = GainTable.cached(X, Y, Weights(0.1, 1e-2), n=11)
+    assert len(list((tmp_path / "gains").glob("gains-*.npz"))) == 2 and other.n == 11
 
 
 def test_diamond_geometry_and_speeds():

@@ -65,12 +65,20 @@ def test_recorder_writes_every_row_and_event(tmp_path):
 
 
 def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path):
-    rec = Recorder(tmp_path / "f.h5", ["a"], [""], ["u"], {}, capacity=1024, flush_s=0.01)
-    for k in range(20000):
-        rec.append(k, 0.0, [0.0], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
-    rec.close()
-    s = records.summary(tmp_path / "f.h5")
-    assert s["samples"] + rec.lost == 20000           # anything lost is counted, never silently
+    """A loop that outruns the writer by a whole ring: rows are lost and counted, and every row in
+    the file is whole (its sample number, signal and output all of one append), in order, unique."""
+    for trial in range(8):                          # the writer's copy racing the loop: several tries
+        path = tmp_path / f"f{trial}.h5"
+        rec = Recorder(path, ["a"], [""], ["u"], {}, capacity=256, flush_s=0.002)
+        for k in range(20000):
+            rec.append(k, k * 1e-3, [float(k)], [float(-k)], [0.5 * k], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+        rec.close()
+        s = records.summary(path)
+        r = records.load(path)
+        assert s["samples"] + rec.lost == 20000       # anything lost is counted, never silently
+        assert np.all(np.diff(r["k"]) > 0) and r["k"][-1] == 19999, trial
+        assert np.array_equal(r["signals"][:, 0], r["k"]) and np.array_equal(r["requested"][:, 0], -r["k"])
+        assert np.array_equal(r["applied"][:, 0], 0.5 * r["k"]) and np.allclose(r["t_s"], r["k"] * 1e-3)
 
 
 def test_plot_writes_a_png(tmp_path):
