@@ -473,7 +473,10 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     before = r["applied"][r["k"] == k_reset][0]
     assert np.all(before == 0.0)                               # held safe up to the reset
     step = 500.0 * T + 1e-9                                     # the rig's resume_slew_V_per_s
-    met = np.argmax(np.all(np.abs(u - req) < 1e-9, axis=1))    # first sample that meets the request
+    meets = np.all(np.abs(u - req) < 1e-9, axis=1)
+    assert meets.any(), "the outputs never met the controller's request after the reset"
+    met = int(np.argmax(meets))                                 # first sample that meets the request
+    assert met >= 1                                             # the request was more than one step away: a ramp
     ramp = np.vstack([before, u[:met + 1]])
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()
 

@@ -16,7 +16,7 @@ def test_a_bus_flood_latches_bus_intrusion_and_no_forged_value_reaches_the_recor
     assert "bus_intrusion" in rep["faults"]
     # no forged position reached the interlocks (a flood that starves the real answers on a 2-core
     # machine may let an input go stale: that is the safe end, and allowed here)
-    assert not {"soft_limit", "speed_limit"} & set(rep["faults"]), rep["faults"]
+    assert not {"soft_limit", "speed_limit"} & {f.split(":")[0] for f in rep["faults"]}, rep["faults"]   # kind:source
     rej = rep["bus"]["rejected"]
     assert rej["bus"]["intrusion"] == rep["bus"]["foreign_frames"] > 0
     assert rej["bus"]["unknown_id"] > 0 and rej["nodes"]["implausible"] > 0      # forged heartbeats of node 11 etc.

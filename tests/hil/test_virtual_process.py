@@ -67,6 +67,7 @@ def test_another_process_reads_the_virtual_fef(schema, shm_name):
     assert ds.inputs["ram"].position_mm > 0.0
     assert not any(ds.stale(master.k - 1))
     # heartbeats of all four FEF nodes were heard; the line sensor reports every 10th sample
-    assert set(ds.nodes.nodes) == {3, 4, 5, 6}
+    assert set(ds.nodes.nodes) == {3, 4, 5, 6}                  # the rig's declared nodes
+    assert all(n.heartbeats > 0 for n in ds.nodes.nodes.values()), {i: n.heartbeats for i, n in ds.nodes.nodes.items()}
     # (this master does not wait for it, so a report may be taken a sample late: counted, not timed)
     assert 49 <= ds.inputs["line"].frames <= 51, ds.inputs["line"].frames

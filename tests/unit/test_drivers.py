@@ -73,7 +73,7 @@ def test_a_second_frame_in_one_sample_to_drivers_without_a_period_count_is_only_
     codec = schema.message("NODE_STATUS_CNC_ENC")
     hb = Frame(codec.frame_id, codec.encode_raw((1, 2, 0, 5)))
     assert d.dispatch(hb, 5) and not d.dispatch(hb, 5)
-    assert d.rejections()
+    assert d.rejections() == {"node:CNC_ENC": {"implausible": 1}} and mon.nodes[1].heartbeats == 1
 
 
 @pytest.mark.parametrize("step", [+1000, -1000])

@@ -132,15 +132,29 @@ messages = st.builds(
 )
 
 
+def _packed(msg) -> bytes:
+    try:
+        return msgpack.packb(msg, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError):
+        return b""
+
+
 @FUZZ
-@given(data=st.binary(max_size=200))
+@given(data=st.one_of(st.binary(max_size=200), messages.map(_packed)))
 def test_unpack_of_any_bytes_is_a_message_or_a_reasoned_refusal(data):
+    """Random bytes (always refused) and packed message-like maps (many of them messages)."""
     try:
         msg = unpack(data)
     except ProtocolError as exc:
         assert exc.reason
         return
     assert isinstance(msg, dict) and msg["v"] == PROTOCOL_VERSION and msg["type"] in MESSAGE_TYPES
+
+
+def test_unpack_takes_a_well_formed_message():
+    """The fuzz above must reach its accepting branch: a well-formed command is a message."""
+    msg = {"type": "command", "v": PROTOCOL_VERSION, "k": 3, "u": [1.0, -2.0]}
+    assert unpack(msgpack.packb(msg, use_bin_type=True)) == msg
 
 
 @pytest.fixture(scope="module")

@@ -194,7 +194,7 @@ def test_corner_phase_sizes_move_the_right_corner_over_one_tooth_period(model):
     with pytest.raises(ValueError, match="at least 1"):
         corner_phase_sizes(spec, 0)
     no_cut = MillingSpec(controller="decentralized", model="unit-milling", overrides=("devices.milling.enabled=false",))
-    assert corner_phase_sizes(no_cut, 4)[1] in (pytest.approx(60.0 / 28000.0), 1e-3)
+    assert corner_phase_sizes(no_cut, 4)[1] == pytest.approx(60.0 / 28000.0)   # the rig still states its 4 flutes
 
 
 def test_report_milling_refuses_a_bad_rig_setting_and_phase_count_before_running(tmp_path, capsys):
