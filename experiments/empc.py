@@ -429,6 +429,36 @@ def bench_nmpc_us(spec, emphasis: str, seqs) -> np.ndarray:
     return np.asarray(times) * 1e6
 
 
+def eval_cost_us(net, X: np.ndarray, calls: int = 50_000) -> dict:
+    """The deployed network's cost per call as the loop meets it: each of ``calls`` calls timed on
+    its own (``perf_counter_ns`` around one call, inputs cycling over ``X``), median, p99, p99.9
+    and max in us; the p99.9 against the 1 ms period (the aim: below 1 %). The timer's own cost
+    (~0.1 us) is in the figures; a stall of this VM is in the max, and in the p99.9 only if one in a
+    thousand calls meets one."""
+    import gc
+    rows = [tuple(float(v) for v in x) for x in X]
+    ns = time.perf_counter_ns
+    t = np.empty(calls, np.int64)
+    n = len(rows)
+    for i in range(min(2000, calls)):          # warm the caches and the allocator
+        net(rows[i % n])
+    gc.collect()
+    gc.freeze()                                # as the controller runner does before its loop
+    try:
+        for i in range(calls):
+            x = rows[i % n]
+            t0 = ns()
+            net(x)
+            t[i] = ns() - t0
+    finally:
+        gc.unfreeze()
+    us = t / 1e3
+    p999 = float(np.percentile(us, 99.9))
+    return {"calls": calls, "us_median": round(float(np.median(us)), 3), "us_p99": round(float(np.percentile(us, 99)), 3),
+            "us_p999": round(p999, 3), "us_max": round(float(us.max()), 1),
+            "p999_pct_of_period": round(100.0 * p999 / 1000.0, 3), "p999_below_1pct_of_period": p999 < 10.0}
+
+
 def bench_eval_us(net, X: np.ndarray, repeats: int = 5) -> float:
     """us per call of the deployed network on one input (the best of ``repeats`` passes over ``X``)."""
     rows = [tuple(float(v) for v in x) for x in X]
@@ -498,7 +528,8 @@ class BenchEmpc(Experiment):
         per = {}
         for net_name in names:
             e = ExplicitMpc(artifact_path(spec), net_name)
-            per[net_name] = {"us_per_eval": round(bench_eval_us(e.nets["force"], X), 3)}
+            per[net_name] = {"us_per_eval": round(bench_eval_us(e.nets["force"], X), 3),
+                             "eval_cost": eval_cost_us(e.nets["force"], X)}
             for emph in EMPHASES:
                 f = built["figures"][emph][net_name]["held_out"]
                 per[net_name][f"max_err_V_{emph}"] = f["max_err_V"]
@@ -516,11 +547,15 @@ class BenchEmpc(Experiment):
         out["us_per_nmpc"] = round(float(np.median(t[default])), 1)
         out["nmpc_solver"] = default
         out["speedup"] = round(out["us_per_nmpc"] / ev, 1)
+        out["eval_cost"] = per[args.network]["eval_cost"]          # per call: the p99.9 against 1 % of the period
+        out["speedup_by_solver"] = {k: round(float(np.median(v)) / ev, 1) for k, v in t.items()}
         out["nmpc_by_solver"] = {k: {"us_median": round(float(np.median(v)), 1), "us_p99": round(float(np.percentile(v, 99)), 1),
                                      "us_max": round(float(v.max()), 1), "speedup": round(float(np.median(v)) / ev, 1),
                                      "solves": int(len(v))} for k, v in t.items()}
         for k in ("max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity", "p99_err_V_force"):
             out[k] = per[args.network][k]
+        for emph in EMPHASES:                   # the worst case on the grid's own points, beside the held-out one
+            out[f"grid_max_err_V_{emph}"] = built["figures"][emph][args.network]["grid"]["max_err_V"]
         out["networks"] = per
         say("bench: grid throughput, 1 worker ...")
         r1 = bench_grid_rate(spec, 1, args.grid_bench_points)

@@ -13,9 +13,15 @@ A suite is a :class:`Suite` registered in :data:`SUITES`:
 - ``figures(metrics)``: figure name -> value; ``tolerance(case, figure, golden, metrics)``: the
   allowed difference, or None where the figure is not judged (a run the interlock stopped has no
   steady state);
-- ``golden``: the file of figures (``experiments/golden/<suite>.json``), ``{"tolerance": ...,
-  "cases": {case: {figure: value}}}``; a lab keeps its own with ``hil regress --write-golden DIR``
-  and compares with it with ``--golden DIR``.
+- ``golden``: the file of figures (``experiments/golden/<suite>.json``): per case and figure its
+  value, its tolerance and why that tolerance (``{"cases": {case: {figure: {"value", "tolerance",
+  "why"}}}, "derived": ...}``). The package's files are derived from measured spread (``hil golden
+  derive``, :mod:`experiments.golden`): the suites run under several numeric configurations (other
+  BLAS, SIMD and libm kernels: another CPU's rounding), each figure's golden value the median over
+  them, its tolerance from how far it moved there and, for Paper II's statistics over corner
+  phases, from how far the phases spread. A lab keeps its own with ``hil regress --write-golden
+  DIR`` (one run: the suite's default rule, :meth:`Suite.default_tolerance`) and compares with it
+  with ``--golden DIR``; a bare number in a golden file is judged by the default rule too.
 """
 from __future__ import annotations
 
@@ -45,6 +51,15 @@ class Context:
 
 
 @dataclass(frozen=True)
+class Golden:
+    """One figure's golden value, its allowed difference (None: not judged) and why that much."""
+
+    value: float | None
+    tolerance: float | None
+    why: str = ""
+
+
+@dataclass(frozen=True)
 class Figure:
     """One figure of one case against its golden value. ``ok`` is None when it is not judged."""
 
@@ -67,7 +82,6 @@ class Suite:
     title = ""
     default_rig = ""
     cases: tuple[str, ...] = ()
-    tolerance_doc: dict = {}
 
     def applicable(self, rig) -> str | None:
         return None
@@ -81,39 +95,98 @@ class Suite:
     def figures(self, m: dict) -> dict:                        # pragma: no cover - abstract
         raise NotImplementedError
 
-    def tolerance(self, case: str, key: str, golden: float, m: dict) -> float | None:   # pragma: no cover
+    def standard_errors(self, m: dict) -> dict:
+        """Figure -> the standard error of a figure that is a statistic over a family of runs
+        (Paper II's medians over corner phases); none for a figure of one run."""
+        return {}
+
+    def judged(self, key: str, m: dict) -> bool:
+        """Whether ``key`` of the run ``m`` is a controller's figure (not: the steady state of a
+        run the interlock stopped)."""
+        return True
+
+    def default_tolerance(self, case: str, key: str, value: float) -> tuple[float, str]:  # pragma: no cover
+        """The tolerance of a figure with no measured spread (a lab's one-run golden file), and why."""
+        raise NotImplementedError
+
+    def derive_tolerance(self, key: str, value: float, config_range: float, se: float | None) -> tuple[float, str]:
+        """A golden figure's tolerance from its measured spread: ``config_range`` (max - min over the
+        numeric configurations), ``se`` (a phase statistic's standard error, else None). At least
+        twice the range (a few configurations understate the spread of all machines), three
+        standard errors, and the figure's floor (:meth:`floor`: what a deterministic figure may
+        move, and the change it must still catch)."""
+        floor, floor_why = self.floor(key, value)
+        parts = [(2.0 * config_range, f"2 x its range over the numeric configurations, {config_range:.4g}"),
+                 (floor, f"the floor, {floor_why}")]
+        if se is not None:
+            parts.append((3.0 * se, f"3 x the standard error of the median over the corner phases, {se:.3g}"))
+        tol, why = max(parts, key=lambda p: p[0])
+        kind = "deterministic over the numeric configurations" if config_range == 0 else "moves with the rounding"
+        others = "; ".join(f"{w}: {t:.4g}" for t, w in parts if w != why)
+        return float(f"{tol:.4g}"), f"{kind}; {why} (the largest of: {others})"
+
+    def floor(self, key: str, value: float) -> tuple[float, str]:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def golden_path(self, golden_dir: str | Path | None = None) -> Path:
         return Path(golden_dir or GOLDEN_DIR) / f"{self.name}.json"
 
     def golden(self, golden_dir: str | Path | None = None) -> dict:
+        """case -> figure -> :class:`Golden`. A bare number (a file of an earlier format, or written
+        by hand) is judged by :meth:`default_tolerance`."""
         p = self.golden_path(golden_dir)
         if not p.is_file():
             raise FileNotFoundError(f"no golden file {p} for suite {self.name} (write one: hil regress --write-golden DIR)")
-        return json.loads(p.read_text())["cases"]
+        out = {}
+        for case, figs in json.loads(p.read_text())["cases"].items():
+            out[case] = {}
+            for key, g in figs.items():
+                if isinstance(g, dict):
+                    out[case][key] = Golden(g["value"], g.get("tolerance"), g.get("why", ""))
+                else:
+                    out[case][key] = Golden(g, *self.default_tolerance(case, key, g)) if g is not None else Golden(None, None)
+        return out
 
     def compare(self, case: str, m: dict, want: dict | None) -> list[Figure]:
-        """Every figure of ``case`` against ``want`` (its golden figures; None: no golden case)."""
-        got = self.figures(m)
+        """Every figure of ``case`` against ``want`` (its golden figures, :class:`Golden` each; None:
+        no golden case)."""
+        return self.judge(self.figures(m), want, lambda key: self.judged(key, m))
+
+    @staticmethod
+    def judge(got: dict, want: dict | None, judged=lambda key: True) -> list[Figure]:
+        """Figures ``got`` (name -> value) against ``want``; ``judged(name)``: whether it counts."""
         want = want or {}
         out = []
         for key in sorted(set(got) | set(want)):
-            g, v = got.get(key), want.get(key)
-            if key not in want:
+            g, w = got.get(key), want.get(key)
+            if w is None:
                 out.append(Figure(key, g, None, None, False))
-            elif g is None or v is None:
-                out.append(Figure(key, g, v, None, g == v))
+            elif not judged(key) or (w.tolerance is None and g is not None and w.value is not None):
+                out.append(Figure(key, g, w.value, w.tolerance, None))
+            elif g is None or w.value is None:
+                out.append(Figure(key, g, w.value, None, g == w.value))
             else:
-                t = self.tolerance(case, key, v, m)
-                out.append(Figure(key, g, v, t, None if t is None else abs(g - v) <= t))
+                out.append(Figure(key, g, w.value, w.tolerance, abs(g - w.value) <= w.tolerance))
         return out
 
     def write_golden(self, results: dict, golden_dir: str | Path) -> Path:
+        """One run's figures as a golden file (each with the default rule's tolerance, and a phase
+        statistic's standard error as ``se``: what ``hil golden derive`` reads)."""
         p = self.golden_path(golden_dir)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps({"tolerance": self.tolerance_doc,
-                                 "cases": {c: self.figures(m) for c, m in results.items()}}, indent=1, sort_keys=True))
+        cases = {}
+        for c, m in results.items():
+            se = self.standard_errors(m)
+            cases[c] = {}
+            for key, v in self.figures(m).items():
+                tol, why = self.default_tolerance(c, key, v) if v is not None else (None, "no value")
+                entry = {"value": v, "tolerance": tol, "why": f"one run, the suite's default rule: {why}"}
+                if not self.judged(key, m):
+                    entry.update(tolerance=None, why="not judged in this run (the interlock stopped it)")
+                if key in se:
+                    entry["se"] = se[key]
+                cases[c][key] = entry
+        p.write_text(json.dumps({"suite": self.name, "cases": cases}, indent=1, sort_keys=True))
         return p
 
 
@@ -132,8 +205,8 @@ class Paper1(Suite):
     title = "Paper I: hierarchical optimal contour control"
     default_rig = "cnc-virtual"
     cases = ("I", "II", "III", "IV", "V", "VI", "VII", "VIII", "IX", "X", "I-apex", "V-apex")
+    #: a lab's one-run golden file on a real rig (noise, no measured spread): 10 % + half an encoder count
     REL, ABS_UM = 0.10, 0.05
-    tolerance_doc = {"relative": REL, "absolute_um": ABS_UM}
 
     def applicable(self, rig) -> str | None:
         from drivers.machines import MACHINES
@@ -166,8 +239,18 @@ class Paper1(Suite):
         f["saturated_fraction"] = m["saturated_fraction"]
         return f
 
-    def tolerance(self, case, key, v, m):
-        return self.ABS_UM + self.REL * abs(v) if key != "saturated_fraction" else 0.01 + self.REL * v
+    def default_tolerance(self, case, key, v):
+        if key == "saturated_fraction":
+            return 0.01 + self.REL * abs(v), "10 % + 0.01 (a single run's spread is not measured)"
+        return self.ABS_UM + self.REL * abs(v), "10 % + 0.05 um, half an encoder count (a single run's spread is not measured)"
+
+    def floor(self, key, v):
+        # lockstep runs of the same gains are the same run: a figure that does not move with the
+        # rounding is held to 1 % (a tenth of the change the suite must catch) and ten times its
+        # rounding (0.0001 um; the saturated fraction 1e-5)
+        if key == "saturated_fraction":
+            return 0.01 * abs(v) + 1e-4, "1 % + 1e-4 (a tenth of a 10 % change; ten times the figure's rounding)"
+        return 0.01 * abs(v) + 0.001, "1 % + 0.001 um (a tenth of a 10 % change; ten times the figure's rounding)"
 
 
 # ---------------------------------------------------------------------------------- Paper II
@@ -180,8 +263,17 @@ class Paper2(Suite):
     #: the identification grid (a 3 x 3 subset of hil identify milling's default, ~15 s)
     SPINDLES_RPM = (6000.0, 7000.0, 8000.0)
     DEPTHS_MM = (0.4, 0.5, 0.6)
+    #: Each case runs at this many corner phases (``experiments.milling.corner_phase_sizes``: the
+    #: right corner moved over one tooth period). One run's corner is chaotic: which sample and
+    #: which tooth pass meet the reversal, and whether the decentralized law's catch-up passes the
+    #: 100 N interlock, move with the last bit of the identified model (another CPU's rounding).
+    #: What is judged is the family: medians over the phases, the force's range, trips counted.
+    PHASES = 8
+    #: the figures of a run (with the phase statistics' names: ``<figure>.median`` etc.)
+    RIGHT = ("ex", "ey", "contour", "force_error_N", "model_force_error_N")
+    STEADY = ("ex_um", "ey_um", "contour_um", "force_error_N", "model_force_error_N")
+    #: a lab's one-run golden file on a real rig: 10 % + 0.5 (um or N)
     REL, ABS = 0.10, 0.5
-    tolerance_doc = {"relative": REL, "absolute": ABS}
 
     def applicable(self, rig) -> str | None:
         from .milling import _need_milling_rig
@@ -201,22 +293,84 @@ class Paper2(Suite):
                                             depths=self.DEPTHS_MM, mode=ctx.mode, out=str(out), progress=progress)}
 
     def run_case(self, case: str, ctx: Context) -> dict:
-        from .milling import case_spec, run
-        spec = case_spec(case, ctx.prepared["identification"]["model"], rig=ctx.rig, mode=ctx.mode,
-                         overrides=tuple(ctx.overrides), record=ctx.record)
-        return run(spec)
+        """The case at :attr:`PHASES` corner phases, two runs at a time: the first run's metrics
+        (the diamond as given; its record is ``ctx.record``), with ``phase_runs``: every run's
+        figures and faults."""
+        from .cluster import fan_out
+        from .milling import case_spec, corner_phase_sizes, run
+        model = ctx.prepared["identification"]["model"]
+
+        def spec(j, size=None):
+            extra = {} if size is None else {"size_mm": size}
+            return case_spec(case, model, rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
+                             record=ctx.record if j == 0 else None, **extra)
+        sizes, _ = corner_phase_sizes(spec(0), self.PHASES)
+        runs = fan_out(lambda j: run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)
+        m = dict(runs[0])
+        m["phase_runs"] = [{"size_mm": r["size_mm"], "faults": r["faults"], "figures": self.run_figures(r)} for r in runs]
+        return m
+
+    def run_figures(self, m: dict) -> dict:
+        """One run's figures."""
+        r = m["corners"]["right"]
+        f = {f"right.{k}": r[k] for k in self.RIGHT}
+        f.update({f"steady.{k}": m["steady_rms"][k] for k in self.STEADY})
+        f["max_force_N"] = m["max_force_N"]
+        return f
+
+    @staticmethod
+    def _over_phases(m: dict, key: str) -> list[float]:
+        """``key`` over the phase runs: an axis or steady figure over the runs the interlock did not
+        stop (after a stop the axes stand while the reference goes on), the corner force over all."""
+        stopped_matters = not key.startswith(("right.force", "right.model_force", "max_force"))
+        return [p["figures"][key] for p in m["phase_runs"]
+                if p["figures"].get(key) is not None and not (stopped_matters and p["faults"])]
 
     def figures(self, m: dict) -> dict:
-        r = m["corners"]["right"]
-        f = {f"right.{k}": r[k] for k in ("ex", "ey", "contour", "force_error_N", "model_force_error_N")}
-        f.update({f"steady.{k}": v for k, v in m["steady_rms"].items()})
-        f["max_force_N"] = m["max_force_N"]
+        import numpy as np
+        if "phase_runs" not in m:                       # one run (a lab's, or an older record)
+            f = self.run_figures(m)
+        else:
+            f = {}
+            for key in m["phase_runs"][0]["figures"]:
+                vals = self._over_phases(m, key)
+                f[f"{key}.median"] = round(float(np.median(vals)), 4) if vals else None
+            for key in ("right.force_error_N", "max_force_N"):
+                vals = self._over_phases(m, key)
+                f[f"{key}.min"], f[f"{key}.max"] = min(vals), max(vals)
+            f["trips"] = sum(bool(p["faults"]) for p in m["phase_runs"])
         f["reference_feed_mm_s"] = m["reference_feed_mm_s"]
         return f
 
-    def tolerance(self, case, key, v, m):
+    def standard_errors(self, m: dict) -> dict:
+        """The standard error of each median over the phases: 1.2533 s / sqrt(n), s the phases'
+        standard deviation (a median of n draws of a spread s)."""
+        import numpy as np
+        out = {}
+        for key in m["phase_runs"][0]["figures"] if "phase_runs" in m else ():
+            vals = self._over_phases(m, key)
+            if len(vals) > 1:
+                out[f"{key}.median"] = round(float(1.2533 * np.std(vals, ddof=1) / np.sqrt(len(vals))), 5)
+        return out
+
+    def judged(self, key, m):
         # the steady figures of a run the interlock stopped are not a controller's
-        return None if m["faults"] and key.startswith("steady") else self.ABS + self.REL * abs(v)
+        return not (key.startswith("steady") and m["faults"] and "phase_runs" not in m)
+
+    def default_tolerance(self, case, key, v):
+        if key == "trips":
+            return 0.0, "a lab's one run: the same count"
+        return self.ABS + self.REL * abs(v), "10 % + 0.5 (a single run's spread is not measured)"
+
+    def floor(self, key, v):
+        if key == "trips":
+            if v == 0:
+                return 0.0, "0: no draw trips at any phase (a trip is a regression)"
+            return 1.0, "one phase more or less (a trip at the edge is the rounding's)"
+        if key == "reference_feed_mm_s":
+            return 1e-4, "1e-4 mm/s (the model's inverse at the reference; ten times the figure's rounding)"
+        unit = "N" if key.rsplit(".", 1)[0].endswith("N") else "um"
+        return 0.02 * abs(v) + 0.01, f"2 % + 0.01 {unit} (ten times and a hundred times the figure's rounding)"
 
 
 # ---------------------------------------------------------------------------------- Paper III
@@ -230,8 +384,13 @@ class Paper3(Suite):
     SMALL_BUILD = ("--points-per-axis", "3", "--validation-points", "200", "--train-scale", "0.2")
     SMALL_SETS = ("empc_points_per_axis=3", "empc_validation_points=200", "empc_train_scale=0.2")
     BUBBLE = ("devices.fef.bubbles.times_s=[3.0]", "devices.fef.bubbles.sizes_N=[60.0]")   # in the second dash
+    #: a lab's one-run golden file (no measured spread): 10 % + one load-cell step, 0.02 mm, 30 ms
     REL, ABS = 0.10, {"N": 10.0, "mm": 0.02, "s": 0.03}
-    tolerance_doc = {"relative": REL, "absolute": ABS}
+    #: what a figure that does not move with the rounding may move: under one load-cell step (7 N),
+    #: two line-sensor steps (1 um each), two samples
+    FLOOR = {"N": (1.0, "1 N (below one 7 N load-cell step: one step fails)"),
+             "mm": (0.002, "0.002 mm (two 1 um steps of the line sensor)"),
+             "s": (0.002, "0.002 s (two samples)")}
 
     def applicable(self, rig) -> str | None:
         kinds = _kinds(rig)
@@ -278,8 +437,12 @@ class Paper3(Suite):
                     f[f"dash{i}.{k}"] = d[k]
         return f
 
-    def tolerance(self, case, key, v, m):
-        return self.ABS[key.rsplit("_", 1)[-1]] + self.REL * abs(v)
+    def default_tolerance(self, case, key, v):
+        unit = key.rsplit("_", 1)[-1]
+        return self.ABS[unit] + self.REL * abs(v), f"10 % + {self.ABS[unit]:g} {unit} (a single run's spread is not measured)"
+
+    def floor(self, key, v):
+        return self.FLOOR[key.rsplit("_", 1)[-1]]
 
 
 def suite(name: str) -> Suite:

@@ -61,18 +61,11 @@ class LockstepMaster:
 
 def check_golden(suite, results: dict) -> None:
     """Compare each case's figures (``results``: case -> the run's metrics) with ``suite``'s golden
-    file (``experiments/golden/<suite>.json``), by the suite's own tolerances: the comparison
-    ``hil regress`` makes. ``HIL_UPDATE_GOLDEN=1`` (or no file yet) writes the file first; a
-    missing file also fails the test, to be checked in after review."""
-    import os
-
-    import pytest
-
+    file (``experiments/golden/<suite>.json``), by the file's tolerances: the comparison ``hil
+    regress`` makes. The files are derived from measured spread by ``hil build golden``, not
+    written from one run."""
     path = suite.golden_path()
-    if os.environ.get("HIL_UPDATE_GOLDEN") == "1" or not path.exists():
-        suite.write_golden(results, path.parent)
-        if os.environ.get("HIL_UPDATE_GOLDEN") != "1":
-            pytest.fail(f"no golden file: wrote {path}; check it in after review")
+    assert path.exists(), f"no golden file {path}: derive it with hil build golden --suite {suite.name}"
     want = suite.golden()
     bad = [f"{c} {f.describe()}" for c, m in results.items() for f in suite.compare(c, m, want.get(c)) if f.ok is False]
     assert not bad, "\n".join(bad)

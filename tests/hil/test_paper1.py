@@ -3,10 +3,9 @@
 The cases run through ``hil regress --rig cnc-virtual`` (the suite ``experiments.suites.Paper1``,
 the same definition a lab reruns on its real rig): its report and JUnit file are checked here,
 and its verdict is the golden-file comparison (``experiments/golden/paper1.json``), so a change
-that moves a figure fails; regenerate the file deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
+that moves a figure fails; the file is derived from measured spread by ``hil build golden``.
 """
 import json
-import os
 import subprocess
 import sys
 from xml.etree import ElementTree as ET
@@ -14,7 +13,6 @@ from xml.etree import ElementTree as ET
 import pytest
 
 from experiments.contour import FREEFORM_CASES, RunSpec, run
-from experiments.suites import GOLDEN_DIR
 
 pytestmark = pytest.mark.hil
 TWO_RESOLUTIONS_UM = 0.215
@@ -27,8 +25,6 @@ def regressed(tmp_path_factory):
     are skipped on this rig (no cut, no ram)."""
     out = tmp_path_factory.mktemp("regress")
     cmd = [sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--out", str(out), "--no-plots", "--json"]
-    if os.environ.get("HIL_UPDATE_GOLDEN") == "1":
-        cmd += ["--write-golden", str(GOLDEN_DIR)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     return r, out, json.loads((out / "results.json").read_text())

@@ -2,17 +2,22 @@
 hierarchical and decentralized runs of the diamond (lockstep, three processes each), and CAM
 programs: one that stays in the cut, one with travel (the spindle and Z over CNC_SPINDLE).
 
+Each case runs at the suite's corner phases (``Paper2.PHASES``: the right corner moved over one
+tooth period), because one run's corner is chaotic: which sample and which tooth pass meet the
+reversal, and whether the decentralized law's catch-up passes the 100 N interlock, move with the
+last bit of the identified model, so with another CPU's rounding. What is asserted is a property
+of the family: medians over the phases, every phase run where a claim is about every run.
+
 What holds and what does not (README, "Paper II"): the axis errors rise with q/q_b, and at matched
-emphasis the hierarchical controller's right-corner force error is below the decentralized one's;
-the right-corner force error does *not* fall with q/q_b (2 N in case I, 15-19 N in VII-IX: the
-force-weighted law chases the encoder's quantisation), and decentralized cases overshoot the
-tool-breakage limit at the right corner, where the interlock stops them (pinned here as the
-safety test it is).
+emphasis the hierarchical controller's right-corner force error is below the decentralized one's
+in every phase; the right-corner force error does *not* fall with q/q_b in the mm reading of the
+weights (its medians rise, I to VII-IX); decentralized runs overshoot the tool-breakage limit at
+some phases, where the interlock stops them (pinned here as the safety test it is).
 Two runs beyond the suite: the force cap (not Paper II's) on the stiff corners, and the weights
 read for axis errors in um with the cap, whose force trend is Paper II's (README, "Paper II").
 The cases, figures and tolerances are the suite ``experiments.suites.Paper2`` (what ``hil regress``
-runs); the figures are compared with ``experiments/golden/paper2.json`` (``HIL_UPDATE_GOLDEN=1 make
-test`` rewrites it).
+runs); the figures are compared with ``experiments/golden/paper2.json``, derived from measured
+spread by ``hil build golden``.
 """
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -25,6 +30,7 @@ from experiments.suites import Context, suite
 pytestmark = pytest.mark.hil
 SUITE = suite("paper2")
 RIG = SUITE.default_rig
+HIERARCHICAL, DECENTRALIZED = ("I", "VII", "IX"), ("XIV", "XVI")
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +45,19 @@ def ident(prepared):
 
 @pytest.fixture(scope="module")
 def results(prepared, tmp_path_factory):
+    """Every case at every corner phase (each case's runs two at a time, the cases one after
+    another: two runs at a time in all)."""
     rec = tmp_path_factory.mktemp("milling")
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {c: pool.submit(SUITE.run_case, c, Context(RIG, record=str(rec / f"case_{c}.h5"), prepared=prepared))
-                   for c in SUITE.cases}
-        return {c: f.result() for c, f in futures.items()}
+    return {c: SUITE.run_case(c, Context(RIG, record=str(rec / f"case_{c}.h5"), prepared=prepared)) for c in SUITE.cases}
+
+
+def phase(results, case, key):
+    """``key`` of ``case`` over its phase runs (an axis or steady figure over the runs not stopped)."""
+    return SUITE._over_phases(results[case], key)
+
+
+def median(results, case, key):
+    return SUITE.figures(results[case])[f"{key}.median"]
 
 
 def test_identified_model(ident):
@@ -54,38 +68,54 @@ def test_identified_model(ident):
     assert 2.9 < ident["feed_for_30N_at_7000rpm_0.5mm_mm_s"] < 3.1
 
 
+def test_every_case_ran_at_every_corner_phase(results):
+    for c, m in results.items():
+        sizes = [p["size_mm"] for p in m["phase_runs"]]
+        assert len(sizes) == SUITE.PHASES and sizes == sorted(sizes) and sizes[0] == 4.0, (c, sizes)
+
+
 def test_axis_errors_rise_with_force_emphasis(results):
-    I, IX = results["I"]["corners"]["right"], results["IX"]["corners"]["right"]
-    assert IX["ex"] > 3 * I["ex"] and IX["ey"] > I["ey"]
-    for c in ("I", "VII", "IX"):
-        assert results[c]["faults"] == [], c
-        assert results[c]["steady_rms"]["force_error_N"] < 1.5, (c, results[c]["steady_rms"])
+    assert median(results, "IX", "right.ex") > 3 * median(results, "I", "right.ex")
+    assert median(results, "IX", "right.ey") > median(results, "I", "right.ey")
+    assert median(results, "IX", "steady.ex_um") > 5 * median(results, "I", "steady.ex_um")
+    for c in HIERARCHICAL:
+        assert all(not p["faults"] for p in results[c]["phase_runs"]), c
+        assert max(phase(results, c, "steady.force_error_N")) < 1.5, (c, phase(results, c, "steady.force_error_N"))
 
 
 def test_hierarchical_force_error_below_decentralized_at_matched_emphasis(results):
-    """Paper II Fig. 8: q/q_b of the hierarchical against 1/q_b of the decentralized (VII-XIV at 1, IX-XVI at 5)."""
+    """Paper II Fig. 8: q/q_b of the hierarchical against 1/q_b of the decentralized (VII-XIV at 1,
+    IX-XVI at 5): the medians by half, and every hierarchical phase below every decentralized one."""
     for h, d in (("VII", "XIV"), ("IX", "XVI")):
-        fh = results[h]["corners"]["right"]["force_error_N"]
-        fd = results[d]["corners"]["right"]["force_error_N"]
-        assert fh < 0.5 * fd, (h, fh, d, fd)
+        fh, fd = phase(results, h, "right.force_error_N"), phase(results, d, "right.force_error_N")
+        assert median(results, h, "right.force_error_N") < 0.5 * median(results, d, "right.force_error_N"), (h, fh, d, fd)
+        assert max(fh) < min(fd), (h, fh, d, fd)
+
+
+def test_the_force_error_does_not_fall_with_the_emphasis_in_mm(results):
+    """The finding the README states (weights read in mm): the right-corner force error rises from
+    case I to VII and IX, where Paper II reports it falling."""
+    fI = median(results, "I", "right.force_error_N")
+    assert median(results, "VII", "right.force_error_N") > 2 * fI and median(results, "IX", "right.force_error_N") > 2 * fI
 
 
 def test_tool_breakage_interlock_is_consistent_with_the_force(results):
     """The decentralized law's right corner is violent: the x reversal saturates, the axis lags,
-    then overspeeds to catch up, and the lateral force reaches 75-115 N (which of the cases passes
-    100 N moves with the fourth digit of the identified model: README). Whatever the
-    run, a force past the limit latches the tool-breakage interlock and stops the axes, and a
-    latched interlock saw the force past it."""
-    tripped = [c for c, m in results.items() if "force_limit" in m["faults"]]
-    assert tripped, {c: m["max_force_N"] for c, m in results.items()}
+    then overspeeds to catch up, and the lateral force reaches 65-110 N depending on the corner's
+    phase (README). Whatever the run, a force past the limit latches the tool-breakage interlock
+    and stops the axes, and a latched interlock saw the force past it; no hierarchical run comes
+    near it."""
     for c, m in results.items():
-        assert set(m["faults"]) <= {"force_limit"}, (c, m["faults"])
-        if c in tripped:
-            assert 100.0 <= m["max_force_N"] < 140.0, (c, m["max_force_N"])
-        else:
-            assert m["max_force_N"] < 100.0, (c, m["max_force_N"])
-    assert not {"I", "VII", "IX"} & set(tripped)
-    assert all(results[c]["max_force_N"] < 40.0 for c in ("I", "VII", "IX"))
+        for p in m["phase_runs"]:
+            f = p["figures"]["max_force_N"]
+            assert set(p["faults"]) <= {"force_limit"}, (c, p)
+            if p["faults"]:
+                assert 100.0 <= f < 140.0, (c, p["size_mm"], f)
+            else:
+                assert f < 100.0, (c, p["size_mm"], f)
+    for c in HIERARCHICAL:
+        assert max(phase(results, c, "max_force_N")) < 40.0, c
+    assert min(min(phase(results, c, "max_force_N")) for c in DECENTRALIZED) > 50.0     # they do cut hard
 
 
 def test_the_force_cap_keeps_stiff_corners_below_the_breakage_limit(ident):
@@ -124,8 +154,8 @@ def test_weights_read_in_um_with_the_force_cap(ident):
 
 
 def test_figures_match_the_golden_file(results):
-    """Lockstep runs are deterministic: the figures are the golden file's within 10 % (or 0.5);
-    the steady figures of a run the interlock stopped are not a controller's and are skipped."""
+    """The family's figures (medians over the phases, the force's range, trips) against the golden
+    file's, each within its tolerance derived from measured spread (``hil build golden``)."""
     from .helpers import check_golden
     check_golden(SUITE, results)
 

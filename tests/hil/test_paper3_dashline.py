@@ -4,7 +4,7 @@ The HMPC uses the suite's small explicit MPC (``hil build empc --points-per-axis
 --validation-points 200 --train-scale 0.2``, ~25 s, the same one tests/unit/test_paper3_empc.py
 builds); the full artifact's runs are quoted in the README. The cases, figures and tolerances are
 the suite ``experiments.suites.Paper3`` (what ``hil regress`` runs); the figures are compared with
-``experiments/golden/paper3.json``; regenerate it deliberately with ``HIL_UPDATE_GOLDEN=1 make test``.
+``experiments/golden/paper3.json`` (derived from measured spread by ``hil build golden``).
 """
 from concurrent.futures import ThreadPoolExecutor
 

@@ -20,7 +20,7 @@ def test_a_figure_outside_its_tolerance_fails_hil_regress_naming_it(tmp_path):
     golden.mkdir()
     shutil.copy(GOLDEN_DIR / "paper1.json", golden / "paper1.json")
     g = json.loads((golden / "paper1.json").read_text())
-    g["cases"]["V"]["right.ex"] *= 1.5                          # the test-only override
+    g["cases"]["V"]["right.ex"]["value"] *= 1.5                 # the test-only override
     (golden / "paper1.json").write_text(json.dumps(g))
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--suite", "paper1",

@@ -43,7 +43,12 @@ def test_the_build_reports_every_solve_and_the_figures(built):
         assert s["grid_failed"] == 0 and s["held_out_failed"] == 0        # counted, and here none
         for net in ("paper", "large"):
             f = built["figures"][e][net]
-            assert f["held_out"]["points"] == 200 and f["held_out"]["max_err_V"] >= f["held_out"]["p99_err_V"]
+            assert f["held_out"]["points"] == 200
+            # the fit itself, for both networks (measured: velocity 0.004-0.005 V; force on its grid
+            # 0.75-1.4 V; the 3-point grid is too coarse for the force law between its points)
+            assert f["grid"]["max_err_V"] < (0.01 if e == "velocity" else 2.0), (e, net, f)
+            if e == "velocity":
+                assert f["held_out"]["max_err_V"] < 0.01, (e, net, f)
     assert sum(built["workers"].values()) == sum(SPEC.grid_points(e) + 200 for e in EMPHASES)
 
 
@@ -168,6 +173,13 @@ def test_bench_prints_the_figures_it_promises(built):
               "p99_err_V_force", "grid_points_per_s_1_worker", "grid_points_per_s_2_workers"):
         assert isinstance(b[k], float) and b[k] > 0, k
     assert b["speedup"] == pytest.approx(b["us_per_nmpc"] / b["us_per_eval"], rel=0.01)
+    assert set(b["speedup_by_solver"]) == {"sqp", "ipopt"}                   # against both solvers, one run
+    c = b["eval_cost"]                                                       # per call, as the loop meets it
+    assert c["calls"] == 50_000 and 0 < c["us_median"] <= c["us_p99"] <= c["us_p999"] <= c["us_max"]
+    assert c["p999_pct_of_period"] == pytest.approx(c["us_p999"] / 10.0, abs=1e-3)
+    assert c["p999_below_1pct_of_period"] == (c["us_p999"] < 10.0)
+    for e in ("velocity", "force"):                                          # worst case on the grid and off it
+        assert b[f"grid_max_err_V_{e}"] == built["figures"][e]["paper"]["grid"]["max_err_V"]
     assert b["max_err_V_force"] == built["figures"]["force"]["paper"]["held_out"]["max_err_V"]
 
 

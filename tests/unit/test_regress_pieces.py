@@ -5,7 +5,7 @@ from xml.etree import ElementTree as ET
 import pytest
 
 from experiments.regress import write_junit, write_markdown
-from experiments.suites import SUITES, Figure, suite
+from experiments.suites import SUITES, Figure, Golden, suite
 from gateway.config import load_rig
 
 
@@ -24,19 +24,62 @@ def test_every_suite_has_a_golden_file_for_each_of_its_cases():
         assert set(s.golden()) == set(s.cases), n
 
 
-def test_a_figure_is_judged_against_its_golden_value_by_the_suites_tolerance():
+def test_a_figure_is_judged_against_its_golden_value_by_the_golden_files_tolerance():
     s = suite("paper2")
     m = {"corners": {"right": {"ex": 10.0, "ey": 5.0, "contour": 3.0, "force_error_N": 4.0, "model_force_error_N": 2.0}},
-         "steady_rms": {"force_error_N": 1.0}, "max_force_N": 31.0, "reference_feed_mm_s": 3.0, "faults": []}
-    want = {"right.ex": 10.5, "right.ey": 5.0, "right.contour": 3.0, "right.force_error_N": 6.0,
-            "right.model_force_error_N": None, "steady.force_error_N": 1.0, "max_force_N": 31.0}
+         "steady_rms": {k: 1.0 for k in s.STEADY}, "max_force_N": 31.0, "reference_feed_mm_s": 3.0, "faults": []}
+    want = {"right.ex": Golden(10.5, 0.6, "measured"), "right.ey": Golden(5.0, 0.1), "right.contour": Golden(3.0, 0.1),
+            "right.force_error_N": Golden(6.0, 1.0), "right.model_force_error_N": Golden(None, None),
+            "steady.force_error_N": Golden(1.0, 0.1), "max_force_N": Golden(31.0, 1.0)}
     figs = {f.name: f for f in s.compare("I", m, want)}
-    assert figs["right.ex"].ok is True and figs["right.ex"].tolerance == pytest.approx(0.5 + 0.1 * 10.5)
+    assert figs["right.ex"].ok is True and figs["right.ex"].tolerance == 0.6
     assert figs["right.force_error_N"].ok is False and "right.force_error_N: 4.0 vs golden 6.0" in figs["right.force_error_N"].describe()
     assert figs["right.model_force_error_N"].ok is False                # a value where the golden has none
     assert figs["reference_feed_mm_s"].ok is False and "has no golden value" in figs["reference_feed_mm_s"].describe()
     stopped = dict(m, faults=["force_limit"])                            # a run the interlock stopped: no steady state
     assert {f.name: f.ok for f in s.compare("I", stopped, want)}["steady.force_error_N"] is None
+
+
+def test_a_bare_number_in_a_golden_file_is_judged_by_the_suites_default_rule(tmp_path):
+    import json
+    s = suite("paper2")
+    (tmp_path / "paper2.json").write_text(json.dumps({"cases": {"I": {"right.ex": 10.5, "trips": 0}}}))
+    g = s.golden(tmp_path)["I"]
+    assert g["right.ex"].tolerance == pytest.approx(0.5 + 0.1 * 10.5) and "not measured" in g["right.ex"].why
+    assert g["trips"].tolerance == 0.0
+
+
+def _phase_run(force, faults=()):
+    return {"size_mm": 4.0, "faults": list(faults), "figures": {
+        "right.ex": 5.0 + force, "right.ey": 1.0, "right.contour": 2.0, "right.force_error_N": force,
+        "right.model_force_error_N": force, "max_force_N": 30.0 + force,
+        **{f"steady.{k}": (99.0 if faults else 1.0) for k in suite("paper2").STEADY}}}
+
+
+def test_paper2_figures_are_statistics_over_the_corner_phases():
+    """The medians, the force's range and the trips of a family of runs; an axis or steady figure
+    leaves out the runs the interlock stopped, the force does not."""
+    s = suite("paper2")
+    runs = [_phase_run(f) for f in (2.0, 4.0, 6.0, 8.0)] + [_phase_run(75.0, ["force_limit"])]
+    m = {"phase_runs": runs, "reference_feed_mm_s": 3.01, "faults": []}
+    f = s.figures(m)
+    assert f["right.force_error_N.median"] == 6.0 and f["right.ex.median"] == 10.0       # 5 runs / the 4 that ran
+    assert f["steady.ex_um.median"] == 1.0                                               # the stopped run's 99 left out
+    assert (f["right.force_error_N.min"], f["right.force_error_N.max"], f["max_force_N.max"]) == (2.0, 75.0, 105.0)
+    assert f["trips"] == 1 and f["reference_feed_mm_s"] == 3.01
+    se = s.standard_errors(m)
+    import numpy as np
+    assert se["right.ex.median"] == pytest.approx(1.2533 * np.std([7, 9, 11, 13], ddof=1) / 2, abs=1e-5)
+
+
+def test_a_derived_tolerance_is_the_largest_of_the_spread_the_standard_error_and_the_floor():
+    s1, s2 = suite("paper1"), suite("paper2")
+    tol, why = s1.derive_tolerance("right.ex", 50.0, 0.0, None)
+    assert tol == pytest.approx(0.501) and why.startswith("deterministic over the numeric configurations; the floor, 1 % + 0.001 um")
+    tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 1.5, 0.8)
+    assert tol == pytest.approx(3.0) and why.startswith("moves with the rounding; 2 x its range over the numeric configurations, 1.5")
+    tol, _ = s2.derive_tolerance("right.force_error_N.median", 17.0, 0.2, 2.0)
+    assert tol == pytest.approx(6.0)
 
 
 def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):

@@ -1,0 +1,168 @@
+"""``hil build golden``: the golden files derived from measured spread.
+
+    hil build golden [--suite NAME ...] [--configs native,other,openblas,libm] [--draw LABEL=DIR ...]
+                     [--out DIR] [--work DIR]
+
+Each suite runs (``hil regress --suite NAME --write-golden``, on the suite's default rig) once per
+numeric configuration (:mod:`experiments.numerics`: other BLAS, SIMD and libm kernels, each
+correct to rounding, as another CPU rounds), each with an empty artifact cache, so that its
+off-line artifacts (gain tables, the identified force model, the trained explicit MPC) are built
+under that configuration too. ``--draw LABEL=DIR`` adds a golden directory written elsewhere (an
+earlier machine's files) as one more draw, for the figures it has.
+
+Per case and figure, from the draws: the golden value is their median; the tolerance is the
+suite's :meth:`~experiments.suites.Suite.derive_tolerance` of their range and, for Paper II's
+statistics over corner phases, of the median's standard error over the phases; the file says why
+beside every figure, and ``derived`` says what it was derived from (the configurations, what each
+really ran on, the machine, the date, the command).
+
+The package's files (``experiments/golden``) are written by this command; ``HIL_UPDATE_GOLDEN=1``
+in the pytest suites is gone with it (one run's figures are not a golden file).
+"""
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from . import numerics
+from .registry import Experiment, experiment
+from .suites import GOLDEN_DIR, SUITES, suite
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run_config(name: str, suites: list[str], work: Path, progress: bool = True) -> Path:
+    """Every suite under configuration ``name``, into ``work/name`` (its golden files); returns it."""
+    out = work / name
+    for s in suites:
+        t0 = time.perf_counter()
+        env = numerics.environment(name)
+        env["HIL_CACHE"] = str(work / f"cache-{name}")            # the artifacts built under this configuration
+        cmd = [sys.executable, "-m", "experiments", "regress", "--rig", suite(s).default_rig, "--suite", s,
+               "--write-golden", str(out), "--out", str(work / f"run-{name}-{s}"), "--no-plots", "--json"]
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3600)
+        if r.returncode != 0:
+            raise RuntimeError(f"{s} under {name}: hil regress failed ({r.returncode}): {r.stderr[-2000:]}")
+        if progress:
+            print(f"hil build golden: {s} under {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    (out / "numerics.json").write_text(json.dumps(numerics.show(name), indent=1))
+    return out
+
+
+def _entries(path: Path) -> dict:
+    """case -> figure -> (value, se or None, judged) of one draw's golden file (either format)."""
+    cases = json.loads(path.read_text())["cases"]
+    out = {}
+    for c, figs in cases.items():
+        out[c] = {}
+        for k, g in figs.items():
+            if isinstance(g, dict):
+                out[c][k] = (g["value"], g.get("se"), g.get("tolerance") is not None)
+            else:
+                out[c][k] = (g, None, True)
+    return out
+
+
+def derive(suite_name: str, draws: dict[str, Path], out_dir: Path, command: str) -> Path:
+    """The golden file of ``suite_name`` from ``draws`` (label -> a directory of golden files)."""
+    s = suite(suite_name)
+    got = {label: _entries(d / f"{suite_name}.json") for label, d in draws.items() if (d / f"{suite_name}.json").is_file()}
+    if not got:
+        raise FileNotFoundError(f"no draw has {suite_name}.json")
+    primary = [label for label in got if label in numerics.CONFIGS] or list(got)
+    cases = {}
+    for c in s.cases:
+        cases[c] = {}
+        keys = sorted({k for label in primary for k in got[label].get(c, {})})
+        for k in keys:
+            vals = [got[label][c][k] for label in got if k in got[label].get(c, {})]
+            judged = [v for v, _, j in vals if j and v is not None]
+            if not judged:
+                cases[c][k] = {"value": None, "tolerance": None, "why": "no draw has a judged value"}
+                continue
+            center = statistics.median(judged)
+            rng = max(judged) - min(judged)
+            ses = [se for v, se, j in vals if se is not None and j]
+            tol, why = s.derive_tolerance(k, center, rng, max(ses) if ses else None)
+            by = {label: got[label][c][k][0] for label in got if k in got[label].get(c, {})}
+            cases[c][k] = {"value": round(center, 6), "tolerance": tol, "why": why, "draws": by}
+    meta = {"command": command, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "machine": f"{cpu_name()} ({platform.machine()}), python {platform.python_version()}",
+            "draws": {label: _describe(d) for label, d in draws.items()},
+            "rule": "value: the median over the draws; tolerance: the largest of 2 x the draws' range, 3 x a phase "
+                    "statistic's standard error, and the figure's floor (Suite.derive_tolerance)"}
+    p = s.golden_path(out_dir)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps({"suite": suite_name, "derived": meta, "cases": cases}, indent=1, sort_keys=True))
+    return p
+
+
+def _describe(d: Path) -> dict | str:
+    f = d / "numerics.json"
+    return json.loads(f.read_text()) if f.is_file() else f"golden files in {d}"
+
+
+@experiment
+class BuildGolden(Experiment):
+    """The golden files from the suites run under several numeric configurations (median, and tolerances from the spread)"""
+
+    verb, name = "build", "golden"
+
+    def add_arguments(self, p):
+        p.add_argument("--suite", action="append", default=None, help=f"a suite (repeatable; default all: "
+                                                                        f"{', '.join(SUITES.names())})")
+        p.add_argument("--configs", default="native,other,openblas,libm",
+                       help=f"numeric configurations to run under, comma-separated (of {', '.join(numerics.CONFIGS)})")
+        p.add_argument("--draw", action="append", default=[], metavar="LABEL=DIR",
+                       help="golden files written elsewhere (another machine's) as one more draw")
+        p.add_argument("--reuse", action="store_true", help="a configuration whose files are in --work already is not rerun")
+        p.add_argument("--work", default=None, help="where each configuration's runs go (default: a temporary folder)")
+        p.add_argument("--out", default=str(GOLDEN_DIR), help=f"where the golden files go (default {GOLDEN_DIR})")
+
+    def main(self, args) -> int:
+        suites = list(args.suite or SUITES.names())
+        for n in suites:
+            SUITES.get(n)
+        configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+        for c in configs:
+            numerics.environment(c)                     # an unknown one is refused before anything runs
+        extra = {}
+        for d in args.draw:
+            label, sep, path = d.partition("=")
+            if not sep or not Path(path).is_dir():
+                raise ValueError(f"--draw {d!r}: expected LABEL=DIR with DIR a folder of golden files")
+            extra[label] = Path(path)
+        tmp = None
+        if args.work is None:
+            tmp = tempfile.TemporaryDirectory(prefix="hil-golden-")
+        work = Path(args.work or tmp.name)
+        work.mkdir(parents=True, exist_ok=True)
+        draws = {}
+        for c in configs:
+            done = work / c
+            if args.reuse and all((done / f"{n}.json").is_file() for n in suites) and (done / "numerics.json").is_file():
+                draws[c] = done
+            else:
+                draws[c] = run_config(c, suites, work)
+        draws.update(extra)
+        command = "hil build golden " + " ".join(a for a in sys.argv[1:] if a not in ("build", "golden"))
+        for n in suites:
+            print(f"wrote {derive(n, draws, Path(args.out), command.strip())}")
+        if tmp is not None:
+            tmp.cleanup()
+        return 0
