@@ -60,8 +60,42 @@ def run_config(name: str, suites: list[str], work: Path, progress: bool = True) 
             raise RuntimeError(f"{s} under {name}: hil regress failed ({r.returncode}): {r.stderr[-2000:]}")
         if progress:
             print(f"hil build golden: {s} under {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-    (out / "numerics.json").write_text(json.dumps(numerics.show(name), indent=1))
+    from .regress import software_version
+    from gateway import __version__
+    (out / "numerics.json").write_text(json.dumps(numerics.show(name) | {"software": software_version(__version__)}, indent=1))
     return out
+
+
+def check_draws(draws: dict[str, Path]) -> None:
+    """Every draw ran the same software (a draw of other code is not rounding's spread), and no
+    configuration ran on the native kernels (a lever that took no effect would be a second copy of
+    the native draw, and make the spread look smaller than it is)."""
+    info = {label: json.loads((d / "numerics.json").read_text()) for label, d in draws.items()
+            if (d / "numerics.json").is_file()}
+    missing = sorted(set(draws) - set(info))
+    if missing:
+        raise ValueError(f"draws {', '.join(missing)}: no numerics.json (not written by hil build golden); "
+                         "every draw must be a configuration run by it, of the same software")
+    versions = {label: i.get("software") for label, i in info.items()}
+    if len(set(versions.values())) != 1:
+        raise ValueError(f"the draws ran different software: {versions}")
+    kernels = lambda i: {k: v for k, v in i.items() if k not in ("levers", "software")}     # noqa: E731
+    if "native" in info:
+        same = [label for label, i in info.items() if label != "native" and kernels(i) == kernels(info["native"])]
+        if same:
+            raise ValueError(f"configurations {', '.join(same)} ran on the native kernels (their levers took no "
+                             "effect on this CPU): leave them out (--configs)")
+
+
+def moved(suite_name: str, new: Path, old: Path) -> list[str]:
+    """The figures of the new golden file that are outside the old one's tolerance (a change of the
+    controller's figures, not of the rounding: to be accepted on purpose)."""
+    s = suite(suite_name)
+    if not s.golden_path(old).is_file():
+        return []
+    before, after = s.golden(old), s.golden(new)
+    return [f"{c} {f.describe()}" for c, want in before.items()
+            for f in s.judge({k: g.value for k, g in after.get(c, {}).items()}, want) if f.ok is False]
 
 
 def _entries(path: Path) -> dict:
@@ -129,7 +163,10 @@ class BuildGolden(Experiment):
         p.add_argument("--configs", default="native,other,openblas,libm",
                        help=f"numeric configurations to run under, comma-separated (of {', '.join(numerics.CONFIGS)})")
         p.add_argument("--draw", action="append", default=[], metavar="LABEL=DIR",
-                       help="golden files written elsewhere (another machine's) as one more draw")
+                       help="a configuration's files written elsewhere by hil build golden --work (another "
+                            "machine's, of the same software) as one more draw")
+        p.add_argument("--accept-moved", action="store_true",
+                       help="write the files even where a figure moved outside the current file's tolerance")
         p.add_argument("--reuse", action="store_true", help="a configuration whose files are in --work already is not rerun")
         p.add_argument("--work", default=None, help="where each configuration's runs go (default: a temporary folder)")
         p.add_argument("--out", default=str(GOLDEN_DIR), help=f"where the golden files go (default {GOLDEN_DIR})")
@@ -160,9 +197,26 @@ class BuildGolden(Experiment):
             else:
                 draws[c] = run_config(c, suites, work)
         draws.update(extra)
+        check_draws(draws)
         command = "hil build golden " + " ".join(a for a in sys.argv[1:] if a not in ("build", "golden"))
+        staged = work / "derived"
         for n in suites:
-            print(f"wrote {derive(n, draws, Path(args.out), command.strip())}")
+            derive(n, draws, staged, command.strip())
+        changed = {n: moved(n, staged, Path(args.out)) for n in suites}
+        if any(changed.values()) and not args.accept_moved:
+            for n, lines in changed.items():
+                for line in lines:
+                    print(f"hil build golden: {n} {line}", file=sys.stderr)
+            print(f"hil build golden: {sum(map(len, changed.values()))} figures moved outside the current golden "
+                  f"files' tolerances; nothing written (the new files are in {staged}); --accept-moved writes them",
+                  file=sys.stderr)
+            return 1
+        for n in suites:
+            src = suite(n).golden_path(staged)
+            dst = suite(n).golden_path(args.out)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.write_text(src.read_text())
+            print(f"wrote {dst}")
         if tmp is not None:
             tmp.cleanup()
         return 0

@@ -8,15 +8,16 @@ CPU would (one without AVX2/FMA, or one whose BLAS picks another kernel):
   runs its Sandybridge kernels (AVX, no FMA) instead of the native Haswell/Zen/SkylakeX ones;
 - ``NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR"``: numpy's own SIMD loops
   (sums, products, exp/log) fall back to the x86-64-v2 baseline. numpy 2.4 names its dispatch
-  targets by micro-architecture level; the older names (``AVX2 FMA3 AVX512F ...``) are refused
-  with only a printed line, and change nothing;
+  targets by micro-architecture level; the older names (``AVX2 FMA3 AVX512F ...``) change
+  nothing (numpy prints a line saying it cannot disable them, to stderr, and goes on);
 - ``GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA,-AVX``: glibc's libm (``math.exp``, ``pow``,
   ``sin``, ... of Python and numpy's scalar paths) picks its SSE2 variants instead of the FMA ones;
 - ``ATEN_CPU_CAPABILITY=default`` and ``MKL_ENABLE_INSTRUCTIONS=SSE4_2``: torch's vectorised
   kernels and its MKL BLAS (the explicit MPC's training) without AVX.
 
 ``other`` switches all of them; ``openblas`` and ``libm`` one lever each (to see which one a figure
-moves with). ``python -m experiments.numerics NAME -- COMMAND ...`` runs a command under one;
+moves with). These levers are for x86-64 with AVX (another architecture has other kernels and
+other names; ``Sandybridge`` needs AVX). ``python -m experiments.numerics NAME -- COMMAND ...`` runs a command under one;
 ``python -m experiments.numerics --show [NAME]`` prints what a process under it really runs on
 (:func:`active`), which a test compares with the native one, so a lever that stops working (a
 renamed variable, as numpy's were) fails instead of silently testing nothing.

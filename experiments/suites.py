@@ -10,13 +10,14 @@ A suite is a :class:`Suite` registered in :data:`SUITES`:
   failed: Paper II needs a dynamometer and the cut, Paper III the FEF's ram and PMAC);
 - ``prepare(ctx)``: what every case needs first, once (Paper II's identified force model, Paper
   III's explicit MPC); its result is handed to every case in ``ctx.prepared``;
-- ``figures(metrics)``: figure name -> value; ``tolerance(case, figure, golden, metrics)``: the
-  allowed difference, or None where the figure is not judged (a run the interlock stopped has no
-  steady state);
+- ``figures(metrics)``: figure name -> value; ``judged(figure, metrics)``: False where a figure is
+  not a controller's (the steady state of a run the interlock stopped); ``floor(figure, value)``:
+  what a figure that does not move with the rounding may move (and why); ``default_tolerance``:
+  a one-run golden file's rule;
 - ``golden``: the file of figures (``experiments/golden/<suite>.json``): per case and figure its
   value, its tolerance and why that tolerance (``{"cases": {case: {figure: {"value", "tolerance",
-  "why"}}}, "derived": ...}``). The package's files are derived from measured spread (``hil golden
-  derive``, :mod:`experiments.golden`): the suites run under several numeric configurations (other
+  "why"}}}, "derived": ...}``). The package's files are derived from measured spread (``hil build
+  golden``, :mod:`experiments.golden`): the suites run under several numeric configurations (other
   BLAS, SIMD and libm kernels: another CPU's rounding), each figure's golden value the median over
   them, its tolerance from how far it moved there and, for Paper II's statistics over corner
   phases, from how far the phases spread. A lab keeps its own with ``hil regress --write-golden
@@ -112,14 +113,15 @@ class Suite:
     def derive_tolerance(self, key: str, value: float, config_range: float, se: float | None) -> tuple[float, str]:
         """A golden figure's tolerance from its measured spread: ``config_range`` (max - min over the
         numeric configurations), ``se`` (a phase statistic's standard error, else None). At least
-        twice the range (a few configurations understate the spread of all machines), three
-        standard errors, and the figure's floor (:meth:`floor`: what a deterministic figure may
-        move, and the change it must still catch)."""
+        twice the range (a few configurations understate the spread of all machines), one standard
+        error of a phase median (the family's own sampling spread: measured, a configuration moved a
+        median by at most 0.4 of it), and the figure's floor (:meth:`floor`: what a deterministic
+        figure may move, and the change it must still catch)."""
         floor, floor_why = self.floor(key, value)
         parts = [(2.0 * config_range, f"2 x its range over the numeric configurations, {config_range:.4g}"),
                  (floor, f"the floor, {floor_why}")]
         if se is not None:
-            parts.append((3.0 * se, f"3 x the standard error of the median over the corner phases, {se:.3g}"))
+            parts.append((se, f"the standard error of the median over the corner phases, {se:.3g}"))
         tol, why = max(parts, key=lambda p: p[0])
         kind = "deterministic over the numeric configurations" if config_range == 0 else "moves with the rounding"
         others = "; ".join(f"{w}: {t:.4g}" for t, w in parts if w != why)
@@ -171,7 +173,7 @@ class Suite:
 
     def write_golden(self, results: dict, golden_dir: str | Path) -> Path:
         """One run's figures as a golden file (each with the default rule's tolerance, and a phase
-        statistic's standard error as ``se``: what ``hil golden derive`` reads)."""
+        statistic's standard error as ``se``: what ``hil build golden`` reads)."""
         p = self.golden_path(golden_dir)
         p.parent.mkdir(parents=True, exist_ok=True)
         cases = {}
@@ -320,11 +322,11 @@ class Paper2(Suite):
 
     @staticmethod
     def _over_phases(m: dict, key: str) -> list[float]:
-        """``key`` over the phase runs: an axis or steady figure over the runs the interlock did not
-        stop (after a stop the axes stand while the reference goes on), the corner force over all."""
-        stopped_matters = not key.startswith(("right.force", "right.model_force", "max_force"))
-        return [p["figures"][key] for p in m["phase_runs"]
-                if p["figures"].get(key) is not None and not (stopped_matters and p["faults"])]
+        """``key`` over the phase runs the interlock did not stop: after a stop the axes stand while
+        the reference goes on, and a tripped run's corner force is the trip (~105 N against the
+        untripped runs' ~65-95 N), so mixing them would make the statistics bimodal; the trips are
+        a figure of their own (``trips``)."""
+        return [p["figures"][key] for p in m["phase_runs"] if p["figures"].get(key) is not None and not p["faults"]]
 
     def figures(self, m: dict) -> dict:
         import numpy as np
@@ -337,7 +339,7 @@ class Paper2(Suite):
                 f[f"{key}.median"] = round(float(np.median(vals)), 4) if vals else None
             for key in ("right.force_error_N", "max_force_N"):
                 vals = self._over_phases(m, key)
-                f[f"{key}.min"], f[f"{key}.max"] = min(vals), max(vals)
+                f[f"{key}.min"], f[f"{key}.max"] = (min(vals), max(vals)) if vals else (None, None)
             f["trips"] = sum(bool(p["faults"]) for p in m["phase_runs"])
         f["reference_feed_mm_s"] = m["reference_feed_mm_s"]
         return f
@@ -442,6 +444,8 @@ class Paper3(Suite):
         return self.ABS[unit] + self.REL * abs(v), f"10 % + {self.ABS[unit]:g} {unit} (a single run's spread is not measured)"
 
     def floor(self, key, v):
+        if key.endswith("thickness_std_mm"):     # a spread of 0.7-3 um: held relative, a rougher line fails
+            return 0.25 * abs(v) + 0.0003, "25 % + 0.0003 mm (a dash's spread: a line twice as rough fails)"
         return self.FLOOR[key.rsplit("_", 1)[-1]]
 
 

@@ -68,6 +68,21 @@ def test_a_0_02_mm_shift_of_any_paper3_dash_mean_fails():
     assert checked == 15                 # five cases, three dashes each
 
 
+def test_a_case_of_another_emphasis_or_law_fails_the_golden_figures():
+    """The golden files tell the controllers apart: Paper II's case I (axes weighed) against IX
+    (force weighed), hierarchical against decentralized at matched emphasis (IX and XVI), Paper
+    III's HMPC against the HGTC on one paste. (VII and IX are not told apart: their families'
+    figures are within each other's spread, q/q_b 1 and 5 being alike in mm: README "Paper II".)"""
+    for name, pairs in (("paper2", (("I", "IX"), ("IX", "I"), ("IX", "XVI"), ("XVI", "IX"))),
+                        ("paper3", (("hmpc-gypsum", "hgtc-gypsum"), ("hgtc-alumina", "hmpc-alumina")))):
+        s = suite(name)
+        g = s.golden()
+        for case, other in pairs:
+            got = {k: v.value for k, v in g[other].items()}
+            bad = [f.name for f in s.judge(got, g[case]) if f.ok is False]
+            assert len(bad) >= 3, (name, case, other, bad)
+
+
 def test_a_golden_entry_without_a_tolerance_is_not_judged():
     assert Golden(1.0, None).tolerance is None
     got = suite("paper1").judge({"x": 5.0}, {"x": Golden(1.0, None)})

@@ -2,10 +2,15 @@
 kernel it names (a renamed variable would otherwise test nothing: numpy 2.4 refuses its older
 feature names with only a printed line), and a process run under one says so."""
 import os
+import platform
 
 import pytest
 
 from experiments import numerics
+
+_CPU = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+pytestmark = pytest.mark.skipif(platform.machine() != "x86_64" or " avx " not in _CPU,
+                                reason="the numeric configurations' levers are x86-64 kernels that need AVX")
 
 
 @pytest.fixture(scope="module")
@@ -25,8 +30,7 @@ def test_each_lever_of_the_other_configuration_changes_its_kernel(native, other)
         assert native["openblas"] != other["openblas"]
     assert other["numpy_simd"] == []                    # the x86-64-v2 baseline only
     assert other["torch_cpu"] == "DEFAULT"
-    cpu = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
-    if " fma " in cpu and " avx2 " in cpu:              # a CPU with what the levers take away
+    if " fma " in _CPU and " avx2 " in _CPU:            # a CPU with what the levers take away
         assert native["numpy_simd"] != [] and native["torch_cpu"] != "DEFAULT"
         assert native["libm"] != other["libm"]          # glibc's SSE2 libm rounds some results otherwise
     assert other["levers"] == numerics.CONFIGS["other"] and native["levers"] == {}

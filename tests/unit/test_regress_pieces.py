@@ -57,15 +57,17 @@ def _phase_run(force, faults=()):
 
 
 def test_paper2_figures_are_statistics_over_the_corner_phases():
-    """The medians, the force's range and the trips of a family of runs; an axis or steady figure
-    leaves out the runs the interlock stopped, the force does not."""
+    """The medians, the force's range and the trips of a family of runs; every statistic leaves out
+    the runs the interlock stopped (their axes stand, their force is the trip), the trips count them."""
     s = suite("paper2")
     runs = [_phase_run(f) for f in (2.0, 4.0, 6.0, 8.0)] + [_phase_run(75.0, ["force_limit"])]
     m = {"phase_runs": runs, "reference_feed_mm_s": 3.01, "faults": []}
     f = s.figures(m)
-    assert f["right.force_error_N.median"] == 6.0 and f["right.ex.median"] == 10.0       # 5 runs / the 4 that ran
+    assert f["right.force_error_N.median"] == 5.0 and f["right.ex.median"] == 10.0       # the 4 that ran
     assert f["steady.ex_um.median"] == 1.0                                               # the stopped run's 99 left out
-    assert (f["right.force_error_N.min"], f["right.force_error_N.max"], f["max_force_N.max"]) == (2.0, 75.0, 105.0)
+    assert (f["right.force_error_N.min"], f["right.force_error_N.max"], f["max_force_N.max"]) == (2.0, 8.0, 38.0)
+    every_run_stopped = s.figures({"phase_runs": [_phase_run(75.0, ["force_limit"])] * 2, "reference_feed_mm_s": 3.0})
+    assert every_run_stopped["right.force_error_N.max"] is None and every_run_stopped["trips"] == 2
     assert f["trips"] == 1 and f["reference_feed_mm_s"] == 3.01
     se = s.standard_errors(m)
     import numpy as np
@@ -78,8 +80,8 @@ def test_a_derived_tolerance_is_the_largest_of_the_spread_the_standard_error_and
     assert tol == pytest.approx(0.501) and why.startswith("deterministic over the numeric configurations; the floor, 1 % + 0.001 um")
     tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 1.5, 0.8)
     assert tol == pytest.approx(3.0) and why.startswith("moves with the rounding; 2 x its range over the numeric configurations, 1.5")
-    tol, _ = s2.derive_tolerance("right.force_error_N.median", 17.0, 0.2, 2.0)
-    assert tol == pytest.approx(6.0)
+    tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 0.2, 2.0)
+    assert tol == pytest.approx(2.0) and "the standard error of the median over the corner phases, 2" in why
 
 
 def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):
