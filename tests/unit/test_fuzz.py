@@ -190,6 +190,36 @@ def test_the_link_answers_any_message_and_takes_only_well_formed_commands(link, 
 
 
 @FUZZ
+@given(batch=st.lists(st.tuples(st.one_of(st.lists(st.one_of(st.integers(-10, 10), st.floats(-10, 10)), min_size=2, max_size=2),
+                                          st.fixed_dictionaries({"u_x": st.floats(-10, 10), "u_y": st.integers(-10, 10)})),
+                                st.booleans()), min_size=1, max_size=8))
+def test_after_hello_a_well_formed_command_is_taken_as_floats_and_a_second_one_refused(batch):
+    """The accepting branch the fuzz above rarely reaches: after a hello, each sample's first
+    well-formed command is taken (numbers as floats, a dict by output name), a second one for the
+    same sample is refused and counted."""
+    ctx = zmq.Context()
+    info = RigInfo("fuzz", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"),),
+                   (OutputInfo("u_x", "V", -10.0, 10.0, 0.0), OutputInfo("u_y", "V", -10.0, 10.0, 0.0)), {})
+    lk = ControllerLink(ctx, ("u_x", "u_y"), info, "inproc://fuzz-observe2", lambda k, kind, detail: None, lambda: 0)
+    lk.bind("inproc://fuzz-control2")
+    try:
+        lk._handle(b"c", msgpack.packb({"type": "hello", "v": PROTOCOL_VERSION, "name": "t"}), None)
+        assert lk.slot is not None and lk.slot.identity == b"c"
+        for k, (u, again) in enumerate(batch):
+            lk.command = None
+            lk._handle(b"c", msgpack.packb({"type": "command", "v": PROTOCOL_VERSION, "k": k, "u": u}), k)
+            want = [u["u_x"], u["u_y"]] if isinstance(u, dict) else u
+            assert lk.command == [float(v) for v in want] and all(type(v) is float for v in lk.command)
+            if again:
+                refused = lk.slot.refused
+                lk._handle(b"c", msgpack.packb({"type": "command", "v": PROTOCOL_VERSION, "k": k, "u": [0, 0]}), k)
+                assert lk.slot.refused == refused + 1 and lk.command == [float(v) for v in want]
+    finally:
+        lk.close()
+        ctx.term()
+
+
+@FUZZ
 @given(depth=st.integers(1, 5000), wide=st.integers(0, 3000))
 def test_deep_or_wide_messages_within_the_cap_are_refused_cleanly(link, depth, wide):
     """A command whose 'u' is nested ``depth`` deep (built as bytes: msgpack's packer stops at 512)
