@@ -29,8 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hilconf import SettingsError, setting
-
-P_ATM_MPA = 0.101325
+from hilconf.units import P_ATM_MPA
 #: Paper III: the machine's force limit (N) and the ram's maximum velocity (mm/s): the observer's
 #: normalisation, and the explicit MPC's domain edges.
 F_MAX_N = 800.0

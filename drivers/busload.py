@@ -3,7 +3,7 @@
 A standard-id classic CAN frame with ``n`` data bytes is ``47 + 8n`` bits without stuffing; the
 ``34 + 8n`` bits from SOF to the CRC can be stuffed, at worst one stuff bit per four
 (``floor((34 + 8n - 1) / 4)``; Davis et al., Real-Time Systems 35, 2007), i.e. ``55 + 10n`` at
-worst: 135 bits for 8 bytes, the "~130 bits" of DESIGN.md.
+worst: 135 bits for 8 bytes, the "~130 bits" a classic 8-byte frame is usually quoted at.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The gateway service: rig descriptions, (to come) sample clock, controller link, safety, recording.
+"""The gateway service: rig descriptions, sample clocks, controller link, safety, recording.
 
 Imports ``drivers`` only (never ``virtual_hw`` or ``controllers``).
 """

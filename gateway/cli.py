@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: (command, package, help): served by ``python -m PACKAGE``. The gateway does not import virtual_hw
-#: or controllers (DESIGN.md): it hands the process over (``os.execv``, same PID, so signals reach it).
+#: or controllers (the import rules: README "Architecture"): it hands the process over (``os.execv``, same PID, so signals reach it).
 DELEGATED = (
     ("virtual", "virtual_hw", "serve a virtual rig: hil virtual cnc|fef --rig RIG"),
     ("control", "controllers", "run a controller: hil control NAME --rig RIG (hil control NAME --help: its settings)"),

@@ -11,7 +11,8 @@ past the slot (the VM stalled, or a sample overran), the clock does not pretend:
 slot and says how many were skipped, so the SYNC counter jumps, the devices advance by the missed
 periods, and the record shows the gap.
 
-``LockstepClock``: no wall time at all: the next sample starts when the previous one is done.
+``LockstepSampleClock``: no wall time at all: the next sample starts when the previous one is done
+(``RealtimeSampleClock`` is the loop's realtime one, over ``RealtimeClock``).
 
 Realtime helpers: :func:`realtime_setup` asks for SCHED_FIFO and a CPU where permitted and says what
 it got; nothing here is required (this VM stalls 1-5 ms a few times in 10 000 cycles regardless).

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 
 from drivers.config import Section
 from hilconf import load, setting
+from hilconf.units import P_ATM_MPA
 from drivers.errors import ConfigError
 
 log = logging.getLogger("gateway.safety")
@@ -51,7 +52,6 @@ EVENT_KINDS = FAULT_KINDS + ("non_finite", "clamped", "outward_blocked", "reset"
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
 FAULT_BITS = {k: 1 << i for i, k in enumerate(FAULT_KINDS)}
-P_ATM_MPA = 0.101325
 
 #: Shipped defaults that survive a process start beside the loop on a loaded 2-core machine (README).
 DEFAULT_WATCHDOG_SAMPLES = 100

@@ -1,11 +1,11 @@
 """The gateway service: the sample loop between the device nodes and one controller.
 
-One sample k (DESIGN.md), :meth:`GatewayService._sample`, reads as its steps:
+One sample k (README, "The gateway service"), :meth:`GatewayService._sample`, reads as its steps:
 
     sync -> collect -> publish -> await command -> safety -> apply -> record
 
 1. ``SYNC(k)`` on the device transport (:meth:`_sync`);
-2. the device nodes answer and the drivers decode (:meth:`_collect`; how long is waited is the
+2. the device nodes answer and the drivers decode (:meth:`_measurements`; how long is waited is the
    clock's: lockstep until every live input and due heartbeat is in, realtime until
    ``measure_budget`` of the period);
 3. ``Sample(k, t, values)`` to the controller (:meth:`_publish`, through :mod:`gateway.link`);

@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 
 from hilconf import SettingsError, setting
 
-from .axis import FeedDriveAxis, FrictionParams
+from hilconf.units import P_ATM_MPA
 
-P_ATM_MPA = 0.101325
+from .axis import FeedDriveAxis, FrictionParams
 
 
 @dataclass(frozen=True)
