@@ -7,8 +7,11 @@ Each suite runs (``hil regress --suite NAME --write-golden``, on the suite's def
 numeric configuration (:mod:`experiments.numerics`: other BLAS, SIMD and libm kernels, each
 correct to rounding, as another CPU rounds), each with an empty artifact cache, so that its
 off-line artifacts (gain tables, the identified force model, the trained explicit MPC) are built
-under that configuration too. ``--draw LABEL=DIR`` adds a golden directory written elsewhere (an
-earlier machine's files) as one more draw, for the figures it has.
+under that configuration too. ``--draw LABEL=DIR`` adds a configuration's folder written by this
+command elsewhere (``--work`` on another machine, of the same software) as one more draw. Draws of
+different software, and a configuration whose levers took no effect (it ran on the native
+kernels), are refused; where a figure moves outside the current file's tolerance nothing is
+written unless ``--accept-moved`` (a change of the figures is a decision, not a re-derivation).
 
 Per case and figure, from the draws: the golden value is their median; the tolerance is the
 suite's :meth:`~experiments.suites.Suite.derive_tolerance` of their range and, for Paper II's

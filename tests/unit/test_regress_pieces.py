@@ -105,3 +105,24 @@ def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "**FAILED**: 1 of 2 cases passed" in md and "| right.ex | 71 | 106.5 | 10.7 | **FAIL** |" in md
     assert "Skipped: no ram." in md
+
+
+def test_hil_build_golden_refuses_mixed_draws_and_reports_moved_figures(tmp_path):
+    import json
+    from experiments.golden import check_draws, moved
+    kern = {"openblas": {"a": "Haswell"}, "numpy_simd": ["X86_V3"], "torch_cpu": "AVX2", "libm": "x"}
+    for label, k, sw in (("native", kern, "1 (git a)"), ("other", dict(kern, openblas={"a": "Sandybridge"}), "1 (git b)")):
+        (tmp_path / label).mkdir()
+        (tmp_path / label / "numerics.json").write_text(json.dumps(k | {"software": sw}))
+    draws = {"native": tmp_path / "native", "other": tmp_path / "other"}
+    with pytest.raises(ValueError, match="different software"):
+        check_draws(draws)
+    (tmp_path / "other" / "numerics.json").write_text(json.dumps(kern | {"software": "1 (git a)", "levers": {"X": "1"}}))
+    with pytest.raises(ValueError, match="other ran on the native kernels"):
+        check_draws(draws)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "new").mkdir()
+    (tmp_path / "old" / "paper2.json").write_text(json.dumps({"cases": {"I": {"trips": {"value": 0, "tolerance": 0.0}}}}))
+    (tmp_path / "new" / "paper2.json").write_text(json.dumps({"cases": {"I": {"trips": {"value": 1, "tolerance": 1.0}}}}))
+    assert moved("paper2", tmp_path / "new", tmp_path / "old") == ["I trips: 1 vs golden 0 (tolerance 0)"]
+    assert moved("paper2", tmp_path / "new", tmp_path / "nowhere") == []
