@@ -8,6 +8,7 @@ renamed over it, so a build stopped half-way never leaves a truncated artifact t
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -19,10 +20,12 @@ def cache_dir(kind: str) -> Path:
 def write_atomic(path: Path, write: Callable[[Path], None]) -> Path:
     """Write ``path`` through ``write(tmp)`` (which writes the temporary file ``tmp``), then rename
     it into place. The temporary keeps the suffix (``np.savez`` needs ``.npz``); it is removed if
-    ``write`` fails."""
+    ``write`` fails. Its name is the process's and the thread's own: two threads (or processes)
+    building the same artifact at once each write their own temporary, and the last rename wins
+    with a whole file (one shared temporary was renamed away under the other's feet)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp{path.suffix}")
     try:
         write(tmp)
         os.replace(tmp, path)

@@ -192,3 +192,39 @@ def test_loop_cost_reports_per_sample_figures_over_its_span():
     assert r["preempted"] > 0                                  # the sibling took the CPU from us
     c.resume()                                    # samples came again: the span goes on
     assert not c.ended and c.report(200)["samples"] == 200
+
+
+def test_two_threads_writing_one_artifact_at_once_both_succeed_and_leave_a_whole_file(tmp_path):
+    """Paper II's corner phases run on two threads of one process and may build the same gain
+    table at once: each thread writes its own temporary (a shared one was renamed away under the
+    other: FileNotFoundError), the file in place is one of the two, whole."""
+    import threading
+    import time
+
+    import numpy as np
+
+    from hilconf.artifacts import write_atomic
+    target = tmp_path / "a.npz"
+    errors, gate = [], threading.Barrier(2, timeout=10)
+
+    def slow_write(tmp, v):
+        np.savez(tmp, table=np.full(20000, v))
+        time.sleep(0.005)                 # a build takes a while: the other thread writes meanwhile
+
+    def build(v):
+        try:
+            for _ in range(10):
+                gate.wait()
+                write_atomic(target, lambda tmp: slow_write(tmp, v))
+        except Exception as exc:          # noqa: BLE001 - the failure is the test's verdict
+            errors.append(exc)
+            gate.abort()                  # the other thread stops waiting for this one
+    threads = [threading.Thread(target=build, args=(v,)) for v in (1.0, 2.0)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert errors == []
+    table = np.load(target)["table"]
+    assert len(table) == 20000 and len(set(table.tolist())) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]       # no temporary left behind
