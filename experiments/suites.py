@@ -17,7 +17,7 @@ A suite is a :class:`Suite` registered in :data:`SUITES`:
 - ``golden``: the file of figures (``experiments/golden/<suite>.json``): per case and figure its
   value, its tolerance and why that tolerance (``{"cases": {case: {figure: {"value", "tolerance",
   "why"}}}, "derived": ...}``). The package's files are derived from measured spread (``hil build
-  golden``, :mod:`experiments.golden`): the suites run under several numeric configurations (other
+  golden``, :mod:`experiments.derive_golden`): the suites run under several numeric configurations (other
   BLAS, SIMD and libm kernels: another CPU's rounding), each figure's golden value the median over
   them, its tolerance from how far it moved there and, for Paper II's statistics over corner
   phases, from how far the phases spread. A lab keeps its own with ``hil regress --write-golden

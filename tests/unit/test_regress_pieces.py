@@ -109,7 +109,7 @@ def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):
 
 def test_hil_build_golden_refuses_mixed_draws_and_reports_moved_figures(tmp_path):
     import json
-    from experiments.golden import check_draws, moved
+    from experiments.derive_golden import check_draws, moved
     kern = {"openblas": {"a": "Haswell"}, "numpy_simd": ["X86_V3"], "torch_cpu": "AVX2", "libm": "x"}
     for label, k, sw in (("native", kern, "1 (git a)"), ("other", dict(kern, openblas={"a": "Sandybridge"}), "1 (git b)")):
         (tmp_path / label).mkdir()
