@@ -1,14 +1,16 @@
 """``hil build golden``: the golden files derived from measured spread.
 
     hil build golden [--suite NAME ...] [--configs native,other,openblas,libm] [--draw LABEL=DIR ...]
-                     [--out DIR] [--work DIR]
+                     [--keep-draws TAG] [--out DIR] [--work DIR]
 
 Each suite runs (``hil regress --suite NAME --write-golden``, on the suite's default rig) once per
 numeric configuration (:mod:`experiments.numerics`: other BLAS, SIMD and libm kernels, each
 correct to rounding, as another CPU rounds), each with an empty artifact cache, so that its
 off-line artifacts (gain tables, the identified force model, the trained explicit MPC) are built
 under that configuration too. ``--draw LABEL=DIR`` adds a configuration's folder written by this
-command elsewhere (``--work`` on another machine, of the same software) as one more draw. Draws of
+command elsewhere (``--work`` on another machine, of the same software) as one more draw;
+``--keep-draws TAG`` keeps the draws the current golden files record (another machine's, labelled
+``LABEL@TAG``) beside the new ones. Draws of
 different software, and a configuration whose levers took no effect (it ran on the native
 kernels), are refused; where a figure moves outside the current file's tolerance nothing is
 written unless ``--accept-moved`` (a change of the figures is a decision, not a re-derivation).
@@ -115,13 +117,36 @@ def _entries(path: Path) -> dict:
     return out
 
 
-def derive(suite_name: str, draws: dict[str, Path], out_dir: Path, command: str) -> Path:
-    """The golden file of ``suite_name`` from ``draws`` (label -> a directory of golden files)."""
+def kept_draws(suite_name: str, golden_dir: Path, tag: str) -> dict | None:
+    """The draws recorded in ``suite_name``'s current golden file (another machine's, of code whose
+    figures are the same), as ``{"derived": its meta, "draws": {label@tag: case -> figure -> (value,
+    None, True)}}``; None where the file records none. Their standard errors are not recorded: a
+    figure's SE comes from the new draws."""
+    p = suite(suite_name).golden_path(golden_dir)
+    if not p.is_file():
+        return None
+    old = json.loads(p.read_text())
+    draws: dict = {}
+    for c, figs in old["cases"].items():
+        for k, g in figs.items():
+            for label, v in (g.get("draws") or {}).items() if isinstance(g, dict) else ():
+                if "@" in label:
+                    draws.setdefault(label, {}).setdefault(c, {})[k] = (v, None, v is not None)
+                else:
+                    draws.setdefault(f"{label}@{tag}", {}).setdefault(c, {})[k] = (v, None, v is not None)
+    return {"derived": old.get("derived", {}), "draws": draws} if draws else None
+
+
+def derive(suite_name: str, draws: dict[str, Path], out_dir: Path, command: str, kept: dict | None = None) -> Path:
+    """The golden file of ``suite_name`` from ``draws`` (label -> a directory of golden files) and
+    ``kept`` (:func:`kept_draws`: an earlier file's draws, kept beside the new ones)."""
     s = suite(suite_name)
     got = {label: _entries(d / f"{suite_name}.json") for label, d in draws.items() if (d / f"{suite_name}.json").is_file()}
     if not got:
         raise FileNotFoundError(f"no draw has {suite_name}.json")
     primary = [label for label in got if label in numerics.CONFIGS] or list(got)
+    if kept:
+        got.update(kept["draws"])
     cases = {}
     for c in s.cases:
         cases[c] = {}
@@ -141,8 +166,10 @@ def derive(suite_name: str, draws: dict[str, Path], out_dir: Path, command: str)
     meta = {"command": command, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "machine": f"{cpu_name()} ({platform.machine()}), python {platform.python_version()}",
             "draws": {label: _describe(d) for label, d in draws.items()},
-            "rule": "value: the median over the draws; tolerance: the largest of 2 x the draws' range, 3 x a phase "
-                    "statistic's standard error, and the figure's floor (Suite.derive_tolerance)"}
+            "rule": f"value: the median over the draws; tolerance: the largest of 2 x the draws' range, "
+                    f"{s.SE_MULTIPLE:g} x a phase statistic's standard error, and the figure's floor (Suite.derive_tolerance)"}
+    if kept:
+        meta["kept_draws"] = kept["derived"]
     p = s.golden_path(out_dir)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps({"suite": suite_name, "derived": meta, "cases": cases}, indent=1, sort_keys=True))
@@ -168,6 +195,10 @@ class BuildGolden(Experiment):
         p.add_argument("--draw", action="append", default=[], metavar="LABEL=DIR",
                        help="a configuration's files written elsewhere by hil build golden --work (another "
                             "machine's, of the same software) as one more draw")
+        p.add_argument("--keep-draws", default=None, metavar="TAG",
+                       help="keep the current golden files' draws beside the new ones, labelled LABEL@TAG (the "
+                            "machine they ran on, e.g. avx2-epyc): a second CPU's draws added to the first's. Only "
+                            "for draws of code whose figures are the same (git diff between their commits)")
         p.add_argument("--accept-moved", action="store_true",
                        help="write the files even where a figure moved outside the current file's tolerance")
         p.add_argument("--reuse", action="store_true", help="a configuration whose files are in --work already is not rerun")
@@ -204,7 +235,8 @@ class BuildGolden(Experiment):
         command = "hil build golden " + " ".join(a for a in sys.argv[1:] if a not in ("build", "golden"))
         staged = work / "derived"
         for n in suites:
-            derive(n, draws, staged, command.strip())
+            kept = kept_draws(n, Path(args.out), args.keep_draws) if args.keep_draws else None
+            derive(n, draws, staged, command.strip(), kept)
         changed = {n: moved(n, staged, Path(args.out)) for n in suites}
         if any(changed.values()) and not args.accept_moved:
             for n, lines in changed.items():

@@ -110,20 +110,28 @@ class Suite:
         """The tolerance of a figure with no measured spread (a lab's one-run golden file), and why."""
         raise NotImplementedError
 
+    #: a phase median's tolerance in its standard errors. A new machine re-draws the chaotic runs: its
+    #: median differs from the golden one (the median of D draws) by about sqrt(1 + 1/D) ~ 1.1 SE (one
+    #: standard deviation); 4.5 SE is 4 of those, a false alarm of ~6e-5 per figure, under 1 % over the
+    #: ~150 phase figures of a suite. One SE (the first rule) failed on a second CPU: an AMD EPYC with
+    #: AVX-512 moved case VII's right-corner ex median by 1.8 SE (62.4 um against 56.9 +- 3.1).
+    SE_MULTIPLE = 4.5
+
     def derive_tolerance(self, key: str, value: float, config_range: float, se: float | None) -> tuple[float, str]:
         """A golden figure's tolerance from its measured spread: ``config_range`` (max - min over the
-        numeric configurations), ``se`` (a phase statistic's standard error, else None). At least
-        twice the range (a few configurations understate the spread of all machines), one standard
-        error of a phase median (the family's own sampling spread: measured, a configuration moved a
-        median by at most 0.4 of it), and the figure's floor (:meth:`floor`: what a deterministic
-        figure may move, and the change it must still catch)."""
+        draws), ``se`` (a phase statistic's standard error, else None). At least twice the range (a
+        few draws understate the spread of all machines), :attr:`SE_MULTIPLE` standard errors of a
+        phase median (the family's own sampling spread: a machine whose rounding re-draws the
+        chaotic runs moves the median by about one), and the figure's floor (:meth:`floor`: what a
+        deterministic figure may move, and the change it must still catch)."""
         floor, floor_why = self.floor(key, value)
-        parts = [(2.0 * config_range, f"2 x its range over the numeric configurations, {config_range:.4g}"),
+        parts = [(2.0 * config_range, f"2 x its range over the draws, {config_range:.4g}"),
                  (floor, f"the floor, {floor_why}")]
         if se is not None:
-            parts.append((se, f"the standard error of the median over the corner phases, {se:.3g}"))
+            parts.append((self.SE_MULTIPLE * se, f"{self.SE_MULTIPLE:g} standard errors of the median over the corner "
+                                                 f"phases, {self.SE_MULTIPLE:g} x {se:.3g} (Suite.SE_MULTIPLE)"))
         tol, why = max(parts, key=lambda p: p[0])
-        kind = "deterministic over the numeric configurations" if config_range == 0 else "moves with the rounding"
+        kind = "deterministic over the draws" if config_range == 0 else "moves with the rounding"
         others = "; ".join(f"{w}: {t:.4g}" for t, w in parts if w != why)
         return float(f"{tol:.4g}"), f"{kind}; {why} (the largest of: {others})"
 

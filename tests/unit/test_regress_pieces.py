@@ -77,11 +77,11 @@ def test_paper2_figures_are_statistics_over_the_corner_phases():
 def test_a_derived_tolerance_is_the_largest_of_the_spread_the_standard_error_and_the_floor():
     s1, s2 = suite("paper1"), suite("paper2")
     tol, why = s1.derive_tolerance("right.ex", 50.0, 0.0, None)
-    assert tol == pytest.approx(0.501) and why.startswith("deterministic over the numeric configurations; the floor, 1 % + 0.001 um")
-    tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 1.5, 0.8)
-    assert tol == pytest.approx(3.0) and why.startswith("moves with the rounding; 2 x its range over the numeric configurations, 1.5")
+    assert tol == pytest.approx(0.501) and why.startswith("deterministic over the draws; the floor, 1 % + 0.001 um")
+    tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 1.5, 0.6)
+    assert tol == pytest.approx(3.0) and why.startswith("moves with the rounding; 2 x its range over the draws, 1.5")
     tol, why = s2.derive_tolerance("right.force_error_N.median", 17.0, 0.2, 2.0)
-    assert tol == pytest.approx(2.0) and "the standard error of the median over the corner phases, 2" in why
+    assert tol == pytest.approx(4.5 * 2.0) and "4.5 standard errors of the median over the corner phases, 4.5 x 2" in why
 
 
 def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):
