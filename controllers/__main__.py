@@ -21,12 +21,46 @@ def settings_help(cls) -> str:
     return f"settings of {cls.name} (--set KEY=VALUE):\n{help_text(cls.Settings)}" + (f"\n\n{doc}" if doc else "")
 
 
+def new(argv: list[str]) -> int:
+    """``hil control new NAME [--package PKG] [--out DIR]``: a lab's controller package (scaffold)."""
+    from pathlib import Path
+
+    from . import scaffold
+    ap = argparse.ArgumentParser(prog="hil control new", description="Write a working controller package outside "
+                                 "this repository: the controller with its settings, its entry point, a test.")
+    ap.add_argument("name", help="the controller's command-line name (hil control NAME), e.g. my-hold")
+    ap.add_argument("--package", default="mylab", help="the Python package to write (default mylab)")
+    ap.add_argument("--out", default=None, help="the folder to write (default: ./PACKAGE)")
+    args = ap.parse_args(argv)
+    out = Path(args.out or args.package)
+    try:
+        written = scaffold.write(args.name, args.package, out)
+    except scaffold.ScaffoldError as exc:
+        print(f"hil control new: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(str(p) for p in written))
+    print(f"next: pip install -e {out} && python -m pytest {out / 'tests'} && hil control {args.name} --help",
+          file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    registry = discover()
+    if argv[:1] == ["new"]:
+        return new(argv[1:])
+    try:
+        registry = discover()
+    except RegistryError as exc:            # an installed package's entry point clashes with a controller
+        print(f"hil control: error: {exc}", file=sys.stderr)
+        return 2
     if len(argv) >= 2 and argv[0] in registry and ("--help" in argv or "-h" in argv):
+        try:
+            cls = registry.get(argv[0])
+        except RegistryError as exc:
+            print(f"hil control: error: {exc}", file=sys.stderr)
+            return 2
         print(f"usage: hil control {argv[0]} --rig RIG [--set KEY=VALUE ...] [--endpoint EP] [--idle-exit S] [--json]\n")
-        print(settings_help(registry.get(argv[0])))
+        print(settings_help(cls))
         return 0
     ap = argparse.ArgumentParser(prog="hil control", description="Run a controller against a running gateway. "
                                  "hil control NAME --help lists NAME's settings.")
@@ -43,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     gw = [s for s in args.settings if s.startswith("gateway.") or s.startswith("rig.")]
     mine = [s for s in args.settings if s not in gw]
-    cls = registry.get(args.name)
     try:
+        cls = registry.get(args.name)
         settings = parse_settings(cls.Settings, mine)
         eps = rig_endpoints(args.rig, gw)
         endpoint = args.endpoint or eps.control

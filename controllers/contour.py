@@ -85,7 +85,7 @@ class ContourSettings(GcodeSettings):
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
     corner_law: str = setting("eq26", choices=CORNER_LAWS,
-                              doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (README)")
+                              doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (docs/paper1.md)")
 
 
 def gcode_options(s) -> dict:

@@ -29,7 +29,7 @@ force pole ``p_F`` placed on it: ``V_d = V_a0(F_ref) - K_F (F - F_ref)``, ``K_F 
 (``V_a0`` the nominal bulk velocity it was tuned with, the feedforward); velocity: ``V_d = V_ref``; the ram follows ``V_d`` through its first-order model with the pole
 ``p_V``: ``V_c = (V + tau_r p_V (V_d - V)) / K_r``. A force drop of more than ``bubble_drop_N``
 below the reference while extruding under velocity control is a bubble release: force control
-again for ``switch_s``. Its model and poles are tuned on Gypsum (README "The HGTC").
+again for ``switch_s``. Its model and poles are tuned on Gypsum (docs/paper3-gateway.md).
 """
 from __future__ import annotations
 
@@ -237,7 +237,7 @@ class Hmpc(_DashController):
 @dataclass(frozen=True)
 class HgtcSettings(ProcessSettings):
     """The HGTC: its model (the paste it was tuned on: Paper III's Gypsum, 12.7 mm nozzle, Table 1
-    line and l0 = 1 mm) and its poles and switching time, tuned on Gypsum (README "The HGTC")."""
+    line and l0 = 1 mm) and its poles and switching time, tuned on Gypsum (docs/paper3-gateway.md)."""
 
     switch_s: float = setting(0.5, unit="s", above=0.0, maxval=60.0, doc="force control this long after a start, stop or bubble")
     pole_force_1_s: float = setting(60.0, unit="1/s", above=0.0, maxval=1000.0, doc="p_F: the force's tracking pole")

@@ -40,7 +40,7 @@ D_HAT_DOMAIN_N_S = (-25000.0, 10000.0)
 
 @dataclass(frozen=True)
 class ExtrusionModel:
-    """The nominal model (defaults: the FEF rig as documented in the README; the paste line from
+    """The nominal model (defaults: the FEF rig as documented in docs/paper3-offline.md; the paste line from
     ``hil identify paste`` or Paper III Table 1)."""
 
     slope_um_s_per_N: float = setting(0.0914, unit="(um/s)/N", above=0.0, maxval=10.0, doc="bulk velocity line: slope")

@@ -21,7 +21,7 @@ With a cap, the supervisory level also bounds each axis's command so that the ax
 at the next sample keeps the vector feed at or below the model's feed for ``force_cap_N``
 (``v' = p v + K (1 - p) u`` per axis, ``p = exp(-T / tau)``, the measured feeds of this sample);
 only while the tool cuts. The commanded (capped) voltage goes into the law's history, as a clipped
-one does. README "Paper II", the force cap.
+one does. docs/paper2.md, the force cap.
 
 The measured force is not an input: like the paper, the controller regulates the force through
 the model and the axis feeds; the dynamometer is for the record (the metrics) and the tool-breakage
@@ -90,7 +90,7 @@ class MillingSettings(GcodeSettings):
     r_b: float = setting(1e3, above=0.0, maxval=1e9, doc="weight of the inputs, R_b = r_b I2 (Paper II: 1e3)")
     weights_unit: str = setting("mm", choices=WEIGHTS_UNITS,
                                 doc="the position unit q_b weighs the axis errors in: mm (this project's) or um "
-                                    "(a reading of Paper II's unstated units, README: the force-error trend of "
+                                    "(a reading of Paper II's unstated units, docs/paper2.md: the force-error trend of "
                                     "its Table 1)")
     tau_x_s: float = setting(PAPER2["tau_x_s"], unit="s", above=0.0, maxval=10.0, doc="x axis time constant")
     tau_y_s: float = setting(PAPER2["tau_y_s"], unit="s", above=0.0, maxval=10.0, doc="y axis time constant")

@@ -15,7 +15,7 @@ integrated by RK4 (``substeps`` per step). The emphasis is eq. (14):
 
 Units of the weights: ``q_dV`` per (mm/s)^2 s, ``q_dF`` per N^2 s, ``R`` per V^2 s (the cost is a
 time integral). Paper III's values (2e6, 10 with R = 1) were for its own, unstated units and
-loop; the README says how they are re-derived here.
+loop; docs/paper3-offline.md says how they are re-derived here.
 
 The bulk velocity's ``max(0, .)`` is kept exact (``fmax``): the solver meets its kink only where
 the force crosses the paste's zero-flow force, and the cross-check below holds there too.
@@ -51,7 +51,7 @@ class NmpcSettings:
     dt_s: float = setting(0.001, unit="s", above=0.0, maxval=1.0, doc="prediction step (default: the rig's period)")
     substeps: int = setting(2, minval=1, maxval=50, doc="RK4 steps per prediction step")
     u_max_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="input bound, |V_c| <= u_max_V")
-    # re-derived by Paper III's procedure through the gateway on fef-virtual (hil build weights, README):
+    # re-derived by Paper III's procedure through the gateway on fef-virtual (hil build weights, docs/paper3-offline.md):
     # the paper's 2e6 and 10 were for its own units and loop
     q_dV_max: float = setting(1780.0, unit="1/((mm/s)^2 s)", minval=0.0, maxval=1e12, doc="full velocity emphasis weight")
     q_dF_max: float = setting(0.3, unit="1/(N^2 s)", minval=0.0, maxval=1e12, doc="full force emphasis weight")

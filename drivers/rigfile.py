@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -40,8 +41,20 @@ class RigHeader:
     nodes: tuple[str, ...] | None = None     # the device nodes on the bus (``[rig] nodes``); None: from the drivers
 
 
+#: the environment variable naming a lab's own rig folders (``os.pathsep``-separated), searched by
+#: name before the built-in rigs: ``HIL_RIGS=~/lab/rigs hil gateway --rig my-cnc``
+RIGS_ENV = "HIL_RIGS"
+
+
+def rig_dirs() -> list[Path]:
+    """Where rigs are found by name: ``$HIL_RIGS``'s folders, in order, then the built-in rigs."""
+    extra = [Path(d).expanduser() for d in os.environ.get(RIGS_ENV, "").split(os.pathsep) if d]
+    return [*extra, BUILTIN_RIGS_DIR]
+
+
 def list_rigs() -> list[str]:
-    return sorted(p.stem for p in BUILTIN_RIGS_DIR.glob("*.toml"))
+    """The rigs found by name (a lab's rig of a built-in name comes first and hides it)."""
+    return sorted({p.stem for d in rig_dirs() if d.is_dir() for p in d.glob("*.toml")})
 
 
 def rig_path(name_or_path: str | Path) -> Path:
@@ -50,10 +63,14 @@ def rig_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise ConfigError("rig", f"rig file {p} does not exist")
         return p
-    cand = BUILTIN_RIGS_DIR / f"{name_or_path}.toml"
-    if not cand.is_file():
-        raise ConfigError("rig", f"no rig named {name_or_path!r}; built-in rigs: {', '.join(list_rigs())} (or give a path to a .toml file)")
-    return cand
+    for d in rig_dirs():
+        cand = d / f"{name_or_path}.toml"
+        if cand.is_file():
+            return cand
+    bad = [str(d) for d in rig_dirs()[:-1] if not d.is_dir()]
+    raise ConfigError("rig", f"no rig named {name_or_path!r}; rigs: {', '.join(list_rigs())} (or give a path to a "
+                             f".toml file, or put its folder on ${RIGS_ENV})"
+                             + (f"; ${RIGS_ENV} names folders that do not exist: {', '.join(bad)}" if bad else ""))
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

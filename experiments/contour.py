@@ -235,7 +235,7 @@ class RunContour(Experiment):
         r.add_argument("--rb", type=float, default=8.0, help="control weight r_b (default 8, Paper I)")
         r.add_argument("--corner-law", choices=("eq26", "apex"), default="eq26",
                        help="eq26: Paper I's aggregation (the reproduction); apex: the distance to a sharp corner's "
-                            "apex while the tool is past it (README)")
+                            "apex while the tool is past it (docs/paper1.md)")
         r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
         r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
         r.add_argument("--rig", default="cnc-virtual")
@@ -243,7 +243,7 @@ class RunContour(Experiment):
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
         r.add_argument("--bus-log", default=None, metavar="FILE",
-                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; docs/tools.md)")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:

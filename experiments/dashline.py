@@ -4,7 +4,7 @@ The virtual FEF, the gateway and the controller (``hmpc`` or ``hgtc``) run as th
 gateway starts the PMAC program at the controller's first command (``PMAC_START``), the controller
 finishes when the program reports DONE, and the figures come from the record alone: the force
 and the PMAC's signals from the gateway's drivers, the line's width from the rig's line-profile
-sensor (``LINE_PROFILE``, virtual only; README "The line").
+sensor (``LINE_PROFILE``, virtual only; docs/paper3-gateway.md).
 
 **Process data per paste** (what Paper III measured per paste and nozzle before printing, section
 5: not controller tuning; the paste starts primed, at its stop force): the force at the program's ram speed (``extrusion_force_N``: 190 N
@@ -261,7 +261,7 @@ class RunDashline(Experiment):
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
         r.add_argument("--bus-log", default=None, metavar="FILE",
-                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; docs/tools.md)")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:

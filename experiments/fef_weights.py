@@ -16,7 +16,7 @@ reported beside it (a small weight is stable but tracks poorly: R wins). (2): fo
 200, 400 and 600 N; the score is the mean RMS force error over the hold window, a reference never
 reached within one load-cell count, or a run that tripped an interlock, scoring infinity. The result, with every run's figures, is a
 cached artifact keyed by the rig, the model and the NMPC settings; ``NmpcSettings``' defaults are
-the values it found on ``fef-virtual`` (README).
+the values it found on ``fef-virtual`` (docs/paper3-offline.md).
 """
 from __future__ import annotations
 

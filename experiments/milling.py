@@ -203,14 +203,14 @@ def _force_cap_argument(p) -> None:
     """``--force-cap`` of ``hil run milling`` and ``hil report milling`` (checked by the controller)."""
     p.add_argument("--force-cap", type=float, default=0.0, metavar="N",
                    help="bound the feed so the force model stays below N newtons (default 0: off, as Paper II; "
-                        "above --force-ref; README 'Paper II', the force cap)")
+                        "above --force-ref; docs/paper2.md, the force cap)")
 
 
 def _weights_unit_argument(p) -> None:
     """``--weights-unit`` of ``hil run milling`` and ``hil report milling`` (checked by the
     controller's settings: ``controllers.milling.WEIGHTS_UNITS``)."""
     p.add_argument("--weights-unit", default="mm", metavar="mm|um",
-                   help="the position unit q_b weighs the axis errors in (default mm; um: README 'Paper II')")
+                   help="the position unit q_b weighs the axis errors in (default mm; um: docs/paper2.md)")
 
 
 @dataclass
@@ -443,7 +443,7 @@ class RunMilling(Experiment):
         r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
         r.add_argument("--record", default=None, help="keep the record here")
         r.add_argument("--bus-log", default=None, metavar="FILE",
-                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; README 'The bus log')")
+                       help="the gateway's log of every frame (.log candump -L, .asc, .blf; docs/tools.md)")
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
@@ -569,7 +569,7 @@ def corner_phase_sizes(spec: MillingSpec, phases: int) -> tuple[list[float], flo
     phases - 1), and the span (s): one tooth period where the rig's virtual cut states its flutes
     (the corner's phase against the sample instants and against the flutes both sweep), else one
     sample period. Figures of one run are one draw of that phase: a run a thousandth of a
-    millimetre larger turns its corner at another instant (README 'Paper II', the corner's phase)."""
+    millimetre larger turns its corner at another instant (docs/paper2.md, the corner's phase)."""
     from gateway.config import load_rig
     if phases < 1:
         raise ValueError(f"--corner-phases {phases}: at least 1")
@@ -594,7 +594,7 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
               force_cap_N: float = 0.0) -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
     so the figures do not depend on it); the records are kept in ``out``. ``overrides``: the
-    rig's ``--set KEY=VALUE`` for every run (e.g. a finer encoder: README 'Paper II').
+    rig's ``--set KEY=VALUE`` for every run (e.g. a finer encoder: docs/paper2.md).
     ``corner_phases`` N > 1: each case N times, its right corner moved over one tooth period
     (:func:`corner_phase_sizes`); the case's figures are the first run's (the diamond as given),
     and ``corner_phases`` lists every run's (only the first run's record is kept)."""
@@ -717,7 +717,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
              f"Diamond {any_m['size_mm']:g} mm, F_ref {F_ref:g} N -> feed {any_m['reference_feed_mm_s']:.4f} mm/s at "
              f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
              f"R_b = {any_m['r_b']:g} I2, the weights for axis errors in {any_m.get('weights_unit', 'mm')}"
-             f"{' (--weights-unit um: README Paper II)' if any_m.get('weights_unit') == 'um' else ''}"
+             f"{' (--weights-unit um: docs/paper2.md)' if any_m.get('weights_unit') == 'um' else ''}"
              f"{'; the force cap at ' + format(any_m['force_cap_N'], 'g') + ' N (--force-cap)' if any_m.get('force_cap_N') else ''}. "
              f"Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
              "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]

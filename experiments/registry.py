@@ -4,7 +4,9 @@ An experiment is a class with ``verb`` (run, report, demo, build, bench), ``name
 docstring, ``add_arguments(parser)`` and ``main(args) -> exit code``, decorated with
 ``@experiment``. A new one is one new module in this package and that decorator: :func:`discover`
 imports every module of the package once, and ``python -m experiments`` (what the ``hil``
-commands hand over to) builds its command line from the registry.
+commands hand over to) builds its command line from the registry. A lab's experiment in its own
+package is an entry point of group ``hil.experiments`` (:data:`ENTRY_POINTS`: any label =
+``"module:Class"``), loaded by :func:`discover` and registered by its class's verb and name.
 """
 from __future__ import annotations
 
@@ -13,6 +15,10 @@ import argparse
 from hilconf import Registry
 
 EXPERIMENTS = Registry("experiment")
+
+#: the entry-point group of experiments in other packages: ``label = "module:Class"``
+ENTRY_POINTS = "hil.experiments"
+_loaded_entry_points = False
 VERBS = {"run": "one run through the gateway", "report": "an experiment's cases through the gateway, as figures",
          "demo": "a short demonstration", "build": "an off-line artifact, cached by its inputs",
          "bench": "benchmarks that print JSON", "identify": "a process model identified through the gateway"}
@@ -38,5 +44,25 @@ def experiment(cls):
 
 
 def discover() -> Registry:
-    """Import every module of :mod:`experiments` (once) so each registers its experiments."""
-    return EXPERIMENTS.discover("experiments", ("__main__", "registry"))
+    """Import every module of :mod:`experiments` (once) so each registers its experiments, then the
+    installed packages' (:data:`ENTRY_POINTS`; a class whose verb and name are taken is refused)."""
+    global _loaded_entry_points
+    EXPERIMENTS.discover("experiments", ("__main__", "registry"))
+    if not _loaded_entry_points:
+        from importlib.metadata import entry_points
+
+        from hilconf import RegistryError
+        _loaded_entry_points = True
+        for ep in entry_points(group=ENTRY_POINTS):
+            try:
+                cls = ep.load()
+            except Exception as exc:
+                raise RegistryError(f"experiment entry point {ep.name} = {ep.value} cannot be loaded: "
+                                    f"{type(exc).__name__}: {exc}") from exc
+            key = f"{getattr(cls, 'verb', '?')} {getattr(cls, 'name', '?')}"
+            if key in EXPERIMENTS and EXPERIMENTS.get(key) is not cls:
+                raise RegistryError(f"experiment {key!r} of entry point {ep.value!r} is registered already; "
+                                    "give it another name")
+            if key not in EXPERIMENTS:
+                experiment(cls)
+    return EXPERIMENTS

@@ -5,7 +5,7 @@ Writes, into ``--out`` (default ``out/report``):
 - ``corners_diamond.png``: right- and top-corner transients of cases I-V (path near the corner,
   e_x and e_y against time), as Paper I's Fig. 6-7, and the voltage the DAC held on the axis that
   reverses there (at the right corner, case V's eq. (25) puts +10 V on x for a sample: the
-  feedforward's brake, see README "Paper I");
+  feedforward's brake, see docs/paper1.md);
 - ``max_transient.png``: the maximum transient axial and contour errors per case, diamond and
   freeform, as Fig. 4 and 11 (true distance and Paper I's estimate side by side);
 - ``steady_state.png``: the steady-state RMS errors per case against two encoder resolutions,

@@ -394,7 +394,7 @@ class Paper3(Suite):
     title = "Paper III: hierarchical explicit MPC of extrusion (dash lines)"
     default_rig = "fef-virtual"
     cases = ("hmpc-gypsum", "hmpc-alumina", "hgtc-gypsum", "hgtc-alumina", "hmpc-gypsum-bubble")
-    #: the suite's small explicit MPC (~25 s to build, cached); the full artifact's runs are in the README
+    #: the suite's small explicit MPC (~25 s to build, cached); the full artifact's runs are in docs/paper3-gateway.md
     SMALL_BUILD = ("--points-per-axis", "3", "--validation-points", "200", "--train-scale", "0.2")
     SMALL_SETS = ("empc_points_per_axis=3", "empc_validation_points=200", "empc_train_scale=0.2")
     BUBBLE = ("devices.fef.bubbles.times_s=[3.0]", "devices.fef.bubbles.sizes_N=[60.0]")   # in the second dash

@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: (command, package, help): served by ``python -m PACKAGE``. The gateway does not import virtual_hw
-#: or controllers (the import rules: README "Architecture"): it hands the process over (``os.execv``, same PID, so signals reach it).
+#: or controllers (the import rules: docs/architecture.md): it hands the process over (``os.execv``, same PID, so signals reach it).
 DELEGATED = (
     ("virtual", "virtual_hw", "serve a virtual rig: hil virtual cnc|fef --rig RIG"),
     ("control", "controllers", "run a controller: hil control NAME --rig RIG (hil control NAME --help: its settings)"),
@@ -405,7 +405,7 @@ def _cmd_gateway(args) -> int:
               f"{t['skipped_slots']} skipped slots, faults: {', '.join(res['faults']) or 'none'}"
               + (f", record {args.record}" if args.record else "")
               + (f", bus log {args.bus_log} ({res['bus_log']['frames']} frames)" if res.get("bus_log") else ""))
-    if latched:       # exit 1: a fault latched during the run (README, exit codes)
+    if latched:       # exit 1: a fault latched during the run (README: exit codes)
         print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
         return 1
     return 0

@@ -30,7 +30,7 @@ thread appends what is new to the file and flushes at least every 100 ms (every 
 Memory is bounded whatever the run's length: the ring is touched when it is made (its pages are
 resident from the start, not taken one by one over the first minutes), and HDF5's chunk cache is
 limited to ``CHUNK_CACHE_BYTES`` per dataset (with h5py's default of 1 MiB a recording gateway
-grew ~4 MB a minute, for 30 minutes and more; measured in the README, issue 15).
+grew ~4 MB a minute, for 30 minutes and more; measured in docs/hostile-bus.md).
 """
 from __future__ import annotations
 

@@ -53,7 +53,7 @@ QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_st
 #: Bit of each fault kind in the per-sample ``faults`` word of the record.
 FAULT_BITS = {k: 1 << i for i, k in enumerate(FAULT_KINDS)}
 
-#: Shipped defaults that survive a process start beside the loop on a loaded 2-core machine (README).
+#: Shipped defaults that survive a process start beside the loop on a loaded 2-core machine (docs/gateway.md).
 DEFAULT_WATCHDOG_SAMPLES = 100
 DEFAULT_RESUME_SLEW_V_PER_S = 500.0
 #: An input that comes back from silence: its outputs were safe, so its axis coasts to rest from the

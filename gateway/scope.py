@@ -24,7 +24,7 @@ to each browser ``--rate`` times a second (25 by default). A point is the sample
 when taken, so the trace is a sampling of the signal at ~250 points a second (a one-sample spike
 may fall between two points: the record has every sample). The gateway's cost is one msgpack'd
 observer message per sample, published without blocking (``zmq.NOBLOCK``: a slow scope drops
-samples, never the loop); ``hil bench loop --scope`` measures it (README).
+samples, never the loop); ``hil bench loop --scope`` measures it (docs/tools.md).
 
 It survives the gateway: a gateway that stops, restarts (even with other signals) or never came
 is re-joined by the feed, which says hello again every second until one answers.

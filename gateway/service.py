@@ -1,6 +1,6 @@
 """The gateway service: the sample loop between the device nodes and one controller.
 
-One sample k (README, "The gateway service"), :meth:`GatewayService._sample`, reads as its steps:
+One sample k (docs/gateway.md), :meth:`GatewayService._sample`, reads as its steps:
 
     sync -> collect -> publish -> await command -> safety -> apply -> record
 

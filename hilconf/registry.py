@@ -3,7 +3,10 @@ define them. A new one is one module and one ``@REGISTRY.register("name")``; the
 ``--help`` and the tests read the registry, so nothing else needs editing.
 
 Entries may also be registered lazily as ``"package.module:attr"`` strings (imported on first use),
-so a heavy module (torch, CasADi) costs nothing until its entry is asked for.
+so a heavy module (torch, CasADi) costs nothing until its entry is asked for. A lab's own package
+adds entries the way python-can finds its interfaces: an entry point in its ``pyproject.toml``
+(``[project.entry-points."hil.controllers"] my-ctl = "mylab.ctl:MyCtl"``), read by
+:meth:`Registry.entry_points`.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ class Registry:
 
     def add(self, name: str, obj: Any, help: str = "") -> None:
         """Register ``obj`` (or a ``"module:attr"`` string, imported on first use) as ``name``."""
-        if name in self._items and self._items[name] is not obj:
+        if name in self._items and self._items[name] is not obj and not _is(obj, self._items[name]):
             raise RegistryError(f"{self.kind} {name!r} is registered twice")
         self._items[name] = obj
         self._help[name] = help or _first_line(obj)
@@ -47,7 +50,10 @@ class Registry:
             raise RegistryError(f"no {self.kind} {name!r}; known: {', '.join(self.names()) or '(none)'}") from None
         if isinstance(obj, str):
             mod, _, attr = obj.partition(":")
-            obj = getattr(importlib.import_module(mod), attr)
+            try:
+                obj = getattr(importlib.import_module(mod), attr)
+            except (ImportError, AttributeError) as exc:
+                raise RegistryError(f"{self.kind} {name!r} ({obj}) cannot be loaded: {type(exc).__name__}: {exc}") from exc
             self._items[name] = obj
             if not self._help[name]:
                 self._help[name] = _first_line(obj)
@@ -64,6 +70,21 @@ class Registry:
             self._discovered.add(package)
         return self
 
+    def entry_points(self, group: str) -> "Registry":
+        """Add every entry point of ``group`` (installed packages' ``name = "module:attr"``) lazily,
+        once. A name that is already registered by another thing is refused (a lab's package cannot
+        silently replace a built-in entry)."""
+        key = f"entry-points:{group}"
+        if key not in self._discovered:
+            from importlib.metadata import entry_points
+            self._discovered.add(key)
+            for ep in entry_points(group=group):
+                if ep.name in self._items and not _is(self._items[ep.name], ep.value):
+                    raise RegistryError(f"{self.kind} {ep.name!r} of entry point {ep.value!r} (group {group}) is "
+                                        f"registered already, by {_where(self._items[ep.name])}; give it another name")
+                self.add(ep.name, ep.value)
+        return self
+
     def help(self, name: str) -> str:
         return self._help.get(name, "")
 
@@ -78,6 +99,17 @@ class Registry:
 
     def __len__(self) -> int:
         return len(self._items)
+
+
+def _where(obj: Any) -> str:
+    """``"module:attr"`` of a registered thing (or the lazy string itself)."""
+    return obj if isinstance(obj, str) else f"{getattr(obj, '__module__', '?')}:{getattr(obj, '__qualname__', '?')}"
+
+
+def _is(a: Any, b: Any) -> bool:
+    """Whether two registrations name the same thing (a lazy ``"module:attr"`` and what it imports:
+    a lab's class that registers itself when its entry point imports it)."""
+    return a is b or _where(a) == _where(b)
 
 
 def _first_line(obj: Any) -> str:

@@ -256,7 +256,7 @@ def default_of(f: dataclasses.Field) -> Any:
 
 
 def describe(cls: type) -> list[dict[str, Any]]:
-    """One row per setting: name, type, default, unit, range, doc (for ``--help`` and the README)."""
+    """One row per setting: name, type, default, unit, range, doc (for ``--help`` and the docs)."""
     hints = _hints(cls)
     rows = []
     for f in dataclasses.fields(cls):

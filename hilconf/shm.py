@@ -15,7 +15,7 @@ Waiting (:meth:`MessageRing.wait`, the frame carrier's receive): spin calling ``
 around in about 2 us a hop) for ``spin_ns``, then sleep on a futex word with a bounded timeout;
 the writer wakes sleepers it sees waiting. (A spin that adapts, short after a long wait, was
 tried: on this VM waking a sleeping process on an idle vCPU takes 50-500 us, and realtime
-lateness got worse; ``hil bench loop``, README.) A wake-up lost to the
+lateness got worse; ``hil bench loop``, docs/per-sample-path.md.) A wake-up lost to the
 reordering x86 allows between a writer's store and its next load costs at most that bound
 (:data:`WAIT_CAP_S`), never a hang.
 """

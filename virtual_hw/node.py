@@ -21,7 +21,7 @@ Per frame received:
 - where the carrier says who sent a frame (the CAN stand-in), the node takes SYNC and its commands
   from the sender of the first SYNC only; any other sender's SYNC or command is counted, not used,
   and reported as ``SECOND_SENDER`` in the next heartbeat. On a real CAN bus nothing tells senders
-  apart: there a forged command reaches the device (README, "What the gateway cannot protect");
+  apart: there a forged command reaches the device (docs/hostile-bus.md, "What the gateway cannot protect");
 - anything else (other nodes' frames) is ignored.
 
 Fault injection (``[devices.faults]`` in the rig file, :class:`FaultInjection`): ``lost_answers``

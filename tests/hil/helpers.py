@@ -1,4 +1,6 @@
-"""A minimal lockstep bus master for tests of the virtual devices as separate processes."""
+"""What the HIL tests share: the three processes of a run (:func:`run_three`, on a private bus and
+endpoints: :func:`session`) and a minimal lockstep bus master for tests of the virtual devices as
+separate processes."""
 from __future__ import annotations
 
 import subprocess
@@ -6,6 +8,35 @@ import sys
 import time
 
 from drivers.transport import open_transport
+from gateway import launch
+from gateway.config import load_rig
+
+
+def session(rig="cnc-virtual", *overrides):
+    """The rig's config and the --set values of a private bus and endpoints for one test."""
+    return launch.load_private(rig, list(overrides), "test")
+
+
+def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
+              overrides=(), virtual_rig=None, controller_extra=None):
+    """The virtual rig, the gateway (``mode``, ``duration`` s, recording ``tmp_path/name.h5``) and
+    ``controller`` with ``settings``, each its own process; -> (the gateway's JSON, the record)."""
+    cfg, over = session(rig, *overrides)
+    rec = str(tmp_path / f"{name}.h5")
+    procs = []
+    try:
+        vcfg = load_rig(virtual_rig or rig, over) if virtual_rig else cfg
+        procs.append(launch.start_virtual(vcfg, virtual_rig or rig, over))
+        gw = launch.start_gateway(rig, over, mode, rec, duration)
+        procs.append(gw)
+        procs.append(launch.start_controller(controller, rig, over, list(settings), extra=controller_extra))
+        gw.popen.wait(timeout=120)
+        time.sleep(0.05)
+        out = gw.last_json()
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    return out, rec
 
 
 def start_virtual(machine: str, rig: str, bus: list[str], *overrides: str) -> subprocess.Popen:

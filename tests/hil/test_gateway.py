@@ -14,12 +14,10 @@ from gateway import launch, protocol, records
 from gateway.config import load_rig
 from gateway.protocol import ControllerLink, pack, request
 
+from .helpers import run_three, session
+
 pytestmark = pytest.mark.hil
 T = 1e-3
-
-
-def session(rig="cnc-virtual", *overrides):
-    return launch.load_private(rig, list(overrides), "test")
 
 
 def wait_status(eps, pred, what="", timeout_s=20.0) -> dict:
@@ -33,26 +31,6 @@ def wait_status(eps, pred, what="", timeout_s=20.0) -> dict:
 def connected(st: dict, commands: int) -> bool:
     c = st["controller"]
     return c is not None and c["connected"] and c["commands"] >= commands
-
-
-def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, controller="pid", settings=(),
-              overrides=(), virtual_rig=None, controller_extra=None):
-    cfg, over = session(rig, *overrides)
-    rec = str(tmp_path / f"{name}.h5")
-    procs = []
-    try:
-        vcfg = load_rig(virtual_rig or rig, over) if virtual_rig else cfg
-        procs.append(launch.start_virtual(vcfg, virtual_rig or rig, over))
-        gw = launch.start_gateway(rig, over, mode, rec, duration)
-        procs.append(gw)
-        procs.append(launch.start_controller(controller, rig, over, list(settings), extra=controller_extra))
-        gw.popen.wait(timeout=120)
-        time.sleep(0.05)
-        out = gw.last_json()
-    finally:
-        for p in reversed(procs):
-            p.stop()
-    return out, rec
 
 
 DETERMINISM_CASES = {

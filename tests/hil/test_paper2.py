@@ -8,13 +8,13 @@ reversal, and whether the decentralized law's catch-up passes the 100 N interloc
 last bit of the identified model, so with another CPU's rounding. What is asserted is a property
 of the family: medians over the phases, every phase run where a claim is about every run.
 
-What holds and what does not (README, "Paper II"): the axis errors rise with q/q_b, and at matched
+What holds and what does not (docs/paper2.md): the axis errors rise with q/q_b, and at matched
 emphasis the hierarchical controller's right-corner force error is below the decentralized one's
 in every phase; the right-corner force error does *not* fall with q/q_b in the mm reading of the
 weights (its medians rise, I to VII-IX); decentralized runs overshoot the tool-breakage limit at
 some phases, where the interlock stops them (pinned here as the safety test it is).
 Two runs beyond the suite: the force cap (not Paper II's) on the stiff corners, and the weights
-read for axis errors in um with the cap, whose force trend is Paper II's (README, "Paper II").
+read for axis errors in um with the cap, whose force trend is Paper II's (docs/paper2.md).
 The cases, figures and tolerances are the suite ``experiments.suites.Paper2`` (what ``hil regress``
 runs); the figures are compared with ``experiments/golden/paper2.json``, derived from measured
 spread by ``hil build golden``.
@@ -93,7 +93,7 @@ def test_hierarchical_force_error_below_decentralized_at_matched_emphasis(result
 
 
 def test_the_force_error_does_not_fall_with_the_emphasis_in_mm(results):
-    """The finding the README states (weights read in mm): the right-corner force error rises from
+    """The finding docs/paper2.md states (weights read in mm): the right-corner force error rises from
     case I to VII and IX, where Paper II reports it falling."""
     fI = median(results, "I", "right.force_error_N")
     assert median(results, "VII", "right.force_error_N") > 2 * fI and median(results, "IX", "right.force_error_N") > 2 * fI
@@ -102,7 +102,7 @@ def test_the_force_error_does_not_fall_with_the_emphasis_in_mm(results):
 def test_tool_breakage_interlock_is_consistent_with_the_force(results):
     """The decentralized law's right corner is violent: the x reversal saturates, the axis lags,
     then overspeeds to catch up, and the lateral force reaches 65-110 N depending on the corner's
-    phase (README). Whatever the run, a force past the limit latches the tool-breakage interlock
+    phase (docs/paper2.md). Whatever the run, a force past the limit latches the tool-breakage interlock
     and stops the axes, and a latched interlock saw the force past it; no hierarchical run comes
     near it."""
     for c, m in results.items():
@@ -134,7 +134,7 @@ def test_the_force_cap_keeps_stiff_corners_below_the_breakage_limit(ident):
 
 def test_weights_read_in_um_with_the_force_cap(ident):
     """Paper II's weights read for axis errors in um (``--weights-unit um``) with the force cap at
-    70 N (README "Paper II": the reading whose force trend is Paper II's, the cap that keeps its
+    70 N (docs/paper2.md: the reading whose force trend is Paper II's, the cap that keeps its
     near-deadbeat corners off the breakage limit): over Table 1 the right-corner force error falls
     as q/q_b rises and the axes settle slower; at matched emphasis the hierarchical force error is
     below the decentralized one's; no run trips."""

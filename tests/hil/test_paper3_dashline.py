@@ -2,7 +2,7 @@
 
 The HMPC uses the suite's small explicit MPC (``hil build empc --points-per-axis 3
 --validation-points 200 --train-scale 0.2``, ~25 s, the same one tests/unit/test_paper3_empc.py
-builds); the full artifact's runs are quoted in the README. The cases, figures and tolerances are
+builds); the full artifact's runs are quoted in docs/paper3-gateway.md. The cases, figures and tolerances are
 the suite ``experiments.suites.Paper3`` (what ``hil regress`` runs); the figures are compared with
 ``experiments/golden/paper3.json`` (derived from measured spread by ``hil build golden``).
 """

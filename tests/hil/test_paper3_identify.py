@@ -5,7 +5,7 @@ speeds, the steady force at each), with the load cell's 7 N resolution and noise
 Three presets run here (each ~40 s of lockstep samples, mostly waiting for the force to be steady;
 all six would add ~5 minutes to the suite): the rig's own Gypsum run paste, Alumina 45 % (the
 stiffest line; its 250 N probe is below where it flows, so the probe moves up), and Gypsum 25 %
-(the flattest Gypsum line, the hardest to hit within 3 %). The README's table has all six from
+(the flattest Gypsum line, the hardest to hit within 3 %). docs/paper3-offline.md's table has all six from
 ``hil identify paste``."""
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ def browser():
     if chromium_path() is None:
         if os.environ.get("HIL_REQUIRE_CHROMIUM") == "1":
             pytest.fail("HIL_REQUIRE_CHROMIUM=1 and no chromium on PATH (apt-get install chromium)")
-        pytest.skip("no chromium on PATH (apt-get install chromium; README set-up)")
+        pytest.skip("no chromium on PATH (apt-get install chromium; README, Install)")
     b = Chromium()
     yield b
     b.close()
@@ -79,7 +79,7 @@ def test_the_scope_shows_a_live_gateway_and_says_when_it_stops(browser):
         d = json.loads(browser.eval(STATE))
         assert d["k"] > c["k"] + 500 and d["u"] - c["u"] >= 20, (c, d)
         # lockstep is deterministic: the axis moves (mm over the window), no fault stops it (in
-        # realtime on this VM a stall can latch a spurious speed_limit: README, issue 13's note)
+        # realtime on this VM a stall can latch a spurious speed_limit: docs/tools.md)
         assert d["x"] > 0.5 and d["f"] == [] and d["r"], d
         assert browser.eval("document.getElementById('where').textContent").endswith("(lockstep)")
         browser.screenshot(ARTIFACTS / "scope_lockstep.png")

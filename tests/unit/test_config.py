@@ -94,3 +94,14 @@ def test_dac_message_needs_every_channel(tmp_path):
     p.write_text(text)
     with pytest.raises(ConfigError, match="one channel per signal"):
         load_rig(p)
+
+
+def test_a_labs_rig_folder_on_HIL_RIGS_is_found_by_name(tmp_path, monkeypatch):
+    from gateway.config import rig_path
+    src = rig_path("cnc-virtual").read_text().replace('name = "cnc-virtual"', 'name = "lab-cnc"')
+    (tmp_path / "lab-cnc.toml").write_text(src)
+    monkeypatch.setenv("HIL_RIGS", f"{tmp_path / 'missing'}:{tmp_path}")
+    assert "lab-cnc" in list_rigs() and "cnc-virtual" in list_rigs()
+    assert load_rig("lab-cnc").name == "lab-cnc"
+    with pytest.raises(ConfigError, match=r"no rig named 'nope'.*lab-cnc.*HIL_RIGS names folders that do not exist: .*missing"):
+        rig_path("nope")

@@ -72,7 +72,7 @@ def test_a_case_of_another_emphasis_or_law_fails_the_golden_figures():
     """The golden files tell the controllers apart: Paper II's case I (axes weighed) against IX
     (force weighed), hierarchical against decentralized at matched emphasis (IX and XVI), Paper
     III's HMPC against the HGTC on one paste. (VII and IX are not told apart: their families'
-    figures are within each other's spread, q/q_b 1 and 5 being alike in mm: README "Paper II".)"""
+    figures are within each other's spread, q/q_b 1 and 5 being alike in mm: docs/paper2.md.)"""
     for name, pairs in (("paper2", (("I", "IX"), ("IX", "I"), ("IX", "XVI"), ("XVI", "IX"))),
                         ("paper3", (("hmpc-gypsum", "hgtc-gypsum"), ("hgtc-alumina", "hmpc-alumina")))):
         s = suite(name)

@@ -3,7 +3,7 @@
 The HIL suite (tests/hil/test_paper1.py) finds that the true distance to the diamond at the right
 corner does not fall with q/q_b (I 16.8 um, V 18.9 um through the gateway), while Paper I's
 estimate does. These tests pin the cause, in process (controller + the virtual CNC's exact axis
-model, friction on, no gateway), so the explanation in the README and the closing note can be
+model, friction on, no gateway), so the explanation in docs/paper1.md and the closing note can be
 checked:
 
 1. The constant-velocity reference reverses v_x at the corner. Eq. (25)'s feedforward

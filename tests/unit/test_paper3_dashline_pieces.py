@@ -45,7 +45,7 @@ def test_hgtc_is_a_linear_design_at_its_design_force():
     c = Hgtc(parse_settings(Hgtc.Settings, ["pole_force_1_s=60"]))
     G190 = c.model.G_N_per_mm(190.0)
     assert c.K_F == pytest.approx(60.0 / G190)
-    assert 700 < G190 < 900                    # N/mm: Gypsum's l0 = 1 mm, 29.5 mm plunger (README)
+    assert 700 < G190 < 900                    # N/mm: Gypsum's l0 = 1 mm, 29.5 mm plunger (docs/paper3-offline.md)
     c.reset(FEF)
     from gateway.protocol import Sample
     idx = {s.name: i for i, s in enumerate(FEF.signals)}

@@ -55,7 +55,7 @@ def test_the_build_reports_every_solve_and_the_figures(built):
 def test_the_network_against_fresh_nmpc_solves(built):
     """Off-grid points the build never saw: the velocity emphasis (a function of dV_r and V_ref
     alone) is already within Paper III's 0.02 V class on this 3-point grid; the force emphasis' figures
-    in the artifact are what fresh solves give (its own accuracy needs the full grid: README)."""
+    in the artifact are what fresh solves give (its own accuracy needs the full grid: docs/paper3-offline.md)."""
     e = ExplicitMpc.for_spec(SPEC, "paper")
     n = Nmpc(SPEC.model, SPEC.nmpc)
     errs = {k: [] for k in EMPHASES}

@@ -1,0 +1,126 @@
+"""A lab's own controller, outside the repository (docs/tutorial-controller.md, run as written):
+``hil control new`` writes the package the tutorial shows, its test passes, its entry point makes
+``hil control NAME`` find it, and it holds the virtual CNC's axes through the gateway."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway import records
+
+from .helpers import run_three
+
+pytestmark = pytest.mark.hil
+TUTORIAL = Path(__file__).resolve().parents[2] / "docs" / "tutorial-controller.md"
+
+
+def tutorial_files() -> dict[str, str]:
+    """The files the tutorial shows: each fenced block after a ``<!-- file: PATH -->`` line."""
+    text = TUTORIAL.read_text()
+    return {m.group(1): m.group(2) for m in re.finditer(r"<!-- file: (\S+) -->\n```\w*\n(.*?)```\n", text, re.S)}
+
+
+def register(site: Path, package: str, entry_points: str) -> None:
+    """What ``pip install -e`` leaves for the package's entry points: a dist-info on the path."""
+    d = site / f"{package}-0.1.0.dist-info"
+    d.mkdir(parents=True)
+    (d / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {package}\nVersion: 0.1.0\n")
+    (d / "entry_points.txt").write_text(entry_points)
+
+
+def hil(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "gateway.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+@pytest.fixture
+def lab(tmp_path, monkeypatch):
+    """The tutorial's package written by ``hil control new``, on PYTHONPATH with its entry point."""
+    out = tmp_path / "mylab"
+    r = hil("control", "new", "my-hold", "--package", "mylab", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    site = tmp_path / "site"
+    register(site, "mylab", '[hil.controllers]\nmy-hold = mylab.my_hold:MyHold\n')
+    monkeypatch.setenv("PYTHONPATH", f"{out}:{site}")
+    return out
+
+
+def test_the_tutorial_shows_what_hil_control_new_writes(lab):
+    shown = tutorial_files()
+    written = {str(p.relative_to(lab)): p.read_text() for p in lab.rglob("*") if p.is_file()}
+    assert set(shown) == set(written) and len(shown) == 4
+    for rel, text in written.items():
+        assert shown[rel] == text, f"docs/tutorial-controller.md shows another {rel} than hil control new writes"
+    pyproject = shown["pyproject.toml"]
+    assert '[project.entry-points."hil.controllers"]' in pyproject and 'my-hold = "mylab.my_hold:MyHold"' in pyproject
+
+
+def test_its_own_test_passes_and_hil_control_finds_it(lab):
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=lab,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "2 passed" in r.stdout, r.stdout + r.stderr
+    r = hil("control", "my-hold", "--help")
+    assert r.returncode == 0 and "kp_V_per_mm" in r.stdout and "[V/mm]" in r.stdout, r.stdout + r.stderr
+    r = hil("control", "my-hold", "--rig", "cnc-virtual", "--set", "kp_V_per_mm=-1")
+    assert r.returncode == 2 and "kp_V_per_mm" in r.stderr and "minimum" in r.stderr, r.stderr
+
+
+def test_it_holds_the_virtual_cnc_through_the_gateway(lab, tmp_path):
+    out, rec = run_three(tmp_path, "hold", controller="my-hold", settings=["offset_mm=0.2"], duration=1.0)
+    assert out["faults"] == [], out
+    r = records.load(rec)
+    x = r["signals"][:, r["signal_names"].index("x_mm")]
+    y = r["signals"][:, r["signal_names"].index("y_mm")]
+    assert len(x) == 1000
+    # each axis settles at its start + 0.2 mm (within 20 um: kp = 20 V/mm against the axes' friction)
+    for pos in (x, y):
+        assert abs(pos[-100:].mean() - (pos[0] + 0.2)) < 0.02, (pos[0], pos[-100:].mean())
+        assert np.ptp(pos[-100:]) < 0.01
+    u = r["applied"]
+    assert np.all(np.abs(u) <= 10.0)
+
+
+def test_a_name_or_folder_it_cannot_take_is_refused_and_nothing_is_written(tmp_path):
+    r = hil("control", "new", "My Hold", "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and "lower-case" in r.stderr and not (tmp_path / "a").exists()
+    r = hil("control", "new", "hold", "--package", "gateway", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "this project's packages" in r.stderr and not (tmp_path / "b").exists()
+    (tmp_path / "c" / "mylab").mkdir(parents=True)
+    (tmp_path / "c" / "mylab" / "hold.py").write_text("mine")
+    r = hil("control", "new", "hold", "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and "exist" in r.stderr
+    assert [p.name for p in (tmp_path / "c").rglob("*")] == ["mylab", "hold.py"]
+    assert (tmp_path / "c" / "mylab" / "hold.py").read_text() == "mine"
+
+
+def test_an_entry_point_cannot_take_a_built_in_name(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    register(site, "rogue", '[hil.controllers]\npid = rogue:Pid\n')
+    monkeypatch.setenv("PYTHONPATH", str(site))
+    r = hil("control", "pid", "--help")
+    assert r.returncode != 0 and "'pid'" in r.stderr and "registered already" in r.stderr, r.stderr
+
+
+def test_a_labs_experiment_is_one_module_and_one_entry_point(tmp_path, monkeypatch):
+    pkg = tmp_path / "labexp"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "hello.py").write_text(
+        'from experiments.registry import Experiment\n\n\n'
+        'class Hello(Experiment):\n'
+        '    """Says hello from a lab\'s own package"""\n'
+        '    verb, name = "run", "hello"\n\n'
+        '    def add_arguments(self, p):\n'
+        '        p.add_argument("--who", default="lab")\n\n'
+        '    def main(self, args):\n'
+        '        print(f"hello from the {args.who}")\n'
+        '        return 0\n')
+    register(tmp_path / "site", "labexp", "[hil.experiments]\nhello = labexp.hello:Hello\n")
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}:{tmp_path / 'site'}")
+    r = hil("run", "hello", "--who", "bench")
+    assert r.returncode == 0 and r.stdout.strip() == "hello from the bench", r.stdout + r.stderr
+    r = hil("run", "--help")
+    assert "Says hello from a lab's own package" in r.stdout
