@@ -395,8 +395,8 @@ def _cmd_gateway(args) -> int:
     except GatewayRunning as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return 2
-    from gateway.safety import FAULT_KINDS
-    latched = sorted(k for k, n in res["safety"]["event_counts"].items() if k in FAULT_KINDS and n)
+    from gateway.safety import fault_kinds
+    latched = sorted(k for k, n in res["safety"]["event_counts"].items() if k in fault_kinds() and n)
     if args.json:
         print(json.dumps(res, default=str), flush=True)
     else:

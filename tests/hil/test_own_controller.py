@@ -124,3 +124,32 @@ def test_a_labs_experiment_is_one_module_and_one_entry_point(tmp_path, monkeypat
     assert r.returncode == 0 and r.stdout.strip() == "hello from the bench", r.stdout + r.stderr
     r = hil("run", "--help")
     assert "Says hello from a lab's own package" in r.stdout
+
+
+def test_a_labs_interlock_by_entry_point_stops_the_gateways_outputs(tmp_path, monkeypatch):
+    """The lab's ``excursion`` interlock (tests/data/labsafety) named by an entry point of group
+    ``hil.interlocks``: the gateway process loads it with the rig and latches it in the sample the
+    axis leaves its band."""
+    from gateway.config import rig_path
+    rig = tmp_path / "lab-cnc.toml"
+    rig.write_text(rig_path("cnc-virtual").read_text() + '\n[safety.band]\nkind = "excursion"\ninput = "x"\nmax_mm = 0.3\n')
+    register(tmp_path / "site", "labsafety", "[hil.interlocks]\nexcursion = labsafety.excursion\n")
+    paths = [str(Path(__file__).resolve().parents[1] / "data"), str(tmp_path / "site")]
+    monkeypatch.setenv("PYTHONPATH", ":".join(paths))
+    for p in paths:                          # (the test reads the rig too, for its private bus)
+        monkeypatch.syspath_prepend(p)
+    from gateway.safety import FAULT_BITS, INTERLOCKS, supervisor
+    monkeypatch.setattr(supervisor, "_entry_points_loaded", False)
+    try:
+        out, rec = run_three(tmp_path, "band", rig=str(rig), settings=["amplitude_mm=0.5", "frequency_hz=2"], duration=1.0)
+    finally:
+        INTERLOCKS.pop("excursion", None)
+        FAULT_BITS.pop("excursion", None)
+        sys.modules.pop("labsafety.excursion", None)
+    assert out["faults"] == ["excursion"], out["faults"]
+    r = records.load(rec)
+    x = r["signals"][:, r["signal_names"].index("x_mm")]
+    trip = next(e for e in r["events"] if e["kind"] == "excursion")
+    k = int(np.argmax(np.abs(x - x[0]) > 0.3))
+    assert trip["k"] == r["k"][k] and trip["latched"]
+    assert np.all(r["applied"][k:] == 0.0)                  # every output safe from that sample on

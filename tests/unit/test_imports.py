@@ -1,4 +1,4 @@
-"""The import rules of DESIGN.md: controllers never import drivers or virtual_hw (and the rest)."""
+"""The import rules (README, Architecture; docs/architecture.md): controllers never import drivers or virtual_hw (and the rest)."""
 import ast
 from pathlib import Path
 

@@ -1,0 +1,387 @@
+"""The safety supervisor and the ``[safety]`` table: what runs the interlocks every sample.
+
+It owns all safety state (the interlocks, the latched faults, silence counts, the watchdog's
+count, the resume slew) and calls the interlocks only through their hooks (:class:`Interlock`):
+no interlock is special-cased here, so a new one is its own module and one registration.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+from drivers.config import Section
+from drivers.errors import ConfigError
+from hilconf import load
+
+from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds
+
+log = logging.getLogger("gateway.safety")
+
+#: Event kinds besides the faults: interventions and the service's own events (recorded, counted).
+ROUTINE_KINDS = ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
+                 "out_of_step", "retract", "resumed", "input_jump", "program_start")
+#: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
+QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
+
+DEFAULT_RESUME_SLEW_V_PER_S = 500.0
+#: An input that comes back from silence: its outputs were safe, so its axis coasts to rest from the
+#: speed v0 it had, ``v0 tau`` on a first-order drive (tau ~10-20 ms here); ``v0 COAST_S`` allows
+#: 1.5-3 tau. Further, plus JUMP_COUNTS counts of encoder noise, is a jump (a restarted device).
+COAST_S = 0.03
+JUMP_COUNTS = 10
+
+_entry_points_loaded = False
+
+
+def load_entry_points() -> None:
+    """Import the installed packages' interlock modules (group :data:`ENTRY_POINTS`), once; each
+    registers itself with ``@interlock``."""
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True
+    from importlib.metadata import entry_points
+    for ep in entry_points(group=ENTRY_POINTS):
+        try:
+            ep.load()
+        except Exception as exc:
+            raise ConfigError("safety", f"interlock entry point {ep.name} = {ep.value} cannot be loaded: "
+                                        f"{type(exc).__name__}: {exc}") from exc
+
+
+def event_kinds() -> tuple[str, ...]:
+    """Every event kind: the fault kinds (in bit order), then the routine ones."""
+    return fault_kinds() + ROUTINE_KINDS
+
+
+__all__ = ["FAULT_BITS", "SafetyConfig", "SafetySupervisor", "Event", "InterlockSpec", "event_kinds", "load_entry_points"]
+
+
+@dataclass(frozen=True)
+class InterlockSpec:
+    name: str
+    kind: str
+    settings: object
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s`` and one
+    ``[safety.<name>]`` table per interlock (``kind`` one of :data:`INTERLOCKS`; a table named
+    after its kind may leave ``kind`` out). A rig always has a watchdog, a stale-input rule and a
+    bus-intrusion rule."""
+
+    interlocks: tuple = ()
+    resettable: tuple = field(default_factory=fault_kinds)
+    resume_slew_V_per_s: float = DEFAULT_RESUME_SLEW_V_PER_S
+
+    @classmethod
+    def from_section(cls, sec: Section, inputs: dict[str, str], outputs: tuple[str, ...]) -> "SafetyConfig":
+        """``inputs``: input driver name -> kind; ``outputs``: DAC names."""
+        load_entry_points()
+        io = RigIO(dict(inputs), tuple(outputs))
+        kinds_ok = fault_kinds()
+        res = sec.get_any("resettable", list(kinds_ok))
+        if not isinstance(res, list) or any(r not in kinds_ok for r in res):
+            raise ConfigError(sec.key("resettable"), f"expected a list from {', '.join(kinds_ok)}, got {res!r}")
+        slew = sec.get_float("resume_slew_V_per_s", DEFAULT_RESUME_SLEW_V_PER_S, above=0.0, maxval=500.0)
+        specs = []
+        for name in list(sec._data):  # noqa: SLF001 - the table's own keys are the interlock names
+            if name in ("resettable", "resume_slew_V_per_s"):
+                continue
+            raw = sec._data[name]     # noqa: SLF001
+            if not isinstance(raw, dict):
+                raise ConfigError(sec.key(name), f"unknown key; allowed here: resettable, resume_slew_V_per_s, "
+                                                 f"and one [safety.<name>] table per interlock (kind: {', '.join(INTERLOCKS)})")
+            t = sec.get_section(name)
+            if t.has("kind") or name not in INTERLOCKS:
+                kind = t.get_str("kind", choices=tuple(INTERLOCKS))
+            else:
+                kind = name
+            settings_cls, _ = INTERLOCKS[kind]
+            specs.append(InterlockSpec(name, kind, t.load(settings_cls, io, skip=("kind",))))
+        sec.finish()
+        kinds = [s.kind for s in specs]
+        always = [kind for kind, (_, il) in INTERLOCKS.items() if il.always]
+        for i, once in enumerate(always):       # every rig has one of each (its defaults if left out)
+            if kinds.count(once) > 1:
+                raise ConfigError(sec.path, f"a rig has one {once} interlock, got {kinds.count(once)}")
+            if once not in kinds:
+                specs.insert(i, InterlockSpec(once, once, load(INTERLOCKS[once][0], {}, f"safety.{once}", io)))
+        return cls(tuple(specs), tuple(res), slew)
+
+    def of_kind(self, kind: str) -> list:
+        return [s.settings for s in self.interlocks if s.kind == kind]
+
+    @property
+    def watchdog_samples(self) -> int:
+        """(What the gateway tells a controller of its deadline.)"""
+        return self.of_kind("watchdog")[0].samples
+
+    @property
+    def feeds(self) -> dict:
+        return self.of_kind("stale_inputs")[0].feeds
+
+
+@dataclass
+class Event:
+    k: int
+    kind: str
+    detail: str
+    latched: bool = False
+
+    def to_dict(self) -> dict:
+        return {"k": self.k, "kind": self.kind, "detail": self.detail, "latched": self.latched}
+
+
+class SafetySupervisor:
+    """Owns all safety state: the interlocks, the latched faults, silence counts, the watchdog's
+    count, the resume slew."""
+
+    def __init__(self, cfg: SafetyConfig, outputs: tuple[str, ...], limits_V: dict[str, float],
+                 safe_V: dict[str, float], inputs: dict, sample_period_s: float = 1e-3,
+                 quantum_V: dict[str, float] | None = None):
+        """``quantum_V``: each DAC's volts per code. The resume slew steps in whole codes, so the
+        quantised output the DAC applies never steps by more than the slew limit either."""
+        self.cfg = cfg
+        self.outputs = outputs
+        self.n = len(outputs)
+        self.limit = [limits_V[o] for o in outputs]
+        self.safe = [safe_V[o] for o in outputs]
+        self.index = {o: i for i, o in enumerate(outputs)}
+        self.inputs = inputs
+        self.latched: dict[str, Fault] = {}
+        self.events: list[Event] = []          # drained by the service (record, status)
+        self.event_counts: dict[str, int] = {k: 0 for k in event_kinds()}
+        self.missed = 0                        # consecutive samples without a valid command
+        self.last_applied = list(self.safe)
+        self.clipped = [False] * self.n
+        self.faults_word = 0
+        self._clamping = [False] * self.n
+        self._nonfinite = [False] * self.n
+        #: samples served since each input's last frame (a slot skipped after a stall sent no SYNC,
+        #: so it does not count against the device)
+        self.silent: dict[str, int] = {n: 0 for n in inputs}
+        self.untrusted: set[str] = set()       # jumped: not trusted until a reset has told the controller
+        self.interlocks = [INTERLOCKS[s.kind][1](s.name, s.settings, self) for s in cfg.interlocks]
+        # per sample, only the interlocks that override a hook are called for it
+        self._checks = _overriding(self.interlocks, "check")
+        self._commands = _overriding(self.interlocks, "command")
+        self._limits = _overriding(self.interlocks, "limit")
+        # bumpless resume: per output, slewing from what was applied towards the request
+        slew = cfg.resume_slew_V_per_s * sample_period_s
+        q = quantum_V or {}
+        self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
+        self._slewing = [False] * self.n
+        self._held_prev = [False] * self.n
+        self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
+        self._held_seen = 0
+        self.T = sample_period_s
+        self._went_silent: dict[str, tuple] = {}
+        self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
+        self._resumed = False
+
+    # ------------------------------------------------------------------ events
+    def event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
+        """Record an intervention (also the service's own: overruns, controllers, out of step)."""
+        self.events.append(Event(k, kind, detail, latched))
+        self.event_counts[kind] += 1
+        n = self.event_counts[kind]
+        # a fault (latched) is a WARNING; the routine events (a controller connected, an overrun, a
+        # heartbeat out of step, a reset) are INFO: counted, in the record and `hil status`, shown with -v
+        say = log.warning if latched else log.info
+        if kind in QUIET_KINDS and n > 1:
+            if n & (n - 1) == 0:            # the 2nd, 4th, 8th, ... so a stalling VM cannot flood the log
+                say("safety [%s]: %d so far (latest at sample %d: %s)", kind, n, k, detail)
+            return
+        say("safety [%s] at sample %d: %s", kind, k, detail)
+
+    def latch(self, k: int, interlock: Interlock, source: str, detail: str, outputs) -> bool:
+        """Latch ``interlock``'s fault (once); True when it is new."""
+        f = Fault(interlock.fault, source, k, detail, frozenset(outputs), tuple(self.index[o] for o in outputs), interlock)
+        if f.key in self.latched:
+            return False
+        self.latched[f.key] = f
+        self._latch_changes += 1
+        self.event(k, f.kind, detail, latched=True)
+        return True
+
+    # ------------------------------------------------------------------ inputs
+    def observe_inputs(self, k: int) -> tuple[int, int, int]:
+        """Count silence after sample ``k``'s measurements: (live inputs late, inputs never heard,
+        inputs heard before but not this sample). An encoder that comes back from silence further
+        from where it went silent than its speed limit allows (a restarted device) is an
+        ``input_jump`` event, and its stale fault is latched if it was not: its outputs stay held
+        until a reset, whose next sample tells the controller ``resumed``."""
+        silent = self.silent
+        late = never = old = 0
+        for name, d in self.inputs.items():
+            if d.last_k == k:
+                if silent[name]:
+                    self._returned(k, name, d, silent[name])
+                silent[name] = 0
+            elif d.every_samples > 1 and d.last_k is not None and k - d.last_k < d.every_samples:
+                continue                        # a periodic input between its reports: not silent
+            else:
+                if silent[name] == 0 and d.last_k is not None and hasattr(d, "position_mm"):
+                    self._went_silent[name] = (d.position_mm, d.velocity_mm_s)   # where it fell silent
+                if d.last_k is None:
+                    never += 1                  # absent: no frame ever (a CNC without its dynamometer)
+                else:
+                    old += 1
+                if silent[name] < d.stale_after_samples:
+                    late += 1                   # live, but its answer to this SYNC has not come
+                silent[name] += 1
+        return late, never, old
+
+    def _returned(self, k: int, name: str, d, gap: int) -> None:
+        x0 = self._went_silent.pop(name, None)
+        if x0 is None or gap < d.stale_after_samples:
+            return
+        x0, v0 = x0
+        jump = d.position_mm - x0
+        # its outputs went safe while it was silent: from v0 the axis coasts to rest within COAST_S
+        allowed = abs(v0) * min((gap + 1) * self.T, COAST_S) + JUMP_COUNTS * getattr(d, "resolution_mm", 0.0)
+        if abs(jump) > allowed:
+            self.event(k, "input_jump", f"{name} came back after {gap} silent samples {jump:+.4f} mm from where it went "
+                                        f"silent at {v0:+.3f} mm/s (it could coast {allowed:.4f} mm): a restarted "
+                                        f"device? its outputs are held until a reset")
+            outs = self.cfg.feeds.get(name, self.outputs)
+            for il in self.interlocks:
+                il.input_jumped(k, name, f"{name} jumped {jump:+.4f} mm after {gap} silent samples", outs)
+            self.untrusted.add(name)
+
+    def watch_bus(self, dispatcher) -> None:
+        """Hand the gateway's frame dispatcher to the interlocks that read it (``bus_intrusion``: its
+        foreign-frame counts)."""
+        for il in self.interlocks:
+            il.attach(dispatcher)
+
+    def mark_absent(self, name: str) -> None:
+        """An input that did not answer the join: stale from the start (not waited for)."""
+        self.silent[name] = self.inputs[name].stale_after_samples
+
+    def is_live(self, name: str) -> bool:
+        return self.silent[name] < self.inputs[name].stale_after_samples
+
+    # ------------------------------------------------------------------ per sample
+    def take_resumed(self) -> bool:
+        """True once after a reset released held outputs: the controller must re-initialise."""
+        r, self._resumed = self._resumed, False
+        return r
+
+    def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
+        """Volts to apply at sample ``k`` for the ``requested`` command (None: none came).
+
+        ``controlled``: a controller is connected. Without one every output is safe, and the
+        watchdog does not count (no controller is not a fault; a controller that stops is)."""
+        # 1. interlocks on the measurements
+        for il in self._checks:
+            il.check(k)
+        # 2. the command, or the watchdog
+        for il in self._commands:
+            il.command(k, requested, controlled)
+        if requested is None and not controlled:
+            u = list(self.safe)
+        elif requested is None:
+            u = list(self.last_applied)
+        else:
+            u = [0.0] * self.n
+            for i in range(self.n):
+                v = requested[i]
+                if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                    if not self._nonfinite[i]:
+                        self.event(k, "non_finite", f"{self.outputs[i]} = {v!r} refused, safe {self.safe[i]:g} V applied")
+                    self._nonfinite[i] = True
+                    u[i] = self.safe[i]
+                    continue
+                self._nonfinite[i] = False
+                lim = self.limit[i]
+                if v > lim or v < -lim:
+                    if not self._clamping[i]:
+                        self.event(k, "clamped", f"{self.outputs[i]} = {v:.3f} V clamped to +-{lim:g} V")
+                    self._clamping[i] = True
+                    self.clipped[i] = True
+                    v = lim if v > 0 else -lim
+                else:
+                    self._clamping[i] = False
+                    self.clipped[i] = False
+                u[i] = v
+        # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
+        # one released since then starts to slew
+        if self._held_seen != self._latch_changes:
+            self._held_seen = self._latch_changes
+            held = [False] * self.n
+            for f in self.latched.values():
+                for i in f.outputs_i:
+                    held[i] = True
+            self._update_held(held)
+        # 4. bumpless resume: a released output slews from what was applied towards the request
+        if any(self._slewing):
+            for i in range(self.n):
+                if self._slewing[i]:
+                    step = self.slew_V[i]
+                    prev = self.last_applied[i]
+                    if abs(u[i] - prev) <= step:
+                        self._slewing[i] = False
+                    else:
+                        u[i] = prev + (step if u[i] > prev else -step)
+        # 5. latched faults hold their outputs at their safe action
+        word = 0
+        for f in self.latched.values():
+            word |= FAULT_BITS[f.kind]
+            f.interlock.act(f, u, k)
+        for il in self._limits:      # e.g. a soft limit after a reset: no command further out
+            il.limit(u, k)
+        self.faults_word = word
+        self.last_applied = u
+        return u
+
+    def _update_held(self, held: list) -> None:
+        if held == self._held_prev:
+            return
+        for i in range(self.n):
+            if self._held_prev[i] and not held[i]:
+                self._slewing[i] = True       # released: slew from the safe value it held
+        self._held_prev = held
+        self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)
+                     for i in range(self.n) if held[i]}
+
+    def all_safe(self) -> list[float]:
+        return list(self.safe)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, k: int) -> dict:
+        """Clear the latched faults the rig allows and whose cause is gone; say why the rest stay."""
+        cleared, kept = [], {}
+        for key, f in list(self.latched.items()):
+            if f.kind not in self.cfg.resettable:
+                kept[key] = "this rig does not allow it to be cleared"
+                continue
+            still = f.interlock.still_present(f, k)
+            if still:
+                kept[key] = still
+                continue
+            del self.latched[key]
+            self._latch_changes += 1
+            cleared.append(key)
+            f.interlock.cleared(f, k)
+        if cleared:
+            self._resumed = True
+        self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
+        return {"cleared": cleared, "kept": kept}
+
+    def status(self) -> dict:
+        return {"latched": {k: {"kind": f.kind, "since_k": f.k, "detail": f.detail, "outputs": sorted(f.outputs)}
+                            for k, f in self.latched.items()},
+                "held": dict(self.held),
+                "untrusted_inputs": sorted(self.untrusted),
+                "missed_commands_in_a_row": self.missed,
+                "event_counts": {k: v for k, v in self.event_counts.items() if v}}
+
+
+def _overriding(interlocks: list, hook: str) -> list:
+    """The interlocks whose class overrides ``hook`` (the rest would be called for nothing)."""
+    base = getattr(Interlock, hook)
+    return [il for il in interlocks if getattr(type(il), hook) is not base]
