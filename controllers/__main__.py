@@ -48,11 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["new"]:
         return new(argv[1:])
-    try:
-        registry = discover()
-    except RegistryError as exc:            # an installed package's entry point clashes with a controller
-        print(f"hil control: error: {exc}", file=sys.stderr)
-        return 2
+    registry = discover()
+    for clash in registry.clashes:          # an installed package's entry point took a controller's name
+        print(f"hil control: warning: {clash}", file=sys.stderr)
     if len(argv) >= 2 and argv[0] in registry and ("--help" in argv or "-h" in argv):
         try:
             cls = registry.get(argv[0])

@@ -80,6 +80,10 @@ class {cls}(Controller):
         self.setpoints_mm: list[float] | None = None
         self.u_V = [0.0] * len(self.inputs)         # the command, reused every sample
 
+    def resume(self, sample: Sample) -> None:
+        """A reset released outputs the gateway held: keep the set points (captured again, they
+        would creep by offset_mm at every reset); there is no other state to forget."""
+
     def step(self, sample: Sample) -> list[float]:
         s = self.settings
         if self.setpoints_mm is None:               # the first sample: hold where each axis is
@@ -115,6 +119,14 @@ def test_it_pushes_each_axis_towards_its_set_point_and_clamps():
     assert step(ctl, 1, 1.05, 2.2) == pytest.approx([1.0, -1.5])    # half way on x; y past it
 
 
+def test_a_resume_after_a_reset_keeps_the_set_points():
+    ctl = {cls}(parse_settings({cls}.Settings, ["offset_mm=0.1"]))
+    ctl.reset(RIG)
+    step(ctl, 0, 1.0, 2.0)
+    ctl.resume(Sample(5, 0.005, [1.3, 2.0], INDEX, resumed=True))
+    assert step(ctl, 5, 1.3, 2.0) == pytest.approx([-4.0, 2.0])     # back to 1.1 mm, not 1.4
+
+
 def test_bad_settings_and_rigs_are_refused():
     with pytest.raises(ControllerError, match="kp_V_per_mm"):
         parse_settings({cls}.Settings, ["kp_V_per_mm=-1"])
@@ -127,13 +139,16 @@ def test_bad_settings_and_rigs_are_refused():
 
 def files(name: str, package: str) -> dict[str, str]:
     """The skeleton's files (relative path -> text) for controller ``name`` in ``package``."""
-    if not NAME_RE.match(name):
+    if not NAME_RE.match(name) or name == "new" or keyword.iskeyword(name.replace("-", "_")):
         raise ScaffoldError(f"controller name {name!r}: lower-case letters, digits and dashes, starting with a "
-                            "letter, at most 40 (e.g. my-hold)")
+                            "letter, at most 40, not a Python keyword nor 'new' (e.g. my-hold)")
     if not package.isidentifier() or keyword.iskeyword(package) or package in ("controllers", "gateway", "drivers",
                                                                                 "virtual_hw", "experiments", "hilconf"):
         raise ScaffoldError(f"package {package!r}: a Python identifier that is not one of this project's packages "
                             "(e.g. mylab)")
+    from .registry import discover
+    if name in discover():
+        raise ScaffoldError(f"controller name {name!r} is taken (hil control --help lists the controllers)")
     module, cls = name.replace("-", "_"), _class_name(name)
     fmt = {"name": name, "package": package, "module": module, "cls": cls}
     return {"pyproject.toml": PYPROJECT.format(**fmt),

@@ -9,21 +9,18 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hilconf.rigpath import BUILTIN_RIGS_DIR, RIGS_ENV, RigNotFound, find_rig, list_rigs, rig_dirs  # noqa: F401
+
 from .config import Section
 from .errors import ConfigError
 from .node_status import NODE_NUMBERS
 from .transport import TransportConfig
-
-#: The built-in rigs ship in the gateway package (``gateway/rigs/*.toml``); located by path so that
-#: drivers and virtual_hw can read them without importing the gateway.
-BUILTIN_RIGS_DIR = Path(__file__).resolve().parent.parent / "gateway" / "rigs"
 from .machines import MACHINES  # noqa: E402 - the registry of machine kinds
 
 
@@ -41,36 +38,12 @@ class RigHeader:
     nodes: tuple[str, ...] | None = None     # the device nodes on the bus (``[rig] nodes``); None: from the drivers
 
 
-#: the environment variable naming a lab's own rig folders (``os.pathsep``-separated), searched by
-#: name before the built-in rigs: ``HIL_RIGS=~/lab/rigs hil gateway --rig my-cnc``
-RIGS_ENV = "HIL_RIGS"
-
-
-def rig_dirs() -> list[Path]:
-    """Where rigs are found by name: ``$HIL_RIGS``'s folders, in order, then the built-in rigs."""
-    extra = [Path(d).expanduser() for d in os.environ.get(RIGS_ENV, "").split(os.pathsep) if d]
-    return [*extra, BUILTIN_RIGS_DIR]
-
-
-def list_rigs() -> list[str]:
-    """The rigs found by name (a lab's rig of a built-in name comes first and hides it)."""
-    return sorted({p.stem for d in rig_dirs() if d.is_dir() for p in d.glob("*.toml")})
-
-
 def rig_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError("rig", f"rig file {p} does not exist")
-        return p
-    for d in rig_dirs():
-        cand = d / f"{name_or_path}.toml"
-        if cand.is_file():
-            return cand
-    bad = [str(d) for d in rig_dirs()[:-1] if not d.is_dir()]
-    raise ConfigError("rig", f"no rig named {name_or_path!r}; rigs: {', '.join(list_rigs())} (or give a path to a "
-                             f".toml file, or put its folder on ${RIGS_ENV})"
-                             + (f"; ${RIGS_ENV} names folders that do not exist: {', '.join(bad)}" if bad else ""))
+    """The rig file of a name or path (:func:`hilconf.rigpath.find_rig`), as a ConfigError."""
+    try:
+        return find_rig(name_or_path)
+    except RigNotFound as exc:
+        raise ConfigError("rig", str(exc)) from None
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

@@ -42,7 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["regress"]:                  # hil regress: its own command line (experiments.regress)
         from .regress import main as regress_main
         return regress_main(argv[1:])
-    args = _parser().parse_args(argv)
+    from hilconf import RegistryError
+    try:
+        parser = _parser()
+    except RegistryError as exc:            # a lab's experiment entry point that cannot be loaded or clashes
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     from controllers.base import ControllerError
     from controllers.trajectories import PathError
     from drivers.errors import DriverError

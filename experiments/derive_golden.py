@@ -125,15 +125,25 @@ def kept_draws(suite_name: str, golden_dir: Path, tag: str) -> dict | None:
     p = suite(suite_name).golden_path(golden_dir)
     if not p.is_file():
         return None
+    if not tag or "@" in tag:
+        raise ValueError(f"--keep-draws {tag!r}: a name for the machine the current draws ran on (e.g. avx2-epyc), "
+                         "without '@'")
     old = json.loads(p.read_text())
     draws: dict = {}
     for c, figs in old["cases"].items():
         for k, g in figs.items():
-            for label, v in (g.get("draws") or {}).items() if isinstance(g, dict) else ():
+            if not isinstance(g, dict) or g.get("tolerance") is None:
+                continue                        # not judged in the file: not a draw's value to keep
+            for label, v in (g.get("draws") or {}).items():
                 if "@" in label:
                     draws.setdefault(label, {}).setdefault(c, {})[k] = (v, None, v is not None)
                 else:
                     draws.setdefault(f"{label}@{tag}", {}).setdefault(c, {})[k] = (v, None, v is not None)
+    labels = {label for figs in old["cases"].values() for g in figs.values() if isinstance(g, dict)
+              for label in (g.get("draws") or {})}
+    if any(label.endswith(f"@{tag}") for label in labels) and any("@" not in label for label in labels):
+        raise ValueError(f"{p} keeps draws tagged @{tag} already; its untagged draws (the last machine's) need "
+                         "another tag (the machine they ran on)")
     return {"derived": old.get("derived", {}), "draws": draws} if draws else None
 
 
@@ -160,6 +170,11 @@ def derive(suite_name: str, draws: dict[str, Path], out_dir: Path, command: str,
             center = statistics.median(judged)
             rng = max(judged) - min(judged)
             ses = [se for v, se, j in vals if se is not None and j]
+            base, _, stat = k.rpartition(".")
+            if not ses and stat in ("min", "max") and hasattr(s, "extreme_se_from_median"):
+                # draws written before extremes had their own SE: from the median's, at the suite's phases
+                med = [got[label][c].get(f"{base}.median", (None, None, False)) for label in got]
+                ses = [s.extreme_se_from_median(se) for v, se, j in med if se is not None and j]
             tol, why = s.derive_tolerance(k, center, rng, max(ses) if ses else None)
             by = {label: got[label][c][k][0] for label in got if k in got[label].get(c, {})}
             cases[c][k] = {"value": round(center, 6), "tolerance": tol, "why": why, "draws": by}
@@ -236,6 +251,8 @@ class BuildGolden(Experiment):
         staged = work / "derived"
         for n in suites:
             kept = kept_draws(n, Path(args.out), args.keep_draws) if args.keep_draws else None
+            if args.keep_draws and kept is None:
+                raise ValueError(f"--keep-draws: {suite(n).golden_path(Path(args.out))} records no draws to keep")
             derive(n, draws, staged, command.strip(), kept)
         changed = {n: moved(n, staged, Path(args.out)) for n in suites}
         if any(changed.values()) and not args.accept_moved:

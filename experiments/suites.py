@@ -110,11 +110,15 @@ class Suite:
         """The tolerance of a figure with no measured spread (a lab's one-run golden file), and why."""
         raise NotImplementedError
 
-    #: a phase median's tolerance in its standard errors. A new machine re-draws the chaotic runs: its
-    #: median differs from the golden one (the median of D draws) by about sqrt(1 + 1/D) ~ 1.1 SE (one
-    #: standard deviation); 4.5 SE is 4 of those, a false alarm of ~6e-5 per figure, under 1 % over the
-    #: ~150 phase figures of a suite. One SE (the first rule) failed on a second CPU: an AMD EPYC with
-    #: AVX-512 moved case VII's right-corner ex median by 1.8 SE (62.4 um against 56.9 +- 3.1).
+    #: a phase statistic's tolerance in its standard errors. A machine whose rounding re-draws the
+    #: chaotic runs gives another sample of the family: its median differs from the golden one (the
+    #: median over the draws, only some of them independent re-draws) by 1 to 1.4 SE as one standard
+    #: deviation, and the SE is itself estimated from at most 8 phases (a t-like tail, ~7 degrees of
+    #: freedom). At 4.5 SE a false alarm per figure is ~5e-4 to 3e-3 (Monte Carlo under those
+    #: assumptions): 1.5-9 % over Paper II's ~30 figures the SE governs, on a new CPU; twice the range
+    #: over two real CPUs' draws, kept side by side, governs the rest. One SE (the first rule) failed
+    #: on a second CPU (an AMD EPYC with AVX-512: case VII's right-corner ex median 1.8 SE off, 62.4 um
+    #: against 56.9 +- 3.1).
     SE_MULTIPLE = 4.5
 
     def derive_tolerance(self, key: str, value: float, config_range: float, se: float | None) -> tuple[float, str]:
@@ -128,7 +132,8 @@ class Suite:
         parts = [(2.0 * config_range, f"2 x its range over the draws, {config_range:.4g}"),
                  (floor, f"the floor, {floor_why}")]
         if se is not None:
-            parts.append((self.SE_MULTIPLE * se, f"{self.SE_MULTIPLE:g} standard errors of the median over the corner "
+            stat = "extreme" if key.endswith((".min", ".max")) else "median"
+            parts.append((self.SE_MULTIPLE * se, f"{self.SE_MULTIPLE:g} standard errors of the {stat} over the corner "
                                                  f"phases, {self.SE_MULTIPLE:g} x {se:.3g} (Suite.SE_MULTIPLE)"))
         tol, why = max(parts, key=lambda p: p[0])
         kind = "deterministic over the draws" if config_range == 0 else "moves with the rounding"
@@ -356,16 +361,32 @@ class Paper2(Suite):
         f["reference_feed_mm_s"] = m["reference_feed_mm_s"]
         return f
 
+    #: the standard deviation of the largest (or smallest) of n draws of a unit normal, n = 5..8
+    #: (Monte Carlo, 4e5 sets): an extreme over the phases moves by this many spreads s when a
+    #: machine re-draws the family
+    EXTREME_SD = {5: 0.669, 6: 0.645, 7: 0.625, 8: 0.611}
+
     def standard_errors(self, m: dict) -> dict:
-        """The standard error of each median over the phases: 1.2533 s / sqrt(n), s the phases'
-        standard deviation (a median of n draws of a spread s)."""
+        """The standard error of each phase statistic: a median's 1.2533 s / sqrt(n), s the phases'
+        standard deviation (a median of n draws of a spread s); an extreme's (``.min``, ``.max``)
+        :data:`EXTREME_SD` [n] s (the sampling spread of the largest of n draws)."""
         import numpy as np
         out = {}
         for key in m["phase_runs"][0]["figures"] if "phase_runs" in m else ():
             vals = self._over_phases(m, key)
             if len(vals) > 1:
-                out[f"{key}.median"] = round(float(1.2533 * np.std(vals, ddof=1) / np.sqrt(len(vals))), 5)
+                sd = float(np.std(vals, ddof=1))
+                out[f"{key}.median"] = round(1.2533 * sd / np.sqrt(len(vals)), 5)
+                if key in ("right.force_error_N", "max_force_N"):
+                    ext = self.EXTREME_SD.get(len(vals), 0.611) * sd
+                    out[f"{key}.min"] = out[f"{key}.max"] = round(ext, 5)
         return out
+
+    def extreme_se_from_median(self, se_median: float) -> float:
+        """An extreme's standard error from its median's, at the suite's phases (draws written
+        before :meth:`standard_errors` gave extremes one): EXTREME_SD[n] s, s = se sqrt(n) / 1.2533."""
+        n = self.PHASES
+        return self.EXTREME_SD.get(n, 0.611) * se_median * n ** 0.5 / 1.2533
 
     def judged(self, key, m):
         # the steady figures of a run the interlock stopped are not a controller's

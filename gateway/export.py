@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 
 from .records import load
-from .safety import FAULT_BITS
 
 FORMATS = ("csv", "mat", "mf4")
 #: Units of the controller's trace values, from the end of their names.
@@ -74,7 +73,7 @@ def metadata(r: dict) -> dict:
     return {"rig": json.loads(a["rig"]) if isinstance(a.get("rig"), str) else a.get("rig"),
             "rig_name": a.get("rig_name"), "software_version": a.get("software_version"), "mode": a.get("mode"),
             "schema_version": a.get("schema_version"), "sample_period_s": a.get("sample_period_s"),
-            "created": a.get("created"), "fault_bits": dict(FAULT_BITS)}
+            "created": a.get("created"), "fault_bits": dict(r["fault_bits"])}
 
 
 def export(record: str | Path, to: str, out: str | Path | None = None) -> Path:

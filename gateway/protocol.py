@@ -60,6 +60,7 @@ import msgpack
 import zmq
 
 from hilconf import shm
+from hilconf.rigpath import find_rig
 
 from .curve import CurveClient, check_key, keys_dir, secure_client
 
@@ -70,7 +71,6 @@ _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1
 #: At most this many trace values per command (``hello.trace``, ``command.d``).
 MAX_TRACE = 8
 MESSAGE_TYPES = ("hello", "welcome", "sample", "command", "error", "bye", "status", "reset", "start")
-_RIGS_DIR = Path(__file__).with_name("rigs")
 
 
 class ProtocolError(Exception):
@@ -280,14 +280,10 @@ def endpoints_from_table(rig_name: str, table: dict | None) -> Endpoints:
 def rig_endpoints(rig: str, overrides: list[str] | None = None) -> Endpoints:
     """Endpoints of a rig, for processes that do not read the whole rig file (controllers).
 
-    ``rig`` is a built-in rig name or a path; ``overrides`` may set ``gateway.*`` keys
+    ``rig`` is a rig name (found as every process finds it: :func:`hilconf.rigpath.find_rig`) or a path; ``overrides`` may set ``gateway.*`` keys
     (``gateway.control=tcp://127.0.0.1:5555``); other keys are the gateway's business and ignored here.
     """
-    p = Path(rig)
-    path = p if (p.suffix == ".toml" or p.exists()) else _RIGS_DIR / f"{rig}.toml"
-    if not path.is_file():
-        known = ", ".join(sorted(q.stem for q in _RIGS_DIR.glob("*.toml")))
-        raise ValueError(f"no rig named {rig!r}; built-in rigs: {known} (or give a path to a .toml file)")
+    path = find_rig(rig)                    # (RigNotFound is a ValueError: its message lists the rigs)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:

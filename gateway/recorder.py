@@ -44,6 +44,7 @@ import h5py
 import numpy as np
 
 from .protocol import MAX_TRACE
+from .safety import FAULT_BITS
 
 log = logging.getLogger("gateway.recorder")
 
@@ -116,6 +117,8 @@ class Recorder:
             "turn": ds(tg, "turnaround_us", np.float32), "overrun": ds(tg, "overrun", np.uint16),
             "late_in": ds(tg, "late_inputs", np.uint8),
         }
+        # which bit is which fault kind (a lab's interlocks add kinds after the built-in six)
+        self._ds["faults"].attrs["bits"] = json.dumps(FAULT_BITS)
         cg = self.f.create_group("controller")
         self._ds["trace"] = ds(cg, "trace", np.float64, TRACE_COLUMNS)
         self._trace_names = cg.create_dataset("names", shape=(TRACE_COLUMNS,), dtype="S40")

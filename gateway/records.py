@@ -8,7 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .safety import FAULT_BITS
+from .safety import FAULT_BITS, FAULT_KINDS
 
 
 def open_record(path: str | Path) -> h5py.File:
@@ -35,6 +35,9 @@ def load(path: str | Path) -> dict:
         }
         for key in ("k", "t_s", "signals", "requested", "applied", "faults", "clipped", "missed"):
             out[key] = g[key][:]
+        bits = g["faults"].attrs.get("bits")
+        # which bit is which fault kind, as the writing gateway had them (records before: the built-in six)
+        out["fault_bits"] = json.loads(bits) if bits is not None else {k: FAULT_BITS[k] for k in FAULT_KINDS}
         for key in ("wall_s", "late_us", "turnaround_us", "overrun", "late_inputs"):
             out[key] = tg[key][:] if key in tg else np.zeros(len(out["k"]), np.uint8)
         # the controller's trace (records before it have none)
@@ -61,7 +64,7 @@ def summary(path: str | Path) -> dict:
         a = r["applied"][:, j] if n else np.zeros(0)
         outs[name] = {"min_V": _f(a.min()) if n else None, "max_V": _f(a.max()) if n else None,
                       "clipped_samples": int(np.count_nonzero(r["clipped"] & (1 << j))) if n else 0}
-    faults_seen = sorted(k for k, b in FAULT_BITS.items() if n and np.any(r["faults"] & b))
+    faults_seen = sorted(k for k, b in r["fault_bits"].items() if n and np.any(r["faults"] & b))
     late = r["late_us"]
     turn = r["turnaround_us"][np.isfinite(r["turnaround_us"])]
     gaps = int(np.sum(np.diff(r["k"]) - 1)) if n > 1 else 0

@@ -28,6 +28,7 @@ class Registry:
         self._items: dict[str, Any] = {}
         self._help: dict[str, str] = {}
         self._discovered: set[str] = set()
+        self.clashes: list[str] = []       # entry points refused because their name was taken
 
     def register(self, name: str, help: str = "") -> Callable[[Any], Any]:
         """Decorator: ``@CONTROLLERS.register("pid")`` on a class or function."""
@@ -72,16 +73,19 @@ class Registry:
 
     def entry_points(self, group: str) -> "Registry":
         """Add every entry point of ``group`` (installed packages' ``name = "module:attr"``) lazily,
-        once. A name that is already registered by another thing is refused (a lab's package cannot
-        silently replace a built-in entry)."""
+        once. A name already registered by another thing keeps it (a lab's package cannot replace a
+        built-in entry): the clash goes to :attr:`clashes`, for the command line to say."""
         key = f"entry-points:{group}"
         if key not in self._discovered:
             from importlib.metadata import entry_points
             self._discovered.add(key)
-            for ep in entry_points(group=group):
+            for ep in sorted(entry_points(group=group), key=lambda e: e.name):
                 if ep.name in self._items and not _is(self._items[ep.name], ep.value):
-                    raise RegistryError(f"{self.kind} {ep.name!r} of entry point {ep.value!r} (group {group}) is "
-                                        f"registered already, by {_where(self._items[ep.name])}; give it another name")
+                    # the registered one keeps the name; the clash is said (``clashes``), not fatal to the rest
+                    self.clashes.append(f"{self.kind} {ep.name!r} of entry point {ep.value!r} (group {group}) is "
+                                        f"registered already, by {_where(self._items[ep.name])}; ignored: give it "
+                                        "another name")
+                    continue
                 self.add(ep.name, ep.value)
         return self
 

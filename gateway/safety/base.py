@@ -18,6 +18,11 @@ INTERLOCKS: dict[str, tuple[type, type]] = {}
 #: the order the interlocks registered (the built-ins first, so their bits never move)
 FAULT_BITS: dict[str, int] = {}
 MAX_FAULT_KINDS = 16
+#: Event kinds besides the faults: interventions and the service's own events (recorded, counted).
+ROUTINE_KINDS = ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
+                 "out_of_step", "retract", "resumed", "input_jump", "program_start")
+#: the longest event kind the record holds (its events' ``kind`` is 24 bytes)
+MAX_KIND_CHARS = 24
 #: the entry-point group of interlocks in other packages: ``kind = "module"`` (the module registers)
 ENTRY_POINTS = "hil.interlocks"
 
@@ -29,6 +34,13 @@ def interlock(kind: str, settings_cls: type):
             raise TypeError(f"@interlock({kind!r}) decorates an Interlock subclass, not {cls!r}")
         if not cls.fault or not cls.fault.isidentifier():
             raise TypeError(f"{cls.__name__}.fault must name the fault kind it latches (an identifier), got {cls.fault!r}")
+        if cls.fault in ROUTINE_KINDS or len(cls.fault) > MAX_KIND_CHARS:
+            raise ValueError(f"{cls.__name__}.fault {cls.fault!r}: not a routine event kind ({', '.join(ROUTINE_KINDS)}) "
+                             f"and at most {MAX_KIND_CHARS} characters (the record's event kinds)")
+        other = [c for _, c in INTERLOCKS.values() if c.fault == cls.fault and c is not cls]
+        if other:
+            raise ValueError(f"{cls.__name__}.fault {cls.fault!r} is {other[0].__name__}'s fault kind already: "
+                             "each interlock latches its own")
         if kind in INTERLOCKS and INTERLOCKS[kind][1] is not cls:
             raise ValueError(f"interlock kind {kind!r} is registered already, by {INTERLOCKS[kind][1].__module__}")
         if cls.fault not in FAULT_BITS:

@@ -14,13 +14,10 @@ from drivers.config import Section
 from drivers.errors import ConfigError
 from hilconf import load
 
-from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds
+from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, Interlock, RigIO, fault_kinds
 
 log = logging.getLogger("gateway.safety")
 
-#: Event kinds besides the faults: interventions and the service's own events (recorded, counted).
-ROUTINE_KINDS = ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
-                 "out_of_step", "retract", "resumed", "input_jump", "program_start")
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
 
@@ -42,8 +39,8 @@ def load_entry_points() -> None:
         return
     _entry_points_loaded = True
     from importlib.metadata import entry_points
-    for ep in entry_points(group=ENTRY_POINTS):
-        try:
+    for ep in sorted(entry_points(group=ENTRY_POINTS), key=lambda e: (e.name, e.value)):
+        try:                                # (sorted: a lab's fault bits do not depend on a folder's listing)
             ep.load()
         except Exception as exc:
             raise ConfigError("safety", f"interlock entry point {ep.name} = {ep.value} cannot be loaded: "

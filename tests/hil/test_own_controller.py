@@ -61,7 +61,7 @@ def test_the_tutorial_shows_what_hil_control_new_writes(lab):
 def test_its_own_test_passes_and_hil_control_finds_it(lab):
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"], cwd=lab,
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "2 passed" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "3 passed" in r.stdout, r.stdout + r.stderr
     r = hil("control", "my-hold", "--help")
     assert r.returncode == 0 and "kp_V_per_mm" in r.stdout and "[V/mm]" in r.stdout, r.stdout + r.stderr
     r = hil("control", "my-hold", "--rig", "cnc-virtual", "--set", "kp_V_per_mm=-1")
@@ -96,12 +96,13 @@ def test_a_name_or_folder_it_cannot_take_is_refused_and_nothing_is_written(tmp_p
     assert (tmp_path / "c" / "mylab" / "hold.py").read_text() == "mine"
 
 
-def test_an_entry_point_cannot_take_a_built_in_name(tmp_path, monkeypatch):
+def test_an_entry_point_cannot_take_a_built_in_name_and_says_so(tmp_path, monkeypatch):
     site = tmp_path / "site"
     register(site, "rogue", '[hil.controllers]\npid = rogue:Pid\n')
     monkeypatch.setenv("PYTHONPATH", str(site))
     r = hil("control", "pid", "--help")
-    assert r.returncode != 0 and "'pid'" in r.stderr and "registered already" in r.stderr, r.stderr
+    assert r.returncode == 0 and "settings of pid" in r.stdout and "kp" in r.stdout      # the built-in keeps its name
+    assert "warning" in r.stderr and "'pid'" in r.stderr and "registered already" in r.stderr, r.stderr
 
 
 def test_a_labs_experiment_is_one_module_and_one_entry_point(tmp_path, monkeypatch):
@@ -153,3 +154,5 @@ def test_a_labs_interlock_by_entry_point_stops_the_gateways_outputs(tmp_path, mo
     k = int(np.argmax(np.abs(x - x[0]) > 0.3))
     assert trip["k"] == r["k"][k] and trip["latched"]
     assert np.all(r["applied"][k:] == 0.0)                  # every output safe from that sample on
+    assert r["fault_bits"]["excursion"] == 1 << 6 and np.all(r["faults"][k:] & (1 << 6))   # the record says its bit
+    assert records.summary(rec)["faults_seen"] == ["excursion"]

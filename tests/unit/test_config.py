@@ -105,3 +105,18 @@ def test_a_labs_rig_folder_on_HIL_RIGS_is_found_by_name(tmp_path, monkeypatch):
     assert load_rig("lab-cnc").name == "lab-cnc"
     with pytest.raises(ConfigError, match=r"no rig named 'nope'.*lab-cnc.*HIL_RIGS names folders that do not exist: .*missing"):
         rig_path("nope")
+
+
+def test_a_controller_finds_a_labs_rig_by_name_as_the_gateway_does(tmp_path, monkeypatch):
+    """The controller reads only the rig's endpoints (gateway.protocol.rig_endpoints), through the
+    same lookup: a lab rig on HIL_RIGS that shares a built-in's name is the lab's to both."""
+    from gateway.config import rig_path
+    from gateway.protocol import rig_endpoints
+    src = rig_path("cnc-virtual").read_text().replace('name = "cnc-virtual"', 'name = "lab-cnc"')
+    (tmp_path / "cnc-virtual.toml").write_text(src)
+    monkeypatch.setenv("HIL_RIGS", str(tmp_path))
+    assert rig_path("cnc-virtual") == tmp_path / "cnc-virtual.toml"
+    assert rig_endpoints("cnc-virtual").control == load_rig("cnc-virtual").gateway.endpoints.control
+    assert "lab-cnc" in rig_endpoints("cnc-virtual").control
+    with pytest.raises(ValueError, match="no rig named 'nope'"):
+        rig_endpoints("nope")

@@ -23,7 +23,7 @@ def test_every_golden_figure_has_a_tolerance_with_its_reason_from_measured_sprea
         assert figs, case
         for key, g in figs.items():
             assert g["value"] is not None and g["tolerance"] is not None and g["tolerance"] >= 0, (case, key, g)
-            assert g["why"].startswith(("deterministic over the numeric configurations; ", "moves with the rounding; ")) and "(the largest of: " in g["why"], g
+            assert g["why"].startswith(("deterministic over the draws; ", "moves with the rounding; ")) and "(the largest of: " in g["why"], g
             assert len(g["draws"]) >= 2, (case, key)
             lo, hi = min(g["draws"].values()), max(g["draws"].values())
             assert g["value"] - g["tolerance"] <= lo and hi <= g["value"] + g["tolerance"], (case, key, g)
@@ -70,17 +70,21 @@ def test_a_0_02_mm_shift_of_any_paper3_dash_mean_fails():
 
 def test_a_case_of_another_emphasis_or_law_fails_the_golden_figures():
     """The golden files tell the controllers apart: Paper II's case I (axes weighed) against IX
-    (force weighed), hierarchical against decentralized at matched emphasis (IX and XVI), Paper
-    III's HMPC against the HGTC on one paste. (VII and IX are not told apart: their families'
+    (force weighed), hierarchical against decentralized at matched emphasis (IX and XVI), the
+    decentralized law at q_b 1 against 0.2 (XIV and XVI: told apart by its two steady force
+    errors only, not its corner figures, whose spread over 8 phases is wider: the corner medians
+    cannot see a 5x change of q_b there), Paper III's HMPC against the HGTC on one paste, each by
+    at least 3 figures but XIV/XVI by 2. (VII and IX are not told apart: their families'
     figures are within each other's spread, q/q_b 1 and 5 being alike in mm: docs/paper2.md.)"""
-    for name, pairs in (("paper2", (("I", "IX"), ("IX", "I"), ("IX", "XVI"), ("XVI", "IX"))),
+    for name, pairs in (("paper2", (("I", "IX"), ("IX", "I"), ("IX", "XVI"), ("XVI", "IX"),
+                                   ("XIV", "XVI"), ("XVI", "XIV"))),
                         ("paper3", (("hmpc-gypsum", "hgtc-gypsum"), ("hgtc-alumina", "hmpc-alumina")))):
         s = suite(name)
         g = s.golden()
         for case, other in pairs:
             got = {k: v.value for k, v in g[other].items()}
             bad = [f.name for f in s.judge(got, g[case]) if f.ok is False]
-            assert len(bad) >= 3, (name, case, other, bad)
+            assert len(bad) >= (2 if {case, other} == {"XIV", "XVI"} else 3), (name, case, other, bad)
 
 
 def test_a_golden_entry_without_a_tolerance_is_not_judged():

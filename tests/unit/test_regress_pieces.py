@@ -126,3 +126,27 @@ def test_hil_build_golden_refuses_mixed_draws_and_reports_moved_figures(tmp_path
     (tmp_path / "new" / "paper2.json").write_text(json.dumps({"cases": {"I": {"trips": {"value": 1, "tolerance": 1.0}}}}))
     assert moved("paper2", tmp_path / "new", tmp_path / "old") == ["I trips: 1 vs golden 0 (tolerance 0)"]
     assert moved("paper2", tmp_path / "new", tmp_path / "nowhere") == []
+
+
+def test_kept_draws_tag_the_last_machines_draws_and_refuse_a_second_tag_of_the_same_name(tmp_path):
+    """``hil build golden --keep-draws TAG``: the current file's untagged draws (the last machine's)
+    come back as LABEL@TAG, already tagged ones as they are, unjudged figures not at all; keeping
+    again under a tag the file holds already would relabel the last machine's draws onto the kept
+    ones, so it is refused; a bad tag too."""
+    import json
+    from experiments.derive_golden import kept_draws
+    f = {"suite": "paper1", "derived": {"machine": "A"}, "cases": {"I": {
+        "x": {"value": 1.0, "tolerance": 0.1, "why": "", "draws": {"native": 1.0, "other": 1.2}},
+        "y": {"value": None, "tolerance": None, "why": "no draw has a judged value"}}}}
+    (tmp_path / "paper1.json").write_text(json.dumps(f))
+    k = kept_draws("paper1", tmp_path, "cpu-a")
+    assert k["derived"] == {"machine": "A"}
+    assert k["draws"] == {"native@cpu-a": {"I": {"x": (1.0, None, True)}}, "other@cpu-a": {"I": {"x": (1.2, None, True)}}}
+    f["cases"]["I"]["x"]["draws"] = {"native": 1.1, "native@cpu-a": 1.0}
+    (tmp_path / "paper1.json").write_text(json.dumps(f))
+    assert set(kept_draws("paper1", tmp_path, "cpu-b")["draws"]) == {"native@cpu-b", "native@cpu-a"}
+    with pytest.raises(ValueError, match="tagged @cpu-a already"):
+        kept_draws("paper1", tmp_path, "cpu-a")
+    with pytest.raises(ValueError, match="without '@'"):
+        kept_draws("paper1", tmp_path, "a@b")
+    assert kept_draws("paper1", tmp_path / "none", "cpu-b") is None

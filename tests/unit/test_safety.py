@@ -293,3 +293,11 @@ def test_an_encoder_that_coasted_is_not_a_jump(cnc):
     feed(ds, 80, x=1.0 + 2.0 * 0.02)                 # 40 um: 2 tau of coasting from 2 mm/s
     sup.observe_inputs(80)
     assert not [e for e in sup.events if e.kind == "input_jump"]
+
+
+def test_the_built_in_fault_bits_never_move():
+    """A record's faults word is read by its bits: the six built-in kinds keep theirs whatever the
+    import order (a lab's interlocks take the next ones, and the record says which: its ``bits``)."""
+    from gateway.safety import FAULT_KINDS
+    assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion")
+    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32]

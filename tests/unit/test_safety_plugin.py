@@ -70,3 +70,14 @@ def test_its_settings_are_checked_at_load(schema, excursion, tmp_path):
 def test_without_its_module_the_kind_is_refused_with_the_known_ones(schema, tmp_path):
     with pytest.raises(ConfigError, match=r"safety\.band\.kind.*watchdog"):
         supervised(schema, rig_with_band(tmp_path))
+
+
+def test_an_interlock_must_latch_a_fault_kind_of_its_own():
+    from gateway.safety import Interlock, interlock
+    from gateway.safety.watchdog import WatchdogSettings
+    for fault, match in (("reset", "routine event kind"), ("watchdog", "Watchdog's fault kind already"),
+                         ("x" * 25, "at most 24"), ("", "must name the fault kind")):
+        cls = type("Bad", (Interlock,), {"fault": fault})
+        with pytest.raises((ValueError, TypeError), match=match):
+            interlock("bad", WatchdogSettings)(cls)
+    assert "bad" not in INTERLOCKS
