@@ -36,7 +36,8 @@ from .base import Controller, ControllerError
 from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
 from .gains import GainTable
 from .registry import controller
-from .trajectories import Dwell, Line, interpolate, load_path
+from .gcode import load_path
+from .trajectories import Dwell, Line, interpolate
 
 #: How the contour error is aggregated past a sharp corner between two lines: ``eq26`` as Paper I
 #: (the distance to the line of the edge the reference is on), ``apex`` the distance to the corner

@@ -31,8 +31,9 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
+from pathlib import Path as FsPath
 
-from .trajectories import MAX_FEED_MM_S, RAPID_MM_S, Arc, Dwell, Line, Path, PathError
+from .trajectories import MAX_FEED_MM_S, RAPID_MM_S, Arc, Dwell, Line, Path, PathError, diamond, freeform
 
 MAX_DWELL_S = 60.0
 #: After a spindle start or speed change the reference holds this long (a dwell "spindle"), as a
@@ -375,3 +376,25 @@ def _turn(a, b) -> float:
     ta = a.at(a.length)[2]
     tb = b.at(0.0)[2]
     return (tb - ta + math.pi) % (2 * math.pi) - math.pi
+
+
+def gcode(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = RAPID_MM_S, **kw) -> Path:
+    """A G-code program as a path (:func:`read`)."""
+    return read(text, name, default_feed_mm_s, rapid_mm_s, **kw)
+
+
+def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0, **gcode_kw) -> Path:
+    """``diamond``, ``freeform`` or a G-code file (``gcode_kw``: :func:`controllers.gcode.read`'s
+    work_offsets_mm, surface_z_mm, tool_change_s)."""
+    if spec == "diamond":
+        return diamond(size_mm, speed_mm_s)
+    if spec == "freeform":
+        return freeform(size_mm, speed_mm_s)
+    p = FsPath(spec)
+    if not p.is_file():
+        raise PathError(f"contour {spec!r}: not 'diamond', 'freeform' or an existing G-code file")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise PathError(f"contour {spec!r} is not a text file (G-code is plain text)") from None
+    return gcode(text, p.stem, speed_mm_s, **gcode_kw)

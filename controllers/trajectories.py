@@ -18,7 +18,8 @@ Paths:
   curvature of 0.375 R at the three lobes' tips through six inflection points (straight for an
   instant) between them, and the axes reverse direction at different places along it (x three
   times, y twice a lap).
-- **G-code** files, as CAM software writes them (:mod:`controllers.gcode`): moves, arcs, units,
+- **G-code** files, as CAM software writes them (:mod:`controllers.gcode`, which also holds
+  :func:`~controllers.gcode.load_path`: a path by name or file): moves, arcs, units,
   work offsets, dwells, tool changes, the spindle, and Z: moves with the tool above the part are
   *travel* (``Path.travel``), on the reference but not part of the contour that is measured.
 """
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path as FsPath
 
 import numpy as np
 
@@ -246,14 +246,6 @@ def freeform(size_mm: float = 10.0, speed_mm_s: float = 8.0, eps: float = 0.25, 
     return Path("freeform", [PolarCurve(size_mm / 2, eps, lobes, speed_mm_s)], "curve")
 
 
-
-
-def gcode(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = RAPID_MM_S, **kw) -> Path:
-    """A G-code program as a path (:func:`controllers.gcode.read`)."""
-    from .gcode import read
-    return read(text, name, default_feed_mm_s, rapid_mm_s, **kw)
-
-
 def with_cut_feed(path: Path, feed_mm_s: float) -> Path:
     """The path with every cutting move at ``feed_mm_s`` (travel and dwells as they were): what a
     supervisory level that sets the feed (Paper II's eq. 19-20) makes of a program's F words."""
@@ -267,23 +259,6 @@ def with_cut_feed(path: Path, feed_mm_s: float) -> Path:
 def _check_feed(v: float) -> None:
     if not 0 < v <= MAX_FEED_MM_S:
         raise PathError(f"feed {v} mm/s is outside (0, {MAX_FEED_MM_S}] mm/s (the table's limit)")
-
-
-def load_path(spec: str, size_mm: float = 10.0, speed_mm_s: float = 8.0, **gcode_kw) -> Path:
-    """``diamond``, ``freeform`` or a G-code file (``gcode_kw``: :func:`controllers.gcode.read`'s
-    work_offsets_mm, surface_z_mm, tool_change_s)."""
-    if spec == "diamond":
-        return diamond(size_mm, speed_mm_s)
-    if spec == "freeform":
-        return freeform(size_mm, speed_mm_s)
-    p = FsPath(spec)
-    if not p.is_file():
-        raise PathError(f"contour {spec!r}: not 'diamond', 'freeform' or an existing G-code file")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise PathError(f"contour {spec!r} is not a text file (G-code is plain text)") from None
-    return gcode(text, p.stem, speed_mm_s, **gcode_kw)
 
 
 # ------------------------------------------------------------------------------ interpolator

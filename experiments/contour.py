@@ -29,9 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.trajectories import interpolate, load_path
+from controllers.gcode import load_path
+from controllers.trajectories import interpolate
 from gateway import launch
 
+from .gaintables import ensure_gains
 from .registry import Experiment, experiment
 from gateway.records import load
 
@@ -131,7 +133,6 @@ def run(spec: RunSpec) -> dict:
     ref = interpolate(path)
     check_path_fits(rig, ref)
     if spec.controller == "hierarchical":             # the off-line artifact first, with progress
-        from .build import ensure_gains
         ensure_gains(spec.controller_settings())
     m, _ = launch.recorded_run(
         "contour", spec.record,
@@ -146,7 +147,7 @@ def run(spec: RunSpec) -> dict:
     return m
 
 
-def _windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
+def windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
     """Corner windows and the steady-state mask over the record's samples ``k`` (from 0)."""
     T = ref.T
     events = dict(ref.corner_k)
@@ -185,7 +186,7 @@ def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) ->
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(np.isinf(rho), 0.0, 1.0 / rho)
     est = (np.sin(th) + ex * inv / 2) * ex - (np.cos(th) + ey * inv / 2) * ey      # eq. (26)-(27)
-    events, steady = _windows(ref, k)
+    events, steady = windows(ref, k)
     # a G-code program's travel (the tool above the part) is not contour: it is left out of every figure
     cut = ref.cutting[idx] if ref.cutting is not None else np.ones(len(k), bool)
     steady &= cut

@@ -40,6 +40,8 @@ import numpy as np
 
 from gateway import launch
 
+from .contour import windows
+from .gaintables import ensure_milling_gains
 from .registry import Experiment, experiment
 
 #: Spindle speeds whose tooth period is not a whole number of samples: at 5000 rpm (4 flutes: 3.000
@@ -297,7 +299,8 @@ def reference_feed_of(spec: MillingSpec, rig_name: str | None = None) -> float:
 
 def run(spec: MillingSpec) -> dict:
     from controllers.milling import TOOLHEAD_OUTPUTS, check_program_spindle, program_depth
-    from controllers.trajectories import Dwell, interpolate, load_path, with_cut_feed
+    from controllers.gcode import load_path
+    from controllers.trajectories import Dwell, interpolate, with_cut_feed
     from gateway.config import load_rig
 
     name = spec.controller_name()
@@ -337,7 +340,6 @@ def run(spec: MillingSpec) -> dict:
         if toolhead and program_path.z_mm is not None and program_path.z_mm[0][0] >= 0.0:
             over.append('devices.milling.start="up"')   # a program that starts above the stock: the tool lifted, spindle stopped
     if spec.controller == "hierarchical":
-        from .build import ensure_milling_gains
         ensure_milling_gains(settings)
     csets = spec.controller_settings(model_ref, offsets)
     gw_extra = launch.bus_log_args(spec.bus_log)
@@ -360,7 +362,6 @@ def run(spec: MillingSpec) -> dict:
 def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn: str = "forces") -> dict:
     from gateway.records import load
 
-    from .contour import _windows
     from .contour import metrics as contour_metrics
 
     m = contour_metrics(record, path, ref, CORNER_WINDOW_S)
@@ -373,7 +374,7 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
     merr = None
     if "model_force_N" in r["trace_names"]:
         merr = r["trace"][i0:, r["trace_names"].index("model_force_N")] - force_ref_N
-    events, steady = _windows(ref, k)
+    events, steady = windows(ref, k)
     idx = np.clip(k, 0, len(ref.x) - 1)
     cut = ref.cutting[idx] if ref.cutting is not None else np.ones(len(k), bool)
     steady &= cut

@@ -321,7 +321,7 @@ class Paper2(Suite):
                              record=ctx.record if j == 0 else None, **extra)
         sizes, _ = corner_phase_sizes(spec(0), self.PHASES)
         if spec(0).controller == "hierarchical":          # the case's gain table once, before its runs share it
-            from .build import ensure_milling_gains
+            from .gaintables import ensure_milling_gains
             from .milling import settings_and_feed
             ensure_milling_gains(settings_and_feed(spec(0), model)[0], progress=False)
         runs = fan_out(lambda j: run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)

@@ -209,7 +209,8 @@ def test_a_cam_program_with_travel_runs_on_the_milling_rig(ident, tmp_path):
     assert set(np.round(rpm)) == {0.0, 7000.0} and round(rpm[-1]) == 0.0   # M3 S7000, then M5
     # the travel is on the reference (the axes move) but not in the figures: measured against the cut
     # contour, the travel samples would be ~1 mm off
-    from controllers.trajectories import interpolate, load_path, with_cut_feed
+    from controllers.gcode import load_path
+    from controllers.trajectories import interpolate, with_cut_feed
     path = with_cut_feed(load_path(str(CAM / "cam_pocket.nc"), 4.0, 3.0), m["reference_feed_mm_s"])
     ref = interpolate(path)
     travel = ~ref.cutting

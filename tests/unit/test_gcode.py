@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from controllers.gcode import read
-from controllers.trajectories import Arc, Dwell, Line, PathError, interpolate, load_path
+from controllers.gcode import load_path
+from controllers.trajectories import Arc, Dwell, Line, PathError, interpolate
 
 CAM = Path(__file__).parent.parent / "data" / "cam_pocket.nc"
 

@@ -8,7 +8,8 @@ from scipy.signal import cont2discrete
 
 from controllers.errorspace import AxisModel, Weights, bottom_level, exact_gain
 from controllers.gains import GainTable, accuracy
-from controllers.trajectories import PathError, diamond, freeform, gcode, interpolate
+from controllers.gcode import gcode
+from controllers.trajectories import PathError, diamond, freeform, interpolate
 
 X = AxisModel(9.943e-3, 1.882)
 Y = AxisModel(1.044e-2, 1.764)
