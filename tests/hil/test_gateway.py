@@ -499,7 +499,14 @@ def test_a_dead_gateways_endpoints_are_cleaned_at_start(tmp_path):
 
 
 def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path):
+    """A 100 MB frame and a hello of 5 million outputs, sent to a realtime gateway's control
+    endpoint, are dropped unanswered, and the controller it serves keeps being served with no
+    fault. The payloads are built before the realtime session starts: building them beside it
+    (~0.5 s of CPU and 100 MB on a 2-core machine) once starved the device node for over 50 ms,
+    and the gateway rightly latched stale_sensor:x, y (a fault of the test's load, not of the drop)."""
     import zmq
+    big = b"\x00" * (100 * 1024 * 1024)
+    many = pack({"type": "hello", "role": "controller", "outputs": ["u_x"] * 5_000_000})
     cfg, over = session("cnc-virtual")
     eps = cfg.gateway.endpoints
     procs = []
@@ -511,13 +518,11 @@ def test_oversized_messages_are_dropped_and_the_controller_is_untouched(tmp_path
         st = wait_status(eps, lambda st: st["controller"] and st["controller"]["commands"] > 500)
         before = st["controller"]["commands"]
         ctx = zmq.Context.instance()
-        big = b"\x00" * (100 * 1024 * 1024)
-        many = pack({"type": "hello", "role": "controller", "outputs": ["u_x"] * 5_000_000})
         for payload in (big, many):
             s = ctx.socket(zmq.DEALER)
             s.setsockopt(zmq.LINGER, 0)
             s.connect(eps.control)
-            s.send(payload)
+            s.send(payload, copy=False)                               # (no 100 MB copy beside the loop)
             assert s.poll(500) == 0                                    # no reply, let alone an echo
             s.close(0)
         st = wait_status(eps, lambda st: st["controller"]["commands"] > before + 200, "200 more commands")
