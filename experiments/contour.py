@@ -32,6 +32,7 @@ import numpy as np
 from controllers.gcode import load_path
 from controllers.trajectories import interpolate
 from gateway import launch
+from hilconf.arguments import RUN, add, rig
 
 from .gaintables import ensure_gains
 from .registry import Experiment, experiment
@@ -239,10 +240,7 @@ class RunContour(Experiment):
                             "apex while the tool is past it (docs/paper1.md)")
         r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
         r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
-        r.add_argument("--rig", default="cnc-virtual")
-        r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-        r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-        r.add_argument("--record", default=None, help="keep the record here")
+        add(r, rig("cnc-virtual"), RUN)
         r.add_argument("--bus-log", default=None, metavar="FILE",
                        help="the gateway's log of every frame (.log candump -L, .asc, .blf; docs/tools.md)")
         r.add_argument("--json", action="store_true")

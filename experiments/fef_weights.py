@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from hilconf import artifacts
+from hilconf.arguments import add, rig
 
 from .registry import Experiment, experiment
 
@@ -141,8 +142,7 @@ class BuildWeights(Experiment):
     verb, name = "build", "weights"
 
     def add_arguments(self, p):
-        p.add_argument("--rig", default="fef-virtual")
-        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+        add(p, rig("fef-virtual"))
         p.add_argument("--force", action="store_true", help="derive again even if the artifact exists")
         p.add_argument("--json", action="store_true")
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from gateway import launch
+from hilconf.arguments import RUN, add, rig
 
 from .contour import windows
 from .gaintables import ensure_milling_gains
@@ -439,10 +440,7 @@ class RunMilling(Experiment):
                        help="spindle speed, rpm (default: the program's M3 S, else 7000)")
         r.add_argument("--depth", type=float, default=None, help="depth of cut, mm (default: the program's Z, else 0.5)")
         r.add_argument("--model", default=None, help="force model (.json or a rig name; default the rig's)")
-        r.add_argument("--rig", default="cnc-milling-virtual")
-        r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-        r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-        r.add_argument("--record", default=None, help="keep the record here")
+        add(r, rig("cnc-milling-virtual"), RUN)
         r.add_argument("--bus-log", default=None, metavar="FILE",
                        help="the gateway's log of every frame (.log candump -L, .asc, .blf; docs/tools.md)")
         r.add_argument("--json", action="store_true")
@@ -503,9 +501,7 @@ class IdentifyMilling(Experiment):
     verb, name = "identify", "milling"
 
     def add_arguments(self, p):
-        p.add_argument("--rig", default="cnc-milling-virtual")
-        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-        p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+        add(p, rig("cnc-milling-virtual"), RUN[0])
         p.add_argument("--spindles", type=_floats, default=IDENT_SPINDLES_RPM, metavar="RPM,...",
                        help="spindle speeds (default 5500,6500,7000,8000)")
         p.add_argument("--depths", type=_floats, default=IDENT_DEPTHS_MM, metavar="MM,...",

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from hilconf import Registry
+from hilconf import Registry, RegistryError, installed, load_entry_point
 
 EXPERIMENTS = Registry("experiment")
 
@@ -49,16 +49,9 @@ def discover() -> Registry:
     global _loaded_entry_points
     EXPERIMENTS.discover("experiments", ("__main__", "registry"))
     if not _loaded_entry_points:
-        from importlib.metadata import entry_points
-
-        from hilconf import RegistryError
         _loaded_entry_points = True
-        for ep in entry_points(group=ENTRY_POINTS):
-            try:
-                cls = ep.load()
-            except Exception as exc:
-                raise RegistryError(f"experiment entry point {ep.name} = {ep.value} cannot be loaded: "
-                                    f"{type(exc).__name__}: {exc}") from exc
+        for ep in installed(ENTRY_POINTS):
+            cls = load_entry_point(ep, "experiment")
             key = f"{getattr(cls, 'verb', '?')} {getattr(cls, 'name', '?')}"
             if key in EXPERIMENTS and EXPERIMENTS.get(key) is not cls:
                 raise RegistryError(f"experiment {key!r} of entry point {ep.value!r} is registered already; "

@@ -37,6 +37,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from hilconf.arguments import RIG, add
+
 from .cluster import SchedulerError
 from .suites import SUITES, Context, suite
 
@@ -330,8 +332,7 @@ def write_junit(res: dict, path: Path) -> None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil regress", description="the HIL regression suites against a rig, "
                                  "each figure against its golden value; a report and a JUnit file")
-    ap.add_argument("--rig", required=True, help="built-in rig name or a rig .toml")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add(ap, RIG)
     ap.add_argument("--suite", action="append", default=None, help=f"a suite to run (repeatable; default all: "
                                                                    f"{', '.join(SUITES.names())})")
     ap.add_argument("--case", action="append", default=None, help="only this case (repeatable)")

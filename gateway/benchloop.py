@@ -287,7 +287,7 @@ def attach_scope(over: list[str], rig_arg: str):
     import sys
 
     from websockets.sync.client import connect
-    cmd = [sys.executable, "-m", "gateway.cli", "scope", "--rig", rig_arg, "--port", "0"]
+    cmd = [sys.executable, "-m", "hiltools", "scope", "--rig", rig_arg, "--port", "0"]
     for o in over:
         cmd += ["--set", o]
     scope = launch._spawn("scope", cmd, "SCOPE")

@@ -134,7 +134,7 @@ REALTIME_WAIT_CONTROLLER_S = 30.0
 def start_gateway(rig_arg: str, overrides: list[str], mode: str, record: str | None, duration_s: float | None,
                   extra: list[str] | None = None, wait_controller_s: float | None = None) -> Proc:
     """``wait_controller_s``: the gateway's ``--wait-controller`` (lockstep waits anyway)."""
-    cmd = [sys.executable, "-m", "gateway.cli", "gateway", "--rig", rig_arg, "--mode", mode, "--json"]
+    cmd = [sys.executable, "-m", "hiltools", "gateway", "--rig", rig_arg, "--mode", mode, "--json"]
     if record:
         cmd += ["--record", record]
     if duration_s is not None:

@@ -77,9 +77,8 @@ class Registry:
         built-in entry): the clash goes to :attr:`clashes`, for the command line to say."""
         key = f"entry-points:{group}"
         if key not in self._discovered:
-            from importlib.metadata import entry_points
             self._discovered.add(key)
-            for ep in sorted(entry_points(group=group), key=lambda e: e.name):
+            for ep in installed(group):
                 if ep.name in self._items and not _is(self._items[ep.name], ep.value):
                     # the registered one keeps the name; the clash is said (``clashes``), not fatal to the rest
                     self.clashes.append(f"{self.kind} {ep.name!r} of entry point {ep.value!r} (group {group}) is "
@@ -103,6 +102,23 @@ class Registry:
 
     def __len__(self) -> int:
         return len(self._items)
+
+
+def installed(group: str) -> list:
+    """The installed packages' entry points of ``group``, sorted by name and value (so what they
+    register, fault bits included, does not depend on the order a folder lists its files in)."""
+    from importlib.metadata import entry_points
+    return sorted(entry_points(group=group), key=lambda e: (e.name, e.value))
+
+
+def load_entry_point(ep, kind: str) -> Any:
+    """``ep.load()`` (a module that registers itself on import, or ``module:attr``); a failure is a
+    :class:`RegistryError` that names the entry point and the package's error."""
+    try:
+        return ep.load()
+    except Exception as exc:
+        raise RegistryError(f"{kind} entry point {ep.name} = {ep.value} cannot be loaded: "
+                            f"{type(exc).__name__}: {exc}") from exc
 
 
 def _where(obj: Any) -> str:

@@ -17,6 +17,7 @@ import logging
 import sys
 
 from drivers.errors import DriverError
+from hilconf.arguments import RIG, add, rig
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -26,8 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     from .config import VIRTUAL      # the loaders register themselves there
     for m in VIRTUAL.names():
         p = sub.add_parser(m, help=f"serve {VIRTUAL.help(m)} on the rig's bus")
-        p.add_argument("--rig", default=f"{m}-virtual", help=f"rig name or .toml path (default {m}-virtual)")
-        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+        add(p, rig(f"{m}-virtual"))
         p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
         p.add_argument("--idle-exit", type=float, default=None, help="stop S seconds after the last SYNC")
         p.add_argument("--max-samples", type=int, default=None, help="stop after N SYNCs")
@@ -35,8 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     pt.add_argument("--ram-velocity", type=float, default=0.01, help="ram velocity, mm/s (default 0.01)")
     pt.add_argument("--json", action="store_true")
     s = sub.add_parser("show", help="print a rig's virtual devices, resolved")
-    s.add_argument("--rig", required=True)
-    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add(s, RIG)
     b = sub.add_parser("bench", help="benchmarks")
     bs = b.add_subparsers(dest="bench_cmd", required=True)
     bp = bs.add_parser("plant", help="us per period of each virtual plant")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from drivers.config import Section
 from drivers.errors import ConfigError
-from hilconf import load
+from hilconf import RegistryError, installed, load, load_entry_point
 
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, Interlock, RigIO, fault_kinds
 
@@ -38,13 +38,11 @@ def load_entry_points() -> None:
     if _entry_points_loaded:
         return
     _entry_points_loaded = True
-    from importlib.metadata import entry_points
-    for ep in sorted(entry_points(group=ENTRY_POINTS), key=lambda e: (e.name, e.value)):
-        try:                                # (sorted: a lab's fault bits do not depend on a folder's listing)
-            ep.load()
-        except Exception as exc:
-            raise ConfigError("safety", f"interlock entry point {ep.name} = {ep.value} cannot be loaded: "
-                                        f"{type(exc).__name__}: {exc}") from exc
+    for ep in installed(ENTRY_POINTS):      # (sorted: a lab's fault bits do not depend on a folder's listing)
+        try:
+            load_entry_point(ep, "interlock")
+        except RegistryError as exc:
+            raise ConfigError("safety", str(exc)) from exc
 
 
 def event_kinds() -> tuple[str, ...]:

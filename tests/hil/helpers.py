@@ -42,7 +42,7 @@ def run_three(tmp_path, name, rig="cnc-virtual", mode="lockstep", duration=1.0, 
 def start_virtual(machine: str, rig: str, bus: list[str], *overrides: str) -> subprocess.Popen:
     """``hil virtual MACHINE --rig RIG`` on a private bus (``bus``: the --set values that make it
     private, see the ``private_bus`` fixture); returns once it is READY."""
-    cmd = [sys.executable, "-m", "gateway.cli", "virtual", machine, "--rig", rig, "--idle-exit", "5"]
+    cmd = [sys.executable, "-m", "hiltools", "virtual", machine, "--rig", rig, "--idle-exit", "5"]
     for o in bus:
         cmd += ["--set", o]
     for o in overrides:

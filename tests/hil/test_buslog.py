@@ -93,9 +93,9 @@ def test_cantools_reads_the_records_encoder_counts(logged_run):
 
 
 def test_wire_replay_decodes_the_log_to_the_record(logged_run, capsys, monkeypatch):
-    from gateway import cli
-    monkeypatch.setattr(cli, "_setup_logging", lambda verbose: None)   # (the process's logging stays pytest's)
-    main = cli.main
+    from hiltools import command
+    monkeypatch.setattr(command, "_setup_logging", lambda verbose: None)   # (the process's logging stays pytest's)
+    main = command.main
     record, log = logged_run
     assert main(["wire", "replay", str(log), "--rig", "cnc-virtual", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)

@@ -249,7 +249,7 @@ def test_status_and_reset_from_the_command_line(tmp_path):
     cfg, over = session("cnc-virtual", "drivers.x.stale_after_samples=200", "drivers.y.stale_after_samples=200")
     eps = cfg.gateway.endpoints
     procs = []
-    hil = [sys.executable, "-m", "gateway.cli"]
+    hil = [sys.executable, "-m", "hiltools"]
     sets = sum((["--set", o] for o in over), [])
     try:
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
@@ -279,7 +279,7 @@ def test_status_and_reset_from_the_command_line(tmp_path):
 
 def test_status_without_a_gateway_says_so():
     cfg, over = session()
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "status", "--rig", "cnc-virtual"]
+    r = subprocess.run([sys.executable, "-m", "hiltools", "status", "--rig", "cnc-virtual"]
                        + sum((["--set", o] for o in over), []), capture_output=True, text=True, timeout=20)
     assert r.returncode == 1 and "no gateway answered" in r.stderr
 
@@ -326,7 +326,7 @@ def test_a_fast_build_to_600_N_then_the_extrusion_speed_does_not_trip(tmp_path, 
 
 
 def test_identify_recovers_paper1_tau_and_K():
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "identify", "cnc", "--rig", "cnc-virtual", "--json"],
+    r = subprocess.run([sys.executable, "-m", "hiltools", "identify", "cnc", "--rig", "cnc-virtual", "--json"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
@@ -467,7 +467,7 @@ def test_a_second_gateway_on_a_rig_is_refused_and_the_first_keeps_serving(tmp_pa
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
         procs.append(gw)
-        second = subprocess.run([sys.executable, "-m", "gateway.cli", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
+        second = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
                                  *sum((["--set", o] for o in over), [])], capture_output=True, text=True, timeout=60)
         assert second.returncode == 2, second
         assert f"PID {gw.popen.pid}" in second.stderr and eps.control in second.stderr and "Traceback" not in second.stderr

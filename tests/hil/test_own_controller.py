@@ -32,7 +32,7 @@ def register(site: Path, package: str, entry_points: str) -> None:
 
 
 def hil(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "gateway.cli", *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "hiltools", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=120)
 
 

@@ -55,7 +55,7 @@ def test_a_plain_install_runs_a_contour_outside_the_checkout(tmp_path):
                             "print('\\n'.join(m.__file__ for m in (gateway, experiments, hilconf, controllers, virtual_hw, drivers)))"],
                            capture_output=True, text=True, cwd=work, env=env, check=True).stdout.split()
     assert all(p.startswith(str(target)) for p in where), where
-    run = subprocess.run([str(py), "-m", "gateway.cli", "run", "contour", "--contour", "diamond", "--size", "2", "--json"],
+    run = subprocess.run([str(py), "-m", "hiltools", "run", "contour", "--contour", "diamond", "--size", "2", "--json"],
                          capture_output=True, text=True, cwd=work, env=env, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     m = json.loads(run.stdout)

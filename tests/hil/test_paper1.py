@@ -24,7 +24,7 @@ def regressed(tmp_path_factory):
     processes and private bus; lockstep, so the figures do not depend on it); Papers II and III
     are skipped on this rig (no cut, no ram)."""
     out = tmp_path_factory.mktemp("regress")
-    cmd = [sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--out", str(out), "--no-plots", "--json"]
+    cmd = [sys.executable, "-m", "hiltools", "regress", "--rig", "cnc-virtual", "--out", str(out), "--no-plots", "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     return r, out, json.loads((out / "results.json").read_text())
@@ -120,7 +120,7 @@ def test_malformed_gcode_is_refused_by_the_run_command(tmp_path):
     import sys
     nc = tmp_path / "bad.nc"
     nc.write_text("G21\nG01 X1 Y0 F480\nG28 X2\n")
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "run", "contour", "--contour", str(nc)],
+    r = subprocess.run([sys.executable, "-m", "hiltools", "run", "contour", "--contour", str(nc)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "line 3" in r.stderr and "G28" in r.stderr, r.stderr
 

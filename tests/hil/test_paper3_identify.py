@@ -21,7 +21,7 @@ from virtual_hw.extruder import PASTES
 
 
 def identify(paste: str) -> tuple[int, str, str]:
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "identify", "paste", "--rig", "fef-virtual", "--points", "3",
+    r = subprocess.run([sys.executable, "-m", "hiltools", "identify", "paste", "--rig", "fef-virtual", "--points", "3",
                         "--set", f'devices.fef.paste="{paste}"', "--json"], capture_output=True, text=True, timeout=900)
     return r.returncode, r.stdout, r.stderr
 
@@ -49,6 +49,6 @@ def test_identify_paste_recovers_the_preset_line(identified, paste):
 
 
 def test_identify_paste_refuses_a_rig_without_a_ram():
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "identify", "paste", "--rig", "cnc-virtual"],
+    r = subprocess.run([sys.executable, "-m", "hiltools", "identify", "paste", "--rig", "cnc-virtual"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "needs a fef rig" in r.stderr and "this rig lacks ram (encoder)" in r.stderr

@@ -23,7 +23,7 @@ def test_a_figure_outside_its_tolerance_fails_hil_regress_naming_it(tmp_path):
     g["cases"]["V"]["right.ex"]["value"] *= 1.5                 # the test-only override
     (golden / "paper1.json").write_text(json.dumps(g))
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "regress", "--rig", "cnc-virtual", "--suite", "paper1",
+    r = subprocess.run([sys.executable, "-m", "hiltools", "regress", "--rig", "cnc-virtual", "--suite", "paper1",
                         "--case", "V", "--workers", "1", "--golden", str(golden), "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 1, r.stdout + r.stderr[-2000:]

@@ -46,7 +46,7 @@ def test_the_scope_shows_a_live_gateway_and_says_when_it_stops(browser):
         procs.append(gw)
         ctl = launch.start_controller("playback", "cnc-virtual", over, SINE, idle_exit_s=30.0)
         procs.append(ctl)
-        cmd = [sys.executable, "-m", "gateway.cli", "scope", "--rig", "cnc-virtual", "--port", "0"]
+        cmd = [sys.executable, "-m", "hiltools", "scope", "--rig", "cnc-virtual", "--port", "0"]
         for o in over:
             cmd += ["--set", o]
         scope = launch._spawn("scope", cmd, "SCOPE")
@@ -90,6 +90,6 @@ def test_the_scope_shows_a_live_gateway_and_says_when_it_stops(browser):
 
 
 def test_the_scope_refuses_a_port_it_cannot_use():
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "scope", "--rig", "cnc-virtual", "--port", "70000"],
+    r = subprocess.run([sys.executable, "-m", "hiltools", "scope", "--rig", "cnc-virtual", "--port", "70000"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "--port 70000" in r.stderr

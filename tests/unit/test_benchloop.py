@@ -69,6 +69,6 @@ def test_a_repeated_lockstep_bench_reports_the_median_run_and_every_runs_factor(
 def test_bench_lockstep_refuses_a_repeat_below_one():
     import subprocess
     import sys
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "bench", "lockstep", "--repeat", "0"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "hiltools", "bench", "lockstep", "--repeat", "0"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "--repeat 0: at least 1" in r.stderr

@@ -6,7 +6,7 @@ import pytest
 
 
 def hil(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "gateway.cli", *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "hiltools", *args], capture_output=True, text=True, timeout=timeout)
 
 
 def test_bench_codec_prints_json_with_us_per_sample():

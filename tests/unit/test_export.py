@@ -101,6 +101,6 @@ def test_bad_exports_are_refused_and_nothing_is_replaced(record, tmp_path):
     with pytest.raises(ExportError):
         export(tmp_path / "junk.h5", "csv")
     assert keep.read_text() == "an older export\n"
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "record", "export", str(record), "--to", "mat",
+    r = subprocess.run([sys.executable, "-m", "hiltools", "record", "export", str(record), "--to", "mat",
                         "--out", str(tmp_path / "a.csv")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "must end in .mat" in r.stderr

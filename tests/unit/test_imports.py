@@ -8,13 +8,16 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: package -> top-level project packages it must not import
 FORBIDDEN = {
-    "controllers": {"drivers", "virtual_hw", "experiments"},
-    "drivers": {"gateway", "controllers", "virtual_hw", "experiments"},
-    "virtual_hw": {"gateway", "controllers", "experiments"},
-    "gateway": {"controllers", "virtual_hw", "experiments"},
-    "experiments": {"virtual_hw"},
+    "controllers": {"drivers", "virtual_hw", "experiments", "hiltools"},
+    "drivers": {"gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
+    "virtual_hw": {"gateway", "controllers", "experiments", "hiltools"},
+    "gateway": {"controllers", "virtual_hw", "experiments", "hiltools"},
+    "experiments": {"virtual_hw", "hiltools"},
     # the leaf package every side may import: settings with units and ranges, registries
-    "hilconf": {"drivers", "gateway", "controllers", "virtual_hw", "experiments"},
+    "hilconf": {"drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
+    # the user's tools (the hil command line) sit above everything: they may import any package,
+    # and none imports them
+    "hiltools": set(),
 }
 
 
@@ -93,7 +96,7 @@ def test_the_drivers_keep_python_cans_mf4_support_and_its_pandas_out():
     assert out.strip() == "MDF", out
 
 
-PACKAGES = ("hilconf", "drivers", "gateway", "virtual_hw", "controllers", "experiments")
+PACKAGES = ("hilconf", "drivers", "gateway", "virtual_hw", "controllers", "experiments", "hiltools")
 
 
 def module_graph() -> dict[str, set[str]]:

@@ -174,7 +174,7 @@ def test_a_bus_log_of_no_known_format_is_refused_before_anything_opens(tmp_path)
         check_path(tmp_path / "bus.txt")
     with pytest.raises(BusLogError, match="does not exist"):
         check_path(tmp_path / "missing" / "bus.log")
-    r = subprocess.run([sys.executable, "-m", "gateway.cli", "gateway", "--rig", "cnc-virtual", "--mode", "lockstep",
+    r = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "lockstep",
                         "--bus-log", str(tmp_path / "bus.csv"), "--duration", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "names no format" in r.stderr, r.stderr
     assert list(tmp_path.iterdir()) == []

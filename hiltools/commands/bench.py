@@ -1,0 +1,94 @@
+"""Benchmarks that print JSON (``--json``): the codec, the realtime loop, lockstep speed, a soak,
+the virtual plants, the gain table, the explicit MPC. Compare their figures as ratios within one
+run: a shared machine is noisy."""
+from __future__ import annotations
+
+import json
+
+from experiments.__main__ import main as experiments_main
+from gateway import benchloop, launch, soak
+from gateway.bench import bench_codec
+from virtual_hw.__main__ import main as virtual_main
+
+from ..command import JSON, CommandError, arg, command, rig, verb
+
+verb("bench", "benchmarks that print JSON")
+PROFILE = arg("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
+
+
+@command("bench codec", "encode+decode of one CNC and one FEF sample's frames", JSON,
+         arg("--samples", type=int, default=5000, help="repetitions (default 5000, at least 10)"))
+def codec(args) -> int:
+    if args.samples < 10:
+        raise CommandError("--samples must be at least 10")
+    res = bench_codec(args.samples)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"codec: {res['us_per_sample_cnc']} us per CNC sample, {res['us_per_sample_fef']} us per FEF sample "
+              f"(median of {res['samples']}); cantools: {res['cantools_us_per_sample_cnc']} / "
+              f"{res['cantools_us_per_sample_fef']} us; x{res['speedup_vs_cantools']} faster")
+    return 0
+
+
+@command("bench loop", "the realtime loop for 30 s with a controller process connected", JSON, *rig("cnc-virtual"),
+         arg("--duration", type=float, default=30.0, help="seconds (default 30)"),
+         arg("--rt-priority", type=int, default=None, help="SCHED_FIFO priority for the gateway"),
+         arg("--cpu", type=int, default=None, help="pin the gateway to this CPU"), PROFILE,
+         arg("--pin", action="store_true",
+             help="gateway on one CPU, device node and controller on another (always with transport.wait=\"spin\")"),
+         arg("--scope", action="store_true",
+             help="run it twice, without and with `hil scope` attached (one page connected): the ratio"))
+def loop(args) -> int:
+    launch.show_progress(not args.json, "hil bench loop")
+    return _print(args, benchloop.bench_loop(args))
+
+
+@command("bench lockstep", "simulated seconds per wall second, three processes", JSON, *rig("cnc-virtual"),
+         arg("--duration", type=float, default=10.0, help="simulated seconds (default 10)"),
+         arg("--controller", default=None,
+             help="default: the machine's reference (cnc: hierarchical, fef: hmpc); playback: no controller work"),
+         arg("--controller-set", action="append", default=[], metavar="KEY=VALUE", help="a controller setting"),
+         PROFILE,
+         arg("--no-pin", action="store_true",
+             help="leave the processes to the scheduler (default: gateway on one CPU, device and controller on another)"),
+         arg("--repeat", type=int, default=1, metavar="N",
+             help="N runs one after another: the median run's figures, every run's realtime_factor in 'runs'"))
+def lockstep(args) -> int:
+    if args.repeat < 1:
+        raise CommandError(f"--repeat {args.repeat}: at least 1")
+    launch.show_progress(not args.json, "hil bench lockstep")
+    return _print(args, benchloop.bench_lockstep(args))
+
+
+@command("bench soak", "realtime gateway, virtual rig and controller for M minutes: memory, faults, record", JSON,
+         *rig("cnc-virtual"),
+         arg("--minutes", type=float, default=10.0, help="minutes of realtime run (default 10)"),
+         arg("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)"),
+         arg("--no-record", action="store_true", help="run without a record"),
+         arg("--every", type=float, default=10.0, help="seconds between memory readings (default 10)"))
+def soak_(args) -> int:
+    launch.show_progress(not args.json, "hil bench soak")
+    return _print(args, soak.bench_soak(args))
+
+
+def _print(args, res: dict) -> int:
+    print(json.dumps(res, indent=2) if args.json else " ".join(f"{k}={v}" for k, v in res.items()))
+    return 0
+
+
+@command("bench plant", "us per period of each virtual plant", raw=True)
+def plant(argv: list[str]) -> int:
+    return virtual_main(["bench", "plant", *argv])
+
+
+@command("bench gains", "the gain table against the exact DARE", raw=True)
+def gains(argv: list[str]) -> int:
+    return experiments_main(["bench", "gains", *argv])
+
+
+@command("bench empc", "the explicit MPC against the NMPC: us per evaluation, errors, grid throughput", raw=True)
+def empc(argv: list[str]) -> int:
+    return experiments_main(["bench", "empc", *argv])
+
+
