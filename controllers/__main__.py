@@ -6,9 +6,9 @@ import json
 import sys
 
 from gateway.protocol import GatewayError, rig_endpoints
-
 from hilconf import RegistryError, help_text
 
+from . import scaffold
 from .base import ControllerError, parse_settings
 from .registry import discover
 from .runner import describe, run
@@ -25,7 +25,6 @@ def new(argv: list[str]) -> int:
     """``hil control new NAME [--package PKG] [--out DIR]``: a lab's controller package (scaffold)."""
     from pathlib import Path
 
-    from . import scaffold
     ap = argparse.ArgumentParser(prog="hil control new", description="Write a working controller package outside "
                                  "this repository: the controller with its settings, its entry point, a test.")
     ap.add_argument("name", help="the controller's command-line name (hil control NAME), e.g. my-hold")

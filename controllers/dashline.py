@@ -39,6 +39,7 @@ from gateway.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError
+from .empc import EmpcSpec, ExplicitMpc
 from .extrusion import D_HAT_DOMAIN_N_S, DisturbanceObserver, ExtrusionModel, ObserverSettings, WindowVelocity
 from .registry import controller
 
@@ -167,7 +168,6 @@ class HmpcSettings(ProcessSettings):
 
     def empc_spec(self):
         """The explicit MPC artifact these settings need (:class:`controllers.empc.EmpcSpec`)."""
-        from .empc import EmpcSpec
         return EmpcSpec(model=ExtrusionModel(slope_um_s_per_N=self.slope_um_s_per_N, offset_um_s=self.offset_um_s,
                                              l0_mm=self.l0_mm),
                         points_per_axis=self.empc_points_per_axis, validation_points=self.empc_validation_points,
@@ -183,7 +183,6 @@ class Hmpc(_DashController):
 
     def __init__(self, settings=None):
         super().__init__(settings)
-        from .empc import ExplicitMpc
         s = self.settings
         self.spec = s.empc_spec()
         self.model = self.spec.model

@@ -18,7 +18,7 @@ from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError
 from .extrusion import DisturbanceObserver, ExtrusionModel, ObserverSettings, WindowVelocity
-from .nmpc import NmpcSettings
+from .nmpc import Nmpc, NmpcSettings
 from .registry import controller
 
 _NMPC_KEYS = ("q_dV_max", "q_dF_max", "R", "dt_s", "substeps", "solver")
@@ -80,7 +80,6 @@ class OnlineNmpc(Controller):
     def __init__(self, settings=None):
         super().__init__(settings)
         s = self.settings
-        from .nmpc import Nmpc
         self.model = ExtrusionModel(**{k: getattr(s, k) for k in ("slope_um_s_per_N", "offset_um_s", "l0_mm")})
         ns = NmpcSettings(**{k: getattr(s, k) for k in _NMPC_KEYS})
         self.nmpc = Nmpc(self.model, ns)

@@ -42,7 +42,7 @@ from .errorspace import AxisModel, Weights, bottom_level, exact_gain
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable
 from .registry import controller
-from .trajectories import interpolate, tool_profile, with_cut_feed
+from .trajectories import Dwell, interpolate, tool_profile, with_cut_feed
 
 PAPER2 = {"tau_x_s": 9.94e-3, "tau_y_s": 1.04e-2, "K_x": 1.88, "K_y": 1.76}
 #: The table's c range covers the aggregation at this multiple of the drive's top speed (10 V * K).
@@ -133,7 +133,6 @@ def program_depth(path, surface_z_mm: float) -> float | None:
     feed of the full depth: less chip than the reference force's, never more."""
     if path.z_mm is None:
         return None
-    from .trajectories import Dwell
     depths: dict[float, int] = {}
     lines = getattr(path.program, "part_lines", None) or []
     for i, (p, (z0, z1)) in enumerate(zip(path.parts, path.z_mm)):

@@ -12,6 +12,8 @@ import keyword
 import re
 from pathlib import Path
 
+from .registry import discover
+
 #: a controller's command-line name: lower case, digits and dashes, starting with a letter
 NAME_RE = re.compile(r"^[a-z][a-z0-9-]{0,39}$")
 
@@ -146,7 +148,6 @@ def files(name: str, package: str) -> dict[str, str]:
                                                                                 "virtual_hw", "experiments", "hilconf"):
         raise ScaffoldError(f"package {package!r}: a Python identifier that is not one of this project's packages "
                             "(e.g. mylab)")
-    from .registry import discover
     if name in discover():
         raise ScaffoldError(f"controller name {name!r} is taken (hil control --help lists the controllers)")
     module, cls = name.replace("-", "_"), _class_name(name)

@@ -16,7 +16,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from controllers.base import ControllerError
+from controllers.trajectories import PathError
+from drivers.errors import DriverError
+from hilconf import RegistryError
+
 from .registry import VERBS, discover
+from .regress import main as regress_main
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -40,18 +46,13 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["regress"]:                  # hil regress: its own command line (experiments.regress)
-        from .regress import main as regress_main
         return regress_main(argv[1:])
-    from hilconf import RegistryError
     try:
         parser = _parser()
     except RegistryError as exc:            # a lab's experiment entry point that cannot be loaded or clashes
         print(f"hil: error: {exc}", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
-    from controllers.base import ControllerError
-    from controllers.trajectories import PathError
-    from drivers.errors import DriverError
 
     try:
         return args.experiment.main(args)

@@ -11,6 +11,10 @@ from __future__ import annotations
 import json
 import sys
 
+from controllers.base import ControllerError
+from controllers.contour import TABLE_SETTINGS
+from controllers.milling import MILLING_TABLE_SETTINGS
+
 from .contour import CASES, FREEFORM_CASES
 from .gaintables import ensure_gains, ensure_milling_gains
 from .milling import HIER_CASES
@@ -35,8 +39,6 @@ class BuildGains(Experiment):
         p.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
-        from controllers.contour import TABLE_SETTINGS
-        from controllers.milling import MILLING_TABLE_SETTINGS
         milling = args.controller == "milling"
         allowed = MILLING_TABLE_SETTINGS if milling else TABLE_SETTINGS
         bad = [kv for kv in args.settings if kv.partition("=")[0].strip() not in allowed]
@@ -53,7 +55,6 @@ class BuildGains(Experiment):
             sets = [[*args.settings, f"q={CASES[c][0]}", f"q_b={CASES[c][1]}"] for c in FREEFORM_CASES]
         if args.paper2:
             sets = [[*args.settings, f"q={q}", f"q_b={qb}"] for q, qb in HIER_CASES.values()]
-        from controllers.base import ControllerError
         try:
             out = [ensure_milling_gains(s) if milling else ensure_gains(s) for s in sets]
         except ControllerError as exc:

@@ -31,12 +31,13 @@ import numpy as np
 
 from controllers.gcode import load_path
 from controllers.trajectories import interpolate
+from drivers.machines import need
 from gateway import launch
+from gateway.records import load
 from hilconf.arguments import RUN, add, rig
 
 from .gaintables import ensure_gains
 from .registry import Experiment, experiment
-from gateway.records import load
 
 CORNER_WINDOW_S = 0.3
 START_S = 0.3
@@ -110,7 +111,6 @@ def gcode_offsets(rig) -> dict:
 def check_path_fits(rig, ref) -> None:
     """Refuse a path that leaves the rig's soft limits, or a rig without the two axes, before
     anything moves (the run would only trip soft_limit)."""
-    from drivers.machines import need
     try:
         need("cnc", {s.name: s.kind for s in rig.drivers.specs}, "a contour run")
     except ValueError as exc:

@@ -37,8 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.base import ControllerError, parse_settings
+from controllers.dashline import Hmpc
+from controllers.empc import EmpcArtifactError, artifact_path
 from gateway import launch
+from gateway.records import load
 
+from .empc import build
 from .registry import Experiment, experiment
 
 CONTROLLERS = ("hmpc", "hgtc")
@@ -148,13 +153,9 @@ def run(spec: DashSpec) -> dict:
 def _ensure_empc(settings: list[str]) -> None:
     """The HMPC's explicit MPC artifact, built first (with progress) when it is missing, as
     ``hil run contour`` builds its gain table: the same build ``hil build empc`` does."""
-    from controllers.base import parse_settings
-    from controllers.dashline import Hmpc
-    from controllers.empc import artifact_path
     s = parse_settings(Hmpc.Settings, settings)
     spec = s.empc_spec()
     if not artifact_path(spec).is_file():
-        from .empc import build
         print(f"hil run dashline: building the explicit MPC first ({spec.command()}; minutes)", file=sys.stderr)
         build(spec)
     Hmpc(s)                                      # the artifact is readable and is the one for s
@@ -175,7 +176,6 @@ def _first(mask: np.ndarray) -> int | None:
 
 
 def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
-    from gateway.records import load
     r = load(record)
     names = r["signal_names"]
     col = {n: r["signals"][:, names.index(n)] for n in names}
@@ -265,8 +265,6 @@ class RunDashline(Experiment):
         r.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
-        from controllers.base import ControllerError
-        from controllers.empc import EmpcArtifactError
         launch.show_progress(not args.json, "hil run dashline")
         try:
             m = run(DashSpec(args.paste, args.controller, args.dashes, args.rig, tuple(args.sets), args.mode, args.record,

@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .dashline import DashSpec, TRIM_MM, run
+from gateway.records import load
+
+from .dashline import TRIM_MM, DashSpec, run
 from .registry import Experiment, experiment
 
 RUNS = {
@@ -61,7 +63,6 @@ def _signals_figure(name: str, m: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gateway.records import load
     r = load(m["record"])
     t = r["t_s"]
     sig = {n: r["signals"][:, i] for i, n in enumerate(r["signal_names"])}
@@ -99,7 +100,6 @@ def _thickness_figure(results: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gateway.records import load
     n = len(results)
     fig, axes = plt.subplots(n, 1, figsize=(10, 2.3 * n), sharex=True, squeeze=False)
     for ax, (name, m) in zip(axes[:, 0], results.items()):

@@ -36,8 +36,11 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from gateway import __version__
+
 from . import numerics
 from .registry import Experiment, experiment
+from .regress import software_version
 from .suites import GOLDEN_DIR, SUITES, suite
 
 
@@ -65,8 +68,6 @@ def run_config(name: str, suites: list[str], work: Path, progress: bool = True) 
             raise RuntimeError(f"{s} under {name}: hil regress failed ({r.returncode}): {r.stderr[-2000:]}")
         if progress:
             print(f"hil build golden: {s} under {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-    from .regress import software_version
-    from gateway import __version__
     (out / "numerics.json").write_text(json.dumps(numerics.show(name) | {"software": software_version(__version__)}, indent=1))
     return out
 

@@ -36,7 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hilconf import artifacts
+from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, EmpcSpec, ExplicitMpc, Network, artifact_path, cache_dir
+from controllers.extrusion import ExtrusionModel
+from controllers.nmpc import INPUTS, Nmpc, NmpcSettings, rk4_step
+from hilconf import SettingsError, artifacts, parse_pairs
 
 from .cluster import SchedulerError, dask_client
 from .registry import Experiment, experiment
@@ -45,7 +48,6 @@ _SOLVERS: dict = {}          # per worker process: the NMPC built once for a gri
 def _solver(spec):
     key = spec.grid_key()
     if key not in _SOLVERS:
-        from controllers.nmpc import Nmpc
         _SOLVERS.clear()
         _SOLVERS[key] = Nmpc(spec.model, spec.nmpc)
     return _SOLVERS[key]
@@ -86,8 +88,6 @@ def grid_points(spec, emphasis: str) -> np.ndarray:
 
 def validation_inputs(spec) -> np.ndarray:
     """The held-out points: uniform over the domain, seeded, never on the grid's lines by design."""
-    from controllers.empc import DOMAIN
-    from controllers.nmpc import INPUTS
     rng = np.random.default_rng(spec.seed + 7919)
     lo = np.array([DOMAIN[k][0] for k in INPUTS])
     hi = np.array([DOMAIN[k][1] for k in INPUTS])
@@ -221,8 +221,6 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
           grid_only: bool = False) -> dict:
     """Build (or find) the explicit MPC artifact for ``spec``; a summary dict. ``grid_only``: solve
     (or resume) the grid and the held-out points, and stop before training."""
-    from controllers.empc import DOMAIN, EMPC_FORMAT, EMPHASES, ExplicitMpc, Network, artifact_path, cache_dir
-    from controllers.nmpc import INPUTS
 
     path = artifact_path(spec)
     if path.is_file() and not force and not grid_only:
@@ -291,10 +289,6 @@ def spec_from_args(args):
     """The EmpcSpec of the command line; ``--set`` pairs go to the model or the NMPC settings."""
     from dataclasses import fields
 
-    from controllers.empc import EmpcSpec
-    from controllers.extrusion import ExtrusionModel
-    from controllers.nmpc import NmpcSettings
-    from hilconf import SettingsError, parse_pairs
     model_keys = {f.name for f in fields(ExtrusionModel)}
     nmpc_keys = {f.name for f in fields(NmpcSettings)}
     pairs = {"model": [], "nmpc": []}
@@ -392,8 +386,6 @@ class BuildEmpc(Experiment):
 def _closed_loop_points(spec, emphasis: str, starts: int, steps: int, seed: int) -> list[list[tuple]]:
     """Sequences of NMPC inputs as the loop meets them: the nominal model (RK4 at the NMPC's step)
     driven by the NMPC's first move from random starts in the domain, references held."""
-    from controllers.empc import DOMAIN
-    from controllers.nmpc import INPUTS, Nmpc, rk4_step
     m, s = spec.model, spec.nmpc
     n = Nmpc(m, s)
     rng = np.random.default_rng(seed)
@@ -417,7 +409,6 @@ def _closed_loop_points(spec, emphasis: str, starts: int, steps: int, seed: int)
 def bench_nmpc_us(spec, emphasis: str, seqs) -> np.ndarray:
     """us of each warm-started NMPC solve along closed-loop sequences (the warm start the on-line
     NMPC has: the previous sample's moves, shifted)."""
-    from controllers.nmpc import Nmpc
     n = Nmpc(spec.model, spec.nmpc)
     times = []
     for seq in seqs:
@@ -504,7 +495,6 @@ class BenchEmpc(Experiment):
         p.add_argument("--json", action="store_true")
 
     def main(self, args) -> int:
-        from controllers.empc import EMPHASES, ExplicitMpc, artifact_path
         err = _check_args(args, "hil bench empc")
         if err is None and not 16 <= args.grid_bench_points <= 1_000_000:
             err = f"hil bench empc: error: --grid-bench-points {args.grid_bench_points}: allowed 16..1000000"

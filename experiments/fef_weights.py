@@ -29,6 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.fef import NmpcControllerSettings
+from controllers.nmpc import NmpcSettings
+from gateway import launch
+from gateway.records import load
 from hilconf import artifacts
 from hilconf.arguments import add, rig
 
@@ -51,8 +55,6 @@ def cache_dir() -> Path:
 
 
 def _run(rig_arg: str, overrides: list[str], settings: list[str], duration_s: float, tag: str) -> dict:
-    from gateway import launch
-    from gateway.records import load
 
     rig, over = launch.load_private(rig_arg, overrides, tag)
     with tempfile.TemporaryDirectory(prefix="hil-weights-") as d:
@@ -127,8 +129,6 @@ def derive(rig_arg: str, overrides: list[str], progress=None) -> dict:
 
 
 def artifact_path(rig_arg: str, overrides: list[str]) -> Path:
-    from controllers.fef import NmpcControllerSettings
-    from controllers.nmpc import NmpcSettings
     key = json.dumps({"v": WEIGHTS_VERSION, "rig": rig_arg, "over": sorted(overrides),
                       "ctl": repr(NmpcControllerSettings()), "nmpc": repr(NmpcSettings()),
                       "dv": Q_DV_DECADES, "df": Q_DF_CANDIDATES}, sort_keys=True)

@@ -6,37 +6,35 @@ from __future__ import annotations
 
 import sys
 
+from controllers import contour, milling
+from controllers.base import parse_settings
+from controllers.contour import ContourSettings
+from controllers.gains import CONTOUR, GainTable
+from controllers.milling import MillingSettings, load_model
+
 
 def ensure_gains(settings: list[str] | object, progress: bool = True) -> dict:
     """Build (or find) the gain table for hierarchical-controller settings (``--set`` pairs or a
     ``ContourSettings``); what was done, as a dict."""
-    from controllers.base import parse_settings
-    from controllers.contour import ContourSettings, table_inputs
-
     s = settings if isinstance(settings, ContourSettings) else parse_settings(ContourSettings, list(settings))
     if s.q <= 0:
         return {"needed": False, "why": "q = 0: the gain does not depend on the contour direction"}
-    from controllers.gains import CONTOUR
-    x, y, w, n = table_inputs(s)
+    x, y, w, n = contour.table_inputs(s)
     return _cached_table(x, y, w, n, CONTOUR, progress, f"gain table q={s.q:g} q_b={s.q_b:g}") | {
         "q": s.q, "q_b": s.q_b, "r_b": s.r_b}
 
 
 def ensure_milling_gains(settings, progress: bool = True) -> dict:
     """The milling controller's gain table (form ``force``) for ``MillingSettings`` or ``--set`` pairs."""
-    from controllers.base import parse_settings
-    from controllers.milling import MillingSettings, load_model, table_inputs
-
     s = settings if isinstance(settings, MillingSettings) else parse_settings(MillingSettings, list(settings))
     if s.q <= 0:
         return {"needed": False, "why": "q = 0: the gain does not depend on the force aggregation"}
-    x, y, w, n, agg = table_inputs(s, load_model(s))
+    x, y, w, n, agg = milling.table_inputs(s, load_model(s))
     return _cached_table(x, y, w, n, agg, progress, f"milling gain table q={s.q:g} q_b={s.q_b:g}") | {
         "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale}
 
 
 def _cached_table(x, y, w, n, agg, progress: bool, desc: str) -> dict:
-    from controllers.gains import GainTable
     bar = None
     if GainTable.load(x, y, w, n, agg) is None and progress and sys.stderr.isatty():   # no bar in a log
         from tqdm import tqdm

@@ -38,10 +38,31 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.base import parse_settings
+from controllers.forcemodel import fit, model_path
+from controllers.gcode import load_path
+from controllers.milling import (
+    TOOLHEAD_OUTPUTS,
+    MillingSettings,
+    check_force_cap,
+    check_program_spindle,
+    load_model,
+    program_depth,
+    reference_feed_mm_s,
+    toolhead_volts,
+)
+from controllers.trajectories import Dwell, diamond, interpolate, tool_profile, with_cut_feed
+from drivers.machines import need
+from drivers.schema import load_schema
 from gateway import launch
+from gateway.config import load_rig
+from gateway.records import load
 from hilconf.arguments import RUN, add, rig
 
-from .contour import windows
+from .cluster import fan_out
+from .contour import check_path_fits, gcode_offsets
+from .contour import metrics as contour_metrics
+from .contour import offsets_setting, windows
 from .gaintables import ensure_milling_gains
 from .registry import Experiment, experiment
 
@@ -91,9 +112,8 @@ def lateral_force(r: dict, driver: str = "forces") -> np.ndarray:
     return np.hypot(fx, fy)
 
 
-def _need_milling_rig(rig, what: str) -> str:
+def need_milling_rig(rig, what: str) -> str:
     """The rig's dynamometer driver name; refuse a rig without one (before anything moves)."""
-    from drivers.machines import need
     kinds = {s.name: s.kind for s in rig.drivers.specs}
     try:
         need("cnc", kinds, what)
@@ -116,13 +136,10 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
     """Eq. (18) identified on ``rig_arg``: one open-loop run per (spindle, depth), ``workers`` at a
     time, each on its own private bus; the model is saved (``out``, or the rig's cache entry) and
     the points, the fit and its errors returned."""
-    from controllers.forcemodel import fit, model_path
-    from gateway.config import load_rig
-    from gateway.records import load
 
     base = load_rig(rig_arg, overrides)
     rig = base
-    dyn = _need_milling_rig(rig, "hil identify milling")
+    dyn = need_milling_rig(rig, "hil identify milling")
     if not launch.is_virtual(rig):
         raise ValueError(f"rig {rig.name} is not virtual: each identification run slots the stock open loop from a "
                          f"start in the cut, which a machine cannot do from here; identify on the virtual twin, or fit "
@@ -180,7 +197,6 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
                             "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
             return pts
 
-        from .cluster import fan_out
         for pts in fan_out(one, runs, workers, "identify milling", progress):   # in run order: the fit does not depend on timing
             points.extend(pts)
     P = {k: np.array([p[k] for p in points]) for k in ("measured_feed_mm_s", "spindle_rpm", "depth_mm", "force_N")}
@@ -252,7 +268,6 @@ class MillingSpec:
         if self.force_cap_N:
             s.append(f"force_cap_N={self.force_cap_N}")
         if offsets:
-            from .contour import offsets_setting
             s.append(offsets_setting(offsets))
         if self.controller == "hierarchical":
             s.append(f"q={self.q if self.q is not None else 1e-3}")
@@ -269,9 +284,6 @@ def _first_travel_line(path, parts) -> str:
 def check_toolhead_fits(rig, path, ref, spindle_rpm: float, depth_mm: float) -> None:
     """Refuse a program whose spindle speed or Z leaves the rig's u_spindle or u_z (their dac
     drivers' range times per_V), as the controller would at its start, before anything starts."""
-    from controllers.milling import toolhead_volts
-    from controllers.trajectories import tool_profile
-    from drivers.schema import load_schema
     dacs = rig.drivers.build(load_schema()).dacs
     z, rpm = tool_profile(path, ref, -depth_mm, spindle_rpm)
     for name, values, unit in (("u_spindle", rpm, "rpm"), ("u_z", z, "mm")):
@@ -283,8 +295,6 @@ def settings_and_feed(spec: MillingSpec, model_ref: str, offsets: dict | None = 
     """``spec``'s controller settings (the cap checked) and the feed (mm/s) the supervisory level
     gives its cut (its force model, eq. 18-20): a bad cap or a missing model is refused here,
     before anything starts."""
-    from controllers.base import parse_settings
-    from controllers.milling import MillingSettings, check_force_cap, load_model, reference_feed_mm_s
     settings = parse_settings(MillingSettings, spec.controller_settings(model_ref, offsets))
     check_force_cap(settings)
     return settings, reference_feed_mm_s(settings, load_model(settings))
@@ -293,21 +303,15 @@ def settings_and_feed(spec: MillingSpec, model_ref: str, offsets: dict | None = 
 def reference_feed_of(spec: MillingSpec, rig_name: str | None = None) -> float:
     """The feed (mm/s) of ``spec``'s cut, its model the rig's where ``spec`` names none."""
     if rig_name is None:
-        from gateway.config import load_rig
         rig_name = load_rig(spec.rig, list(spec.overrides)).name
     return settings_and_feed(spec, spec.model or rig_name)[1]
 
 
 def run(spec: MillingSpec) -> dict:
-    from controllers.milling import TOOLHEAD_OUTPUTS, check_program_spindle, program_depth
-    from controllers.gcode import load_path
-    from controllers.trajectories import Dwell, interpolate, with_cut_feed
-    from gateway.config import load_rig
 
     name = spec.controller_name()
     base = load_rig(spec.rig, list(spec.overrides))
     model_ref = spec.model or base.name
-    from .contour import gcode_offsets
     offsets = gcode_offsets(base)
     program_path = load_path(spec.contour, spec.size_mm, 1.0, work_offsets_mm=offsets)   # refused before anything starts
     toolhead = set(TOOLHEAD_OUTPUTS) <= {sp.name for sp in base.drivers.specs if sp.kind == "dac"}
@@ -331,8 +335,7 @@ def run(spec: MillingSpec) -> dict:
     path = with_cut_feed(load_path(spec.contour, spec.size_mm, feed, work_offsets_mm=offsets), feed)
     ref = interpolate(path, settings.T, settings.settle_s)
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "milling")
-    dyn = _need_milling_rig(rig, "hil run milling")
-    from .contour import check_path_fits
+    dyn = need_milling_rig(rig, "hil run milling")
     check_path_fits(rig, ref)
     if toolhead:                                      # the program's spindle and Z within their outputs, before anything starts
         check_toolhead_fits(rig, path, ref, spec.spindle_rpm, spec.depth_mm)
@@ -361,9 +364,7 @@ def run(spec: MillingSpec) -> dict:
 
 
 def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn: str = "forces") -> dict:
-    from gateway.records import load
 
-    from .contour import metrics as contour_metrics
 
     m = contour_metrics(record, path, ref, CORNER_WINDOW_S)
     r = load(record)
@@ -383,7 +384,6 @@ def metrics(record: str, path, ref, force_ref_N: float, spindle_rpm: float, dyn:
     # no chip) is not an error of the controller's; nor is travel (the tool above the part)
     moving = (k * ref.T >= 0.3) & (k < ref.moving_samples) & cut
     # nor a dwell, a pause or a Z move (the tool stands: no chip), nor the 0.3 s after one (it starts again from rest)
-    from controllers.trajectories import Dwell
     dwells = [i for i, p in enumerate(path.parts) if isinstance(p, Dwell)]
     if dwells:
         held = np.isin(ref.part, dwells)
@@ -567,7 +567,6 @@ def corner_phase_sizes(spec: MillingSpec, phases: int) -> tuple[list[float], flo
     (the corner's phase against the sample instants and against the flutes both sweep), else one
     sample period. Figures of one run are one draw of that phase: a run a thousandth of a
     millimetre larger turns its corner at another instant (docs/paper2.md, the corner's phase)."""
-    from gateway.config import load_rig
     if phases < 1:
         raise ValueError(f"--corner-phases {phases}: at least 1")
     rig = load_rig(spec.rig, list(spec.overrides))
@@ -595,7 +594,6 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
     ``corner_phases`` N > 1: each case N times, its right corner moved over one tooth period
     (:func:`corner_phase_sizes`); the case's figures are the first run's (the diamond as given),
     and ``corner_phases`` lists every run's (only the first run's record is kept)."""
-    from .cluster import fan_out
     out.mkdir(parents=True, exist_ok=True)
     cases = list(cases)
     kw = dict(weights_unit=weights_unit, overrides=tuple(overrides), force_cap_N=force_cap_N)
@@ -636,8 +634,6 @@ def write_report(results: dict, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from controllers.trajectories import diamond, interpolate
-    from gateway.records import load
 
     files = []
     any_m = next(iter(results.values()))
@@ -772,10 +768,8 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: case {bad[0]!r}; allowed: {', '.join([*HIER_CASES, *DEC_CASES])}", file=sys.stderr)
             return 2
         out = Path(args.out)
-        from controllers.milling import MillingSettings, check_force_cap
         check_force_cap(MillingSettings(force_cap_N=args.force_cap))     # at the cases' 30 N, before any run starts
         if args.overrides:          # a bad key or value is refused before any run starts
-            from gateway.config import load_rig
             load_rig(MillingSpec.rig, list(args.overrides))
         if not 1 <= args.corner_phases <= 64:
             print(f"hil report milling: error: --corner-phases {args.corner_phases}: allowed 1-64", file=sys.stderr)

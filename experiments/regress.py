@@ -37,9 +37,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from gateway import __version__
+from gateway.config import load_rig
+from gateway.launch import is_virtual
+from gateway.records import plot
 from hilconf.arguments import RIG, add
 
-from .cluster import SchedulerError
+from .cluster import SchedulerError, dask_client
 from .suites import SUITES, Context, suite
 
 USAGE_ERROR = 2
@@ -98,7 +102,6 @@ class _Dask:
     of ``workers`` single-threaded processes, or the one at ``scheduler``."""
 
     def __init__(self, workers: int | None, scheduler: str | None):
-        from .cluster import dask_client
         self._cm = dask_client(workers or 1, scheduler)
         self.client = self._cm.__enter__()
         self.where = f"Dask scheduler {scheduler}" if scheduler else f"a local Dask cluster of {workers} workers"
@@ -116,9 +119,6 @@ def regress(rig: str, suites: list[str] | None = None, cases: list[str] | None =
             plots: bool = True, progress: bool = True) -> dict:
     """Run the suites on ``rig`` and write the report; returns the results (``passed``: every figure
     within its tolerance in every case that ran)."""
-    from gateway import __version__
-    from gateway.config import load_rig
-    from gateway.launch import is_virtual
 
     names = list(suites or SUITES.names())
     for n in names:
@@ -243,7 +243,6 @@ def _brief(prepared: dict) -> dict:
 
 
 def _plots(res: dict, out: Path) -> None:
-    from gateway.records import plot
     (out / "plots").mkdir(exist_ok=True)
     for n, sr in res["suites"].items():
         for c, r in sr["cases"].items():

@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.trajectories import diamond, interpolate
+from gateway.records import load
+
 from .contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
 from .registry import Experiment, experiment
 
@@ -48,8 +51,6 @@ def write_report(results: dict, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from controllers.trajectories import diamond, interpolate
-    from gateway.records import load
 
     files = []
     # --- corner transients (Fig. 6-7)

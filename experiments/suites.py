@@ -32,7 +32,13 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from drivers.machines import MACHINES
+from gateway.launch import is_virtual
 from hilconf import Registry
+
+from . import contour, dashline, milling
+from .cluster import fan_out
+from .gaintables import ensure_milling_gains
 
 SUITES = Registry("regression suite")
 GOLDEN_DIR = Path(__file__).with_name("golden")
@@ -224,7 +230,6 @@ class Paper1(Suite):
     REL, ABS_UM = 0.10, 0.05
 
     def applicable(self, rig) -> str | None:
-        from drivers.machines import MACHINES
         if rig.machine != "cnc":
             return f"rig {rig.name} is a {rig.machine} rig; Paper I runs on the two-axis CNC"
         missing = MACHINES.get("cnc").missing(_kinds(rig))
@@ -235,16 +240,14 @@ class Paper1(Suite):
         return None
 
     def spec(self, case: str, ctx: Context):
-        from .contour import CASES, DIAMOND_CASES, RunSpec
         base, _, law = case.partition("-")
-        q, qb = CASES[base]
-        return RunSpec(contour="diamond" if base in DIAMOND_CASES else "freeform", q=q, q_b=qb,
+        q, qb = contour.CASES[base]
+        return contour.RunSpec(contour="diamond" if base in contour.DIAMOND_CASES else "freeform", q=q, q_b=qb,
                        corner_law=law or "eq26", rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
                        record=ctx.record)
 
     def run_case(self, case: str, ctx: Context) -> dict:
-        from .contour import run
-        return run(self.spec(case, ctx))
+        return contour.run(self.spec(case, ctx))
 
     def figures(self, m: dict) -> dict:
         f = {f"max.{k}": v for k, v in m["max_transient_um"].items()}
@@ -291,40 +294,34 @@ class Paper2(Suite):
     REL, ABS = 0.10, 0.5
 
     def applicable(self, rig) -> str | None:
-        from .milling import _need_milling_rig
         if rig.machine != "cnc":
             return f"rig {rig.name} is a {rig.machine} rig; Paper II runs on the CNC with a dynamometer"
         try:
-            _need_milling_rig(rig, "Paper II")
+            milling.need_milling_rig(rig, "Paper II")
         except ValueError as exc:
             return str(exc)
         return None
 
     def prepare(self, ctx: Context, progress: bool = False) -> dict:
         """The force model of eq. (18), identified on the rig itself."""
-        from .milling import identify
         out = Path(ctx.workdir) / "paper2_force_model.json"
-        return {"identification": identify(ctx.rig, list(ctx.overrides), spindles=self.SPINDLES_RPM,
+        return {"identification": milling.identify(ctx.rig, list(ctx.overrides), spindles=self.SPINDLES_RPM,
                                             depths=self.DEPTHS_MM, mode=ctx.mode, out=str(out), progress=progress)}
 
     def run_case(self, case: str, ctx: Context) -> dict:
         """The case at :attr:`PHASES` corner phases, two runs at a time: the first run's metrics
         (the diamond as given; its record is ``ctx.record``), with ``phase_runs``: every run's
         figures and faults."""
-        from .cluster import fan_out
-        from .milling import case_spec, corner_phase_sizes, run
         model = ctx.prepared["identification"]["model"]
 
         def spec(j, size=None):
             extra = {} if size is None else {"size_mm": size}
-            return case_spec(case, model, rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
+            return milling.case_spec(case, model, rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
                              record=ctx.record if j == 0 else None, **extra)
-        sizes, _ = corner_phase_sizes(spec(0), self.PHASES)
+        sizes, _ = milling.corner_phase_sizes(spec(0), self.PHASES)
         if spec(0).controller == "hierarchical":          # the case's gain table once, before its runs share it
-            from .gaintables import ensure_milling_gains
-            from .milling import settings_and_feed
-            ensure_milling_gains(settings_and_feed(spec(0), model)[0], progress=False)
-        runs = fan_out(lambda j: run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)
+            ensure_milling_gains(milling.settings_and_feed(spec(0), model)[0], progress=False)
+        runs = fan_out(lambda j: milling.run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)
         m = dict(runs[0])
         m["phase_runs"] = [{"size_mm": r["size_mm"], "faults": r["faults"], "figures": self.run_figures(r)} for r in runs]
         return m
@@ -433,7 +430,6 @@ class Paper3(Suite):
                                              ("pmac_start", "pmac_start"), ("line", "line_profile")) if kinds.get(n) != k]
         if rig.machine != "fef" or missing:
             return f"rig {rig.name} ({rig.machine}) lacks {', '.join(missing) or 'the FEF machine'}: Paper III prints dash lines"
-        from gateway.launch import is_virtual
         if not is_virtual(rig):
             return (f"rig {rig.name} is real: a dash-line case starts the virtual FEF's paste presets; "
                     "run hil control hmpc|hgtc against it instead")
@@ -447,19 +443,17 @@ class Paper3(Suite):
         return {"empc": json.loads(r.stdout[r.stdout.index("{"):]) if "{" in r.stdout else {}}
 
     def spec(self, case: str, ctx: Context):
-        from .dashline import DashSpec
         controller, paste, *rest = case.split("-")
         sets = tuple(ctx.overrides)
         if controller == "hmpc":
             sets += self.SMALL_SETS
         if rest == ["bubble"]:
             sets += self.BUBBLE
-        return DashSpec(f"{'alumina60' if paste == 'alumina' else paste}-run", controller, sets=sets, rig=ctx.rig,
+        return dashline.DashSpec(f"{'alumina60' if paste == 'alumina' else paste}-run", controller, sets=sets, rig=ctx.rig,
                         mode=ctx.mode, record=ctx.record)
 
     def run_case(self, case: str, ctx: Context) -> dict:
-        from .dashline import run
-        return run(self.spec(case, ctx))
+        return dashline.run(self.spec(case, ctx))
 
     def figures(self, m: dict) -> dict:
         f = {}

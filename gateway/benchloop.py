@@ -29,6 +29,7 @@ import time
 from hilconf.procstats import PROFILE_ENV
 
 from . import launch
+from .config import load_rig
 from .protocol import GatewayError, request, wait_status
 from .records import summary
 
@@ -395,7 +396,6 @@ def bench_lockstep(args) -> dict:
 
 
 def _bench_lockstep_once(args) -> dict:
-    from .config import load_rig
 
     machine = load_rig(args.rig, getattr(args, "overrides", [])).machine
     name, sets = LOCKSTEP_CONTROLLERS.get(machine, ("playback", None))

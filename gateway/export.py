@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hilconf import deferred
+
 from .records import load
 
 FORMATS = ("csv", "mat", "mf4")
@@ -152,7 +154,6 @@ def _mat(tmp: Path, cols, meta: dict, events: list, dest: Path) -> None:
 
 
 def _mf4(tmp: Path, cols, meta: dict, events: list, dest: Path) -> None:
-    from hilconf import deferred
     asammdf = deferred.load("asammdf")   # (kept out of python-can's import: hilconf.deferred)
     MDF, Signal = asammdf.MDF, asammdf.Signal
 

@@ -37,8 +37,22 @@ from pathlib import Path
 
 import numpy as np
 
-from . import launch
+from drivers.schema import load_schema
+from drivers.transport import open_transport
+
+from . import launch, records
 from .config import RigConfig
+from .link import MAX_MESSAGE_BYTES
+from .protocol import (
+    MESSAGE_TYPES,
+    PROTOCOL_VERSION,
+    GatewayError,
+    ProtocolError,
+    request,
+    rig_endpoints,
+    unpack,
+    wait_status,
+)
 
 #: Share of the bus flood on the schema's own ids.
 SCHEMA_SHARE = 0.3
@@ -85,7 +99,6 @@ class _Flooder:
     extended, remote and error frames too)."""
 
     def __init__(self, rig: RigConfig):
-        from drivers.transport import open_transport
         self.tr = open_transport(rig.transport, role="node")
         self.raw = getattr(self.tr, "_bus", None)          # the python-can bus of a CanTransport
 
@@ -102,7 +115,6 @@ class _Flooder:
 
 
 def _wait_controller(endpoint: str, timeout_s: float = 20.0) -> dict:
-    from .protocol import wait_status
     st, ok = wait_status(endpoint, lambda st: (st.get("controller") or {}).get("commands", 0) > 200, timeout_s, 0.1)
     if not ok:
         raise RuntimeError(f"no controller commanded the gateway within {timeout_s} s (last status: {str(st)[:300]})")
@@ -118,7 +130,6 @@ class _StatusPoller(threading.Thread):
         self.stop_flag = threading.Event()
 
     def run(self):
-        from .protocol import GatewayError, request
         while not self.stop_flag.is_set():
             self.asked += 1
             try:
@@ -137,7 +148,6 @@ def _controller(rig: RigConfig) -> tuple[str, list[str]]:
 
 
 def _record_checks(record: str, rig: RigConfig) -> dict:
-    from . import records
     r = records.load(record)
     names = r["signal_names"]
     sig = r["signals"]
@@ -172,9 +182,7 @@ def _record_checks(record: str, rig: RigConfig) -> dict:
 def run_bus(rig_arg: str, overrides: list[str], frames: int = 30_000, seed: int = 1, duration_s: float = 6.0,
             record: str | None = None, progress=None) -> dict:
     """The bus flood against a realtime run of ``rig_arg`` (see the module doc); the report."""
-    from drivers.schema import load_schema
 
-    from .protocol import rig_endpoints
     rig, over = launch.load_private(rig_arg, overrides, "fuzz")
     check_local(rig)
     ctl, settings = _controller(rig)
@@ -251,8 +259,6 @@ def protocol_messages(n: int, seed: int) -> list[bytes]:
     """``n`` random client messages (seeded), each within the size cap."""
     import msgpack
 
-    from .link import MAX_MESSAGE_BYTES
-    from .protocol import MESSAGE_TYPES, PROTOCOL_VERSION
     r = random.Random(seed)
     fields = ("type", "v", "k", "u", "d", "name", "role", "outputs", "trace", "lane")
 
@@ -291,14 +297,12 @@ def run_protocol(rig_arg: str, overrides: list[str], messages: int = 2000, seed:
     """Random client messages against a realtime run of ``rig_arg`` (see the module doc); the report."""
     import zmq
 
-    from .protocol import rig_endpoints
     rig, over = launch.load_private(rig_arg, overrides, "fuzz")
     check_local(rig)
     ctl, settings = _controller(rig)
     eps = rig_endpoints(rig_arg, over)
     data = protocol_messages(messages, seed)
     rep = {"rig": rig.name, "messages": messages, "seed": seed}
-    from .protocol import ProtocolError, unpack
 
     def silent(d: bytes) -> bool:         # a well-formed bye is taken without an answer
         try:

@@ -19,8 +19,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from drivers.transport.buslog import check_path
+
 from .config import RigConfig, load_rig
-from .protocol import runtime_dir
+from .protocol import GatewayError, request, runtime_dir
 
 VIRTUAL_INTERFACES = ("udp_multicast", "virtual")
 
@@ -151,7 +153,6 @@ def bus_log_args(path: str | None) -> list[str]:
     """The gateway's ``--bus-log`` for a run command (its name checked before anything starts)."""
     if not path:
         return []
-    from drivers.transport.buslog import check_path
     return ["--bus-log", str(check_path(path).resolve())]
 
 
@@ -217,7 +218,6 @@ class SessionProgress:
         self.t.start()
 
     def _poll(self) -> None:
-        from .protocol import GatewayError, request
         shown = 0
         while not self.done.wait(0.5):
             try:

@@ -41,6 +41,8 @@ from importlib import resources
 
 import zmq
 
+from .config import load_rig
+from .curve import secure_client
 from .protocol import GatewayError, pack, request, unpack
 
 #: points a second kept for the browser, at most (every ``stride``-th sample of a faster gateway)
@@ -79,7 +81,6 @@ class Feed(threading.Thread):
         s = self.ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
         if self.eps.curve is not None and self.eps.tcp:
-            from .curve import secure_client
             secure_client(s, self.eps.curve)
         return s
 
@@ -274,7 +275,6 @@ class ScopeServer:
 def run_scope(rig_arg: str, overrides, port: int, rate_hz: float, signals, window_s: float) -> int:
     import signal
 
-    from .config import load_rig
     rig = load_rig(rig_arg, list(overrides))
     feed = Feed(rig.gateway.endpoints)
     server = ScopeServer(feed, port=port, rate_hz=rate_hz, title=f"hil scope: {rig.name}", signals=signals,

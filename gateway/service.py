@@ -38,7 +38,6 @@ from drivers.transport import open_transport
 from drivers.transport.buslog import BusLog, LoggedTransport
 from drivers.transport.buslog import check_path as check_bus_log
 from drivers.transport.shm import reap_stale
-
 from hilconf import shm
 from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
@@ -46,9 +45,11 @@ from hilconf.signals import StopOnSignals
 from . import __version__
 from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup
 from .config import RigConfig
+from .curve import CurveServer, check_private_ipc, keys_dir
 from .instance import InstanceLock
 from .link import ControllerLink, bounded_socket, brief
 from .protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US, OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
+from .recorder import Recorder
 from .safety import SafetySupervisor
 
 log = logging.getLogger("gateway.service")
@@ -223,7 +224,6 @@ class GatewayService:
             raise RuntimeError(f"cannot bind the gateway's endpoints ({eps.control}, {eps.observe}, {eps.status}): {exc}; "
                                "is another gateway running on this rig?") from exc
         if self.record_path:
-            from .recorder import Recorder
 
             self.recorder = Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
@@ -242,7 +242,6 @@ class GatewayService:
 
     def _secure(self, eps) -> None:
         """TCP endpoints: CURVE (gateway.curve); ipc endpoints: a directory only this user opens."""
-        from .curve import CurveServer, check_private_ipc, keys_dir
         for ep in (eps.control, eps.observe, eps.status):
             check_private_ipc(ep)
         tcp = [(ep, s) for ep, s in ((eps.control, self.link.sock), (eps.observe, self.obs), (eps.status, self.stat))

@@ -19,7 +19,7 @@ import tempfile
 import threading
 import time
 
-from . import launch
+from . import launch, records
 
 WARMUP_S = 60.0
 
@@ -74,7 +74,6 @@ def _figures(t: list[float], xs: list) -> dict:
 
 
 def bench_soak(args, progress=None) -> dict:
-    from . import records
     minutes = float(args.minutes)
     if not 0.05 <= minutes <= 24 * 60:
         raise RuntimeError(f"--minutes must be 0.05..1440, got {minutes:g}")

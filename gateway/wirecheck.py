@@ -23,6 +23,8 @@ from pathlib import Path
 
 from drivers.schema import load_schema
 from drivers.transport import TransportConfig, can_standin, open_transport
+from drivers.transport.base import Frame
+from gateway.config import load_rig
 
 #: Samples at which the scripted node injects each kind of bad frame (after its good frame).
 INJECT = {"unknown_id": 17, "bad_length": 29, "out_of_range": 41, "undecodable": 53}
@@ -76,7 +78,6 @@ def scripted_node(group: str, port: int, samples: int) -> int:
 
 def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
     """Run the two-process wire self-test; returns the figures and ``ok``."""
-    from gateway.config import load_rig
 
     group = f"239.74.{random.randint(170, 250)}.{random.randint(1, 250)}"
     port = random.randint(45000, 55000)
@@ -174,7 +175,6 @@ class SyncCounter:
 
 
 def listen(rig_name: str, overrides, duration_s: float) -> dict:
-    from gateway.config import load_rig
 
     rig = load_rig(rig_name, overrides)
     ds = rig.drivers.build(load_schema())
@@ -211,8 +211,6 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
     frames; the safe values sent at shutdown are not a sample's). ``every``: keep every N-th sample's row (the counts cover all of them)."""
     import can
 
-    from drivers.transport.base import Frame
-    from gateway.config import load_rig
 
     path = Path(log_path)
     if not path.is_file():

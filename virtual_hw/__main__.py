@@ -17,14 +17,21 @@ import logging
 import sys
 
 from drivers.errors import DriverError
+from drivers.schema import load_schema
+from drivers.transport import open_transport
 from hilconf.arguments import RIG, add, rig
+
+from .bench import bench_plant
+from .config import VIRTUAL  # the loaders register themselves there
+from .config import load_virtual_rig
+from .extruder import paste_table
+from .node import NodeHost
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil virtual", description="Virtual device nodes answering on a rig's bus.")
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    from .config import VIRTUAL      # the loaders register themselves there
     for m in VIRTUAL.names():
         p = sub.add_parser(m, help=f"serve {VIRTUAL.help(m)} on the rig's bus")
         add(p, rig(f"{m}-virtual"))
@@ -56,12 +63,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    from drivers.schema import load_schema
 
-    from .config import load_virtual_rig
 
     if args.cmd == "bench":
-        from .bench import bench_plant
 
         res = bench_plant(args.steps)
         if args.json:
@@ -71,7 +75,6 @@ def _run(args) -> int:
                   f"{res['us_per_step_fef']} us per FEF period (median of {res['steps']})")
         return 0
     if args.cmd == "pastes":
-        from .extruder import paste_table
 
         if not 0 < args.ram_velocity <= 3.33:
             print("hil virtual: error: --ram-velocity must be in (0, 3.33] mm/s", file=sys.stderr)
@@ -90,9 +93,7 @@ def _run(args) -> int:
     if args.cmd == "show":
         print(json.dumps(load_virtual_rig(args.rig, args.overrides).describe(), indent=2))
         return 0
-    from drivers.transport import open_transport
 
-    from .node import NodeHost
 
     cfg = load_virtual_rig(args.rig, args.overrides, machine=args.cmd)
     schema = load_schema()

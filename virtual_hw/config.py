@@ -18,16 +18,15 @@ from pathlib import Path
 from drivers.build import DriverSpecs, parse_drivers
 from drivers.config import Section
 from drivers.errors import ConfigError
+from drivers.machines import MACHINES
 from drivers.rigfile import RigHeader, parse_header, read_rig_data
 from drivers.schema import Schema, load_schema
 
-from drivers.machines import MACHINES
-
 from .cnc import CncParams, VirtualCnc
-from .extruder import ExtruderParams
-from .milling import MillingParams
+from .extruder import PASTES, ExtruderParams
 from .fef import FefScales, LineSensorParams, VirtualFef
 from .machines import VIRTUAL, virtual_machine
+from .milling import MillingParams
 from .node import FaultInjection, SyncPolicy
 from .pmac import DashProgram
 
@@ -61,7 +60,6 @@ class VirtualRigConfig:
             if v is not None:
                 d[k] = asdict(v)
         if self.fef is not None:                 # the paste preset's line, and the program's length
-            from .extruder import PASTES
             d["paste_preset"] = asdict(PASTES[self.fef.paste])
         if self.pmac is not None:
             d["pmac_duration_s"] = self.pmac.duration_s

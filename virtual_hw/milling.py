@@ -51,6 +51,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from drivers.errors import ConfigError
 from hilconf import derived, setting
 
 #: Paper II cutting coefficients (graphite-epoxy composite, AlTiN-coated 4-flute end mill).
@@ -98,7 +99,6 @@ class MillingParams:
 
     def check(self, ctx: tuple, path: str) -> "MillingParams":
         """``ctx``: the rig's DacConfig of u_spindle and of u_z (each None where absent)."""
-        from drivers.errors import ConfigError
         sp, z = ctx
         if (sp is None) != (z is None):
             raise ConfigError(path, "a milling rig has both CNC_SPINDLE outputs (u_spindle and u_z) or neither")

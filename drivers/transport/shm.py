@@ -53,7 +53,7 @@ import time
 from collections import deque
 
 from hilconf.shm import WAIT_CAP_S as _WAIT_CAP_S
-from hilconf.shm import Futex, available
+from hilconf.shm import Futex, available, reap_dead
 
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
@@ -107,7 +107,6 @@ def segment_owner(path: str, name: str) -> int | None:
 def reap_stale() -> list[str]:
     """Remove the carrier segments and controller lanes of processes that died without closing
     them (a gateway killed with SIGKILL); the gateway runs it when it starts."""
-    from hilconf.shm import reap_dead
     return reap_dead(segment_owner)
 
 

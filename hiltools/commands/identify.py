@@ -6,7 +6,6 @@ import json
 import sys
 import tempfile
 
-import matplotlib
 import numpy as np
 
 from drivers.machines import need
@@ -15,9 +14,6 @@ from gateway import launch
 from gateway.identify import identify_paste_record, identify_record
 
 from ..command import RIG, CommandError, arg, command, verb
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
 
 verb("identify", "identify a rig's dynamics through the gateway")
 RUN = (*RIG,
@@ -126,6 +122,9 @@ def _record_path(args, name: str):
 
 def plot_paste(res: dict, path: str) -> None:
     """The steady points and the fitted line, as a PNG."""
+    import matplotlib                 # (here: the identification itself needs no plotting library)
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     F = np.array([p["force_N"] for p in res["points"]])
     V = np.array([p["speed_mm_s"] * 1e3 for p in res["points"]])
     fig, ax = plt.subplots(figsize=(6, 4))

@@ -171,3 +171,51 @@ def test_no_module_imports_itself_round_a_circle():
 def test_the_circle_check_sees_a_function_level_circle():
     g = {"a.x": {"a.y"}, "a.y": {"a.z"}, "a.z": {"a.x"}, "a.w": {"a.x"}}
     assert cycles(g) == [["a.x", "a.y", "a.z"]]
+
+
+def function_level_imports(source: str, name: str = "<src>") -> list[str]:
+    """Every import of a project module inside a function (``line: module``)."""
+    found = []
+    for fn in ast.walk(ast.parse(source)):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] in PACKAGES):
+                    found.append(f"{name}:{node.lineno}: {'.' * node.level}{node.module or ''}")
+                elif isinstance(node, ast.Import) and any(a.name.split(".")[0] in PACKAGES for a in node.names):
+                    found.append(f"{name}:{node.lineno}: {', '.join(a.name for a in node.names)}")
+    return sorted(set(found))
+
+
+def test_no_project_module_is_imported_inside_a_function():
+    """A module's project imports are at its top, where a reader sees what it depends on (and the
+    circle check above sees them as Python does). The heavy third-party libraries (torch, CasADi,
+    Dask, matplotlib in a process that may not plot) stay inside the functions that use them; no
+    project module imports one at its top where a light process imports it (README, Architecture)."""
+    bad = []
+    for pkg in PACKAGES:
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            bad += function_level_imports(p.read_text(), str(p.relative_to(ROOT)))
+    assert bad == []
+
+
+def test_the_function_level_check_sees_every_spelling():
+    src = ("def f():\n    if x:\n        from .contour import run\n"
+           "def g():\n    import gateway.records\n"
+           "def h():\n    from gateway.config import load_rig\n"
+           "def ok():\n    import numpy\n    from tqdm import tqdm\n")
+    assert [s.split(": ", 1)[1] for s in function_level_imports(src)] == [".contour", "gateway.records", "gateway.config"]
+
+
+@pytest.mark.parametrize("code", ["import gateway.service", "import virtual_hw.__main__",
+                                  "from controllers.registry import discover; discover()",
+                                  "from experiments.registry import discover; discover()",
+                                  "import hiltools.commands.service, hiltools.commands.rigs, hiltools.commands.peers, hiltools.commands.identify"])
+def test_the_processes_do_not_load_the_heavy_libraries_at_import(code):
+    """torch, CasADi, Dask and matplotlib are imported inside the functions that use them: the
+    gateway, a device node, a controller's start and `hil rigs` do not pay for them."""
+    import subprocess
+    import sys
+    probe = f"import sys; {code}; print([m for m in ('torch', 'casadi', 'dask', 'distributed', 'matplotlib') if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
