@@ -169,12 +169,7 @@ class HierarchicalContour(PathFollower):
     def __init__(self, settings=None):
         super().__init__(settings)
         s = self.settings
-        for key in ("q", "q_b", "r_b"):
-            v = getattr(s, key)
-            if not (math.isfinite(v) and v >= 0) or (key == "r_b" and v <= 0):
-                raise ControllerError(f"{key} = {v} must be a finite number >= 0 (r_b > 0)")
-        if s.q_b <= 0:
-            raise ControllerError("q_b must be > 0 (Q_b = q_b I6 must be positive definite for the DARE)")
+        self._check_weights()
         self.q = 0.0 if self.force_q_zero else s.q
         self.mx = AxisModel(s.tau_x_s, s.K_x, s.T)
         self.my = AxisModel(s.tau_y_s, s.K_y, s.T)
@@ -199,20 +194,7 @@ class HierarchicalContour(PathFollower):
         self._apex_on = False
         self.apex_samples = 0
         if s.corner_law == "apex" and self.q > 0:
-            parts = self.path.parts
-            for i in range(1, len(parts)):
-                a, b = parts[i - 1], parts[i]
-                if isinstance(a, Line) and isinstance(b, Line) and a.length > 0 and b.length > 0:
-                    t1 = ((a.p1[0] - a.p0[0]) / a.length, (a.p1[1] - a.p0[1]) / a.length)
-                    t2 = ((b.p1[0] - b.p0[0]) / b.length, (b.p1[1] - b.p0[1]) / b.length)
-                    turn = math.atan2(t1[0] * t2[1] - t1[1] * t2[0], t1[0] * t2[0] + t1[1] * t2[1])
-                    if abs(turn) > APEX_MIN_TURN:
-                        self._apex[i] = (b.p0[0], b.p0[1], t1[0], t1[1], t2[0], t2[1])
-            last = parts[-1]
-            if self._apex and isinstance(last, Line) and last.length > 0:
-                # the path's end is an apex too: past it, the nearest point of the path is the end point
-                t = ((last.p1[0] - last.p0[0]) / last.length, (last.p1[1] - last.p0[1]) / last.length)
-                self._end = (len(parts) - 1, last.p1[0], last.p1[1], t[0], t[1])
+            self._find_apexes(self.path.parts)
             needs_table = needs_table or bool(self._apex)
         self.table = None
         if needs_table and self.q > 0:
@@ -227,6 +209,32 @@ class HierarchicalContour(PathFollower):
         self.ax, self.bx = self.mx.a, self.mx.b
         self.ay, self.by = self.my.a, self.my.b
         self._lists()
+
+    def _check_weights(self) -> None:
+        """The weights q, q_b, r_b finite and >= 0, q_b and r_b > 0 (ControllerError otherwise)."""
+        s = self.settings
+        for key in ("q", "q_b", "r_b"):
+            v = getattr(s, key)
+            if not (math.isfinite(v) and v >= 0) or (key == "r_b" and v <= 0):
+                raise ControllerError(f"{key} = {v} must be a finite number >= 0 (r_b > 0)")
+        if s.q_b <= 0:
+            raise ControllerError("q_b must be > 0 (Q_b = q_b I6 must be positive definite for the DARE)")
+
+    def _find_apexes(self, parts: list) -> None:
+        """The apex law's corners: ``_apex`` (each line starting at a turn over APEX_MIN_TURN rad) and ``_end``."""
+        for i in range(1, len(parts)):
+            a, b = parts[i - 1], parts[i]
+            if isinstance(a, Line) and isinstance(b, Line) and a.length > 0 and b.length > 0:
+                t1 = ((a.p1[0] - a.p0[0]) / a.length, (a.p1[1] - a.p0[1]) / a.length)
+                t2 = ((b.p1[0] - b.p0[0]) / b.length, (b.p1[1] - b.p0[1]) / b.length)
+                turn = math.atan2(t1[0] * t2[1] - t1[1] * t2[0], t1[0] * t2[0] + t1[1] * t2[1])
+                if abs(turn) > APEX_MIN_TURN:
+                    self._apex[i] = (b.p0[0], b.p0[1], t1[0], t1[1], t2[0], t2[1])
+        last = parts[-1]
+        if self._apex and isinstance(last, Line) and last.length > 0:
+            # the path's end is an apex too: past it, the nearest point of the path is the end point
+            t = ((last.p1[0] - last.p0[0]) / last.length, (last.p1[1] - last.p0[1]) / last.length)
+            self._end = (len(parts) - 1, last.p1[0], last.p1[1], t[0], t[1])
 
     def reset(self, rig: RigInfo) -> None:
         super().reset(rig)

@@ -220,53 +220,69 @@ class PasteId(Controller):
         self._hist.append((k, F, x))
         el = (k - self.t_phase) * self.T
         if kind == "probe":
-            F_probe = self.probe_forces[i]
-            u = self._force_u(F_probe, F)
-            n_w = round(s.probe_window_s / self.T)
-            if el >= s.probe_s and (k - self.t_phase) % 50 == 0:
-                w = self._hist[-n_w:]
-                Fs = np.array([h[1] for h in w])
-                drift = float(np.polyfit(np.arange(len(w)) * self.T, Fs, 1)[0])
-                if not (abs(Fs.mean() - F_probe) <= 1.0 and abs(drift) <= s.steady_N_s) and el < s.max_hold_s:
-                    return [u]                      # not steady at the probe force yet
-                v = (w[-1][2] - w[0][2]) / ((w[-1][0] - w[0][0]) * self.T)
-                self.probe.append({"force_N": float(Fs.mean()), "velocity_mm_s": v, "drift_N_s": round(drift, 3),
-                                   "hold_s": round(el, 3)})
-                if i == 0:
-                    self._start(("probe", 1), k)
-                    return [u]
-                low, high = self.probe[-2], self.probe[-1]
-                if low["velocity_mm_s"] < 1e-3 and len(self.probe) < 6:
-                    # the low probe force is below where the paste flows (no speed holds it): probe
-                    # halfway up instead (the high probe is measured again after it)
-                    self.probe_forces[0] = (self.probe_forces[0] + self.probe_forces[1]) / 2.0
-                    self.integral = 0.0
-                    self._start(("probe", 0), k)
-                    return [u]
-                slope = (high["velocity_mm_s"] - low["velocity_mm_s"]) / (high["force_N"] - low["force_N"])
-                self.line = (slope, low["velocity_mm_s"] - slope * low["force_N"])
-                self.targets = self._targets() if slope > 0 else []
-                if len(self.targets) < 2:
-                    self.failed.append(f"the probe's line (slope {slope * 1e3:.4f} (um/s)/N, offset "
-                                       f"{self.line[1] * 1e3:.2f} um/s) leaves fewer than two points in force_range_N")
-                    self.done = True
-                    return [0.0]
-                self._start(("approach", 0), k)
-            return [u]
-        v_pt, F_pt = self.targets[i]
+            return self._probe_step(i, k, F, el)
         if kind == "approach":
-            u = self._force_u(F_pt, F)
-            # reached: the force's mean over the last 100 ms within 2 N of the prediction (the
-            # closer the hold starts to its steady force, the sooner it is steady)
-            if el >= 0.3 and (k - self.t_phase) % 10 == 0:
-                last = self._hist[-100:]
-                near = abs(sum(h[1] for h in last) / len(last) - F_pt) <= 2.0
-            else:
-                near = False
-            if near or el >= s.approach_s:
-                self._start(("hold", i), k)
-                self.x0, self.ix = x, 0.0
-            return [u]
+            return self._approach_step(i, k, F, x, el)
+        return self._hold_step(i, k, x, el)
+
+    def _probe_step(self, i: int, k: int, F: float, el: float) -> list[float]:
+        """One sample of probe ``i``: force control at its force (N), ``el`` s into the phase."""
+        s = self.settings
+        F_probe = self.probe_forces[i]
+        u = self._force_u(F_probe, F)
+        n_w = round(s.probe_window_s / self.T)
+        if el >= s.probe_s and (k - self.t_phase) % 50 == 0:
+            w = self._hist[-n_w:]
+            Fs = np.array([h[1] for h in w])
+            drift = float(np.polyfit(np.arange(len(w)) * self.T, Fs, 1)[0])
+            if not (abs(Fs.mean() - F_probe) <= 1.0 and abs(drift) <= s.steady_N_s) and el < s.max_hold_s:
+                return [u]                      # not steady at the probe force yet
+            v = (w[-1][2] - w[0][2]) / ((w[-1][0] - w[0][0]) * self.T)
+            self.probe.append({"force_N": float(Fs.mean()), "velocity_mm_s": v, "drift_N_s": round(drift, 3),
+                               "hold_s": round(el, 3)})
+            if i == 0:
+                self._start(("probe", 1), k)
+                return [u]
+            low, high = self.probe[-2], self.probe[-1]
+            if low["velocity_mm_s"] < 1e-3 and len(self.probe) < 6:
+                # the low probe force is below where the paste flows (no speed holds it): probe
+                # halfway up instead (the high probe is measured again after it)
+                self.probe_forces[0] = (self.probe_forces[0] + self.probe_forces[1]) / 2.0
+                self.integral = 0.0
+                self._start(("probe", 0), k)
+                return [u]
+            slope = (high["velocity_mm_s"] - low["velocity_mm_s"]) / (high["force_N"] - low["force_N"])
+            self.line = (slope, low["velocity_mm_s"] - slope * low["force_N"])
+            self.targets = self._targets() if slope > 0 else []
+            if len(self.targets) < 2:
+                self.failed.append(f"the probe's line (slope {slope * 1e3:.4f} (um/s)/N, offset "
+                                   f"{self.line[1] * 1e3:.2f} um/s) leaves fewer than two points in force_range_N")
+                self.done = True
+                return [0.0]
+            self._start(("approach", 0), k)
+        return [u]
+
+    def _approach_step(self, i: int, k: int, F: float, x: float, el: float) -> list[float]:
+        """One sample of the approach to point ``i``: force control at its predicted force (N)."""
+        s = self.settings
+        _, F_pt = self.targets[i]
+        u = self._force_u(F_pt, F)
+        # reached: the force's mean over the last 100 ms within 2 N of the prediction (the
+        # closer the hold starts to its steady force, the sooner it is steady)
+        if el >= 0.3 and (k - self.t_phase) % 10 == 0:
+            last = self._hist[-100:]
+            near = abs(sum(h[1] for h in last) / len(last) - F_pt) <= 2.0
+        else:
+            near = False
+        if near or el >= s.approach_s:
+            self._start(("hold", i), k)
+            self.x0, self.ix = x, 0.0
+        return [u]
+
+    def _hold_step(self, i: int, k: int, x: float, el: float) -> list[float]:
+        """One sample of the hold at point ``i``: ram-velocity control at its speed (mm/s) till the force is steady."""
+        s = self.settings
+        v_pt, F_pt = self.targets[i]
         # hold: ram-velocity control at the point's constant speed (position-ramp tracking)
         e = self.x0 + v_pt * el - x
         u = v_pt / s.K_r_mm_s_per_V + s.kp_V_per_mm * e + s.ki_V_per_mm_s * self.ix

@@ -103,7 +103,12 @@ def _strip_comments(raw: str) -> tuple[str, str | None]:
 def read(text: str, name: str = "gcode", default_feed_mm_s: float = 8.0, rapid_mm_s: float = RAPID_MM_S,
          work_offsets_mm: dict | None = None, surface_z_mm: float = 0.0, tool_change_s: float = 1.0,
          spindle_wait_s: float = SPINDLE_WAIT_S) -> Path:
-    """Read a part program into a :class:`Path` (its :class:`Program` on ``path.program``)."""
+    """Read a part program into a :class:`Path` (its :class:`Program` on ``path.program``).
+
+    One function on purpose (the one over 60 lines the house allows, ``tests/unit/test_imports.py``):
+    a block's words act on one modal state (position, Z, units, absolute/incremental, feed, motion
+    mode, work offset, spindle, pending tool), read top to bottom as a CNC's interpreter does; split,
+    that state would travel between the pieces as a dozen variables."""
     for v, what in ((default_feed_mm_s, "default feed"), (rapid_mm_s, "rapid feed")):
         if not 0 < v <= MAX_FEED_MM_S:
             raise PathError(f"{what} {v} mm/s is outside (0, {MAX_FEED_MM_S}] mm/s (the table's limit)")

@@ -53,20 +53,9 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     resumes = 0
     t_step = 0.0
     cost = LoopCost()               # from the first sample to the last before going idle
-
-    def counts() -> dict:           # (the status line's and the result's: one place)
-        return {"controller": controller.name, "samples": n, "refusals": link.refusals, "late_refusals": link.late_refusals,
-                "first_refusal": link.first_error.get("reason") if link.first_error else None,
-                "us_per_step": round(1e6 * t_step / n, 2) if n else None, "resumes": resumes}
     profile = Profile("controller")
     try:
-        rig = link.connect(connect_timeout_s)
-        on_lane = link.lane is not None         # (said in the result: the link is closed by then)
-        controller.reset(rig)
-        # what exists now (imports: torch, numpy; the controller's tables) is never scanned again
-        # by the cyclic collector (a full collection would scan all of it: a late command)
-        gc.collect()
-        gc.freeze()
+        on_lane = _join(link, controller, connect_timeout_s)
         last = time.monotonic()
         next_status = last + status_every_s
         while not stop.requested and not controller.done:
@@ -95,7 +84,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 break
             if status is not None and n % STATUS_CHECK_EVERY == 0 and time.monotonic() >= next_status:
                 next_status = time.monotonic() + status_every_s
-                status(describe(counts()) + f" (at sample {s.k})")
+                status(describe(_counts(controller, link, n, t_step, resumes)) + f" (at sample {s.k})")
     finally:
         gc.unfreeze()
         if not cost.ended:
@@ -103,5 +92,24 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         profile.stop()
         link.close()
         stop.restore()
-    return {**counts(), "done": controller.done, "lane": on_lane,
+    return {**_counts(controller, link, n, t_step, resumes), "done": controller.done, "lane": on_lane,
             "process": cost.report(), **controller.stats()}
+
+
+def _join(link: ControllerLink, controller: Controller, connect_timeout_s: float) -> bool:
+    """Connect (waiting at most ``connect_timeout_s`` s), reset the controller, freeze the heap; whether on a lane."""
+    rig = link.connect(connect_timeout_s)
+    on_lane = link.lane is not None         # (said in the result: the link is closed by then)
+    controller.reset(rig)
+    # what exists now (imports: torch, numpy; the controller's tables) is never scanned again
+    # by the cyclic collector (a full collection would scan all of it: a late command)
+    gc.collect()
+    gc.freeze()
+    return on_lane
+
+
+def _counts(controller: Controller, link: ControllerLink, n: int, t_step: float, resumes: int) -> dict:
+    """The run's counts (``t_step``: s in ``step`` over ``n`` samples): the status line's and the result's, one place."""
+    return {"controller": controller.name, "samples": n, "refusals": link.refusals, "late_refusals": link.late_refusals,
+            "first_refusal": link.first_error.get("reason") if link.first_error else None,
+            "us_per_step": round(1e6 * t_step / n, 2) if n else None, "resumes": resumes}

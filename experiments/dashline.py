@@ -181,68 +181,94 @@ def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
     col = {n: r["signals"][:, names.index(n)] for n in names}
     T = float(json.loads(r["attrs"]["rig"])["rig"]["sample_period_s"]) if "rig" in r["attrs"] else 1e-3
     F, ext = col["force_N"], col["pmac_extrude"] > 0.5
-    width, s_line, dash_no, valid = col["line_width_mm"], col["line_s_mm"], col["line_dash"], col["line_valid"] > 0.5
+    sensor = col["line_width_mm"], col["line_s_mm"], col["line_dash"], col["line_valid"] > 0.5
     on, off = _edges(ext)
-    dashes = []
-    for i, (a, b) in enumerate(zip(on, off)):
-        Fd = F[a:b]
-        reach = _first(np.abs(Fd - F_ref) <= RESOLUTION_N)
-        after = F[b:on[i + 1] if i + 1 < len(on) else len(F)]
-        stop = _first(after <= zero_flow_N + RESOLUTION_N)
-        # the sensor over this dash's stretch of path (its number modulo 8 on the wire)
-        mine = (dash_no == (i & 7)) & (r["t_s"] >= r["t_s"][a])
-        if i + 8 < len(on):
-            mine &= r["t_s"] < r["t_s"][on[i + 8]]
-        seen = valid & mine
-        d = {"dash": i, "t_on_s": round(float(r["t_s"][a]), 3), "force_overshoot_N": round(float(Fd.max() - F_ref), 1),
-             "time_to_force_s": None if reach is None else round(reach * T, 3),
-             "stop_delay_s": None if stop is None else round(stop * T, 3)}
-        if seen.any():
-            rel = s_line[mine]                 # from where the dash starts, line or no line
-            w = width[mine]                    # 0 where the sensor saw no line: a gap is a thickness of 0
-            win = (rel >= TRIM_MM) & (rel <= prog.dash_length_mm - TRIM_MM)
-            ww = w[win]
-            if len(ww):
-                mean = float(ww.mean())
-                d["thickness_mm"] = {"mean": round(mean, 4), "std": round(float(ww.std()), 4),
-                                     "min": round(float(ww.min()), 4), "max": round(float(ww.max()), 4)}
-                thin = np.flatnonzero((w < 0.9 * mean) & (rel < prog.dash_length_mm / 2))
-                # past the dwell's blob, the last point of the first half thinner than 90 % of the mean
-                d["start_delay_s"] = round(prog.dwell_s + (float(rel[thin[-1]]) / prog.feed_mm_s if len(thin) else 0.0), 3)
-        n = max(1, round(BUBBLE_WITHIN_S / T))
-        # a bubble: the force falls by more than BUBBLE_DROP_N within 2 ms (a release is a step), to
-        # below F_ref by as much (not the way down from an overshoot, nor a force loop's oscillation)
-        drops = (np.flatnonzero((Fd[:-n] - Fd[n:] > BUBBLE_DROP_N) & (Fd[n:] < F_ref - BUBBLE_DROP_N))
-                 if len(Fd) > n else np.zeros(0, int))
-        if reach is not None:
-            drops = drops[drops > reach]
-        if len(drops):
-            k = int(drops[0]) + n
-            back = _first(np.abs(Fd[k:] - F_ref) <= RESOLUTION_N)
-            d["bubble_at_s"] = round(float(r["t_s"][a + k]), 3)
-            d["bubble_recovery_s"] = None if back is None else round(back * T, 3)
-        dashes.append(d)
-    th = [d["thickness_mm"] for d in dashes if "thickness_mm" in d]
-
-    def worst(key, fn=max):
-        v = [d[key] for d in dashes if d.get(key) is not None]
-        return fn(v) if v else None
-
-    summary = {"dashes": len(dashes), "force_overshoot_N": worst("force_overshoot_N"),
-               "time_to_force_s": worst("time_to_force_s"), "start_delay_s": worst("start_delay_s"),
-               "stop_delay_s": worst("stop_delay_s"), "bubble_recovery_s": worst("bubble_recovery_s"),
-               "thickness_mm": None if not th else {
-                   "mean_min": min(t["mean"] for t in th), "mean_max": max(t["mean"] for t in th),
-                   "min": min(t["min"] for t in th), "max": max(t["max"] for t in th),
-                   "spread": round(max(t["max"] for t in th) - min(t["min"] for t in th), 4)}}
+    dashes = [_dash(i, a, b, on, r["t_s"], F, sensor, F_ref, zero_flow_N, T, prog) for i, (a, b) in enumerate(zip(on, off))]
+    summary = _summary(dashes)
     wall = r["wall_s"]
-    turn = r["turnaround_us"][np.isfinite(r["turnaround_us"])]
-    timing = {"turnaround_p50_us": round(float(np.percentile(turn, 50)), 1) if len(turn) else None,
-              "turnaround_p99_us": round(float(np.percentile(turn, 99)), 1) if len(turn) else None,
-              "missed_commands": int(r["missed"].sum()), "skipped_slots": int(np.sum(r["overrun"]))}
+    timing = _timing(r)
     return {"dashes": dashes, "summary": summary, "F_ref_N": F_ref, "samples": int(len(r["k"])), "timing": timing,
             "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),
             "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(wall[-1] - wall[0])), 2)}
+
+
+def _dash(i: int, a: int, b: int, on: np.ndarray, t_s: np.ndarray, F: np.ndarray, sensor: tuple, F_ref: float,
+          zero_flow_N: float, T: float, prog) -> dict:
+    """Dash ``i`` (extruding over samples ``a:b``): its force figures (N, s), thickness (mm) and bubble (s)."""
+    width, s_line, dash_no, valid = sensor
+    Fd = F[a:b]
+    reach = _first(np.abs(Fd - F_ref) <= RESOLUTION_N)
+    after = F[b:on[i + 1] if i + 1 < len(on) else len(F)]
+    stop = _first(after <= zero_flow_N + RESOLUTION_N)
+    # the sensor over this dash's stretch of path (its number modulo 8 on the wire)
+    mine = (dash_no == (i & 7)) & (t_s >= t_s[a])
+    if i + 8 < len(on):
+        mine &= t_s < t_s[on[i + 8]]
+    seen = valid & mine
+    d = {"dash": i, "t_on_s": round(float(t_s[a]), 3), "force_overshoot_N": round(float(Fd.max() - F_ref), 1),
+         "time_to_force_s": None if reach is None else round(reach * T, 3),
+         "stop_delay_s": None if stop is None else round(stop * T, 3)}
+    if seen.any():
+        _thickness(d, s_line[mine], width[mine], prog)
+    _bubble(d, Fd, reach, a, t_s, F_ref, T)
+    return d
+
+
+def _thickness(d: dict, rel: np.ndarray, w: np.ndarray, prog) -> None:
+    """A dash's ``thickness_mm`` (mean, std, min, max over its trimmed window) and ``start_delay_s`` into ``d``,
+    from the sensor's width ``w`` (mm) at ``rel`` (mm from where the dash starts)."""
+    win = (rel >= TRIM_MM) & (rel <= prog.dash_length_mm - TRIM_MM)
+    ww = w[win]
+    if len(ww):
+        mean = float(ww.mean())
+        d["thickness_mm"] = {"mean": round(mean, 4), "std": round(float(ww.std()), 4),
+                             "min": round(float(ww.min()), 4), "max": round(float(ww.max()), 4)}
+        thin = np.flatnonzero((w < 0.9 * mean) & (rel < prog.dash_length_mm / 2))
+        # past the dwell's blob, the last point of the first half thinner than 90 % of the mean
+        d["start_delay_s"] = round(prog.dwell_s + (float(rel[thin[-1]]) / prog.feed_mm_s if len(thin) else 0.0), 3)
+
+
+def _bubble(d: dict, Fd: np.ndarray, reach: int | None, a: int, t_s: np.ndarray, F_ref: float, T: float) -> None:
+    """A dash's first bubble after it reached the force, where one released: ``bubble_at_s`` and
+    ``bubble_recovery_s`` (s) into ``d``."""
+    n = max(1, round(BUBBLE_WITHIN_S / T))
+    # a bubble: the force falls by more than BUBBLE_DROP_N within 2 ms (a release is a step), to
+    # below F_ref by as much (not the way down from an overshoot, nor a force loop's oscillation)
+    drops = (np.flatnonzero((Fd[:-n] - Fd[n:] > BUBBLE_DROP_N) & (Fd[n:] < F_ref - BUBBLE_DROP_N))
+             if len(Fd) > n else np.zeros(0, int))
+    if reach is not None:
+        drops = drops[drops > reach]
+    if len(drops):
+        k = int(drops[0]) + n
+        back = _first(np.abs(Fd[k:] - F_ref) <= RESOLUTION_N)
+        d["bubble_at_s"] = round(float(t_s[a + k]), 3)
+        d["bubble_recovery_s"] = None if back is None else round(back * T, 3)
+
+
+def _worst(dashes: list[dict], key: str, fn=max):
+    """``fn`` (the largest, by default) of ``key`` over the dashes that have it; None if none has."""
+    v = [d[key] for d in dashes if d.get(key) is not None]
+    return fn(v) if v else None
+
+
+def _summary(dashes: list[dict]) -> dict:
+    """The run's worst figures over its dashes (N, s) and the spread of their thickness (mm)."""
+    th = [d["thickness_mm"] for d in dashes if "thickness_mm" in d]
+    return {"dashes": len(dashes), "force_overshoot_N": _worst(dashes, "force_overshoot_N"),
+            "time_to_force_s": _worst(dashes, "time_to_force_s"), "start_delay_s": _worst(dashes, "start_delay_s"),
+            "stop_delay_s": _worst(dashes, "stop_delay_s"), "bubble_recovery_s": _worst(dashes, "bubble_recovery_s"),
+            "thickness_mm": None if not th else {
+                "mean_min": min(t["mean"] for t in th), "mean_max": max(t["mean"] for t in th),
+                "min": min(t["min"] for t in th), "max": max(t["max"] for t in th),
+                "spread": round(max(t["max"] for t in th) - min(t["min"] for t in th), 4)}}
+
+
+def _timing(r: dict) -> dict:
+    """The record's turnaround percentiles (us), missed commands and skipped slots."""
+    turn = r["turnaround_us"][np.isfinite(r["turnaround_us"])]
+    return {"turnaround_p50_us": round(float(np.percentile(turn, 50)), 1) if len(turn) else None,
+            "turnaround_p99_us": round(float(np.percentile(turn, 99)), 1) if len(turn) else None,
+            "missed_commands": int(r["missed"].sum()), "skipped_slots": int(np.sum(r["overrun"]))}
 
 
 @experiment

@@ -238,37 +238,65 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
     v_stats = val.solve(factory, progress, where)
     G, V = grid.load(), val.load()
     if grid_only:
-        return {"grid_key": spec.grid_key(), "grid_counts": {e: spec.counts(e) for e in EMPHASES},
-                "chunks": g_stats["chunks"] + v_stats["chunks"],
-                "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
-                "failed": {e: int((~G[e]["ok"]).sum()) + int((~V[e]["ok"]).sum()) for e in EMPHASES},
-                "grid_folder": str(folder), "workers": {k: v for k, v in sorted(where.items())}}
+        return _grid_only_summary(spec, folder, G, V, g_stats, v_stats, where)
+    t_train = time.perf_counter()
+    arrays, figures = _train_networks(spec, grid.X, val.X, G, V, progress)
+    train_s = time.perf_counter() - t_train
+    meta = {**_spec_meta(spec), "solves": _solves_summary(G, V), "figures": figures,
+            "grid_solve_s": g_stats["solve_s"], "held_out_solve_s": v_stats["solve_s"],
+            "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
+            "train_s": round(train_s, 2), "build_s": round(time.perf_counter() - t_start, 2),
+            "workers": {k: v for k, v in sorted(where.items())}, "scheduler": scheduler or f"LocalCluster({workers})"}
+    artifacts.write_atomic(path, lambda tmp: np.savez(tmp, meta=json.dumps(meta), **arrays))
+    return {**meta, "path": str(path), "cached": False}
+
+
+def _grid_only_summary(spec, folder: Path, G: dict, V: dict, g_stats: dict, v_stats: dict, where: dict) -> dict:
+    """What ``build(grid_only=True)`` returns: the grid's key and counts, its chunks, the failed solves, the workers."""
+    return {"grid_key": spec.grid_key(), "grid_counts": {e: spec.counts(e) for e in EMPHASES},
+            "chunks": g_stats["chunks"] + v_stats["chunks"],
+            "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
+            "failed": {e: int((~G[e]["ok"]).sum()) + int((~V[e]["ok"]).sum()) for e in EMPHASES},
+            "grid_folder": str(folder), "workers": {k: v for k, v in sorted(where.items())}}
+
+
+def _train_networks(spec, GX: dict, VX: dict, G: dict, V: dict, progress: bool) -> tuple[dict, dict]:
+    """Every emphasis' networks trained on its grid's good solves: their layers (the artifact's arrays) and
+    their figures (errors in V on the grid and the held-out points)."""
     lo = [DOMAIN[k][0] for k in INPUTS]
     hi = [DOMAIN[k][1] for k in INPUTS]
     umax = spec.nmpc.u_max_V
     arrays, figures = {}, {}
-    t_train = time.perf_counter()
     from tqdm import tqdm
     jobs = [(e, n, h) for e in EMPHASES for n, h in spec.networks]
     for emph, name, hidden in tqdm(jobs, desc="training (torch)", unit="net", file=sys.stderr, disable=not progress):
         g, v = G[emph], V[emph]
-        layers, tr = train_network(grid.X[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi,
+        layers, tr = train_network(GX[emph][g["ok"]], g["u0"][g["ok"]], tuple(hidden), umax, spec.seed, lo, hi,
                                    spec.used(emph), **spec.training()[emph])
         for i, (W, b) in enumerate(layers):
             arrays[f"{emph}/{name}/W{i}"], arrays[f"{emph}/{name}/b{i}"] = W, b
         net = Network(layers, lo, hi, umax)
-        ug, _ = net.batch(grid.X[emph])
-        uv, _ = net.batch(val.X[emph])
+        ug, _ = net.batch(GX[emph])
+        uv, _ = net.batch(VX[emph])
         figures.setdefault(emph, {})[name] = {
             "hidden": list(hidden), **tr,
             "grid": _errors(np.abs(ug - g["u0"])[g["ok"]]),
             "held_out": _errors(np.abs(uv - v["u0"])[v["ok"]])}
-    train_s = time.perf_counter() - t_train
-    solves = {e: {"grid_points": int(len(G[e]["ok"])), "grid_failed": int((~G[e]["ok"]).sum()),
-                  "grid_retried": G[e]["retried"], "grid_cpu_s": round(G[e]["cpu_s"], 2),
-                  "held_out_points": int(len(V[e]["ok"])), "held_out_failed": int((~V[e]["ok"]).sum()),
-                  "held_out_retried": V[e]["retried"]} for e in EMPHASES}
-    meta = {"format": EMPC_FORMAT, "key": spec.key(), "grid_key": spec.grid_key(), "inputs": list(INPUTS),
+    return arrays, figures
+
+
+def _solves_summary(G: dict, V: dict) -> dict:
+    """Per emphasis: the grid's and the held-out points' solves, failed and retried ones, the grid's CPU s."""
+    return {e: {"grid_points": int(len(G[e]["ok"])), "grid_failed": int((~G[e]["ok"]).sum()),
+                "grid_retried": G[e]["retried"], "grid_cpu_s": round(G[e]["cpu_s"], 2),
+                "held_out_points": int(len(V[e]["ok"])), "held_out_failed": int((~V[e]["ok"]).sum()),
+                "held_out_retried": V[e]["retried"]} for e in EMPHASES}
+
+
+def _spec_meta(spec) -> dict:
+    """The artifact's meta that ``spec`` alone gives: its format, keys, inputs and domain, output bounds (V), training."""
+    umax = spec.nmpc.u_max_V
+    return {"format": EMPC_FORMAT, "key": spec.key(), "grid_key": spec.grid_key(), "inputs": list(INPUTS),
             "domain": {k: list(DOMAIN[k]) for k in INPUTS}, "activation": "sigmoid", "output": "V_c_V",
             "u_max_V": umax, "output_clamp_V": [-umax, umax], "emphases": {e: spec.q_dF(e) for e in EMPHASES},
             "networks": [[n, list(h)] for n, h in spec.networks], "training": spec.training(), "train_scale": spec.train_scale,
@@ -276,13 +304,7 @@ def build(spec, workers: int = 2, scheduler: str | None = None, progress: bool =
             "points_per_axis": spec.points_per_axis, "grid_counts": {e: spec.counts(e) for e in EMPHASES},
             "network_inputs": {e: [k for k, u in zip(INPUTS, spec.used(e)) if u] for e in EMPHASES},
             "chunk_points": spec.chunk_points,
-            "validation_points": spec.validation_points, "seed": spec.seed, "solves": solves, "figures": figures,
-            "grid_solve_s": g_stats["solve_s"], "held_out_solve_s": v_stats["solve_s"],
-            "chunks_solved_now": g_stats["chunks_solved_now"] + v_stats["chunks_solved_now"],
-            "train_s": round(train_s, 2), "build_s": round(time.perf_counter() - t_start, 2),
-            "workers": {k: v for k, v in sorted(where.items())}, "scheduler": scheduler or f"LocalCluster({workers})"}
-    artifacts.write_atomic(path, lambda tmp: np.savez(tmp, meta=json.dumps(meta), **arrays))
-    return {**meta, "path": str(path), "cached": False}
+            "validation_points": spec.validation_points, "seed": spec.seed}
 
 
 def spec_from_args(args):
@@ -381,6 +403,61 @@ class BuildEmpc(Experiment):
                 print(f"    {n} {f['hidden']}: held-out max {f['held_out']['max_err_V']} V, p99 {f['held_out']['p99_err_V']} V"
                       f" (grid max {f['grid']['max_err_V']} V)")
         return 0
+
+
+def _bench_networks(spec, names: list[str], X: np.ndarray, built: dict) -> dict:
+    """Per deployed network: us per evaluation, its cost per call, and its held-out errors (V) per emphasis."""
+    per = {}
+    for net_name in names:
+        e = ExplicitMpc(artifact_path(spec), net_name)
+        per[net_name] = {"us_per_eval": round(bench_eval_us(e.nets["force"], X), 3),
+                         "eval_cost": eval_cost_us(e.nets["force"], X)}
+        for emph in EMPHASES:
+            f = built["figures"][emph][net_name]["held_out"]
+            per[net_name][f"max_err_V_{emph}"] = f["max_err_V"]
+            per[net_name][f"p99_err_V_{emph}"] = f["p99_err_V"]
+    return per
+
+
+def _bench_nmpc_times(spec) -> dict:
+    """us of each NMPC solve as the loop would meet it, per solver (the same sequences for both)."""
+    times = {"sqp": [], "ipopt": []}
+    for emph in EMPHASES:
+        seqs = _closed_loop_points(spec, emph, starts=4, steps=100, seed=spec.seed + 1)
+        for solver in times:
+            times[solver].append(bench_nmpc_us(replace(spec, nmpc=replace(spec.nmpc, solver=solver)), emph, seqs))
+    return {k: np.concatenate(v) for k, v in times.items()}
+
+
+def _bench_headline(spec, network: str, per: dict, t: dict, built: dict) -> dict:
+    """The headline figures for ``network``: us per evaluation and per NMPC solve, the speed-ups, its errors (V)."""
+    out = {}
+    ev = per[network]["us_per_eval"]
+    default = spec.nmpc.solver
+    out["us_per_eval"] = ev
+    out["us_per_nmpc"] = round(float(np.median(t[default])), 1)
+    out["nmpc_solver"] = default
+    out["speedup"] = round(out["us_per_nmpc"] / ev, 1)
+    out["eval_cost"] = per[network]["eval_cost"]          # per call: the p99.9 against 1 % of the period
+    out["speedup_by_solver"] = {k: round(float(np.median(v)) / ev, 1) for k, v in t.items()}
+    out["nmpc_by_solver"] = {k: {"us_median": round(float(np.median(v)), 1), "us_p99": round(float(np.percentile(v, 99)), 1),
+                                 "us_max": round(float(v.max()), 1), "speedup": round(float(np.median(v)) / ev, 1),
+                                 "solves": int(len(v))} for k, v in t.items()}
+    for k in ("max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity", "p99_err_V_force"):
+        out[k] = per[network][k]
+    for emph in EMPHASES:                   # the worst case on the grid's own points, beside the held-out one
+        out[f"grid_max_err_V_{emph}"] = built["figures"][emph][network]["grid"]["max_err_V"]
+    return out
+
+
+def _bench_grid(spec, points: int, say) -> dict:
+    """The grid's throughput (NMPC solves per s) on 1 and 2 workers, its scaling, and the CPUs."""
+    say("bench: grid throughput, 1 worker ...")
+    r1 = bench_grid_rate(spec, 1, points)
+    say("bench: grid throughput, 2 workers ...")
+    r2 = bench_grid_rate(spec, 2, points)
+    return {"grid_points_per_s_1_worker": round(r1, 1), "grid_points_per_s_2_workers": round(r2, 1),
+            "grid_scaling_2_over_1": round(r2 / r1, 3), "cpus": os.cpu_count()}
 
 
 def _closed_loop_points(spec, emphasis: str, starts: int, steps: int, seed: int) -> list[list[tuple]]:
@@ -515,46 +592,11 @@ class BenchEmpc(Experiment):
         say("bench: closed-loop NMPC sequences ...")
         X = validation_inputs(spec)[:2000]
         out = {"artifact": str(artifact_path(spec)), "network": args.network, "points_per_axis": spec.points_per_axis}
-        per = {}
-        for net_name in names:
-            e = ExplicitMpc(artifact_path(spec), net_name)
-            per[net_name] = {"us_per_eval": round(bench_eval_us(e.nets["force"], X), 3),
-                             "eval_cost": eval_cost_us(e.nets["force"], X)}
-            for emph in EMPHASES:
-                f = built["figures"][emph][net_name]["held_out"]
-                per[net_name][f"max_err_V_{emph}"] = f["max_err_V"]
-                per[net_name][f"p99_err_V_{emph}"] = f["p99_err_V"]
-        # the NMPC as the loop would meet it, with each solver (the same sequences for both)
-        times = {"sqp": [], "ipopt": []}
-        for emph in EMPHASES:
-            seqs = _closed_loop_points(spec, emph, starts=4, steps=100, seed=spec.seed + 1)
-            for solver in times:
-                times[solver].append(bench_nmpc_us(replace(spec, nmpc=replace(spec.nmpc, solver=solver)), emph, seqs))
-        t = {k: np.concatenate(v) for k, v in times.items()}
-        ev = per[args.network]["us_per_eval"]
-        default = spec.nmpc.solver
-        out["us_per_eval"] = ev
-        out["us_per_nmpc"] = round(float(np.median(t[default])), 1)
-        out["nmpc_solver"] = default
-        out["speedup"] = round(out["us_per_nmpc"] / ev, 1)
-        out["eval_cost"] = per[args.network]["eval_cost"]          # per call: the p99.9 against 1 % of the period
-        out["speedup_by_solver"] = {k: round(float(np.median(v)) / ev, 1) for k, v in t.items()}
-        out["nmpc_by_solver"] = {k: {"us_median": round(float(np.median(v)), 1), "us_p99": round(float(np.percentile(v, 99)), 1),
-                                     "us_max": round(float(v.max()), 1), "speedup": round(float(np.median(v)) / ev, 1),
-                                     "solves": int(len(v))} for k, v in t.items()}
-        for k in ("max_err_V_velocity", "max_err_V_force", "p99_err_V_velocity", "p99_err_V_force"):
-            out[k] = per[args.network][k]
-        for emph in EMPHASES:                   # the worst case on the grid's own points, beside the held-out one
-            out[f"grid_max_err_V_{emph}"] = built["figures"][emph][args.network]["grid"]["max_err_V"]
+        per = _bench_networks(spec, names, X, built)
+        t = _bench_nmpc_times(spec)
+        out.update(_bench_headline(spec, args.network, per, t, built))
         out["networks"] = per
-        say("bench: grid throughput, 1 worker ...")
-        r1 = bench_grid_rate(spec, 1, args.grid_bench_points)
-        say("bench: grid throughput, 2 workers ...")
-        r2 = bench_grid_rate(spec, 2, args.grid_bench_points)
-        out["grid_points_per_s_1_worker"] = round(r1, 1)
-        out["grid_points_per_s_2_workers"] = round(r2, 1)
-        out["grid_scaling_2_over_1"] = round(r2 / r1, 3)
-        out["cpus"] = os.cpu_count()
+        out.update(_bench_grid(spec, args.grid_bench_points, say))
         if args.json:
             print(json.dumps(out, indent=2))
         else:

@@ -144,14 +144,7 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
         raise ValueError(f"rig {rig.name} is not virtual: each identification run slots the stock open loop from a "
                          f"start in the cut, which a machine cannot do from here; identify on the virtual twin, or fit "
                          f"points measured on the machine with controllers.forcemodel.fit")
-    for what, vals, lo, hi in (("spindle speed", spindles, 100.0, 200_000.0), ("depth of cut", depths, 1e-3, 20.0),
-                               ("feed per tooth", feeds_per_tooth, 1e-5, 1.0)):
-        if len(set(vals)) < (3 if what != "feed per tooth" else 2):
-            raise ValueError(f"{what}: {len(set(vals))} distinct values; eq. (18) needs at least "
-                             f"{3 if what != 'feed per tooth' else 2}")
-        bad = [v for v in vals if not lo <= v <= hi]
-        if bad:
-            raise ValueError(f"{what} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
+    _check_ident_grid(spindles, depths, feeds_per_tooth)
     outs = [sp.name for sp in rig.drivers.specs if sp.kind == "dac"]       # the gateway's output order
     per_V = {sp.name: sp.config.per_V for sp in rig.drivers.specs if sp.kind == "dac"}
     flutes = int(rig.data.get("devices", {}).get("milling", {}).get("flutes", 4))
@@ -166,48 +159,84 @@ def identify(rig_arg: str, overrides: list[str], spindles=IDENT_SPINDLES_RPM, de
             feeds = [ft * N * flutes / 60.0 for ft in feeds_per_tooth]
             volts = Path(tmp) / f"steps-{j}.csv"
             n_seg = int(round(SEGMENT_S / T))
-            seq = np.zeros((n_seg * len(feeds), len(outs)))
-            for s, v in enumerate(feeds):          # x only, open loop: the nominal volts for the feed
-                seq[s * n_seg:(s + 1) * n_seg, outs.index("u_x")] = (v + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V
-            for name, value in (("u_spindle", N), ("u_z", -d)):     # the spindle and the depth over the wire, where it has them
-                if name in outs:
-                    seq[:, outs.index(name)] = value / per_V[name]
+            seq = _ident_volts(feeds, n_seg, outs, per_V, N, d)
             np.savetxt(volts, seq, delimiter=",")
             record = f"{tmp}/run-{j}.h5"
             ov = over_j + [f"devices.milling.spindle_rpm={N}", f"devices.milling.depth_of_cut_mm={d}"]
             launch.run_session(rig_j, rig_arg, ov, mode, record, len(seq) * T + 0.05, "playback", [f'file="{volts}"'],
                                start_devices=True)
-            r = load(record)
-            faults = sorted({e["kind"] for e in r["events"] if e["latched"]})
-            if faults:
-                raise RuntimeError(f"identification run at {N:g} rpm, {d:g} mm latched {', '.join(faults)}")
-            commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
-            i0 = int(commanded[0]) if len(commanded) else 0
-            k = r["k"][i0:] - r["k"][i0]
-            F = per_rev_max(lateral_force(r, dyn)[i0:], rev_samples(N, T))
-            x = r["signals"][i0:, r["signal_names"].index("x_mm")]
-            pts = []
-            for s, v in enumerate(feeds):
-                idx = np.nonzero((k >= s * n_seg + int(SEGMENT_SKIP_S / T)) & (k < (s + 1) * n_seg))[0]
-                if len(idx) < 20:
-                    raise RuntimeError(f"segment {s} at {N:g} rpm, {d:g} mm has {len(idx)} steady samples")
-                v_meas = float(np.polyfit(k[idx] * T, x[idx], 1)[0])
-                pts.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
-                            "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
-                            "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
-            return pts
+            return _segment_points(load(record), N, d, T, dyn, feeds, feeds_per_tooth, n_seg)
 
         for pts in fan_out(one, runs, workers, "identify milling", progress):   # in run order: the fit does not depend on timing
             points.extend(pts)
+    model = _fit_points(points)
+    target = Path(out) if out else model_path(base.name)
+    model.save(target)
+    return _ident_result(base.name, target, model, points)
+
+
+def _check_ident_grid(spindles, depths, feeds_per_tooth) -> None:
+    """Refuse a grid eq. (18) cannot be fitted to: too few distinct values, or one out of range (rpm, mm, mm)."""
+    for what, vals, lo, hi in (("spindle speed", spindles, 100.0, 200_000.0), ("depth of cut", depths, 1e-3, 20.0),
+                               ("feed per tooth", feeds_per_tooth, 1e-5, 1.0)):
+        if len(set(vals)) < (3 if what != "feed per tooth" else 2):
+            raise ValueError(f"{what}: {len(set(vals))} distinct values; eq. (18) needs at least "
+                             f"{3 if what != 'feed per tooth' else 2}")
+        bad = [v for v in vals if not lo <= v <= hi]
+        if bad:
+            raise ValueError(f"{what} {bad[0]:g} is outside [{lo:g}, {hi:g}]")
+
+
+def _ident_volts(feeds: list[float], n_seg: int, outs: list[str], per_V: dict, N: float, d: float) -> np.ndarray:
+    """One run's playback (samples x outputs, V): ``n_seg`` samples per feed (mm/s) on x, open loop, and
+    the spindle (rpm) and depth (mm) held where the rig has those outputs."""
+    seq = np.zeros((n_seg * len(feeds), len(outs)))
+    for s, v in enumerate(feeds):          # x only, open loop: the nominal volts for the feed
+        seq[s * n_seg:(s + 1) * n_seg, outs.index("u_x")] = (v + IDENT_FRICTION_MM_S) / IDENT_GAIN_MM_S_PER_V
+    for name, value in (("u_spindle", N), ("u_z", -d)):     # the spindle and the depth over the wire, where it has them
+        if name in outs:
+            seq[:, outs.index(name)] = value / per_V[name]
+    return seq
+
+
+def _segment_points(r: dict, N: float, d: float, T: float, dyn: str, feeds: list[float], feeds_per_tooth,
+                    n_seg: int) -> list[dict]:
+    """One run's record ``r`` as points: per feed segment the measured feed (mm/s, a line through x) and
+    the mean and std of the per-revolution largest lateral force (N) after ``SEGMENT_SKIP_S``."""
+    faults = sorted({e["kind"] for e in r["events"] if e["latched"]})
+    if faults:
+        raise RuntimeError(f"identification run at {N:g} rpm, {d:g} mm latched {', '.join(faults)}")
+    commanded = np.nonzero(np.all(np.isfinite(r["requested"]), axis=1))[0]
+    i0 = int(commanded[0]) if len(commanded) else 0
+    k = r["k"][i0:] - r["k"][i0]
+    F = per_rev_max(lateral_force(r, dyn)[i0:], rev_samples(N, T))
+    x = r["signals"][i0:, r["signal_names"].index("x_mm")]
+    pts = []
+    for s, v in enumerate(feeds):
+        idx = np.nonzero((k >= s * n_seg + int(SEGMENT_SKIP_S / T)) & (k < (s + 1) * n_seg))[0]
+        if len(idx) < 20:
+            raise RuntimeError(f"segment {s} at {N:g} rpm, {d:g} mm has {len(idx)} steady samples")
+        v_meas = float(np.polyfit(k[idx] * T, x[idx], 1)[0])
+        pts.append({"spindle_rpm": N, "depth_mm": d, "feed_per_tooth_mm": feeds_per_tooth[s],
+                    "target_feed_mm_s": round(v, 6), "measured_feed_mm_s": round(v_meas, 6),
+                    "force_N": round(float(F[idx].mean()), 5), "force_std_N": round(float(F[idx].std()), 5)})
+    return pts
+
+
+def _fit_points(points: list[dict]):
+    """Eq. (18) fitted to ``points``; each point gets the model's force (N) and its error (%)."""
     P = {k: np.array([p[k] for p in points]) for k in ("measured_feed_mm_s", "spindle_rpm", "depth_mm", "force_N")}
     model = fit(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"], P["force_N"])
     pred = model.force_N(P["measured_feed_mm_s"] * 60.0, P["spindle_rpm"], P["depth_mm"])
     for p, f in zip(points, pred):
         p["model_N"] = round(float(f), 5)
         p["error_pct"] = round(float(100.0 * (f / p["force_N"] - 1.0)), 4)
-    target = Path(out) if out else model_path(base.name)
-    model.save(target)
-    res = {"rig": base.name, "model": target.as_posix(), "rms_pct": round(model.rms_pct, 4),
+    return model
+
+
+def _ident_result(rig_name: str, target: Path, model, points: list[dict]) -> dict:
+    """What ``hil identify milling`` returns: the model's file, fit errors (%), parameters, ranges, the points."""
+    res = {"rig": rig_name, "model": target.as_posix(), "rms_pct": round(model.rms_pct, 4),
            "max_abs_error_pct": round(max(abs(p["error_pct"]) for p in points), 4), "points": points,
            "parameters": {k: v for k, v in model.to_json().items() if k in ("K1", "b1", "kc1", "kc2", "kc3", "kd1", "kd2", "kd3")},
            "ranges": {"feed_mm_min": model.feed_mm_min, "spindle_rpm": model.spindle_rpm, "depth_mm": model.depth_mm},
@@ -632,64 +661,71 @@ def phase_range(m: dict, key: str) -> str:
 def write_report(results: dict, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
 
     files = []
     any_m = next(iter(results.values()))
     ref = interpolate(diamond(any_m["size_mm"], any_m["reference_feed_mm_s"]))
-    kc = ref.corner_k["right"]
-    F_ref = any_m["force_ref_N"]
-    # --- Fig. 4 / Fig. 7: right-corner transients
     for fname, group, title in (("right_corner_hierarchical.png", FIG4_CASES, "hierarchical (Fig. 4)"),
                                 ("right_corner_decentralized.png", FIG7_CASES, "decentralized (Fig. 7)")):
+        p = _right_corner_figure(results, group, title, ref, any_m["force_ref_N"], out / fname)
+        if p is not None:
+            files.append(p)
+    files.append(_fig8_figure(results, out / "fig8_max_errors.png"))
+    lines = _report_head(any_m)
+    for title, group in (("Table 1: hierarchical (emphasis q/q_b)", HIER_CASES), ("Table 2: decentralized, q = 0 (emphasis 1/q_b)", DEC_CASES)):
         cs = [c for c in group if c in results]
-        if not cs:
-            continue
-        fig, axes = plt.subplots(1, 4, figsize=(19, 4.6))
-        for c in cs:
-            r = load(results[c]["record"])
-            x, y = r["signals"][:, 0], r["signals"][:, 2]
-            k = r["k"] - r["k"][0]
-            w = (k >= kc - 30) & (k <= kc + 400)
-            lab = f"{c} ({'q/q_b' if c in HIER_CASES else '1/q_b'} = {emphasis(c):g})" + (" tripped" if results[c]["faults"] else "")
-            F = per_rev_max(lateral_force(r), rev_samples(results[c]["spindle_rpm"], ref.T))
-            axes[0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
-            axes[1].plot(k[w] - kc, (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
-            axes[2].plot(k[w] - kc, (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
-            axes[3].plot(k[w] - kc, F[w] - F_ref, lw=1, label=lab)
-        kk = np.arange(kc - 300, min(len(ref.x), kc + 300))
-        axes[0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
-        axes[0].set_xlim(-150, 60)
-        axes[0].set_ylim(-120, 120)
-        for a, t in zip(axes, ("x-y near the right corner (um)", "e_x (um) vs samples after the corner",
-                               "e_y (um)", f"force error: per-revolution max - {F_ref:g} N")):
-            a.set_title(f"{title}: {t}", fontsize=9)
-            a.grid(alpha=0.3)
-            a.legend(fontsize=7)
-        fig.tight_layout()
-        p = out / fname
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        files.append(p)
-    # --- Fig. 8: maximum right-corner errors against the emphasis
+        if cs:
+            lines += _case_table(title, cs, results)
+    lines += ["Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
+    md = out / "report.md"
+    md.write_text("\n".join(lines) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return files + [md]
+
+
+def _right_corner_figure(results: dict, group, title: str, ref, F_ref: float, p: Path) -> Path | None:
+    """Fig. 4 / Fig. 7 at ``p``: the right-corner transients (x-y, e_x, e_y in um, force error in N) of
+    ``group``'s cases that ran; None if none did."""
+    import matplotlib.pyplot as plt
+    kc = ref.corner_k["right"]
+    cs = [c for c in group if c in results]
+    if not cs:
+        return None
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.6))
+    for c in cs:
+        r = load(results[c]["record"])
+        x, y = r["signals"][:, 0], r["signals"][:, 2]
+        k = r["k"] - r["k"][0]
+        w = (k >= kc - 30) & (k <= kc + 400)
+        lab = f"{c} ({'q/q_b' if c in HIER_CASES else '1/q_b'} = {emphasis(c):g})" + (" tripped" if results[c]["faults"] else "")
+        F = per_rev_max(lateral_force(r), rev_samples(results[c]["spindle_rpm"], ref.T))
+        axes[0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
+        axes[1].plot(k[w] - kc, (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
+        axes[2].plot(k[w] - kc, (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
+        axes[3].plot(k[w] - kc, F[w] - F_ref, lw=1, label=lab)
+    kk = np.arange(kc - 300, min(len(ref.x), kc + 300))
+    axes[0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
+    axes[0].set_xlim(-150, 60)
+    axes[0].set_ylim(-120, 120)
+    for a, t in zip(axes, ("x-y near the right corner (um)", "e_x (um) vs samples after the corner",
+                           "e_y (um)", f"force error: per-revolution max - {F_ref:g} N")):
+        a.set_title(f"{title}: {t}", fontsize=9)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p
+
+
+def _fig8_figure(results: dict, p: Path) -> Path:
+    """Fig. 8 at ``p``: the maximum right-corner errors (um, N) against the emphasis, both controllers."""
+    import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 4, figsize=(19, 4.4))
     for group, label, mk in ((HIER_CASES, "hierarchical (q/q_b)", "o-"), (DEC_CASES, "decentralized (1/q_b)", "s--")):
         cs = [c for c in group if c in results]
-        if not cs:
-            continue
-        xs = [emphasis(c) for c in cs]
-        for a, key in zip(axes, ("ex", "ey", "contour", "force_error_N")):
-            a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
-            pkey = {"ex": "right_ex_um", "force_error_N": "right_force_error_N"}.get(key)
-            if pkey and all(results[c].get("corner_phases") for c in cs):       # the spread over the corner's phase
-                vals = [phase_values(results[c], pkey) or [results[c]["corners"]["right"][key]] for c in cs]
-                lo, hi = [min(v) for v in vals], [max(v) for v in vals]
-                a.fill_between(xs, lo, hi, alpha=0.15, color=a.lines[-1].get_color(),
-                               label=f"{label.split()[0]}: range over {len(results[cs[0]]['corner_phases'])} corner phases")
-            tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
-            if tripped:
-                a.plot(*zip(*tripped), "rx", ms=10, label="tool-breakage interlock tripped" if group is DEC_CASES else None)
+        if cs:
+            _fig8_group(axes, results, cs, group, label, mk)
     for a, t in zip(axes, ("max e_x (um)", "max e_y (um)", "max contour error (um)", "max force error (N)")):
         a.set_xscale("log")
         a.set_yscale("log")
@@ -698,14 +734,30 @@ def write_report(results: dict, out: Path) -> list[Path]:
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=7)
     fig.tight_layout()
-    p = out / "fig8_max_errors.png"
     fig.savefig(p, dpi=100)
     plt.close(fig)
-    files.append(p)
-    # --- Tables 1 and 2 with the figures measured here
-    head = ("| case | q | q_b | emphasis | right ex (um) | right ey (um) | right contour (um) | right force error (N) | "
-            "steady ex (um) | steady ey (um) | steady force error (N) | max force (N) | faults |")
-    rule = "|" + "---|" * 13
+    return p
+
+
+def _fig8_group(axes, results: dict, cs: list[str], group: dict, label: str, mk: str) -> None:
+    """One controller's cases ``cs`` on Fig. 8's four panels: the maxima, their spread over the corner phases, the trips."""
+    xs = [emphasis(c) for c in cs]
+    for a, key in zip(axes, ("ex", "ey", "contour", "force_error_N")):
+        a.plot(xs, [results[c]["corners"]["right"][key] for c in cs], mk, label=label)
+        pkey = {"ex": "right_ex_um", "force_error_N": "right_force_error_N"}.get(key)
+        if pkey and all(results[c].get("corner_phases") for c in cs):       # the spread over the corner's phase
+            vals = [phase_values(results[c], pkey) or [results[c]["corners"]["right"][key]] for c in cs]
+            lo, hi = [min(v) for v in vals], [max(v) for v in vals]
+            a.fill_between(xs, lo, hi, alpha=0.15, color=a.lines[-1].get_color(),
+                           label=f"{label.split()[0]}: range over {len(results[cs[0]]['corner_phases'])} corner phases")
+        tripped = [(e, results[c]["corners"]["right"][key]) for c, e in zip(cs, xs) if results[c]["faults"]]
+        if tripped:
+            a.plot(*zip(*tripped), "rx", ms=10, label="tool-breakage interlock tripped" if group is DEC_CASES else None)
+
+
+def _report_head(any_m: dict) -> list[str]:
+    """``report.md``'s title and the paragraphs on how the cases ran (the cut, the weights, the corner phases)."""
+    F_ref = any_m["force_ref_N"]
     lines = ["# Paper II through the gateway: hierarchical force-position control of micro end milling", "",
              f"Diamond {any_m['size_mm']:g} mm, F_ref {F_ref:g} N -> feed {any_m['reference_feed_mm_s']:.4f} mm/s at "
              f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
@@ -720,27 +772,27 @@ def write_report(results: dict, out: Path) -> list[Path]:
                   f"(--corner-phases {nph}: diamond sizes {any_m['corner_phases'][0]['size_mm']:g}-"
                   f"{any_m['corner_phases'][-1]['size_mm']:.5f} mm); [min-max] over those runs beside the "
                   "first run's figure, and the faults column counts the runs that tripped.", ""]
-    for title, group in (("Table 1: hierarchical (emphasis q/q_b)", HIER_CASES), ("Table 2: decentralized, q = 0 (emphasis 1/q_b)", DEC_CASES)):
-        cs = [c for c in group if c in results]
-        if not cs:
-            continue
-        lines += [f"## {title}", "", head, rule]
-        for c in cs:
-            m = results[c]
-            rc, s = m["corners"]["right"], m["steady_rms"]
-            faults = ", ".join(m["faults"]) or "none"
-            if m.get("corner_phases"):
-                trips = sum(bool(p["faults"]) for p in m["corner_phases"])
-                faults = f"{faults}; {trips}/{len(m['corner_phases'])} phases tripped"
-            lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {phase_range(m, 'right_ex_um')} | {rc['ey']} | "
-                         f"{rc['contour']} | {phase_range(m, 'right_force_error_N')} | {s['ex_um']} | {s['ey_um']} | "
-                         f"{s['force_error_N']} | {phase_range(m, 'max_force_N')} | {faults} |")
-        lines.append("")
-    lines += ["Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
-    md = out / "report.md"
-    md.write_text("\n".join(lines) + "\n")
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
-    return files + [md]
+    return lines
+
+
+def _case_table(title: str, cs: list[str], results: dict) -> list[str]:
+    """Table 1 or 2 as Markdown lines: a row per case of ``cs`` with the figures measured here (um, N)."""
+    head = ("| case | q | q_b | emphasis | right ex (um) | right ey (um) | right contour (um) | right force error (N) | "
+            "steady ex (um) | steady ey (um) | steady force error (N) | max force (N) | faults |")
+    rule = "|" + "---|" * 13
+    lines = [f"## {title}", "", head, rule]
+    for c in cs:
+        m = results[c]
+        rc, s = m["corners"]["right"], m["steady_rms"]
+        faults = ", ".join(m["faults"]) or "none"
+        if m.get("corner_phases"):
+            trips = sum(bool(p["faults"]) for p in m["corner_phases"])
+            faults = f"{faults}; {trips}/{len(m['corner_phases'])} phases tripped"
+        lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {phase_range(m, 'right_ex_um')} | {rc['ey']} | "
+                     f"{rc['contour']} | {phase_range(m, 'right_force_error_N')} | {s['ex_um']} | {s['ey_um']} | "
+                     f"{s['force_error_N']} | {phase_range(m, 'max_force_N')} | {faults} |")
+    lines.append("")
+    return lines
 
 
 @experiment

@@ -123,6 +123,36 @@ def regress(rig: str, suites: list[str] | None = None, cases: list[str] | None =
     names = list(suites or SUITES.names())
     for n in names:
         SUITES.get(n)                                    # an unknown suite is refused with the known ones
+    the_rig, virtual, mode = _checked_rig(rig, overrides, mode, workers, scheduler)
+    out = Path(out).resolve()
+    res = {"rig": the_rig.name, "rig_arg": rig, "virtual": virtual, "mode": mode, "software_version": software_version(__version__),
+           "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "overrides": list(overrides),
+           "golden_dir": str(golden_dir) if golden_dir else "(the package's)", "suites": {}}
+    plan = _plan(names, cases, the_rig, res)
+    (out / "records").mkdir(parents=True, exist_ok=True)
+    bar = _progress_bar(progress, sum(len(v) for v in plan.values()))
+    executor = None
+    t0 = time.perf_counter()
+    try:
+        if plan:
+            executor = _Local(2 if virtual else 1) if not (workers or scheduler) else _Dask(workers, scheduler)
+            res["ran_on"] = executor.where
+        for n, want in plan.items():
+            _run_suite(res["suites"][n], n, want, executor, Context(rig, tuple(overrides), mode, None, {}, str(out)),
+                       golden_dir, write_golden, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+        if executor is not None:
+            executor.close()
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    _summarise(res)
+    _write_outputs(res, out, plots)
+    return res
+
+
+def _checked_rig(rig: str, overrides: tuple, mode: str | None, workers: int | None, scheduler: str | None):
+    """The rig loaded, whether it is virtual, and the mode (its default filled in); bad combinations refused."""
     the_rig = load_rig(rig, list(overrides))
     virtual = is_virtual(the_rig)
     mode = mode or ("lockstep" if virtual else "realtime")
@@ -132,10 +162,11 @@ def regress(rig: str, suites: list[str] | None = None, cases: list[str] | None =
         raise ValueError(f"rig {the_rig.name} is real: its cases run one after another on it (no --workers/--scheduler)")
     if workers is not None and workers < 1:
         raise ValueError(f"--workers {workers}: at least 1")
-    out = Path(out).resolve()
-    res = {"rig": the_rig.name, "rig_arg": rig, "virtual": virtual, "mode": mode, "software_version": software_version(__version__),
-           "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "overrides": list(overrides),
-           "golden_dir": str(golden_dir) if golden_dir else "(the package's)", "suites": {}}
+    return the_rig, virtual, mode
+
+
+def _plan(names: list[str], cases: list[str] | None, the_rig, res: dict) -> dict:
+    """The cases to run per suite that can run (each suite's entry put in ``res``); an unknown ``--case`` refused."""
     plan = {}
     for n in names:
         s = suite(n)
@@ -151,72 +182,84 @@ def regress(rig: str, suites: list[str] | None = None, cases: list[str] | None =
         unknown = [c for c in cases if c not in known]
         if unknown:
             raise ValueError(f"--case {', '.join(unknown)}: not a case of the suites run; known: {', '.join(sorted(known))}")
-    (out / "records").mkdir(parents=True, exist_ok=True)
-    total = sum(len(v) for v in plan.values())
-    bar = None
+    return plan
+
+
+def _progress_bar(progress: bool, total: int):
+    """A tqdm bar over the ``total`` cases on stderr when it is a terminal, else None."""
     if progress and total and sys.stderr.isatty():
         from tqdm import tqdm
-        bar = tqdm(total=total, desc="hil regress", unit="case", file=sys.stderr)
-    executor = None
-    t0 = time.perf_counter()
+        return tqdm(total=total, desc="hil regress", unit="case", file=sys.stderr)
+    return None
+
+
+def _run_suite(sr: dict, n: str, want: list[str], executor, ctx: Context, golden_dir: str | None,
+               write_golden: str | None, bar) -> None:
+    """One suite: prepared, its cases run on ``executor`` and judged into ``sr`` (its golden file written with ``write_golden``)."""
+    s = suite(n)
     try:
-        if plan:
-            executor = _Local(2 if virtual else 1) if not (workers or scheduler) else _Dask(workers, scheduler)
-            res["ran_on"] = executor.where
-        for n, want in plan.items():
-            s = suite(n)
-            ctx = Context(rig, tuple(overrides), mode, None, {}, str(out))
-            try:
-                ctx.prepared = s.prepare(ctx, progress=False)
-            except Exception as exc:
-                res["suites"][n]["prepare_error"] = f"{type(exc).__name__}: {exc}"
-                for c in want:
-                    res["suites"][n]["cases"][c] = {"metrics": None, "error": f"the suite's preparation failed: {exc}",
-                                                    "where": _where(), "wall_s": 0.0, "passed": False, "figures": []}
-                if bar is not None:
-                    bar.update(len(want))
-                continue
-            res["suites"][n]["prepared"] = _brief(ctx.prepared)
-            try:
-                golden = s.golden(golden_dir) if not write_golden else {}
-                golden_error = None
-            except FileNotFoundError as exc:
-                golden, golden_error = {}, str(exc)
-            futures = {}
-            for c in want:
-                rec = str(out / "records" / f"{n}_{_safe(c)}.h5")
-                futures[c] = executor.submit(n, c, Context(rig, tuple(overrides), mode, rec, ctx.prepared, str(out)))
-            for c in want:
-                r = futures[c].result()
-                r["record"] = str(out / "records" / f"{n}_{_safe(c)}.h5")
-                if r["metrics"] is None:
-                    r.update(passed=False, figures=[])
-                elif write_golden:
-                    r.update(passed=True, figures=[])
-                else:
-                    figs = s.compare(c, r["metrics"], golden.get(c))
-                    r["figures"] = [f.__dict__ for f in figs]
-                    r["failed"] = [f.describe() for f in figs if f.ok is False]
-                    if golden_error:
-                        r["failed"].insert(0, golden_error)
-                    r["passed"] = not r["failed"]
-                res["suites"][n]["cases"][c] = r
-                if bar is not None:
-                    bar.update(1)
-            if write_golden:
-                done = {c: r["metrics"] for c, r in res["suites"][n]["cases"].items() if r["metrics"] is not None}
-                res["suites"][n]["golden_written"] = str(s.write_golden(done, write_golden))
-    finally:
+        ctx.prepared = s.prepare(ctx, progress=False)
+    except Exception as exc:
+        _preparation_failed(sr, want, exc, bar)
+        return
+    sr["prepared"] = _brief(ctx.prepared)
+    try:
+        golden = s.golden(golden_dir) if not write_golden else {}
+        golden_error = None
+    except FileNotFoundError as exc:
+        golden, golden_error = {}, str(exc)
+    futures = {}
+    for c in want:
+        rec = str(Path(ctx.workdir) / "records" / f"{n}_{_safe(c)}.h5")
+        futures[c] = executor.submit(n, c, Context(ctx.rig, ctx.overrides, ctx.mode, rec, ctx.prepared, ctx.workdir))
+    for c in want:
+        r = futures[c].result()
+        r["record"] = str(Path(ctx.workdir) / "records" / f"{n}_{_safe(c)}.h5")
+        _judge(r, s, c, golden, golden_error, write_golden)
+        sr["cases"][c] = r
         if bar is not None:
-            bar.close()
-        if executor is not None:
-            executor.close()
-    res["wall_s"] = round(time.perf_counter() - t0, 1)
+            bar.update(1)
+    if write_golden:
+        done = {c: r["metrics"] for c, r in sr["cases"].items() if r["metrics"] is not None}
+        sr["golden_written"] = str(s.write_golden(done, write_golden))
+
+
+def _preparation_failed(sr: dict, want: list[str], exc: Exception, bar) -> None:
+    """A suite whose preparation raised ``exc``: every case it wanted failed with that reason."""
+    sr["prepare_error"] = f"{type(exc).__name__}: {exc}"
+    for c in want:
+        sr["cases"][c] = {"metrics": None, "error": f"the suite's preparation failed: {exc}",
+                          "where": _where(), "wall_s": 0.0, "passed": False, "figures": []}
+    if bar is not None:
+        bar.update(len(want))
+
+
+def _judge(r: dict, s, c: str, golden: dict, golden_error: str | None, write_golden: str | None) -> None:
+    """Case ``c``'s result ``r`` judged in place: its figures against the golden values, ``passed``."""
+    if r["metrics"] is None:
+        r.update(passed=False, figures=[])
+    elif write_golden:
+        r.update(passed=True, figures=[])
+    else:
+        figs = s.compare(c, r["metrics"], golden.get(c))
+        r["figures"] = [f.__dict__ for f in figs]
+        r["failed"] = [f.describe() for f in figs if f.ok is False]
+        if golden_error:
+            r["failed"].insert(0, golden_error)
+        r["passed"] = not r["failed"]
+
+
+def _summarise(res: dict) -> None:
+    """The run's counts in ``res``: cases run and failed, suites skipped, ``passed``."""
     ran = [r for sr in res["suites"].values() for r in sr["cases"].values()]
     res["cases_run"] = len(ran)
     res["cases_failed"] = sum(not r["passed"] for r in ran)
     res["suites_skipped"] = sorted(n for n, sr in res["suites"].items() if sr["skipped"])
     res["passed"] = res["cases_failed"] == 0
+
+
+def _write_outputs(res: dict, out: Path, plots: bool) -> None:
+    """The plots (with ``plots``), ``results.json``, ``report.md`` and ``junit.xml`` in ``out``."""
     if plots:
         _plots(res, out)
     res["report"] = str(out / "report.md")
@@ -224,7 +267,6 @@ def regress(rig: str, suites: list[str] | None = None, cases: list[str] | None =
     (out / "results.json").write_text(json.dumps(res, indent=1, default=str))
     write_markdown(res, out / "report.md")
     write_junit(res, out / "junit.xml")
-    return res
 
 
 def _safe(case: str) -> str:

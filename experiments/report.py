@@ -49,76 +49,98 @@ def run_cases(out: Path, cases=tuple(CASES), baselines: bool = True, progress=pr
 def write_report(results: dict, out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
 
     files = []
-    # --- corner transients (Fig. 6-7)
     dia = [c for c in DIAMOND_CASES if c in results]
     if dia:
-        ref = interpolate(diamond(results[dia[0]]["size_mm"], results[dia[0]]["speed_mm_s"]))
-        fig, axes = plt.subplots(2, 4, figsize=(19, 8))
-        for row, corner in enumerate(("right", "top")):
-            kc = ref.corner_k[corner]
-            for c in dia:
-                r = load(results[c]["record"])
-                x, y = r["signals"][:, 0], r["signals"][:, 2]
-                k = r["k"] - r["k"][0]
-                w = (k >= kc - 30) & (k <= kc + 150)
-                lab = f"{c} (q/q_b = {CASES[c][0] / CASES[c][1]:g})"
-                axes[row, 0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
-                axes[row, 1].plot((k[w] - kc), (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
-                axes[row, 2].plot((k[w] - kc), (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
-                axis = 0 if corner == "right" else 1          # the axis that reverses at this corner
-                axes[row, 3].step((k[w] - kc), r["applied"][w, axis], where="post", lw=1, label=lab)
-            kk = np.arange(kc - 60, kc + 60)
-            axes[row, 0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
-            axes[row, 0].set_xlim(-60, 30)
-            axes[row, 0].set_ylim(-45, 45)
-            axes[row, 0].set_title(f"{corner} corner: x-y near the corner (um)")
-            axes[row, 1].set_title(f"{corner} corner: e_x (um) vs samples after it")
-            axes[row, 2].set_title(f"{corner} corner: e_y (um)")
-            axes[row, 3].set_title(f"{corner} corner: applied u_{'x' if corner == 'right' else 'y'} (V)")
-            axes[row, 3].set_xlim(-5, 40)
-            for a in axes[row]:
-                a.grid(alpha=0.3)
-                a.legend(fontsize=7)                  # every panel: the cases are told apart in each
-        fig.tight_layout()
-        p = out / "corners_diamond.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        files.append(p)
-    # --- maximum transient and steady-state errors (Fig. 4, 8, 11, 12)
+        files.append(_corners_figure(results, dia, out))
     for what, fname, title in (("max_transient_um", "max_transient.png", "maximum transient error (um)"),
                                ("steady_rms_um", "steady_state.png", "steady-state RMS error (um)")):
-        groups = [(g, label) for g, label in ((DIAMOND_CASES, "diamond"), (FREEFORM_CASES, "freeform"))
-                  if any(c in results for c in g)]           # a panel per path that ran (no empty axes)
-        if not groups:
-            continue
-        fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.5), squeeze=False)
-        for ax, (group, label) in zip(axes[0], groups):
-            cs = [c for c in group if c in results]
-            keys = ("ex", "ey", "contour", "contour_estimate")
-            xs = np.arange(len(cs))
-            for i, key in enumerate(keys):
-                ax.bar(xs + (i - 1.5) * 0.2, [results[c][what][key] for c in cs], 0.2, label=key)
-            if what == "steady_rms_um":
-                ax.axhline(2 * ENCODER_UM, color="k", ls="--", lw=1, label="two encoder resolutions")
-                ax.set_ylim(0, 2 * ENCODER_UM * 1.6)
-            else:
-                ax.set_yscale("log")
-                lo, hi = ax.get_ylim()
-                ax.set_ylim(lo, hi * 4)              # room for the legend above the bars
-            ax.set_xticks(xs, [f"{c}\nq/q_b={CASES[c][0] / CASES[c][1]:g}" for c in cs])
-            ax.set_title(f"{label}: {title}")
-            ax.grid(alpha=0.3, axis="y")
-            ax.legend(fontsize=8, loc="upper center", ncol=3)
-        fig.tight_layout()
-        p = out / fname
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        files.append(p)
-    # --- table
+        p = _errors_figure(results, what, fname, title, out)
+        if p is not None:
+            files.append(p)
+    md = out / "report.md"
+    md.write_text("\n".join(_table_lines(results, files)) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    return files + [md]
+
+
+def _corners_figure(results: dict, dia: list[str], out: Path) -> Path:
+    """``corners_diamond.png``: the right- and top-corner transients of the diamond cases ``dia`` (Fig. 6-7)."""
+    import matplotlib.pyplot as plt
+    ref = interpolate(diamond(results[dia[0]]["size_mm"], results[dia[0]]["speed_mm_s"]))
+    fig, axes = plt.subplots(2, 4, figsize=(19, 8))
+    for row, corner in enumerate(("right", "top")):
+        _corner_row(axes[row], ref, corner, results, dia)
+    fig.tight_layout()
+    p = out / "corners_diamond.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p
+
+
+def _corner_row(axes, ref, corner: str, results: dict, dia: list[str]) -> None:
+    """One corner's four panels: x-y near it, e_x and e_y (um) and the reversing axis' applied volts, per sample after it."""
+    kc = ref.corner_k[corner]
+    for c in dia:
+        r = load(results[c]["record"])
+        x, y = r["signals"][:, 0], r["signals"][:, 2]
+        k = r["k"] - r["k"][0]
+        w = (k >= kc - 30) & (k <= kc + 150)
+        lab = f"{c} (q/q_b = {CASES[c][0] / CASES[c][1]:g})"
+        axes[0].plot((x[w] - ref.x[kc]) * 1e3, (y[w] - ref.y[kc]) * 1e3, lw=1, label=lab)
+        axes[1].plot((k[w] - kc), (ref.x[k[w]] - x[w]) * 1e3, lw=1, label=lab)
+        axes[2].plot((k[w] - kc), (ref.y[k[w]] - y[w]) * 1e3, lw=1, label=lab)
+        axis = 0 if corner == "right" else 1          # the axis that reverses at this corner
+        axes[3].step((k[w] - kc), r["applied"][w, axis], where="post", lw=1, label=lab)
+    kk = np.arange(kc - 60, kc + 60)
+    axes[0].plot((ref.x[kk] - ref.x[kc]) * 1e3, (ref.y[kk] - ref.y[kc]) * 1e3, "k--", lw=1, label="path")
+    axes[0].set_xlim(-60, 30)
+    axes[0].set_ylim(-45, 45)
+    axes[0].set_title(f"{corner} corner: x-y near the corner (um)")
+    axes[1].set_title(f"{corner} corner: e_x (um) vs samples after it")
+    axes[2].set_title(f"{corner} corner: e_y (um)")
+    axes[3].set_title(f"{corner} corner: applied u_{'x' if corner == 'right' else 'y'} (V)")
+    axes[3].set_xlim(-5, 40)
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)                  # every panel: the cases are told apart in each
+
+
+def _errors_figure(results: dict, what: str, fname: str, title: str, out: Path) -> Path | None:
+    """``fname``: the ``what`` errors (um) per case as bars, a panel per path that ran (Fig. 4, 8, 11, 12); None if none ran."""
+    import matplotlib.pyplot as plt
+    groups = [(g, label) for g, label in ((DIAMOND_CASES, "diamond"), (FREEFORM_CASES, "freeform"))
+              if any(c in results for c in g)]           # a panel per path that ran (no empty axes)
+    if not groups:
+        return None
+    fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.5), squeeze=False)
+    for ax, (group, label) in zip(axes[0], groups):
+        cs = [c for c in group if c in results]
+        keys = ("ex", "ey", "contour", "contour_estimate")
+        xs = np.arange(len(cs))
+        for i, key in enumerate(keys):
+            ax.bar(xs + (i - 1.5) * 0.2, [results[c][what][key] for c in cs], 0.2, label=key)
+        if what == "steady_rms_um":
+            ax.axhline(2 * ENCODER_UM, color="k", ls="--", lw=1, label="two encoder resolutions")
+            ax.set_ylim(0, 2 * ENCODER_UM * 1.6)
+        else:
+            ax.set_yscale("log")
+            lo, hi = ax.get_ylim()
+            ax.set_ylim(lo, hi * 4)              # room for the legend above the bars
+        ax.set_xticks(xs, [f"{c}\nq/q_b={CASES[c][0] / CASES[c][1]:g}" for c in cs])
+        ax.set_title(f"{label}: {title}")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=8, loc="upper center", ncol=3)
+    fig.tight_layout()
+    p = out / fname
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p
+
+
+def _table_lines(results: dict, files: list[Path]) -> list[str]:
+    """``report.md``'s lines: the table of every run's figures (um) and the links to ``files``."""
     lines = ["# Paper I through the gateway: hierarchical optimal contour control", "",
              "Lockstep, friction on, controller, gateway and virtual CNC as separate processes. Errors in um.",
              "`contour` is the true shortest distance to the path; `estimate` is Paper I's eq. (26)/(27).", "",
@@ -132,10 +154,7 @@ def write_report(results: dict, out: Path) -> list[Path]:
                      f"{rc.get('contour_estimate', '-')} | {m['steady_rms_um']['ex']} | {m['steady_rms_um']['ey']} | "
                      f"{m['steady_rms_um']['contour']} | {m['saturated_fraction']:.3f} |")
     lines += ["", "Figures: " + ", ".join(f"[{f.name}]({f.name})" for f in files)]
-    md = out / "report.md"
-    md.write_text("\n".join(lines) + "\n")
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
-    return files + [md]
+    return lines
 
 
 def _progress(text: str) -> None:

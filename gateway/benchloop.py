@@ -256,16 +256,9 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
             posted = post(rec) if post is not None else None
     finally:
         if profile:
-            if old is None:
-                os.environ.pop(PROFILE_ENV, None)
-            else:
-                os.environ[PROFILE_ENV] = old
+            _restore_env(PROFILE_ENV, old)
     dev = keep["virtual"].last_json() or {}
-    breakdown = {"gateway": res.get("process"), "device": dev.get("process"),
-                 "controller": (ctl.last_json() or {}).get("process")}
-    for role, n in counted.get("syscalls", {}).items():
-        if breakdown.get(role) is not None:
-            breakdown[role]["syscalls"] = n
+    breakdown = _breakdown(res, dev, ctl, counted)
     extra_info = {"carrier": res.get("carrier", rig.transport.describe()), "controller": controller,
                   "placement": keep.get("placement")}
     if "syscalls_unavailable" in counted:
@@ -279,6 +272,24 @@ def _run(rig_arg: str, mode: str, duration: float, controller: str, settings: li
     if profile:
         extra_info["profiles"] = sorted(f"{profile}/{r}.txt" for r in ROLES if os.path.exists(f"{profile}/{r}.txt"))
     return res, s, {"breakdown": breakdown, **extra_info}
+
+
+def _restore_env(name: str, old: str | None) -> None:
+    """Set environment variable ``name`` back to ``old`` (None: remove it)."""
+    if old is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = old
+
+
+def _breakdown(res: dict, dev: dict, ctl, counted: dict) -> dict:
+    """Per role, what its process measured of itself (``process``), with its system calls per sample where counted."""
+    breakdown = {"gateway": res.get("process"), "device": dev.get("process"),
+                 "controller": (ctl.last_json() or {}).get("process")}
+    for role, n in counted.get("syscalls", {}).items():
+        if breakdown.get(role) is not None:
+            breakdown[role]["syscalls"] = n
+    return breakdown
 
 
 def attach_scope(over: list[str], rig_arg: str):

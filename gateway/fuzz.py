@@ -196,27 +196,10 @@ def run_bus(rig_arg: str, overrides: list[str], frames: int = 30_000, seed: int 
         _wait_controller(eps.status)
         poller = _StatusPoller(eps.status)
         poller.start()
-        fl = _Flooder(rig)
-        t0 = time.perf_counter()
-        sent = 0
-        try:
-            for i, f in enumerate(lines):
-                try:
-                    fl.send(*f)
-                    sent += 1
-                except Exception:            # a full send buffer: the flood goes on
-                    time.sleep(0.0005)
-                if progress is not None and i % 5000 == 0:
-                    progress(i, frames)
-        finally:
-            fl.close()
-        rep["flood_s"] = round(time.perf_counter() - t0, 3)
+        sent, flood_s = _send_flood(rig, lines, frames, progress)
+        rep["flood_s"] = flood_s
         rep["sent"] = sent
-        time.sleep(0.5)
-        poller.stop_flag.set()
-        poller.join(3)
-        rep["status"] = {"asked": poller.asked, "answered": poller.answered,
-                         "samples_advanced": bool(len(poller.samples) > 1 and poller.samples[-1] > poller.samples[0])}
+        rep["status"] = _stop_poller(poller, 0.5)
 
     keep: dict = {}
     gw, c = launch.run_session(rig, rig_arg, over, "realtime", record, duration_s, ctl, settings, during=during, keep=keep)
@@ -231,21 +214,10 @@ def run_bus(rig_arg: str, overrides: list[str], frames: int = 30_000, seed: int 
     rec = _record_checks(record, rig)
     ks = rec.pop("k")
     rep["record_checks"] = rec
-    latched = [e for e in rec["events"] if e["latched"]]
-    first = bus.get("first_foreign_k")
-    # a foreign frame taken in sample k's measurements latches in k; one taken after k's commands
-    # went out (the late answers read after the DAC frames) latches in the next sample served,
-    # which after a flood's stall may be a few slots on: either way no command but safe ones follows
-    later = ks[ks > first] if first is not None else ks[:0]
-    next_k = int(later[0]) if len(later) else None
-    rep["intrusion"] = {"first_foreign_k": first, "latched_k": latched[0]["k"] if latched else None,
-                        "next_sample_served": next_k}
-    rep["intrusion"]["within_one_sample"] = bool(
-        latched and first is not None and first <= latched[0]["k"] and (latched[0]["k"] == first or latched[0]["k"] == next_k))
+    rep["intrusion"] = _intrusion(rec["events"], bus.get("first_foreign_k"), ks)
     rejected = bus.get("rejected", {})
     rep["checks"] = {
-        "loop_alive": rep["gateway_exit"] in (0, 1) and bool(rep["samples"]) and rep["status"]["samples_advanced"],
-        "status_answered": rep["status"]["answered"] == rep["status"]["asked"] and rep["status"]["asked"] > 0,
+        **_liveness_checks(rep),
         "positions_inside_soft_limits": all(p["inside_soft_limits"] for p in rec["positions"].values()),
         "positions_plausible": all(p["plausible_steps"] for p in rec["positions"].values()),
         "bus_intrusion_within_one_sample": rep["intrusion"]["within_one_sample"],
@@ -253,6 +225,57 @@ def run_bus(rig_arg: str, overrides: list[str], frames: int = 30_000, seed: int 
     }
     rep["ok"] = all(rep["checks"].values())
     return rep
+
+
+def _send_flood(rig: RigConfig, lines: list[tuple], frames: int, progress) -> tuple[int, float]:
+    """Send the flood's frames onto the rig's bus as another sender; ``(frames sent, seconds it took)``."""
+    fl = _Flooder(rig)
+    t0 = time.perf_counter()
+    sent = 0
+    try:
+        for i, f in enumerate(lines):
+            try:
+                fl.send(*f)
+                sent += 1
+            except Exception:            # a full send buffer: the flood goes on
+                time.sleep(0.0005)
+            if progress is not None and i % 5000 == 0:
+                progress(i, frames)
+    finally:
+        fl.close()
+    return sent, round(time.perf_counter() - t0, 3)
+
+
+def _stop_poller(poller: _StatusPoller, settle_s: float) -> dict:
+    """Wait ``settle_s`` s, stop the status poller; what it asked, what was answered, whether samples advanced."""
+    time.sleep(settle_s)
+    poller.stop_flag.set()
+    poller.join(3)
+    return {"asked": poller.asked, "answered": poller.answered,
+            "samples_advanced": bool(len(poller.samples) > 1 and poller.samples[-1] > poller.samples[0])}
+
+
+def _intrusion(events: list, first, ks) -> dict:
+    """When ``bus_intrusion`` latched against the first foreign frame's sample ``first``, and whether within one sample."""
+    latched = [e for e in events if e["latched"]]
+    # a foreign frame taken in sample k's measurements latches in k; one taken after k's commands
+    # went out (the late answers read after the DAC frames) latches in the next sample served,
+    # which after a flood's stall may be a few slots on: either way no command but safe ones follows
+    later = ks[ks > first] if first is not None else ks[:0]
+    next_k = int(later[0]) if len(later) else None
+    out = {"first_foreign_k": first, "latched_k": latched[0]["k"] if latched else None,
+           "next_sample_served": next_k}
+    out["within_one_sample"] = bool(
+        latched and first is not None and first <= latched[0]["k"] and (latched[0]["k"] == first or latched[0]["k"] == next_k))
+    return out
+
+
+def _liveness_checks(rep: dict) -> dict:
+    """The checks both fuzzers make: the loop survived, and every status request was answered."""
+    return {
+        "loop_alive": rep["gateway_exit"] in (0, 1) and bool(rep["samples"]) and rep["status"]["samples_advanced"],
+        "status_answered": rep["status"]["answered"] == rep["status"]["asked"] and rep["status"]["asked"] > 0,
+    }
 
 
 def protocol_messages(n: int, seed: int) -> list[bytes]:
@@ -303,58 +326,17 @@ def run_protocol(rig_arg: str, overrides: list[str], messages: int = 2000, seed:
     eps = rig_endpoints(rig_arg, over)
     data = protocol_messages(messages, seed)
     rep = {"rig": rig.name, "messages": messages, "seed": seed}
-
-    def silent(d: bytes) -> bool:         # a well-formed bye is taken without an answer
-        try:
-            return unpack(d)["type"] == "bye"
-        except ProtocolError:
-            return False
-    expected = sum(not silent(d) for d in data)
+    expected = sum(not _silent(d) for d in data)
 
     def during(procs):
         _wait_controller(eps.status)
         poller = _StatusPoller(eps.status)
         poller.start()
-        ctx = zmq.Context.instance()
-        dealer = ctx.socket(zmq.DEALER)
-        dealer.setsockopt(zmq.LINGER, 0)
-        dealer.connect(eps.control)
-        replies = 0
-        st_answered = 0
-        try:
-            for i, d in enumerate(data):
-                dealer.send(d)
-                while dealer.poll(0):
-                    dealer.recv()
-                    replies += 1
-                if i % 50 == 0:                   # the status socket too: a fresh REQ each time
-                    req = ctx.socket(zmq.REQ)
-                    req.setsockopt(zmq.LINGER, 0)
-                    req.connect(eps.status)
-                    req.send(d)
-                    if req.poll(1000):
-                        req.recv()
-                        st_answered += 1
-                    req.close(0)
-                if i % 20 == 0:
-                    time.sleep(0.002)
-                if progress is not None and i % 500 == 0:
-                    progress(i, messages)
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:
-                if dealer.poll(100):
-                    dealer.recv()
-                    replies += 1
-        finally:
-            dealer.close(0)
-        time.sleep(0.3)
-        poller.stop_flag.set()
-        poller.join(3)
+        replies, st_answered = _send_messages(zmq, eps, data, messages, progress)
         rep["replies"] = replies
         rep["expected_replies"] = expected
         rep["status_socket"] = {"asked": len(range(0, messages, 50)), "answered": st_answered}
-        rep["status"] = {"asked": poller.asked, "answered": poller.answered,
-                         "samples_advanced": bool(len(poller.samples) > 1 and poller.samples[-1] > poller.samples[0])}
+        rep["status"] = _stop_poller(poller, 0.3)
 
     gw, c = launch.run_session(rig, rig_arg, over, "realtime", None, duration_s, ctl, settings, during=during)
     summ = gw.last_json() or {}
@@ -364,8 +346,7 @@ def run_protocol(rig_arg: str, overrides: list[str], messages: int = 2000, seed:
     rep["refused_messages"] = summ.get("timing", {}).get("refused_messages")
     rep["controller"] = summ.get("controller")
     rep["checks"] = {
-        "loop_alive": rep["gateway_exit"] in (0, 1) and bool(rep["samples"]) and rep["status"]["samples_advanced"],
-        "status_answered": rep["status"]["answered"] == rep["status"]["asked"] and rep["status"]["asked"] > 0,
+        **_liveness_checks(rep),
         "status_socket_answered_garbage": rep["status_socket"]["answered"] == rep["status_socket"]["asked"],
         "controller_kept_its_slot": bool(rep["controller"]) and rep["controller"].get("name") == ctl
                                     and "watchdog" not in (rep["faults"] or []),
@@ -373,6 +354,59 @@ def run_protocol(rig_arg: str, overrides: list[str], messages: int = 2000, seed:
     }
     rep["ok"] = all(rep["checks"].values())
     return rep
+
+
+def _silent(d: bytes) -> bool:
+    """True for a well-formed bye: it is taken without an answer."""
+    try:
+        return unpack(d)["type"] == "bye"
+    except ProtocolError:
+        return False
+
+
+def _send_messages(zmq, eps, data: list[bytes], messages: int, progress) -> tuple[int, int]:
+    """Send ``data`` to the control endpoint (every 50th also to the status one, a fresh REQ each
+    time), then collect replies for 1 s; ``(control replies, status answers)``. ``zmq``: the module."""
+    ctx = zmq.Context.instance()
+    dealer = ctx.socket(zmq.DEALER)
+    dealer.setsockopt(zmq.LINGER, 0)
+    dealer.connect(eps.control)
+    replies = 0
+    st_answered = 0
+    try:
+        for i, d in enumerate(data):
+            dealer.send(d)
+            while dealer.poll(0):
+                dealer.recv()
+                replies += 1
+            if i % 50 == 0:                   # the status socket too: a fresh REQ each time
+                st_answered += _ask_status(zmq, ctx, eps.status, d)
+            if i % 20 == 0:
+                time.sleep(0.002)
+            if progress is not None and i % 500 == 0:
+                progress(i, messages)
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            if dealer.poll(100):
+                dealer.recv()
+                replies += 1
+    finally:
+        dealer.close(0)
+    return replies, st_answered
+
+
+def _ask_status(zmq, ctx, endpoint: str, d: bytes) -> int:
+    """Send ``d`` to the status endpoint on a fresh REQ socket; 1 if answered within 1000 ms, else 0."""
+    req = ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(endpoint)
+    req.send(d)
+    answered = 0
+    if req.poll(1000):
+        req.recv()
+        answered = 1
+    req.close(0)
+    return answered
 
 
 def dump(rep: dict, path: str | Path | None) -> None:

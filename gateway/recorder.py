@@ -64,6 +64,13 @@ METADATA_CACHE_BYTES = 1 << 20
 RING_ROWS = 1 << 16
 
 
+def _dataset(grp, name, dtype, cols=None):
+    """An empty, growable dataset of ``grp`` in chunks of CHUNK_ROWS rows (``cols``: columns; None: one-dimensional)."""
+    ch = CHUNK_ROWS
+    shape, maxshape, chunks = ((0,), (None,), (ch,)) if cols is None else ((0, cols), (None, cols), (ch, max(cols, 1)))
+    return grp.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
+
+
 class Recorder:
     def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
                  capacity: int = RING_ROWS, flush_s: float = 0.05):
@@ -71,6 +78,29 @@ class Recorder:
         self.S, self.O = len(signal_names), len(output_names)
         self.C = capacity
         self.flush_s = flush_s
+        self._init_ring(capacity)
+        self._names: list | None = None
+        self.n = 0                  # rows appended by the loop
+        self.written = 0            # rows in the file
+        self.lost = 0
+        self._events: list = []
+        self._stop = threading.Event()
+        self._open_file()
+        self._create_datasets(signal_names, signal_units, output_names)
+        for key, value in attrs.items():
+            self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
+        self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+        self.f.swmr_mode = True
+        self.f.flush()
+        self._rings = (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
+                       ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
+                       ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
+                       ("trace", self.trace))
+        self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
+        self._thread.start()
+
+    def _init_ring(self, capacity: int) -> None:
+        """Allocate the ring of ``capacity`` rows, one array per column, and touch every page of it."""
         self.k = np.zeros(capacity, np.int64)
         self.t = np.zeros(capacity, np.float64)
         self.sig = np.zeros((capacity, self.S), np.float64)
@@ -89,26 +119,22 @@ class Recorder:
         for a in (self.k, self.t, self.sig, self.req, self.app, self.faults, self.clipped, self.missed, self.wall,
                   self.late, self.turn, self.overrun, self.late_in):
             a.fill(0)               # (np.zeros maps pages lazily: touch them now, not during the run)
-        self._names: list | None = None
-        self.n = 0                  # rows appended by the loop
-        self.written = 0            # rows in the file
-        self.lost = 0
-        self._events: list = []
-        self._stop = threading.Event()
+
+    def _open_file(self) -> None:
+        """Create the HDF5 file (its folder too), its chunk cache CHUNK_CACHE_BYTES and metadata cache
+        at most METADATA_CACHE_BYTES (bytes)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.f = h5py.File(self.path, "w", libver="latest", rdcc_nbytes=CHUNK_CACHE_BYTES)
         mdc = self.f.id.get_mdc_config()          # the metadata cache: at most METADATA_CACHE_BYTES
         mdc.set_initial_size, mdc.initial_size = True, METADATA_CACHE_BYTES // 2
         mdc.min_size, mdc.max_size = METADATA_CACHE_BYTES // 4, METADATA_CACHE_BYTES
         self.f.id.set_mdc_config(mdc)
+
+    def _create_datasets(self, signal_names, signal_units, output_names) -> None:
+        """Create the file's groups and empty datasets (the layout in the module doc), with their names and units."""
         g = self.f.create_group("samples")
         tg = self.f.create_group("timing")
-        ch = CHUNK_ROWS
-
-        def ds(grp, name, dtype, cols=None):
-            shape, maxshape, chunks = ((0,), (None,), (ch,)) if cols is None else ((0, cols), (None, cols), (ch, max(cols, 1)))
-            return grp.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
-
+        ds = _dataset
         self._ds = {
             "k": ds(g, "k", np.int64), "t": ds(g, "t_s", np.float64), "sig": ds(g, "signals", np.float64, self.S),
             "req": ds(g, "requested", np.float64, self.O), "app": ds(g, "applied", np.float64, self.O),
@@ -127,17 +153,6 @@ class Recorder:
         self._ds["sig"].attrs["units"] = json.dumps(list(signal_units))
         for key in ("req", "app"):
             self._ds[key].attrs["names"] = json.dumps(list(output_names))
-        for key, value in attrs.items():
-            self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
-        self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
-        self.f.swmr_mode = True
-        self.f.flush()
-        self._rings = (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
-                       ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
-                       ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
-                       ("trace", self.trace))
-        self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
-        self._thread.start()
 
     # ---------------------------------------------------------------- the loop's side
     def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun,

@@ -113,6 +113,38 @@ def plot(path: str | Path, out: str | Path) -> Path:
 
     r = load(path)
     t = r["t_s"]
+    units, states = _signal_panels(r)
+    other = _trace_panels(r, units, states)
+    scaled, volts = _output_panels(r)
+    plotted = [u for u in ("mm", "mm/s", "N", "mm (line)") if u in units]
+    rows = len(plotted) + 2 + bool(states) + bool(other) + bool(scaled)
+    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
+    for ax, unit in zip(axes, plotted):
+        _draw_lines(ax, t, units[unit], unit)
+    i = len(plotted)
+    if states:
+        _draw_states(axes[i], t, states)
+        i += 1
+    if other:
+        _draw_controller(axes[i], t, other)
+    if scaled:
+        _draw_scaled(axes[-3], t, r, scaled)
+    _draw_volts(axes[-2], t, r, volts)
+    _draw_timing(axes, t, r)
+    s = summary(path)
+    fig.suptitle(f"{s['rig']} ({s['mode']}): {s['samples']} samples, {s['missed_commands']} missed commands, "
+                 f"faults: {', '.join(s['faults_seen']) or 'none'}", fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _signal_panels(r: dict) -> tuple[dict, list]:
+    """The record's inputs to draw: ``(unit -> [(name, column, linestyle)], [(name, column, unit)] of states)``."""
+    t = r["t_s"]
     units: dict = {}
     states = []                                        # bits and program states: a step panel
     for j, (name, unit) in enumerate(zip(r["signal_names"], r["signal_units"])):
@@ -125,6 +157,11 @@ def plot(path: str | Path, out: str | Path) -> Path:
             units.setdefault("mm (line)", []).append((name, r["signals"][:, j], "-"))
         elif unit in ("mm", "mm/s", "N") and not name.endswith("_s_mm"):
             units.setdefault(unit, []).append((name, r["signals"][:, j], "-"))
+    return units, states
+
+
+def _trace_panels(r: dict, units: dict, states: list) -> list:
+    """Add the controller's trace to ``units`` and ``states`` by its names' units; the rest, ``[(label, column)]``."""
     other = []                                         # the controller's trace, by its names' units
     for j, name in enumerate(r["trace_names"]):
         col = r["trace"][:, j]
@@ -139,6 +176,11 @@ def plot(path: str | Path, out: str | Path) -> Path:
             states.append((label, col, "0/1"))
         else:
             other.append((label, col))
+    return other
+
+
+def _output_panels(r: dict) -> tuple[list, list]:
+    """The outputs with an engineering scale ``[(j, name, per_V, unit)]`` and those drawn in volts ``[(j, name)]``."""
     # outputs with an engineering scale (a spindle drive's rpm, a Z stage's mm: the dac driver's
     # per_V) are drawn in their units, on a panel of their own: beside the feed drives' +-10 V they
     # would be flat lines
@@ -149,47 +191,59 @@ def plot(path: str | Path, out: str | Path) -> Path:
     scaled = [(j, name, drivers[name]["per_V"], drivers[name]["per_V_unit"]) for j, name in enumerate(r["output_names"])
               if isinstance(drivers.get(name), dict) and drivers[name].get("per_V")]
     volts = [(j, name) for j, name in enumerate(r["output_names"]) if j not in {sj for sj, *_ in scaled}]
-    plotted = [u for u in ("mm", "mm/s", "N", "mm (line)") if u in units]
-    rows = len(plotted) + 2 + bool(states) + bool(other) + bool(scaled)
-    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
-    for ax, unit in zip(axes, plotted):
-        for name, col, ls in units[unit]:
-            ax.plot(t, col, lw=1, ls=ls, label=name)
-        ax.set_ylabel(unit)
-        ax.legend(loc="upper right", fontsize=8)
-        ax.grid(alpha=0.3)
-    i = len(plotted)
-    if states:
-        ax = axes[i]
-        for n, (name, col, unit) in enumerate(states):
-            ax.step(t, col + 1.2 * n * (unit == "0/1"), where="post", lw=1, label=name)
-        ax.set_ylabel("state")
-        ax.legend(loc="upper right", fontsize=8, ncol=2)
-        ax.grid(alpha=0.3)
-        i += 1
-    if other:
-        ax = axes[i]
-        for name, col in other:
-            ax.plot(t, col, lw=0.8, label=name)
-        ax.set_ylabel("controller")
-        ax.legend(loc="upper right", fontsize=8)
-        ax.grid(alpha=0.3)
-    if scaled:
-        ax = axes[-3]
-        for j, name, per_V, unit in scaled:
-            f, shown = (per_V / 1000.0, "krpm") if unit == "rpm" else (per_V, unit)
-            ax.plot(t, r["applied"][:, j] * f, lw=1, label=f"{name} applied ({shown})")
-            ax.plot(t, r["requested"][:, j] * f, lw=0.8, ls="--", label=f"{name} requested ({shown})")
-        ax.set_ylabel(" / ".join(dict.fromkeys("krpm" if u == "rpm" else u for *_, u in scaled)))
-        ax.legend(loc="upper right", fontsize=8, ncol=2)
-        ax.grid(alpha=0.3)
-    ax = axes[-2]
+    return scaled, volts
+
+
+def _draw_lines(ax, t, lines: list, unit: str) -> None:
+    """One panel of ``(name, column, linestyle)`` lines against ``t`` (s), labelled ``unit``."""
+    for name, col, ls in lines:
+        ax.plot(t, col, lw=1, ls=ls, label=name)
+    ax.set_ylabel(unit)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _draw_states(ax, t, states: list) -> None:
+    """The step panel of bits and program states, each 0/1 one 1.2 above the one before."""
+    for n, (name, col, unit) in enumerate(states):
+        ax.step(t, col + 1.2 * n * (unit == "0/1"), where="post", lw=1, label=name)
+    ax.set_ylabel("state")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+
+
+def _draw_controller(ax, t, other: list) -> None:
+    """The panel of the controller's trace values with no unit of a panel of their own."""
+    for name, col in other:
+        ax.plot(t, col, lw=0.8, label=name)
+    ax.set_ylabel("controller")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _draw_scaled(ax, t, r: dict, scaled: list) -> None:
+    """The panel of the scaled outputs, applied and requested, in their units (rpm as krpm)."""
+    for j, name, per_V, unit in scaled:
+        f, shown = (per_V / 1000.0, "krpm") if unit == "rpm" else (per_V, unit)
+        ax.plot(t, r["applied"][:, j] * f, lw=1, label=f"{name} applied ({shown})")
+        ax.plot(t, r["requested"][:, j] * f, lw=0.8, ls="--", label=f"{name} requested ({shown})")
+    ax.set_ylabel(" / ".join(dict.fromkeys("krpm" if u == "rpm" else u for *_, u in scaled)))
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+
+
+def _draw_volts(ax, t, r: dict, volts: list) -> None:
+    """The panel of the outputs in volts, applied and requested (V)."""
     for j, name in volts:
         ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied")
         ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", label=f"{name} requested")
     ax.set_ylabel("V")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
+
+
+def _draw_timing(axes, t, r: dict) -> None:
+    """The last panel: SYNC lateness and turnaround (us); each latched fault a red line across every panel."""
     ax = axes[-1]
     if r["attrs"].get("mode") == "realtime":
         ax.plot(t, r["late_us"], lw=0.6, label="SYNC lateness (us)")
@@ -203,12 +257,3 @@ def plot(path: str | Path, out: str | Path) -> Path:
             axes[0].annotate(e["kind"], (tk, 1.0), xycoords=("data", "axes fraction"), color="red", fontsize=8, rotation=90, va="top")
     ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("t (s)")
-    s = summary(path)
-    fig.suptitle(f"{s['rig']} ({s['mode']}): {s['samples']} samples, {s['missed_commands']} missed commands, "
-                 f"faults: {', '.join(s['faults_seen']) or 'none'}", fontsize=10)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out

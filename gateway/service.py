@@ -119,29 +119,8 @@ class GatewayService:
         self.mode = mode
         self.T = rig.sample_period_s
         self.settings = rig.gateway
-        self.schema = load_schema()
-        self.ds = rig.drivers.build(self.schema)
-        self.inputs = list(self.ds.inputs.values())
-        self._input_items = tuple(self.ds.inputs.items())
-        self.outputs = tuple(self.ds.dacs)
-        self.signal_info = tuple(SignalInfo(n, u) for d in self.inputs for n, u in d.sample_signals())
-        self._n_signals = tuple(len(d.sample_signals()) for d in self.inputs)   # per input, for the ages
-        self._nan_values = tuple((math.nan,) * n for n in self._n_signals)
-        self._absent_ages: list | None = None
-        self._absent_n = 0
-        dacs = self.ds.dacs
-        self.rig_info = RigInfo(rig.name, rig.machine, self.T, mode, self.signal_info,
-                                tuple(OutputInfo(n, "V", d.min_V, d.limit_V, d.safe_code * d.volts_per_code)
-                                      for n, d in dacs.items()),
-                                {"schema_version": self.schema.version,
-                                 "output_scales": {n: {"per_V": d.cfg.per_V, "unit": d.cfg.per_V_unit}
-                                                   for n, d in dacs.items() if d.cfg.per_V is not None}})
-        self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
-                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T,
-                                       {n: d.volts_per_code for n, d in dacs.items()})
-        # the ids only the gateway sends: received, they are another sender's (bus_intrusion)
-        self.ds.dispatcher.guard(self.ds.sent_ids())
-        self.safety.watch_bus(self.ds.dispatcher)
+        self._init_drivers()
+        self._init_safety()
         self.max_samples = max_samples if max_samples is not None else (
             None if duration_s is None else int(round(duration_s / self.T)))
         self.record_path = record
@@ -162,6 +141,39 @@ class GatewayService:
         self.recorder = None
         self._stop = False
         self._started = time.monotonic()
+        self._init_loop_state()
+
+    def _init_drivers(self) -> None:
+        """Build the rig's drivers from the schema; the inputs, outputs and signals the loop reads them by."""
+        self.schema = load_schema()
+        self.ds = self.rig.drivers.build(self.schema)
+        self.inputs = list(self.ds.inputs.values())
+        self._input_items = tuple(self.ds.inputs.items())
+        self.outputs = tuple(self.ds.dacs)
+        self.signal_info = tuple(SignalInfo(n, u) for d in self.inputs for n, u in d.sample_signals())
+        self._n_signals = tuple(len(d.sample_signals()) for d in self.inputs)   # per input, for the ages
+        self._nan_values = tuple((math.nan,) * n for n in self._n_signals)
+        self._absent_ages: list | None = None
+        self._absent_n = 0
+
+    def _init_safety(self) -> None:
+        """The rig's description for controllers, and the safety supervisor over the outputs (V), watching the bus."""
+        rig, dacs = self.rig, self.ds.dacs
+        self.rig_info = RigInfo(rig.name, rig.machine, self.T, self.mode, self.signal_info,
+                                tuple(OutputInfo(n, "V", d.min_V, d.limit_V, d.safe_code * d.volts_per_code)
+                                      for n, d in dacs.items()),
+                                {"schema_version": self.schema.version,
+                                 "output_scales": {n: {"per_V": d.cfg.per_V, "unit": d.cfg.per_V_unit}
+                                                   for n, d in dacs.items() if d.cfg.per_V is not None}})
+        self.safety = SafetySupervisor(rig.safety, self.outputs, {n: d.limit_V for n, d in dacs.items()},
+                                       {n: d.safe_code * d.volts_per_code for n, d in dacs.items()}, self.ds.inputs, self.T,
+                                       {n: d.volts_per_code for n, d in dacs.items()})
+        # the ids only the gateway sends: received, they are another sender's (bus_intrusion)
+        self.ds.dispatcher.guard(self.ds.sent_ids())
+        self.safety.watch_bus(self.ds.dispatcher)
+
+    def _init_loop_state(self) -> None:
+        """The sample loop's per-output tables, the DACs' previous values (V) and its bookkeeping."""
         index = {n: i for i, n in enumerate(self.outputs)}
         # per DAC bank, the indices of its channels in the output order; the DACs in output order
         self._bank_outputs = [(b, [index[d.name] for d in b.dacs], b.every_samples) for b in self.ds.banks]

@@ -94,29 +94,8 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
         if line.strip() != "READY":
             raise RuntimeError(f"scripted node did not start: {line!r} {proc.stderr.read()}")
         x, y, forces = ds.inputs["x"], ds.inputs["y"], ds.inputs["forces"]
-        errors = []
         t0 = time.perf_counter()
-        deadline = time.monotonic() + timeout_s
-        k = 0
-        while k < samples and time.monotonic() < deadline:
-            sid, data = ds.sync_frame(k)
-            bus.send(sid, data)
-            for fid, payload in ds.command_frames({"u_x": 1.0, "u_y": -1.0}):
-                bus.send(fid, payload)
-            # lockstep: wait for this sample's encoder frame (resend SYNC(0) until the node has joined)
-            t_wait = time.monotonic()
-            while x.last_k != k and time.monotonic() < deadline:
-                f = bus.recv(0.05)
-                if f is not None:
-                    ds.dispatcher.dispatch(f, k)
-                elif k == 0 and time.monotonic() - t_wait > 0.2:
-                    bus.send(sid, data)
-                    t_wait = time.monotonic()
-            ds.dispatcher.poll(bus, k)
-            ex, ey = expected_counts(k)
-            if x.counts != ex or y.counts != ey:
-                errors.append(f"sample {k}: counts {x.counts},{y.counts} != {ex},{ey}")
-            k += 1
+        k, errors = _lockstep(ds, bus, x, y, samples, time.monotonic() + timeout_s)
         time.sleep(0.05)
         ds.dispatcher.poll(bus, k - 1)
         wall = time.perf_counter() - t0
@@ -125,9 +104,40 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
         if proc.poll() is None:
             proc.kill()
         bus.close()
+    return _selftest_result(ds.dispatcher.rejections(), x, forces, samples, k, wall, errors, proc.returncode)
+
+
+def _lockstep(ds, bus, x, y, samples: int, deadline: float) -> tuple[int, list[str]]:
+    """Run ``samples`` lockstep samples against the scripted node until ``deadline`` (monotonic, s);
+    ``(samples run, count mismatches)`` (``x``, ``y``: the encoder drivers)."""
+    errors = []
+    k = 0
+    while k < samples and time.monotonic() < deadline:
+        sid, data = ds.sync_frame(k)
+        bus.send(sid, data)
+        for fid, payload in ds.command_frames({"u_x": 1.0, "u_y": -1.0}):
+            bus.send(fid, payload)
+        # lockstep: wait for this sample's encoder frame (resend SYNC(0) until the node has joined)
+        t_wait = time.monotonic()
+        while x.last_k != k and time.monotonic() < deadline:
+            f = bus.recv(0.05)
+            if f is not None:
+                ds.dispatcher.dispatch(f, k)
+            elif k == 0 and time.monotonic() - t_wait > 0.2:
+                bus.send(sid, data)
+                t_wait = time.monotonic()
+        ds.dispatcher.poll(bus, k)
+        ex, ey = expected_counts(k)
+        if x.counts != ex or y.counts != ey:
+            errors.append(f"sample {k}: counts {x.counts},{y.counts} != {ex},{ey}")
+        k += 1
+    return k, errors
+
+
+def _selftest_result(rej: dict, x, forces, samples: int, k: int, wall: float, errors: list[str], node_exit) -> dict:
+    """The self-test's figures (mm, mm/s, N, s) against what the scripted node sent, and ``ok``."""
     v_expected = VEL_COUNTS_PER_SAMPLE * 1.075e-4 / 1e-3
     pos_expected = (START_COUNTS + VEL_COUNTS_PER_SAMPLE * (samples - 1)) * 1.075e-4
-    rej = ds.dispatcher.rejections()
     want = {"bus": {"unknown_id": 1, "undecodable": 1}, "x": {"bad_length": 1}, "y": {"bad_length": 1},
             "forces": {"out_of_range": 1}}
     res = {
@@ -142,9 +152,9 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
         "rejected": rej,
         "rejected_expected": want,
         "count_mismatches": len(errors),
-        "node_exit": proc.returncode,
+        "node_exit": node_exit,
     }
-    res["ok"] = (k == samples and not errors and rej == want and x.wraps == 1 and proc.returncode == 0
+    res["ok"] = (k == samples and not errors and rej == want and x.wraps == 1 and node_exit == 0
                  and abs(x.position_mm - pos_expected) < 1e-6 and abs(x.velocity_mm_s - v_expected) < 1e-9
                  and forces.forces_N == (1.0, -2.0, 0.5))
     if errors:
@@ -221,12 +231,21 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
     schema = load_schema()
     ds = rig.drivers.build(schema)
     sync_id = schema.message("SYNC").frame_id
-    banks = {b.frame_id: b for b in ds.banks}
-    sent = set(ds.sent_ids())
     try:
         msgs = list(can.LogReader(str(path)))
     except (ValueError, OSError) as exc:       # (an unknown extension, an unreadable file)
         raise RuntimeError(f"bus log {log_path!r} cannot be read: {exc}") from None
+    first_loop, sync_set = _loop_syncs(msgs, sync_id, log_path)
+    names = [n for d in ds.inputs.values() for n, _u in d.sample_signals()]
+    rows, n_rows, clock = _replay_samples(ds, msgs, sync_id, first_loop, sync_set, names, every)
+    return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": clock.skipped,
+            "signals": names, "outputs": [f"{d}_V" for d in ds.dacs], "every": every, "rows": rows,
+            "rejected": ds.dispatcher.rejections(), "drivers": ds.status(clock.k or 0)["inputs"]}
+
+
+def _loop_syncs(msgs: list, sync_id: int, log_path: str) -> tuple[int, set]:
+    """The index of the loop's SYNC(0) in ``msgs`` (the last SYNC(0) before the first other SYNC),
+    and the indices of every SYNC; a log without one is refused."""
     syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == sync_id and not m.is_error_frame and len(m.data) == 1]
     if not syncs:
         raise RuntimeError(f"bus log {log_path!r} holds {len(msgs)} frames and no SYNC ({sync_id:#x}): "
@@ -236,8 +255,14 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
         if msgs[i].data[0] != 0:
             break
         first_loop = i
-    sync_set = set(syncs)
-    names = [n for d in ds.inputs.values() for n, _u in d.sample_signals()]
+    return first_loop, set(syncs)
+
+
+def _replay_samples(ds, msgs: list, sync_id: int, first_loop: int, sync_set: set, names: list, every: int) -> tuple:
+    """Dispatch the logged frames sample by sample (samples follow the SYNCs from ``first_loop``);
+    ``(rows kept, samples, the SyncCounter)``, a row's ``t_s`` in s since the log's first frame."""
+    banks = {b.frame_id: b for b in ds.banks}
+    sent = set(ds.sent_ids())
     inputs = list(ds.inputs.values())
     rows, t0, n_rows = [], msgs[0].timestamp, 0
     clock = SyncCounter()
@@ -261,14 +286,7 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
             i_sync, cmd = i, {}
             continue
         if m.arbitration_id in banks and not m.is_rx:
-            b = banks[m.arbitration_id]
-            if b.dacs[0].name + "_V" in cmd:
-                continue                       # one command per bank and sample; more: the shutdown's safe values
-            try:
-                cmd.update({f"{d.name}_V": code * d.volts_per_code
-                            for d, code in zip(b.dacs, b.codec.decode_raw(bytes(m.data)))})
-            except Exception:
-                pass
+            _take_command(banks[m.arbitration_id], m, cmd)
             continue
         if not m.is_rx and m.arbitration_id in sent:
             continue                           # the gateway's own frames (SYNC of the join, the program start)
@@ -277,9 +295,18 @@ def replay(log_path: str, rig_name: str, overrides=(), every: int = 1) -> dict:
         ds.dispatcher.dispatch(f, clock.k or 0)
     if clock.k is not None:
         emit()
-    return {"rig": rig.name, "log": str(path), "frames": len(msgs), "samples": n_rows, "skipped_slots": clock.skipped,
-            "signals": names, "outputs": [f"{d}_V" for d in ds.dacs], "every": every, "rows": rows,
-            "rejected": ds.dispatcher.rejections(), "drivers": ds.status(clock.k or 0)["inputs"]}
+    return rows, n_rows, clock
+
+
+def _take_command(b, m, cmd: dict) -> None:
+    """Add DAC bank ``b``'s command in frame ``m`` to the sample's ``cmd`` (``<dac>_V``: volts), the first one only."""
+    if b.dacs[0].name + "_V" in cmd:
+        return                                 # one command per bank and sample; more: the shutdown's safe values
+    try:
+        cmd.update({f"{d.name}_V": code * d.volts_per_code
+                    for d, code in zip(b.dacs, b.codec.decode_raw(bytes(m.data)))})
+    except Exception:
+        pass
 
 
 def print_json(obj) -> None:

@@ -222,56 +222,8 @@ class NodeHost:
         if idle_exit_s is not None:
             first_sync_s = max(FIRST_SYNC_WAIT_S, idle_exit_s) if first_sync_s is None else first_sync_s
         join_by = None if first_sync_s is None else time.monotonic() + first_sync_s
-        last_sync = None
         try:
-            while not stop.requested:
-                now = time.monotonic()
-                if t_end is not None and now >= t_end:
-                    break
-                if idle_exit_s is not None and last_sync is not None and now - last_sync > idle_exit_s:
-                    break
-                if last_sync is None and join_by is not None and now > join_by:
-                    self.counts["no_first_sync"] += 1
-                    log.warning("no SYNC within %.0f s of starting: giving up (is the gateway running?)", first_sync_s)
-                    break
-                try:
-                    f = transport.recv(0.05)
-                except TransportError as exc:        # the carrier, not one frame: say so, go on
-                    self.counts["transport_errors"] += 1
-                    if self.counts["transport_errors"] & (self.counts["transport_errors"] - 1) == 0:
-                        log.error("receive failed (%d so far): %s", self.counts["transport_errors"], exc)
-                    time.sleep(0.01)
-                    continue
-                if f is None:
-                    if last_sync is not None and not self.cost.ended:
-                        self.cost.stop(self.counts["syncs"])    # idle: the loop's span ends here
-                    continue
-                is_sync = f.arbitration_id == SYNC_ID and f.error is None
-                try:
-                    out = self.handle(f)
-                except Exception:  # a plant bug must not kill the node silently mid-run
-                    log.exception("node host failed on frame 0x%03X", f.arbitration_id)
-                    self.pending_error = ERROR_CODES.index("INTERNAL")
-                    continue
-                delay = self.faults.heartbeat_delay_s
-                if not delay:
-                    if out:
-                        transport.send_many(out)     # one publication where the carrier allows
-                else:
-                    for fid, data in out:
-                        if delay and fid >= HEARTBEAT_BASE_ID:
-                            time.sleep(delay)
-                            delay = 0.0
-                        transport.send(fid, data)
-                if is_sync:
-                    if last_sync is None:
-                        self._profile.start()
-                        self.cost.start(self.counts["syncs"] - 1)
-                    elif self.cost.ended:
-                        self.cost.resume()
-                    last_sync = time.monotonic()
-                    if max_samples is not None and self.counts["syncs"] >= max_samples:
-                        break
+            self._serve_loop(transport, stop, t_end, idle_exit_s, join_by, first_sync_s, max_samples)
         finally:
             if not self.cost.ended:
                 self.cost.stop(self.counts["syncs"])
@@ -279,3 +231,60 @@ class NodeHost:
             gc.unfreeze()
             stop.restore()
         return self.status()
+
+    def _serve_loop(self, transport: Transport, stop: StopOnSignals, t_end: float | None, idle_exit_s: float | None,
+                    join_by: float | None, first_sync_s: float | None, max_samples: int | None) -> None:
+        """Receive and answer frames until a stop, ``t_end`` or ``join_by`` (monotonic s), idle or ``max_samples``."""
+        last_sync = None
+        while not stop.requested:
+            now = time.monotonic()
+            if t_end is not None and now >= t_end:
+                break
+            if idle_exit_s is not None and last_sync is not None and now - last_sync > idle_exit_s:
+                break
+            if last_sync is None and join_by is not None and now > join_by:
+                self.counts["no_first_sync"] += 1
+                log.warning("no SYNC within %.0f s of starting: giving up (is the gateway running?)", first_sync_s)
+                break
+            try:
+                f = transport.recv(0.05)
+            except TransportError as exc:        # the carrier, not one frame: say so, go on
+                self._recv_failed(exc)
+                continue
+            if f is None:
+                if last_sync is not None and not self.cost.ended:
+                    self.cost.stop(self.counts["syncs"])    # idle: the loop's span ends here
+                continue
+            is_sync = f.arbitration_id == SYNC_ID and f.error is None
+            try:
+                out = self.handle(f)
+            except Exception:  # a plant bug must not kill the node silently mid-run
+                log.exception("node host failed on frame 0x%03X", f.arbitration_id)
+                self.pending_error = ERROR_CODES.index("INTERNAL")
+                continue
+            delay = self.faults.heartbeat_delay_s
+            if not delay:
+                if out:
+                    transport.send_many(out)     # one publication where the carrier allows
+            else:
+                for fid, data in out:
+                    if delay and fid >= HEARTBEAT_BASE_ID:
+                        time.sleep(delay)
+                        delay = 0.0
+                    transport.send(fid, data)
+            if is_sync:
+                if last_sync is None:
+                    self._profile.start()
+                    self.cost.start(self.counts["syncs"] - 1)
+                elif self.cost.ended:
+                    self.cost.resume()
+                last_sync = time.monotonic()
+                if max_samples is not None and self.counts["syncs"] >= max_samples:
+                    break
+
+    def _recv_failed(self, exc: TransportError) -> None:
+        """Count a failed receive, log it at the 1st, 2nd, 4th, 8th ... failure, wait 0.01 s."""
+        self.counts["transport_errors"] += 1
+        if self.counts["transport_errors"] & (self.counts["transport_errors"] - 1) == 0:
+            log.error("receive failed (%d so far): %s", self.counts["transport_errors"], exc)
+        time.sleep(0.01)

@@ -282,27 +282,7 @@ class SafetySupervisor:
         elif requested is None:
             u = list(self.last_applied)
         else:
-            u = [0.0] * self.n
-            for i in range(self.n):
-                v = requested[i]
-                if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                    if not self._nonfinite[i]:
-                        self.event(k, "non_finite", f"{self.outputs[i]} = {v!r} refused, safe {self.safe[i]:g} V applied")
-                    self._nonfinite[i] = True
-                    u[i] = self.safe[i]
-                    continue
-                self._nonfinite[i] = False
-                lim = self.limit[i]
-                if v > lim or v < -lim:
-                    if not self._clamping[i]:
-                        self.event(k, "clamped", f"{self.outputs[i]} = {v:.3f} V clamped to +-{lim:g} V")
-                    self._clamping[i] = True
-                    self.clipped[i] = True
-                    v = lim if v > 0 else -lim
-                else:
-                    self._clamping[i] = False
-                    self.clipped[i] = False
-                u[i] = v
+            u = self._checked_request(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
         # one released since then starts to slew
         if self._held_seen != self._latch_changes:
@@ -331,6 +311,32 @@ class SafetySupervisor:
             il.limit(u, k)
         self.faults_word = word
         self.last_applied = u
+        return u
+
+    def _checked_request(self, k: int, requested: list) -> list[float]:
+        """The requested volts with a non-finite value replaced by its output's safe value and one
+        beyond its limit clamped to +-limit (V); each first occurrence is an event."""
+        u = [0.0] * self.n
+        for i in range(self.n):
+            v = requested[i]
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                if not self._nonfinite[i]:
+                    self.event(k, "non_finite", f"{self.outputs[i]} = {v!r} refused, safe {self.safe[i]:g} V applied")
+                self._nonfinite[i] = True
+                u[i] = self.safe[i]
+                continue
+            self._nonfinite[i] = False
+            lim = self.limit[i]
+            if v > lim or v < -lim:
+                if not self._clamping[i]:
+                    self.event(k, "clamped", f"{self.outputs[i]} = {v:.3f} V clamped to +-{lim:g} V")
+                self._clamping[i] = True
+                self.clipped[i] = True
+                v = lim if v > 0 else -lim
+            else:
+                self._clamping[i] = False
+                self.clipped[i] = False
+            u[i] = v
         return u
 
     def _update_held(self, held: list) -> None:

@@ -219,3 +219,31 @@ def test_the_processes_do_not_load_the_heavy_libraries_at_import(code):
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+#: the functions allowed over :data:`MAX_FUNCTION_LINES`, each with the reason in its docstring
+LONG_FUNCTIONS = {("controllers/gcode.py", "read")}
+MAX_FUNCTION_LINES = 60
+
+
+def long_functions(source: str, name: str = "<src>") -> list[tuple[str, str, int]]:
+    """(file, function, lines) of every function over :data:`MAX_FUNCTION_LINES` lines (``ast``)."""
+    return [(name, fn.name, fn.end_lineno - fn.lineno + 1) for fn in ast.walk(ast.parse(source))
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) and fn.end_lineno - fn.lineno + 1 > MAX_FUNCTION_LINES]
+
+
+def test_no_function_is_over_60_lines_but_the_g_code_reader():
+    found = []
+    for pkg in PACKAGES:
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            found += long_functions(p.read_text(), str(p.relative_to(ROOT)))
+    assert [f for f in found if f[:2] not in LONG_FUNCTIONS] == []
+    for path, fn in LONG_FUNCTIONS:      # an allowed one says why
+        tree = ast.parse((ROOT / path).read_text())
+        doc = next(ast.get_docstring(n) for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == fn)
+        assert "One function on purpose" in doc
+
+
+def test_the_length_check_counts_a_long_function():
+    src = "def short():\n    return 1\n\n\ndef long():\n" + "    x = 1\n" * 61
+    assert long_functions(src) == [("<src>", "long", 62)]
