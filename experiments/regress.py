@@ -284,11 +284,16 @@ def _brief(prepared: dict) -> dict:
     return out
 
 
+def _recorded(r: dict) -> bool:
+    """Whether a case left a record (a suite whose preparation failed ran none)."""
+    return bool(r.get("record")) and Path(r["record"]).is_file()
+
+
 def _plots(res: dict, out: Path) -> None:
     (out / "plots").mkdir(exist_ok=True)
     for n, sr in res["suites"].items():
         for c, r in sr["cases"].items():
-            if Path(r["record"]).is_file():
+            if _recorded(r):
                 try:
                     r["plot"] = str(plot(r["record"], out / "plots" / f"{n}_{_safe(c)}.png"))
                 except Exception as exc:       # a record that cannot be drawn is said, not fatal
@@ -326,7 +331,8 @@ def write_markdown(res: dict, path: Path) -> None:
             L += [f"Prepared: `{json.dumps(sr['prepared'], default=str)}`", ""]
         for c, r in sr["cases"].items():
             L += [f"### {n} case {c}: {'pass' if r['passed'] else 'FAIL'}", "",
-                  f"Ran on {r['where']} in {r['wall_s']} s; record `{r['record']}`.", ""]
+                  f"Ran on {r['where']} in {r['wall_s']} s; "
+                  + (f"record `{r['record']}`." if _recorded(r) else "no record (it stopped before one was written)."), ""]
             if r["error"]:
                 L += ["```", r.get("traceback") or r["error"], "```", ""]
                 continue
@@ -365,7 +371,7 @@ def write_junit(res: dict, path: Path) -> None:
                 f = ET.SubElement(tc, "failure", message="; ".join(r["failed"])[:1000])
                 f.text = "\n".join(r["failed"])
             so = ET.SubElement(tc, "system-out")
-            so.text = f"ran on {r['where']}\nrecord {r['record']}\n"
+            so.text = f"ran on {r['where']}\nrecord {r['record'] if _recorded(r) else '(none)'}\n"
     ET.indent(root)
     ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
 

@@ -4,7 +4,7 @@ from xml.etree import ElementTree as ET
 
 import pytest
 
-from experiments.regress import write_junit, write_markdown
+from experiments.regress import _plots, _preparation_failed, write_junit, write_markdown
 from experiments.suites import SUITES, Figure, Golden, suite
 from gateway.config import load_rig
 
@@ -105,6 +105,26 @@ def test_the_junit_file_names_the_failed_figure_and_the_skipped_suite(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "**FAILED**: 1 of 2 cases passed" in md and "| right.ex | 71 | 106.5 | 10.7 | **FAIL** |" in md
     assert "Skipped: no ram." in md
+
+
+def test_a_suite_whose_preparation_failed_still_gets_its_report_and_junit_file(tmp_path):
+    """Its cases ran nothing and wrote no record: the plots, the report and the JUnit file say so
+    (before, the missing record stopped the report with a KeyError and no file was written)."""
+    sr = {"title": "Paper II", "skipped": None, "prepared": None, "cases": {}}
+    _preparation_failed(sr, ["I", "IX"], RuntimeError("identification: the dynamometer did not answer"), None)
+    res = {"rig": "cnc-milling-virtual", "rig_arg": "cnc-milling-virtual", "virtual": True, "mode": "lockstep",
+           "software_version": "0.1.0", "started": "2026-12-20T00:00:00+00:00", "overrides": [], "golden_dir": "(the package's)",
+           "wall_s": 3.0, "cases_run": 2, "cases_failed": 2, "suites_skipped": [], "passed": False, "ran_on": "this host",
+           "suites": {"paper2": sr}}
+    _plots(res, tmp_path)
+    write_junit(res, tmp_path / "junit.xml")
+    write_markdown(res, tmp_path / "report.md")
+    root = ET.parse(tmp_path / "junit.xml").getroot()
+    assert root.get("errors") == "2" or len(root.findall(".//error")) == 2
+    assert "record (none)" in root.find(".//testcase[@name='I']/system-out").text
+    md = (tmp_path / "report.md").read_text()
+    assert "the suite's preparation failed: identification: the dynamometer did not answer" in md
+    assert "no record (it stopped before one was written)" in md
 
 
 def test_hil_build_golden_refuses_mixed_draws_and_reports_moved_figures(tmp_path):
