@@ -5,7 +5,7 @@ import argparse
 import json
 import sys
 
-from gateway.protocol import GatewayError, rig_endpoints
+from hillink.protocol import GatewayError, rig_endpoints
 from hilconf import RegistryError, help_text
 
 from . import scaffold

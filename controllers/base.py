@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from gateway.protocol import RigInfo, Sample
+from hillink.protocol import RigInfo, Sample
 from hilconf import SettingsError, parse_pairs
 
 
@@ -44,7 +44,7 @@ class Controller:
 
     def trace_names(self) -> tuple[str, ...]:
         """Names (units in them) of the values :meth:`trace` returns after each step; the gateway
-        records them beside the sample (at most ``gateway.protocol.MAX_TRACE``). None by default."""
+        records them beside the sample (at most ``hillink.protocol.MAX_TRACE``). None by default."""
         return ()
 
     def trace(self) -> list[float]:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.protocol import RigInfo, Sample
+from hillink.protocol import RigInfo, Sample
 from hilconf import setting
 
 from .base import Controller, ControllerError

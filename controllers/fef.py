@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gateway.protocol import RigInfo, Sample
+from hillink.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from gateway.protocol import RigInfo
+from hillink.protocol import RigInfo
 from hilconf import derived, setting
 
 from .base import ControllerError

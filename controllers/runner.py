@@ -9,7 +9,7 @@ from __future__ import annotations
 import gc
 import time
 
-from gateway.protocol import ControllerLink
+from hillink.protocol import GatewayClient
 from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
 
@@ -42,12 +42,12 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         connect_timeout_s: float = 30.0, max_samples: int | None = None, lane: bool | None = None,
         curve=None, status=None, status_every_s: float = 5.0) -> dict:
     """``lane``: a shared-memory lane to the gateway (None: when the endpoint is ipc:// on this
-    host, :func:`gateway.protocol.lane_possible`; False: the socket only). ``curve``: the CURVE
+    host, :func:`hillink.protocol.lane_possible`; False: the socket only). ``curve``: the CURVE
     keys of a TCP endpoint (``Endpoints.curve``). ``status(text)``, if given, gets a line in words
     every ``status_every_s`` while samples come (``hil control`` on a terminal prints it)."""
     stop = StopOnSignals().install()
     names = controller.trace_names()
-    link = ControllerLink(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
+    link = GatewayClient(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
     n = 0
     on_lane = None
     resumes = 0
@@ -96,7 +96,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             "process": cost.report(), **controller.stats()}
 
 
-def _join(link: ControllerLink, controller: Controller, connect_timeout_s: float) -> bool:
+def _join(link: GatewayClient, controller: Controller, connect_timeout_s: float) -> bool:
     """Connect (waiting at most ``connect_timeout_s`` s), reset the controller, freeze the heap; whether on a lane."""
     rig = link.connect(connect_timeout_s)
     on_lane = link.lane is not None         # (said in the result: the link is closed by then)
@@ -108,7 +108,7 @@ def _join(link: ControllerLink, controller: Controller, connect_timeout_s: float
     return on_lane
 
 
-def _counts(controller: Controller, link: ControllerLink, n: int, t_step: float, resumes: int) -> dict:
+def _counts(controller: Controller, link: GatewayClient, n: int, t_step: float, resumes: int) -> dict:
     """The run's counts (``t_step``: s in ``step`` over ``n`` samples): the status line's and the result's, one place."""
     return {"controller": controller.name, "samples": n, "refusals": link.refusals, "late_refusals": link.late_refusals,
             "first_refusal": link.first_error.get("reason") if link.first_error else None,

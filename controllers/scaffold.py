@@ -52,7 +52,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from controllers.base import Controller, ControllerError
-from gateway.protocol import RigInfo, Sample
+from hillink.protocol import RigInfo, Sample
 from hilconf import setting
 
 
@@ -101,7 +101,7 @@ TEST = '''\
 import pytest
 
 from controllers.base import ControllerError, parse_settings
-from gateway.protocol import OutputInfo, RigInfo, Sample, SignalInfo
+from hillink.protocol import OutputInfo, RigInfo, Sample, SignalInfo
 
 from {package}.{module} import {cls}
 

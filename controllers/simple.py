@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.protocol import RigInfo, Sample
+from hillink.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
 
 from .base import Controller, ControllerError

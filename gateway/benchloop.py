@@ -30,7 +30,7 @@ from hilconf.procstats import PROFILE_ENV
 
 from . import launch
 from .config import load_rig
-from .protocol import GatewayError, request, wait_status
+from hillink.protocol import GatewayError, request, wait_status
 from .records import summary
 
 #: the reference controller of each machine for ``hil bench lockstep``, with its settings

@@ -29,7 +29,7 @@ from drivers.transport import TransportConfig
 
 from hilconf import SettingsError, derived, setting
 
-from .protocol import Endpoints, endpoints_from_table
+from hillink.protocol import Endpoints, endpoints_from_table
 from .safety import SafetyConfig
 
 RIGS_DIR = BUILTIN_RIGS_DIR

@@ -20,7 +20,7 @@ A gateway serving its control, status or observe endpoint on TCP serves it only 
 
 ipc endpoints are Unix sockets: whoever can open their directory can connect. They live in a
 directory only the user can open (``<runtime dir>/hil-<uid>``, mode 0700,
-:func:`gateway.protocol.runtime_dir`), and a gateway refuses to bind one elsewhere unless some
+:func:`hillink.protocol.runtime_dir`), and a gateway refuses to bind one elsewhere unless some
 directory above it is private to the user (:func:`check_private_ipc`).
 """
 from __future__ import annotations
@@ -29,7 +29,6 @@ import os
 import shutil
 import stat
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 
 import zmq
@@ -37,38 +36,10 @@ import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 from zmq.utils.monitor import recv_monitor_message
 
-#: Z85 text of a CURVE public key: 40 characters.
-KEY_CHARS = 40
+from hillink.curve import CurveError, keys_dir, load_secret
+
 #: The ZAP domain of the gateway's sockets (its allowed keys are configured for this domain).
 ZAP_DOMAIN = "hil"
-
-
-def keys_dir() -> Path:
-    """The key directory: ``$HIL_KEYS``, else ``~/.config/hil/keys``."""
-    return Path(os.environ.get("HIL_KEYS") or Path.home() / ".config" / "hil" / "keys")
-
-
-class CurveError(RuntimeError):
-    """Keys missing, unreadable or not matching the rig file."""
-
-
-@dataclass(frozen=True)
-class CurveClient:
-    """What a client needs to reach a CURVE endpoint: the server's public key (Z85) and its own
-    secret certificate file."""
-
-    server_public_key: str
-    secret_file: str
-
-
-def check_key(key: str, what: str) -> str:
-    if not isinstance(key, str) or len(key) != KEY_CHARS:
-        raise ValueError(f"{what}: {key!r} is not a CURVE public key (40 Z85 characters, as `hil keys init` prints)")
-    try:
-        zmq.utils.z85.decode(key.encode())
-    except Exception:
-        raise ValueError(f"{what}: {key!r} is not Z85 text (as `hil keys init` prints)") from None
-    return key
 
 
 def init_keys(directory: str | Path | None = None, clients: tuple[str, ...] = ("client",), force: bool = False) -> dict:
@@ -102,24 +73,6 @@ def init_keys(directory: str | Path | None = None, clients: tuple[str, ...] = ("
     return out
 
 
-def _load_secret(path: str, what: str) -> tuple[bytes, bytes]:
-    try:
-        pub, sec = zmq.auth.load_certificate(path)
-    except (OSError, ValueError) as exc:
-        raise CurveError(f"{what} {path}: {exc}; make the keys with `hil keys init`") from None
-    if sec is None:
-        raise CurveError(f"{what} {path} holds no secret key (give the .key_secret file)")
-    return pub, sec
-
-
-def secure_client(sock: zmq.Socket, curve: CurveClient) -> None:
-    """Make ``sock`` (before it connects) a CURVE client of the gateway whose key ``curve`` names."""
-    pub, sec = _load_secret(curve.secret_file, "client key")
-    sock.curve_serverkey = curve.server_public_key.encode()
-    sock.curve_publickey = pub
-    sock.curve_secretkey = sec
-
-
 class _CountingAuthenticator(ThreadAuthenticator):
     """ZAP in a thread of the gateway (handshakes only, never per message), counting its answers."""
 
@@ -146,7 +99,7 @@ class CurveServer:
 
     def __init__(self, ctx: zmq.Context, public_key: str, secret_file: str, clients_dir: str):
         self.ctx = ctx
-        pub, sec = _load_secret(secret_file, "gateway key")
+        pub, sec = load_secret(secret_file, "gateway key")
         if pub.decode() != public_key:
             raise CurveError(f"the rig names gateway.curve_public_key {public_key!r}, but {secret_file} holds the key "
                              f"pair of {pub.decode()!r}; put that public key in the rig file (or use the matching file)")

@@ -43,7 +43,7 @@ from drivers.transport import open_transport
 from . import launch, records
 from .config import RigConfig
 from .link import MAX_MESSAGE_BYTES
-from .protocol import (
+from hillink.protocol import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
     GatewayError,

@@ -14,7 +14,7 @@ import json
 import os
 import re
 
-from .protocol import Endpoints, runtime_dir
+from hillink.protocol import Endpoints, runtime_dir
 
 
 class GatewayRunning(RuntimeError):

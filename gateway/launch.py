@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from drivers.transport.buslog import check_path
 
 from .config import RigConfig, load_rig
-from .protocol import GatewayError, request, runtime_dir
+from hillink.protocol import GatewayError, request, runtime_dir
 
 VIRTUAL_INTERFACES = ("udp_multicast", "virtual")
 

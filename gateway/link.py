@@ -1,5 +1,5 @@
 """The link to the one controller process: its ZeroMQ ROUTER socket, the controller slot, and
-the hello / command / bye protocol (:mod:`gateway.protocol`).
+the hello / command / bye protocol (:mod:`hillink.protocol`).
 
 Per sample the loop calls :meth:`ControllerLink.publish` (the sample out) and
 :meth:`ControllerLink.service` (handle what arrived, waiting up to a bound) until
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import zmq
 
-from .protocol import LANE_SPIN_US, MAX_TRACE, Lane, Packer, ProtocolError, RigInfo, lane_possible, pack, unpack
+from hillink.protocol import LANE_SPIN_US, MAX_TRACE, Lane, Packer, ProtocolError, RigInfo, lane_possible, pack, unpack
 
 log = logging.getLogger("gateway.link")
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)

@@ -43,7 +43,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .protocol import MAX_TRACE
+from hillink.protocol import MAX_TRACE
 from .safety import FAULT_BITS
 
 log = logging.getLogger("gateway.recorder")

@@ -41,9 +41,10 @@ from importlib import resources
 
 import zmq
 
+from hillink.curve import secure_client
+from hillink.protocol import GatewayError, pack, request, unpack
+
 from .config import load_rig
-from .curve import secure_client
-from .protocol import GatewayError, pack, request, unpack
 
 #: points a second kept for the browser, at most (every ``stride``-th sample of a faster gateway)
 MAX_POINTS_PER_S = 250

@@ -41,14 +41,24 @@ from drivers.transport.shm import reap_stale
 from hilconf import shm
 from hilconf.procstats import LoopCost, Profile
 from hilconf.signals import StopOnSignals
+from hillink.curve import keys_dir
+from hillink.protocol import (
+    LANE_SPIN_ALWAYS_US,
+    LANE_SPIN_US,
+    OutputInfo,
+    ProtocolError,
+    RigInfo,
+    SignalInfo,
+    pack,
+    unpack,
+)
 
 from . import __version__
 from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup
 from .config import RigConfig
-from .curve import CurveServer, check_private_ipc, keys_dir
+from .curve import CurveServer, check_private_ipc
 from .instance import InstanceLock
 from .link import ControllerLink, bounded_socket, brief
-from .protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US, OutputInfo, ProtocolError, RigInfo, SignalInfo, pack, unpack
 from .recorder import Recorder
 from .safety import SafetySupervisor
 

@@ -1,6 +1,6 @@
 """Where rig files are found: one lookup for every process (the gateway and the virtual rig read
 the whole file through :mod:`drivers.rigfile`; a controller reads only its endpoints through
-:func:`gateway.protocol.rig_endpoints`), so a rig name means the same file to all three.
+:func:`hillink.protocol.rig_endpoints`), so a rig name means the same file to all three.
 
 A name is looked up in the folders of ``$HIL_RIGS`` (``os.pathsep``-separated, in order: a lab's
 own rigs), then in the built-in rigs (``gateway/rigs/*.toml``, shipped in the gateway package and

@@ -1,7 +1,7 @@
 """Shared-memory primitives for processes on one host: a futex, a segment, a message ring.
 
 Used by the shared-memory frame carrier (:mod:`drivers.transport.shm`) and by the controller
-link's shared-memory lane (:mod:`gateway.protocol`, :mod:`gateway.link`); it lives here because
+link's shared-memory lane (:mod:`hillink.protocol`, :mod:`gateway.link`); it lives here because
 controllers may not import ``drivers`` and the drivers may not import the gateway.
 
 Linux on x86-64 only: x86 keeps stores in order and loads in order, which is all a

@@ -7,7 +7,7 @@ import sys
 
 from gateway.config import load_rig
 from gateway.instance import GatewayRunning
-from gateway.protocol import GatewayError, request
+from hillink.protocol import GatewayError, request
 from gateway.safety import fault_kinds
 from gateway.scope import run_scope
 from gateway.service import GatewayService

@@ -9,8 +9,9 @@ import tempfile
 import pytest
 
 from gateway import launch
-from gateway.curve import CurveClient, check_private_ipc, init_keys
-from gateway.protocol import GatewayError, endpoints_from_table, request, runtime_dir
+from gateway.curve import check_private_ipc, init_keys
+from hillink.curve import CurveClient
+from hillink.protocol import GatewayError, endpoints_from_table, request, runtime_dir
 
 pytestmark = pytest.mark.hil
 

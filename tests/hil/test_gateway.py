@@ -12,7 +12,7 @@ import pytest
 from drivers.transport import can_standin
 from gateway import launch, protocol, records
 from gateway.config import load_rig
-from gateway.protocol import ControllerLink, pack, request
+from hillink.protocol import GatewayClient, pack, request
 
 from .helpers import run_three, session
 
@@ -156,13 +156,13 @@ def test_malformed_controller_messages_are_refused_with_reasons(tmp_path):
         gw = launch.start_gateway("cnc-virtual", over, "lockstep", None, None)
         procs.append(gw)
         ctl = cfg.gateway.endpoints.control
-        good = ControllerLink(ctl, "good")
+        good = GatewayClient(ctl, "good")
         rig = good.connect(10)
         assert rig.output_names == ("u_x", "u_y") and "x_mm" in rig.signal_names
         assert rig.sample_period_s == T and rig.output("u_x").maximum == pytest.approx(10.0, abs=1e-3)
         s = good.next_sample(5)
         assert s.k == 0
-        other = ControllerLink(ctl, "intruder")
+        other = GatewayClient(ctl, "intruder")
 
         def refused(link, data):
             link.send_raw(data)
@@ -204,7 +204,7 @@ def test_observers_receive_samples_without_commanding(tmp_path):
         sub.setsockopt(zmq.SUBSCRIBE, b"")
         sub.connect(cfg.gateway.endpoints.observe)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, []))
-        from gateway.protocol import unpack
+        from hillink.protocol import unpack
         assert sub.poll(10_000)
         msg = unpack(sub.recv())
         assert msg["type"] == "sample" and len(msg["a"]) == 2
@@ -375,7 +375,7 @@ def test_a_lost_answer_reaches_the_controller_with_its_age(tmp_path):
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, 0.1)
         procs.append(gw)
-        link = ControllerLink(cfg.gateway.endpoints.control, "probe")
+        link = GatewayClient(cfg.gateway.endpoints.control, "probe")
         link.connect(10)
         seen = {}
         while True:

@@ -1,6 +1,6 @@
 """Paper I's controller against the virtual CNC's axes in one process (no gateway, no bus): the
 rig description a controller is given, the signal index of a sample, and the two axes."""
-from gateway.protocol import OutputInfo, RigInfo, SignalInfo
+from hillink.protocol import OutputInfo, RigInfo, SignalInfo
 from virtual_hw.axis import FeedDriveAxis, FrictionParams
 from virtual_hw.cnc import PAPER1_AXES
 

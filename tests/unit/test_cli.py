@@ -97,7 +97,7 @@ def test_the_pid_sine_starts_where_the_axis_is_whatever_the_gateways_clock():
     """Connected to a gateway that has run for 123.4 s, the PID's sine starts at its zero crossing
     at the axis' position (it used the gateway's clock: a ~0.155 mm jump, an 8 V kick)."""
     from controllers.simple import Pid, PidSettings
-    from gateway.protocol import Sample
+    from hillink.protocol import Sample
     from tests.unit.inprocess import RIG
     pid = Pid(PidSettings(amplitude_mm=0.2, frequency_hz=1.0))
     pid.reset(RIG)

@@ -108,10 +108,10 @@ def test_a_labs_rig_folder_on_HIL_RIGS_is_found_by_name(tmp_path, monkeypatch):
 
 
 def test_a_controller_finds_a_labs_rig_by_name_as_the_gateway_does(tmp_path, monkeypatch):
-    """The controller reads only the rig's endpoints (gateway.protocol.rig_endpoints), through the
+    """The controller reads only the rig's endpoints (hillink.protocol.rig_endpoints), through the
     same lookup: a lab rig on HIL_RIGS that shares a built-in's name is the lab's to both."""
     from gateway.config import rig_path
-    from gateway.protocol import rig_endpoints
+    from hillink.protocol import rig_endpoints
     src = rig_path("cnc-virtual").read_text().replace('name = "cnc-virtual"', 'name = "lab-cnc"')
     (tmp_path / "cnc-virtual.toml").write_text(src)
     monkeypatch.setenv("HIL_RIGS", str(tmp_path))

@@ -14,7 +14,7 @@ from drivers.errors import REJECT_REASONS, FrameError
 from drivers.transport.base import Frame
 from gateway.config import load_rig
 from gateway.link import MAX_MESSAGE_BYTES, ControllerLink
-from gateway.protocol import PROTOCOL_VERSION, MESSAGE_TYPES, OutputInfo, ProtocolError, RigInfo, SignalInfo, unpack
+from hillink.protocol import PROTOCOL_VERSION, MESSAGE_TYPES, OutputInfo, ProtocolError, RigInfo, SignalInfo, unpack
 
 N = int(os.environ.get("HIL_FUZZ_EXAMPLES", "200"))
 FUZZ = settings(max_examples=N, derandomize=True, database=None, deadline=None,

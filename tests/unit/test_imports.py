@@ -1,4 +1,5 @@
-"""The import rules (README, Architecture; docs/architecture.md): controllers never import drivers or virtual_hw (and the rest)."""
+"""The import rules (README, Architecture; docs/architecture.md): controllers never import the gateway,
+drivers or virtual_hw, only the link's contract (hillink) and the leaf (hilconf); and the rest."""
 import ast
 from pathlib import Path
 
@@ -8,13 +9,15 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: package -> top-level project packages it must not import
 FORBIDDEN = {
-    "controllers": {"drivers", "virtual_hw", "experiments", "hiltools"},
-    "drivers": {"gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
-    "virtual_hw": {"gateway", "controllers", "experiments", "hiltools"},
+    "controllers": {"gateway", "drivers", "virtual_hw", "experiments", "hiltools"},
+    "drivers": {"hillink", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
+    "virtual_hw": {"hillink", "gateway", "controllers", "experiments", "hiltools"},
     "gateway": {"controllers", "virtual_hw", "experiments", "hiltools"},
     "experiments": {"virtual_hw", "hiltools"},
+    # the link's contract, both ends of it: the protocol, Sample and RigInfo, the lane, the client
+    "hillink": {"drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
     # the leaf package every side may import: settings with units and ranges, registries
-    "hilconf": {"drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
+    "hilconf": {"hillink", "drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
     # the user's tools (the hil command line) sit above everything: they may import any package,
     # and none imports them
     "hiltools": set(),
@@ -49,7 +52,7 @@ def test_package_respects_the_import_rules(package):
     assert violations(package) == []
 
 
-@pytest.mark.parametrize("src", ["import drivers", "from drivers.encoder import Encoder", "import virtual_hw.cnc as c",
+@pytest.mark.parametrize("src", ["import drivers", "from gateway.config import load_rig", "from drivers.encoder import Encoder", "import virtual_hw.cnc as c",
                                  "from virtual_hw import cnc", "importlib.import_module('drivers.dac')",
                                  "def f():\n    import drivers.schema\n"])
 def test_the_checker_catches_every_spelling(src):
@@ -57,28 +60,7 @@ def test_the_checker_catches_every_spelling(src):
 
 
 def test_the_checker_accepts_the_allowed_imports():
-    assert not imported_packages("import numpy\nfrom gateway.protocol import Sample\nfrom . import x\n") & FORBIDDEN["controllers"]
-
-
-def gateway_modules(source: str) -> set[str]:
-    """Every ``gateway...`` module a source imports (``import gateway.x``, ``from gateway.x import``)."""
-    mods = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            mods |= {a.name for a in node.names if a.name.split(".")[0] == "gateway"}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and node.module.split(".")[0] == "gateway":
-            mods.add(node.module if node.module != "gateway" else "gateway." + ",".join(a.name for a in node.names))
-    return mods
-
-
-def test_controllers_import_only_the_gateway_protocol():
-    bad = []
-    for p in sorted((ROOT / "controllers").rglob("*.py")):
-        for m in gateway_modules(p.read_text()):
-            if m != "gateway.protocol":
-                bad.append(f"{p.relative_to(ROOT)} imports {m}")
-    assert bad == []
-    assert gateway_modules("from gateway.config import load_rig\nimport gateway.protocol\n") == {"gateway.config", "gateway.protocol"}
+    assert not imported_packages("import numpy\nfrom hillink.protocol import Sample\nfrom . import x\n") & FORBIDDEN["controllers"]
 
 
 def test_the_drivers_keep_python_cans_mf4_support_and_its_pandas_out():
@@ -96,7 +78,7 @@ def test_the_drivers_keep_python_cans_mf4_support_and_its_pandas_out():
     assert out.strip() == "MDF", out
 
 
-PACKAGES = ("hilconf", "drivers", "gateway", "virtual_hw", "controllers", "experiments", "hiltools")
+PACKAGES = ("hilconf", "hillink", "drivers", "gateway", "virtual_hw", "controllers", "experiments", "hiltools")
 
 
 def module_graph() -> dict[str, set[str]]:

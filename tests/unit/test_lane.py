@@ -1,4 +1,4 @@
-"""The controller link's shared-memory lane, both ends in one process (gateway.link, gateway.protocol)."""
+"""The controller link's shared-memory lane, both ends in one process (gateway.link, hillink.protocol)."""
 import os
 import threading
 import time
@@ -7,7 +7,7 @@ import pytest
 import zmq
 
 from gateway.link import ControllerLink as GatewayLink
-from gateway.protocol import ControllerLink, GatewayError, pack
+from hillink.protocol import GatewayClient, GatewayError, pack
 from hilconf import shm
 from tests.unit.inprocess import RIG
 
@@ -35,7 +35,7 @@ def ends(tmp_path):
 
 
 def _connect(gw, ep, **kw):
-    c = ControllerLink(ep, "lane-test", **kw)
+    c = GatewayClient(ep, "lane-test", **kw)
     c.connect(5.0)
     deadline = time.monotonic() + 2
     while gw.slot is None and time.monotonic() < deadline:
@@ -92,7 +92,7 @@ def test_a_controller_without_a_lane_is_served_over_the_socket(ends):
 def test_the_welcome_tells_the_controller_how_long_its_end_of_the_lane_spins(ends):
     """transport.wait = "spin" (the gateway sets lane_spin_us): both ends of the lane never sleep;
     by default both spin LANE_SPIN_US, then sleep."""
-    from gateway.protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US
+    from hillink.protocol import LANE_SPIN_ALWAYS_US, LANE_SPIN_US
     gw, ep, _ = ends
     gw.lane_spin_us = LANE_SPIN_ALWAYS_US
     c = _connect(gw, ep)

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from controllers.contour import ContourSettings, HierarchicalContour
-from gateway.protocol import Sample
+from hillink.protocol import Sample
 from tests.unit.inprocess import INDEX, RIG, paper1_axes
 
 CASE_I, CASE_IV, CASE_V = (1e-3, 0.1), (0.1, 1e-2), (0.1, 1e-3)

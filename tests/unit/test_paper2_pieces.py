@@ -143,7 +143,7 @@ def test_the_milling_controller_commands_the_spindle_and_z_of_its_program(model,
     output's range, and a program cutting at two depths are refused; the contour controllers refuse
     a rig with outputs they do not command."""
     from controllers.contour import HierarchicalContour
-    from gateway.protocol import OutputInfo, RigInfo, Sample, SignalInfo
+    from hillink.protocol import OutputInfo, RigInfo, Sample, SignalInfo
     prog = tmp_path / "p.nc"
     prog.write_text("G21 G90\nS6500 M3\nG0 Z2\nG1 Z-0.5 F60\nG1 X1 F120\nG0 Z2\nM5\nM30\n")
     sigs = (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm"))
@@ -210,7 +210,7 @@ def test_the_force_cap_bounds_the_next_samples_feed(model):
     """``force_cap_N``: each axis's command is bounded so the axis model's speed at the next sample
     (v' = p v + K (1 - p) u) keeps the vector feed within the model's feed for the cap; the bounded
     voltage goes into the law's history; a command within the bound is left alone."""
-    from gateway.protocol import OutputInfo, RigInfo, SignalInfo
+    from hillink.protocol import OutputInfo, RigInfo, SignalInfo
     c = DecentralizedMilling(MillingSettings(model="unit-milling", force_cap_N=70.0))
     c.reset(RigInfo("r", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"), SignalInfo("y_mm", "mm")),
                     (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0)), {}))

@@ -5,7 +5,7 @@ import pytest
 from controllers.base import ControllerError, parse_settings
 from controllers.dashline import Hgtc, Hmpc
 from controllers.empc import EmpcArtifactError
-from gateway.protocol import OutputInfo, RigInfo, SignalInfo
+from hillink.protocol import OutputInfo, RigInfo, SignalInfo
 
 FEF = RigInfo("fef-test", "fef", 1e-3, "lockstep",
               tuple(SignalInfo(n, u) for n, u in (("ram_mm", "mm"), ("force_N", "N"), ("pmac_feed_mm_s", "mm/s"),
@@ -47,7 +47,7 @@ def test_hgtc_is_a_linear_design_at_its_design_force():
     assert c.K_F == pytest.approx(60.0 / G190)
     assert 700 < G190 < 900                    # N/mm: Gypsum's l0 = 1 mm, 29.5 mm plunger (docs/paper3-offline.md)
     c.reset(FEF)
-    from gateway.protocol import Sample
+    from hillink.protocol import Sample
     idx = {s.name: i for i, s in enumerate(FEF.signals)}
     # extruding, 50 N below the reference, at rest: force control asks V_a0(F_ref) + K_F 50 N
     s = Sample(0, 0.0, [0.0, 140.0, 16.9, 0.01, 1.0, 2.0], idx)

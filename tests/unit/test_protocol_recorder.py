@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gateway import records
-from gateway.protocol import (PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints,
+from hillink.protocol import (PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints,
                               unpack)
 from gateway.recorder import Recorder
 
@@ -124,7 +124,7 @@ def test_recorder_memory_is_bounded_whatever_the_run_length(tmp_path):
 def test_wait_status_without_a_gateway_gives_up_at_its_time_out(tmp_path):
     import time
 
-    from gateway.protocol import wait_status
+    from hillink.protocol import wait_status
     t0 = time.monotonic()
     st, ok = wait_status(f"ipc://{tmp_path}/nobody", lambda st: True, timeout_s=0.3, every_s=0.05, ask_timeout_s=0.1)
     assert (st, ok) == (None, False) and 0.3 <= time.monotonic() - t0 < 2.0

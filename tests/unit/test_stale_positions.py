@@ -6,7 +6,7 @@ import pytest
 
 from controllers.contour import ContourSettings, HierarchicalContour
 from controllers.errorspace import AxisModel, PositionPredictor
-from gateway.protocol import Sample
+from hillink.protocol import Sample
 from tests.unit.inprocess import INDEX, RIG, paper1_axes
 from virtual_hw.cnc import PAPER1_AXES
 

@@ -1,6 +1,6 @@
-"""The controller link: a versioned protocol over ZeroMQ, and the client side controllers use.
-
-This is the only module of the gateway that ``controllers/`` may import (with numpy/scipy/torch).
+"""The controller link: a versioned protocol over ZeroMQ that both ends speak, and the client end
+(:class:`GatewayClient`) controllers use. The gateway's end is :mod:`gateway.link`; ``controllers/``
+imports this package and never the gateway (``tests/unit/test_imports.py``).
 
 Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths named after the rig):
 
@@ -345,12 +345,12 @@ class GatewayError(Exception):
     """The gateway refused something or did not answer."""
 
 
-class ControllerLink:
+class GatewayClient:
     """The controller's end of the link: connect, receive samples, send commands.
 
     ::
 
-        link = ControllerLink(endpoints.control, name="pid")
+        link = GatewayClient(endpoints.control, name="pid")
         rig = link.connect()                     # RigInfo
         while (s := link.next_sample(1.0)) is not None:
             link.send_command(s.k, {"u_x": 1.0, "u_y": 0.0})
