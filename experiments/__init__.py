@@ -1,7 +1,7 @@
 """HIL experiments and regression runs: the papers' cases through the gateway, and their metrics.
 
 This package sits above the others: it starts the gateway, the virtual rig and a controller as
-separate processes (through :mod:`gateway.launch`), reads the gateway's record
-(:mod:`gateway.records`) and judges it against the reference path's geometry
+separate processes (through :mod:`hiltools.launch`), reads the gateway's record
+(:mod:`hiltools.records`) and judges it against the reference path's geometry
 (:mod:`controllers.trajectories`). It never imports ``virtual_hw`` or ``drivers`` directly.
 """

@@ -32,9 +32,9 @@ import numpy as np
 from controllers.gcode import load_path
 from controllers.trajectories import interpolate
 from drivers.machines import need
-from gateway import launch
-from gateway.records import load
 from hilconf.arguments import RUN, add, rig
+from hiltools import launch
+from hiltools.records import load
 
 from .gaintables import ensure_gains
 from .registry import Experiment, experiment

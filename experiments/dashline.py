@@ -40,8 +40,8 @@ import numpy as np
 from controllers.base import ControllerError, parse_settings
 from controllers.dashline import Hmpc
 from controllers.empc import EmpcArtifactError, artifact_path
-from gateway import launch
-from gateway.records import load
+from hiltools import launch
+from hiltools.records import load
 
 from .empc import build
 from .registry import Experiment, experiment

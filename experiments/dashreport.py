@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gateway.records import load
+from hiltools.records import load
 
 from .dashline import TRIM_MM, DashSpec, run
 from .registry import Experiment, experiment

@@ -31,10 +31,10 @@ import numpy as np
 
 from controllers.fef import NmpcControllerSettings
 from controllers.nmpc import NmpcSettings
-from gateway import launch
-from gateway.records import load
 from hilconf import artifacts
 from hilconf.arguments import add, rig
+from hiltools import launch
+from hiltools.records import load
 
 from .registry import Experiment, experiment
 

@@ -54,10 +54,10 @@ from controllers.milling import (
 from controllers.trajectories import Dwell, diamond, interpolate, tool_profile, with_cut_feed
 from drivers.machines import need
 from drivers.schema import load_schema
-from gateway import launch
 from gateway.config import load_rig
-from gateway.records import load
 from hilconf.arguments import RUN, add, rig
+from hiltools import launch
+from hiltools.records import load
 
 from .cluster import fan_out
 from .contour import check_path_fits, gcode_offsets

@@ -39,9 +39,9 @@ from xml.etree import ElementTree as ET
 
 from gateway import __version__
 from gateway.config import load_rig
-from gateway.launch import is_virtual
-from gateway.records import plot
 from hilconf.arguments import RIG, add
+from hiltools.launch import is_virtual
+from hiltools.records import plot
 
 from .cluster import SchedulerError, dask_client
 from .suites import SUITES, Context, suite

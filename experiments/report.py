@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from controllers.trajectories import diamond, interpolate
-from gateway.records import load
+from hiltools.records import load
 
 from .contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
 from .registry import Experiment, experiment

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from drivers.machines import MACHINES
-from gateway.launch import is_virtual
 from hilconf import Registry
+from hiltools.launch import is_virtual
 
 from . import contour, dashline, milling
 from .cluster import fan_out

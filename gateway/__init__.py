@@ -1,5 +1,4 @@
-"""The gateway service: rig descriptions, sample clocks, controller link, safety, recording.
-
-Imports ``drivers`` only (never ``virtual_hw`` or ``controllers``).
-"""
+"""The gateway service: the rig as the gateway reads it, the sample clocks, the gateway's end of the
+controller link, safety, recording. It imports ``drivers``, ``hillink`` and ``hilconf`` (never
+``virtual_hw``, ``controllers`` or the tools that drive it, ``hiltools``)."""
 __version__ = "0.1.0"

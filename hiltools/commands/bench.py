@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 
 from experiments.__main__ import main as experiments_main
-from gateway import benchloop, launch, soak
-from gateway.bench import bench_codec
+from hiltools import benchloop, launch, soak
+from hiltools.bench import bench_codec
 from virtual_hw.__main__ import main as virtual_main
 
 from ..command import JSON, CommandError, arg, command, rig, verb

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
-from gateway import fuzz
+from hiltools import fuzz
 
 from ..command import CommandError, arg, command, rig, verb
 

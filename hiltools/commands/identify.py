@@ -10,8 +10,8 @@ import numpy as np
 
 from drivers.machines import need
 from experiments.__main__ import main as experiments_main
-from gateway import launch
-from gateway.identify import identify_paste_record, identify_record
+from hiltools import launch
+from hiltools.identify import identify_paste_record, identify_record
 
 from ..command import RIG, CommandError, arg, command, verb
 
@@ -122,7 +122,7 @@ def _record_path(args, name: str):
 
 def plot_paste(res: dict, path: str) -> None:
     """The steady points and the fitted line, as a PNG."""
-    import matplotlib                 # (here: the identification itself needs no plotting library)
+    import matplotlib  # (here: the identification itself needs no plotting library)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     F = np.array([p["force_N"] for p in res["points"]])

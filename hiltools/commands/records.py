@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import json
 
-from gateway import records
-from gateway.export import ExportError, export
+from hiltools import records
+from hiltools.export import ExportError, export
 
 from ..command import CommandError, arg, command, verb
 

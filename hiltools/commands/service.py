@@ -7,10 +7,10 @@ import sys
 
 from gateway.config import load_rig
 from gateway.instance import GatewayRunning
-from hillink.protocol import GatewayError, request
 from gateway.safety import fault_kinds
-from gateway.scope import run_scope
 from gateway.service import GatewayService
+from hillink.protocol import GatewayError, request
+from hiltools.scope import run_scope
 
 from ..command import JSON, RIG, CommandError, arg, command, verb
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 from drivers.schema import load_schema
-from gateway import wirecheck
 from gateway.config import list_rigs, load_rig
+from hiltools import wirecheck
 
 from ..command import JSON, RIG, CommandError, arg, command, verb
 

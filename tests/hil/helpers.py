@@ -8,8 +8,8 @@ import sys
 import time
 
 from drivers.transport import open_transport
-from gateway import launch
 from gateway.config import load_rig
+from hiltools import launch
 
 
 def session(rig="cnc-virtual", *overrides):

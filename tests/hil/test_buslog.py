@@ -14,7 +14,7 @@ from cantools import logreader
 from drivers.encoder import CNC_RESOLUTION_MM
 from drivers.schema import DEFAULT_DBC
 from experiments.contour import RunSpec, run
-from gateway.records import load
+from hiltools.records import load
 
 pytestmark = pytest.mark.hil
 SYNC, ENCODER = 0x080, 0x181

@@ -8,10 +8,10 @@ import tempfile
 
 import pytest
 
-from gateway import launch
 from gateway.curve import check_private_ipc, init_keys
 from hillink.curve import CurveClient
 from hillink.protocol import GatewayError, endpoints_from_table, request, runtime_dir
+from hiltools import launch
 
 pytestmark = pytest.mark.hil
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from drivers.transport import can_standin
-from gateway import launch, protocol, records
 from gateway.config import load_rig
 from hillink.protocol import GatewayClient, pack, request
+from hiltools import launch, protocol, records
 
 from .helpers import run_three, session
 

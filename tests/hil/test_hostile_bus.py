@@ -4,7 +4,7 @@ on the shared-memory carrier and on the CAN stand-in; and random messages to the
 control and status endpoints. The same code as ``hil fuzz bus|protocol``."""
 import pytest
 
-from gateway import fuzz
+from hiltools import fuzz
 
 pytestmark = pytest.mark.hil
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gateway import records
+from hiltools import records
 
 from .helpers import run_three
 

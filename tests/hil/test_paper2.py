@@ -190,7 +190,7 @@ def test_a_cam_program_with_travel_runs_on_the_milling_rig(ident, tmp_path):
     metrics leave the travel out (it passes ~1 mm from the cut contour)."""
     import numpy as np
 
-    from gateway.records import load
+    from hiltools.records import load
 
     rec = tmp_path / "pocket.h5"
     m = run(MillingSpec(contour=str(CAM / "cam_pocket.nc"), controller="hierarchical", q=1e-3, q_b=5.0,
@@ -217,7 +217,7 @@ def test_a_cam_program_with_travel_runs_on_the_milling_rig(ident, tmp_path):
     pts = np.column_stack([ref.x[travel], ref.y[travel]])
     assert path.distance(pts).max() > 0.5
     # the record's picture: the spindle (krpm) and Z (mm) on a panel of their own, in their units
-    from gateway.records import plot
+    from hiltools.records import plot
     png = plot(str(rec), Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "cam_pocket_milling.png")
     assert png.stat().st_size > 50_000
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway import launch
+from hiltools import launch
 
 from .browser import Chromium, chromium_path
 

@@ -1,8 +1,8 @@
-"""The bench's stall monitor (gateway.benchloop.StallMonitor): one watcher per CPU."""
+"""The bench's stall monitor (hiltools.benchloop.StallMonitor): one watcher per CPU."""
 import os
 import time
 
-from gateway.benchloop import StallMonitor
+from hiltools.benchloop import StallMonitor
 
 
 def test_the_stall_monitor_watches_each_cpu_from_a_process_pinned_to_it():
@@ -40,7 +40,7 @@ def test_late_commands_are_told_apart_by_the_stalls_and_skips_around_them(tmp_pa
     import h5py
     import numpy as np
 
-    from gateway.benchloop import attribute_late_commands
+    from hiltools.benchloop import attribute_late_commands
     rec = tmp_path / "r.h5"
     with h5py.File(rec, "w") as f:
         f.attrs["wall_origin_monotonic_s"] = 100.0
@@ -56,7 +56,7 @@ def test_late_commands_are_told_apart_by_the_stalls_and_skips_around_them(tmp_pa
 def test_a_repeated_lockstep_bench_reports_the_median_run_and_every_runs_factor(monkeypatch):
     import types
 
-    from gateway import benchloop
+    from hiltools import benchloop
     factors = iter([9.1, 12.3, 10.7, 11.0, 8.4])
     monkeypatch.setattr(benchloop, "_bench_lockstep_once",
                         lambda args: (lambda f: {"realtime_factor": f, "breakdown": {"gateway": {"cpu_us": 100 / f}}})(next(factors)))

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import scipy.io
 
-from gateway.export import ExportError, export
-from gateway.records import load
 from gateway.recorder import Recorder
+from hiltools.export import ExportError, export
+from hiltools.records import load
 
 N = 257
 

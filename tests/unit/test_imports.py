@@ -13,15 +13,44 @@ FORBIDDEN = {
     "drivers": {"hillink", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
     "virtual_hw": {"hillink", "gateway", "controllers", "experiments", "hiltools"},
     "gateway": {"controllers", "virtual_hw", "experiments", "hiltools"},
-    "experiments": {"virtual_hw", "hiltools"},
+    # the experiments use the tools (launch, records) but never the command line (below)
+    "experiments": {"virtual_hw"},
     # the link's contract, both ends of it: the protocol, Sample and RigInfo, the lane, the client
     "hillink": {"drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
     # the leaf package every side may import: settings with units and ranges, registries
     "hilconf": {"hillink", "drivers", "gateway", "controllers", "virtual_hw", "experiments", "hiltools"},
-    # the user's tools (the hil command line) sit above everything: they may import any package,
-    # and none imports them
+    # the user's tools sit above the service they drive: launch, records, scope, bench, ...; the
+    # command line (hiltools.command, hiltools.commands) on top of everything
     "hiltools": set(),
 }
+
+
+def imported_modules(source: str) -> set[str]:
+    """Every absolute module name a source imports (``import a.b``, ``from a.b import c`` -> a.b, a.b.c)."""
+    mods = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            mods |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            mods |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return mods
+
+
+def test_nothing_imports_the_command_line():
+    """``hiltools.command`` and ``hiltools.commands`` are the top: the experiments, the tools and the
+    tests of pieces import the pieces, not the command line's modules."""
+    bad = []
+    for pkg in PACKAGES:
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            rel = p.relative_to(ROOT)
+            if rel.parts[0] == "hiltools" and (rel.name in ("command.py", "__main__.py") or "commands" in rel.parts):
+                continue
+            hit = {m for m in imported_modules(p.read_text())
+                   if m in ("hiltools.command", "hiltools.commands") or m.startswith("hiltools.commands.")}
+            if hit:
+                bad.append(f"{rel} imports {', '.join(sorted(hit))}")
+    assert bad == []
+    assert imported_modules("from hiltools.command import main\n") >= {"hiltools.command"}
 
 
 def imported_packages(source: str) -> set[str]:
@@ -182,10 +211,10 @@ def test_no_project_module_is_imported_inside_a_function():
 
 def test_the_function_level_check_sees_every_spelling():
     src = ("def f():\n    if x:\n        from .contour import run\n"
-           "def g():\n    import gateway.records\n"
+           "def g():\n    import hiltools.records\n"
            "def h():\n    from gateway.config import load_rig\n"
            "def ok():\n    import numpy\n    from tqdm import tqdm\n")
-    assert [s.split(": ", 1)[1] for s in function_level_imports(src)] == [".contour", "gateway.records", "gateway.config"]
+    assert [s.split(": ", 1)[1] for s in function_level_imports(src)] == [".contour", "hiltools.records", "gateway.config"]
 
 
 @pytest.mark.parametrize("code", ["import gateway.service", "import virtual_hw.__main__",

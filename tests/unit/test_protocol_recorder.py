@@ -5,10 +5,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from gateway import records
-from hillink.protocol import (PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints,
-                              unpack)
 from gateway.recorder import Recorder
+from hillink.protocol import PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints, unpack
+from hiltools import records
 
 
 def test_envelope_round_trip():

@@ -1,9 +1,9 @@
 """``hil wire listen`` follows the bus's own sample clock: the SYNC counter (k mod 256), with the
-join's repeated SYNC(0), a skipped slot and the counter's wrap (gateway.wirecheck.SyncCounter)."""
+join's repeated SYNC(0), a skipped slot and the counter's wrap (hiltools.wirecheck.SyncCounter)."""
 from drivers.schema import load_schema
 from drivers.transport.base import Frame
-from gateway import wirecheck
-from gateway.wirecheck import SyncCounter
+from hiltools import wirecheck
+from hiltools.wirecheck import SyncCounter
 
 
 def test_sync_counter_follows_the_counter_byte():

@@ -85,7 +85,7 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
     schema = load_schema()
     ds = rig.drivers.build(schema)
     bus = open_transport(rig.transport)
-    proc = subprocess.Popen([sys.executable, "-m", "gateway.wirecheck", "--group", group,
+    proc = subprocess.Popen([sys.executable, "-m", "hiltools.wirecheck", "--group", group,
                              "--port", str(port), "--samples", str(samples)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -314,9 +314,9 @@ def print_json(obj) -> None:
 
 
 def _main() -> int:
-    """``python -m gateway.wirecheck --group G --port P --samples N``: the self-test's scripted node."""
+    """``python -m hiltools.wirecheck --group G --port P --samples N``: the self-test's scripted node."""
     import argparse
-    ap = argparse.ArgumentParser(prog="python -m gateway.wirecheck", description="the wire self-test's scripted node")
+    ap = argparse.ArgumentParser(prog="python -m hiltools.wirecheck", description="the wire self-test's scripted node")
     ap.add_argument("--group", required=True)
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--samples", type=int, required=True)

@@ -26,11 +26,11 @@ import tempfile
 import threading
 import time
 
+from gateway.config import load_rig
 from hilconf.procstats import PROFILE_ENV
+from hillink.protocol import GatewayError, request, wait_status
 
 from . import launch
-from .config import load_rig
-from hillink.protocol import GatewayError, request, wait_status
 from .records import summary
 
 #: the reference controller of each machine for ``hil bench lockstep``, with its settings

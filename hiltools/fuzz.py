@@ -39,10 +39,8 @@ import numpy as np
 
 from drivers.schema import load_schema
 from drivers.transport import open_transport
-
-from . import launch, records
-from .config import RigConfig
-from .link import MAX_MESSAGE_BYTES
+from gateway.config import RigConfig
+from gateway.link import MAX_MESSAGE_BYTES
 from hillink.protocol import (
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -53,6 +51,8 @@ from hillink.protocol import (
     unpack,
     wait_status,
 )
+
+from . import launch, records
 
 #: Share of the bus flood on the schema's own ids.
 SCHEMA_SHARE = 0.3

@@ -41,10 +41,9 @@ from importlib import resources
 
 import zmq
 
+from gateway.config import load_rig
 from hillink.curve import secure_client
 from hillink.protocol import GatewayError, pack, request, unpack
-
-from .config import load_rig
 
 #: points a second kept for the browser, at most (every ``stride``-th sample of a faster gateway)
 MAX_POINTS_PER_S = 250
@@ -219,7 +218,7 @@ def _finite(xs):
 
 
 def page_html() -> str:
-    return resources.files("gateway").joinpath("scope.html").read_text()
+    return resources.files("hiltools").joinpath("scope.html").read_text()
 
 
 class ScopeServer:

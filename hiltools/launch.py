@@ -20,8 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from drivers.transport.buslog import check_path
-
-from .config import RigConfig, load_rig
+from gateway.config import RigConfig, load_rig
 from hillink.protocol import GatewayError, request, runtime_dir
 
 VIRTUAL_INTERFACES = ("udp_multicast", "virtual")

@@ -8,7 +8,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .safety import FAULT_BITS, FAULT_KINDS
+from gateway.safety import FAULT_BITS, FAULT_KINDS
 
 
 def open_record(path: str | Path) -> h5py.File:
