@@ -3,7 +3,7 @@
 The network maps the NMPC's inputs (:data:`controllers.nmpc.INPUTS`: ``dV_r`` mm/s, ``F_r`` N,
 ``V_ref`` mm/s, ``F_ref`` N, ``d_hat`` N/s) to the first control move ``V_c`` (V), one network per
 emphasis of eq. (14) (``velocity``: ``q_dF = 0``; ``force``: ``q_dF = q_dF_max``). It is trained off
-line by ``hil build empc`` (:mod:`experiments.empc`: the grid of NMPC solutions on Dask, torch for
+line by ``hil build empc`` (:mod:`experiments.paper3.empc`: the grid of NMPC solutions on Dask, torch for
 the fit); this module is what the loop runs, and never imports torch.
 
 **Domain** (:data:`DOMAIN`, the box the grid covers and the network is valid on): Paper III gives
@@ -74,7 +74,7 @@ GRID_FACTORS = {
     "velocity": {"dV_r_mm_s": 32, "F_r_N": 0, "V_ref_mm_s": 8, "F_ref_N": 0, "d_hat_N_s": 0},
     "force": {"dV_r_mm_s": 1, "F_r_N": 4, "V_ref_mm_s": 1, "F_ref_N": 4, "d_hat_N_s": 1},
 }
-#: The training schedule per emphasis (experiments/empc.py): Adam, then L-BFGS on the squared
+#: The training schedule per emphasis (experiments/paper3/empc.py): Adam, then L-BFGS on the squared
 #: error, then L-BFGS on its fourth power (the largest errors weigh more: held-out maximum 0.057 ->
 #: 0.032 V under velocity emphasis, 1.42 -> 1.19 V under force emphasis, measured).
 TRAINING = {"velocity": {"adam_steps": 1500, "lbfgs_steps": 2000, "l4_steps": 4000},

@@ -15,9 +15,9 @@ from controllers.base import ControllerError
 from controllers.contour import TABLE_SETTINGS
 from controllers.milling import MILLING_TABLE_SETTINGS
 
-from .contour import CASES, FREEFORM_CASES
+from .paper1.run import CASES, FREEFORM_CASES
 from .gaintables import ensure_gains, ensure_milling_gains
-from .milling import HIER_CASES
+from .paper2.run import HIER_CASES
 from .registry import Experiment, experiment
 
 

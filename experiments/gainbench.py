@@ -7,7 +7,7 @@ from controllers.contour import PAPER1
 from controllers.errorspace import AxisModel, Weights, bottom_level, exact_gain
 from controllers.gains import GainTable, accuracy
 
-from .contour import CASES, FREEFORM_CASES
+from .paper1.run import CASES, FREEFORM_CASES
 from .registry import Experiment, experiment
 
 

@@ -36,7 +36,10 @@ from drivers.machines import MACHINES
 from hilconf import Registry
 from hiltools.launch import is_virtual
 
-from . import contour, dashline, milling
+from .paper1 import run as paper1
+from .paper2 import identify as paper2_identify
+from .paper2 import run as paper2
+from .paper3 import run as paper3
 from .cluster import fan_out
 from .gaintables import ensure_milling_gains
 
@@ -241,13 +244,13 @@ class Paper1(Suite):
 
     def spec(self, case: str, ctx: Context):
         base, _, law = case.partition("-")
-        q, qb = contour.CASES[base]
-        return contour.RunSpec(contour="diamond" if base in contour.DIAMOND_CASES else "freeform", q=q, q_b=qb,
+        q, qb = paper1.CASES[base]
+        return paper1.RunSpec(contour="diamond" if base in paper1.DIAMOND_CASES else "freeform", q=q, q_b=qb,
                        corner_law=law or "eq26", rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
                        record=ctx.record)
 
     def run_case(self, case: str, ctx: Context) -> dict:
-        return contour.run(self.spec(case, ctx))
+        return paper1.run(self.spec(case, ctx))
 
     def figures(self, m: dict) -> dict:
         f = {f"max.{k}": v for k, v in m["max_transient_um"].items()}
@@ -281,7 +284,7 @@ class Paper2(Suite):
     #: the identification grid (a 3 x 3 subset of hil identify milling's default, ~15 s)
     SPINDLES_RPM = (6000.0, 7000.0, 8000.0)
     DEPTHS_MM = (0.4, 0.5, 0.6)
-    #: Each case runs at this many corner phases (``experiments.milling.corner_phase_sizes``: the
+    #: Each case runs at this many corner phases (``experiments.paper2.run.corner_phase_sizes``: the
     #: right corner moved over one tooth period). One run's corner is chaotic: which sample and
     #: which tooth pass meet the reversal, and whether the decentralized law's catch-up passes the
     #: 100 N interlock, move with the last bit of the identified model (another CPU's rounding).
@@ -297,7 +300,7 @@ class Paper2(Suite):
         if rig.machine != "cnc":
             return f"rig {rig.name} is a {rig.machine} rig; Paper II runs on the CNC with a dynamometer"
         try:
-            milling.need_milling_rig(rig, "Paper II")
+            paper2.need_milling_rig(rig, "Paper II")
         except ValueError as exc:
             return str(exc)
         return None
@@ -305,7 +308,7 @@ class Paper2(Suite):
     def prepare(self, ctx: Context, progress: bool = False) -> dict:
         """The force model of eq. (18), identified on the rig itself."""
         out = Path(ctx.workdir) / "paper2_force_model.json"
-        return {"identification": milling.identify(ctx.rig, list(ctx.overrides), spindles=self.SPINDLES_RPM,
+        return {"identification": paper2_identify.identify(ctx.rig, list(ctx.overrides), spindles=self.SPINDLES_RPM,
                                             depths=self.DEPTHS_MM, mode=ctx.mode, out=str(out), progress=progress)}
 
     def run_case(self, case: str, ctx: Context) -> dict:
@@ -316,12 +319,12 @@ class Paper2(Suite):
 
         def spec(j, size=None):
             extra = {} if size is None else {"size_mm": size}
-            return milling.case_spec(case, model, rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
+            return paper2.case_spec(case, model, rig=ctx.rig, mode=ctx.mode, overrides=tuple(ctx.overrides),
                              record=ctx.record if j == 0 else None, **extra)
-        sizes, _ = milling.corner_phase_sizes(spec(0), self.PHASES)
+        sizes, _ = paper2.corner_phase_sizes(spec(0), self.PHASES)
         if spec(0).controller == "hierarchical":          # the case's gain table once, before its runs share it
-            ensure_milling_gains(milling.settings_and_feed(spec(0), model)[0], progress=False)
-        runs = fan_out(lambda j: milling.run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)
+            ensure_milling_gains(paper2.settings_and_feed(spec(0), model)[0], progress=False)
+        runs = fan_out(lambda j: paper2.run(spec(j, sizes[j])), list(range(self.PHASES)), 2, f"Paper II case {case}", False)
         m = dict(runs[0])
         m["phase_runs"] = [{"size_mm": r["size_mm"], "faults": r["faults"], "figures": self.run_figures(r)} for r in runs]
         return m
@@ -449,11 +452,11 @@ class Paper3(Suite):
             sets += self.SMALL_SETS
         if rest == ["bubble"]:
             sets += self.BUBBLE
-        return dashline.DashSpec(f"{'alumina60' if paste == 'alumina' else paste}-run", controller, sets=sets, rig=ctx.rig,
+        return paper3.DashSpec(f"{'alumina60' if paste == 'alumina' else paste}-run", controller, sets=sets, rig=ctx.rig,
                         mode=ctx.mode, record=ctx.record)
 
     def run_case(self, case: str, ctx: Context) -> dict:
-        return dashline.run(self.spec(case, ctx))
+        return paper3.run(self.spec(case, ctx))
 
     def figures(self, m: dict) -> dict:
         f = {}

@@ -11,6 +11,7 @@ adds entries the way python-can finds its interfaces: an entry point in its ``py
 from __future__ import annotations
 
 import importlib
+import pkgutil
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -61,13 +62,15 @@ class Registry:
         return obj
 
     def discover(self, package: str, skip: tuple[str, ...] = ()) -> "Registry":
-        """Import every module of ``package`` (once) but ``skip``, so each registers its entries."""
+        """Import every module of ``package`` and of its sub-packages (once) but ``skip`` (names
+        of its own modules), so each registers its entries."""
         if package not in self._discovered:
-            import pkgutil
             pkg = importlib.import_module(package)
             for m in pkgutil.iter_modules(pkg.__path__):
                 if m.name not in skip:
                     importlib.import_module(f"{package}.{m.name}")
+                    if m.ispkg:
+                        self.discover(f"{package}.{m.name}")
             self._discovered.add(package)
         return self
 

@@ -13,7 +13,7 @@ from cantools import logreader
 
 from drivers.encoder import CNC_RESOLUTION_MM
 from drivers.schema import DEFAULT_DBC
-from experiments.contour import RunSpec, run
+from experiments.paper1.run import RunSpec, run
 from hiltools.records import load
 
 pytestmark = pytest.mark.hil

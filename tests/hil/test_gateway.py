@@ -11,8 +11,9 @@ import pytest
 
 from drivers.transport import can_standin
 from gateway.config import load_rig
+from hillink import protocol
 from hillink.protocol import GatewayClient, pack, request
-from hiltools import launch, protocol, records
+from hiltools import launch, records
 
 from .helpers import run_three, session
 

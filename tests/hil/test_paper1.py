@@ -12,7 +12,7 @@ from xml.etree import ElementTree as ET
 
 import pytest
 
-from experiments.contour import FREEFORM_CASES, RunSpec, run
+from experiments.paper1.run import FREEFORM_CASES, RunSpec, run
 
 pytestmark = pytest.mark.hil
 TWO_RESOLUTIONS_UM = 0.215

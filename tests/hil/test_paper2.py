@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.milling import MillingSpec, run
+from experiments.paper2.run import MillingSpec, run
 from experiments.suites import Context, suite
 
 pytestmark = pytest.mark.hil
@@ -138,7 +138,7 @@ def test_weights_read_in_um_with_the_force_cap(ident):
     near-deadbeat corners off the breakage limit): over Table 1 the right-corner force error falls
     as q/q_b rises and the axes settle slower; at matched emphasis the hierarchical force error is
     below the decentralized one's; no run trips."""
-    from experiments.milling import case_spec
+    from experiments.paper2.run import case_spec
     cases = ("I", "V", "VII", "IX", "X", "XIV", "XVI")
     with ThreadPoolExecutor(max_workers=2) as pool:
         runs = dict(zip(cases, pool.map(lambda c: run(case_spec(c, ident["model"], weights_unit="um", force_cap_N=70.0)),
@@ -161,7 +161,7 @@ def test_figures_match_the_golden_file(results):
 
 
 def test_report_from_the_runs(results, tmp_path):
-    from experiments.milling import write_report
+    from experiments.paper2.report import write_report
     files = write_report(results, tmp_path)
     names = {f.name for f in files}
     assert {"right_corner_hierarchical.png", "right_corner_decentralized.png", "fig8_max_errors.png", "report.md"} <= names

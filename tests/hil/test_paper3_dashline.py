@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from experiments.dashline import DashSpec, run
+from experiments.paper3.run import DashSpec, run
 from experiments.suites import Context, suite
 
 pytestmark = pytest.mark.hil

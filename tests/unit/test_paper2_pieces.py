@@ -12,7 +12,7 @@ from controllers.errorspace import AxisModel, Weights, bottom_level, contour_row
 from controllers.forcemodel import ForceModelError, fit, model_path
 from controllers.gains import CONTOUR, Aggregation, GainTable, _key, accuracy
 from controllers.milling import DecentralizedMilling, HierarchicalMilling, MillingSettings, build_command, table_inputs
-from experiments.milling import per_rev_max, rev_samples
+from experiments.paper2.forces import per_rev_max, rev_samples
 from virtual_hw.milling import MillingParams, MillingProcess
 
 X, Y = AxisModel(9.94e-3, 1.88), AxisModel(1.04e-2, 1.76)
@@ -180,7 +180,7 @@ def test_corner_phase_sizes_move_the_right_corner_over_one_tooth_period(model):
     cos 20 deg of path, at the model's feed) comes j/N of a tooth period later; the interpolator
     turns it at that instant."""
     from controllers.trajectories import diamond, interpolate
-    from experiments.milling import MillingSpec, corner_phase_sizes, reference_feed_of
+    from experiments.paper2.run import MillingSpec, corner_phase_sizes, reference_feed_of
     spec = MillingSpec(controller="decentralized", q_b=10.0, model="unit-milling")
     feed = reference_feed_of(spec)
     assert feed == pytest.approx(model.feed_for(30.0, 7000.0, 0.5) / 60.0)

@@ -36,8 +36,8 @@ from hilconf.arguments import RUN, add, rig
 from hiltools import launch
 from hiltools.records import load
 
-from .gaintables import ensure_gains
-from .registry import Experiment, experiment
+from ..gaintables import ensure_gains
+from ..registry import Experiment, experiment
 
 CORNER_WINDOW_S = 0.3
 START_S = 0.3

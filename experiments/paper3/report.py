@@ -26,8 +26,8 @@ import numpy as np
 
 from hiltools.records import load
 
-from .dashline import TRIM_MM, DashSpec, run
-from .registry import Experiment, experiment
+from .run import TRIM_MM, DashSpec, run
+from ..registry import Experiment, experiment
 
 RUNS = {
     "hmpc-gypsum": ("gypsum-run", "hmpc", ()),

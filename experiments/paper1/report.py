@@ -22,8 +22,8 @@ import numpy as np
 from controllers.trajectories import diamond, interpolate
 from hiltools.records import load
 
-from .contour import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
-from .registry import Experiment, experiment
+from .run import CASES, DIAMOND_CASES, FREEFORM_CASES, RunSpec, run
+from ..registry import Experiment, experiment
 
 ENCODER_UM = 0.1075
 

@@ -44,7 +44,7 @@ from hiltools import launch
 from hiltools.records import load
 
 from .empc import build
-from .registry import Experiment, experiment
+from ..registry import Experiment, experiment
 
 CONTROLLERS = ("hmpc", "hgtc")
 TRIM_MM = 2.0

@@ -36,7 +36,7 @@ from hilconf.arguments import add, rig
 from hiltools import launch
 from hiltools.records import load
 
-from .registry import Experiment, experiment
+from ..registry import Experiment, experiment
 
 WEIGHTS_VERSION = 1
 V_STEP_MM_S = 0.1

@@ -41,8 +41,8 @@ from controllers.extrusion import ExtrusionModel
 from controllers.nmpc import INPUTS, Nmpc, NmpcSettings, rk4_step
 from hilconf import SettingsError, artifacts, parse_pairs
 
-from .cluster import SchedulerError, dask_client
-from .registry import Experiment, experiment
+from ..cluster import SchedulerError, dask_client
+from ..registry import Experiment, experiment
 
 _SOLVERS: dict = {}          # per worker process: the NMPC built once for a grid key
 def _solver(spec):
