@@ -13,10 +13,11 @@ One sample k (docs/gateway.md), :meth:`GatewayService._sample`, reads as its ste
    until ``command_deadline``, else the previous command holds and the miss is counted);
 5. the safety supervisor decides what is applied (:meth:`_safety`);
 6. the DAC frames go out (:meth:`_apply`); the nodes hold them for the next period;
-7. one row to the record, the observers and status (:meth:`_record`): taken at the end of the
-   sample (:meth:`_row`), written during the next sample's wait for its command, so it costs the
-   loop nothing while the controller computes (the row is the same; the last one is written when
-   the loop ends).
+7. the sample's :class:`~gateway.frame.Frame` (what was read, decided and written, and its
+   timing) goes to the sinks (:meth:`_finish`: the record, the bus log, the observers), the safety
+   events are drained (:meth:`_drain_events`, the one place), the statistics counted and the
+   status socket answered: during the next sample's wait for its command, so it costs the loop
+   nothing while the controller computes (the last frame is finished when the loop ends).
 
 The realtime/lockstep differences are in two clock objects (:mod:`gateway.clock`), the
 controller's socket and protocol in :class:`gateway.link.ControllerLink`. Nothing on this path
@@ -57,6 +58,7 @@ from . import __version__
 from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup
 from .config import RigConfig
 from .curve import CurveServer, check_private_ipc
+from .frame import BusLogSink, FramePair, ObserverSink, RecordSink, Sink
 from .instance import InstanceLock
 from .link import ControllerLink, bounded_socket, brief
 from .recorder import Recorder
@@ -191,7 +193,6 @@ class GatewayService:
         # what the DACs held over the previous period (they start at their safe values)
         self._applied_prev = [d.safe_code * d.volts_per_code for d in self.ds.dacs.values()]
         self._recent: list = []
-        self._observers = 0
         self._out_of_step = 0
         self.rt_got: dict = {}
         self._start = self.ds.program_start        # the PMAC's program-start output, or None
@@ -199,7 +200,9 @@ class GatewayService:
         self._start_requested = False
         self.cost = LoopCost()                     # CPU and wake-ups per sample over the loop
         self._side_ns = 0                          # when the observer and status sockets were last looked at
-        self._pending_row: tuple | None = None     # the last sample's record row, not yet written
+        self._frames = FramePair()                 # this sample's frame, and the last one's until finished
+        self._sinks: list[Sink] = []               # what takes each finished frame (set when opened)
+        self._observe_sink: ObserverSink | None = None
         self._profile = Profile("gateway")
         self.curve = None                          # the CURVE server of TCP endpoints (gateway.curve)
 
@@ -246,12 +249,14 @@ class GatewayService:
             raise RuntimeError(f"cannot bind the gateway's endpoints ({eps.control}, {eps.observe}, {eps.status}): {exc}; "
                                "is another gateway running on this rig?") from exc
         if self.record_path:
-
             self.recorder = Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
                                                     "mode": self.mode, "schema_version": self.schema.version,
                                                     "sample_period_s": self.T, "rig_name": self.rig.name,
                                                     "wall_origin_monotonic_s": self._started})
+        self._observe_sink = ObserverSink(self.obs)
+        self._sinks = ([RecordSink(self.recorder, self.link, len(self.outputs), self._started)] if self.recorder else []) \
+            + ([BusLogSink(self.buslog)] if self.buslog is not None else []) + [self._observe_sink]
         st = self.settings
         if self.mode == "realtime":
             # (transport.wait = "spin": the clock spins the whole period, it never sleeps)
@@ -324,13 +329,11 @@ class GatewayService:
         except Exception:  # the bus may be what failed
             log.exception("could not send the safe outputs at shutdown")
         try:
-            self._flush_row()                      # (the loop ended by an exception: its last row)
+            self._finish()                         # (the loop ended by an exception: its last frame)
         except Exception:
             log.exception("the last record row could not be written")
+        self._drain_events()
         if self.recorder is not None:
-            for e in self.safety.events:
-                self.recorder.event(e.k, e.kind, e.detail, e.latched)
-            self.safety.events.clear()
             self.recorder.close()
         self.bus.close()
         self._close_sockets()
@@ -363,7 +366,7 @@ class GatewayService:
                 break
             self._sample(k, late_ns, skipped)
             k += 1
-        self._flush_row()
+        self._finish()
         self.cost.stop(self.stats.samples)
         self._profile.stop()
         self.k = k
@@ -425,7 +428,7 @@ class GatewayService:
         values, ages, late_inputs = self._measurements(k)
         faults = list(self.safety.latched)
         self._publish(k, values, ages, faults)
-        self._flush_row()                       # the previous sample's row, while the controller works
+        self._finish()                          # the previous sample's frame, while the controller works
         self.clock.await_command(k)
         requested = self.link.command
         controlled = self.link.controlled
@@ -434,7 +437,8 @@ class GatewayService:
             self._program_start(k, requested is not None and controlled)
         self._apply(applied, k)
         self.clock.after_apply(k)
-        self._pending_row = self._row(k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
+        self._fill(self._frames.current, k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
+        self._frames.finish()
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
@@ -516,63 +520,51 @@ class GatewayService:
                 self._send(*f)
         self._applied_prev = [d.volts for d in self._dac_list]    # as quantised by the DACs
 
-    def _row(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
-             skipped: int, late_inputs: int) -> tuple:
-        """What sample ``k`` leaves for its record row, taken when the sample ends (the row is
-        written during the next sample's wait for its command: :meth:`_sample`)."""
+    def _fill(self, f, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
+              skipped: int, late_inputs: int) -> None:
+        """Sample ``k``'s frame, taken when the sample ends (the sinks get it during the next
+        sample's wait for its command: :meth:`_sample`)."""
         clipped = 0
         if self.recorder is not None:          # (only a record keeps it)
             for i, c in enumerate(self.safety.clipped):
                 if c:
                     clipped |= 1 << i
-        return (k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs, self._applied_prev,
-                self.link.turnaround_ns(), self.link.trace, self.safety.faults_word, clipped, time.monotonic_ns())
+        f.k, f.t_s, f.late_ns, f.skipped, f.late_inputs = k, k * self.T, late_ns, skipped, late_inputs
+        f.values, f.ages, f.faults, f.requested, f.controlled = values, ages, faults, requested, controlled
+        f.applied, f.turnaround_ns, f.trace = self._applied_prev, self.link.turnaround_ns(), self.link.trace
+        f.faults_word, f.clipped, f.wall_ns = self.safety.faults_word, clipped, time.monotonic_ns()
 
-    def _flush_row(self) -> None:
-        row, self._pending_row = self._pending_row, None
-        if row is not None:
-            self._record(*row)
-
-    def _record(self, k: int, values: list, ages, faults: list, requested, controlled: bool, late_ns: int,
-                skipped: int, late_inputs: int, applied_q: list, turn: int, trace, faults_word: int, clipped: int,
-                wall_ns: int) -> None:
-        t = k * self.T
-        if self.recorder is not None:
-            self.recorder.append(k, t, values, requested if requested is not None else [math.nan] * len(self.outputs),
-                                 applied_q, faults_word, clipped, requested is None and controlled,
-                                 (wall_ns / 1e9) - self._started, late_ns / 1000.0,
-                                 turn / 1000.0 if turn >= 0 else math.nan, skipped, late_inputs, trace)
-            if self.link.new_trace_names is not None:
-                self.recorder.trace_names(self.link.new_trace_names)
-                self.link.new_trace_names = None
-            if self.safety.events:
-                for e in self.safety.events:
-                    self.recorder.event(e.k, e.kind, e.detail, e.latched)
-        if self.safety.events:
-            self._recent_events(self.safety.events)
-            self.safety.events.clear()
-        if self.buslog is not None:
-            self.buslog.flush()
-        # (EVENTS, not poll(): pyzmq's Socket.poll builds a Poller each call, ~20 us)
-        side = k % SIDE_SOCKETS_EVERY == 0 or wall_ns - self._side_ns > SIDE_SOCKETS_NS
+    def _finish(self) -> None:
+        """The last sample's frame to the sinks; the safety events drained; the statistics; the
+        status socket answered when the side sockets are due."""
+        f = self._frames.take()
+        if f is None:
+            return
+        f.side = side = f.k % SIDE_SOCKETS_EVERY == 0 or f.wall_ns - self._side_ns > SIDE_SOCKETS_NS
         if side:
-            self._side_ns = wall_ns
-        if self._observers or (side and self.obs.getsockopt(_EVENTS) & _POLLIN):
-            while side and self.obs.getsockopt(_EVENTS) & _POLLIN:   # (un)subscriptions: b"\x01..." / b"\x00..."
-                msg = self.obs.recv()
-                self._observers += 1 if msg[:1] == b"\x01" else -1
-            if self._observers > 0:
-                msg = {"type": "sample", "k": k, "t": t, "x": values, "a": applied_q, "r": requested, "faults": faults}
-                if ages is not None:
-                    msg["age"] = ages
-                self.obs.send(pack(msg), zmq.NOBLOCK)
-        self.stats.samples += 1
+            self._side_ns = f.wall_ns
+        for sink in self._sinks:
+            sink.on_sample(f)
+        self._drain_events()
+        st = self.stats
+        st.samples += 1
         if self.mode == "realtime":
-            self.stats.late_ns.append(late_ns)
-        if turn >= 0:
-            self.stats.turnaround_ns.append(turn)
+            st.late_ns.append(f.late_ns)
+        if f.turnaround_ns >= 0:
+            st.turnaround_ns.append(f.turnaround_ns)
         if side and self.stat.getsockopt(_EVENTS) & _POLLIN:
-            self._answer_status(k)
+            self._answer_status(f.k)
+
+    def _drain_events(self) -> None:
+        """The safety events since the last drain: into the record and the recent list (``hil
+        status``). The one place they are taken (after each sample, a reset, the shutdown)."""
+        evs = self.safety.events
+        if evs:
+            if self.recorder is not None:
+                for e in evs:
+                    self.recorder.event(e.k, e.kind, e.detail, e.latched)
+            self._recent_events(evs)
+            evs.clear()
 
     def _ages(self, k: int) -> list:
         """Per signal (sample order): samples since its input's last frame, None if none came."""
@@ -610,12 +602,7 @@ class GatewayService:
                     reply = {"type": "start", "run": self._start.run + 1, "status": self.status()}
             elif t == "reset":
                 reply = {"type": "reset", "result": self.safety.reset(k), "status": self.status()}
-                if self.safety.events:
-                    self._recent_events(self.safety.events)
-                    if self.recorder is not None:
-                        for e in self.safety.events:
-                            self.recorder.event(e.k, e.kind, e.detail, e.latched)
-                    self.safety.events.clear()
+                self._drain_events()
             else:
                 reply = {"type": "error", "reason": f"the status socket answers status, reset and start, not {brief(t)}"}
         except ProtocolError as exc:
