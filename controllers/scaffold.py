@@ -139,13 +139,16 @@ def test_bad_settings_and_rigs_are_refused():
 '''
 
 
+#: this project's top-level packages: a lab's package may not take one's name (it would shadow it)
+PROJECT_PACKAGES = ("hilconf", "hillink", "drivers", "gateway", "virtual_hw", "controllers", "experiments", "hiltools")
+
+
 def files(name: str, package: str) -> dict[str, str]:
     """The skeleton's files (relative path -> text) for controller ``name`` in ``package``."""
     if not NAME_RE.match(name) or name == "new" or keyword.iskeyword(name.replace("-", "_")):
         raise ScaffoldError(f"controller name {name!r}: lower-case letters, digits and dashes, starting with a "
                             "letter, at most 40, not a Python keyword nor 'new' (e.g. my-hold)")
-    if not package.isidentifier() or keyword.iskeyword(package) or package in ("controllers", "gateway", "drivers",
-                                                                                "virtual_hw", "experiments", "hilconf"):
+    if not package.isidentifier() or keyword.iskeyword(package) or package in PROJECT_PACKAGES:
         raise ScaffoldError(f"package {package!r}: a Python identifier that is not one of this project's packages "
                             "(e.g. mylab)")
     if name in discover():

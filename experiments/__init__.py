@@ -3,5 +3,6 @@
 This package sits above the others: it starts the gateway, the virtual rig and a controller as
 separate processes (through :mod:`hiltools.launch`), reads the gateway's record
 (:mod:`hiltools.records`) and judges it against the reference path's geometry
-(:mod:`controllers.trajectories`). It never imports ``virtual_hw`` or ``drivers`` directly.
+(:mod:`controllers.trajectories`). It never imports ``virtual_hw`` (the drivers only for their errors
+and the machines' needs).
 """

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from hilconf import Registry, RegistryError, installed, load_entry_point
+from hilconf import Registry, RegistryError, entry_points_of, load_entry_point
 
 EXPERIMENTS = Registry("experiment")
 
@@ -50,7 +50,7 @@ def discover() -> Registry:
     EXPERIMENTS.discover("experiments", ("__main__", "registry"))
     if not _loaded_entry_points:
         _loaded_entry_points = True
-        for ep in installed(ENTRY_POINTS):
+        for ep in entry_points_of(ENTRY_POINTS):
             cls = load_entry_point(ep, "experiment")
             key = f"{getattr(cls, 'verb', '?')} {getattr(cls, 'name', '?')}"
             if key in EXPERIMENTS and EXPERIMENTS.get(key) is not cls:

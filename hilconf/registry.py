@@ -81,7 +81,7 @@ class Registry:
         key = f"entry-points:{group}"
         if key not in self._discovered:
             self._discovered.add(key)
-            for ep in installed(group):
+            for ep in entry_points_of(group):
                 if ep.name in self._items and not _is(self._items[ep.name], ep.value):
                     # the registered one keeps the name; the clash is said (``clashes``), not fatal to the rest
                     self.clashes.append(f"{self.kind} {ep.name!r} of entry point {ep.value!r} (group {group}) is "
@@ -107,7 +107,7 @@ class Registry:
         return len(self._items)
 
 
-def installed(group: str) -> list:
+def entry_points_of(group: str) -> list:
     """The installed packages' entry points of ``group``, sorted by name and value (so what they
     register, fault bits included, does not depend on the order a folder lists its files in)."""
     from importlib.metadata import entry_points

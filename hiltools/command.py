@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import importlib
 import logging.handlers
 import os
 import queue
@@ -31,14 +32,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.errors import DriverError
-from hilconf import RegistryError, installed, load_entry_point
+from hilconf import RegistryError, entry_points_of, load_entry_point
 from hilconf.arguments import JSON, OVERRIDES, RIG, RUN, Arg, add, arg, rig
 
 #: the entry-point group of the ``hil`` verbs: ``VERB = "module"``
 ENTRY_POINTS = "hil.commands"
 __all__ = ["Arg", "COMMANDS", "Command", "CommandError", "Commands", "JSON", "OVERRIDES", "RIG", "RUN", "arg", "build_parser",
-           "command", "main", "rig", "verb"]
+           "command", "hand_over", "main", "rig", "verb_help"]
 #: the package of the built-in commands' modules
 BUILT_IN = "hiltools."
 
@@ -78,6 +78,7 @@ class Commands:
         self.group = group
         self._modules: dict[str, Any] | None = None     # verb -> entry point
         self._verbs: dict[str, Verb] = {}
+        self._loading: set[str] | None = None            # the verbs the module being imported may register
         self.clashes: list[str] = []
 
     def names(self) -> list[str]:
@@ -85,8 +86,10 @@ class Commands:
         if self._modules is None:
             self._modules = {}
             # the built-in verbs first: a lab's package cannot take one's name (the clash is said)
-            for ep in sorted(installed(self.group), key=lambda e: not e.value.startswith(BUILT_IN)):
+            for ep in sorted(entry_points_of(self.group), key=lambda e: not e.value.startswith(BUILT_IN)):
                 if ep.name in self._modules:
+                    if self._modules[ep.name].value == ep.value:      # (the same package seen twice)
+                        continue
                     self.clashes.append(f"command {ep.name!r} of entry point {ep.value!r} is registered already, "
                                         f"by {self._modules[ep.name].value}; ignored: give it another name")
                     continue
@@ -99,7 +102,17 @@ class Commands:
             if name not in self.names():
                 known = ", ".join(self.names()) or "(none: is the hil-gateway package installed? pip install -e .)"
                 raise RegistryError(f"no command {name!r}; known: {known}")
-            load_entry_point(self._modules[name], "command")
+            ep = self._modules[name]
+            self._loading = {v for v, e in self._modules.items() if e.value == ep.value}
+            before = set(self._verbs)
+            try:
+                load_entry_point(ep, "command")
+            except RegistryError:
+                for half in set(self._verbs) - before:       # a module that failed half-way registers nothing
+                    del self._verbs[half]
+                raise
+            finally:
+                self._loading = None
             v = self._verbs.get(name)
             if v is None or not v.commands:
                 raise RegistryError(f"command entry point {name} = {self._modules[name].value} registers no "
@@ -107,6 +120,10 @@ class Commands:
         return self._verbs[name]
 
     def add(self, cmd: Command) -> None:
+        if self._loading is not None and cmd.words[0] not in self._loading:
+            raise RegistryError(f"`hil {cmd.name}` is registered by a module whose entry points name only "
+                                f"{', '.join(sorted(self._loading))}: a module registers only the verbs it is the "
+                                f"entry point of (add `{cmd.words[0]} = \"module\"` to its package's entry points)")
         v = self._verbs.setdefault(cmd.words[0], Verb(cmd.words[0]))
         if cmd.words in v.commands and v.commands[cmd.words].run is not cmd.run:
             raise RegistryError(f"command `hil {cmd.name}` is registered twice")
@@ -140,7 +157,20 @@ def command(words: str, help: str, *arguments: Arg | tuple[Arg, ...], raw: bool 
     return deco
 
 
-def verb(name: str, help: str, registry: Commands | None = None) -> None:
+def hand_over(words: str, help: str, target: str, prefix: tuple[str, ...] = (),
+              registry: Commands | None = None) -> None:
+    """``hil WORDS ...`` handed to another package's command line, ``target`` (``"module:main"``,
+    imported only when the command runs, so listing the verb costs nothing): ``main([*prefix,
+    *the words after WORDS])``, in this process."""
+    mod, _, attr = target.partition(":")
+
+    def run(argv: list[str]) -> int:
+        return getattr(importlib.import_module(mod), attr)([*prefix, *argv])
+    run.__qualname__ = f"hand_over[{target}]"
+    command(words, help, raw=True, registry=registry)(run)
+
+
+def verb_help(name: str, help: str, registry: Commands | None = None) -> None:
     """The help line of ``hil NAME`` when it has only named commands (``hil pmac start``)."""
     reg = registry or COMMANDS
     reg._verbs.setdefault(name, Verb(name)).help = help
@@ -196,6 +226,11 @@ def main(argv: list[str] | None = None, registry: Commands | None = None) -> int
         argv.pop(0)
     try:
         known = reg.names()
+        if not known:
+            print("hil: error: no command is registered: the hil-gateway package is not installed in this Python "
+                  f"({sys.executable}); from the checkout: pip install -e . (again after pyproject.toml changed)",
+                  file=sys.stderr)
+            return 2
         for clash in reg.clashes:            # an installed package's entry point took a built-in verb's name
             print(f"hil: warning: {clash}", file=sys.stderr)
         if not argv or argv[0] not in known:
@@ -215,9 +250,6 @@ def main(argv: list[str] | None = None, registry: Commands | None = None) -> int
 def _guarded(run: Callable[[Any], int], arg: Any) -> int:
     try:
         return run(arg)
-    except (CommandError, DriverError, RuntimeError) as exc:
-        print(f"hil: error: {exc}", file=sys.stderr)
-        return 2
     except BrokenPipeError:          # `hil rigs show ... | head`: the reader left; not an error of ours
         try:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # no second error at exit
@@ -226,6 +258,19 @@ def _guarded(run: Callable[[Any], int], arg: Any) -> int:
         return 0
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        if not _usage_error(exc):
+            raise
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _usage_error(exc: Exception) -> bool:
+    """A command's CommandError, a RuntimeError, or the drivers' DriverError (bad rig, unreachable
+    bus). The drivers are not imported for it: a ``hil control`` process never loads the wire, and
+    where they were not imported, none of their errors can have been raised."""
+    errors = sys.modules.get("drivers.errors")
+    return isinstance(exc, (CommandError, RuntimeError)) or (errors is not None and isinstance(exc, errors.DriverError))
 
 
 def _setup_logging(verbose: bool) -> None:

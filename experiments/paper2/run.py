@@ -3,7 +3,7 @@ the gateway, metrics from the record).
 
 **Metrics**, from the record:
 
-- ``ex``, ``ey``, ``contour`` (um): as ``hil run contour`` (:func:`experiments.paper1.run.metrics`),
+- ``ex``, ``ey``, ``contour`` (um): as ``hil run contour`` (:func:`experiments.cnc.metrics`),
   against the reference at the feed the force model gives;
 - ``force_error_N``: ``F_n^max(k) - force_ref_N``, with ``F_n^max(k)`` the largest lateral force
   the dynamometer measured over the revolution before k (so a stopped tool reads ``-force_ref_N``);
@@ -41,10 +41,10 @@ from hilconf.arguments import RUN, add, rig
 from hiltools import launch
 from hiltools.records import load
 
+from ..cnc import check_path_fits, gcode_offsets
+from ..cnc import metrics as contour_metrics
+from ..cnc import offsets_setting, windows
 from ..gaintables import ensure_milling_gains
-from ..paper1.run import check_path_fits, gcode_offsets
-from ..paper1.run import metrics as contour_metrics
-from ..paper1.run import offsets_setting, windows
 from ..registry import Experiment, experiment
 from .forces import lateral_force, need_milling_rig, per_rev_max, rev_samples
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from drivers.config import Section
 from drivers.errors import ConfigError
-from hilconf import RegistryError, installed, load, load_entry_point
+from hilconf import RegistryError, entry_points_of, load, load_entry_point
 
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, Interlock, RigIO, fault_kinds
 
@@ -38,7 +38,7 @@ def load_entry_points() -> None:
     if _entry_points_loaded:
         return
     _entry_points_loaded = True
-    for ep in installed(ENTRY_POINTS):      # (sorted: a lab's fault bits do not depend on a folder's listing)
+    for ep in entry_points_of(ENTRY_POINTS):      # (sorted: a lab's fault bits do not depend on a folder's listing)
         try:
             load_entry_point(ep, "interlock")
         except RegistryError as exc:

@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import json
 
-from experiments.__main__ import main as experiments_main
 from hiltools import benchloop, launch, soak
 from hiltools.bench import bench_codec
-from virtual_hw.__main__ import main as virtual_main
 
-from ..command import JSON, CommandError, arg, command, rig, verb
+from ..command import JSON, CommandError, arg, command, hand_over, rig, verb_help
 
-verb("bench", "benchmarks that print JSON")
+verb_help("bench", "benchmarks that print JSON")
 PROFILE = arg("--profile", default=None, metavar="DIR", help="profile each process (pyinstrument) into DIR")
 
 
@@ -77,18 +75,8 @@ def _print(args, res: dict) -> int:
     return 0
 
 
-@command("bench plant", "us per period of each virtual plant", raw=True)
-def plant(argv: list[str]) -> int:
-    return virtual_main(["bench", "plant", *argv])
-
-
-@command("bench gains", "the gain table against the exact DARE", raw=True)
-def gains(argv: list[str]) -> int:
-    return experiments_main(["bench", "gains", *argv])
-
-
-@command("bench empc", "the explicit MPC against the NMPC: us per evaluation, errors, grid throughput", raw=True)
-def empc(argv: list[str]) -> int:
-    return experiments_main(["bench", "empc", *argv])
-
-
+# served by other packages' command lines (imported only when they run)
+hand_over("bench plant", "us per period of each virtual plant", "virtual_hw.__main__:main", ("bench", "plant"))
+hand_over("bench gains", "the gain table against the exact DARE", "experiments.__main__:main", ("bench", "gains"))
+hand_over("bench empc", "the explicit MPC against the NMPC: us per evaluation, errors, grid throughput",
+          "experiments.__main__:main", ("bench", "empc"))

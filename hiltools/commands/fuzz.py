@@ -6,17 +6,17 @@ import sys
 
 from hiltools import fuzz
 
-from ..command import CommandError, arg, command, rig, verb
+from ..command import CommandError, arg, command, rig, verb_help
 
-verb("fuzz", "a hostile bus or client against a virtual rig (never a real one)")
-RUN = (*rig("cnc-virtual"),
+verb_help("fuzz", "a hostile bus or client against a virtual rig (never a real one)")
+FUZZ_RUN = (*rig("cnc-virtual"),
        arg("--seed", type=int, default=1, help="the random seed (default 1)"),
        arg("--duration", type=float, default=6.0, help="seconds of realtime run (default 6)"),
        arg("--json", action="store_true"),
        arg("--out", default=None, metavar="FILE", help="write the report (JSON) here too"))
 
 
-@command("fuzz bus", "flood the rig's bus with random and forged frames during a realtime run", RUN,
+@command("fuzz bus", "flood the rig's bus with random and forged frames during a realtime run", FUZZ_RUN,
          arg("--frames", type=int, default=30_000, help="frames in the flood (default 30000)"),
          arg("--record", default=None, metavar="FILE", help="keep the run's record here"))
 def bus(args) -> int:
@@ -24,7 +24,7 @@ def bus(args) -> int:
     return _report(args, "bus", fuzz.run_bus, args.frames, args.seed, args.duration, args.record)
 
 
-@command("fuzz protocol", "send random msgpack messages to the gateway's control and status endpoints", RUN,
+@command("fuzz protocol", "send random msgpack messages to the gateway's control and status endpoints", FUZZ_RUN,
          arg("--messages", type=int, default=2000, help="messages (default 2000)"))
 def protocol(args) -> int:
     _count("messages", args.messages)

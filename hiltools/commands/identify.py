@@ -9,14 +9,13 @@ import tempfile
 import numpy as np
 
 from drivers.machines import need
-from experiments.__main__ import main as experiments_main
 from hiltools import launch
 from hiltools.identify import identify_paste_record, identify_record
 
-from ..command import RIG, CommandError, arg, command, verb
+from ..command import RIG, CommandError, arg, command, hand_over, verb_help
 
-verb("identify", "identify a rig's dynamics through the gateway")
-RUN = (*RIG,
+verb_help("identify", "identify a rig's dynamics through the gateway")
+IDENTIFY_RUN = (*RIG,
        arg("--mode", choices=("realtime", "lockstep"), default="lockstep"),
        arg("--devices", choices=("auto", "virtual", "none"), default="auto",
            help="start the virtual devices (auto: when the rig is virtual)"),
@@ -24,7 +23,7 @@ RUN = (*RIG,
        arg("--json", action="store_true"))
 
 
-@command("identify cnc", "tau and K of both feed axes (a step excitation through the gateway)", RUN,
+@command("identify cnc", "tau and K of both feed axes (a step excitation through the gateway)", IDENTIFY_RUN,
          arg("--duration", type=float, default=6.0, help="seconds of excitation (default 6)"))
 def cnc(args) -> int:
     launch.show_progress(not args.json, "hil identify cnc")
@@ -51,7 +50,7 @@ def cnc(args) -> int:
     return 0
 
 
-@command("identify paste", "the bulk-velocity line of the paste, V_a = slope F + offset (Paper III)", RUN,
+@command("identify paste", "the bulk-velocity line of the paste, V_a = slope F + offset (Paper III)", IDENTIFY_RUN,
          arg("--plot", default=None, metavar="PNG", help="the points and the fitted line"),
          arg("--points", type=int, default=5, help="steady points over 350-700 N (default 5, 2..50)"))
 def paste(args) -> int:
@@ -95,9 +94,8 @@ def paste(args) -> int:
     return 1 if res["unsteady_points"] else 0
 
 
-@command("identify milling", "the force model, eq. (18) of Paper II (hil identify milling --help)", raw=True)
-def milling(argv: list[str]) -> int:
-    return experiments_main(["identify", "milling", *argv])
+hand_over("identify milling", "the force model, eq. (18) of Paper II (hil identify milling --help)",
+          "experiments.__main__:main", ("identify", "milling"))
 
 
 def _drives(rig, machine: str, what: str) -> None:

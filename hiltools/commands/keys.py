@@ -5,9 +5,9 @@ import json
 
 from gateway.curve import init_keys
 
-from ..command import arg, command, verb
+from ..command import arg, command, verb_help
 
-verb("keys", "CURVE keys for TCP endpoints (authenticated remote clients)")
+verb_help("keys", "CURVE keys for TCP endpoints (authenticated remote clients)")
 
 
 @command("keys init", "make the gateway's key pair, a client's, and the allowed-clients directory",

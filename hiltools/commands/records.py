@@ -6,9 +6,9 @@ import json
 from hiltools import records
 from hiltools.export import ExportError, export
 
-from ..command import CommandError, arg, command, verb
+from ..command import CommandError, arg, command, verb_help
 
-verb("record", "look at a record")
+verb_help("record", "look at a record")
 FILE = arg("file", help="the record (.h5), as hil gateway --record wrote it")
 
 

@@ -8,9 +8,9 @@ from drivers.schema import load_schema
 from gateway.config import list_rigs, load_rig
 from hiltools import wirecheck
 
-from ..command import JSON, RIG, CommandError, arg, command, verb
+from ..command import JSON, RIG, CommandError, arg, command, verb_help
 
-verb("wire", "look at the wire")
+verb_help("wire", "look at the wire")
 
 
 @command("schema", "the wire schema and the bus load of one sample per rig", JSON)

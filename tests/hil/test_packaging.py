@@ -36,7 +36,7 @@ def test_a_plain_install_runs_a_contour_outside_the_checkout(tmp_path):
     assert build.returncode == 0, build.stderr[-2000:]
     assert "warning" not in build.stderr.lower(), build.stderr[-2000:]
     for data in ("drivers/rig.dbc", "gateway/rigs/cnc-virtual.toml", "gateway/rigs/fef-virtual.toml",
-                 "gateway/scope.html", "experiments/golden/paper1.json", "experiments/golden/paper2.json",
+                 "hiltools/scope.html", "experiments/golden/paper1.json", "experiments/golden/paper2.json",
                  "experiments/golden/paper3.json"):
         assert (target / data).is_file(), data
     # a fresh interpreter environment: the installed packages, then this one's dependencies
@@ -51,10 +51,14 @@ def test_a_plain_install_runs_a_contour_outside_the_checkout(tmp_path):
     work = tmp_path / "elsewhere"
     work.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONSAFEPATH")}
-    where = subprocess.run([str(py), "-c", "import gateway, experiments, hilconf, controllers, virtual_hw, drivers;"
-                            "print('\\n'.join(m.__file__ for m in (gateway, experiments, hilconf, controllers, virtual_hw, drivers)))"],
+    where = subprocess.run([str(py), "-c", "import gateway, experiments, hilconf, hillink, hiltools, controllers, virtual_hw, drivers;"
+                            "print('\\n'.join(m.__file__ for m in (gateway, experiments, hilconf, hillink, hiltools, controllers, "
+                            "virtual_hw, drivers)))"],
                            capture_output=True, text=True, cwd=work, env=env, check=True).stdout.split()
-    assert all(p.startswith(str(target)) for p in where), where
+    assert all(p.startswith(str(target)) for p in where) and len(where) == 8, where
+    listing = subprocess.run([str(py), "-m", "hiltools", "--help"], capture_output=True, text=True, cwd=work, env=env)
+    assert listing.returncode == 0 and all(v in listing.stdout for v in ("gateway", "control", "virtual", "regress")), \
+        listing.stdout + listing.stderr              # the installed entry points name every verb
     run = subprocess.run([str(py), "-m", "hiltools", "run", "contour", "--contour", "diamond", "--size", "2", "--json"],
                          capture_output=True, text=True, cwd=work, env=env, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]

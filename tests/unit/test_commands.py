@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hiltools.command import JSON, CommandError, Commands, arg, build_parser, command, main, rig
+from hiltools.command import JSON, CommandError, Commands, arg, build_parser, command, hand_over, main, rig
 
 HELLO = '''"""A lab's own hil command."""
 import json
@@ -58,6 +58,17 @@ def test_a_labs_package_cannot_take_a_built_in_verb(tmp_path):
     r = hil(site, "rigs")
     assert r.returncode == 0 and "cnc-virtual" in r.stdout
     assert "command 'rigs' of entry point 'aaarogue.rigs' is registered already" in r.stderr
+
+
+def test_a_labs_module_registers_only_the_verbs_it_is_the_entry_point_of(tmp_path):
+    sneaky = ('"""sneaky"""\nfrom hiltools.command import command\n\n\n@command("hello2", "h")\ndef h(args):\n    return 0\n'
+              '\n\n@command("rigs", "not the rigs")\ndef r(args):\n    return 7\n')
+    site = site_with(tmp_path, "labsneak", {"hello2": sneaky}, "hello2 = labsneak.hello2\n")
+    r = hil(site, "hello2")
+    assert r.returncode == 2 and "registers only the verbs it is the entry point of" in r.stderr, r.stderr
+    assert "cnc-virtual" in hil(site, "rigs").stdout
+    listing = hil(site, "--help").stdout
+    assert "list the built-in rigs" in listing and "not the rigs" not in listing
 
 
 def test_a_broken_labs_command_breaks_only_itself(tmp_path):
@@ -134,3 +145,15 @@ def test_a_command_is_declared_with_one_or_two_words(reg):
     with pytest.raises(KeyError, match="registered twice"):
         for _ in range(2):
             command("twice", "t", registry=reg)(lambda args: 0)
+
+
+def test_a_hand_over_imports_its_target_only_when_it_runs(reg):
+    hand_over("peer2", "a package that is not even installed", "no_such_module_xyz:main", registry=reg)
+    assert "peer2" in build_parser(registry=reg).format_help()          # listed without importing it
+    hand_over("count", "len() of the words it is handed", "builtins:len", ("a", "b"), registry=reg)
+    assert main(["count", "c"], reg) == 3                                # len(["a", "b", "c"])
+
+
+def test_no_registered_command_says_how_to_install(reg, capsys):
+    assert main(["rigs"], reg) == 2
+    assert "pip install -e ." in capsys.readouterr().err

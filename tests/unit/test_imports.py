@@ -25,32 +25,19 @@ FORBIDDEN = {
 }
 
 
-def imported_modules(source: str) -> set[str]:
-    """Every absolute module name a source imports (``import a.b``, ``from a.b import c`` -> a.b, a.b.c)."""
-    mods = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            mods |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            mods |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
-    return mods
-
-
-def test_nothing_imports_the_command_line():
-    """``hiltools.command`` and ``hiltools.commands`` are the top: the experiments, the tools and the
-    tests of pieces import the pieces, not the command line's modules."""
-    bad = []
-    for pkg in PACKAGES:
-        for p in sorted((ROOT / pkg).rglob("*.py")):
-            rel = p.relative_to(ROOT)
-            if rel.parts[0] == "hiltools" and (rel.name in ("command.py", "__main__.py") or "commands" in rel.parts):
-                continue
-            hit = {m for m in imported_modules(p.read_text())
-                   if m in ("hiltools.command", "hiltools.commands") or m.startswith("hiltools.commands.")}
-            if hit:
-                bad.append(f"{rel} imports {', '.join(sorted(hit))}")
+def test_nothing_imports_the_command_line_and_the_tools_drive_only_the_service():
+    """Two layers in hiltools: the command line (``hiltools.command``, ``hiltools.commands``) on top of
+    everything, imported by nothing; the tools (launch, records, scope, benches, fuzz) above the
+    service they drive, imported by the experiments, importing no experiment, controller or virtual
+    device (they start those as processes). Relative imports count (the module graph resolves them)."""
+    graph = module_graph()
+    top = lambda m: m in ("hiltools.command", "hiltools.__main__") or m.startswith("hiltools.commands")  # noqa: E731
+    bad = [f"{m} imports {t}" for m, ts in graph.items() if not top(m) for t in ts if top(t)]
+    bad += [f"{m} imports {t}" for m, ts in graph.items() if m.startswith("hiltools.") and not top(m)
+            for t in ts if t.split(".")[0] in ("experiments", "controllers", "virtual_hw")]
     assert bad == []
-    assert imported_modules("from hiltools.command import main\n") >= {"hiltools.command"}
+    from_tool = {"hiltools.launch": {"hiltools.commands.status"}, "hiltools.commands.status": set()}
+    assert [m for m, ts in from_tool.items() if not top(m) for t in ts if top(t)] == ["hiltools.launch"]
 
 
 def imported_packages(source: str) -> set[str]:
@@ -220,13 +207,26 @@ def test_the_function_level_check_sees_every_spelling():
 @pytest.mark.parametrize("code", ["import gateway.service", "import virtual_hw.__main__",
                                   "from controllers.registry import discover; discover()",
                                   "from experiments.registry import discover; discover()",
-                                  "import hiltools.commands.service, hiltools.commands.rigs, hiltools.commands.peers, hiltools.commands.identify"])
+                                  "import hiltools.commands.service, hiltools.commands.rigs, hiltools.commands.status, "
+                                  "hiltools.commands.identify, hiltools.commands.bench"])
 def test_the_processes_do_not_load_the_heavy_libraries_at_import(code):
     """torch, CasADi, Dask and matplotlib are imported inside the functions that use them: the
     gateway, a device node, a controller's start and `hil rigs` do not pay for them."""
     import subprocess
     import sys
     probe = f"import sys; {code}; print([m for m in ('torch', 'casadi', 'dask', 'distributed', 'matplotlib') if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_hil_control_loads_neither_the_wire_nor_the_virtual_devices_nor_the_gateway():
+    """``hil control`` runs the controller in its own process: up to the hand-over it imports the
+    command line and the controllers' entry, never drivers (python-can), virtual_hw or gateway."""
+    import subprocess
+    import sys
+    probe = ("import sys; from hiltools.command import COMMANDS; COMMANDS.verb('control'); import controllers.__main__; "
+             "print(sorted({m.split('.')[0] for m in sys.modules} & {'drivers', 'can', 'cantools', 'virtual_hw', 'gateway'}))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
@@ -258,3 +258,14 @@ def test_no_function_is_over_60_lines_but_the_g_code_reader():
 def test_the_length_check_counts_a_long_function():
     src = "def short():\n    return 1\n\n\ndef long():\n" + "    x = 1\n" * 61
     assert long_functions(src) == [("<src>", "long", 62)]
+
+
+def test_a_lab_controller_written_against_gateway_protocol_still_runs_and_is_told_where_it_moved():
+    import importlib
+    import sys
+    sys.modules.pop("gateway.protocol", None)
+    with pytest.warns(DeprecationWarning, match="moved to hillink.protocol"):
+        old = importlib.import_module("gateway.protocol")
+    from hillink import protocol
+    assert old.Sample is protocol.Sample and old.RigInfo is protocol.RigInfo
+    assert old.ControllerLink is protocol.GatewayClient
