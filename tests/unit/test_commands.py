@@ -7,11 +7,13 @@ from pathlib import Path
 
 import pytest
 
+from hiltools import command as command_module
 from hiltools.command import JSON, CommandError, Commands, arg, build_parser, command, hand_over, main, rig
 
 HELLO = '''"""A lab's own hil command."""
 import json
 
+from hiltools import command as command_module
 from hiltools.command import JSON, arg, command
 
 
@@ -84,7 +86,10 @@ def test_a_broken_labs_command_breaks_only_itself(tmp_path):
 # in-process, on a private registry (no entry points)
 
 @pytest.fixture
-def reg():
+def reg(monkeypatch):
+    """A registry with no entry points; main() leaves the process's logging alone (its queue
+    listener would outlive the test and write to a closed capture: "Logging error" later)."""
+    monkeypatch.setattr(command_module, "_setup_logging", lambda verbose: None)
     return Commands(group="hil.no-such-group-in-tests")
 
 
