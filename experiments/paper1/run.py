@@ -78,12 +78,6 @@ class RunSpec:
         return s
 
 
-
-
-
-
-
-
 def run(spec: RunSpec) -> dict:
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
@@ -106,10 +100,6 @@ def run(spec: RunSpec) -> dict:
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
              record=spec.record, bus_log=spec.bus_log)
     return m
-
-
-
-
 
 
 @experiment
