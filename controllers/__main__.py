@@ -11,12 +11,15 @@ from hilconf import RegistryError, help_text
 from . import scaffold
 from .base import ControllerError, parse_settings
 from .registry import discover
-from .runner import describe, run
+from .runner import ControllerFailed, describe, run
 
 
 def settings_help(cls) -> str:
     """The controller's settings, each with its type, default, unit and range, and its docstring."""
+    import dataclasses
     import inspect
+    if not dataclasses.is_dataclass(cls.Settings):
+        return f"{cls.name} takes no settings"
     doc = inspect.cleandoc(cls.Settings.__doc__ or "")
     return f"settings of {cls.name} (--set KEY=VALUE):\n{help_text(cls.Settings)}" + (f"\n\n{doc}" if doc else "")
 
@@ -86,6 +89,17 @@ def main(argv: list[str] | None = None) -> int:
             says = lambda text: print(text, file=sys.stderr, flush=True)       # noqa: E731
         res = run(controller, endpoint, idle_exit_s=args.idle_exit, connect_timeout_s=args.connect_timeout,
                   lane=False if args.no_lane else None, curve=eps.curve, status=says)
+    except ControllerFailed as exc:          # its step raised: the gateway latched controller_error
+        import traceback
+        cause = exc.__cause__
+        frames = traceback.extract_tb(cause.__traceback__) if cause is not None else []
+        # the controller's own line (not the runner's or the link's: a bad command fails in send_command)
+        where = next((f for f in reversed(frames) if not f.filename.endswith(("controllers/runner.py",
+                                                                               "hillink/protocol.py"))), None)
+        print(describe(exc.result), file=sys.stderr)
+        print(f"hil control: error: {exc}" + (f" ({where.filename}:{where.lineno}, in {where.name})" if where else "")
+              + "; the gateway holds every output safe (controller_error) until hil reset", file=sys.stderr)
+        return 1
     except (ControllerError, GatewayError, RegistryError, ValueError, RuntimeError) as exc:
         print(f"hil control: error: {exc}", file=sys.stderr)
         return 2

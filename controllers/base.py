@@ -7,6 +7,7 @@ with the key and what is allowed.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from hillink.protocol import RigInfo, Sample
@@ -54,7 +55,12 @@ class Controller:
 
 def parse_settings(cls: type, pairs: list[str]) -> Any:
     """``["kp=2", "setpoints_mm={x = 1}"]`` -> ``cls(kp=2.0, ...)``: each value checked against the
-    type, unit and range its field declares (:mod:`hilconf.settings`), before anything connects."""
+    type, unit and range its field declares (:mod:`hilconf.settings`), before anything connects.
+    A controller without a ``Settings`` dataclass takes none."""
+    if not dataclasses.is_dataclass(cls):
+        if pairs:
+            raise ControllerError(f"this controller has no settings; got {', '.join(pairs)}")
+        return None
     try:
         return parse_pairs(cls, pairs)
     except SettingsError as exc:

@@ -20,6 +20,24 @@ from .base import Controller
 STATUS_CHECK_EVERY = 512
 
 
+class ControllerFailed(Exception):
+    """The controller's ``step`` (or ``resume``) raised, or its command could not be sent: the gateway
+    was told (``controller_error``); ``result`` holds the run's counts up to then."""
+
+    def __init__(self, message: str, result: dict):
+        super().__init__(message)
+        self.result = result
+
+
+def _failure(exc: BaseException, k: int, rig) -> str:
+    """What failed at sample ``k``, in words, with the rig's valid names (a KeyError is often a
+    signal or output name mistyped)."""
+    text = f"{type(exc).__name__}: {exc}"
+    if rig is not None and isinstance(exc, KeyError):
+        text += f" (this rig's signals: {', '.join(rig.signal_names)}; outputs: {', '.join(rig.output_names)})"
+    return f"failed at sample {k}: {text}"
+
+
 def describe(res: dict) -> str:
     """The runner's counts in words (the status line and the last line of ``hil control``)."""
     n, refused, late = res["samples"], res["refusals"], res.get("late_refusals", 0)
@@ -30,7 +48,7 @@ def describe(res: dict) -> str:
     if refused - late:
         s += f", {refused - late} {'other ' if late else ''}refusal(s) from the gateway (the first: {res.get('first_refusal')})"
     if not refused:
-        s += ", every command taken"
+        s += ", every command taken" if n else ", no command sent"
     if res.get("us_per_step") is not None:
         s += f", {res['us_per_step']:.1f} us per step"
     if res.get("resumes"):
@@ -51,6 +69,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     n = 0
     on_lane = None
     resumes = 0
+    failure = None                  # what failed, told to the gateway in the bye
     t_step = 0.0
     cost = LoopCost()               # from the first sample to the last before going idle
     profile = Profile("controller")
@@ -72,13 +91,14 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             elif cost.ended:
                 cost.resume()
             last = time.monotonic()
-            t0 = time.perf_counter()
-            if s.resumed:
-                controller.resume(s)
-                resumes += 1
-            u = controller.step(s)
-            t_step += time.perf_counter() - t0
-            link.send_command(s.k, u, controller.trace() if names else None)
+            try:
+                dt, resumed = _answer(controller, link, s, names)
+            except Exception as exc:        # the controller's fault: the gateway is told, outputs go safe
+                failure = _failure(exc, s.k, link.rig)
+                raise ControllerFailed(f"{controller.name} {failure}",
+                                       _counts(controller, link, n, t_step, resumes)) from exc
+            t_step += dt
+            resumes += resumed
             n += 1
             if max_samples is not None and n >= max_samples:
                 break
@@ -90,10 +110,22 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
         if not cost.ended:
             cost.stop(n)
         profile.stop()
-        link.close()
+        link.close(failure)
         stop.restore()
     return {**_counts(controller, link, n, t_step, resumes), "done": controller.done, "lane": on_lane,
             "process": cost.report(), **controller.stats()}
+
+
+def _answer(controller: Controller, link: GatewayClient, s, names) -> tuple[float, bool]:
+    """Sample ``s`` to the controller (``resume`` first after a reset), its command to the gateway;
+    (s spent in the controller, whether it resumed)."""
+    t0 = time.perf_counter()
+    if s.resumed:
+        controller.resume(s)
+    u = controller.step(s)
+    dt = time.perf_counter() - t0
+    link.send_command(s.k, u, controller.trace() if names else None)
+    return dt, s.resumed
 
 
 def _join(link: GatewayClient, controller: Controller, connect_timeout_s: float) -> bool:

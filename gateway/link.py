@@ -6,6 +6,12 @@ Per sample the loop calls :meth:`ControllerLink.publish` (the sample out) and
 :attr:`ControllerLink.command` is set or the clock gives up. Every refusal is answered with an
 ``error`` message that says what was wrong and what is allowed, never echoing the payload
 (:func:`brief`); one bad message never stops the loop.
+
+Bounded work: each :meth:`ControllerLink.service` handles at most :data:`MESSAGES_PER_SERVICE`
+messages; a connection that is not the controller's gets at most :data:`STRANGER_REPLIES`
+refusals a second (the rest are counted, unanswered), so a client flooding the endpoint
+costs the loop a few hundred us a sample, never a stall. A controller the watchdog gave up on must
+say hello again before its commands are taken (code ``lost``).
 """
 from __future__ import annotations
 
@@ -25,6 +31,16 @@ log = logging.getLogger("gateway.link")
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)     # (pyzmq's enums cost ~1.5 us an operation)
 #: with a lane, the socket (hellos of other controllers, byes) is looked at every this many services
 SOCKET_EVERY = 8
+#: at most this many messages are handled per :meth:`ControllerLink.service` call (~3 us each): a
+#: client that floods the socket leaves the rest queued (ZeroMQ's high-water mark then holds it
+#: back), and the loop goes on to its safety checks on time
+MESSAGES_PER_SERVICE = 64
+#: a connection that is not the rig's controller is answered at most STRANGER_REPLIES times per
+#: STRANGER_WINDOW_NS (its other refusals are dropped unanswered and counted in ``ignored_messages``)
+STRANGER_REPLIES = 16
+STRANGER_WINDOW_NS = 1_000_000_000
+#: how many such connections' last answer times are kept (the table is cleared when it is full)
+STRANGERS_KEPT = 1024
 
 #: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
 #: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
@@ -65,15 +81,18 @@ class ControllerLink:
     ``current_k()`` is the sample being served (for those events)."""
 
     def __init__(self, ctx: zmq.Context, outputs: tuple[str, ...], rig_info: RigInfo, observe_endpoint: str,
-                 event: Callable[[int, str, str], None], current_k: Callable[[], int], lane_spin_us: float = LANE_SPIN_US):
+                 event: Callable[[int, str, str], None], current_k: Callable[[], int], lane_spin_us: float = LANE_SPIN_US,
+                 failed: Callable[[int, str], None] | None = None):
         """``lane_spin_us``: how long both ends of a lane spin before they sleep (the welcome tells
-        the controller; ``LANE_SPIN_ALWAYS_US`` with ``transport.wait = "spin"``)."""
+        the controller; ``LANE_SPIN_ALWAYS_US`` with ``transport.wait = "spin"``). ``failed(k,
+        detail)``: the controller said it failed (its ``bye`` carried an ``error``)."""
         self.outputs = outputs
         self._out_set = frozenset(outputs)
         self.rig_info = rig_info
         self.observe_endpoint = observe_endpoint
         self._event = event
         self._k = current_k
+        self._failed = failed
         self.sock = bounded_socket(ctx, zmq.ROUTER)
         self.sock.setsockopt(zmq.ROUTER_MANDATORY, 0)
         self._fd = None
@@ -84,6 +103,8 @@ class ControllerLink:
         self.command_ns = 0
         self.published_ns = 0
         self.refused_messages = 0
+        self.ignored_messages = 0            # refusals to strangers dropped unanswered (rate limit)
+        self._strangers: dict[bytes, list] = {}  # identity -> [its window's start ns, answers in it]
         self.said_bye = False                # the controller left by saying bye (not by dying)
         self._lanes = 0
         self._services = 0
@@ -191,8 +212,10 @@ class ControllerLink:
         if not self._ready(timeout_s):
             return
         s = self.slot
+        budget = MESSAGES_PER_SERVICE
         if s is not None and s.lane is not None:
-            while True:
+            while budget > 0:
+                budget -= 1
                 data = s.lane.up.read()
                 if data is None:
                     break
@@ -209,7 +232,8 @@ class ControllerLink:
             if not self._socket_hint and self._services % SOCKET_EVERY:
                 return
             self._socket_hint = False
-        while self._socket_ready():
+        while budget > 0 and self._socket_ready():
+            budget -= 1
             try:
                 identity, data = self.sock.recv_multipart(zmq.NOBLOCK)[:2]
             except (zmq.Again, ValueError):
@@ -224,6 +248,18 @@ class ControllerLink:
     def _refuse(self, identity: bytes, reason: str, refused: str | None = None, k: int | None = None,
                 code: str | None = None) -> None:
         self.refused_messages += 1
+        s = self.slot
+        if s is None or s.identity != identity:           # a stranger: STRANGER_REPLIES answers a window
+            now = time.monotonic_ns()
+            seen = self._strangers.get(identity)
+            if seen is None or now - seen[0] >= STRANGER_WINDOW_NS:
+                if len(self._strangers) >= STRANGERS_KEPT:
+                    self._strangers.clear()
+                self._strangers[identity] = seen = [now, 0]
+            if seen[1] >= STRANGER_REPLIES:
+                self.ignored_messages += 1
+                return
+            seen[1] += 1
         msg = {"type": "error", "reason": reason, "refused": refused}
         if k is not None:
             msg["k"] = k
@@ -244,6 +280,9 @@ class ControllerLink:
             self._command(identity, msg, k)
         elif t == "bye":
             if self.slot is not None and self.slot.identity == identity:
+                err = msg.get("error")
+                if err is not None and self._failed is not None:
+                    self._failed(self._k(), f"controller {self.slot.name!r}: {str(err)[:300]}")
                 self._event(self._k(), "controller", f"controller {self.slot.name!r} said bye")
                 self._drop_lane(self.slot)
                 self.slot = None
@@ -286,9 +325,11 @@ class ControllerLink:
             self._drop_lane(s)
             self.slot = ControllerSlot(identity, name, tuple(outs), self._k(), trace=tuple(trace))
             self.new_trace_names = tuple(trace)
+            self._strangers.pop(identity, None)
             self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
-        else:
+        elif s.lost:
             s.lost = False
+            self._event(self._k(), "controller", f"controller {name!r} said hello again after the watchdog lost it")
         slot = self.slot
         welcome = {"type": "welcome", "rig": self.rig_info.to_dict()}
         if msg.get("lane") is True:
@@ -304,6 +345,12 @@ class ControllerLink:
         s = self.slot
         if s is None or s.identity != identity:
             self._refuse(identity, "send hello first: this connection is not the rig's controller", "command")
+            return
+        if s.lost:
+            s.refused += 1
+            self._refuse(identity, f"command refused: the watchdog gave up on controller {s.name!r}; say hello again to "
+                                   "take the slot back", "command", msg.get("k") if isinstance(msg.get("k"), int) else None,
+                         "lost")
             return
         ck = msg.get("k")
         if k is None or ck != k or self.command is not None:
@@ -353,5 +400,3 @@ class ControllerLink:
                 if s.bad_traces & (s.bad_traces - 1) == 0:
                     self._refuse(identity, f"trace 'd' must be {nt} numbers ({', '.join(s.trace) or 'no trace names were given'}); "
                                            f"got {brief(d)} ({s.bad_traces} so far); the command was taken", "trace", k)
-        if s.lost:
-            s.lost = False

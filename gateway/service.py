@@ -233,7 +233,8 @@ class GatewayService:
             self.bus = LoggedTransport(self.bus, self.buslog)
         # (transport.wait = "spin": the lane's ends never sleep)
         self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k,
-                                   LANE_SPIN_ALWAYS_US if self.rig.transport.spinning else LANE_SPIN_US)
+                                   LANE_SPIN_ALWAYS_US if self.rig.transport.spinning else LANE_SPIN_US,
+                                   self.safety.controller_failed)
         # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = bounded_socket(self._ctx, zmq.REP)
@@ -629,7 +630,9 @@ class GatewayService:
             "faults": sorted(self.safety.latched),
             "recent_events": self._recent[-20:],
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
-                       "refused_messages": self.link.refused_messages if self.link is not None else 0, "bus_send_errors": st.bus_errors,
+                       "refused_messages": self.link.refused_messages if self.link is not None else 0,
+                       "ignored_messages": self.link.ignored_messages if self.link is not None else 0,
+                       "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
                        "out_of_step_heartbeats": self.ds.nodes.out_of_step,
                        "p50_late_us": p50_late, "p99_late_us": p99_late, "max_late_us": max_late,

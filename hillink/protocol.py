@@ -17,7 +17,8 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
     ``command``  ``{k, u: [volts in output order] | {name: volts}, d?: [one number per trace
                  name]}``: the answer to ``sample`` k; a bad ``d`` is refused (an ``error`` with
                  ``refused: "trace"``) without refusing the command
-    ``bye``      ``{}``
+    ``bye``      ``{error?: text}``: ``error``: the controller failed (its step raised, say): the
+                 gateway latches ``controller_error`` (every output safe) and says why
   gateway -> controller
     ``welcome``  ``{rig: RigInfo.to_dict(), lane?: PATH}``: signals and outputs with units and
                  limits; ``lane``: the shared-memory lane granted: from now on the samples (and
@@ -31,7 +32,9 @@ Sockets (endpoints from the rig's ``[gateway]`` table, default ``ipc://`` paths 
     ``error``    ``{reason, refused: the offending message's type, k?, code?}``: nothing was
                  changed; ``code: "late"``: a command that answered a sample the gateway had
                  already served (it held the previous command), the one refusal a working
-                 controller meets on a loaded host
+                 controller meets on a loaded host; ``code: "lost"``: the watchdog gave up on
+                 this controller, whose commands are refused until it says hello again
+                 (:class:`GatewayClient` does, at most every 0.1 s)
 
 - ``observe``: the gateway binds a PUB; observers (plotters, loggers) SUB to it and receive
   ``sample`` messages (``a``: the outputs applied over the sample, after the safety supervisor;
@@ -385,6 +388,9 @@ class GatewayClient:
         self.refusals = 0
         self.late_refusals = 0               # of them, commands that came after their sample (code "late")
         self.first_error: dict | None = None
+        self.rehellos = 0                    # hellos said again after the gateway's watchdog lost us (code "lost")
+        self._hello: dict | None = None
+        self._rehello_ns = 0
 
     def connect(self, timeout_s: float = 10.0) -> RigInfo:
         """Say hello until the gateway answers (it may not be up yet); returns the rig."""
@@ -396,6 +402,7 @@ class GatewayClient:
             hello["trace"] = list(self.trace)
         if self.want_lane:
             hello["lane"] = True
+        self._hello = hello
         while True:
             self._sock.send(pack(dict(hello)))
             wait = min(0.5, max(0.0, deadline - time.monotonic()))
@@ -436,11 +443,24 @@ class GatewayClient:
         if t == "error":
             self.errors.append(msg)
             self.refusals += 1
-            if msg.get("code") == "late":
+            code = msg.get("code")
+            if code == "late":
                 self.late_refusals += 1
+            elif code == "lost":
+                self._say_hello_again()
             elif self.first_error is None:
                 self.first_error = msg
-        return None
+        return None                  # (a welcome to a hello said again: nothing to do)
+
+    def _say_hello_again(self) -> None:
+        """The gateway's watchdog gave up on us (a stall longer than its limit): its commands are
+        refused until we say hello again (at most every 0.1 s; the slot's lane is kept)."""
+        now = time.monotonic_ns()
+        if self._hello is None or now - self._rehello_ns < 100_000_000:
+            return
+        self._rehello_ns = now
+        self.rehellos += 1
+        self._sock.send(pack(dict(self._hello)))
 
     def _next_on_lane(self, timeout_s: float | None) -> Sample | None:
         lane = self.lane
@@ -479,6 +499,11 @@ class GatewayClient:
     def send_command(self, k: int, volts: dict[str, float] | list[float], trace: list[float] | None = None) -> None:
         """``trace``: one number per name given as ``trace`` at construction (recorded)."""
         if isinstance(volts, dict):
+            oi = self._out_index
+            for n in volts:                  # (a loop: this runs every sample)
+                if n not in oi:
+                    raise ValueError(f"command names output {n!r}, which this rig does not have; its outputs: "
+                                     f"{', '.join(self.rig.output_names)}")
             u = [float(volts[n]) if n in volts else math.nan for n in self.rig.output_names]
         else:
             u = [float(v) for v in volts]
@@ -498,10 +523,12 @@ class GatewayClient:
             return None
         return unpack(self._sock.recv())
 
-    def close(self) -> None:
-        """Say bye (so a lockstep gateway stops waiting for us at once) and close."""
+    def close(self, error: str | None = None) -> None:
+        """Say bye (so a lockstep gateway stops waiting for us at once) and close. ``error``: the
+        controller failed, and why (the gateway latches ``controller_error``)."""
+        bye = {"type": "bye"} if error is None else {"type": "bye", "error": str(error)[:300]}
         try:
-            self._sock.send(pack({"type": "bye"}), zmq.NOBLOCK)
+            self._sock.send(pack(bye), zmq.NOBLOCK)
         except zmq.ZMQError:
             pass
         self._sock.close(linger=200)

@@ -16,6 +16,8 @@ Every sample, after the measurements are in and before the command goes out, the
                      would drive that axis further out is refused until it is back inside;
    ``stale_inputs``  an input silent for its ``stale_after_samples``: the outputs it feeds go safe;
    ``watchdog``      no valid command for ``samples`` samples: every output safe;
+   ``controller_error`` the controller failed (said so in its bye) or commanded a value that is not
+                     finite: every output safe;
    ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
                      send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
                      the same sample; a reset clears it after ``quiet_samples`` without one;
@@ -37,7 +39,7 @@ a built-in one is imported below; a lab's is an entry point of group ``hil.inter
 from __future__ import annotations
 
 # the built-in interlocks, in the order their fault bits are given (the record's faults word)
-from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion  # noqa: F401, I001
+from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion, controller_error  # noqa: F401, I001
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds, interlock
 from .force_limit import FORCE_COMPONENTS, ForceLimit, ForceLimitSettings, StoppingModel
 from .supervisor import (QUIET_KINDS, ROUTINE_KINDS, Event, InterlockSpec, SafetyConfig, SafetySupervisor,

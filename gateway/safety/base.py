@@ -103,6 +103,7 @@ class Interlock:
 
     And on transitions: :meth:`still_present` (why a reset may not clear its fault), :meth:`cleared`
     (a reset cleared it), :meth:`input_jumped` (an input came back from silence elsewhere),
+    :meth:`controller_failed` (the controller said it failed),
     :meth:`attach` (the gateway's frame dispatcher). Only the hooks a class overrides are called
     per sample. Class attributes: ``fault`` (the fault kind it latches: a bit of the record's
     faults word), ``always`` (every rig has one, with default settings when its table is left out:
@@ -129,6 +130,9 @@ class Interlock:
         pass
 
     def input_jumped(self, k: int, name: str, detail: str, outputs) -> None:
+        pass
+
+    def controller_failed(self, k: int, detail: str) -> None:
         pass
 
     def attach(self, dispatcher) -> None:

@@ -247,6 +247,11 @@ class SafetySupervisor:
                 il.input_jumped(k, name, f"{name} jumped {jump:+.4f} mm after {gap} silent samples", outs)
             self.untrusted.add(name)
 
+    def controller_failed(self, k: int, detail: str) -> None:
+        """The controller said it failed (its ``bye`` carried an error): ``controller_error``."""
+        for il in self.interlocks:
+            il.controller_failed(k, detail)
+
     def watch_bus(self, dispatcher) -> None:
         """Hand the gateway's frame dispatcher to the interlocks that read it (``bus_intrusion``: its
         foreign-frame counts)."""

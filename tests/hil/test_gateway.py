@@ -557,3 +557,57 @@ def test_a_realtime_session_whose_processes_spin_is_pinned_served_and_answered(t
     r = records.load(rec)
     connected = [e["k"] for e in r["events"] if e["kind"] == "controller" and "connected" in e["detail"]]
     assert connected and connected[0] <= 1                 # the loop started with the controller there
+
+
+FLOOD = """
+import sys, time, zmq
+from hillink.protocol import pack
+s = zmq.Context.instance().socket(zmq.DEALER)
+s.setsockopt(zmq.LINGER, 0)
+s.setsockopt(zmq.SNDHWM, 0)
+s.connect(sys.argv[1])
+cmd = pack({"type": "command", "k": 1, "u": [9, 9]})
+n, end = 0, time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    for _ in range(1000):
+        s.send(cmd)
+    n += 1000
+print(n)
+"""
+
+
+def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_path):
+    """A local process that never said hello sends commands non-stop for 2 s at a realtime gateway
+    serving PID (it once froze the loop for 2 s: 2010 skipped slots, no safety check, the DAC held).
+    The link handles at most 64 messages a service and answers a stranger 16 times a second, so the
+    loop keeps serving: the controller's commands are taken, no fault latches, and no gap between
+    served samples is longer than a stall of this VM (the test allows 50 ms: a 2-core machine also
+    runs the flooder, the node and the controller)."""
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    rec = str(tmp_path / "flood.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, 5.0, wait_controller_s=30.0)
+        procs.append(gw)
+        procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
+        st = wait_status(eps, lambda st: connected(st, 500), "the controller connected")
+        flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
+                               timeout=60)
+        sent = int(flood.stdout)
+        st = wait_status(eps, lambda st: True)
+        assert gw.popen.wait(60) == 0, "".join(gw.errors)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    assert sent > 100_000, sent
+    t = st["timing"]
+    assert t["ignored_messages"] > 0.5 * sent and t["refused_messages"] - t["ignored_messages"] <= 16 * 4
+    r = records.load(rec)
+    wall = r["wall_s"]
+    gaps_ms = np.diff(wall) * 1e3
+    assert gaps_ms.max() < 50.0, gaps_ms.max()
+    assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
+    served = np.isfinite(r["requested"][:, 0])
+    assert served.mean() > 0.95, served.mean()                        # the controller's commands taken

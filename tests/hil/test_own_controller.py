@@ -2,6 +2,7 @@
 ``hil control new`` writes the package the tutorial shows, its test passes, its entry point makes
 ``hil control NAME`` find it, and it holds the virtual CNC's axes through the gateway."""
 import re
+import time
 import subprocess
 import sys
 from pathlib import Path
@@ -154,5 +155,67 @@ def test_a_labs_interlock_by_entry_point_stops_the_gateways_outputs(tmp_path, mo
     k = int(np.argmax(np.abs(x - x[0]) > 0.3))
     assert trip["k"] == r["k"][k] and trip["latched"]
     assert np.all(r["applied"][k:] == 0.0)                  # every output safe from that sample on
-    assert r["fault_bits"]["excursion"] == 1 << 6 and np.all(r["faults"][k:] & (1 << 6))   # the record says its bit
+    assert r["fault_bits"]["excursion"] == 1 << 7 and np.all(r["faults"][k:] & (1 << 7))   # the record says its bit
     assert records.summary(rec)["faults_seen"] == ["excursion"]
+
+
+BROKEN = '''
+from controllers.base import Controller
+
+
+class Typo(Controller):
+    """Returns {"ux": ...}: a name the rig has not (u_x)."""
+    name = "typo"
+
+    def step(self, sample):
+        return {"ux": 0.1, "u_y": 0.0}
+
+
+class Raises(Controller):
+    """Reads a signal the rig has not, at sample 0."""
+    name = "raises"
+
+    def step(self, sample):
+        return {"u_x": sample["x"], "u_y": 0.0}
+'''
+
+
+@pytest.mark.parametrize("name, says", [("typo", "'ux'"), ("raises", "KeyError: 'x'")])
+def test_a_broken_controller_is_a_controller_error_and_both_exit_1(tmp_path, monkeypatch, name, says):
+    """A controller that names an output the rig has not, or whose step raises, ends in a
+    ``controller_error`` fault (every output safe), the gateway exits 1, and ``hil control`` exits
+    1 saying what failed, where, and the rig's valid names."""
+    from hiltools import launch
+
+    from .helpers import session
+    pkg = tmp_path / "brokenlab"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "broken.py").write_text(BROKEN)
+    site = tmp_path / "site"
+    register(site, "brokenlab", "[hil.controllers]\ntypo = brokenlab.broken:Typo\nraises = brokenlab.broken:Raises\n")
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}:{site}")
+    cfg, over = session("cnc-virtual")
+    rec = str(tmp_path / "broken.h5")
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, 0.5)
+        procs.append(gw)
+        ctl = launch.start_controller(name, "cnc-virtual", over, [])
+        procs.append(ctl)
+        assert ctl.popen.wait(60) == 1
+        assert gw.popen.wait(60) == 1, "".join(gw.errors)
+        time.sleep(0.1)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    err = "".join(ctl.errors)
+    assert says in err and "controller_error" in err and "Traceback" not in err, err
+    assert "outputs: u_x, u_y" in err, err
+    assert ("broken.py:18, in step" in err) == (name == "raises"), err     # the controller's own line, where it has one
+    assert gw.last_json()["faults"] == ["controller_error"]
+    r = records.load(rec)
+    ev = [e for e in r["events"] if e["kind"] == "controller_error"]
+    assert len(ev) == 1 and says in ev[0]["detail"] and ev[0]["k"] <= 1
+    assert np.all(r["applied"] == 0.0)                              # nothing it asked for was applied

@@ -43,14 +43,38 @@ def test_commands_pass_unchanged_when_all_is_well(cnc):
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-def test_non_finite_is_refused_and_the_safe_value_applied(cnc, bad):
+def test_non_finite_is_a_controller_error_every_output_safe(cnc, bad):
+    """A command value that is not finite is the controller's failure (NaN is what a dict command
+    naming no output of the rig becomes): controller_error latches, every output safe."""
     sup, ds = cnc
+    feed(ds, 0)
+    assert sup.check(0, [bad, 3.0]) == [0.0, 0.0]
+    assert [e.kind for e in sup.events] == ["controller_error", "non_finite"]
+    assert list(sup.latched) == ["controller_error"] and "u_x = " in sup.latched["controller_error"].detail
+    feed(ds, 1)
+    assert sup.check(1, [1.0, 3.0]) == [0.0, 0.0]     # latched: held until a reset
+    assert sup.reset(2)["cleared"] == ["controller_error"]
+    feed(ds, 2)
+    assert sup.check(2, [0.0, 0.0]) == [0.0, 0.0] and not sup.latched
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_refused_alone_where_the_rig_says_so(schema, bad):
+    """``[safety.controller_error] non_finite = false``: only that output is refused and held safe."""
+    sup, ds = supervised(schema, "cnc-virtual", "safety.controller_error.non_finite=false")
     feed(ds, 0)
     assert sup.check(0, [bad, 3.0]) == [0.0, 3.0]
     assert [e.kind for e in sup.events] == ["non_finite"] and not sup.latched
     feed(ds, 1)
     sup.check(1, [bad, 3.0])
     assert len(sup.events) == 1                      # one event per run of bad values, not per sample
+
+
+def test_a_controller_that_says_it_failed_latches_controller_error(cnc):
+    sup, ds = cnc
+    feed(ds, 0)
+    sup.controller_failed(0, "controller 'pid': KeyError: 'x'")
+    assert sup.check(0, [1.0, 1.0]) == [0.0, 0.0] and "KeyError" in sup.latched["controller_error"].detail
 
 
 def test_commands_clamp_to_10_V(cnc):
@@ -296,8 +320,10 @@ def test_an_encoder_that_coasted_is_not_a_jump(cnc):
 
 
 def test_the_built_in_fault_bits_never_move():
-    """A record's faults word is read by its bits: the six built-in kinds keep theirs whatever the
-    import order (a lab's interlocks take the next ones, and the record says which: its ``bits``)."""
+    """A record's faults word is read by its bits: the built-in kinds keep theirs whatever the
+    import order (a new built-in one takes the next bit; a lab's interlocks take the ones after,
+    and the record says which: its ``bits``)."""
     from gateway.safety import FAULT_KINDS
-    assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion")
-    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32]
+    assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion",
+                           "controller_error")
+    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64]
