@@ -39,6 +39,8 @@ HEARTBEAT_BASE_ID = 0x700
 #: Default heartbeat period, samples. Nodes send when (sync counter % period) == node number, so at
 #: most one heartbeat shares a sample with the measurements (see drivers.busload).
 DEFAULT_HEARTBEAT_EVERY = 10
+#: how long a node's largest recent lag is remembered (:meth:`NodeMonitor.recent_lag`), samples
+LAG_MEMORY_SAMPLES = 200
 
 
 def heartbeat_message(node: str) -> str:
@@ -57,6 +59,8 @@ class NodeState:
     expected_from: int | None = None   # expected since this sample (it answered the join)
     heartbeats: int = 0
     lag: int = 0                 # samples between the SYNC the node answered and the one being served
+    lag_max: int = 0             # the largest lag of its heartbeats over the last LAG_MEMORY_SAMPLES
+    lag_max_k: int = -1          # the sample that lag was seen in
     out_of_step: int = 0         # heartbeats that came with a lag
 
     @property
@@ -131,6 +135,8 @@ class NodeMonitor:
         st.heartbeats += 1
         st.last_k = k - lag
         st.lag = lag
+        if lag >= st.lag_max or k - st.lag_max_k > LAG_MEMORY_SAMPLES:
+            st.lag_max, st.lag_max_k = lag, k
         if st.expected_from is None:
             st.expected_from = st.last_k
         if lag:
@@ -140,6 +146,12 @@ class NodeMonitor:
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
+
+    def recent_lag(self, st: NodeState, k: int) -> int:
+        """The largest lag of ``st``'s heartbeats within the last :data:`LAG_MEMORY_SAMPLES` before
+        sample ``k``: how much older than its sample a frame of that node may be (between two
+        heartbeats a lag is not known, so an estimate over time allows for the largest seen)."""
+        return st.lag_max if k - st.lag_max_k <= LAG_MEMORY_SAMPLES + self.heartbeat_every else 0
 
     def is_silent(self, node: int, k: int) -> bool:
         st = self.nodes.get(node)

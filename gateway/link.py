@@ -8,7 +8,8 @@ Per sample the loop calls :meth:`ControllerLink.publish` (the sample out) and
 (:func:`brief`); one bad message never stops the loop.
 
 Bounded work: each :meth:`ControllerLink.service` handles at most :data:`MESSAGES_PER_SERVICE`
-messages; a connection that is not the controller's gets at most :data:`STRANGER_REPLIES`
+messages, and a sample at most :data:`STRANGER_MESSAGES_PER_SAMPLE` from connections that are not
+the controller's (the rest dropped unread); a connection that is not the controller's gets at most :data:`STRANGER_REPLIES`
 refusals a second (the rest are counted, unanswered), so a client flooding the endpoint
 costs the loop a few hundred us a sample, never a stall. A controller the watchdog gave up on must
 say hello again before its commands are taken (code ``lost``).
@@ -35,6 +36,10 @@ SOCKET_EVERY = 8
 #: client that floods the socket leaves the rest queued (ZeroMQ's high-water mark then holds it
 #: back), and the loop goes on to its safety checks on time
 MESSAGES_PER_SERVICE = 64
+#: messages from connections that are not the rig's controller handled per sample; the rest of a
+#: sample's are dropped unread (not even unpacked: counted in ``ignored_messages``), and with a lane
+#: the socket is not looked at again until the next sample
+STRANGER_MESSAGES_PER_SAMPLE = 32
 #: a connection that is not the rig's controller is answered at most STRANGER_REPLIES times per
 #: STRANGER_WINDOW_NS (its other refusals are dropped unanswered and counted in ``ignored_messages``)
 STRANGER_REPLIES = 16
@@ -45,6 +50,10 @@ STRANGERS_KEPT = 1024
 #: Largest message the gateway's sockets accept, bytes. The largest legal one is a hello naming
 #: every output (a few hundred bytes) or a command of one float per output (~10 bytes each).
 MAX_MESSAGE_BYTES = 16 * 1024
+
+
+def _never() -> bool:
+    return False
 
 
 def brief(value, limit: int = 80) -> str:
@@ -103,8 +112,10 @@ class ControllerLink:
         self.command_ns = 0
         self.published_ns = 0
         self.refused_messages = 0
-        self.ignored_messages = 0            # refusals to strangers dropped unanswered (rate limit)
+        self.ignored_messages = 0            # strangers' messages left unanswered (rate limit, or unread)
+        self.unread_messages = 0             # of them, dropped unread (a sample's share was spent)
         self._strangers: dict[bytes, list] = {}  # identity -> [its window's start ns, answers in it]
+        self._stranger_budget = STRANGER_MESSAGES_PER_SAMPLE   # left this sample (reset by publish)
         self.said_bye = False                # the controller left by saying bye (not by dying)
         self._lanes = 0
         self._services = 0
@@ -165,6 +176,7 @@ class ControllerLink:
         """The sample to the controller (if one is connected); the command slot is cleared."""
         self.command = None
         self.trace = None
+        self._stranger_budget = STRANGER_MESSAGES_PER_SAMPLE
         s = self.slot
         if s is not None:
             self.published_ns = time.monotonic_ns()
@@ -190,6 +202,8 @@ class ControllerLink:
             self._services += 1
             if lane.up.pending():
                 return True
+            if self._stranger_budget <= 0:            # a flood spent this sample's: the lane only
+                return timeout_s > 0 and lane.up.wait(timeout_s, lane.spin_ns, _never)
             if self._services % SOCKET_EVERY == 0 and self._socket_ready():
                 self._socket_hint = True
                 return True
@@ -209,6 +223,8 @@ class ControllerLink:
         """Handle what arrived, waiting up to ``timeout_s`` for it; ``k``: the sample being served
         (None: none, so a command is refused). What came through a lane is answered through it,
         what came over the socket over the socket."""
+        if k is None:                        # no sample served (waiting for a controller): a share a call
+            self._stranger_budget = STRANGER_MESSAGES_PER_SAMPLE
         if not self._ready(timeout_s):
             return
         s = self.slot
@@ -238,6 +254,15 @@ class ControllerLink:
                 identity, data = self.sock.recv_multipart(zmq.NOBLOCK)[:2]
             except (zmq.Again, ValueError):
                 return
+            sl = self.slot                            # (a hello handled here may have changed it)
+            if sl is None or identity != sl.identity:
+                if self._stranger_budget <= 0:        # this sample's share for strangers is spent
+                    self.ignored_messages += 1
+                    self.unread_messages += 1
+                    if sl is not None and sl.lane is not None:
+                        return
+                    continue
+                self._stranger_budget -= 1
             try:
                 self._handle(identity, data, k)
             except Exception as exc:   # one bad message must never stop the sample loop

@@ -10,7 +10,8 @@ One sample k (docs/gateway.md), :meth:`GatewayService._sample`, reads as its ste
    ``measure_budget`` of the period);
 3. ``Sample(k, t, values)`` to the controller (:meth:`_publish`, through :mod:`gateway.link`);
 4. ``Command(k, values)`` back (the clock's ``await_command``: lockstep waits for it; realtime
-   until ``command_deadline``, else the previous command holds and the miss is counted);
+   until ``command_deadline``, else the previous command holds (for ``[safety]
+   hold_command_samples``, then it ramps to safe) and the miss is counted);
 5. the safety supervisor decides what is applied (:meth:`_safety`);
 6. the DAC frames go out (:meth:`_apply`); the nodes hold them for the next period;
 7. the sample's :class:`~gateway.frame.Frame` (what was read, decided and written, and its
@@ -183,6 +184,7 @@ class GatewayService:
         # the ids only the gateway sends: received, they are another sender's (bus_intrusion)
         self.ds.dispatcher.guard(self.ds.sent_ids())
         self.safety.watch_bus(self.ds.dispatcher)
+        self.safety.watch_nodes(self.ds.nodes, self.ds.input_nodes or {})
 
     def _init_loop_state(self) -> None:
         """The sample loop's per-output tables, the DACs' previous values (V) and its bookkeeping."""

@@ -23,7 +23,8 @@ Every sample, after the measurements are in and before the command goes out, the
                      the same sample; a reset clears it after ``quiet_samples`` without one;
 
 3. checks the command: a non-finite value is refused and the safe value applied; values are clamped
-   to the DAC limits (+-10 V); below the watchdog's limit a missing command holds the last one;
+   to the DAC limits (+-10 V); a missing command holds the last one for ``hold_command_samples``
+   (5), then the outputs ramp to safe at ``resume_slew_V_per_s``; the watchdog latches later;
 4. holds the outputs of every latched fault at their safe action;
 5. **resumes bumplessly**: an output released by a reset starts from what was applied (its safe
    value) and is slew-limited to ``resume_slew_V_per_s`` until it meets the request; the next

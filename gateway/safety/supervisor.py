@@ -19,9 +19,13 @@ from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, In
 log = logging.getLogger("gateway.safety")
 
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
-QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step")
+QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step", "hold_expired")
 
 DEFAULT_RESUME_SLEW_V_PER_S = 500.0
+#: a command not renewed is held this many samples, then its outputs ramp to their safe values
+#: (at ``resume_slew_V_per_s``): a realtime controller that misses a few deadlines rides through,
+#: one that stopped answering does not leave a saturated command on the drive until the watchdog
+DEFAULT_HOLD_COMMAND_SAMPLES = 5
 #: An input that comes back from silence: its outputs were safe, so its axis coasts to rest from the
 #: speed v0 it had, ``v0 tau`` on a first-order drive (tau ~10-20 ms here); ``v0 COAST_S`` allows
 #: 1.5-3 tau. Further, plus JUMP_COUNTS counts of encoder noise, is a jump (a restarted device).
@@ -62,7 +66,7 @@ class InterlockSpec:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s`` and one
+    """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s``, ``hold_command_samples`` and one
     ``[safety.<name>]`` table per interlock (``kind`` one of :data:`INTERLOCKS`; a table named
     after its kind may leave ``kind`` out). A rig always has a watchdog, a stale-input rule and a
     bus-intrusion rule."""
@@ -70,6 +74,7 @@ class SafetyConfig:
     interlocks: tuple = ()
     resettable: tuple = field(default_factory=fault_kinds)
     resume_slew_V_per_s: float = DEFAULT_RESUME_SLEW_V_PER_S
+    hold_command_samples: int = DEFAULT_HOLD_COMMAND_SAMPLES
 
     @classmethod
     def from_section(cls, sec: Section, inputs: dict[str, str], outputs: tuple[str, ...]) -> "SafetyConfig":
@@ -81,13 +86,14 @@ class SafetyConfig:
         if not isinstance(res, list) or any(r not in kinds_ok for r in res):
             raise ConfigError(sec.key("resettable"), f"expected a list from {', '.join(kinds_ok)}, got {res!r}")
         slew = sec.get_float("resume_slew_V_per_s", DEFAULT_RESUME_SLEW_V_PER_S, above=0.0, maxval=500.0)
+        hold = sec.get_int("hold_command_samples", DEFAULT_HOLD_COMMAND_SAMPLES, minval=1, maxval=100_000)
         specs = []
         for name in list(sec._data):  # noqa: SLF001 - the table's own keys are the interlock names
-            if name in ("resettable", "resume_slew_V_per_s"):
+            if name in ("resettable", "resume_slew_V_per_s", "hold_command_samples"):
                 continue
             raw = sec._data[name]     # noqa: SLF001
             if not isinstance(raw, dict):
-                raise ConfigError(sec.key(name), f"unknown key; allowed here: resettable, resume_slew_V_per_s, "
+                raise ConfigError(sec.key(name), f"unknown key; allowed here: resettable, resume_slew_V_per_s, hold_command_samples, "
                                                  f"and one [safety.<name>] table per interlock (kind: {', '.join(INTERLOCKS)})")
             t = sec.get_section(name)
             if t.has("kind") or name not in INTERLOCKS:
@@ -104,7 +110,7 @@ class SafetyConfig:
                 raise ConfigError(sec.path, f"a rig has one {once} interlock, got {kinds.count(once)}")
             if once not in kinds:
                 specs.insert(i, InterlockSpec(once, once, load(INTERLOCKS[once][0], {}, f"safety.{once}", io)))
-        return cls(tuple(specs), tuple(res), slew)
+        return cls(tuple(specs), tuple(res), slew, hold)
 
     def of_kind(self, kind: str) -> list:
         return [s.settings for s in self.interlocks if s.kind == kind]
@@ -170,11 +176,17 @@ class SafetySupervisor:
         self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
         self._held_prev = [False] * self.n
+        self.hold_samples = cfg.hold_command_samples
+        self._command_k = -1                   # the last sample a valid command came for
+        self._expiring = False                 # a held command ran out: its outputs ramp to safe
+        self._k_prev = -1                      # the last sample checked (a skipped slot is time too)
         self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
         self._held_seen = 0
         self.T = sample_period_s
         self._went_silent: dict[str, tuple] = {}
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
+        self._nodes = None                     # the node monitor (watch_nodes), for lag_allowance
+        self._input_nodes: dict = {}
         self._resumed = False
 
     # ------------------------------------------------------------------ events
@@ -252,6 +264,25 @@ class SafetySupervisor:
         for il in self.interlocks:
             il.controller_failed(k, detail)
 
+    def watch_nodes(self, nodes, input_nodes: dict) -> None:
+        """The node monitor (``drivers.node_status.NodeMonitor``) and which nodes send each input:
+        what :meth:`lag_allowance` reads."""
+        self._nodes = nodes
+        self._input_nodes = {n: tuple(nodes.nodes[i] for i in ns if i in nodes.nodes) for n, ns in input_nodes.items()}
+
+    def lag_allowance(self, name: str, k: int) -> int:
+        """Samples by which a frame of input ``name`` taken in sample ``k`` may be older than its
+        sample: the largest recent lag of its nodes' heartbeats (0 without a node monitor)."""
+        nodes = self._nodes
+        if nodes is None:
+            return 0
+        lag = 0
+        for st in self._input_nodes.get(name, ()):
+            v = nodes.recent_lag(st, k)
+            if v > lag:
+                lag = v
+        return lag
+
     def watch_bus(self, dispatcher) -> None:
         """Hand the gateway's frame dispatcher to the interlocks that read it (``bus_intrusion``: its
         foreign-frame counts)."""
@@ -282,11 +313,16 @@ class SafetySupervisor:
         # 2. the command, or the watchdog
         for il in self._commands:
             il.command(k, requested, controlled)
+        # the samples since the last check: a skipped slot is time the ramps below must count
+        dk = k - self._k_prev if self._k_prev >= 0 else 1
+        self._k_prev = k
         if requested is None and not controlled:
             u = list(self.safe)
         elif requested is None:
-            u = list(self.last_applied)
+            u = self._hold(k, dk)
         else:
+            self._command_k = k
+            self._expiring = False
             u = self._checked_request(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
         # one released since then starts to slew
@@ -301,7 +337,7 @@ class SafetySupervisor:
         if any(self._slewing):
             for i in range(self.n):
                 if self._slewing[i]:
-                    step = self.slew_V[i]
+                    step = self.slew_V[i] * dk
                     prev = self.last_applied[i]
                     if abs(u[i] - prev) <= step:
                         self._slewing[i] = False
@@ -316,6 +352,22 @@ class SafetySupervisor:
             il.limit(u, k)
         self.faults_word = word
         self.last_applied = u
+        return u
+
+    def _hold(self, k: int, dk: int) -> list[float]:
+        """No command this sample: the last one applied, for ``hold_command_samples`` after the
+        last command came; then each output ramps towards its safe value at the resume slew rate
+        (``dk``: the samples since the last check)."""
+        u = list(self.last_applied)
+        if self._command_k < 0 or k - self._command_k <= self.hold_samples:
+            return u
+        if not self._expiring:
+            self._expiring = True
+            self.event(k, "hold_expired", f"no command since sample {self._command_k}: the outputs held for "
+                                          f"{self.hold_samples} samples ramp to their safe values")
+        for i in range(self.n):
+            step, safe, v = self.slew_V[i] * dk, self.safe[i], u[i]
+            u[i] = safe if abs(v - safe) <= step else (v - step if v > safe else v + step)
         return u
 
     def _checked_request(self, k: int, requested: list) -> list[float]:

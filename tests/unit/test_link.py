@@ -6,7 +6,7 @@ import time
 import pytest
 import zmq
 
-from gateway.link import MESSAGES_PER_SERVICE, STRANGER_REPLIES, ControllerLink
+from gateway.link import MESSAGES_PER_SERVICE, STRANGER_MESSAGES_PER_SAMPLE, STRANGER_REPLIES, ControllerLink
 from hillink.protocol import GatewayClient, OutputInfo, RigInfo, SignalInfo, pack, unpack
 
 RIG = RigInfo("link-test", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"),),
@@ -47,29 +47,36 @@ def serve(link, until, k=0, timeout_s=5.0) -> int:
 
 
 def test_a_flooding_stranger_costs_bounded_work_per_service_and_few_replies(link):
-    """50 000 commands from a connection that never said hello, queued before the loop looks: each
-    ``service`` handles at most MESSAGES_PER_SERVICE of them (the loop then goes on to its safety
-    checks), and the stranger gets STRANGER_REPLIES refusals a second, the rest counted unanswered."""
+    """50 000 commands from a connection that never said hello, queued before the loop looks: a
+    ``service`` reads at most MESSAGES_PER_SERVICE of them, a sample handles (unpacks, refuses) at
+    most STRANGER_MESSAGES_PER_SAMPLE and drops the rest unread, and the stranger gets
+    STRANGER_REPLIES refusals a second, the rest counted unanswered."""
     flood = dealer(link)
     cmd = pack({"type": "command", "k": 1, "u": [9, 9]})
     for _ in range(50_000):
         flood.send(cmd)
     time.sleep(0.3)                                         # (in the gateway's queue by now)
-    handled = []
+    handled, read = [], []
     t0 = time.monotonic()
-    for _ in range(200):
+    for k in range(100):
+        link.publish({"type": "sample", "k": k})            # (no controller: nothing is sent)
         before = link.refused_messages
-        link.service(0.0, 0)
+        for _ in range(3):
+            seen = link.refused_messages + link.unread_messages
+            link.service(0.0, k)
+            read.append(link.refused_messages + link.unread_messages - seen)
         handled.append(link.refused_messages - before)
     elapsed = time.monotonic() - t0
-    assert max(handled) == MESSAGES_PER_SERVICE and min(handled[:100]) == MESSAGES_PER_SERVICE
+    assert max(read) == MESSAGES_PER_SERVICE and min(handled) == max(handled) == STRANGER_MESSAGES_PER_SAMPLE
     replies = 0
     while flood.poll(100):
         assert unpack(flood.recv())["type"] == "error"
         replies += 1
     windows = int(elapsed) + 1
     assert 1 <= replies <= STRANGER_REPLIES * windows
-    assert link.ignored_messages == link.refused_messages - replies
+    assert link.refused_messages == 100 * STRANGER_MESSAGES_PER_SAMPLE
+    assert link.refused_messages + link.unread_messages == 300 * MESSAGES_PER_SERVICE
+    assert link.ignored_messages == link.unread_messages + link.refused_messages - replies
     assert link.slot is None and link.command is None       # nothing taken from it
     flood.close()
 

@@ -91,9 +91,14 @@ def test_watchdog_trips_after_N_missed_commands_not_before(cnc):
     N = sup.cfg.watchdog_samples
     feed(ds, 0)
     sup.check(0, [2.0, 1.0])
+    H = sup.hold_samples
     for k in range(1, N):
         feed(ds, k)
-        assert sup.check(k, None) == [2.0, 1.0]      # below N the last command holds
+        u = sup.check(k, None)
+        if k <= H:
+            assert u == [2.0, 1.0]                   # the last command holds for hold_command_samples
+        else:                                        # then ramps to safe (0.5 V a sample), no fault
+            assert u == [max(0.0, 2.0 - 0.5 * (k - H)), max(0.0, 1.0 - 0.5 * (k - H))]
         assert "watchdog" not in sup.latched
     feed(ds, N)
     assert sup.check(N, None) == [0.0, 0.0]
@@ -119,16 +124,55 @@ def test_no_controller_is_safe_but_not_a_fault(cnc):
 
 
 def test_speed_interlock(cnc):
+    """The vector speed of the axes over their frames' time (10 samples): 24.04 mm/s is allowed,
+    25.46 mm/s above 25.4 trips within the window."""
     sup, ds = cnc
-    feed(ds, 0, dx=17.0, dy=17.0)                     # 24.04 mm/s: allowed
-    assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
-    feed(ds, 1, dx=18.0, dy=18.0)                     # 25.46 mm/s > 25.4
-    assert sup.check(1, [1.0, 1.0]) == [0.0, 0.0]
-    assert "speed_limit" in sup.latched and "25.46" in sup.latched["speed_limit"].detail
+    x = 0.0
+    for k in range(40):
+        feed(ds, k, x=x, y=x)
+        assert sup.check(k, [1.0, 1.0]) == [1.0, 1.0]
+        x += 17.0e-3                                  # 17 mm/s each axis: 24.04 mm/s
+    for k in range(40, 51):
+        feed(ds, k, x=x, y=x)
+        sup.check(k, [1.0, 1.0])
+        x += 18.0e-3                                  # 18 mm/s each: 25.46 mm/s > 25.4
+        if "speed_limit" in sup.latched:
+            break
+    assert "speed_limit" in sup.latched and k <= 50 and "over 10 samples" in sup.latched["speed_limit"].detail
+    assert sup.check(k + 1, [1.0, 1.0]) == [0.0, 0.0]
 
 
-def test_soft_limit_stops_and_then_lets_only_inward_moves(cnc):
+@pytest.mark.parametrize("watched", [True, False])
+def test_a_node_that_catches_up_is_no_overspeed(cnc, watched):
+    """x moves at 18.8 mm/s (the drive's most at 10 V). Its node answers 6 SYNCs late for a while
+    (frames taken for sample k hold the position of k - 6; its heartbeats say lag 6), then catches
+    up: one sample's step covers 7 periods (a 1-sample difference reads 132 mm/s). Over the window
+    with the nodes' lag allowed the speed is the drive's and nothing trips; without the allowance
+    (the mechanism switched off) the window alone reads 30 mm/s and trips."""
     sup, ds = cnc
+    if watched:
+        sup.watch_nodes(ds.nodes, ds.input_nodes)
+    st = next(iter(ds.nodes.nodes.values()))          # the CNC encoder's node
+    v = 18.8e-3                                       # mm per sample
+    for k in range(300):
+        lag = 6 if 100 <= k < 200 else 0
+        if k % 10 == 1:                               # its heartbeat
+            st.lag = lag
+            if lag >= st.lag_max or k - st.lag_max_k > 200:
+                st.lag_max, st.lag_max_k = lag, k
+        feed(ds, k, x=v * (k - lag))
+        sup.check(k, [10.0, 0.0])
+        if "speed_limit" in sup.latched:
+            break
+    if watched:
+        assert not sup.latched, sup.latched
+    else:
+        assert "speed_limit" in sup.latched and 200 <= k < 210, k
+
+
+def test_soft_limit_stops_and_then_lets_only_inward_moves(schema):
+    # (the positions below are placed, not driven to: the speed limit is lifted out of the way)
+    sup, ds = supervised(schema, "cnc-virtual", "safety.table_speed.max_mm_s=10000")
     feed(ds, 0, x=59.9)
     assert sup.check(0, [1.0, 0.5]) == [1.0, 0.5]
     feed(ds, 1, x=60.1)
@@ -230,9 +274,11 @@ def test_pmac_feed_interlock(fef):
 
 def test_a_fault_the_rig_does_not_allow_to_clear_stays(schema):
     sup, ds = supervised(schema, "cnc-virtual", 'safety.resettable=["watchdog"]')
-    feed(ds, 0, dx=30.0)
+    feed(ds, 0)
     sup.check(0, [0.0, 0.0])
-    assert sup.reset(1)["kept"] == {"speed_limit": "this rig does not allow it to be cleared"}
+    feed(ds, 1, x=0.03)                               # 30 mm/s
+    sup.check(1, [0.0, 0.0])
+    assert sup.reset(2)["kept"] == {"speed_limit": "this rig does not allow it to be cleared"}
 
 
 @pytest.mark.parametrize("table,key", [
@@ -327,3 +373,32 @@ def test_the_built_in_fault_bits_never_move():
     assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion",
                            "controller_error")
     assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64]
+
+
+def test_a_command_not_renewed_is_held_a_few_samples_then_ramps_to_safe(cnc):
+    """A controller that stops answering at 10 V: the command holds for hold_command_samples (5),
+    then the outputs ramp to safe at the resume slew (0.5 V a sample at 500 V/s), skipped slots
+    counted as time; a new command is taken at once. The watchdog still latches later."""
+    sup, ds = cnc
+    feed(ds, 0)
+    assert sup.check(0, [10.0, -4.0]) == [10.0, -4.0]
+    for k in range(1, 6):
+        feed(ds, k)
+        assert sup.check(k, None) == [10.0, -4.0]             # held
+    feed(ds, 6)
+    assert sup.check(6, None) == pytest.approx([9.5, -3.5])
+    assert [e.kind for e in sup.events] == ["hold_expired"]
+    feed(ds, 9)
+    assert sup.check(9, None) == pytest.approx([8.0, -2.0])    # 3 slots later: 3 steps
+    k = 10
+    while sup.last_applied != [0.0, 0.0]:
+        feed(ds, k)
+        sup.check(k, None)
+        k += 1
+    assert k == 26 and not sup.latched                          # at safe from 8 V in 16 steps
+    feed(ds, k)
+    assert sup.check(k, [1.0, 1.0]) == [1.0, 1.0]              # a command again: taken
+    for j in range(k + 1, k + 101):
+        feed(ds, j)
+        sup.check(j, None)
+    assert "watchdog" in sup.latched

@@ -16,6 +16,9 @@ from .test_safety import feed, supervised
 #: the rig's resettable kinds, the lab's added (a kind the rig does not list stays latched)
 RESETTABLE = 'safety.resettable=["watchdog", "stale_sensor", "speed_limit", "soft_limit", "bus_intrusion", "excursion"]'
 
+#: the tests place the axis at positions (40 mm/s apart): the rig's speed limit lifted out of the way
+NO_SPEED_LIMIT = "safety.table_speed.max_mm_s=10000"
+
 
 def rig_with_band(tmp_path, table: str = 'kind = "excursion"\ninput = "x"\nmax_mm = 0.5\n') -> str:
     """cnc-virtual with a ``[safety.band]`` table (a lab's rig file)."""
@@ -36,7 +39,7 @@ def excursion(monkeypatch):
 
 
 def test_a_labs_interlock_latches_holds_and_resets_like_a_built_in(schema, excursion, tmp_path):
-    sup, ds = supervised(schema, rig_with_band(tmp_path), RESETTABLE)
+    sup, ds = supervised(schema, rig_with_band(tmp_path), RESETTABLE, NO_SPEED_LIMIT)
     assert FAULT_BITS["excursion"] == 1 << 7         # after the seven built-in kinds, whose bits never move
     for k in range(10):
         feed(ds, k, x=1.0 + 0.04 * k)
