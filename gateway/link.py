@@ -36,10 +36,11 @@ SOCKET_EVERY = 8
 #: client that floods the socket leaves the rest queued (ZeroMQ's high-water mark then holds it
 #: back), and the loop goes on to its safety checks on time
 MESSAGES_PER_SERVICE = 64
-#: messages from connections that are not the rig's controller handled per sample; the rest of a
+#: messages from connections that are not the rig's controller handled per sample (a hello, an
+#: observer: a few a second in use; ~5 us each); the rest of a
 #: sample's are dropped unread (not even unpacked: counted in ``ignored_messages``), and with a lane
 #: the socket is not looked at again until the next sample
-STRANGER_MESSAGES_PER_SAMPLE = 32
+STRANGER_MESSAGES_PER_SAMPLE = 8
 #: a connection that is not the rig's controller is answered at most STRANGER_REPLIES times per
 #: STRANGER_WINDOW_NS (its other refusals are dropped unanswered and counted in ``ignored_messages``)
 STRANGER_REPLIES = 16

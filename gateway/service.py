@@ -634,6 +634,7 @@ class GatewayService:
             "timing": {"skipped_slots": st.skipped, "missed_commands": st.missed_commands,
                        "refused_messages": self.link.refused_messages if self.link is not None else 0,
                        "ignored_messages": self.link.ignored_messages if self.link is not None else 0,
+                       "unread_messages": self.link.unread_messages if self.link is not None else 0,
                        "bus_send_errors": st.bus_errors,
                        "samples_with_late_inputs": st.late_inputs,
                        "out_of_step_heartbeats": self.ds.nodes.out_of_step,
