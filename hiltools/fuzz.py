@@ -21,7 +21,8 @@ and the gateway's summary are checked:
 (seeded; maps shaped like the protocol's messages with random fields, random bytes, nested and
 wide values up to the size cap) to the control and status endpoints. Checked: the loop survived,
 status answered throughout, the controller kept its slot (no missed commands beyond the
-watchdog's limit), and every message was refused or answered.
+watchdog's limit), and every message was refused or answered (or, past the 16 refusals a second a
+connection that is not the controller's gets, counted in the gateway's `ignored_messages`).
 
 Refused on a rig whose transport is not local (a real CAN bus or a TCP endpoint): a fuzzer has no
 business on a machine that moves.
@@ -344,13 +345,16 @@ def run_protocol(rig_arg: str, overrides: list[str], messages: int = 2000, seed:
     rep["samples"] = summ.get("samples")
     rep["faults"] = summ.get("faults")
     rep["refused_messages"] = summ.get("timing", {}).get("refused_messages")
+    # a connection that is not the controller's is answered 16 times a second; the rest are counted
+    rep["ignored_messages"] = summ.get("timing", {}).get("ignored_messages", 0)
     rep["controller"] = summ.get("controller")
     rep["checks"] = {
         **_liveness_checks(rep),
         "status_socket_answered_garbage": rep["status_socket"]["answered"] == rep["status_socket"]["asked"],
         "controller_kept_its_slot": bool(rep["controller"]) and rep["controller"].get("name") == ctl
                                     and "watchdog" not in (rep["faults"] or []),
-        "every_message_answered_or_refused": rep["replies"] == expected,
+        # (an unread one may have been a bye, which is not answered: at most all of them)
+        "every_message_answered_or_refused": expected <= rep["replies"] + rep["ignored_messages"] <= messages,
     }
     rep["ok"] = all(rep["checks"].values())
     return rep
