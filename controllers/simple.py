@@ -126,7 +126,10 @@ class PidSettings:
     """Per-axis PID on position: ``setpoints_mm`` (axis -> mm; default: hold where it starts),
     optional sinusoidal tracking ``amplitude_mm`` at ``frequency_hz`` around the set point,
     gains ``kp`` (V/mm), ``ki`` (V/(mm s)), ``kd`` (V s/mm), output limit ``limit_V``; the
-    integrator stops while the output saturates (anti-windup)."""
+    integrator stops while the output saturates (anti-windup). The derivative and the integral
+    use the samples' own time (a skipped slot is a longer step, not a kick); after a reset the
+    controller holds where the axes are and its integrator starts from the output applied
+    (tracking, as a PLC's PID does: the first command is what the DAC holds)."""
 
     setpoints_mm: dict = setting({}, unit="mm", doc="axis -> set point (default: hold where it starts)")
     amplitude_mm: float = setting(0.0, unit="mm", minval=0.0, maxval=1000.0, doc="sine tracking amplitude")
@@ -160,7 +163,15 @@ class Pid(Controller):
         self.t0 = 0.0
         self.integral = [0.0] * len(self.axes)
         self.prev_e = [0.0] * len(self.axes)
+        self.prev_k = None
         self.T = rig.sample_period_s
+        self._track: list | None = None           # set by resume: the outputs to start from, V
+
+    def resume(self, sample: Sample) -> None:
+        """A reset released the outputs: hold where the axes are now, starting from what is applied."""
+        self.reset(self.rig)
+        if sample.applied is not None:
+            self._track = [float(v) for v in sample.applied]
 
     def target(self, j: int, t: float) -> float:
         """The set point at time ``t`` (s since this controller's first sample: the sine starts at
@@ -171,20 +182,34 @@ class Pid(Controller):
     def step(self, sample: Sample) -> list[float]:
         s = self.settings
         if self.sp is None:
-            self.t0 = sample.t
-            self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
-            self.prev_e = [self.target(j, 0.0) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
+            self._start(sample)
+        dt = (sample.k - self.prev_k) * self.T if sample.k > self.prev_k else self.T   # (skipped slots: longer)
+        self.prev_k = sample.k
         u = []
         t = sample.t - self.t0
         for j, a in enumerate(self.axes):
             e = self.target(j, t) - sample[f"{a}_mm"]
-            d = (e - self.prev_e[j]) / self.T
+            d = (e - self.prev_e[j]) / dt
             self.prev_e[j] = e
             v = s.kp * e + s.ki * self.integral[j] + s.kd * d
             if -s.limit_V < v < s.limit_V:
-                self.integral[j] += e * self.T
+                self.integral[j] += e * dt
             u.append(max(-s.limit_V, min(s.limit_V, v)))
         return u
+
+    def _start(self, sample: Sample) -> None:
+        """The first sample (or the first after a reset): the set points, the error history, and
+        with a tracked output the integrator that makes the first command equal it."""
+        s = self.settings
+        self.t0 = sample.t
+        self.prev_k = sample.k - 1
+        self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
+        self.prev_e = [self.target(j, 0.0) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
+        if self._track is not None and s.ki > 0:
+            out = dict(zip(self.rig.output_names, self._track))
+            for j, o in enumerate(self.rig.output_names):
+                self.integral[j] = (out[o] - s.kp * self.prev_e[j]) / s.ki
+        self._track = None
 
 
 @dataclass(frozen=True)

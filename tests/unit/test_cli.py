@@ -106,3 +106,31 @@ def test_the_pid_sine_starts_where_the_axis_is_whatever_the_gateways_clock():
     u1 = pid.step(Sample(123_401, 123.401, [1.0, -2.0], index))
     assert all(abs(v) < 1e-9 for v in u0), u0                     # no kick at connect
     assert 0.0 < u1[0] < 1.0 and 0.0 < u1[1] < 1.0, u1            # the sine rises from there, 1.26 um in 1 ms
+
+
+
+def test_the_pid_uses_the_samples_time_and_resumes_from_the_applied_output():
+    """A skipped slot is a longer step for the PID's derivative, not a kick (it divided by a fixed
+    T: 2.63 -> -1.47 V after one skipped slot); after a reset its first command is the output the
+    DAC holds (tracking), and it holds where the axes are."""
+    from controllers.simple import Pid, PidSettings
+    from hillink.protocol import Sample
+    from tests.unit.inprocess import RIG
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+
+    def run(ks):
+        pid = Pid(PidSettings(setpoints_mm={"x": 0.0, "y": 0.0}, ki=0.0))
+        pid.reset(RIG)
+        return [pid.step(Sample(k, k * 1e-3, [0.01 * k, 0.0], index))[0] for k in ks]   # x at 10 mm/s
+    steady = run(range(10))
+    skipped = run([0, 1, 2, 3, 7, 8])                   # three slots skipped before sample 7
+    assert skipped[4] == pytest.approx(-60.0 * 0.07 - 0.5 * 10.0, abs=1e-9)   # kp e + kd de/dt, de/dt = -10 mm/s
+    assert abs(skipped[4] - steady[7]) < 1e-9 and abs(skipped[5] - steady[8]) < 1e-9
+    pid = Pid(PidSettings())
+    pid.reset(RIG)
+    for k in range(5):
+        pid.step(Sample(k, k * 1e-3, [0.2, -0.1], index))
+    back = Sample(900, 0.9, [0.35, -0.25], index, applied=[1.5, -0.5], resumed=True)
+    pid.resume(back)
+    assert pid.step(back) == pytest.approx([1.5, -0.5])        # bumpless: what the DAC holds
+    assert pid.sp == [0.35, -0.25]                            # it holds where the axes are now
