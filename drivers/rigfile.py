@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -91,10 +92,19 @@ def read_rig_data(name_or_path: str | Path, overrides: Sequence[str] = ()) -> tu
     return apply_overrides(data, overrides), str(path)
 
 
+#: a rig's name: what its ipc endpoints, lock file and shared-memory segment are named after
+MAX_RIG_NAME = 64
+RIG_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,%d}" % (MAX_RIG_NAME - 1))
+
+
 def parse_header(top: Section, source: str) -> RigHeader:
     """Read ``[rig]`` and ``[transport]`` from the top-level section (marks them used)."""
     rig = top.get_section("rig")
     name = rig.get_str("name")
+    if not RIG_NAME.fullmatch(name):
+        raise ConfigError(rig.key("name"), f"{name!r}: a rig's name is 1-{MAX_RIG_NAME} letters, digits, '-', '_' or '.', "
+                                           "not starting with '.' or '-' (it names the rig's endpoints, lock and "
+                                           "shared memory: no path characters)")
     machine = rig.get_str("machine", choices=tuple(MACHINES.names()))
     description = rig.get_str("description", "")
     period = rig.get_float("sample_period_s", 1e-3, minval=1e-4, maxval=0.1)

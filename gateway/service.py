@@ -60,7 +60,7 @@ from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realt
 from .config import RigConfig
 from .curve import CurveServer, check_private_ipc
 from .frame import BusLogSink, FramePair, ObserverSink, RecordSink, Sink
-from .instance import InstanceLock
+from .instance import InstanceLock, bus_key
 from .link import ControllerLink, bounded_socket, brief
 from .recorder import Recorder
 from .safety import SafetySupervisor
@@ -211,8 +211,8 @@ class GatewayService:
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
         eps = self.settings.endpoints
-        self.lock = InstanceLock(eps, self.rig.name)
-        self.lock.acquire()                        # one gateway per rig: refused before anything is bound
+        self.lock = InstanceLock(eps, self.rig.name, bus_key(self.rig.transport))
+        self.lock.acquire()                        # one gateway per rig and bus: refused before anything is bound
         for p in self.lock.cleaned:
             log.info("removed a dead gateway's endpoint %s", p)
         if shm.available() is None:

@@ -490,6 +490,35 @@ def test_a_second_gateway_on_a_rig_is_refused_and_the_first_keeps_serving(tmp_pa
     assert not [p for p in ipc + [ipc[0] + ".lock"] if os.path.exists(p)]   # a clean stop leaves no files
 
 
+def test_a_second_gateway_on_the_same_bus_with_other_endpoints_is_refused(tmp_path):
+    """The lock covers the device bus as well as the endpoints: a second gateway given its own
+    endpoints but the first one's shared-memory segment is refused (exit 2, the first one's PID
+    and bus named), and the first keeps serving on its segment."""
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
+        procs.append(gw)
+        other = [o for o in over if not o.startswith("gateway.")]
+        other += [f'gateway.{e}="ipc://{tmp_path}/second-{e}"' for e in ("control", "observe", "status")]
+        second = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
+                                 *sum((["--set", o] for o in other), [])], capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2, second
+        assert f"PID {gw.popen.pid}" in second.stderr and "device bus (shm:" in second.stderr, second.stderr
+        assert "Traceback" not in second.stderr
+        assert os.path.exists(f"/dev/shm/{cfg.transport.name}")                # the first one's segment stands
+        st = request(eps.status, {"type": "status"})["status"]
+        n = st["samples"]
+        assert wait_status(eps, lambda st: st["samples"] > n + 100)["faults"] == []
+        gw.popen.send_signal(signal.SIGTERM)
+        assert gw.popen.wait(10) == 0
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
 def test_a_dead_gateways_endpoints_are_cleaned_at_start(tmp_path):
     cfg, over = session("cnc-virtual")
     eps = cfg.gateway.endpoints

@@ -120,3 +120,19 @@ def test_a_controller_finds_a_labs_rig_by_name_as_the_gateway_does(tmp_path, mon
     assert "lab-cnc" in rig_endpoints("cnc-virtual").control
     with pytest.raises(ValueError, match="no rig named 'nope'"):
         rig_endpoints("nope")
+
+
+@pytest.mark.parametrize("name", ["../../etc/evil", "a" * 300, "", ".hidden", "has space", "-dash"])
+def test_a_rig_name_is_a_name_not_a_path(name):
+    """The rig's name makes its endpoints, lock and shared-memory segment: no path characters, a
+    length limit, checked at load."""
+    with pytest.raises(ConfigError, match="rig.name.*letters, digits"):
+        load_rig("cnc-virtual", [f'rig.name="{name}"'])
+
+
+def test_a_bad_rig_name_is_exit_2_with_no_traceback():
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--set",
+                        'rig.name="../../etc/evil"'], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "rig.name" in r.stderr and "Traceback" not in r.stderr, r
