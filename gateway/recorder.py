@@ -27,6 +27,15 @@ clock's. Attributes: the resolved rig (JSON), software version, mode, schema ver
 The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
 thread appends what is new to the file and flushes at least every 100 ms (every ``flush_s``).
 
+A full disk does not corrupt the record: before each write the writer looks at the space left
+(the filesystem's, or the file-size limit's); below ``RESERVE_BYTES`` it stops, marks the file
+(``stopped``) and closes it while it can, and says why in ``failed`` (the service latches the
+``recorder`` fault). The datasets grow together from ``rows``, the count of rows written whole in
+every one, which moves on only once all are written; events leave the queue only once written. A
+write that fails anyway (another error) stops recording the same way, the datasets cut back to
+``rows`` where the file still takes it. What the loop serves after is counted, not recorded. Low
+free space (below ``LOW_DISK_BYTES``) is a warning first, once.
+
 Memory is bounded whatever the run's length: the ring is touched when it is made (its pages are
 resident from the start, not taken one by one over the first minutes), and HDF5's chunk cache is
 limited to ``CHUNK_CACHE_BYTES`` per dataset (with h5py's default of 1 MiB a recording gateway
@@ -36,7 +45,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import resource
+import shutil
 import threading
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -62,6 +75,15 @@ CHUNK_CACHE_BYTES = 2 * CHUNK_ROWS * TRACE_COLUMNS * 8
 METADATA_CACHE_BYTES = 1 << 20
 #: Rows the ring holds (the writer may fall this far behind, ~65 s at 1 kHz, before rows are lost).
 RING_ROWS = 1 << 16
+#: free space on the record's filesystem below which the recorder warns (once), bytes; and how
+#: often it looks, s
+LOW_DISK_BYTES = 200 * 1024 * 1024
+DISK_CHECK_S = 1.0
+#: space kept free: below it the recorder stops and closes the file while it still can (libhdf5
+#: cannot close a file whose writes failed, and crashes the process at exit over it), bytes. A
+#: second's rows with their chunks and metadata take ~0.3 MB; the space left is the filesystem's
+#: free space or the file-size limit (``ulimit -f``), whichever is less.
+RESERVE_BYTES = 4 * 1024 * 1024
 
 
 def _dataset(grp, name, dtype, cols=None):
@@ -73,25 +95,36 @@ def _dataset(grp, name, dtype, cols=None):
 
 class Recorder:
     def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
-                 capacity: int = RING_ROWS, flush_s: float = 0.05):
+                 capacity: int = RING_ROWS, flush_s: float = 0.05, reserve_bytes: int = RESERVE_BYTES):
         self.path = Path(path)
         self.S, self.O = len(signal_names), len(output_names)
         self.C = capacity
         self.flush_s = flush_s
+        self.reserve_bytes = reserve_bytes
         self._init_ring(capacity)
         self._names: list | None = None
         self.n = 0                  # rows appended by the loop
-        self.written = 0            # rows in the file
+        self.written = 0            # rows of the ring handled by the writer (written, or lost)
+        self.rows = 0               # rows in the file, whole in every dataset
+        self.events_written = 0
         self.lost = 0
+        self.failed: str | None = None   # why recording stopped (a failed write), or None
+        self.low_disk = False
+        self._disk_checked = 0.0
         self._events: list = []
         self._stop = threading.Event()
+        self._closed = False
         self._open_file()
-        self._create_datasets(signal_names, signal_units, output_names)
-        for key, value in attrs.items():
-            self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
-        self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
-        self.f.swmr_mode = True
-        self.f.flush()
+        try:
+            self._create_datasets(signal_names, signal_units, output_names)
+            for key, value in attrs.items():
+                self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
+            self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+            self.f.swmr_mode = True
+            self.f.flush()
+        except Exception:           # (a record that cannot even be laid out is not left open)
+            self.f.close()
+            raise
         self._rings = (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
                        ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
                        ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
@@ -189,52 +222,139 @@ class Recorder:
     # ---------------------------------------------------------------- the writer thread
     def _writer(self) -> None:
         while not self._stop.wait(self.flush_s):
-            try:
-                self._write_new()
-            except Exception:  # keep recording what we can; the loop must not die of it
-                log.exception("recorder: write to %s failed", self.path)
+            self._write_new()
 
     def _write_new(self) -> None:
+        """Append what is new; at the first failure, stop recording cleanly (:meth:`_fail`)."""
+        if self.failed is not None:
+            return
+        left = self._space_left()
+        if left < self.reserve_bytes:
+            self._stop_recording(f"the record's disk is nearly full ({left / 1e6:.1f} MB left, "
+                                 f"{self.reserve_bytes / 1e6:.1f} MB kept free)")
+            return
+        try:
+            self._write_rows()
+            if self._names is not None:
+                names, self._names = self._names, None
+                self._trace_names[:] = np.array([n.encode()[:40] for n in names] + [b""] * (TRACE_COLUMNS - len(names)),
+                                                dtype="S40")
+            self._write_events()
+            self.f.flush()
+            self._check_disk()
+        except Exception as exc:  # the loop must not die of it: recording stops, the service is told
+            self._fail(exc)
+
+    def _write_rows(self) -> None:
         n = self.n
         lo = self.written
         if n - lo > self.C:                         # the writer fell a whole ring behind
             self.lost += n - lo - self.C
             lo = n - self.C
-        if n > lo:
-            i0, i1 = lo % self.C, n % self.C
-            idx = np.arange(lo, n) % self.C if i1 <= i0 else slice(i0, i1)
-            rows = [(key, arr[idx].copy()) for key, arr in self._rings]
-            # the loop went on appending while the rows were copied: a row whose slot it reached again
-            # (row r's slot is reused by row r + C, begun once n reached r + C) may be half new; such
-            # rows are dropped and counted, never written torn
-            first = max(lo, self.n - self.C + 1)
-            if first > lo:
-                self.lost += min(first, n) - lo
-                rows = [(key, a[first - lo:]) for key, a in rows]
-            m = n - max(first, lo)
-            if m > 0:
-                base = self._ds["k"].shape[0]
-                for key, a in rows:
-                    d = self._ds[key]
-                    d.resize(base + m, axis=0)
-                    d[base:base + m] = a
-            self.written = n
-        if self._names is not None:
-            names, self._names = self._names, None
-            self._trace_names[:] = np.array([n.encode()[:40] for n in names] + [b""] * (TRACE_COLUMNS - len(names)), dtype="S40")
-        if self._events:
-            evs, self._events = self._events, []
-            b = self._ev.shape[0]
-            self._ev.resize(b + len(evs), axis=0)
-            self._ev[b:] = np.array(evs, dtype=EVENT_DTYPE)
-        self.f.flush()
+        if n <= lo:
+            return
+        i0, i1 = lo % self.C, n % self.C
+        idx = np.arange(lo, n) % self.C if i1 <= i0 else slice(i0, i1)
+        rows = [(key, arr[idx].copy()) for key, arr in self._rings]
+        # the loop went on appending while the rows were copied: a row whose slot it reached again
+        # (row r's slot is reused by row r + C, begun once n reached r + C) may be half new; such
+        # rows are dropped and counted, never written torn
+        first = max(lo, self.n - self.C + 1)
+        lost = 0
+        if first > lo:
+            lost = min(first, n) - lo
+            rows = [(key, a[first - lo:]) for key, a in rows]
+        m = n - max(first, lo)
+        if m > 0:
+            base = self.rows
+            for key, a in rows:                     # every dataset from the same whole count
+                d = self._ds[key]
+                d.resize(base + m, axis=0)
+                d[base:base + m] = a
+            self.rows = base + m                    # only once all are written
+        self.lost += lost
+        self.written = n
+
+    def _write_events(self) -> None:
+        """The queued events, taken off the queue only once written."""
+        q = self._events
+        m = len(q)
+        if not m:
+            return
+        b = self.events_written
+        self._ev.resize(b + m, axis=0)
+        self._ev[b:] = np.array(q[:m], dtype=EVENT_DTYPE)
+        self.events_written = b + m
+        del q[:m]                                   # (the loop may have appended more meanwhile)
+
+    def _space_left(self) -> int:
+        """Bytes the record may still grow by: the filesystem's free space, or the file-size limit's
+        (``RLIMIT_FSIZE``) room, whichever is less."""
+        free = shutil.disk_usage(self.path.parent).free
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            free = min(free, limit - os.stat(self.path).st_size)
+        return free
+
+    def _stop_recording(self, why: str) -> None:
+        """Stop while the file can still be closed: mark it ``stopped`` (why) and close it."""
+        self.failed = why
+        log.error("recorder: %s: recording stopped at %d rows (%s)", why, self.rows, self.path)
+        try:
+            self.f.attrs["stopped"] = why
+            self.f.attrs["closed_rows"] = self.rows
+            self.f.attrs["served_rows"] = self.n
+            self.f.close()
+            self._closed = True
+        except Exception:
+            log.exception("recorder: %s could not be closed", self.path)
+
+    def _check_disk(self) -> None:
+        now = time.monotonic()
+        if now - self._disk_checked < DISK_CHECK_S:
+            return
+        self._disk_checked = now
+        free = self._space_left()
+        if free < LOW_DISK_BYTES and not self.low_disk:
+            self.low_disk = True
+            log.warning("recorder: %.1f MB free on the record's filesystem (%s): recording stops when it is full",
+                        free / 1e6, self.path.parent)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Stop recording: cut every dataset back to the rows and events written whole, and say why."""
+        self.failed = f"{type(exc).__name__}: {exc}"[:200]
+        log.error("recorder: write to %s failed (%s): recording stopped at %d rows; the record is readable up "
+                  "to there", self.path, self.failed, self.rows)
+        try:
+            for d in self._ds.values():
+                if d.shape[0] != self.rows:
+                    d.resize(self.rows, axis=0)
+            if self._ev.shape[0] != self.events_written:
+                self._ev.resize(self.events_written, axis=0)
+            self.f.flush()
+        except Exception:       # the disk may refuse even that: the readers' SWMR view stays what was flushed
+            log.debug("recorder: could not cut the datasets back", exc_info=True)
+
+    def status(self) -> dict:
+        """What the record holds against what the loop served (``unrecorded``: served, not in the file)."""
+        return {"path": str(self.path), "rows": self.rows, "served": self.n, "lost": self.lost,
+                "unrecorded": self.n - self.rows, "events": self.events_written, "failed": self.failed,
+                "low_disk": self.low_disk}
 
     def close(self) -> None:
         if self._stop.is_set():
             return
         self._stop.set()
         self._thread.join(timeout=10)
+        self._write_new()
+        if self._closed:
+            return
         try:
-            self._write_new()
-        finally:
+            if self.failed is None:     # the integrity marks `hil record summary` checks
+                self.f.attrs["closed_rows"] = self.rows
+                self.f.attrs["served_rows"] = self.n
             self.f.close()
+        except Exception as exc:  # (a full disk may refuse the last metadata: the file is as last flushed)
+            if self.failed is None:
+                self.failed = f"{type(exc).__name__}: {exc}"[:200]
+            log.error("recorder: closing %s failed: %s", self.path, exc)

@@ -207,6 +207,7 @@ class GatewayService:
         self._observe_sink: ObserverSink | None = None
         self._profile = Profile("gateway")
         self.curve = None                          # the CURVE server of TCP endpoints (gateway.curve)
+        self._recorder_told = False                # the recorder's failure was handed to the safety supervisor
 
     # ------------------------------------------------------------------ set-up
     def _open(self) -> None:
@@ -236,7 +237,7 @@ class GatewayService:
         # (transport.wait = "spin": the lane's ends never sleep)
         self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k,
                                    LANE_SPIN_ALWAYS_US if self.rig.transport.spinning else LANE_SPIN_US,
-                                   self.safety.controller_failed)
+                                   lambda k, detail: self.safety.failed(k, "controller", detail))
         # every socket bounded (MAX_MESSAGE_BYTES): an oversized message drops its sender unread
         self.obs = bounded_socket(self._ctx, zmq.XPUB)      # XPUB: it sees observers (un)subscribe
         self.stat = bounded_socket(self._ctx, zmq.REP)
@@ -555,8 +556,13 @@ class GatewayService:
             st.late_ns.append(f.late_ns)
         if f.turnaround_ns >= 0:
             st.turnaround_ns.append(f.turnaround_ns)
-        if side and self.stat.getsockopt(_EVENTS) & _POLLIN:
-            self._answer_status(f.k)
+        if side:
+            rec = self.recorder
+            if rec is not None and rec.failed is not None and not self._recorder_told:
+                self._recorder_told = True          # (the writer thread stopped: the recorder fault)
+                self.safety.failed(f.k, "recorder", rec.failed)
+            if self.stat.getsockopt(_EVENTS) & _POLLIN:
+                self._answer_status(f.k)
 
     def _drain_events(self) -> None:
         """The safety events since the last drain: into the record and the recent list (``hil
@@ -645,6 +651,7 @@ class GatewayService:
             "security": self.curve.status() if self.curve is not None else {"curve": False},
             "program": None if self._start is None else self._start.status(),
             "record": self.record_path,
+            "recording": self.recorder.status() if self.recorder is not None else None,
             "bus_log": None if self.buslog is None else {"path": self.bus_log_path, "frames": self.buslog.frames},
             "realtime_setup": self.rt_got,
             "process": self.cost.report(st.samples),

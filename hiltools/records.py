@@ -48,6 +48,40 @@ def load(path: str | Path) -> dict:
     return out
 
 
+def integrity(path: str | Path) -> list[str]:
+    """What is wrong with a record, in words (empty: nothing): datasets of unequal length, sample
+    numbers that do not increase, events without a kind, a file its gateway did not close (killed,
+    or its disk filled), samples served and not recorded."""
+    problems = []
+    with open_record(path) as f:
+        lengths = {}
+        for grp in ("samples", "timing", "controller"):
+            if grp in f:
+                for name, d in f[grp].items():
+                    if name != "names":
+                        lengths[f"{grp}/{name}"] = d.shape[0]
+        if len(set(lengths.values())) > 1:
+            problems.append("datasets of unequal length: " + ", ".join(f"{k} {v}" for k, v in sorted(lengths.items())))
+        k = f["samples/k"][:]
+        if len(k) > 1 and np.any(np.diff(k) <= 0):
+            i = int(np.argmax(np.diff(k) <= 0))
+            problems.append(f"sample numbers do not increase at row {i + 1} ({int(k[i])} then {int(k[i + 1])})")
+        ev = f["events"][:]
+        if len(ev) and np.any(ev["kind"] == b""):
+            problems.append(f"{int(np.sum(ev['kind'] == b''))} event(s) without a kind")
+        closed, served = f.attrs.get("closed_rows"), f.attrs.get("served_rows")
+        stopped = f.attrs.get("stopped")
+        if stopped is not None:
+            problems.append(f"recording stopped early: {stopped}; the record holds {len(k)} rows, what was served "
+                            "after is not in it (the gateway's summary counts it)")
+        elif closed is None:
+            problems.append(f"the gateway did not close the record (killed, or its disk filled): it is readable "
+                            f"up to row {len(k)}, what was served after is not in it")
+        elif served is not None and int(served) != int(closed):
+            problems.append(f"{int(served) - int(closed)} sample(s) served were not recorded (the writer fell behind)")
+    return problems
+
+
 def summary(path: str | Path) -> dict:
     r = load(path)
     n = len(r["k"])
@@ -89,6 +123,7 @@ def summary(path: str | Path) -> dict:
         "faults_seen": faults_seen,
         "events": len(r["events"]),
         "event_kinds": sorted({e["kind"] for e in r["events"]}),
+        "integrity": integrity(path),
         "timing": {"p50_late_us": _pct(late, 50), "p99_late_us": _pct(late, 99), "max_late_us": _f(late.max()) if n else None,
                    "p50_turnaround_us": _pct(turn, 50), "p99_turnaround_us": _pct(turn, 99)},
     }

@@ -18,6 +18,8 @@ Every sample, after the measurements are in and before the command goes out, the
    ``watchdog``      no valid command for ``samples`` samples: every output safe;
    ``controller_error`` the controller failed (said so in its bye) or commanded a value that is not
                      finite: every output safe;
+   ``recorder``      the record cannot be written (a full disk): recording stopped, every output
+                     safe (``stop_outputs``);
    ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
                      send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
                      the same sample; a reset clears it after ``quiet_samples`` without one;
@@ -40,7 +42,8 @@ a built-in one is imported below; a lab's is an entry point of group ``hil.inter
 from __future__ import annotations
 
 # the built-in interlocks, in the order their fault bits are given (the record's faults word)
-from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion, controller_error  # noqa: F401, I001
+from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion  # noqa: F401, I001
+from . import controller_error, recorder_fault  # noqa: F401, I001  (after: their bits are the next ones)
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds, interlock
 from .force_limit import FORCE_COMPONENTS, ForceLimit, ForceLimitSettings, StoppingModel
 from .supervisor import (QUIET_KINDS, ROUTINE_KINDS, Event, InterlockSpec, SafetyConfig, SafetySupervisor,

@@ -103,7 +103,8 @@ class Interlock:
 
     And on transitions: :meth:`still_present` (why a reset may not clear its fault), :meth:`cleared`
     (a reset cleared it), :meth:`input_jumped` (an input came back from silence elsewhere),
-    :meth:`controller_failed` (the controller said it failed),
+    :meth:`failed` (a part outside the loop failed: ``what`` is ``"controller"`` (it said so in
+    its bye) or ``"recorder"`` (the record cannot be written)),
     :meth:`attach` (the gateway's frame dispatcher). Only the hooks a class overrides are called
     per sample. Class attributes: ``fault`` (the fault kind it latches: a bit of the record's
     faults word), ``always`` (every rig has one, with default settings when its table is left out:
@@ -132,7 +133,7 @@ class Interlock:
     def input_jumped(self, k: int, name: str, detail: str, outputs) -> None:
         pass
 
-    def controller_failed(self, k: int, detail: str) -> None:
+    def failed(self, k: int, what: str, detail: str) -> None:
         pass
 
     def attach(self, dispatcher) -> None:

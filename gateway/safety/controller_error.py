@@ -3,7 +3,7 @@
 Two things are a controller's failure, not a sample's bad luck: a command with a value that is not
 finite (NaN is what a dict command that names no output of this rig becomes), and a controller
 that says so itself (its ``step`` raised: the runner's ``bye`` carries the error, and
-:meth:`SafetySupervisor.controller_failed` hands it here). Either latches ``controller_error`` and
+:meth:`SafetySupervisor.failed` hands it here). Either latches ``controller_error`` and
 holds every output safe; the gateway exits 1 at the end of the run. A reset clears it (a fixed
 controller reconnects first).
 """
@@ -46,7 +46,7 @@ class ControllerError(Interlock):
                                    f"compute, or an output it did not name; outputs: {', '.join(sup.outputs)})",
                       sup.outputs)
 
-    def controller_failed(self, k: int, detail: str) -> None:
+    def failed(self, k: int, what: str, detail: str) -> None:
         sup = self.sup
-        if "controller_error" not in sup.latched:
+        if what == "controller" and "controller_error" not in sup.latched:
             sup.latch(k, self, "", f"the controller failed: {detail}", sup.outputs)

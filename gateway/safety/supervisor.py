@@ -259,10 +259,11 @@ class SafetySupervisor:
                 il.input_jumped(k, name, f"{name} jumped {jump:+.4f} mm after {gap} silent samples", outs)
             self.untrusted.add(name)
 
-    def controller_failed(self, k: int, detail: str) -> None:
-        """The controller said it failed (its ``bye`` carried an error): ``controller_error``."""
+    def failed(self, k: int, what: str, detail: str) -> None:
+        """A part outside the loop failed: ``what`` = ``"controller"`` (its ``bye`` carried an error:
+        ``controller_error``) or ``"recorder"`` (the record cannot be written: ``recorder``)."""
         for il in self.interlocks:
-            il.controller_failed(k, detail)
+            il.failed(k, what, detail)
 
     def watch_nodes(self, nodes, input_nodes: dict) -> None:
         """The node monitor (``drivers.node_status.NodeMonitor``) and which nodes send each input:

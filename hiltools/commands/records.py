@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from hiltools import records
 from hiltools.export import ExportError, export
@@ -18,14 +19,16 @@ def summary(args) -> int:
         s = records.summary(args.file)
     if args.json:
         print(json.dumps(s, indent=2, default=str))
-        return 0
-    print(f"{s['file']}: rig {s['rig']}, {s['mode']}, {s['samples']} samples (k {s['first_k']}..{s['last_k']}), "
-          f"{s['duration_s']} s simulated in {s['wall_s']} s")
-    print(f"  missed commands {s['missed_commands']}, skipped samples {s['skipped_samples']}, "
-          f"faults {', '.join(s['faults_seen']) or 'none'}, {s['events']} events {s['event_kinds']}")
-    for n, v in s["signals"].items():
-        print(f"  {n:24s} [{v['min']}, {v['max']}] {v['unit']}")
-    return 0
+    else:
+        print(f"{s['file']}: rig {s['rig']}, {s['mode']}, {s['samples']} samples (k {s['first_k']}..{s['last_k']}), "
+              f"{s['duration_s']} s simulated in {s['wall_s']} s")
+        print(f"  missed commands {s['missed_commands']}, skipped samples {s['skipped_samples']}, "
+              f"faults {', '.join(s['faults_seen']) or 'none'}, {s['events']} events {s['event_kinds']}")
+        for n, v in s["signals"].items():
+            print(f"  {n:24s} [{v['min']}, {v['max']}] {v['unit']}")
+    for p in s["integrity"]:          # exit 1: the record is not whole (README: exit codes)
+        print(f"hil record summary: {args.file}: {p}", file=sys.stderr)
+    return 1 if s["integrity"] else 0
 
 
 @command("record plot", "draw a record", FILE, arg("--out", required=True, help="PNG file to write"))

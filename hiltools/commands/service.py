@@ -62,4 +62,9 @@ def gateway(args) -> int:
     if latched:       # exit 1: a fault latched during the run (README: exit codes)
         print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
         return 1
+    rec = res.get("recording")
+    if rec and (rec["failed"] or rec["unrecorded"]):     # exit 1 too: the record is not whole
+        print(f"hil: the record {rec['path']} holds {rec['rows']} of the {rec['served']} samples served"
+              + (f" (recording failed: {rec['failed']})" if rec["failed"] else ""), file=sys.stderr)
+        return 1
     return 0

@@ -662,3 +662,66 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     served = np.isfinite(r["requested"][:, 0])
     assert served.mean() > 0.6, served.mean()
     assert len(r["k"]) > 0.8 * (r["k"][-1] + 1)                        # and the samples served
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 6 MB filesystem for a record: a tmpfs where this user may mount one (root), else None
+    (the test then limits the gateway's file size instead, as ``ulimit -f`` does)."""
+    d = tmp_path / "small"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(d)], capture_output=True)
+    if r.returncode != 0:
+        yield d, False
+        return
+    try:
+        yield d, True
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_a_record_that_fills_its_disk_stops_cleanly_and_the_gateway_says_so(tmp_path, small_disk):
+    """Recording into a 6 MB filesystem until it fills: the recorder stops while it can close the
+    file (a `recorder` fault: every output safe), the loop runs on to its end, the gateway exits 1
+    saying how many samples the record holds, with no crash (it once died of SIGBUS in libhdf5),
+    its lock and ipc files removed; the record reads, aligned, and ``hil record summary`` says it
+    stopped early (exit 1)."""
+    import resource
+    d, mounted = small_disk
+    rec = str(d / "full.h5")
+    limit = None if mounted else 6 * 1024 * 1024
+
+    def limited():                       # (no tmpfs: the file-size limit stands in for the full disk)
+        if limit:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = subprocess.Popen([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "lockstep",
+                               "--json", "--record", rec, "--duration", "20", *sum((["--set", o] for o in over), [])],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=limited)
+        procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"]))
+        out, err = gw.communicate(timeout=180)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    assert gw.returncode == 1, err[-2000:]
+    summ = json.loads(out.strip().splitlines()[-1])
+    assert "recorder" in summ["faults"] and "disk is nearly full" in summ["recording"]["failed"], summ["recording"]
+    r = summ["recording"]
+    assert 0 < r["rows"] < r["served"] == summ["samples"] == 20_000
+    latched = [e for e in summ["recent_events"] if e["kind"] == "recorder"]
+    assert latched and latched[0]["latched"]
+    ipc = [e[len("ipc://"):] for e in (eps.control, eps.observe, eps.status)]
+    assert not [p for p in ipc + [ipc[0] + ".lock"] if os.path.exists(p)]
+    rd = records.load(rec)
+    assert len(rd["k"]) == r["rows"] and np.array_equal(rd["k"], np.arange(r["rows"]))
+    assert len(rd["applied"]) == len(rd["wall_s"]) == len(rd["trace"]) == r["rows"]
+    assert all(e["kind"] for e in rd["events"])
+    s = subprocess.run([sys.executable, "-m", "hiltools", "record", "summary", rec], capture_output=True, text=True,
+                       timeout=60)
+    assert s.returncode == 1 and "recording stopped early" in s.stderr, s

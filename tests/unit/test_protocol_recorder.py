@@ -127,3 +127,49 @@ def test_wait_status_without_a_gateway_gives_up_at_its_time_out(tmp_path):
     t0 = time.monotonic()
     st, ok = wait_status(f"ipc://{tmp_path}/nobody", lambda st: True, timeout_s=0.3, every_s=0.05, ask_timeout_s=0.1)
     assert (st, ok) == (None, False) and 0.3 <= time.monotonic() - t0 < 2.0
+
+
+FULL_DISK = """
+import resource, signal, sys, json
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)        # a write past the limit fails (EFBIG), as on a full disk
+resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
+from gateway.recorder import Recorder
+rec = Recorder(sys.argv[1], [f"s{i}" for i in range(7)], ["mm"] * 7, ["u_x", "u_y"], {}, flush_s=1e6,
+               reserve_bytes=150_000)
+sig, u = [0.1] * 7, [0.5, -0.5]
+for k in range(20_000):
+    rec.append(k, k * 1e-3, sig, u, u, 0, 0, 0, k * 1e-3, 1.0, 1.0, 0, 0, (1.0, 2.0))
+    if k % 100 == 0:
+        rec.event(k, "controller", f"event at {k}", False)
+    if k % 50 == 49:
+        rec._write_new()                                 # (the writer thread's step, in this thread)
+rec.close()
+print(json.dumps(rec.status()))
+"""
+
+
+def test_a_full_disk_stops_recording_cleanly_with_an_aligned_readable_record(tmp_path):
+    """Recording until the file cannot grow (a size-limited file: RLIMIT_FSIZE, as a full disk;
+    the gateway's test fills a real tmpfs): the writer stops while it can still close the file (its
+    reserve: libhdf5 crashed the process at exit over a file whose writes had failed), says why,
+    every dataset holds the same rows and the events all those written (a dataset was resized
+    before it was written and events dropped before they were: one failed write misaligned them),
+    the file reads, and ``hil record summary`` says what is wrong with exit 1."""
+    import subprocess
+    import sys
+    path = tmp_path / "full.h5"
+    r = subprocess.run([sys.executable, "-c", FULL_DISK, str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    st = json.loads(r.stdout.strip().splitlines()[-1])
+    assert st["failed"] and 0 < st["rows"] < 20_000 and st["served"] == 20_000 and st["unrecorded"] == 20_000 - st["rows"]
+    rec = records.load(path)
+    assert len(rec["k"]) == st["rows"] and np.array_equal(rec["k"], np.arange(st["rows"]))   # aligned, no zero rows
+    assert len(rec["applied"]) == len(rec["wall_s"]) == len(rec["trace"]) == st["rows"]
+    assert [e["k"] for e in rec["events"]] == list(range(0, 100 * len(rec["events"]), 100))   # none lost between
+    assert all(e["kind"] == "controller" for e in rec["events"])
+    problems = records.integrity(path)
+    assert problems and "recording stopped early: the record's disk is nearly full" in problems[0], problems
+    assert len(problems) == 1, problems
+    out = subprocess.run([sys.executable, "-m", "hiltools", "record", "summary", str(path)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 1 and "recording stopped early" in out.stderr, out

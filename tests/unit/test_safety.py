@@ -73,7 +73,7 @@ def test_non_finite_refused_alone_where_the_rig_says_so(schema, bad):
 def test_a_controller_that_says_it_failed_latches_controller_error(cnc):
     sup, ds = cnc
     feed(ds, 0)
-    sup.controller_failed(0, "controller 'pid': KeyError: 'x'")
+    sup.failed(0, "controller", "controller 'pid': KeyError: 'x'")
     assert sup.check(0, [1.0, 1.0]) == [0.0, 0.0] and "KeyError" in sup.latched["controller_error"].detail
 
 
@@ -371,8 +371,8 @@ def test_the_built_in_fault_bits_never_move():
     and the record says which: its ``bits``)."""
     from gateway.safety import FAULT_KINDS
     assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion",
-                           "controller_error")
-    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64]
+                           "controller_error", "recorder")
+    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64, 128]
 
 
 def test_a_command_not_renewed_is_held_a_few_samples_then_ramps_to_safe(cnc):

@@ -1,0 +1,36 @@
+"""``recorder``: the record cannot be written (a full disk, a failed write). Every rig has one.
+
+The recorder's writer thread stops at the first failed write, with every dataset cut back to the
+rows written whole (:mod:`gateway.recorder`); the service hands the failure here
+(:meth:`SafetySupervisor.failed`). A run whose record is lost is void for a lab, so by default
+every output goes safe (``stop_outputs = true``); with ``false`` the run goes on unrecorded. Either
+way the fault is latched (the gateway exits 1); a reset clears it, but the recording stays stopped
+(the samples served and not recorded are counted in the summary's ``record``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hilconf import setting
+
+from .base import Interlock, interlock
+
+
+@dataclass(frozen=True)
+class RecorderSettings:
+    """The record cannot be written (a full disk): latched; every output safe unless ``stop_outputs = false``."""
+
+    stop_outputs: bool = setting(True, doc="a record that cannot be written holds every output safe (a run "
+                                           "without its record is void); false: the run goes on unrecorded")
+
+
+@interlock("recorder", RecorderSettings)
+class RecorderFault(Interlock):
+    fault = "recorder"
+    always = True
+
+    def failed(self, k: int, what: str, detail: str) -> None:
+        sup = self.sup
+        if what == "recorder" and "recorder" not in sup.latched:
+            sup.latch(k, self, "", f"the record cannot be written: {detail}; recording stopped",
+                      sup.outputs if self.s.stop_outputs else ())
