@@ -637,15 +637,16 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     procs = []
     try:
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
-        gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, 5.0, wait_controller_s=30.0)
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, 8.0, wait_controller_s=30.0)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
-        st = wait_status(eps, lambda st: connected(st, 500), "the controller connected")
+        wait_status(eps, lambda st: connected(st, 500), "the controller connected")
         flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
                                timeout=60)
         sent, replies = map(int, flood.stdout.split())
-        st = wait_status(eps, lambda st: True)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
+        time.sleep(0.05)
+        st = gw.last_json()                                           # (its summary: the run's counts)
     finally:
         for p in reversed(procs):
             p.stop()
