@@ -128,8 +128,9 @@ class PidSettings:
     gains ``kp`` (V/mm), ``ki`` (V/(mm s)), ``kd`` (V s/mm), output limit ``limit_V``; the
     integrator stops while the output saturates (anti-windup). The derivative and the integral
     use the samples' own time (a skipped slot is a longer step, not a kick); after a reset the
-    controller holds where the axes are and its integrator starts from the output applied
-    (tracking, as a PLC's PID does: the first command is what the DAC holds)."""
+    controller holds its ``setpoints_mm`` (or, without them, where the axes are then) and its
+    integrator starts from the output applied (tracking, as a PLC's PID does: the first command is
+    what the DAC holds)."""
 
     setpoints_mm: dict = setting({}, unit="mm", doc="axis -> set point (default: hold where it starts)")
     amplitude_mm: float = setting(0.0, unit="mm", minval=0.0, maxval=1000.0, doc="sine tracking amplitude")

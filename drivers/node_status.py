@@ -20,7 +20,7 @@ so none straggles into the next sample.
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .errors import REJECT_REASONS, FrameError
 from .schema import Schema
@@ -39,8 +39,8 @@ HEARTBEAT_BASE_ID = 0x700
 #: Default heartbeat period, samples. Nodes send when (sync counter % period) == node number, so at
 #: most one heartbeat shares a sample with the measurements (see drivers.busload).
 DEFAULT_HEARTBEAT_EVERY = 10
-#: how long a node's largest recent lag is remembered (:meth:`NodeMonitor.recent_lag`), samples
-LAG_MEMORY_SAMPLES = 200
+#: how many of a node's last heartbeats its lag spread is taken over (:attr:`NodeState.lag_spread`)
+LAG_MEMORY = 20
 
 
 def heartbeat_message(node: str) -> str:
@@ -59,8 +59,8 @@ class NodeState:
     expected_from: int | None = None   # expected since this sample (it answered the join)
     heartbeats: int = 0
     lag: int = 0                 # samples between the SYNC the node answered and the one being served
-    lag_max: int = 0             # the largest lag of its heartbeats over the last LAG_MEMORY_SAMPLES
-    lag_max_k: int = -1          # the sample that lag was seen in
+    lag_spread: int = 0          # largest minus smallest lag of its last LAG_MEMORY heartbeats
+    recent_lags: list = field(default_factory=list)
     out_of_step: int = 0         # heartbeats that came with a lag
 
     @property
@@ -135,8 +135,11 @@ class NodeMonitor:
         st.heartbeats += 1
         st.last_k = k - lag
         st.lag = lag
-        if lag >= st.lag_max or k - st.lag_max_k > LAG_MEMORY_SAMPLES:
-            st.lag_max, st.lag_max_k = lag, k
+        lags = st.recent_lags
+        lags.append(lag)
+        if len(lags) > LAG_MEMORY:
+            del lags[0]
+        st.lag_spread = max(lags) - min(lags)   # (per heartbeat, not per sample)
         if st.expected_from is None:
             st.expected_from = st.last_k
         if lag:
@@ -148,10 +151,11 @@ class NodeMonitor:
         self.rejected[reason] += 1
 
     def recent_lag(self, st: NodeState, k: int) -> int:
-        """The largest lag of ``st``'s heartbeats within the last :data:`LAG_MEMORY_SAMPLES` before
-        sample ``k``: how much older than its sample a frame of that node may be (between two
-        heartbeats a lag is not known, so an estimate over time allows for the largest seen)."""
-        return st.lag_max if k - st.lag_max_k <= LAG_MEMORY_SAMPLES + self.heartbeat_every else 0
+        """How much the age of ``st``'s frames has varied lately: the spread (largest minus smallest)
+        of the lags of its last :data:`LAG_MEMORY` heartbeats. A steady lag shifts every frame alike
+        and costs a difference over time nothing; a lag that changes (a node catching up) makes one
+        step cover more periods than its samples, by at most this much."""
+        return st.lag_spread
 
     def is_silent(self, node: int, k: int) -> bool:
         st = self.nodes.get(node)

@@ -120,6 +120,7 @@ class Recorder:
             for key, value in attrs.items():
                 self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
             self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
+            self.f.attrs["integrity_marks"] = 1     # (hil record summary checks closed_rows only where this is)
             self.f.swmr_mode = True
             self.f.flush()
         except Exception:           # (a record that cannot even be laid out is not left open)
@@ -129,6 +130,8 @@ class Recorder:
                        ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
                        ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
                        ("trace", self.trace))
+        #: bytes a row takes in the file (its chunks' share; their index and the metadata come on top)
+        self._row_bytes = sum(a.itemsize * (a.size // self.C) for _, a in self._rings) + 64
         self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
         self._thread.start()
 
@@ -217,6 +220,8 @@ class Recorder:
         self._names = list(names)[:TRACE_COLUMNS]
 
     def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
+        if self.failed is not None:             # (recording stopped: nothing would take them off the queue)
+            return
         self._events.append((k, kind.encode()[:24], detail.encode("utf-8", "replace")[:200], int(latched)))
 
     # ---------------------------------------------------------------- the writer thread
@@ -228,12 +233,13 @@ class Recorder:
         """Append what is new; at the first failure, stop recording cleanly (:meth:`_fail`)."""
         if self.failed is not None:
             return
-        left = self._space_left()
-        if left < self.reserve_bytes:
-            self._stop_recording(f"the record's disk is nearly full ({left / 1e6:.1f} MB left, "
-                                 f"{self.reserve_bytes / 1e6:.1f} MB kept free)")
-            return
         try:
+            left = self._space_left()
+            pending = (self.n - self.written) * self._row_bytes     # (a writer that fell behind writes more at once)
+            if left - pending < self.reserve_bytes:
+                self._stop_recording(f"the record's disk is nearly full ({left / 1e6:.1f} MB left, "
+                                     f"{self.reserve_bytes / 1e6:.1f} MB kept free)")
+                return
             self._write_rows()
             if self._names is not None:
                 names, self._names = self._names, None

@@ -338,7 +338,10 @@ class GatewayService:
             log.exception("the last record row could not be written")
         self._drain_events()
         if self.recorder is not None:
-            self.recorder.close()
+            try:
+                self.recorder.close()
+            except Exception:                      # (the lock, sockets and bus are released whatever the disk did)
+                log.exception("the record could not be closed")
         self.bus.close()
         self._close_sockets()
         self.lock.release()                        # and the ipc socket files with it

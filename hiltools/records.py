@@ -74,8 +74,8 @@ def integrity(path: str | Path) -> list[str]:
         if stopped is not None:
             problems.append(f"recording stopped early: {stopped}; the record holds {len(k)} rows, what was served "
                             "after is not in it (the gateway's summary counts it)")
-        elif closed is None:
-            problems.append(f"the gateway did not close the record (killed, or its disk filled): it is readable "
+        elif closed is None and "integrity_marks" in f.attrs:      # (records before it carry no marks)
+            problems.append(f"the gateway did not close the record (killed, or a write failed): it is readable "
                             f"up to row {len(k)}, what was served after is not in it")
         elif served is not None and int(served) != int(closed):
             problems.append(f"{int(served) - int(closed)} sample(s) served were not recorded (the writer fell behind)")

@@ -4,8 +4,9 @@ The recorder's writer thread stops at the first failed write, with every dataset
 rows written whole (:mod:`gateway.recorder`); the service hands the failure here
 (:meth:`SafetySupervisor.failed`). A run whose record is lost is void for a lab, so by default
 every output goes safe (``stop_outputs = true``); with ``false`` the run goes on unrecorded. Either
-way the fault is latched (the gateway exits 1); a reset clears it, but the recording stays stopped
-(the samples served and not recorded are counted in the summary's ``record``).
+way the fault is latched (the gateway exits 1); with ``stop_outputs`` a reset does not clear it
+(recording cannot start again in the run), without it a reset does and the run goes on unrecorded
+(the samples served and not recorded are counted in the summary's ``recording``).
 """
 from __future__ import annotations
 
@@ -34,3 +35,9 @@ class RecorderFault(Interlock):
         if what == "recorder" and "recorder" not in sup.latched:
             sup.latch(k, self, "", f"the record cannot be written: {detail}; recording stopped",
                       sup.outputs if self.s.stop_outputs else ())
+
+    def still_present(self, f, k: int) -> str | None:
+        if self.s.stop_outputs:
+            return ("recording stopped and cannot start again in this run (a run without its record is void): "
+                    "free space and restart the gateway, or set [safety.recorder] stop_outputs = false")
+        return None

@@ -2,13 +2,13 @@
 
 The axes' speed is judged over the frames' time, not one sample's difference: the displacement
 from the newest frame back to the one ``window_samples`` (10) before it, over the samples between
-them plus the largest recent lag of the axes' nodes (:meth:`SafetySupervisor.lag_allowance`). A
-node that answers SYNC late has its frames taken for later samples; when it catches up, one
-sample's step covers the periods it lagged, and read over one sample that was a speed the drive
-cannot reach (a host that stalled tripped ``speed_limit`` at 36 mm/s on an 18.8 mm/s drive). Over
-the window the error is the lag's change over ``window_samples + lag`` periods, and the allowance
-makes the estimate err low, never high. A real overspeed is seen within the window (10 ms: the
-drives' time constant is 10-20 ms).
+them plus the recent spread of the axes' nodes' heartbeat lags (:meth:`SafetySupervisor.lag_allowance`),
+at most half the window. A node that answers SYNC late has its frames taken for later samples;
+when it catches up, one sample's step covers the periods it lagged, and read over one sample that
+was a speed the drive cannot reach (a host that stalled tripped ``speed_limit`` at 36 mm/s on an
+18.8 mm/s drive). A steady lag shifts every frame alike and is no allowance, so a real overspeed
+is seen within the window (10 ms: the drives' time constant is 10-20 ms) at full sensitivity; while
+a node's lag varies by L samples the limit reads up to (window + L) / window higher.
 """
 from __future__ import annotations
 
@@ -87,6 +87,8 @@ class SpeedLimit(Interlock):
         if span <= 0:
             return 0.0, 0, 0
         lag = self.sup.lag_allowance(self._names[i], k)
+        if lag > w // 2:
+            lag = w // 2                         # (a bogus heartbeat costs at most a third of the sensitivity)
         return (rx[h] - rx[j]) / ((span + lag) * self.sup.T), span, lag
 
     def check(self, k: int) -> None:

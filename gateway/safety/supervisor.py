@@ -68,8 +68,9 @@ class InterlockSpec:
 class SafetyConfig:
     """``[safety]`` of a rig file: ``resettable``, ``resume_slew_V_per_s``, ``hold_command_samples`` and one
     ``[safety.<name>]`` table per interlock (``kind`` one of :data:`INTERLOCKS`; a table named
-    after its kind may leave ``kind`` out). A rig always has a watchdog, a stale-input rule and a
-    bus-intrusion rule."""
+    after its kind may leave ``kind`` out). A rig always has the interlocks whose class says
+    ``always``: a watchdog, a stale-input rule, a bus-intrusion rule, a controller-error rule and a
+    recorder rule."""
 
     interlocks: tuple = ()
     resettable: tuple = field(default_factory=fault_kinds)
@@ -178,8 +179,8 @@ class SafetySupervisor:
         self._held_prev = [False] * self.n
         self.hold_samples = cfg.hold_command_samples
         self._command_k = -1                   # the last sample a valid command came for
+        self._held_n = 0                       # samples served since then without one (the host's stalls not counted)
         self._expiring = False                 # a held command ran out: its outputs ramp to safe
-        self._k_prev = -1                      # the last sample checked (a skipped slot is time too)
         self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
         self._held_seen = 0
         self.T = sample_period_s
@@ -272,8 +273,9 @@ class SafetySupervisor:
         self._input_nodes = {n: tuple(nodes.nodes[i] for i in ns if i in nodes.nodes) for n, ns in input_nodes.items()}
 
     def lag_allowance(self, name: str, k: int) -> int:
-        """Samples by which a frame of input ``name`` taken in sample ``k`` may be older than its
-        sample: the largest recent lag of its nodes' heartbeats (0 without a node monitor)."""
+        """Samples by which the frames of input ``name`` may have changed age lately (a node catching
+        up after answering late): the spread of its nodes' recent heartbeat lags (0 without a node
+        monitor; a steady lag is no allowance)."""
         nodes = self._nodes
         if nodes is None:
             return 0
@@ -314,16 +316,16 @@ class SafetySupervisor:
         # 2. the command, or the watchdog
         for il in self._commands:
             il.command(k, requested, controlled)
-        # the samples since the last check: a skipped slot is time the ramps below must count
-        dk = k - self._k_prev if self._k_prev >= 0 else 1
-        self._k_prev = k
         if requested is None and not controlled:
             u = list(self.safe)
         elif requested is None:
-            u = self._hold(k, dk)
+            u = self._hold(k)
         else:
             self._command_k = k
-            self._expiring = False
+            self._held_n = 0
+            if self._expiring:                 # back after an expired hold: slew from where it ramped to
+                self._expiring = False
+                self._slewing = [True] * self.n
             u = self._checked_request(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
         # one released since then starts to slew
@@ -338,7 +340,7 @@ class SafetySupervisor:
         if any(self._slewing):
             for i in range(self.n):
                 if self._slewing[i]:
-                    step = self.slew_V[i] * dk
+                    step = self.slew_V[i]           # (per update: the DAC held through a stall)
                     prev = self.last_applied[i]
                     if abs(u[i] - prev) <= step:
                         self._slewing[i] = False
@@ -355,19 +357,21 @@ class SafetySupervisor:
         self.last_applied = u
         return u
 
-    def _hold(self, k: int, dk: int) -> list[float]:
-        """No command this sample: the last one applied, for ``hold_command_samples`` after the
-        last command came; then each output ramps towards its safe value at the resume slew rate
-        (``dk``: the samples since the last check)."""
+    def _hold(self, k: int) -> list[float]:
+        """No command this sample: the last one applied, for ``hold_command_samples`` served
+        samples (a slot the gateway itself skipped is not the controller's miss); then each output
+        ramps towards its safe value at the resume slew rate, one step per update (the DAC held
+        its value through a stall). A command that comes again slews back from there."""
         u = list(self.last_applied)
-        if self._command_k < 0 or k - self._command_k <= self.hold_samples:
+        self._held_n += 1
+        if self._command_k < 0 or self._held_n <= self.hold_samples:
             return u
         if not self._expiring:
             self._expiring = True
             self.event(k, "hold_expired", f"no command since sample {self._command_k}: the outputs held for "
                                           f"{self.hold_samples} samples ramp to their safe values")
         for i in range(self.n):
-            step, safe, v = self.slew_V[i] * dk, self.safe[i], u[i]
+            step, safe, v = self.slew_V[i], self.safe[i], u[i]
             u[i] = safe if abs(v - safe) <= step else (v - step if v > safe else v + step)
         return u
 

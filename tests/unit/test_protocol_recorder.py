@@ -61,6 +61,7 @@ def test_recorder_writes_every_row_and_event(tmp_path):
     s = records.summary(path)
     assert s["samples"] == 3000 and s["missed_commands"] == len(range(0, 3000, 7)) and s["mode"] == "lockstep"
     assert s["signals"]["x_mm"]["max"] == pytest.approx(299.9)
+    assert s["integrity"] == [] and rec.status()["unrecorded"] == 0       # closed whole: nothing wrong
 
 
 def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path):

@@ -145,21 +145,20 @@ def test_speed_interlock(cnc):
 @pytest.mark.parametrize("watched", [True, False])
 def test_a_node_that_catches_up_is_no_overspeed(cnc, watched):
     """x moves at 18.8 mm/s (the drive's most at 10 V). Its node answers 6 SYNCs late for a while
-    (frames taken for sample k hold the position of k - 6; its heartbeats say lag 6), then catches
-    up: one sample's step covers 7 periods (a 1-sample difference reads 132 mm/s). Over the window
-    with the nodes' lag allowed the speed is the drive's and nothing trips; without the allowance
-    (the mechanism switched off) the window alone reads 30 mm/s and trips."""
+    (frames taken for sample k hold the position of k - 6; its heartbeats, every 10 samples, say
+    lag 6), then catches up (its next heartbeat comes up to 9 samples later): one sample's step
+    covers 7 periods (a 1-sample difference reads 132 mm/s). Over the window, with the spread of the
+    node's recent lags allowed, nothing trips; without the allowance (the mechanism switched off)
+    the window alone reads ~30 mm/s and trips."""
     sup, ds = cnc
     if watched:
         sup.watch_nodes(ds.nodes, ds.input_nodes)
-    st = next(iter(ds.nodes.nodes.values()))          # the CNC encoder's node
+    node = ds.input_nodes["x"][0]
     v = 18.8e-3                                       # mm per sample
     for k in range(300):
-        lag = 6 if 100 <= k < 200 else 0
-        if k % 10 == 1:                               # its heartbeat
-            st.lag = lag
-            if lag >= st.lag_max or k - st.lag_max_k > 200:
-                st.lag_max, st.lag_max_k = lag, k
+        lag = 6 if 100 <= k < 205 else 0
+        if k % 10 == node % 10:                      # its heartbeat, answering SYNC(k - lag)
+            ds.nodes.on_heartbeat(ds.nodes.nodes[node], (node, 1, 0, (k - lag) & 0xFF), k)
         feed(ds, k, x=v * (k - lag))
         sup.check(k, [10.0, 0.0])
         if "speed_limit" in sup.latched:
@@ -167,7 +166,23 @@ def test_a_node_that_catches_up_is_no_overspeed(cnc, watched):
     if watched:
         assert not sup.latched, sup.latched
     else:
-        assert "speed_limit" in sup.latched and 200 <= k < 210, k
+        assert "speed_limit" in sup.latched and 205 <= k < 215, k
+
+
+def test_an_overspeed_is_caught_while_a_node_lags_steadily(cnc):
+    """A steady lag shifts every frame alike: no allowance, full sensitivity. x at 31.75 mm/s
+    (25 % over the limit) with its node 3 samples late throughout trips within the window."""
+    sup, ds = cnc
+    sup.watch_nodes(ds.nodes, ds.input_nodes)
+    node = ds.input_nodes["x"][0]
+    for k in range(60):
+        if k % 10 == node % 10:
+            ds.nodes.on_heartbeat(ds.nodes.nodes[node], (node, 1, 0, (k - 3) & 0xFF), k)
+        feed(ds, k, x=31.75e-3 * (k - 3))
+        sup.check(k, [10.0, 0.0])
+        if "speed_limit" in sup.latched:
+            break
+    assert "speed_limit" in sup.latched and k <= 12, k
 
 
 def test_soft_limit_stops_and_then_lets_only_inward_moves(schema):
@@ -376,29 +391,51 @@ def test_the_built_in_fault_bits_never_move():
 
 
 def test_a_command_not_renewed_is_held_a_few_samples_then_ramps_to_safe(cnc):
-    """A controller that stops answering at 10 V: the command holds for hold_command_samples (5),
-    then the outputs ramp to safe at the resume slew (0.5 V a sample at 500 V/s), skipped slots
-    counted as time; a new command is taken at once. The watchdog still latches later."""
+    """A controller that stops answering at 10 V: the command holds for hold_command_samples (5)
+    served samples (slots the gateway skipped are not the controller's misses), then the outputs
+    ramp to safe at the resume slew, 0.5 V an update (the DAC held through a skipped slot: more
+    would be a step); a command that comes again slews back from there. The watchdog latches later."""
     sup, ds = cnc
     feed(ds, 0)
     assert sup.check(0, [10.0, -4.0]) == [10.0, -4.0]
-    for k in range(1, 6):
+    for k in (1, 2, 30, 31, 32):                                 # 27 slots skipped by the host: still held
         feed(ds, k)
-        assert sup.check(k, None) == [10.0, -4.0]             # held
-    feed(ds, 6)
-    assert sup.check(6, None) == pytest.approx([9.5, -3.5])
+        assert sup.check(k, None) == [10.0, -4.0]
+    feed(ds, 33)
+    assert sup.check(33, None) == pytest.approx([9.5, -3.5])
     assert [e.kind for e in sup.events] == ["hold_expired"]
-    feed(ds, 9)
-    assert sup.check(9, None) == pytest.approx([8.0, -2.0])    # 3 slots later: 3 steps
-    k = 10
+    feed(ds, 40)
+    assert sup.check(40, None) == pytest.approx([9.0, -3.0])    # 6 slots later: one step, not a jump
+    k = 41
     while sup.last_applied != [0.0, 0.0]:
         feed(ds, k)
         sup.check(k, None)
         k += 1
-    assert k == 26 and not sup.latched                          # at safe from 8 V in 16 steps
+    assert k == 59 and not sup.latched                          # at safe from 9 V in 18 steps
     feed(ds, k)
-    assert sup.check(k, [1.0, 1.0]) == [1.0, 1.0]              # a command again: taken
-    for j in range(k + 1, k + 101):
+    assert sup.check(k, [1.0, 1.0]) == [0.5, 0.5]              # a command again: slewed back to
+    feed(ds, k + 1)
+    assert sup.check(k + 1, [1.0, 1.0]) == [1.0, 1.0]
+    for j in range(k + 2, k + 102):
         feed(ds, j)
         sup.check(j, None)
     assert "watchdog" in sup.latched
+
+
+def test_a_resume_after_skipped_slots_steps_no_more_than_the_slew(cnc):
+    """After a reset the released outputs ramp from safe at 0.5 V an update, whatever slots the
+    host skipped between updates (the DAC held its value: counting them as time made a 9 V step)."""
+    sup, ds = cnc
+    N = sup.cfg.watchdog_samples
+    feed(ds, 0)
+    sup.check(0, [1.0, 1.0])
+    for k in range(1, N + 1):
+        feed(ds, k)
+        sup.check(k, None)
+    assert "watchdog" in sup.latched and sup.reset(N + 1)["cleared"] == ["watchdog"]
+    prev = sup.last_applied
+    for k in (N + 2, N + 40, N + 41, N + 90):
+        feed(ds, k)
+        u = sup.check(k, [10.0, -10.0])
+        assert max(abs(a - b) for a, b in zip(u, prev)) <= 0.5 + 1e-9, (k, u, prev)
+        prev = u
