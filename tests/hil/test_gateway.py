@@ -467,6 +467,12 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()
 
 
+def second_gateway(overrides: list[str]) -> subprocess.CompletedProcess:
+    """``hil gateway --rig cnc-virtual --mode realtime`` with ``overrides``, beside a running one."""
+    return subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
+                           *sum((["--set", o] for o in overrides), [])], capture_output=True, text=True, timeout=60)
+
+
 def test_a_second_gateway_on_a_rig_is_refused_and_the_first_keeps_serving(tmp_path):
     cfg, over = session("cnc-virtual")
     eps = cfg.gateway.endpoints
@@ -475,8 +481,7 @@ def test_a_second_gateway_on_a_rig_is_refused_and_the_first_keeps_serving(tmp_pa
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None)
         procs.append(gw)
-        second = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
-                                 *sum((["--set", o] for o in over), [])], capture_output=True, text=True, timeout=60)
+        second = second_gateway(over)
         assert second.returncode == 2, second
         assert f"PID {gw.popen.pid}" in second.stderr and eps.control in second.stderr and "Traceback" not in second.stderr
         st = request(eps.status, {"type": "status"})["status"]            # the first still answers
@@ -503,8 +508,7 @@ def test_a_second_gateway_on_the_same_bus_with_other_endpoints_is_refused(tmp_pa
         procs.append(gw)
         other = [o for o in over if not o.startswith("gateway.")]
         other += [f'gateway.{e}="ipc://{tmp_path}/second-{e}"' for e in ("control", "observe", "status")]
-        second = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
-                                 *sum((["--set", o] for o in other), [])], capture_output=True, text=True, timeout=60)
+        second = second_gateway(other)
         assert second.returncode == 2, second
         assert f"PID {gw.popen.pid}" in second.stderr and "device bus (shm:" in second.stderr, second.stderr
         assert "Traceback" not in second.stderr
