@@ -124,10 +124,16 @@ class Playback(Controller):
 @dataclass(frozen=True)
 class PidSettings:
     """Per-axis PID on position: ``setpoints_mm`` (axis -> mm; default: hold where it starts),
-    optional sinusoidal tracking ``amplitude_mm`` at ``frequency_hz`` around the set point,
+    optional sinusoidal tracking ``amplitude_mm`` at ``frequency_hz`` around the set point (its
+    amplitude rising over ``soft_start_s``, at the start and after a reset: no velocity step),
     gains ``kp`` (V/mm), ``ki`` (V/(mm s)), ``kd`` (V s/mm), output limit ``limit_V``; the
-    integrator stops while the output saturates (anti-windup). The derivative and the integral
-    use the samples' own time (a skipped slot is a longer step, not a kick); after a reset the
+    integrator stops while the output saturates (anti-windup). Everything uses the samples' own
+    time: the integral a skipped slot's longer step, the error the set point of the sample each
+    position was measured at (a late answer's old position against the set point then). The
+    derivative is ``kd`` times the set point's rate (exact) less the axis' velocity, the
+    least-squares slope of its last ``velocity_window`` positions against their samples: a node
+    that answers a sample late, then catches up, moves one point of the fit, not the whole slope
+    (a difference of two samples made that a ``kd v`` kick, 3 V at 6 mm/s). After a reset the
     controller holds its ``setpoints_mm`` (or, without them, where the axes are then) and its
     integrator starts from the output applied (tracking, as a PLC's PID does: the first command is
     what the DAC holds)."""
@@ -138,6 +144,10 @@ class PidSettings:
     kp: float = setting(60.0, unit="V/mm", minval=0.0, maxval=1e5, doc="proportional gain")
     ki: float = setting(600.0, unit="V/(mm s)", minval=0.0, maxval=1e7, doc="integral gain")
     kd: float = setting(0.5, unit="V s/mm", minval=0.0, maxval=1e3, doc="derivative gain")
+    soft_start_s: float = setting(0.25, unit="s", minval=0.0, maxval=600.0,
+                                  doc="the sine's amplitude rises from 0 over this time (raised cosine; 0: at once)")
+    velocity_window: int = setting(8, unit="samples", minval=2, maxval=200,
+                                   doc="positions the velocity's least-squares slope is taken over")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
 
 
@@ -174,11 +184,46 @@ class Pid(Controller):
         if sample.applied is not None:
             self._track = [float(v) for v in sample.applied]
 
+    def envelope(self, t: float) -> tuple[float, float]:
+        """The sine's share of its amplitude at time ``t`` and its rate (1/s): a raised cosine from
+        0 to 1 over ``soft_start_s``, so the set point starts at rest (no velocity step: kd A w
+        would be a 3 V kick at 0.5 mm, 2 Hz)."""
+        Ts = self.settings.soft_start_s
+        if t <= 0.0:
+            return (0.0, 0.0) if Ts > 0.0 else (1.0, 0.0)
+        if t >= Ts:
+            return 1.0, 0.0
+        a = math.pi / Ts
+        return 0.5 - 0.5 * math.cos(a * t), 0.5 * a * math.sin(a * t)
+
     def target(self, j: int, t: float) -> float:
         """The set point at time ``t`` (s since this controller's first sample: the sine starts at
         its zero crossing, where the axis is, whatever the gateway's clock says when it connects)."""
         s = self.settings
-        return self.sp[j] + s.amplitude_mm * math.sin(2 * math.pi * s.frequency_hz * t)
+        g, _ = self.envelope(t)
+        return self.sp[j] + g * s.amplitude_mm * math.sin(2 * math.pi * s.frequency_hz * t)
+
+    def rate(self, j: int, t: float) -> float:
+        """The set point's rate at time ``t``, mm/s (exact: no difference taken)."""
+        s = self.settings
+        w = 2 * math.pi * s.frequency_hz
+        g, dg = self.envelope(t)
+        return s.amplitude_mm * (dg * math.sin(w * t) + g * w * math.cos(w * t))
+
+    def slope(self, j: int) -> float:
+        """The axis' velocity, mm/s: the least-squares slope of its last ``velocity_window``
+        positions against the samples they were measured at (a late answer at its own time)."""
+        ks, xs = self.hist_k[j], self.hist_x[j]
+        n = len(ks)
+        if n < 2:
+            return 0.0
+        km = sum(ks) / n
+        xm = sum(xs) / n
+        num = den = 0.0
+        for a, b in zip(ks, xs):
+            num += (a - km) * (b - xm)
+            den += (a - km) * (a - km)
+        return num / (den * self.T)
 
     def step(self, sample: Sample) -> list[float]:
         s = self.settings
@@ -188,28 +233,41 @@ class Pid(Controller):
         self.prev_k = sample.k
         u = []
         t = sample.t - self.t0
+        W = s.velocity_window
         for j, a in enumerate(self.axes):
-            e = self.target(j, t) - sample[f"{a}_mm"]
-            d = (e - self.prev_e[j]) / dt
-            self.prev_e[j] = e
-            v = s.kp * e + s.ki * self.integral[j] + s.kd * d
+            name = f"{a}_mm"
+            age = sample.age(name) or 0
+            km = sample.k - age                          # the sample the position was measured at
+            x = sample[name]
+            ks = self.hist_k[j]
+            if not ks or km > ks[-1]:                    # a new position (a repeated one is no news)
+                ks.append(km)
+                self.hist_x[j].append(x)
+                if len(ks) > W:
+                    del ks[0], self.hist_x[j][0]
+            tm = t - age * self.T
+            e = self.target(j, tm) - x                   # the error when the position was measured
+            v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - self.slope(j))
             if -s.limit_V < v < s.limit_V:
                 self.integral[j] += e * dt
             u.append(max(-s.limit_V, min(s.limit_V, v)))
         return u
 
     def _start(self, sample: Sample) -> None:
-        """The first sample (or the first after a reset): the set points, the error history, and
-        with a tracked output the integrator that makes the first command equal it."""
+        """The first sample (or the first after a reset): the set points, the position history,
+        and with a tracked output the integrator that makes the first command equal it."""
         s = self.settings
         self.t0 = sample.t
         self.prev_k = sample.k - 1
         self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
-        self.prev_e = [self.target(j, 0.0) - sample[f"{a}_mm"] for j, a in enumerate(self.axes)]
+        self.hist_k = [[] for a in self.axes]          # no slope until two positions came
+        self.hist_x = [[] for a in self.axes]
         if self._track is not None and s.ki > 0:
             out = dict(zip(self.rig.output_names, self._track))
-            for j, o in enumerate(self.rig.output_names):
-                self.integral[j] = (out[o] - s.kp * self.prev_e[j]) / s.ki
+            for j, (o, a) in enumerate(zip(self.rig.output_names, self.axes)):
+                tm = -(sample.age(f"{a}_mm") or 0) * self.T
+                e = self.target(j, tm) - sample[f"{a}_mm"]
+                self.integral[j] = (out[o] - s.kp * e - s.kd * self.rate(j, tm)) / s.ki
         self._track = None
 
 

@@ -266,6 +266,23 @@ def pin_processes(roles: dict[str, "Proc"], where: dict | None) -> dict | None:
     return where
 
 
+def prioritise(roles: dict[str, "Proc"], priority: int | None) -> dict | None:
+    """SCHED_FIFO at ``priority`` for every thread of each role's process (needs CAP_SYS_NICE or
+    root); what took effect per role, or why not. None: left at normal priority."""
+    if priority is None:
+        return None
+    got = {}
+    for role, p in roles.items():
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{p.popen.pid}/task")]
+            for t in tids:
+                os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(priority))
+            got[role] = f"SCHED_FIFO {priority} ({len(tids)} threads)"
+        except (OSError, AttributeError) as exc:
+            got[role] = f"not set: {exc}"
+    return got
+
+
 def run_session(rig: RigConfig, rig_arg: str, overrides: list[str], mode: str, record: str | None,
                 duration_s: float, controller: str, settings: list[str], start_devices: bool = True,
                 gateway_extra: list[str] | None = None, timeout_s: float = 600.0,

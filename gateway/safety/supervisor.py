@@ -321,11 +321,14 @@ class SafetySupervisor:
         elif requested is None:
             u = self._hold(k)
         else:
-            self._command_k = k
-            self._held_n = 0
-            if self._expiring:                 # back after an expired hold: slew from where it ramped to
+            if self._held_n or (self._command_k >= 0 and k - self._command_k > 1):
+                # back after held samples or a stall of the host (slots skipped): slew from what the
+                # DAC held (or where an expired hold ramped to), not a step made of the command's
+                # change over the gap
                 self._expiring = False
                 self._slewing = [True] * self.n
+            self._command_k = k
+            self._held_n = 0
             u = self._checked_request(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
         # one released since then starts to slew
@@ -336,14 +339,17 @@ class SafetySupervisor:
                 for i in f.outputs_i:
                     held[i] = True
             self._update_held(held)
-        # 4. bumpless resume: a released output slews from what was applied towards the request
+        # 4. bumpless resume: a released output slews from what was applied towards the request;
+        # it ends only where a command met it (a sample without one holds, and the ramp goes on
+        # from there when the next command comes: the controller's command is what it must meet)
         if any(self._slewing):
             for i in range(self.n):
                 if self._slewing[i]:
                     step = self.slew_V[i]           # (per update: the DAC held through a stall)
                     prev = self.last_applied[i]
                     if abs(u[i] - prev) <= step:
-                        self._slewing[i] = False
+                        if requested is not None:
+                            self._slewing[i] = False
                     else:
                         u[i] = prev + (step if u[i] > prev else -step)
         # 5. latched faults hold their outputs at their safe action
@@ -361,7 +367,9 @@ class SafetySupervisor:
         """No command this sample: the last one applied, for ``hold_command_samples`` served
         samples (a slot the gateway itself skipped is not the controller's miss); then each output
         ramps towards its safe value at the resume slew rate, one step per update (the DAC held
-        its value through a stall). A command that comes again slews back from there."""
+        its value through a stall). The command that comes again slews from the output there, at
+        the same rate: a host's stall of 13 ms while the axis moved made the next command 1.2 V
+        from the held one, a step no controller asked for."""
         u = list(self.last_applied)
         self._held_n += 1
         if self._command_k < 0 or self._held_n <= self.hold_samples:

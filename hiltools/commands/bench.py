@@ -4,8 +4,9 @@ run: a shared machine is noisy."""
 from __future__ import annotations
 
 import json
+import os
 
-from hiltools import benchloop, launch, soak
+from hiltools import benchloop, launch, resume, soak
 from hiltools.bench import bench_codec
 
 from ..command import JSON, CommandError, arg, command, hand_over, rig, verb_help
@@ -68,6 +69,23 @@ def lockstep(args) -> int:
 def soak_(args) -> int:
     launch.show_progress(not args.json, "hil bench soak")
     return _print(args, soak.bench_soak(args))
+
+
+@command("bench resume", "device killed, restarted and reset N times beside busy processes: the applied steps after each reset",
+         JSON, *rig("cnc-virtual"),
+         arg("--cycles", type=int, default=10, help="kill-restart-reset cycles (default 10)"),
+         arg("--busy", type=int, default=len(os.sched_getaffinity(0)),
+             help="processes spinning at normal priority beside the run (default: one per CPU)"),
+         arg("--window", type=int, default=200, help="samples after each reset whose applied steps count (default 200)"),
+         arg("--max-step", type=float, default=0.6, help="the largest applied step allowed after a reset, V (default 0.6)"),
+         arg("--rt-priority", type=int, default=None, metavar="N",
+             help="SCHED_FIFO at N for the gateway, the device and the controller, every thread (root or CAP_SYS_NICE)"),
+         arg("--pin", action="store_true", help="the gateway on one CPU, the device and the controller on another"),
+         arg("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)"))
+def resume_(args) -> int:
+    res = resume.bench_resume(args)
+    _print(args, res)
+    return 0 if res["ok"] else 1
 
 
 def _print(args, res: dict) -> int:

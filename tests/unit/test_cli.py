@@ -105,7 +105,7 @@ def test_the_pid_sine_starts_where_the_axis_is_whatever_the_gateways_clock():
     u0 = pid.step(Sample(123_400, 123.4, [1.0, -2.0], index))
     u1 = pid.step(Sample(123_401, 123.401, [1.0, -2.0], index))
     assert all(abs(v) < 1e-9 for v in u0), u0                     # no kick at connect
-    assert 0.0 < u1[0] < 1.0 and 0.0 < u1[1] < 1.0, u1            # the sine rises from there, 1.26 um in 1 ms
+    assert 0.0 < u1[0] < 0.01 and 0.0 < u1[1] < 0.01, u1          # the sine rises from there, from rest
 
 
 
@@ -134,3 +134,56 @@ def test_the_pid_uses_the_samples_time_and_resumes_from_the_applied_output():
     pid.resume(back)
     assert pid.step(back) == pytest.approx([1.5, -0.5])        # bumpless: what the DAC holds
     assert pid.sp == [0.35, -0.25]                            # it holds where the axes are now
+
+
+def test_the_pids_derivative_takes_a_late_answer_at_its_own_time():
+    """A late answer repeats the position measured a sample before (age 1): the PID's error is
+    taken against the set point of that time and its slope does not change, so tracking a sine at
+    6.3 mm/s a late answer is no kick (it read a stopped axis: kd x 6.3 mm/s = 3.1 V, then the
+    double step the other way; `hil bench resume` saw -3.6 -> -7.3 -> -4.1 -> +0.2 V)."""
+    import math
+
+    from controllers.simple import Pid, PidSettings
+    from hillink.protocol import Sample
+    from tests.unit.inprocess import RIG
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+
+    def run(late: set):
+        pid = Pid(PidSettings(setpoints_mm={"x": 0.0, "y": 0.0}, ki=0.0, soft_start_s=0.0))
+        pid.reset(RIG)
+        out, x = [], 0.0
+        for k in range(40):
+            if k not in late:                             # the axis lags the sine by 5 um
+                x = 0.5 * math.sin(2 * math.pi * 2.0 * k * 1e-3) - 0.005
+            age = [1, 1] if k in late else [0, 0]
+            out.append(pid.step(Sample(k, k * 1e-3, [x, 0.0], index, ages=age))[0])
+        return out
+    fresh, late = run(set()), run({26})
+    steps = [abs(b - a) for a, b in zip(late[20:], late[21:])]      # (the slope's window filled)
+    normal = max(abs(b - a) for a, b in zip(fresh[20:], fresh[21:]))  # kp v T = 0.38 V
+    assert normal < 0.4 and max(steps) < 2 * normal + 1e-6, steps   # held a sample, then caught up
+    assert abs(late[26] - late[25]) < 0.1 and abs(late[27] - fresh[27]) < 0.01
+
+
+def test_the_pids_sine_starts_at_rest_at_connect_and_after_a_reset():
+    """The PID's sine starts from rest (its amplitude rising over soft_start_s): its first command
+    at connect is 0 V, where the sine's velocity step was a kd A w = 3.1 V kick (0.5 mm, 2 Hz);
+    after a reset it starts from the applied output and steps no more than tracking does."""
+    import math
+
+    from controllers.simple import Pid, PidSettings
+    from hillink.protocol import Sample
+    from tests.unit.inprocess import RIG
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+    for soft in (0.25, 0.0):
+        pid = Pid(PidSettings(amplitude_mm=0.5, frequency_hz=2.0, soft_start_s=soft))
+        pid.reset(RIG)
+        first = pid.step(Sample(5, 0.005, [0.3, -0.2], index))[0]
+        assert first == pytest.approx(0.0 if soft else 0.5 * 0.5 * 2 * math.pi * 2.0), (soft, first)
+        back = Sample(900, 0.9, [0.3, -0.2], index, applied=[1.0, 0.0], resumed=True)
+        pid.resume(back)
+        u = [pid.step(back)[0]]
+        for k in range(901, 1000):       # the axis does not move yet (the gateway ramps the output)
+            u.append(pid.step(Sample(k, k * 1e-3, [0.3, -0.2], index, applied=[1.0, 0.0]))[0])
+        steps = [abs(b - a) for a, b in zip(u, u[1:])]
+        assert u[0] == pytest.approx(1.0) and max(steps) < 0.6, (soft, max(steps))  # (kp v T = 0.38 V)

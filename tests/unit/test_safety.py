@@ -1,6 +1,7 @@
 """The safety supervisor, rule by rule: each trips when it should, and not otherwise."""
 import math
 
+import numpy as np
 import pytest
 
 from drivers.config import Section
@@ -439,3 +440,51 @@ def test_a_resume_after_skipped_slots_steps_no_more_than_the_slew(cnc):
         u = sup.check(k, [10.0, -10.0])
         assert max(abs(a - b) for a, b in zip(u, prev)) <= 0.5 + 1e-9, (k, u, prev)
         prev = u
+
+
+def test_a_resume_ramp_goes_on_through_samples_without_a_command(cnc):
+    """The ramp after a reset ends where a command meets it, not at a sample that had none: a
+    realtime controller late for the first samples after the reset (the output held at safe) got
+    its next command, 3.5 V, applied at once (`hil bench resume` found it: 6.4-8.5 V steps)."""
+    sup, ds = cnc
+    N = sup.cfg.watchdog_samples
+    feed(ds, 0)
+    sup.check(0, [1.0, 1.0])
+    for k in range(1, N + 1):
+        feed(ds, k)
+        sup.check(k, None)
+    assert sup.reset(N + 1)["cleared"] == ["watchdog"]
+    for k in (N + 2, N + 3):                                   # no command yet: held at safe
+        feed(ds, k)
+        assert sup.check(k, None) == [0.0, 0.0]
+    applied = [[0.0, 0.0]]
+    for k in range(N + 4, N + 20):
+        feed(ds, k)
+        applied.append(sup.check(k, [3.5, -3.5] if k != N + 6 else None))
+    steps = np.abs(np.diff(np.array(applied), axis=0))
+    assert steps.max() <= 0.5 + 1e-9, steps.max()
+    assert applied[-1] == [3.5, -3.5]                          # and it met the command
+
+
+def test_a_command_after_a_gap_slews_from_what_the_dac_held(cnc):
+    """A command after held samples or after slots the host skipped slews from the held output at
+    the resume slew (0.5 V an update): the DAC held through the gap, and the command's change over
+    it (1.2 V after a 13 ms stall while the axis moved) is a step no controller asked for. Commands
+    one period apart apply as they come."""
+    sup, ds = cnc
+    feed(ds, 0)
+    assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
+    feed(ds, 1)
+    assert sup.check(1, [2.0, 0.0]) == [2.0, 0.0]              # one period: as asked
+    feed(ds, 11)                                                # 9 slots skipped by the host
+    assert sup.check(11, [3.2, -1.0]) == pytest.approx([2.5, -0.5])
+    feed(ds, 12)
+    assert sup.check(12, [3.2, -1.0]) == pytest.approx([3.0, -1.0])
+    feed(ds, 13)
+    assert sup.check(13, [3.2, -1.0]) == pytest.approx([3.2, -1.0])
+    feed(ds, 14)
+    assert sup.check(14, None) == pytest.approx([3.2, -1.0])     # a late command: held
+    feed(ds, 15)
+    assert sup.check(15, [4.0, -1.0]) == pytest.approx([3.7, -1.0])
+    feed(ds, 16)
+    assert sup.check(16, [5.0, -1.0]) == pytest.approx([4.2, -1.0])
