@@ -467,6 +467,25 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()
 
 
+def test_restart_and_reset_cycles_in_realtime_beside_a_busy_process_on_each_core():
+    """`hil bench resume`: the virtual CNC killed mid-move, restarted and reset twice, in realtime
+    beside a process spinning on each core (the lab's setting: the three at SCHED_FIFO, the gateway
+    on a CPU of its own). In the 200 samples after each reset no applied step exceeds 0.6 V, and
+    nothing latches but the stale_sensor the kill causes. (Before: 3.3-20 V steps and speed/force
+    faults; the first realtime run of this bench: 6.4-11.6 V.)"""
+    cycles = 2
+    p = subprocess.run([sys.executable, "-m", "hiltools", "bench", "resume", "--cycles", str(cycles), "--busy",
+                        str(len(os.sched_getaffinity(0))), "--rt-priority", "10", "--pin", "--json"],
+                       capture_output=True, text=True, timeout=240)
+    res = json.loads(p.stdout)
+    if any(v.startswith("not set") for v in (res["priority"] or {}).values()):
+        pytest.skip(f"SCHED_FIFO is not permitted here: {res['priority']}")
+    assert len(res["cycles"]) == cycles, res
+    assert res["max_step_V"] <= 0.6 and not res["spurious_faults"], res
+    assert res["samples"] == res["recorded_rows"]
+    assert p.returncode == 0 and res["ok"]
+
+
 def second_gateway(overrides: list[str]) -> subprocess.CompletedProcess:
     """``hil gateway --rig cnc-virtual --mode realtime`` with ``overrides``, beside a running one."""
     return subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--mode", "realtime",
