@@ -246,6 +246,24 @@ class HierarchicalContour(PathFollower):
         # a position whose answer was late or lost (sample.age > 0) is carried forward by the model
         self.px, self.py = PositionPredictor(self.mx), PositionPredictor(self.my)
 
+    def resume(self, sample) -> None:
+        """After a reset the law's histories start from the state now, not from zeros: the errors
+        as they are (three equal samples: no error step, which its gain answered as one), the
+        volts as applied (the DACs' held or ramping output), the position predictors at the axes'
+        positions; the reference keeps its time (the path went on)."""
+        super().resume(sample)
+        if self.k0 is None:
+            return
+        x, y = sample["x_mm"], sample["y_mm"]
+        rx, ry = self._r(sample.k - self.k0)
+        self.ex = [rx - x] * 3
+        self.ey = [ry - y] * 3
+        if sample.applied:
+            ax, ay = sample.applied[0], sample.applied[1]
+            self.ux, self.uy = [ax, ax], [ay, ay]
+        self.px.reset(x, self.ux[0])
+        self.py.reset(y, self.uy[0])
+
     def stats(self) -> dict:
         return {"saturated_commands": self.saturated, "apex_samples": self.apex_samples,
                 "predicted_positions": self.px.predicted + self.py.predicted}

@@ -196,6 +196,7 @@ class Hmpc(_DashController):
             raise ControllerError(f"the explicit MPC was built for a {self.spec.nmpc.dt_s} s step; rig {rig.name} "
                                   f"samples every {rig.sample_period_s} s")
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
+        self._k_prev = None
         self.d_hat_seen = [0.0, 0.0]
         self._x = [0.0] * 5
 
@@ -203,8 +204,10 @@ class Hmpc(_DashController):
         s, io = self.settings, self.io
         extruding, V_ref, F_ref = self.targets(sample)
         F = sample[io.force]
-        V = io.velocity_mm_s(sample[io.x])
-        d_hat = self.obs.update(F, V) if s.observer else 0.0
+        V = io.velocity_mm_s(sample[io.x], sample.k - (sample.age(io.x) or 0))
+        periods = sample.k - self._k_prev if self._k_prev is not None else 1
+        self._k_prev = sample.k
+        d_hat = self.obs.update(F, V, periods) if s.observer else 0.0
         if d_hat < self.d_hat_seen[0]:
             self.d_hat_seen[0] = d_hat
         elif d_hat > self.d_hat_seen[1]:
@@ -281,7 +284,7 @@ class Hgtc(_DashController):
         s, io, m = self.settings, self.io, self.model
         extruding, V_ref, F_ref = self.targets(sample)
         F = sample[io.force]
-        V = io.velocity_mm_s(sample[io.x])
+        V = io.velocity_mm_s(sample[io.x], sample.k - (sample.age(io.x) or 0))
         k = sample.k
         if extruding != self.was_extruding:             # a start or a stop: force control
             self.was_extruding = extruding

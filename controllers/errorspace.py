@@ -131,9 +131,10 @@ class PositionPredictor:
         self.u = [0.0] * (self.MAX_AGE + 2)   # volts applied over k-1, k-2, ...
         self.predicted = 0                    # samples whose position was predicted
 
-    def reset(self, x0: float) -> None:
+    def reset(self, x0: float, u0: float = 0.0) -> None:
+        """At rest at ``x0`` mm with ``u0`` V held."""
         self.x = [x0] * len(self.x)
-        self.u = [0.0] * len(self.u)
+        self.u = [u0] * len(self.u)
         self.predicted = 0
 
     def position(self, value: float, age: int | None, u_prev: float) -> float:

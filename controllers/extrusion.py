@@ -78,16 +78,27 @@ class ExtrusionModel:
 class WindowVelocity:
     """The ram's velocity (mm/s) from its position over the last ``window`` periods of ``T_s``:
     one encoder count per period (0.025 mm/s on the FEF rig) is more than the 0.01 mm/s extrusion
-    speed, so a single period's difference is mostly quantisation."""
+    speed, so a single period's difference is mostly quantisation. Each position is kept with the
+    sample it was measured at (``k``: a skipped slot is a longer step, a late answer's old position
+    is at its own time, a repeated one adds nothing); without ``k`` one period apart."""
 
     def __init__(self, window: int, T_s: float):
         self.T = T_s
         self._x: deque = deque(maxlen=window + 1)
+        self._k: deque = deque(maxlen=window + 1)
+        self._v = 0.0
 
-    def update(self, x_mm: float) -> float:
+    def update(self, x_mm: float, k: int | None = None) -> float:
+        ks = self._k
+        if k is None:
+            k = ks[-1] + 1 if ks else 0
+        elif ks and k <= ks[-1]:
+            return self._v                        # no new position: the last velocity holds
+        ks.append(k)
         buf = self._x
         buf.append(x_mm)
-        return (buf[-1] - buf[0]) / ((len(buf) - 1) * self.T) if len(buf) > 1 else 0.0
+        self._v = (buf[-1] - buf[0]) / ((ks[-1] - ks[0]) * self.T) if len(buf) > 1 else 0.0
+        return self._v
 
 
 def basis(F_N: float, V_r_mm_s: float, out: np.ndarray) -> np.ndarray:
@@ -118,6 +129,11 @@ class ObserverSettings:
             raise SettingsError("K_obs_1_s", "K_obs T must stay below 1 at the 1 ms period (forward Euler)")
 
 
+#: an update spans at most this many periods (forward Euler: K_obs T stays below 1 at 1 ms only
+#: up to about 10 periods; a longer gap is a stale input the safety supervisor judges)
+MAX_PERIODS = 5
+
+
 class DisturbanceObserver:
     """Eq. (8)-(10) at period ``T_s``. :meth:`update` takes the sample's measured force and ram
     velocity; ``F_hat_N``, ``d_hat_N_s`` and ``w_hat`` are the estimates after it. Nothing is
@@ -138,16 +154,19 @@ class DisturbanceObserver:
         self.d_hat_N_s = 0.0
         self.F_hat_N = math.nan if F_N is None else F_N
 
-    def update(self, F_N: float, V_r_mm_s: float) -> float:
-        """One period: returns ``d_hat`` (N/s) for the next prediction."""
+    def update(self, F_N: float, V_r_mm_s: float, periods: int = 1) -> float:
+        """One update over ``periods`` sample periods since the last (more than one where the host
+        skipped slots: the estimate moves over the time that passed); returns ``d_hat`` (N/s) for
+        the next prediction."""
         if self.F_hat_N != self.F_hat_N:           # NaN: the first measurement starts the estimate
             self.F_hat_N = F_N
         s = self.s
+        T = self.T if periods <= 1 else self.T * (periods if periods < MAX_PERIODS else MAX_PERIODS)
         err = F_N - self.F_hat_N
         phi = basis(F_N, V_r_mm_s, self._phi)
-        self.F_hat_N += self.T * (self.model.force_rate_N_s(F_N, V_r_mm_s) + self.d_hat_N_s + s.K_obs_1_s * err)
+        self.F_hat_N += T * (self.model.force_rate_N_s(F_N, V_r_mm_s) + self.d_hat_N_s + s.K_obs_1_s * err)
         w = self.w_hat
-        w *= self._leak
-        w += (s.gamma * self.T * err) * phi
+        w *= self._leak if periods <= 1 else self._leak ** (T / self.T)
+        w += (s.gamma * T * err) * phi
         self.d_hat_N_s = float(w @ phi)
         return self.d_hat_N_s

@@ -91,6 +91,7 @@ class OnlineNmpc(Controller):
         self.T = rig.sample_period_s
         self.obs = DisturbanceObserver(self.model, self.T, ObserverSettings())
         self.velocity = WindowVelocity(self.settings.velocity_window, self.T)
+        self._k_prev = None
         self.k0 = None
         self.row = 0
         self.failed = 0
@@ -111,8 +112,11 @@ class OnlineNmpc(Controller):
             self.row += 1
         _, V_ref, F_ref, q_dF = rows[self.row]
         F = sample[s.force]
-        V = self.velocity.update(sample[f"{s.ram}_mm"])
-        d_hat = self.obs.update(F, V) if s.observer else 0.0
+        x = f"{s.ram}_mm"
+        V = self.velocity.update(sample[x], sample.k - (sample.age(x) or 0))
+        periods = sample.k - self._k_prev if self._k_prev is not None else 1
+        self._k_prev = sample.k
+        d_hat = self.obs.update(F, V, periods) if s.observer else 0.0
         lo, hi = self.d_hat_seen
         self.d_hat_seen = [min(lo, d_hat), max(hi, d_hat)]
         u, ok = self.nmpc.solve(V - V_ref, F, V_ref, F_ref, d_hat, q_dF)

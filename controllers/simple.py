@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import math
 import random
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hillink.protocol import RigInfo, Sample
 from hilconf import SettingsError, setting
+from hillink.protocol import RigInfo, Sample
 
 from .base import Controller, ControllerError
 from .registry import controller
@@ -133,7 +134,9 @@ class PidSettings:
     derivative is ``kd`` times the set point's rate (exact) less the axis' velocity, the
     least-squares slope of its last ``velocity_window`` positions against their samples: a node
     that answers a sample late, then catches up, moves one point of the fit, not the whole slope
-    (a difference of two samples made that a ``kd v`` kick, 3 V at 6 mm/s). After a reset the
+    (a difference of two samples made that a ``kd v`` kick, 3 V at 6 mm/s). The slope is centred
+    (W - 1) / 2 samples back: 3.5 ms at the default 8, the D action's delay (24 degrees at the
+    kp/kd corner, 19 Hz); ``velocity_window = 2`` is the two-sample difference. After a reset the
     controller holds its ``setpoints_mm`` (or, without them, where the axes are then) and its
     integrator starts from the output applied (tracking, as a PLC's PID does: the first command is
     what the DAC holds)."""
@@ -146,7 +149,7 @@ class PidSettings:
     kd: float = setting(0.5, unit="V s/mm", minval=0.0, maxval=1e3, doc="derivative gain")
     soft_start_s: float = setting(0.25, unit="s", minval=0.0, maxval=600.0,
                                   doc="the sine's amplitude rises from 0 over this time (raised cosine; 0: at once)")
-    velocity_window: int = setting(8, unit="samples", minval=2, maxval=200,
+    velocity_window: int = setting(8, unit="samples", minval=2, maxval=50,
                                    doc="positions the velocity's least-squares slope is taken over")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
 
@@ -229,22 +232,24 @@ class Pid(Controller):
         s = self.settings
         if self.sp is None:
             self._start(sample)
+        elif sample.k < self.prev_k:                     # a gateway that started again: so does the PID
+            self._start(sample)
         dt = (sample.k - self.prev_k) * self.T if sample.k > self.prev_k else self.T   # (skipped slots: longer)
         self.prev_k = sample.k
         u = []
         t = sample.t - self.t0
-        W = s.velocity_window
         for j, a in enumerate(self.axes):
             name = f"{a}_mm"
-            age = sample.age(name) or 0
-            km = sample.k - age                          # the sample the position was measured at
+            age = sample.age(name)
             x = sample[name]
+            if age is None or x != x:                    # never measured (NaN): nothing to act on
+                u.append(self._track_or_zero(j))
+                continue
+            km = sample.k - age                          # the sample the position was measured at
             ks = self.hist_k[j]
             if not ks or km > ks[-1]:                    # a new position (a repeated one is no news)
-                ks.append(km)
+                ks.append(km)                            # (deques of velocity_window: the oldest goes)
                 self.hist_x[j].append(x)
-                if len(ks) > W:
-                    del ks[0], self.hist_x[j][0]
             tm = t - age * self.T
             e = self.target(j, tm) - x                   # the error when the position was measured
             v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - self.slope(j))
@@ -253,6 +258,10 @@ class Pid(Controller):
             u.append(max(-s.limit_V, min(s.limit_V, v)))
         return u
 
+    def _track_or_zero(self, j: int) -> float:
+        """The command of an axis whose position never came: the output it was started from, or 0 V."""
+        return self._held[j] if self._held is not None else 0.0
+
     def _start(self, sample: Sample) -> None:
         """The first sample (or the first after a reset): the set points, the position history,
         and with a tracked output the integrator that makes the first command equal it."""
@@ -260,14 +269,17 @@ class Pid(Controller):
         self.t0 = sample.t
         self.prev_k = sample.k - 1
         self.sp = [float(s.setpoints_mm.get(a, sample[f"{a}_mm"])) for a in self.axes]
-        self.hist_k = [[] for a in self.axes]          # no slope until two positions came
-        self.hist_x = [[] for a in self.axes]
+        W = s.velocity_window
+        self.hist_k = [deque(maxlen=W) for a in self.axes]     # no slope until two positions came
+        self.hist_x = [deque(maxlen=W) for a in self.axes]
+        self._held = list(self._track) if self._track is not None else None
         if self._track is not None and s.ki > 0:
             out = dict(zip(self.rig.output_names, self._track))
             for j, (o, a) in enumerate(zip(self.rig.output_names, self.axes)):
                 tm = -(sample.age(f"{a}_mm") or 0) * self.T
                 e = self.target(j, tm) - sample[f"{a}_mm"]
-                self.integral[j] = (out[o] - s.kp * e - s.kd * self.rate(j, tm)) / s.ki
+                if e == e:
+                    self.integral[j] = (out[o] - s.kp * e - s.kd * self.rate(j, tm)) / s.ki
         self._track = None
 
 

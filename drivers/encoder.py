@@ -85,20 +85,13 @@ class Encoder(InputDriver):
         self._i = self.indices[0]
         self._again = 0                      # second frames refused since the last accepted one
         self.caught_up = 0                   # accepted frames whose step covered such refused answers
-        self.relabelled = 0                  # accepted frames found a sample old by such an answer
 
     def answered_again(self, k: int) -> None:
         """Told by the dispatcher of a refused second frame of this message in sample ``k`` (a device
         answers each SYNC once): from a lagging node catching up, it is one more SYNC answered, and
-        the next accepted step covers its period too (at most :data:`MAX_CATCH_UP` of them); the
-        frame this sample took was the earlier SYNC's answer, so its age is one sample."""
+        the next accepted step covers its period too (at most :data:`MAX_CATCH_UP` of them)."""
         if self._again < MAX_CATCH_UP:
             self._again += 1
-        if self.last_k == k:
-            # the frame taken in this sample was the answer to the SYNC before (the node then
-            # answered this one): its position is a sample old, and its age says so
-            self.last_k = k - 1
-            self.relabelled += 1
 
     def _periods(self, k: int) -> int:
         """SYNC periods the step from the last accepted frame covers: the samples since it, or the
@@ -162,5 +155,5 @@ class Encoder(InputDriver):
     def status(self, k: int) -> dict:
         d = super().status(k)
         d.update(position_mm=self.position_mm, velocity_mm_s=self.velocity_mm_s, counts=self.counts, wraps=self.wraps,
-                 caught_up=self.caught_up, relabelled=self.relabelled)
+                 caught_up=self.caught_up)
         return d

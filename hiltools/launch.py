@@ -266,18 +266,20 @@ def pin_processes(roles: dict[str, "Proc"], where: dict | None) -> dict | None:
     return where
 
 
-def prioritise(roles: dict[str, "Proc"], priority: int | None) -> dict | None:
-    """SCHED_FIFO at ``priority`` for every thread of each role's process (needs CAP_SYS_NICE or
-    root); what took effect per role, or why not. None: left at normal priority."""
+def prioritise(roles: dict[str, "Proc"], priority: int | None, above: dict | None = None) -> dict | None:
+    """SCHED_FIFO at ``priority`` (plus ``above[role]`` for a role named there) for every thread
+    of each role's process (needs CAP_SYS_NICE or root); what took effect per role, or why not.
+    None: left at normal priority."""
     if priority is None:
         return None
     got = {}
     for role, p in roles.items():
+        prio = priority + (above or {}).get(role, 0)
         try:
             tids = [int(t) for t in os.listdir(f"/proc/{p.popen.pid}/task")]
             for t in tids:
-                os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(priority))
-            got[role] = f"SCHED_FIFO {priority} ({len(tids)} threads)"
+                os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(prio))
+            got[role] = f"SCHED_FIFO {prio} ({len(tids)} threads)"
         except (OSError, AttributeError) as exc:
             got[role] = f"not set: {exc}"
     return got

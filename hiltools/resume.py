@@ -3,17 +3,21 @@
 What an operator does when a device dies mid-move: the virtual CNC is SIGKILLed while the PID
 tracks its sine (``stale_sensor`` holds the outputs safe), started again (it comes back at 0 mm: an
 ``input_jump``), and ``hil reset`` is given twice, as a person would. Each cycle is measured from
-the gateway's record: the largest step of any applied output between two served samples in the
-``--window`` samples after each reset (V), and every fault latched other than the ``stale_sensor``
-the kill causes (a spurious fault: the machine did not do it).
+the gateway's record: the largest step of any applied output between two served samples, from the
+sample before each reset to ``--window`` samples after it (V); how many of those samples the
+supervisor's ramp or slew changed the controller's command, and by how much at most (what the
+limiter held back: a step it hid is there); and every fault latched other than the
+``stale_sensor`` the kill causes (a spurious fault: the machine did not do it). ``--rt-priority``
+and ``--pin`` give the three processes SCHED_FIFO and the gateway a CPU of its own (a refused
+SCHED_FIFO is an error, not a quieter run).
 
 ``--busy N`` starts N processes that spin at normal priority for the whole run (default: one per
 CPU this process may use), the load a lab PC has beside its gateway; ``--busy 0`` runs alone.
 
-The JSON: ``cycles`` (per cycle: the sample of each reset, ``max_step_V`` in its window, the
-faults it latched besides stale_sensor), ``max_step_V`` over all, ``spurious_faults`` (their kinds
-and counts), the run's samples and skipped slots, the gateway's exit code, and ``ok`` (every cycle
-reset, ``max_step_V`` at most ``--max-step`` and no spurious fault).
+The JSON: ``cycles`` (per cycle: the kill's sample, its resets', ``max_step_V``, ``slewed_rows``,
+``held_back_V``), ``max_step_V`` over all, ``spurious_faults`` (their kinds and counts), the whole
+run's applied steps, its samples, skipped slots and late commands, the gateway's exit code, and
+``ok`` (every cycle reset, ``max_step_V`` at most ``--max-step`` and no spurious fault).
 """
 from __future__ import annotations
 
@@ -76,19 +80,36 @@ def _cycle(i: int, cfg, rig_arg: str, over: list[str], procs: dict, say, adopt) 
 
 
 def measure(record: str, window: int) -> dict:
-    """Per reset in the record: the largest applied step (V) in the ``window`` served samples after
-    it, and the faults latched in that cycle that the kill did not cause."""
+    """Per cycle in the record (a kill's ``stale_sensor`` latch, then the resets until the next):
+    the largest step of any applied output (V) between served rows from the row before each reset
+    to ``window`` rows after it, how many of those rows the supervisor changed the controller's
+    command (a ramp or a slew: ``slewed_rows``) and by how much at most (``held_back_V``); and the
+    faults latched that the kill did not cause."""
     r = records.load(record)
-    k, u = r["k"], r["applied"]
+    k, u, q = r["k"], r["applied"], r["requested"]
+    kills = sorted({e["k"] for e in r["events"] if e["latched"] and e["kind"] == "stale_sensor"})
     resets = [e["k"] for e in r["events"] if e["kind"] == "reset"]
     latched = [e for e in r["events"] if e["latched"] and e["kind"] not in EXPECTED]
-    out = []
-    for kr in resets:
-        rows = np.nonzero(k >= kr)[0][:window + 1]
-        steps = np.abs(np.diff(u[rows], axis=0)) if len(rows) > 1 else np.zeros((0, u.shape[1]))
-        out.append({"reset_k": int(kr), "max_step_V": round(float(steps.max()) if steps.size else 0.0, 4)})
+    cycles = []
+    for n, kk in enumerate(kills):
+        end = kills[n + 1] if n + 1 < len(kills) else k[-1] + 1
+        mine = [kr for kr in resets if kk <= kr < end]
+        worst, slewed, back = 0.0, 0, 0.0
+        for kr in mine:
+            first = max(int(np.searchsorted(k, kr)) - 1, 0)         # the row before the reset
+            rows = slice(first, first + window + 2)
+            steps = np.abs(np.diff(u[rows], axis=0))
+            if steps.size:
+                worst = max(worst, float(steps.max()))
+            after = slice(first + 1, first + window + 2)            # (the row before: a fault's hold)
+            d = np.abs(q[after] - u[after])
+            d = d[np.isfinite(d)]
+            slewed = max(slewed, int((d > 1e-3).sum()))
+            back = max(back, float(d.max()) if d.size else 0.0)
+        cycles.append({"kill_k": int(kk), "resets_k": [int(x) for x in mine], "max_step_V": round(worst, 4),
+                       "slewed_rows": slewed, "held_back_V": round(back, 3)})
     whole = np.abs(np.diff(u, axis=0)).max(axis=1) if len(k) > 1 else np.zeros(1)
-    return {"resets": out, "spurious": [{"k": e["k"], "kind": e["kind"], "detail": e["detail"]} for e in latched],
+    return {"cycles": cycles, "spurious": [{"k": e["k"], "kind": e["kind"], "detail": e["detail"]} for e in latched],
             "samples": int(len(k)),
             "whole_run_step_V": {"p50": round(float(np.percentile(whole, 50)), 4),
                                  "p99": round(float(np.percentile(whole, 99)), 4), "max": round(float(whole.max()), 4)}}
@@ -126,14 +147,22 @@ def _run(args, cfg, over: list[str], record: str, say) -> tuple[dict, dict | Non
         procs["controller"] = launch.start_controller("pid", args.rig, over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
                                                       idle_exit_s=5)
         where = launch.pin_processes(procs, launch.placement(args.pin))
-        prio = launch.prioritise(procs, args.rt_priority)
+        # the device node stands in for hardware that answers at once: above the controller it
+        # shares a CPU with (equal SCHED_FIFO priorities do not preempt each other)
+        prio = launch.prioritise(procs, args.rt_priority, {"device": 1})
+        refused = {r: v for r, v in (prio or {}).items() if v.startswith("not set")}
+        if refused:
+            raise RuntimeError(f"--rt-priority {args.rt_priority}: SCHED_FIFO refused ({refused}); it needs root or "
+                               "CAP_SYS_NICE (or leave --rt-priority out)")
         _wait(cfg.gateway.endpoints, lambda st: st["controller"] is not None and st["controller"]["commands"] > 500,
               "500 commands")
         busy = _busy(args.busy)
 
         def adopt(dev):
             launch.pin_processes({"device": dev}, where)
-            launch.prioritise({"device": dev}, args.rt_priority)
+            got = launch.prioritise({"device": dev}, args.rt_priority, {"device": 1})
+            if got and got["device"].startswith("not set"):
+                raise RuntimeError(f"the restarted device: {got['device']}")
         for i in range(args.cycles):
             _cycle(i, cfg, args.rig, over, procs, say, adopt)
         procs["gateway"].popen.send_signal(signal.SIGTERM)
@@ -164,8 +193,7 @@ def bench_resume(args) -> dict:
     finally:
         if args.record is None:
             shutil.rmtree(tmp, ignore_errors=True)
-    cycles = [{"resets_k": [a["reset_k"], b["reset_k"]], "max_step_V": max(a["max_step_V"], b["max_step_V"])}
-              for a, b in zip(m["resets"][0::2], m["resets"][1::2])]
+    cycles = [c for c in m["cycles"] if c["resets_k"]]
     kinds: dict[str, int] = {}
     for f in m["spurious"]:
         kinds[f["kind"]] = kinds.get(f["kind"], 0) + 1

@@ -22,6 +22,9 @@ log = logging.getLogger("gateway.safety")
 QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step", "hold_expired")
 
 DEFAULT_RESUME_SLEW_V_PER_S = 500.0
+#: a command that comes this many periods or more after the last one (two or more without one:
+#: held samples, slots the host skipped) slews from the held output at the resume slew
+GAP_SLEW_PERIODS = 3
 #: a command not renewed is held this many samples, then its outputs ramp to their safe values
 #: (at ``resume_slew_V_per_s``): a realtime controller that misses a few deadlines rides through,
 #: one that stopped answering does not leave a saturated command on the drive until the watchdog
@@ -176,6 +179,14 @@ class SafetySupervisor:
         q = quantum_V or {}
         self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
+        self._slew_left = 0                    # updates a slew may still last (then the command as it comes)
+        # a released output's ramp lasts at most what crossing the whole range takes (40 updates
+        # at +-10 V and 0.5 V an update): a command that runs faster than the slew is not held back
+        # longer; after a gap, at most the gap's periods
+        self._resume_updates = max(1, math.ceil(max((2.0 * lim / st for lim, st in zip(self.limit, self.slew_V) if st > 0),
+                                                    default=1.0) - 1e-9))
+        self.gap_slews = 0                     # gaps after which the outputs were rate-limited
+        self._gap_left = 0                     # updates left of that
         self._held_prev = [False] * self.n
         self.hold_samples = cfg.hold_command_samples
         self._command_k = -1                   # the last sample a valid command came for
@@ -321,12 +332,18 @@ class SafetySupervisor:
         elif requested is None:
             u = self._hold(k)
         else:
-            if self._held_n or (self._command_k >= 0 and k - self._command_k > 1):
-                # back after held samples or a stall of the host (slots skipped): slew from what the
-                # DAC held (or where an expired hold ramped to), not a step made of the command's
-                # change over the gap
+            gap = k - self._command_k
+            if self._expiring:                 # back after an expired hold: slew from where it ramped to
                 self._expiring = False
+                self._slew_left = max(self._slew_left if any(self._slewing) else 0, self._resume_updates)
                 self._slewing = [True] * self.n
+            if self._command_k >= 0 and gap >= GAP_SLEW_PERIODS:
+                # back after a gap (held samples, slots the host skipped): for as many updates as
+                # the gap had periods, each output moves at most a slew step an update from what
+                # the DAC held: the command's change over the gap, and the positions' catching up
+                # after it, are steps no controller asked for (bounded: the lag ends with the window)
+                self._gap_left = min(gap, self._resume_updates)
+                self.gap_slews += 1
             self._command_k = k
             self._held_n = 0
             u = self._checked_request(k, requested)
@@ -343,6 +360,9 @@ class SafetySupervisor:
         # it ends only where a command met it (a sample without one holds, and the ramp goes on
         # from there when the next command comes: the controller's command is what it must meet)
         if any(self._slewing):
+            if self._slew_left <= 0:               # its time is up: the command as it comes
+                self._slewing = [False] * self.n
+            self._slew_left -= 1
             for i in range(self.n):
                 if self._slewing[i]:
                     step = self.slew_V[i]           # (per update: the DAC held through a stall)
@@ -352,6 +372,14 @@ class SafetySupervisor:
                             self._slewing[i] = False
                     else:
                         u[i] = prev + (step if u[i] > prev else -step)
+        if self._gap_left > 0:
+            self._gap_left -= 1
+            for i in range(self.n):
+                step, prev = self.slew_V[i], self.last_applied[i]
+                if u[i] - prev > step:
+                    u[i] = prev + step
+                elif prev - u[i] > step:
+                    u[i] = prev - step
         # 5. latched faults hold their outputs at their safe action
         word = 0
         for f in self.latched.values():
@@ -414,6 +442,7 @@ class SafetySupervisor:
             return
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
+                self._slew_left = max(self._slew_left if any(self._slewing) else 0, self._resume_updates)
                 self._slewing[i] = True       # released: slew from the safe value it held
         self._held_prev = held
         self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)
@@ -449,6 +478,7 @@ class SafetySupervisor:
                 "held": dict(self.held),
                 "untrusted_inputs": sorted(self.untrusted),
                 "missed_commands_in_a_row": self.missed,
+                "slews_after_gaps": self.gap_slews,
                 "event_counts": {k: v for k, v in self.event_counts.items() if v}}
 
 

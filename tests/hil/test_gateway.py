@@ -14,6 +14,7 @@ from gateway.config import load_rig
 from hillink import protocol
 from hillink.protocol import GatewayClient, pack, request
 from hiltools import launch, records
+from hiltools.benchloop import StallMonitor
 
 from .helpers import run_three, session
 
@@ -471,15 +472,18 @@ def test_restart_and_reset_cycles_in_realtime_beside_a_busy_process_on_each_core
     """`hil bench resume`: the virtual CNC killed mid-move, restarted and reset twice, in realtime
     beside a process spinning on each core (the lab's setting: the three at SCHED_FIFO, the gateway
     on a CPU of its own). In the 200 samples after each reset no applied step exceeds 0.6 V, and
-    nothing latches but the stale_sensor the kill causes. (Before: 3.3-20 V steps and speed/force
-    faults; the first realtime run of this bench: 6.4-11.6 V.)"""
+    nothing latches but the stale_sensor the kill causes. (The issue measured 3.3-20 V steps and
+    speed/force faults; the first runs of this bench, with no load: 4.97-11.6 V.)"""
+    fifo = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))"],
+                          capture_output=True, text=True)
+    if fifo.returncode != 0:
+        pytest.skip(f"SCHED_FIFO is not permitted here: {fifo.stderr.strip().splitlines()[-1:]}")
     cycles = 2
     p = subprocess.run([sys.executable, "-m", "hiltools", "bench", "resume", "--cycles", str(cycles), "--busy",
                         str(len(os.sched_getaffinity(0))), "--rt-priority", "10", "--pin", "--json"],
                        capture_output=True, text=True, timeout=240)
+    assert p.stdout.strip(), p.stderr[-2000:]
     res = json.loads(p.stdout)
-    if any(v.startswith("not set") for v in (res["priority"] or {}).values()):
-        pytest.skip(f"SCHED_FIFO is not permitted here: {res['priority']}")
     assert len(res["cycles"]) == cycles, res
     assert res["max_step_V"] <= 0.6 and not res["spurious_faults"], res
     assert res["samples"] == res["recorded_rows"]
@@ -618,6 +622,11 @@ def test_a_realtime_session_whose_processes_spin_is_pinned_served_and_answered(t
     assert connected and connected[0] <= 1                 # the loop started with the controller there
 
 
+def host_stall(t0: float, t1: float, stalls: list, margin_s: float = 0.001) -> bool:
+    """A stall of at least 1 ms that a :class:`StallMonitor` saw overlaps [t0, t1] (monotonic s)."""
+    return any(g >= 1e-3 and s0 - margin_s <= t1 and s0 + g + margin_s >= t0 for s0, g, *_ in stalls)
+
+
 FLOOD = """
 import os, sys, time
 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # (before ZeroMQ's I/O thread: it inherits it)
@@ -628,7 +637,8 @@ s.setsockopt(zmq.LINGER, 0)
 s.setsockopt(zmq.SNDHWM, 0)
 s.connect(sys.argv[1])
 cmd = pack({"type": "command", "k": 1, "u": [9, 9]})
-n, replies, end = 0, 0, time.monotonic() + float(sys.argv[2])
+t0 = time.monotonic()
+n, replies, end = 0, 0, t0 + float(sys.argv[2])
 while time.monotonic() < end:
     for _ in range(1000):
         s.send(cmd)
@@ -636,12 +646,13 @@ while time.monotonic() < end:
     while s.poll(0):
         s.recv()
         replies += 1
-end = time.monotonic() + 0.3
+t1 = time.monotonic()
+end = t1 + 0.3
 while time.monotonic() < end:
     if s.poll(50):
         s.recv()
         replies += 1
-print(n, replies)
+print(n, replies, t0, t1)
 """
 
 
@@ -664,22 +675,34 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
-        flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
-                               timeout=60)
-        sent, replies = map(int, flood.stdout.split())
+        monitor = StallMonitor(60.0)                 # the host's own stalls, seen from outside the loop
+        try:
+            flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True,
+                                   text=True, timeout=60)
+        finally:
+            stalls = monitor.stop_now()
+        n_sent, n_replies, t_from, t_to = flood.stdout.split()
+        sent, replies = int(n_sent), int(n_replies)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
         time.sleep(0.05)
         st = gw.last_json()                                           # (its summary: the run's counts)
     finally:
         for p in reversed(procs):
             p.stop()
-    assert sent > 100_000, sent
+    assert sent > 40_000, sent                                      # (SCHED_IDLE beside the stall monitors: 86-94 000)
     t = st["timing"]
     assert t["ignored_messages"] > 1000 and 1 <= replies <= 16 * 4, (replies, t)    # 16 refusals a second, at most
     r = records.load(rec)
     wall = r["wall_s"]
     gaps_ms = np.diff(wall) * 1e3
     assert gaps_ms.max() < 50.0, gaps_ms.max()
+    # during the flood, every gap over 5 ms between served samples ends in a stall of the host that
+    # a monitor process saw (this VM stalls 1-7 ms on its own): none is the loop's own work
+    t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
+    during = np.nonzero((t[1:] >= float(t_from)) & (t[1:] <= float(t_to)))[0]
+    long_gaps = [(round(float(gaps_ms[i]), 2), float(t[i + 1])) for i in during if gaps_ms[i] > 5.0]
+    theirs = [g for g, at in long_gaps if not host_stall(at - g / 1e3, at, stalls)]
+    assert not theirs, (theirs, len(long_gaps), len(stalls))
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
     # the controller's commands taken: ~90 % of the samples on this VM without a flood, 73-77 % in
     # the flood's seconds, 45 % beside another job (the flooder's messages still cost the host:

@@ -187,3 +187,22 @@ def test_the_pids_sine_starts_at_rest_at_connect_and_after_a_reset():
             u.append(pid.step(Sample(k, k * 1e-3, [0.3, -0.2], index, applied=[1.0, 0.0]))[0])
         steps = [abs(b - a) for a, b in zip(u, u[1:])]
         assert u[0] == pytest.approx(1.0) and max(steps) < 0.6, (soft, max(steps))  # (kp v T = 0.38 V)
+
+
+def test_the_pid_acts_on_no_position_that_never_came():
+    """An input that never answered is NaN with no age: the PID commands 0 V for its axis (the
+    applied output after a reset) and keeps NaN out of its history, so the first real position
+    gives a finite command, not W samples of NaN."""
+    import math
+
+    from controllers.simple import Pid, PidSettings
+    from hillink.protocol import Sample
+    from tests.unit.inprocess import RIG
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+    pid = Pid(PidSettings(setpoints_mm={"x": 0.0, "y": 0.0}))
+    pid.reset(RIG)
+    u0 = pid.step(Sample(0, 0.0, [math.nan, 0.1], index, ages=[None, 0]))
+    assert u0[0] == 0.0 and math.isfinite(u0[1])
+    u1 = pid.step(Sample(1, 1e-3, [0.05, 0.1], index, ages=[0, 0]))
+    u2 = pid.step(Sample(2, 2e-3, [0.05, 0.1], index, ages=[0, 0]))
+    assert all(math.isfinite(v) for v in u1 + u2), (u1, u2)

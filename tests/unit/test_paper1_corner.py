@@ -96,3 +96,29 @@ def test_without_the_push_the_true_error_falls_as_paper_i_reports(runs):
     assert runs["V held"]["true_um"] <= 0.7 * I
     assert runs["IV held"]["true_um"] <= 0.7 * I
     assert runs["IV"]["true_um"] < I               # IV (q_b = 1e-2) falls even unforced, V does not
+
+
+def test_a_resume_on_a_steady_edge_starts_the_law_from_the_state_it_is_in():
+    """Reset mid-edge, the axes tracking steadily: the resumed law's first command is what the
+    law running on would ask (its histories start from the errors as they are and the volts as
+    applied). Zeroed histories made the error look like a step from 0 to e, and the command
+    another: that kick is what the gateway's ramp had to absorb."""
+    s = ContourSettings(q=CASE_V[0], q_b=CASE_V[1])
+    on, back = HierarchicalContour(s), HierarchicalContour(s)
+    on.reset(RIG)
+    back.reset(RIG)
+    ax, ay = paper1_axes()
+    K = on.ref.corner_k["right"] - 400                 # on the edge into the right corner
+    applied = None
+    for k in range(K):
+        smp = Sample(k, k * 1e-3, [ax.x_mm, ay.x_mm], INDEX, applied=applied)
+        u = on.step(smp)
+        back.step(smp)
+        applied = list(u)
+        ax.step(u[0])
+        ay.step(u[1])
+    smp = Sample(K, K * 1e-3, [ax.x_mm, ay.x_mm], INDEX, applied=applied, resumed=True)
+    want = on.step(smp)
+    back.resume(smp)
+    got = back.step(smp)
+    assert max(abs(a - b) for a, b in zip(want, got)) < 0.3, (want, got)

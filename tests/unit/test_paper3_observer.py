@@ -73,3 +73,30 @@ def test_model_and_basis():
     assert m.force_rate_N_s(m.steady_force_N(0.01), 0.01) == pytest.approx(0.0, abs=1e-9)
     phi = basis(400.0, 1.665, np.zeros(7))
     assert phi.tolist() == pytest.approx([0.125, 0.25, 0.5, 0.125, 0.25, 0.5, 1.0])
+
+
+def test_the_ram_velocity_and_the_observer_use_the_samples_time():
+    """A skipped slot is a longer step, not a faster ram: the window velocity divides by the
+    samples its positions were measured at (a repeated position adds nothing), and an observer
+    update over n periods moves its estimate as n updates of one period would, to first order."""
+    from controllers.extrusion import WindowVelocity
+    T = 1e-3
+    v = WindowVelocity(10, T)
+    for k in range(10):
+        v.update(0.01 * k, k)                                   # 10 mm/s
+    assert v.update(0.01 * 14, 14) == pytest.approx(10.0)        # 4 slots skipped: still 10 mm/s
+    assert v.update(0.01 * 14, 14) == pytest.approx(10.0)        # the same (late) position again
+    plain = WindowVelocity(10, T)
+    assert [plain.update(0.01 * k) for k in range(3)][-1] == pytest.approx(10.0)   # no k: a period apart
+    m = ExtrusionModel()
+    one, three = DisturbanceObserver(m, T), DisturbanceObserver(m, T)
+    for obs in (one, three):
+        obs.update(300.0, 0.0)
+    for _ in range(3):
+        one.update(310.0, 0.01)
+    three.update(310.0, 0.01, periods=3)
+    assert three.F_hat_N - 300.0 == pytest.approx(one.F_hat_N - 300.0, rel=0.3)
+    skipped = DisturbanceObserver(m, T)
+    skipped.update(300.0, 0.0)
+    skipped.update(310.0, 0.01)                                  # one period where three passed
+    assert abs(skipped.F_hat_N - one.F_hat_N) > abs(three.F_hat_N - one.F_hat_N)

@@ -442,49 +442,53 @@ def test_a_resume_after_skipped_slots_steps_no_more_than_the_slew(cnc):
         prev = u
 
 
-def test_a_resume_ramp_goes_on_through_samples_without_a_command(cnc):
-    """The ramp after a reset ends where a command meets it, not at a sample that had none: a
-    realtime controller late for the first samples after the reset (the output held at safe) got
-    its next command, 3.5 V, applied at once (`hil bench resume` found it: 6.4-8.5 V steps)."""
+def test_a_resume_ramp_goes_on_through_a_sample_without_a_command(cnc):
+    """The ramp after a reset ends where a command meets it, not at a sample that had none: with
+    commands every sample through a stale-sensor fault, one late command right after the reset
+    (the output held at safe, no gap to slew after) ended the ramp, and the next command, 3.5 V,
+    was applied at once (the first runs of `hil bench resume`: 4.97-11.6 V steps)."""
     sup, ds = cnc
-    N = sup.cfg.watchdog_samples
+    limit = ds.inputs["x"].stale_after_samples
     feed(ds, 0)
-    sup.check(0, [1.0, 1.0])
-    for k in range(1, N + 1):
+    sup.check(0, [3.5, 0.0])
+    sup.silent["x"] = limit
+    assert sup.check(1, [3.5, 0.0]) == [0.0, 0.0] and "stale_sensor:x" in sup.latched
+    sup.silent["x"] = 0
+    for k in range(2, 10):                                      # commands go on, u_x held safe
         feed(ds, k)
-        sup.check(k, None)
-    assert sup.reset(N + 1)["cleared"] == ["watchdog"]
-    for k in (N + 2, N + 3):                                   # no command yet: held at safe
-        feed(ds, k)
-        assert sup.check(k, None) == [0.0, 0.0]
+        assert sup.check(k, [3.5, 0.0]) == [0.0, 0.0]
+    assert sup.reset(10)["cleared"] == ["stale_sensor:x"]
+    feed(ds, 10)
+    assert sup.check(10, None) == [0.0, 0.0]                    # the first sample after it: late
     applied = [[0.0, 0.0]]
-    for k in range(N + 4, N + 20):
+    for k in range(11, 25):
         feed(ds, k)
-        applied.append(sup.check(k, [3.5, -3.5] if k != N + 6 else None))
+        applied.append(sup.check(k, [3.5, 0.0]))
     steps = np.abs(np.diff(np.array(applied), axis=0))
     assert steps.max() <= 0.5 + 1e-9, steps.max()
-    assert applied[-1] == [3.5, -3.5]                          # and it met the command
+    assert applied[-1] == [3.5, 0.0] and sup.gap_slews == 0     # met by the ramp, not a gap's slew
 
 
 def test_a_command_after_a_gap_slews_from_what_the_dac_held(cnc):
-    """A command after held samples or after slots the host skipped slews from the held output at
-    the resume slew (0.5 V an update): the DAC held through the gap, and the command's change over
-    it (1.2 V after a 13 ms stall while the axis moved) is a step no controller asked for. Commands
-    one period apart apply as they come."""
+    """After a gap of two or more periods without a command (held samples, slots the host
+    skipped), for as many updates as the gap had periods each output moves at most the resume
+    slew (0.5 V an update) from what the DAC held: the command's change over the gap (1.2 V after
+    a 13 ms stall while the axis moved) and the positions' catching up after it are steps no
+    controller asked for. One late command, or commands a period apart, apply as they come; after
+    the window, so does a command faster than the slew."""
     sup, ds = cnc
     feed(ds, 0)
     assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
     feed(ds, 1)
     assert sup.check(1, [2.0, 0.0]) == [2.0, 0.0]              # one period: as asked
-    feed(ds, 11)                                                # 9 slots skipped by the host
-    assert sup.check(11, [3.2, -1.0]) == pytest.approx([2.5, -0.5])
+    out = []
+    for j, k in enumerate(range(5, 12)):                        # 3 slots skipped by the host, then
+        feed(ds, k)                                             # a command 1 V an update
+        out.append(sup.check(k, [3.2 + j, -1.0]))
+    assert [u[0] for u in out] == pytest.approx([2.5, 3.0, 3.5, 4.0, 7.2, 8.2, 9.2])   # 4 updates limited
+    assert [u[1] for u in out] == pytest.approx([-0.5, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0])
     feed(ds, 12)
-    assert sup.check(12, [3.2, -1.0]) == pytest.approx([3.0, -1.0])
+    assert sup.check(12, None) == pytest.approx([9.2, -1.0])    # one late command: held,
     feed(ds, 13)
-    assert sup.check(13, [3.2, -1.0]) == pytest.approx([3.2, -1.0])
-    feed(ds, 14)
-    assert sup.check(14, None) == pytest.approx([3.2, -1.0])     # a late command: held
-    feed(ds, 15)
-    assert sup.check(15, [4.0, -1.0]) == pytest.approx([3.7, -1.0])
-    feed(ds, 16)
-    assert sup.check(16, [5.0, -1.0]) == pytest.approx([4.2, -1.0])
+    assert sup.check(13, [8.0, -1.0]) == pytest.approx([8.0, -1.0])   # then as it comes
+    assert sup.gap_slews == 1 and sup.status()["slews_after_gaps"] == 1
