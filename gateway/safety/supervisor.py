@@ -179,10 +179,8 @@ class SafetySupervisor:
         q = quantum_V or {}
         self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
-        self._slew_left = 0                    # updates a slew may still last (then the command as it comes)
-        # a released output's ramp lasts at most what crossing the whole range takes (40 updates
-        # at +-10 V and 0.5 V an update): a command that runs faster than the slew is not held back
-        # longer; after a gap, at most the gap's periods
+        # the window after a gap lasts at most what crossing the whole range takes (40 updates at
+        # +-10 V and 0.5 V an update)
         self._resume_updates = max(1, math.ceil(max((2.0 * lim / st for lim, st in zip(self.limit, self.slew_V) if st > 0),
                                                     default=1.0) - 1e-9))
         self.gap_slews = 0                     # gaps after which the outputs were rate-limited
@@ -333,15 +331,14 @@ class SafetySupervisor:
             u = self._hold(k)
         else:
             gap = k - self._command_k
-            if self._expiring:                 # back after an expired hold: slew from where it ramped to
-                self._expiring = False
-                self._slew_left = max(self._slew_left if any(self._slewing) else 0, self._resume_updates)
-                self._slewing = [True] * self.n
+            self._expiring = False
             if self._command_k >= 0 and gap >= GAP_SLEW_PERIODS:
-                # back after a gap (held samples, slots the host skipped): for as many updates as
-                # the gap had periods, each output moves at most a slew step an update from what
-                # the DAC held: the command's change over the gap, and the positions' catching up
-                # after it, are steps no controller asked for (bounded: the lag ends with the window)
+                # back after a gap (held samples, an expired hold, slots the host skipped): each
+                # output slews from what the DAC held until it meets the command, and for as many
+                # updates as the gap had periods it moves at most a slew step an update even when it
+                # met it: the command's change over the gap, and the positions' catching up after
+                # it, are steps no controller asked for
+                self._slewing = [True] * self.n
                 self._gap_left = min(gap, self._resume_updates)
                 self.gap_slews += 1
             self._command_k = k
@@ -360,9 +357,6 @@ class SafetySupervisor:
         # it ends only where a command met it (a sample without one holds, and the ramp goes on
         # from there when the next command comes: the controller's command is what it must meet)
         if any(self._slewing):
-            if self._slew_left <= 0:               # its time is up: the command as it comes
-                self._slewing = [False] * self.n
-            self._slew_left -= 1
             for i in range(self.n):
                 if self._slewing[i]:
                     step = self.slew_V[i]           # (per update: the DAC held through a stall)
@@ -442,7 +436,6 @@ class SafetySupervisor:
             return
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
-                self._slew_left = max(self._slew_left if any(self._slewing) else 0, self._resume_updates)
                 self._slewing[i] = True       # released: slew from the safe value it held
         self._held_prev = held
         self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)

@@ -471,24 +471,35 @@ def test_a_resume_ramp_goes_on_through_a_sample_without_a_command(cnc):
 
 def test_a_command_after_a_gap_slews_from_what_the_dac_held(cnc):
     """After a gap of two or more periods without a command (held samples, slots the host
-    skipped), for as many updates as the gap had periods each output moves at most the resume
-    slew (0.5 V an update) from what the DAC held: the command's change over the gap (1.2 V after
-    a 13 ms stall while the axis moved) and the positions' catching up after it are steps no
-    controller asked for. One late command, or commands a period apart, apply as they come; after
-    the window, so does a command faster than the slew."""
+    skipped), each output slews from what the DAC held at the resume slew (0.5 V an update) until
+    it meets the command, and for as many updates as the gap had periods it moves at most that
+    even once met: the command's change over the gap (1.2 V after a 13 ms stall while the axis
+    moved) and the positions' catching up after it are steps no controller asked for. A window that
+    ended while the output was still far from the command released it at once: a 9 V step in a
+    10-minute realtime run. One late command, or commands a period apart, apply as they come."""
     sup, ds = cnc
     feed(ds, 0)
     assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
     feed(ds, 1)
     assert sup.check(1, [2.0, 0.0]) == [2.0, 0.0]              # one period: as asked
+    asked = {5: [3.2, -1.0], 6: [3.2, -1.0], 7: [3.2, -1.0], 8: [4.5, -1.0], 9: [5.0, -1.0]}
+    got = []
+    for k, c in asked.items():                                  # 3 slots skipped by the host: a gap of 4
+        feed(ds, k)
+        got.append(sup.check(k, c))
+    assert [u[0] for u in got] == pytest.approx([2.5, 3.0, 3.2, 3.7, 5.0])   # met at 7, limited to 8
+    assert [u[1] for u in got] == pytest.approx([-0.5, -1.0, -1.0, -1.0, -1.0])
+    feed(ds, 10)
+    assert sup.check(10, None) == pytest.approx([5.0, -1.0])    # one late command: held,
+    feed(ds, 11)
+    assert sup.check(11, [4.0, -1.0]) == pytest.approx([4.0, -1.0])   # then as it comes
+    for k in range(12, 30):                                     # a long gap (the hold expires),
+        feed(ds, k)
+        sup.check(k, None)
     out = []
-    for j, k in enumerate(range(5, 12)):                        # 3 slots skipped by the host, then
-        feed(ds, k)                                             # a command 1 V an update
-        out.append(sup.check(k, [3.2 + j, -1.0]))
-    assert [u[0] for u in out] == pytest.approx([2.5, 3.0, 3.5, 4.0, 7.2, 8.2, 9.2])   # 4 updates limited
-    assert [u[1] for u in out] == pytest.approx([-0.5, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0])
-    feed(ds, 12)
-    assert sup.check(12, None) == pytest.approx([9.2, -1.0])    # one late command: held,
-    feed(ds, 13)
-    assert sup.check(13, [8.0, -1.0]) == pytest.approx([8.0, -1.0])   # then as it comes
-    assert sup.gap_slews == 1 and sup.status()["slews_after_gaps"] == 1
+    for k in range(30, 60):                                     # then -10 V asked: a ramp all the way,
+        feed(ds, k)                                             # however long the gap's window was
+        out.append(sup.check(k, [-10.0, -1.0])[0])
+    steps = np.abs(np.diff([sup.safe[0]] + out))
+    assert steps.max() <= 0.5 + 1e-9 and out[-1] == -10.0, (steps.max(), out[-1])
+    assert sup.gap_slews == 2 and sup.status()["slews_after_gaps"] == 2
