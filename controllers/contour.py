@@ -255,6 +255,8 @@ class HierarchicalContour(PathFollower):
         if self.k0 is None:
             return
         x, y = sample["x_mm"], sample["y_mm"]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return                                 # no position yet: the histories stay zero
         rx, ry = self._r(sample.k - self.k0)
         self.ex = [rx - x] * 3
         self.ey = [ry - y] * 3

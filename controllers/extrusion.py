@@ -75,6 +75,11 @@ class ExtrusionModel:
         return (V_r_mm_s * 1e3 - self.offset_um_s) / self.slope_um_s_per_N
 
 
+#: a position measured this many samples before the last one kept is a new run's (a gateway that
+#: started again), not a late answer
+RESTART_SAMPLES = 1000
+
+
 class WindowVelocity:
     """The ram's velocity (mm/s) from its position over the last ``window`` periods of ``T_s``:
     one encoder count per period (0.025 mm/s on the FEF rig) is more than the 0.01 mm/s extrusion
@@ -90,8 +95,13 @@ class WindowVelocity:
 
     def update(self, x_mm: float, k: int | None = None) -> float:
         ks = self._k
+        if x_mm != x_mm:                          # never measured (NaN): the last velocity holds
+            return self._v
         if k is None:
             k = ks[-1] + 1 if ks else 0
+        elif ks and k < ks[-1] - RESTART_SAMPLES:   # the samples started again: so does the window
+            ks.clear()
+            self._x.clear()
         elif ks and k <= ks[-1]:
             return self._v                        # no new position: the last velocity holds
         ks.append(k)
@@ -129,8 +139,8 @@ class ObserverSettings:
             raise SettingsError("K_obs_1_s", "K_obs T must stay below 1 at the 1 ms period (forward Euler)")
 
 
-#: an update spans at most this many periods (forward Euler: K_obs T stays below 1 at 1 ms only
-#: up to about 10 periods; a longer gap is a stale input the safety supervisor judges)
+#: an update spans at most this many periods, and at most K_obs n T = 0.5 (forward Euler; a longer
+#: gap is a stale input the safety supervisor judges)
 MAX_PERIODS = 5
 
 
@@ -145,6 +155,8 @@ class DisturbanceObserver:
         self.s = settings or ObserverSettings()
         self._phi = np.zeros(7)
         self._leak = math.exp(-self.s.gamma * self.s.sigma_1_s * T_s)
+        # an update over n periods keeps K_obs n T at most 0.5 (forward Euler stays stable)
+        self._max_periods = max(1, min(MAX_PERIODS, int(0.5 / (self.s.K_obs_1_s * T_s))))
         self.w_hat = np.zeros(7)
         self.F_hat_N = math.nan
         self.d_hat_N_s = 0.0
@@ -161,7 +173,8 @@ class DisturbanceObserver:
         if self.F_hat_N != self.F_hat_N:           # NaN: the first measurement starts the estimate
             self.F_hat_N = F_N
         s = self.s
-        T = self.T if periods <= 1 else self.T * (periods if periods < MAX_PERIODS else MAX_PERIODS)
+        n = periods if periods < self._max_periods else self._max_periods
+        T = self.T if n <= 1 else self.T * n
         err = F_N - self.F_hat_N
         phi = basis(F_N, V_r_mm_s, self._phi)
         self.F_hat_N += T * (self.model.force_rate_N_s(F_N, V_r_mm_s) + self.d_hat_N_s + s.K_obs_1_s * err)

@@ -245,6 +245,8 @@ class Pid(Controller):
             if age is None or x != x:                    # never measured (NaN): nothing to act on
                 u.append(self._track_or_zero(j))
                 continue
+            if self.sp[j] != self.sp[j]:                 # the set point "where it is": its first position
+                self.sp[j] = x
             km = sample.k - age                          # the sample the position was measured at
             ks = self.hist_k[j]
             if not ks or km > ks[-1]:                    # a new position (a repeated one is no news)
@@ -253,6 +255,9 @@ class Pid(Controller):
             tm = t - age * self.T
             e = self.target(j, tm) - x                   # the error when the position was measured
             v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - self.slope(j))
+            if v != v:                                   # (never clamp a NaN to +limit_V)
+                u.append(self._track_or_zero(j))
+                continue
             if -s.limit_V < v < s.limit_V:
                 self.integral[j] += e * dt
             u.append(max(-s.limit_V, min(s.limit_V, v)))

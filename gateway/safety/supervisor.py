@@ -177,8 +177,10 @@ class SafetySupervisor:
         # bumpless resume: per output, slewing from what was applied towards the request
         slew = cfg.resume_slew_V_per_s * sample_period_s
         q = quantum_V or {}
-        self.slew_V = [math.floor(slew / q[o] + 1e-9) * q[o] if q.get(o) else slew for o in outputs]
+        # (at least one code: a slew below it would never move)
+        self.slew_V = [max(1, math.floor(slew / q[o] + 1e-9)) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
+        self._slew_n = 0                       # updates since the slews began
         # the window after a gap lasts at most what crossing the whole range takes (40 updates at
         # +-10 V and 0.5 V an update)
         self._resume_updates = max(1, math.ceil(max((2.0 * lim / st for lim, st in zip(self.limit, self.slew_V) if st > 0),
@@ -330,20 +332,7 @@ class SafetySupervisor:
         elif requested is None:
             u = self._hold(k)
         else:
-            gap = k - self._command_k
-            self._expiring = False
-            if self._command_k >= 0 and gap >= GAP_SLEW_PERIODS:
-                # back after a gap (held samples, an expired hold, slots the host skipped): each
-                # output slews from what the DAC held until it meets the command, and for as many
-                # updates as the gap had periods it moves at most a slew step an update even when it
-                # met it: the command's change over the gap, and the positions' catching up after
-                # it, are steps no controller asked for
-                self._slewing = [True] * self.n
-                self._gap_left = min(gap, self._resume_updates)
-                self.gap_slews += 1
-            self._command_k = k
-            self._held_n = 0
-            u = self._checked_request(k, requested)
+            u = self._command(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
         # one released since then starts to slew
         if self._held_seen != self._latch_changes:
@@ -353,19 +342,9 @@ class SafetySupervisor:
                 for i in f.outputs_i:
                     held[i] = True
             self._update_held(held)
-        # 4. bumpless resume: a released output slews from what was applied towards the request;
-        # it ends only where a command met it (a sample without one holds, and the ramp goes on
-        # from there when the next command comes: the controller's command is what it must meet)
+        # 4. bumpless: slews (after a reset, after a gap) and the window after a gap
         if any(self._slewing):
-            for i in range(self.n):
-                if self._slewing[i]:
-                    step = self.slew_V[i]           # (per update: the DAC held through a stall)
-                    prev = self.last_applied[i]
-                    if abs(u[i] - prev) <= step:
-                        if requested is not None:
-                            self._slewing[i] = False
-                    else:
-                        u[i] = prev + (step if u[i] > prev else -step)
+            self._slew(u, requested is not None)
         if self._gap_left > 0:
             self._gap_left -= 1
             for i in range(self.n):
@@ -384,6 +363,51 @@ class SafetySupervisor:
         self.faults_word = word
         self.last_applied = u
         return u
+
+    def _command(self, k: int, requested: list) -> list[float]:
+        """A command came for sample ``k``: checked; after a gap (held samples, an expired hold,
+        slots the host skipped) each output slews from what the DAC held until it meets it, and for
+        as many updates as the gap had periods moves at most a slew step an update even once met:
+        the command's change over the gap, and the positions' catching up after it, are steps no
+        controller asked for."""
+        gap = k - self._command_k
+        self._expiring = False
+        if self._command_k >= 0 and gap >= GAP_SLEW_PERIODS:
+            self._start_slew(range(self.n))
+            self._gap_left = min(gap, self._resume_updates)
+            self.gap_slews += 1
+        self._command_k = k
+        self._held_n = 0
+        return self._checked_request(k, requested)
+
+    def _slew(self, u: list, commanded: bool) -> None:
+        """Each slewing output moves from what was applied towards ``u`` by at most its slew step
+        (per update: the DAC held through a stall); it ends only where a command met it (a sample
+        without one holds, and the ramp goes on from there when the next command comes), or after
+        the updates crossing the whole range takes (a command that keeps swinging faster than the
+        slew is not held back for ever; one that goes one way has met it by then)."""
+        self._slew_n += 1
+        if self._slew_n > self._resume_updates:
+            self._slewing = [False] * self.n
+            return
+        for i in range(self.n):
+            if self._slewing[i]:
+                step = self.slew_V[i]
+                prev = self.last_applied[i]
+                d = u[i] - prev
+                if -step <= d <= step:
+                    if commanded:
+                        self._slewing[i] = False
+                else:
+                    u[i] = prev + (step if d > 0 else -step)
+
+    def _start_slew(self, outputs) -> None:
+        """Slew these outputs from what is applied until a command meets them (at most as many
+        updates as crossing the whole range takes)."""
+        if not any(self._slewing):
+            self._slew_n = 0
+        for i in outputs:
+            self._slewing[i] = True
 
     def _hold(self, k: int) -> list[float]:
         """No command this sample: the last one applied, for ``hold_command_samples`` served
@@ -436,7 +460,7 @@ class SafetySupervisor:
             return
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
-                self._slewing[i] = True       # released: slew from the safe value it held
+                self._start_slew((i,))        # released: slew from the safe value it held
         self._held_prev = held
         self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)
                      for i in range(self.n) if held[i]}
@@ -472,6 +496,7 @@ class SafetySupervisor:
                 "untrusted_inputs": sorted(self.untrusted),
                 "missed_commands_in_a_row": self.missed,
                 "slews_after_gaps": self.gap_slews,
+                "slewing": [self.outputs[i] for i in range(self.n) if self._slewing[i]],
                 "event_counts": {k: v for k, v in self.event_counts.items() if v}}
 
 

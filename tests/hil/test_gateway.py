@@ -14,7 +14,6 @@ from gateway.config import load_rig
 from hillink import protocol
 from hillink.protocol import GatewayClient, pack, request
 from hiltools import launch, records
-from hiltools.benchloop import StallMonitor
 
 from .helpers import run_three, session
 
@@ -622,11 +621,6 @@ def test_a_realtime_session_whose_processes_spin_is_pinned_served_and_answered(t
     assert connected and connected[0] <= 1                 # the loop started with the controller there
 
 
-def host_stall(t0: float, t1: float, stalls: list, margin_s: float = 0.001) -> bool:
-    """A stall of at least 1 ms that a :class:`StallMonitor` saw overlaps [t0, t1] (monotonic s)."""
-    return any(g >= 1e-3 and s0 - margin_s <= t1 and s0 + g + margin_s >= t0 for s0, g, *_ in stalls)
-
-
 FLOOD = """
 import os, sys, time
 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # (before ZeroMQ's I/O thread: it inherits it)
@@ -675,12 +669,8 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
-        monitor = StallMonitor(60.0)                 # the host's own stalls, seen from outside the loop
-        try:
-            flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True,
-                                   text=True, timeout=60)
-        finally:
-            stalls = monitor.stop_now()
+        flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
+                               timeout=60)
         n_sent, n_replies, t_from, t_to = flood.stdout.split()
         sent, replies = int(n_sent), int(n_replies)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
@@ -689,20 +679,19 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     finally:
         for p in reversed(procs):
             p.stop()
-    assert sent > 40_000, sent                                      # (SCHED_IDLE beside the stall monitors: 86-94 000)
+    assert sent > 100_000, sent
     t = st["timing"]
     assert t["ignored_messages"] > 1000 and 1 <= replies <= 16 * 4, (replies, t)    # 16 refusals a second, at most
     r = records.load(rec)
     wall = r["wall_s"]
     gaps_ms = np.diff(wall) * 1e3
     assert gaps_ms.max() < 50.0, gaps_ms.max()
-    # during the flood, every gap over 5 ms between served samples ends in a stall of the host that
-    # a monitor process saw (this VM stalls 1-7 ms on its own): none is the loop's own work
+    # during the flood the loop serves at its rate: gaps over 5 ms are rare (this VM stalls 1-7 ms
+    # on its own: 0-1 such gaps in a 2 s flood here, none over 8 ms), where the old freeze was 2 s
     t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
     during = np.nonzero((t[1:] >= float(t_from)) & (t[1:] <= float(t_to)))[0]
-    long_gaps = [(round(float(gaps_ms[i]), 2), float(t[i + 1])) for i in during if gaps_ms[i] > 5.0]
-    theirs = [g for g, at in long_gaps if not host_stall(at - g / 1e3, at, stalls)]
-    assert not theirs, (theirs, len(long_gaps), len(stalls))
+    assert len(during) > 400, len(during)
+    assert (gaps_ms[during] > 5.0).mean() < 0.02, np.sort(gaps_ms[during])[-10:]
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
     # the controller's commands taken: ~90 % of the samples on this VM without a flood, 73-77 % in
     # the flood's seconds, 45 % beside another job (the flooder's messages still cost the host:

@@ -206,3 +206,8 @@ def test_the_pid_acts_on_no_position_that_never_came():
     u1 = pid.step(Sample(1, 1e-3, [0.05, 0.1], index, ages=[0, 0]))
     u2 = pid.step(Sample(2, 2e-3, [0.05, 0.1], index, ages=[0, 0]))
     assert all(math.isfinite(v) for v in u1 + u2), (u1, u2)
+    hold = Pid(PidSettings())                    # no set points: "where it is", once a position came
+    hold.reset(RIG)
+    assert hold.step(Sample(0, 0.0, [math.nan, 0.1], index, ages=[None, 0]))[0] == 0.0
+    u = [hold.step(Sample(k, k * 1e-3, [0.05, 0.1], index, ages=[0, 0]))[0] for k in (1, 2, 3)]
+    assert u == pytest.approx([0.0, 0.0, 0.0]), u             # (a NaN set point was clamped to +10 V)

@@ -100,3 +100,21 @@ def test_the_ram_velocity_and_the_observer_use_the_samples_time():
     skipped.update(300.0, 0.0)
     skipped.update(310.0, 0.01)                                  # one period where three passed
     assert abs(skipped.F_hat_N - one.F_hat_N) > abs(three.F_hat_N - one.F_hat_N)
+
+
+def test_the_ram_velocity_skips_a_position_that_never_came_and_restarts_with_the_samples():
+    from controllers.extrusion import WindowVelocity
+    v = WindowVelocity(10, 1e-3)
+    assert v.update(math.nan, 0) == 0.0
+    for k in range(1, 6):
+        v.update(0.01 * k, k)
+    assert v.update(math.nan, 6) == pytest.approx(10.0)           # NaN: the last velocity holds
+    assert v.update(0.01 * 3, 7 - 4) == pytest.approx(10.0)       # a late answer (older): no news
+    assert v.update(5.0, 10_000) == pytest.approx((5.0 - 0.01) / (9_999 * 1e-3))   # a long gap: its time
+    assert v.update(1.0, 3) == 0.0 and v.update(1.001, 4) == pytest.approx(1.0)   # a new run
+    m = ExtrusionModel()
+    from controllers.extrusion import ObserverSettings
+    stiff = DisturbanceObserver(m, 1e-3, ObserverSettings(K_obs_1_s=900.0))
+    stiff.update(300.0, 0.0)
+    stiff.update(400.0, 0.0, periods=5)                            # K_obs n T capped at 0.5: no overshoot
+    assert 300.0 < stiff.F_hat_N < 400.0, stiff.F_hat_N

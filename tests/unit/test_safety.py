@@ -503,3 +503,33 @@ def test_a_command_after_a_gap_slews_from_what_the_dac_held(cnc):
     steps = np.abs(np.diff([sup.safe[0]] + out))
     assert steps.max() <= 0.5 + 1e-9 and out[-1] == -10.0, (steps.max(), out[-1])
     assert sup.gap_slews == 2 and sup.status()["slews_after_gaps"] == 2
+
+
+def test_a_slew_after_a_short_gap_goes_all_the_way_and_a_swinging_command_is_not_held_for_ever(cnc):
+    """After a gap of 4 periods, -8 V asked from 2 V held: the output ramps all the way, 0.5 V an
+    update, though the gap's window is 4 updates (a window that released it made a 9 V step). A
+    command that keeps swinging +-3 V every sample never meets a slewing output: it is released
+    after the updates crossing the range takes (41 at 16-bit codes), and `slewing` says which."""
+    sup, ds = cnc
+    feed(ds, 0)
+    sup.check(0, [2.0, 0.0])
+    feed(ds, 1)
+    assert sup.check(1, [2.0, 0.0]) == [2.0, 0.0]
+    for k in (2, 3, 4):
+        feed(ds, k)
+        sup.check(k, None)
+    out = []
+    for k in range(5, 30):
+        feed(ds, k)
+        out.append(sup.check(k, [-8.0, 0.0])[0])
+    steps = np.abs(np.diff([2.0] + out))
+    assert steps.max() <= 0.5 + 1e-9 and out[-1] == -8.0, (steps.max(), out)
+    for k in (30, 31, 32):                                      # another gap, then the swing
+        feed(ds, k)
+        sup.check(k, None)
+    slewing = []
+    for j, k in enumerate(range(33, 83)):
+        feed(ds, k)
+        sup.check(k, [3.0 if j % 2 else -3.0, 0.0])
+        slewing.append(bool(sup.status()["slewing"]))
+    assert slewing[0] and not slewing[-1] and sum(slewing) <= sup._resume_updates + 1, sum(slewing)
