@@ -85,6 +85,9 @@ class GatewaySettings:
                                        doc="lockstep: how long the first sample waits for a controller")
     join_grace_s: float = setting(0.2, unit="s", minval=0.0, maxval=60.0,
                                   doc="how long the device join waits for late nodes")
+    record_writer: str = setting("thread", choices=("thread", "process"),
+                                 doc="who writes the record: a thread of the gateway (its h5py calls hold the loop's "
+                                     "GIL ~4-7 ms every 50 ms) or a process of its own (docs/gateway.md, Recording)")
     endpoints: Endpoints | None = derived(None, doc="from control/observe/status/tcp_port and the rig's name")
 
     def __post_init__(self):

@@ -84,6 +84,7 @@ class ControllerSlot:
     trace: tuple[str, ...] = ()     # the names of the values it sends with each command
     bad_traces: int = 0
     lane: Lane | None = None        # its shared-memory lane, when it asked for one and got it
+    hello_k: int = -1               # the sample of its last hello (a hello after the watchdog lost it)
 
 
 class ControllerLink:
@@ -355,6 +356,7 @@ class ControllerLink:
             self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))
         elif s.lost:
             s.lost = False
+            s.hello_k = self._k()        # (the watchdog's count against it starts again here)
             self._event(self._k(), "controller", f"controller {name!r} said hello again after the watchdog lost it")
         slot = self.slot
         welcome = {"type": "welcome", "rig": self.rig_info.to_dict()}

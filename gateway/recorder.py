@@ -1,4 +1,4 @@
-"""Recording: one HDF5 row per sample, written by a background thread, flushed every 50 ms.
+"""Recording: one HDF5 row per sample, written by a writer process, flushed every 50 ms.
 
 Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
 
@@ -25,7 +25,15 @@ Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
 clock's. Attributes: the resolved rig (JSON), software version, mode, schema version.
 
 The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
-thread appends what is new to the file and flushes at least every 100 ms (every ``flush_s``).
+appends what is new to the file every ``flush_s`` (50 ms) and flushes it.
+
+The writer is a process of its own (``gateway.record_writer``) that maps the same ring (a memfd
+the gateway hands it). As a thread of the gateway it held Python's GIL through each block's h5py
+calls (~4-7 ms every 50 ms on a 2-core 2 GHz Xeon): the loop waited for it, and a realtime run had
+a 5-8 ms gap between served samples about once a second, which a stall monitor did not see (the
+host was not late: the loop's own process was). The process also closes the file whole when the
+gateway is killed (it sees its stdin end). ``writer="thread"`` keeps the writer in the calling
+process (tests that step it by hand; a tool writing a record after the fact).
 
 A full disk does not corrupt the record: before each write the writer looks at the space left
 (the filesystem's, or the file-size limit's); below ``RESERVE_BYTES`` it stops, marks the file
@@ -45,9 +53,13 @@ from __future__ import annotations
 
 import json
 import logging
+import mmap
 import os
 import resource
+import select
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from datetime import datetime, timezone
@@ -75,6 +87,8 @@ CHUNK_CACHE_BYTES = 2 * CHUNK_ROWS * TRACE_COLUMNS * 8
 METADATA_CACHE_BYTES = 1 << 20
 #: Rows the ring holds (the writer may fall this far behind, ~65 s at 1 kHz, before rows are lost).
 RING_ROWS = 1 << 16
+#: Events the ring holds (the writer may fall this many behind before events are lost, counted).
+EVENT_ROWS = 4096
 #: free space on the record's filesystem below which the recorder warns (once), bytes; and how
 #: often it looks, s
 LOW_DISK_BYTES = 200 * 1024 * 1024
@@ -84,6 +98,20 @@ DISK_CHECK_S = 1.0
 #: second's rows with their chunks and metadata take ~0.3 MB; the space left is the filesystem's
 #: free space or the file-size limit (``ulimit -f``), whichever is less.
 RESERVE_BYTES = 4 * 1024 * 1024
+#: How long the gateway waits for its writer process to start (imports and the file made) and to
+#: close the file at the end, s (a loaded 2-core machine: numpy and h5py take ~0.5 s to import).
+WRITER_START_S = 60.0
+WRITER_CLOSE_S = 30.0
+
+#: The ring's header: int64 counters the loop (N, EV_N, NAMES_SEQ) and the writer (the rest) keep.
+H_N, H_EV_N, H_NAMES_SEQ, H_ROWS, H_WRITTEN, H_LOST, H_EVENTS_WRITTEN, H_EVENTS_LOST, H_LOW_DISK, H_FAILED, \
+    H_CLOSED = range(11)
+HEADER_LEN = 16
+FAILED_BYTES = 256
+
+
+class RecordError(OSError):
+    """The record cannot be made (its path, its folder, the writer process); says which and why."""
 
 
 def _dataset(grp, name, dtype, cols=None):
@@ -93,27 +121,73 @@ def _dataset(grp, name, dtype, cols=None):
     return grp.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
 
 
-class Recorder:
-    def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
-                 capacity: int = RING_ROWS, flush_s: float = 0.05, reserve_bytes: int = RESERVE_BYTES):
-        self.path = Path(path)
-        self.S, self.O = len(signal_names), len(output_names)
-        self.C = capacity
-        self.flush_s = flush_s
-        self.reserve_bytes = reserve_bytes
-        self._init_ring(capacity)
-        self._names: list | None = None
-        self.n = 0                  # rows appended by the loop
-        self.written = 0            # rows of the ring handled by the writer (written, or lost)
+class Ring:
+    """The rows the loop appends and the writer takes, in one buffer both map: anonymous memory
+    (a writer thread) or a memfd the writer process maps too (``fd``). Columns as in the module
+    doc; a header of counters (``H_*``); the events and the trace names the loop hands over."""
+
+    COLUMNS = (("k", np.int64, None), ("t", np.float64, None), ("sig", np.float64, "S"), ("req", np.float64, "O"),
+               ("app", np.float64, "O"), ("faults", np.uint16, None), ("clipped", np.uint8, None),
+               ("missed", np.uint8, None), ("wall", np.float64, None), ("late", np.float32, None),
+               ("turn", np.float32, None), ("overrun", np.uint16, None), ("late_in", np.uint8, None),
+               ("trace", np.float64, TRACE_COLUMNS))
+
+    def __init__(self, S: int, O: int, capacity: int, fd: int | None = None, fresh: bool = True):
+        self.S, self.O, self.C = S, O, capacity
+        parts = [(name, np.dtype(dt), (capacity,) if c is None else (capacity, {"S": S, "O": O}.get(c, c)))
+                 for name, dt, c in self.COLUMNS]
+        parts += [("hdr", np.dtype(np.int64), (HEADER_LEN,)), ("events", EVENT_DTYPE, (EVENT_ROWS,)),
+                  ("names", np.dtype("S40"), (TRACE_COLUMNS,)), ("failed", np.dtype(np.uint8), (FAILED_BYTES,))]
+        offsets, size = [], 0
+        for name, dt, shape in parts:
+            offsets.append(size)
+            size += -(-int(np.prod(shape)) * dt.itemsize // 64) * 64
+        self.size = size
+        if fd is None:
+            self.mem = mmap.mmap(-1, size)
+        else:
+            if fresh:
+                os.ftruncate(fd, size)
+            self.mem = mmap.mmap(fd, size)
+        for (name, dt, shape), off in zip(parts, offsets):
+            setattr(self, name, np.ndarray(shape, dt, self.mem, off))
+        if fresh:                  # every page touched now (mapped lazily, they would be taken during the run)
+            for name, _, _ in parts:
+                getattr(self, name).fill(0)
+            self.trace.fill(np.nan)
+        self.arrays = tuple((name, getattr(self, name)) for name, _, _ in self.COLUMNS)
+
+    def failed_text(self) -> str | None:
+        if not self.hdr[H_FAILED]:
+            return None
+        return bytes(self.failed).rstrip(b"\0").decode("utf-8", "replace")
+
+    def set_failed(self, why: str) -> None:
+        b = why.encode("utf-8", "replace")[:FAILED_BYTES]
+        self.failed[:] = 0
+        self.failed[:len(b)] = np.frombuffer(b, np.uint8)
+        self.hdr[H_FAILED] = 1
+
+
+class RecordFile:
+    """The writer's side: the HDF5 file and what of the ring is new to it. Used by the writer
+    process (``gateway.record_writer``) or a writer thread; keeps its counts in the ring's header."""
+
+    def __init__(self, ring: Ring, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
+                 reserve_bytes: int = RESERVE_BYTES):
+        self.ring, self.path, self.reserve_bytes = ring, Path(path), reserve_bytes
+        self.S, self.O, self.C = ring.S, ring.O, ring.C
+        self.written = 0            # rows of the ring handled (written, or lost)
         self.rows = 0               # rows in the file, whole in every dataset
         self.events_written = 0
+        self.events_taken = 0       # events of the ring handled (written, or lost)
         self.lost = 0
-        self.failed: str | None = None   # why recording stopped (a failed write), or None
+        self.events_lost = 0
+        self.failed: str | None = None
         self.low_disk = False
+        self.closed = False
+        self._names_seq = 0
         self._disk_checked = 0.0
-        self._events: list = []
-        self._stop = threading.Event()
-        self._closed = False
         self._open_file()
         try:
             self._create_datasets(signal_names, signal_units, output_names)
@@ -126,35 +200,8 @@ class Recorder:
         except Exception:           # (a record that cannot even be laid out is not left open)
             self.f.close()
             raise
-        self._rings = (("k", self.k), ("t", self.t), ("sig", self.sig), ("req", self.req), ("app", self.app),
-                       ("faults", self.faults), ("clipped", self.clipped), ("missed", self.missed), ("wall", self.wall),
-                       ("late", self.late), ("turn", self.turn), ("overrun", self.overrun), ("late_in", self.late_in),
-                       ("trace", self.trace))
         #: bytes a row takes in the file (its chunks' share; their index and the metadata come on top)
-        self._row_bytes = sum(a.itemsize * (a.size // self.C) for _, a in self._rings) + 64
-        self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
-        self._thread.start()
-
-    def _init_ring(self, capacity: int) -> None:
-        """Allocate the ring of ``capacity`` rows, one array per column, and touch every page of it."""
-        self.k = np.zeros(capacity, np.int64)
-        self.t = np.zeros(capacity, np.float64)
-        self.sig = np.zeros((capacity, self.S), np.float64)
-        self.req = np.zeros((capacity, self.O), np.float64)
-        self.app = np.zeros((capacity, self.O), np.float64)
-        self.faults = np.zeros(capacity, np.uint16)
-        self.clipped = np.zeros(capacity, np.uint8)
-        self.missed = np.zeros(capacity, np.uint8)
-        self.wall = np.zeros(capacity, np.float64)
-        self.late = np.zeros(capacity, np.float32)
-        self.turn = np.zeros(capacity, np.float32)
-        self.overrun = np.zeros(capacity, np.uint16)
-        self.late_in = np.zeros(capacity, np.uint8)
-        self.trace = np.full((capacity, TRACE_COLUMNS), np.nan)
-        self._nan_trace = np.full(TRACE_COLUMNS, np.nan)
-        for a in (self.k, self.t, self.sig, self.req, self.app, self.faults, self.clipped, self.missed, self.wall,
-                  self.late, self.turn, self.overrun, self.late_in):
-            a.fill(0)               # (np.zeros maps pages lazily: touch them now, not during the run)
+        self._row_bytes = sum(a.itemsize * (a.size // self.C) for _, a in ring.arrays) + 64
 
     def _open_file(self) -> None:
         """Create the HDF5 file (its folder too), its chunk cache CHUNK_CACHE_BYTES and metadata cache
@@ -190,69 +237,42 @@ class Recorder:
         for key in ("req", "app"):
             self._ds[key].attrs["names"] = json.dumps(list(output_names))
 
-    # ---------------------------------------------------------------- the loop's side
-    def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun,
-               late_inputs=0, trace=None):
-        i = self.n % self.C
-        if trace is None:
-            self.trace[i] = self._nan_trace
-        else:
-            row = self.trace[i]
-            row[:] = np.nan
-            row[:len(trace)] = trace
-        self.k[i] = k
-        self.t[i] = t
-        self.sig[i] = signals
-        self.req[i] = requested
-        self.app[i] = applied
-        self.faults[i] = faults
-        self.clipped[i] = clipped
-        self.missed[i] = missed
-        self.wall[i] = wall
-        self.late[i] = late_us
-        self.turn[i] = turnaround_us
-        self.overrun[i] = overrun
-        self.late_in[i] = late_inputs
-        self.n += 1
-
-    def trace_names(self, names) -> None:
-        """The connected controller's trace names (written by the writer thread)."""
-        self._names = list(names)[:TRACE_COLUMNS]
-
-    def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
-        if self.failed is not None:             # (recording stopped: nothing would take them off the queue)
-            return
-        self._events.append((k, kind.encode()[:24], detail.encode("utf-8", "replace")[:200], int(latched)))
-
-    # ---------------------------------------------------------------- the writer thread
-    def _writer(self) -> None:
-        while not self._stop.wait(self.flush_s):
-            self._write_new()
-
-    def _write_new(self) -> None:
+    # ---------------------------------------------------------------- one step
+    def write_new(self) -> None:
         """Append what is new; at the first failure, stop recording cleanly (:meth:`_fail`)."""
-        if self.failed is not None:
+        if self.failed is not None or self.closed:
             return
         try:
             left = self._space_left()
-            pending = (self.n - self.written) * self._row_bytes     # (a writer that fell behind writes more at once)
+            pending = (int(self.ring.hdr[H_N]) - self.written) * self._row_bytes   # (a writer behind writes more at once)
             if left - pending < self.reserve_bytes:
                 self._stop_recording(f"the record's disk is nearly full ({left / 1e6:.1f} MB left, "
                                      f"{self.reserve_bytes / 1e6:.1f} MB kept free)")
                 return
             self._write_rows()
-            if self._names is not None:
-                names, self._names = self._names, None
-                self._trace_names[:] = np.array([n.encode()[:40] for n in names] + [b""] * (TRACE_COLUMNS - len(names)),
-                                                dtype="S40")
+            seq = int(self.ring.hdr[H_NAMES_SEQ])
+            if seq != self._names_seq:
+                self._names_seq = seq
+                self._trace_names[:] = self.ring.names.copy()
             self._write_events()
             self.f.flush()
             self._check_disk()
         except Exception as exc:  # the loop must not die of it: recording stops, the service is told
             self._fail(exc)
+        finally:
+            self._publish()
+
+    def _publish(self) -> None:
+        h = self.ring.hdr
+        h[H_ROWS], h[H_WRITTEN], h[H_LOST] = self.rows, self.written, self.lost
+        h[H_EVENTS_WRITTEN], h[H_EVENTS_LOST], h[H_LOW_DISK] = self.events_written, self.events_lost, self.low_disk
+        h[H_CLOSED] = self.closed
+        if self.failed is not None and not h[H_FAILED]:
+            self.ring.set_failed(self.failed)
 
     def _write_rows(self) -> None:
-        n = self.n
+        hdr = self.ring.hdr
+        n = int(hdr[H_N])
         lo = self.written
         if n - lo > self.C:                         # the writer fell a whole ring behind
             self.lost += n - lo - self.C
@@ -261,11 +281,11 @@ class Recorder:
             return
         i0, i1 = lo % self.C, n % self.C
         idx = np.arange(lo, n) % self.C if i1 <= i0 else slice(i0, i1)
-        rows = [(key, arr[idx].copy()) for key, arr in self._rings]
+        rows = [(key, arr[idx].copy()) for key, arr in self.ring.arrays]
         # the loop went on appending while the rows were copied: a row whose slot it reached again
         # (row r's slot is reused by row r + C, begun once n reached r + C) may be half new; such
         # rows are dropped and counted, never written torn
-        first = max(lo, self.n - self.C + 1)
+        first = max(lo, int(hdr[H_N]) - self.C + 1)
         lost = 0
         if first > lo:
             lost = min(first, n) - lo
@@ -282,16 +302,27 @@ class Recorder:
         self.written = n
 
     def _write_events(self) -> None:
-        """The queued events, taken off the queue only once written."""
-        q = self._events
-        m = len(q)
-        if not m:
+        """The ring's new events, counted written only once written (a failed write leaves them)."""
+        hdr, E = self.ring.hdr, EVENT_ROWS
+        n = int(hdr[H_EV_N])
+        lo = self.events_taken
+        if n - lo > E:                              # fallen a whole ring of events behind
+            self.events_lost += n - lo - E
+            lo = n - E
+        if n <= lo:
             return
-        b = self.events_written
-        self._ev.resize(b + m, axis=0)
-        self._ev[b:] = np.array(q[:m], dtype=EVENT_DTYPE)
-        self.events_written = b + m
-        del q[:m]                                   # (the loop may have appended more meanwhile)
+        batch = self.ring.events[np.arange(lo, n) % E].copy()
+        first = max(lo, int(hdr[H_EV_N]) - E + 1)   # (overwritten while copied: dropped, counted)
+        if first > lo:
+            self.events_lost += min(first, n) - lo
+            batch = batch[first - lo:]
+        m = len(batch)
+        if m:
+            b = self.events_written
+            self._ev.resize(b + m, axis=0)
+            self._ev[b:] = batch
+            self.events_written = b + m
+        self.events_taken = n
 
     def _space_left(self) -> int:
         """Bytes the record may still grow by: the filesystem's free space, or the file-size limit's
@@ -309,9 +340,9 @@ class Recorder:
         try:
             self.f.attrs["stopped"] = why
             self.f.attrs["closed_rows"] = self.rows
-            self.f.attrs["served_rows"] = self.n
+            self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
             self.f.close()
-            self._closed = True
+            self.closed = True
         except Exception:
             log.exception("recorder: %s could not be closed", self.path)
 
@@ -341,26 +372,213 @@ class Recorder:
         except Exception:       # the disk may refuse even that: the readers' SWMR view stays what was flushed
             log.debug("recorder: could not cut the datasets back", exc_info=True)
 
-    def status(self) -> dict:
-        """What the record holds against what the loop served (``unrecorded``: served, not in the file)."""
-        return {"path": str(self.path), "rows": self.rows, "served": self.n, "lost": self.lost,
-                "unrecorded": self.n - self.rows, "events": self.events_written, "failed": self.failed,
-                "low_disk": self.low_disk}
-
     def close(self) -> None:
-        if self._stop.is_set():
-            return
-        self._stop.set()
-        self._thread.join(timeout=10)
-        self._write_new()
-        if self._closed:
+        """The last rows, the integrity marks (``closed_rows``, ``served_rows``), the file closed."""
+        self.write_new()
+        if self.closed:
             return
         try:
             if self.failed is None:     # the integrity marks `hil record summary` checks
                 self.f.attrs["closed_rows"] = self.rows
-                self.f.attrs["served_rows"] = self.n
+                self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
             self.f.close()
+            self.closed = True
         except Exception as exc:  # (a full disk may refuse the last metadata: the file is as last flushed)
             if self.failed is None:
                 self.failed = f"{type(exc).__name__}: {exc}"[:200]
             log.error("recorder: closing %s failed: %s", self.path, exc)
+        finally:
+            self._publish()
+
+
+def _plain(attrs: dict) -> dict:
+    return {k: v if isinstance(v, (str, int, float)) else json.dumps(v, default=str) for k, v in attrs.items()}
+
+
+class Recorder:
+    """The loop's side of a record: :meth:`append` writes one row into the ring (no allocation,
+    no I/O, no lock), :meth:`event` one event; the writer (a process by default, ``writer="thread"``
+    in this process) takes them to the file every ``flush_s`` seconds. ``status()`` and ``failed``
+    say what the file holds and why recording stopped, if it did."""
+
+    def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
+                 capacity: int = RING_ROWS, flush_s: float = 0.05, reserve_bytes: int = RESERVE_BYTES,
+                 writer: str = "process"):
+        if writer not in ("process", "thread"):
+            raise ValueError(f"writer {writer!r}: 'process' or 'thread'")
+        self.path = Path(path)
+        self.S, self.O = len(signal_names), len(output_names)
+        self.C = capacity
+        self.flush_s = flush_s
+        self.n = 0                  # rows appended by the loop
+        self._ev_n = 0
+        self._why: str | None = None     # why recording stopped, seen from this side (the writer gone)
+        self._closing = False
+        self._proc: subprocess.Popen | None = None
+        self._file: RecordFile | None = None
+        spec = dict(path=str(self.path), signal_names=list(signal_names), signal_units=list(signal_units),
+                    output_names=list(output_names), attrs=_plain(attrs), capacity=capacity, flush_s=flush_s,
+                    reserve_bytes=reserve_bytes)
+        if writer == "thread":
+            self.ring = Ring(self.S, self.O, capacity)
+            self._file = RecordFile(self.ring, self.path, signal_names, signal_units, output_names, attrs, reserve_bytes)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
+            self._thread.start()
+        else:
+            self._start_process(spec)
+        self._nan_trace = np.full(TRACE_COLUMNS, np.nan)
+        r = self.ring
+        self.k, self.t, self.sig, self.req, self.app = r.k, r.t, r.sig, r.req, r.app
+        self.faults, self.clipped, self.missed, self.wall = r.faults, r.clipped, r.missed, r.wall
+        self.late, self.turn, self.overrun, self.late_in, self.trace = r.late, r.turn, r.overrun, r.late_in, r.trace
+        self._hdr, self._events = r.hdr, r.events
+
+    def _start_process(self, spec: dict) -> None:
+        """The ring in a memfd, the writer process started on it; returns once it made the file
+        (or raises :class:`RecordError` with its reason)."""
+        fd = os.memfd_create("hil-record", os.MFD_CLOEXEC)
+        try:
+            self.ring = Ring(self.S, self.O, self.C, fd)
+            spec["size"] = self.ring.size
+            env = dict(os.environ)
+            root = str(Path(__file__).resolve().parent.parent)
+            env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            self._proc = subprocess.Popen([sys.executable, "-m", "gateway.record_writer", str(fd)], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, pass_fds=(fd,), env=env, cwd=root)
+        finally:
+            os.close(fd)                                   # (both map it; nothing named is left behind)
+        try:
+            self._proc.stdin.write((json.dumps(spec) + "\n").encode())
+            self._proc.stdin.flush()
+            line = self._read_line(WRITER_START_S)
+        except OSError as exc:
+            line = f"ERROR the record's writer process could not be started: {exc}"
+        if line != "READY":
+            self._proc.kill()
+            self._proc.wait(5)
+            why = line[len("ERROR "):] if line.startswith("ERROR ") else \
+                f"the record's writer process did not start within {WRITER_START_S:.0f} s ({line or 'no answer'})"
+            raise RecordError(f"cannot record to {self.path}: {why}")
+
+    def _read_line(self, timeout_s: float) -> str:
+        out = self._proc.stdout
+        ready, _, _ = select.select([out], [], [], timeout_s)
+        return out.readline().decode("utf-8", "replace").strip() if ready else ""
+
+    # ---------------------------------------------------------------- the loop's side
+    def append(self, k, t, signals, requested, applied, faults, clipped, missed, wall, late_us, turnaround_us, overrun,
+               late_inputs=0, trace=None):
+        i = self.n % self.C
+        if trace is None:
+            self.trace[i] = self._nan_trace
+        else:
+            row = self.trace[i]
+            row[:] = np.nan
+            row[:len(trace)] = trace
+        self.k[i] = k
+        self.t[i] = t
+        self.sig[i] = signals
+        self.req[i] = requested
+        self.app[i] = applied
+        self.faults[i] = faults
+        self.clipped[i] = clipped
+        self.missed[i] = missed
+        self.wall[i] = wall
+        self.late[i] = late_us
+        self.turn[i] = turnaround_us
+        self.overrun[i] = overrun
+        self.late_in[i] = late_inputs
+        self.n += 1
+        self._hdr[H_N] = self.n                     # (after the row: the writer takes rows below it)
+
+    def trace_names(self, names) -> None:
+        """The connected controller's trace names (the writer puts them in the file)."""
+        names = list(names)[:TRACE_COLUMNS]
+        self.ring.names[:] = [n.encode()[:40] for n in names] + [b""] * (TRACE_COLUMNS - len(names))
+        self._hdr[H_NAMES_SEQ] += 1
+
+    def event(self, k: int, kind: str, detail: str, latched: bool) -> None:
+        if self.failed is not None:             # (recording stopped: nothing would take them)
+            return
+        self._events[self._ev_n % EVENT_ROWS] = (k, kind.encode()[:24], detail.encode("utf-8", "replace")[:200],
+                                                 int(latched))
+        self._ev_n += 1
+        self._hdr[H_EV_N] = self._ev_n
+
+    # ---------------------------------------------------------------- what the writer says
+    @property
+    def failed(self) -> str | None:
+        """Why recording stopped (the writer's reason, or its process gone), or None."""
+        why = self.ring.failed_text()
+        if why is not None:
+            return why
+        if self._why is None and self._proc is not None and not self._closing and self._proc.poll() is not None:
+            self._why = f"the record's writer process ended (exit status {self._proc.returncode})"
+            log.error("recorder: %s: the rows served after are not recorded (%s)", self._why, self.path)
+        return self._why
+
+    @property
+    def rows(self) -> int:
+        return int(self._hdr[H_ROWS])
+
+    @property
+    def written(self) -> int:
+        return int(self._hdr[H_WRITTEN])
+
+    @property
+    def lost(self) -> int:
+        return int(self._hdr[H_LOST])
+
+    @property
+    def events_written(self) -> int:
+        return int(self._hdr[H_EVENTS_WRITTEN])
+
+    @property
+    def low_disk(self) -> bool:
+        return bool(self._hdr[H_LOW_DISK])
+
+    def status(self) -> dict:
+        """What the record holds against what the loop served (``unrecorded``: served, not in the file)."""
+        rows = self.rows
+        return {"path": str(self.path), "rows": rows, "served": self.n, "lost": self.lost,
+                "unrecorded": self.n - rows, "events": self.events_written, "events_lost": int(self._hdr[H_EVENTS_LOST]),
+                "failed": self.failed, "low_disk": self.low_disk,
+                "writer": "thread" if self._proc is None else f"process {self._proc.pid}"}
+
+    # ---------------------------------------------------------------- a writer thread
+    def _writer(self) -> None:
+        while not self._stop.wait(self.flush_s):
+            self._file.write_new()
+
+    def _write_new(self) -> None:
+        """One step of a writer thread, here (tests step it by hand)."""
+        if self._file is None:
+            raise RuntimeError("a recorder whose writer is a process is not stepped by hand")
+        self._file.write_new()
+
+    def close(self) -> None:
+        """The writer's last rows and the file closed (waits for the writer, at most WRITER_CLOSE_S)."""
+        if self._closing:
+            return
+        self._closing = True
+        if self._proc is None:
+            self._stop.set()
+            self._thread.join(timeout=10)
+            self._file.close()
+            return
+        try:
+            self._proc.stdin.close()                 # (its stdin's end: the writer's last step, then it exits)
+        except OSError:
+            pass
+        try:
+            rc = self._proc.wait(WRITER_CLOSE_S)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            rc = self._proc.wait(5)
+            self._why = f"the record's writer did not close the file within {WRITER_CLOSE_S:.0f} s"
+            log.error("recorder: %s (%s): it is as last flushed", self._why, self.path)
+        if rc != 0 and self.ring.failed_text() is None and self._why is None:
+            self._why = f"the record's writer process ended (exit status {rc})"
+            log.error("recorder: %s (%s)", self._why, self.path)
+        self._proc.stdout.close()

@@ -257,7 +257,7 @@ class GatewayService:
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
                                                     "mode": self.mode, "schema_version": self.schema.version,
                                                     "sample_period_s": self.T, "rig_name": self.rig.name,
-                                                    "wall_origin_monotonic_s": self._started})
+                                                    "wall_origin_monotonic_s": self._started}, writer=self.settings.record_writer)
         self._observe_sink = ObserverSink(self.obs)
         self._sinks = ([RecordSink(self.recorder, self.link, len(self.outputs), self._started)] if self.recorder else []) \
             + ([BusLogSink(self.buslog)] if self.buslog is not None else []) + [self._observe_sink]
@@ -500,7 +500,10 @@ class GatewayService:
             self.stats.missed_commands += 1
         # no controller yet: every output safe, which is not a fault
         applied = self.safety.check(k, requested, controlled)
-        if controlled and requested is None and "watchdog" in self.safety.latched:
+        # (one that said hello again after it was lost is given the watchdog's samples from its
+        # hello: lost at once, it could never come back without a reset)
+        if controlled and requested is None and "watchdog" in self.safety.latched \
+                and k - self.link.slot.hello_k >= self.rig.safety.watchdog_samples:
             self.link.lose(k)
         return applied
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 
-from hiltools import benchloop, launch, resume, soak
+from hiltools import benchloop, benchrecord, launch, resume, soak
 from hiltools.bench import bench_codec
 
 from ..command import JSON, CommandError, arg, command, hand_over, rig, verb_help
@@ -84,6 +84,17 @@ def soak_(args) -> int:
          arg("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)"))
 def resume_(args) -> int:
     res = resume.bench_resume(args)
+    _print(args, res)
+    return 0 if res["ok"] else 1
+
+
+@command("bench recorder", "the sample loop's gaps beside the record's writer, a thread against a process", JSON,
+         arg("--trials", type=int, default=4, help="pairs of trials, thread then process (default 4)"),
+         arg("--seconds", type=float, default=5.0, help="seconds a trial (default 5)"))
+def recorder_(args) -> int:
+    if args.trials < 1 or not 0.5 <= args.seconds <= 600:
+        raise CommandError("--trials must be at least 1 and --seconds 0.5 to 600")
+    res = benchrecord.bench_recorder(args.trials, args.seconds, say=(lambda *a: None) if args.json else print)
     _print(args, res)
     return 0 if res["ok"] else 1
 

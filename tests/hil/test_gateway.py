@@ -135,8 +135,48 @@ def test_killed_controller_trips_the_watchdog_and_the_gateway_keeps_running(tmp_
     assert [e for e in r["events"] if e["kind"] == "hold_expired" and e["k"] == first_missed + H]
 
 
-def test_killed_gateway_leaves_a_readable_record(tmp_path):
-    cfg, over = session()
+def test_a_controller_the_watchdog_lost_comes_back_by_saying_hello_again(tmp_path):
+    """A controller stopped (SIGSTOP) long enough for the watchdog, then continued: refused as
+    lost, it says hello again, and the gateway takes its commands from then on (the outputs stay
+    safe until a reset); once the watchdog counted its misses from before the hello, so it was
+    lost again at the hello's own sample, every ~100 ms, for ever."""
+    cfg, over = session("cnc-virtual", "gateway.lockstep_timeout_s=0.05", "safety.watchdog.samples=10")
+    rec = str(tmp_path / "rehello.h5")
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        gw = launch.start_gateway("cnc-virtual", over, "lockstep", rec, None)
+        procs.append(gw)
+        ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"])
+        procs.append(ctl)
+        wait_status(eps, lambda st: connected(st, 300), "300 commands")
+        os.kill(ctl.popen.pid, signal.SIGSTOP)
+        st = wait_status(eps, lambda st: "watchdog" in st["faults"], "the watchdog")
+        assert st["controller"]["connected"] is False
+        os.kill(ctl.popen.pid, signal.SIGCONT)
+        n = st["controller"]["commands"]
+        st = wait_status(eps, lambda st: connected(st, n + 300), "300 commands after the hello")
+        assert st["controller"]["connected"] and "watchdog" in st["faults"]        # taken; held safe until a reset
+        request(eps.status, {"type": "reset"})
+        st = wait_status(eps, lambda st: st["faults"] == [] and connected(st, n + 600), "a reset, 300 more commands")
+        gw.popen.send_signal(signal.SIGTERM)
+        gw.popen.wait(10)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    ev = [(e["k"], e["detail"]) for e in records.load(rec)["events"] if e["kind"] == "controller"]
+    lost = [k for k, d in ev if "lost (watchdog)" in d]
+    again = [k for k, d in ev if "said hello again" in d]
+    assert len(lost) == 1 and len(again) == 1 and again[0] > lost[0], ev
+
+
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_killed_gateway_leaves_a_readable_record(tmp_path, writer):
+    """SIGKILLed while recording: the record opens (SWMR). A writer thread dies with the gateway
+    (the file is as last flushed: at most its last 100 ms missing, marked not closed); a writer
+    process (``gateway.record_writer = "process"``) sees its stdin end and closes the file whole."""
+    cfg, over = session("cnc-virtual", f'gateway.record_writer="{writer}"')
     rec = str(tmp_path / "kill.h5")
     procs = []
     try:
@@ -151,9 +191,20 @@ def test_killed_gateway_leaves_a_readable_record(tmp_path):
     finally:
         for p in reversed(procs):
             p.stop()
-    s = records.summary(rec)                              # opens although never closed
-    assert s["samples"] > 500
-    assert s["last_k"] >= k_status - 100                  # at most the last 100 ms (100 samples) missing
+    if writer == "thread":
+        s = records.summary(rec)                          # opens although never closed
+        assert s["samples"] > 500 and s["last_k"] >= k_status - 100     # at most the last 100 ms missing
+        assert "did not close the record" in records.integrity(rec)[0]
+        return
+    t0 = time.monotonic()
+    while records.integrity(rec) and time.monotonic() - t0 < 30:
+        time.sleep(0.1)
+    assert records.integrity(rec) == []
+    s = records.summary(rec)
+    # (the status answered during sample k_status, whose row is appended during the next one's
+    # wait; skipped slots between: a few samples)
+    assert s["samples"] > 500 and s["last_k"] >= k_status - 10
+    assert records.load(rec)["attrs"]["closed_rows"] == s["samples"]
 
 
 def test_malformed_controller_messages_are_refused_with_reasons(tmp_path):
@@ -719,8 +770,9 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(d)], capture_output=True)
 
 
-def test_a_record_that_fills_its_disk_stops_cleanly_and_the_gateway_says_so(tmp_path, small_disk):
-    """Recording into a 6 MB filesystem until it fills: the recorder stops while it can close the
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_a_record_that_fills_its_disk_stops_cleanly_and_the_gateway_says_so(tmp_path, small_disk, writer):
+    """Recording into a 6 MB filesystem until it fills (by either writer): the recorder stops while it can close the
     file (a `recorder` fault: every output safe), the loop runs on to its end, the gateway exits 1
     saying how many samples the record holds, with no crash (it once died of SIGBUS in libhdf5),
     its lock and ipc files removed; the record reads, aligned, and ``hil record summary`` says it
@@ -735,7 +787,7 @@ def test_a_record_that_fills_its_disk_stops_cleanly_and_the_gateway_says_so(tmp_
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
             resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    cfg, over = session("cnc-virtual")
+    cfg, over = session("cnc-virtual", f'gateway.record_writer="{writer}"')
     eps = cfg.gateway.endpoints
     procs = []
     try:

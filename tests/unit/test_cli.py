@@ -50,6 +50,19 @@ def test_schema_command():
     assert all(v["within_half"] for v in d["bus_load"].values())
 
 
+def test_bench_recorder_prints_both_writers_figures_and_every_row_recorded():
+    """The figures are the benchmark's (README); the test checks what it reports, not a timing."""
+    r = hil("bench", "recorder", "--json", "--trials", "1", "--seconds", "0.5")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert set(res["total"]) == {"thread", "process"} and res["ok"] is True
+    for w in ("thread", "process"):
+        t = res["trials"][w][0]
+        assert t["rows"] == t["served"] > 400 and t["gaps_over_5ms"] <= t["gaps_over_2ms"]
+    assert "gaps_over_5ms_thread_per_process" in res
+    assert hil("bench", "recorder", "--trials", "0").returncode == 2
+
+
 def test_bench_plant_prints_json():
     r = hil("bench", "plant", "--json", "--steps", "2000", timeout=120)
     assert r.returncode == 0, r.stderr

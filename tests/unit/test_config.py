@@ -136,3 +136,10 @@ def test_a_bad_rig_name_is_exit_2_with_no_traceback():
     r = subprocess.run([sys.executable, "-m", "hiltools", "gateway", "--rig", "cnc-virtual", "--set",
                         'rig.name="../../etc/evil"'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "rig.name" in r.stderr and "Traceback" not in r.stderr, r
+
+
+def test_the_record_writer_is_a_thread_by_default_or_a_process_and_nothing_else():
+    assert load_rig("cnc-virtual").gateway.record_writer == "thread"
+    assert load_rig("cnc-virtual", ['gateway.record_writer="process"']).gateway.record_writer == "process"
+    with pytest.raises(ConfigError, match="gateway.record_writer: 'fork' is not allowed; allowed: thread, process"):
+        load_rig("cnc-virtual", ['gateway.record_writer="fork"'])

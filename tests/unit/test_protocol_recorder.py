@@ -1,5 +1,6 @@
 import json
 import math
+import os
 
 import msgpack
 import numpy as np
@@ -104,7 +105,8 @@ def test_recorder_memory_is_bounded_whatever_the_run_length(tmp_path):
     """Rows written in the writer's 50-row blocks, as at 1 kHz with a 50 ms flush: after the first
     minute's rows the process's anonymous memory stays flat (h5py's default 1 MiB chunk cache with
     4096-row chunks grew ~2.5 MB over these 160 s of' rows and ~4 MB a minute in a gateway)."""
-    rec = Recorder(tmp_path / "long.h5", [f"s{i}" for i in range(7)], ["mm"] * 7, ["u_x", "u_y"], {}, flush_s=1e6)
+    rec = Recorder(tmp_path / "long.h5", [f"s{i}" for i in range(7)], ["mm"] * 7, ["u_x", "u_y"], {}, flush_s=1e6,
+                   writer="thread")
     sig, u = [0.1] * 7, [0.0, 0.0]
     start = None
     try:
@@ -136,7 +138,7 @@ signal.signal(signal.SIGXFSZ, signal.SIG_IGN)        # a write past the limit fa
 resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))
 from gateway.recorder import Recorder
 rec = Recorder(sys.argv[1], [f"s{i}" for i in range(7)], ["mm"] * 7, ["u_x", "u_y"], {}, flush_s=1e6,
-               reserve_bytes=150_000)
+               reserve_bytes=150_000, writer="thread")
 sig, u = [0.1] * 7, [0.5, -0.5]
 for k in range(20_000):
     rec.append(k, k * 1e-3, sig, u, u, 0, 0, 0, k * 1e-3, 1.0, 1.0, 0, 0, (1.0, 2.0))
@@ -174,3 +176,77 @@ def test_a_full_disk_stops_recording_cleanly_with_an_aligned_readable_record(tmp
     out = subprocess.run([sys.executable, "-m", "hiltools", "record", "summary", str(path)], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 1 and "recording stopped early" in out.stderr, out
+
+
+KILLED_WRITER_PARENT = """
+import os, signal, sys, time
+from gateway.recorder import Recorder
+rec = Recorder(sys.argv[1], ["a"], [""], ["u"], {}, flush_s=0.01)
+for k in range(3000):
+    rec.append(k, k * 1e-3, [float(k)], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+rec.event(2999, "controller", "the last event", False)
+print(rec.status()["writer"].split()[1], flush=True)
+os.kill(os.getpid(), signal.SIGKILL)                # a gateway killed: its writer closes the file
+"""
+
+
+def test_the_writer_process_closes_the_record_whole_when_the_gateway_is_killed(tmp_path):
+    """The writer is a process of its own (its h5py calls never hold the loop's GIL); a gateway
+    SIGKILLed with rows in the ring leaves a file its writer closed, every row and event in it,
+    marked whole (``closed_rows``), and the writer gone."""
+    import subprocess
+    import sys
+    import time
+    path = tmp_path / "killed.h5"
+    r = subprocess.run([sys.executable, "-c", KILLED_WRITER_PARENT, str(path)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == -9, r.stderr
+    writer = int(r.stdout.split()[0])
+
+    def alive() -> bool:               # (a zombie no one reaped yet has ended)
+        try:
+            with open(f"/proc/{writer}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+    t0 = time.monotonic()
+    while alive() and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+    assert not alive(), "the writer outlived its gateway"
+    rec = records.load(path)
+    assert list(rec["k"]) == list(range(3000)) and rec["events"][-1]["detail"] == "the last event"
+    assert rec["attrs"]["closed_rows"] == 3000 == rec["attrs"]["served_rows"] and records.integrity(path) == []
+
+
+def test_a_writer_process_that_dies_is_a_failure_the_loop_sees(tmp_path):
+    """The writer killed under a running loop: ``failed`` says so (the service then latches the
+    ``recorder`` fault), appending goes on harmlessly, and ``status()`` counts what is unrecorded."""
+    import signal
+    import time
+    rec = Recorder(tmp_path / "w.h5", ["a"], [""], ["u"], {}, flush_s=0.01)
+    for k in range(100):
+        rec.append(k, k * 1e-3, [float(k)], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+    t0 = time.monotonic()
+    while rec.rows < 100 and time.monotonic() - t0 < 30:
+        time.sleep(0.01)
+    assert rec.failed is None and rec.rows == 100
+    os.kill(rec._proc.pid, signal.SIGKILL)
+    rec._proc.wait(10)
+    assert rec.failed == "the record's writer process ended (exit status -9)"
+    for k in range(100, 200):
+        rec.append(k, k * 1e-3, [float(k)], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+    rec.event(150, "watchdog", "not recorded", True)
+    rec.close()
+    st = rec.status()
+    assert st["rows"] == 100 and st["served"] == 200 and st["unrecorded"] == 100 and st["failed"] == rec.failed
+    assert len(records.load(tmp_path / "w.h5")["k"]) == 100
+
+
+def test_a_record_that_cannot_be_made_is_refused_with_its_path_and_reason(tmp_path):
+    from gateway.recorder import RecordError
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    with pytest.raises(RecordError, match=r"cannot record to .*a-file/r\.h5: .*(File exists|Not a directory)"):
+        Recorder(blocker / "r.h5", ["a"], [""], ["u"], {})
+    with pytest.raises(ValueError, match="'process' or 'thread'"):
+        Recorder(tmp_path / "r.h5", ["a"], [""], ["u"], {}, writer="fork")

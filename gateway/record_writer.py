@@ -1,0 +1,57 @@
+"""The record's writer process: ``python -m gateway.record_writer FD``, started by the gateway's
+:class:`gateway.recorder.Recorder`. It maps the ring in the memfd ``FD``, reads the record's
+layout as one JSON line on stdin, makes the file and says ``READY`` (or ``ERROR why``) on stdout,
+then writes what is new every ``flush_s`` seconds until its stdin ends (the gateway closed it, or
+died), writes the last rows and closes the file whole.
+
+It is a process of its own so that its h5py calls never hold the gateway loop's GIL. It ignores
+SIGINT and SIGTERM (a terminal's Ctrl-C, a service manager stopping the group): the gateway's
+stop ends it, after the last row."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import select
+import signal
+import sys
+
+from gateway.recorder import RecordFile, Ring
+
+
+def main(argv: list[str]) -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(handler)
+    logging.getLogger().setLevel(logging.INFO)
+    out = sys.stdout
+    try:
+        fd = int(argv[0])
+        spec = json.loads(sys.stdin.buffer.readline())
+        ring = Ring(len(spec["signal_names"]), len(spec["output_names"]), spec["capacity"], fd, fresh=False)
+        if ring.size != spec["size"]:
+            raise RuntimeError(f"the ring's layout differs from the gateway's ({ring.size} against {spec['size']} bytes)")
+        os.close(fd)
+        rf = RecordFile(ring, spec["path"], spec["signal_names"], spec["signal_units"], spec["output_names"],
+                        spec["attrs"], spec["reserve_bytes"])
+    except Exception as exc:  # said to the gateway, which raises it as the record's error
+        out.write(f"ERROR {type(exc).__name__}: {exc}"[:1000].replace("\n", " ") + "\n")
+        out.flush()
+        return 1
+    out.write("READY\n")
+    out.flush()
+    stdin = sys.stdin.buffer.fileno()
+    flush_s = float(spec["flush_s"])
+    while True:
+        ready, _, _ = select.select([stdin], [], [], flush_s)
+        if ready and not os.read(stdin, 4096):      # its end: the gateway is done, or gone
+            break
+        rf.write_new()
+    rf.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
