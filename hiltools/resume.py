@@ -52,13 +52,14 @@ def _wait(eps, pred, what: str, timeout_s: float = 30.0) -> dict:
     return st
 
 
-def _cycle(i: int, cfg, rig_arg: str, over: list[str], procs: dict, say, adopt) -> list[int]:
-    """One kill, restart and double reset; the samples of the resets. ``adopt(proc)``: given the
-    restarted device (its priority and CPU, as the first one's)."""
+def _cycle(i: int, cfg, rig_arg: str, over: list[str], procs: dict, say, adopt) -> int:
+    """One kill, restart and double reset; the sample served just before the kill. ``adopt(proc)``:
+    given the restarted device (its priority and CPU, as the first one's)."""
     eps = cfg.gateway.endpoints
     # killed away from 0 mm, where the restarted plant comes back (a jump the gateway must see)
     _wait(eps, lambda st: not st["faults"] and abs(st["drivers"]["inputs"]["x"]["position_mm"]) > 0.3,
           "the axis beyond 0.3 mm with no fault")
+    kill_k = int(protocol.request(eps.status, {"type": "status"}, 10.0)["status"]["sample"])
     os.kill(procs["device"].popen.pid, signal.SIGKILL)
     procs["device"].popen.wait(5)
     _wait(eps, lambda st: any(f.startswith("stale_sensor") for f in st["faults"]), "stale_sensor after the kill")
@@ -76,20 +77,31 @@ def _cycle(i: int, cfg, rig_arg: str, over: list[str], procs: dict, say, adopt) 
     if st["faults"]:
         # a fault the reset could not clear (its cause still there); the next cycle needs none
         protocol.request(eps.status, {"type": "reset"}, 10.0)
-    return ks
+    return kill_k
 
 
-def measure(record: str, window: int) -> dict:
+#: samples between the status read before a kill and the kill's stale_sensor latch, at most (the
+#: stale limit, 50, and the time the kill and the status answer take on a loaded host)
+KILL_LATCH_SAMPLES = 2000
+
+
+def measure(record: str, window: int, kills_k: list[int] | None = None) -> dict:
     """Per cycle in the record (a kill's ``stale_sensor`` latch, then the resets until the next):
     the largest step of any applied output (V) between served rows from the row before each reset
     to ``window`` rows after it, how many of those rows the supervisor changed the controller's
     command (a ramp or a slew: ``slewed_rows``) and by how much at most (``held_back_V``); and the
-    faults latched that the kill did not cause."""
+    faults latched that the kill did not cause. ``kills_k``: the samples served just before each
+    kill; a ``stale_sensor`` latch that is not the first after one of them is spurious too (None:
+    every stale_sensor latch counts as a kill's)."""
     r = records.load(record)
     k, u, q = r["k"], r["applied"], r["requested"]
-    kills = sorted({e["k"] for e in r["events"] if e["latched"] and e["kind"] == "stale_sensor"})
+    stale = sorted({e["k"] for e in r["events"] if e["latched"] and e["kind"] == "stale_sensor"})
+    if kills_k is None:
+        kills = stale
+    else:
+        kills = sorted({next((s for s in stale if kk <= s <= kk + KILL_LATCH_SAMPLES), None) for kk in kills_k} - {None})
     resets = [e["k"] for e in r["events"] if e["kind"] == "reset"]
-    latched = [e for e in r["events"] if e["latched"] and e["kind"] not in EXPECTED]
+    latched = [e for e in r["events"] if e["latched"] and (e["kind"] not in EXPECTED or e["k"] not in kills)]
     cycles = []
     for n, kk in enumerate(kills):
         end = kills[n + 1] if n + 1 < len(kills) else k[-1] + 1
@@ -136,7 +148,7 @@ def _stop(busy: list, procs: dict) -> None:
         p.stop()
 
 
-def _run(args, cfg, over: list[str], record: str, say) -> tuple[dict, dict | None, dict | None]:
+def _run(args, cfg, over: list[str], record: str, say, kills: list) -> tuple[dict, dict | None, dict | None]:
     """The three processes, the busy ones and the cycles: (the processes, priority, placement)."""
     procs: dict = {}
     busy: list = []
@@ -164,7 +176,7 @@ def _run(args, cfg, over: list[str], record: str, say) -> tuple[dict, dict | Non
             if got and got["device"].startswith("not set"):
                 raise RuntimeError(f"the restarted device: {got['device']}")
         for i in range(args.cycles):
-            _cycle(i, cfg, args.rig, over, procs, say, adopt)
+            kills.append(_cycle(i, cfg, args.rig, over, procs, say, adopt))
         procs["gateway"].popen.send_signal(signal.SIGTERM)
         procs["gateway"].popen.wait(30)
         try:
@@ -186,10 +198,11 @@ def bench_resume(args) -> dict:
     record = args.record or f"{tmp}/resume.h5"
     t0 = time.monotonic()
     try:
-        procs, prio, where = _run(args, cfg, over, record, say)
+        kills: list[int] = []
+        procs, prio, where = _run(args, cfg, over, record, say, kills)
         wall = time.monotonic() - t0
         summ = procs["gateway"].last_json() or {}
-        m = measure(record, args.window)
+        m = measure(record, args.window, kills)
     finally:
         if args.record is None:
             shutil.rmtree(tmp, ignore_errors=True)

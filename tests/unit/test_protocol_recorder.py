@@ -250,3 +250,22 @@ def test_a_record_that_cannot_be_made_is_refused_with_its_path_and_reason(tmp_pa
         Recorder(blocker / "r.h5", ["a"], [""], ["u"], {})
     with pytest.raises(ValueError, match="'process' or 'thread'"):
         Recorder(tmp_path / "r.h5", ["a"], [""], ["u"], {}, writer="fork")
+
+
+def test_the_resume_bench_counts_a_stale_sensor_that_no_kill_caused_as_spurious(tmp_path):
+    """`hil bench resume` grouped its cycles by every stale_sensor latch, so a device that went
+    silent on its own after a reset read as one more cycle, not as the spurious fault it is; the
+    kills' samples now say which latch is a kill's."""
+    from hiltools.resume import measure
+    path = tmp_path / "cycles.h5"
+    rec = Recorder(path, ["x_mm"], ["mm"], ["u_x"], {}, writer="thread", flush_s=1e6)
+    for k in range(1000):
+        rec.append(k, k * 1e-3, [0.0], [0.0], [0.0], 0, 0, 0, k * 1e-3, 0.0, 0.0, 0)
+    for k, kind, latched in ((150, "stale_sensor", True), (300, "reset", False), (450, "stale_sensor", True),
+                             (600, "reset", False)):
+        rec.event(k, kind, "x (CNC_ENCODER) silent for 50 samples" if latched else "cleared", latched)
+    rec.close()
+    m = measure(str(path), 200, [100])
+    assert [c["kill_k"] for c in m["cycles"]] == [150] and m["cycles"][0]["resets_k"] == [300, 600]
+    assert [(e["k"], e["kind"]) for e in m["spurious"]] == [(450, "stale_sensor")]
+    assert [c["kill_k"] for c in measure(str(path), 200)["cycles"]] == [150, 450]      # (without the kills' samples)
