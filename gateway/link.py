@@ -84,7 +84,7 @@ class ControllerSlot:
     trace: tuple[str, ...] = ()     # the names of the values it sends with each command
     bad_traces: int = 0
     lane: Lane | None = None        # its shared-memory lane, when it asked for one and got it
-    hello_k: int = -1               # the sample of its last hello (a hello after the watchdog lost it)
+    hello_k: int = -1               # the sample of its last hello (the watchdog's count starts again there)
 
 
 class ControllerLink:
@@ -350,7 +350,7 @@ class ControllerLink:
             return
         if s is None or s.identity != identity:
             self._drop_lane(s)
-            self.slot = ControllerSlot(identity, name, tuple(outs), self._k(), trace=tuple(trace))
+            self.slot = ControllerSlot(identity, name, tuple(outs), self._k(), trace=tuple(trace), hello_k=self._k())
             self.new_trace_names = tuple(trace)
             self._strangers.pop(identity, None)
             self._event(self._k(), "controller", f"controller {name!r} connected" + (f", taking over from {s.name!r}" if s else ""))

@@ -1,8 +1,9 @@
 """The record's writer process: ``python -m gateway.record_writer FD``, started by the gateway's
 :class:`gateway.recorder.Recorder`. It maps the ring in the memfd ``FD``, reads the record's
 layout as one JSON line on stdin, makes the file and says ``READY`` (or ``ERROR why``) on stdout,
-then writes what is new every ``flush_s`` seconds until its stdin ends (the gateway closed it, or
-died), writes the last rows and closes the file whole.
+then writes what is new every ``flush_s`` seconds until its stdin ends, writes the last rows and
+closes the file whole. The gateway says ``FINISH`` before it closes the pipe; an end without it
+(the gateway killed, or crashed) is marked in the file (``ended``: ``hil record summary`` says so).
 
 It is a process of its own so that its h5py calls never hold the gateway loop's GIL. It ignores
 SIGINT and SIGTERM (a terminal's Ctrl-C, a service manager stopping the group): the gateway's
@@ -22,6 +23,7 @@ from gateway.recorder import RecordFile, Ring
 def main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     logging.getLogger().addHandler(handler)
@@ -42,14 +44,21 @@ def main(argv: list[str]) -> int:
         return 1
     out.write("READY\n")
     out.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)      # (nothing reads the pipe from here on)
+    os.dup2(devnull, 1)
+    os.close(devnull)
     stdin = sys.stdin.buffer.fileno()
     flush_s = float(spec["flush_s"])
+    said = b""
     while True:
         ready, _, _ = select.select([stdin], [], [], flush_s)
-        if ready and not os.read(stdin, 4096):      # its end: the gateway is done, or gone
-            break
+        if ready:
+            data = os.read(stdin, 4096)
+            if not data:                            # its end: the gateway is done, or gone
+                break
+            said = (said + data)[-64:]
         rf.write_new()
-    rf.close()
+    rf.close(None if b"FINISH" in said else "the gateway ended without closing the record (killed, or it crashed)")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Recording: one HDF5 row per sample, written by a writer process, flushed every 50 ms.
+"""Recording: one HDF5 row per sample, written by a writer thread or process, flushed every 50 ms.
 
 Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
 
@@ -27,20 +27,24 @@ clock's. Attributes: the resolved rig (JSON), software version, mode, schema ver
 The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
 appends what is new to the file every ``flush_s`` (50 ms) and flushes it.
 
-The writer is a process of its own (``gateway.record_writer``) that maps the same ring (a memfd
-the gateway hands it). As a thread of the gateway it held Python's GIL through each block's h5py
+The writer may be a process of its own (``gateway.record_writer``; the gateway's ``[gateway]
+record_writer = "process"``, its default is the thread) that maps the same ring (a memfd the
+gateway hands it). As a thread of the gateway it held Python's GIL through each block's h5py
 calls (~4-7 ms every 50 ms on a 2-core 2 GHz Xeon): the loop waited for it, and a realtime run had
 a 5-8 ms gap between served samples about once a second, which a stall monitor did not see (the
 host was not late: the loop's own process was). The process also closes the file whole when the
 gateway is killed (it sees its stdin end). ``writer="thread"`` keeps the writer in the calling
-process (tests that step it by hand; a tool writing a record after the fact).
+process (tests that step it by hand; a tool writing a record after the fact). A process
+writer reads the ring without locks, relying on x86-64's store order (a row's stores before the
+count's): it is refused on other machines.
 
 A full disk does not corrupt the record: before each write the writer looks at the space left
 (the filesystem's, or the file-size limit's); below ``RESERVE_BYTES`` it stops, marks the file
 (``stopped``) and closes it while it can, and says why in ``failed`` (the service latches the
 ``recorder`` fault). The datasets grow together from ``rows``, the count of rows written whole in
-every one, which moves on only once all are written; events leave the queue only once written. A
-write that fails anyway (another error) stops recording the same way, the datasets cut back to
+every one, which moves on only once all are written; events are counted written only once
+written (their ring of EVENT_ROWS may wrap under a writer that fell behind: the lost ones are
+counted, in the file's ``events_lost`` too). A write that fails anyway (another error) stops recording the same way, the datasets cut back to
 ``rows`` where the file still takes it. What the loop serves after is counted, not recorded. Low
 free space (below ``LOW_DISK_BYTES``) is a warning first, once.
 
@@ -55,6 +59,7 @@ import json
 import logging
 import mmap
 import os
+import platform
 import resource
 import select
 import shutil
@@ -340,6 +345,7 @@ class RecordFile:
         try:
             self.f.attrs["stopped"] = why
             self.f.attrs["closed_rows"] = self.rows
+            self.f.attrs["events_lost"] = self.events_lost
             self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
             self.f.close()
             self.closed = True
@@ -372,8 +378,9 @@ class RecordFile:
         except Exception:       # the disk may refuse even that: the readers' SWMR view stays what was flushed
             log.debug("recorder: could not cut the datasets back", exc_info=True)
 
-    def close(self) -> None:
-        """The last rows, the integrity marks (``closed_rows``, ``served_rows``), the file closed."""
+    def close(self, ended: str | None = None) -> None:
+        """The last rows, the integrity marks (``closed_rows``, ``served_rows``, ``events_lost``;
+        ``ended``: why the gateway did not close it itself), the file closed."""
         self.write_new()
         if self.closed:
             return
@@ -381,6 +388,9 @@ class RecordFile:
             if self.failed is None:     # the integrity marks `hil record summary` checks
                 self.f.attrs["closed_rows"] = self.rows
                 self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
+                self.f.attrs["events_lost"] = self.events_lost
+                if ended:
+                    self.f.attrs["ended"] = ended
             self.f.close()
             self.closed = True
         except Exception as exc:  # (a full disk may refuse the last metadata: the file is as last flushed)
@@ -406,6 +416,9 @@ class Recorder:
                  writer: str = "process"):
         if writer not in ("process", "thread"):
             raise ValueError(f"writer {writer!r}: 'process' or 'thread'")
+        if writer == "process" and platform.machine() not in ("x86_64", "AMD64"):
+            raise ValueError(f"writer 'process' reads the ring without locks, relying on x86-64's store order; "
+                             f"this machine is {platform.machine()}: use writer 'thread'")
         self.path = Path(path)
         self.S, self.O = len(signal_names), len(output_names)
         self.C = capacity
@@ -416,7 +429,7 @@ class Recorder:
         self._closing = False
         self._proc: subprocess.Popen | None = None
         self._file: RecordFile | None = None
-        spec = dict(path=str(self.path), signal_names=list(signal_names), signal_units=list(signal_units),
+        spec = dict(path=str(self.path.absolute()), signal_names=list(signal_names), signal_units=list(signal_units),
                     output_names=list(output_names), attrs=_plain(attrs), capacity=capacity, flush_s=flush_s,
                     reserve_bytes=reserve_bytes)
         if writer == "thread":
@@ -444,8 +457,12 @@ class Recorder:
             env = dict(os.environ)
             root = str(Path(__file__).resolve().parent.parent)
             env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            # (a session of its own: a terminal's Ctrl-C or hang-up reaches the gateway, whose stop ends it)
             self._proc = subprocess.Popen([sys.executable, "-m", "gateway.record_writer", str(fd)], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, pass_fds=(fd,), env=env, cwd=root)
+                                          stdout=subprocess.PIPE, pass_fds=(fd,), env=env, start_new_session=True)
+        except OSError as exc:
+            raise RecordError(f"cannot record to {self.path}: the record's writer process could not be started: "
+                              f"{exc}") from exc
         finally:
             os.close(fd)                                   # (both map it; nothing named is left behind)
         try:
@@ -513,9 +530,15 @@ class Recorder:
         why = self.ring.failed_text()
         if why is not None:
             return why
-        if self._why is None and self._proc is not None and not self._closing and self._proc.poll() is not None:
-            self._why = f"the record's writer process ended (exit status {self._proc.returncode})"
-            log.error("recorder: %s: the rows served after are not recorded (%s)", self._why, self.path)
+        if self._why is None and not self._closing:
+            behind = self.n - self.written
+            if self._proc is not None and self._proc.poll() is not None:
+                self._why = f"the record's writer process ended (exit status {self._proc.returncode})"
+            elif behind > self.C // 2:
+                self._why = (f"the record's writer is {behind} rows behind (half its ring of {self.C}): stalled "
+                             "(a disk that does not answer?)")
+            if self._why is not None:
+                log.error("recorder: %s: the rows served after are not recorded (%s)", self._why, self.path)
         return self._why
 
     @property
@@ -568,7 +591,8 @@ class Recorder:
             self._file.close()
             return
         try:
-            self._proc.stdin.close()                 # (its stdin's end: the writer's last step, then it exits)
+            self._proc.stdin.write(b"FINISH\n")      # (then its stdin's end: its last step, and it exits)
+            self._proc.stdin.close()
         except OSError:
             pass
         try:

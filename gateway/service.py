@@ -500,10 +500,12 @@ class GatewayService:
             self.stats.missed_commands += 1
         # no controller yet: every output safe, which is not a fault
         applied = self.safety.check(k, requested, controlled)
-        # (one that said hello again after it was lost is given the watchdog's samples from its
-        # hello: lost at once, it could never come back without a reset)
-        if controlled and requested is None and "watchdog" in self.safety.latched \
-                and k - self.link.slot.hello_k >= self.rig.safety.watchdog_samples:
+        # (one that said hello, again or taking over a lost slot, is given the watchdog's samples
+        # from its hello, then the watchdog's count of misses in a row: lost at once, it could
+        # never come back without a reset; lost at one late command, it could not stay)
+        slot = self.link.slot
+        if controlled and requested is None and slot is not None and "watchdog" in self.safety.latched \
+                and min(self.safety.missed, k - slot.hello_k) >= self.rig.safety.watchdog_samples:
             self.link.lose(k)
         return applied
 

@@ -71,6 +71,12 @@ def integrity(path: str | Path) -> list[str]:
             problems.append(f"{int(np.sum(ev['kind'] == b''))} event(s) without a kind")
         closed, served = f.attrs.get("closed_rows"), f.attrs.get("served_rows")
         stopped = f.attrs.get("stopped")
+        ended, events_lost = f.attrs.get("ended"), f.attrs.get("events_lost")
+        if ended is not None:
+            problems.append(f"{ended if isinstance(ended, str) else ended.decode()}: its writer closed it, every row "
+                            "the loop had appended in it")
+        if events_lost:
+            problems.append(f"{int(events_lost)} event(s) lost (the writer fell a ring of events behind)")
         if stopped is not None:
             problems.append(f"recording stopped early: {stopped}; the record holds {len(k)} rows, what was served "
                             "after is not in it (the gateway's summary counts it)")

@@ -158,6 +158,13 @@ def test_a_controller_the_watchdog_lost_comes_back_by_saying_hello_again(tmp_pat
         n = st["controller"]["commands"]
         st = wait_status(eps, lambda st: connected(st, n + 300), "300 commands after the hello")
         assert st["controller"]["connected"] and "watchdog" in st["faults"]        # taken; held safe until a reset
+        # a couple of late commands after it are not a loss (the watchdog counts misses in a row:
+        # it once lost such a controller at its first miss once the hello's grace had passed)
+        os.kill(ctl.popen.pid, signal.SIGSTOP)
+        time.sleep(0.12)
+        os.kill(ctl.popen.pid, signal.SIGCONT)
+        n = st["controller"]["commands"]
+        st = wait_status(eps, lambda st: connected(st, n + 300), "300 commands after the pause")
         request(eps.status, {"type": "reset"})
         st = wait_status(eps, lambda st: st["faults"] == [] and connected(st, n + 600), "a reset, 300 more commands")
         gw.popen.send_signal(signal.SIGTERM)
@@ -197,9 +204,10 @@ def test_killed_gateway_leaves_a_readable_record(tmp_path, writer):
         assert "did not close the record" in records.integrity(rec)[0]
         return
     t0 = time.monotonic()
-    while records.integrity(rec) and time.monotonic() - t0 < 30:
+    while "closed_rows" not in records.load(rec)["attrs"] and time.monotonic() - t0 < 30:
         time.sleep(0.1)
-    assert records.integrity(rec) == []
+    problems = records.integrity(rec)
+    assert len(problems) == 1 and problems[0].startswith("the gateway ended without closing the record"), problems
     s = records.summary(rec)
     # (the status answered during sample k_status, whose row is appended during the next one's
     # wait; skipped slots between: a few samples)

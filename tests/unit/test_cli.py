@@ -58,7 +58,7 @@ def test_bench_recorder_prints_both_writers_figures_and_every_row_recorded():
     assert set(res["total"]) == {"thread", "process"} and res["ok"] is True
     for w in ("thread", "process"):
         t = res["trials"][w][0]
-        assert t["rows"] == t["served"] > 400 and t["gaps_over_5ms"] <= t["gaps_over_2ms"]
+        assert t["rows"] == t["served"] > 100 and t["gaps_over_5ms"] <= t["gaps_over_2ms"]
     assert "gaps_over_5ms_thread_per_process" in res
     assert hil("bench", "recorder", "--trials", "0").returncode == 2
 

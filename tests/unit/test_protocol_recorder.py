@@ -65,12 +65,13 @@ def test_recorder_writes_every_row_and_event(tmp_path):
     assert s["integrity"] == [] and rec.status()["unrecorded"] == 0       # closed whole: nothing wrong
 
 
-def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path):
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path, writer):
     """A loop that outruns the writer by a whole ring: rows are lost and counted, and every row in
     the file is whole (its sample number, signal and output all of one append), in order, unique."""
     for trial in range(8):                          # the writer's copy racing the loop: several tries
         path = tmp_path / f"f{trial}.h5"
-        rec = Recorder(path, ["a"], [""], ["u"], {}, capacity=256, flush_s=0.002)
+        rec = Recorder(path, ["a"], [""], ["u"], {}, capacity=256, flush_s=0.002, writer=writer)
         for k in range(20000):
             rec.append(k, k * 1e-3, [float(k)], [float(-k)], [0.5 * k], 0, 0, 0, 0.0, 0.0, 0.0, 0)
         rec.close()
@@ -215,7 +216,10 @@ def test_the_writer_process_closes_the_record_whole_when_the_gateway_is_killed(t
     assert not alive(), "the writer outlived its gateway"
     rec = records.load(path)
     assert list(rec["k"]) == list(range(3000)) and rec["events"][-1]["detail"] == "the last event"
-    assert rec["attrs"]["closed_rows"] == 3000 == rec["attrs"]["served_rows"] and records.integrity(path) == []
+    assert rec["attrs"]["closed_rows"] == 3000 == rec["attrs"]["served_rows"]
+    # whole, and honest that its gateway did not close it (it said no FINISH)
+    assert records.integrity(path) == ["the gateway ended without closing the record (killed, or it crashed): its "
+                                       "writer closed it, every row the loop had appended in it"]
 
 
 def test_a_writer_process_that_dies_is_a_failure_the_loop_sees(tmp_path):
@@ -240,6 +244,16 @@ def test_a_writer_process_that_dies_is_a_failure_the_loop_sees(tmp_path):
     st = rec.status()
     assert st["rows"] == 100 and st["served"] == 200 and st["unrecorded"] == 100 and st["failed"] == rec.failed
     assert len(records.load(tmp_path / "w.h5")["k"]) == 100
+
+
+def test_a_relative_record_path_is_the_callers_and_a_closed_record_is_whole(tmp_path, monkeypatch):
+    """The writer process once ran in the repository's folder: a relative path landed there."""
+    monkeypatch.chdir(tmp_path)
+    rec = Recorder("rel.h5", ["a"], [""], ["u"], {})
+    rec.append(0, 0.0, [1.0], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+    rec.close()
+    assert rec.status()["path"] == "rel.h5" and rec.failed is None
+    assert len(records.load(tmp_path / "rel.h5")["k"]) == 1 and records.integrity(tmp_path / "rel.h5") == []
 
 
 def test_a_record_that_cannot_be_made_is_refused_with_its_path_and_reason(tmp_path):
