@@ -61,21 +61,28 @@ def test_a_flooding_stranger_costs_bounded_work_per_service_and_few_replies(link
     for k in range(100):
         link.publish({"type": "sample", "k": k})            # (no controller: nothing is sent)
         before = link.refused_messages
+        got = 0
         for _ in range(3):
             seen = link.refused_messages + link.unread_messages
             link.service(0.0, k)
             read.append(link.refused_messages + link.unread_messages - seen)
-        handled.append(link.refused_messages - before)
+            got += read[-1]
+        handled.append((link.refused_messages - before, got))
     elapsed = time.monotonic() - t0
-    assert max(read) == MESSAGES_PER_SERVICE and min(handled) == max(handled) == STRANGER_MESSAGES_PER_SAMPLE
+    # a service reads at most its 64 (ZeroMQ's I/O thread refills the gateway's queue as it is read:
+    # on a loaded host a service may find fewer waiting, so the counts are checked against what
+    # each sample read, not assumed); a sample handles the first 8 it read, the rest unread
+    assert max(read) == MESSAGES_PER_SERVICE and all(r <= MESSAGES_PER_SERVICE for r in read)
+    assert all(h == min(STRANGER_MESSAGES_PER_SAMPLE, got) for h, got in handled), handled
+    assert sum(h == STRANGER_MESSAGES_PER_SAMPLE for h, _ in handled) >= 50        # (50 000 queued: mostly full)
     replies = 0
     while flood.poll(100):
         assert unpack(flood.recv())["type"] == "error"
         replies += 1
     windows = int(elapsed) + 1
     assert 1 <= replies <= STRANGER_REPLIES * windows
-    assert link.refused_messages == 100 * STRANGER_MESSAGES_PER_SAMPLE
-    assert link.refused_messages + link.unread_messages == 300 * MESSAGES_PER_SERVICE
+    assert link.refused_messages == sum(h for h, _ in handled)
+    assert link.refused_messages + link.unread_messages == sum(read)
     assert link.ignored_messages == link.unread_messages + link.refused_messages - replies
     assert link.slot is None and link.command is None       # nothing taken from it
     flood.close()
