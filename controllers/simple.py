@@ -139,7 +139,8 @@ class PidSettings:
     kp/kd corner, 19 Hz); ``velocity_window = 2`` is the two-sample difference. After a reset the
     controller holds its ``setpoints_mm`` (or, without them, where the axes are then) and its
     integrator starts from the output applied (tracking, as a PLC's PID does: the first command is
-    what the DAC holds)."""
+    what the DAC holds), and takes the D term's ``kd v`` when the slope's first value comes (a
+    moving axis: no step then either)."""
 
     setpoints_mm: dict = setting({}, unit="mm", doc="axis -> set point (default: hold where it starts)")
     amplitude_mm: float = setting(0.0, unit="mm", minval=0.0, maxval=1000.0, doc="sine tracking amplitude")
@@ -254,7 +255,12 @@ class Pid(Controller):
                 self.hist_x[j].append(x)
             tm = t - age * self.T
             e = self.target(j, tm) - x                   # the error when the position was measured
-            v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - self.slope(j))
+            slope = self.slope(j)
+            if self._absorb[j] and len(ks) >= 2:         # the slope's first value, after a tracked start:
+                self._absorb[j] = False                  # the integrator takes its kd v (bumpless)
+                if s.ki > 0:
+                    self.integral[j] += s.kd * slope / s.ki
+            v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - slope)
             if v != v:                                   # (never clamp a NaN to +limit_V)
                 u.append(self._track_or_zero(j))
                 continue
@@ -278,6 +284,9 @@ class Pid(Controller):
         self.hist_k = [deque(maxlen=W) for a in self.axes]     # no slope until two positions came
         self.hist_x = [deque(maxlen=W) for a in self.axes]
         self._held = list(self._track) if self._track is not None else None
+        # started from a tracked output, the D term's slope (0 until two positions came) would step
+        # the command by -kd v when it first comes: an axis still moving at a reset (1.3 mm/s: 0.67 V)
+        self._absorb = [self._track is not None] * len(self.axes)
         if self._track is not None and s.ki > 0:
             out = dict(zip(self.rig.output_names, self._track))
             for j, (o, a) in enumerate(zip(self.rig.output_names, self.axes)):

@@ -489,7 +489,7 @@ class GatewayService:
         held = self.safety.held
         if held:                                # output -> the fault holding it safe
             msg["held"] = held
-        if self.safety.take_resumed():          # a reset released held outputs: re-initialise
+        if self.safety.take_resumed(k):         # a reset released held outputs: re-initialise
             msg["resumed"] = True
         self.link.publish(msg)
 

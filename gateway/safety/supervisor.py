@@ -25,6 +25,8 @@ DEFAULT_RESUME_SLEW_V_PER_S = 500.0
 #: a command that comes this many periods or more after the last one (two or more without one:
 #: held samples, slots the host skipped) slews from the held output at the resume slew
 GAP_SLEW_PERIODS = 3
+#: what ``held`` names for an output a reset released, until the resumed controller commands it
+RESUMING = "resuming"
 #: a command not renewed is held this many samples, then its outputs ramp to their safe values
 #: (at ``resume_slew_V_per_s``): a realtime controller that misses a few deadlines rides through,
 #: one that stopped answering does not leave a saturated command on the drive until the watchdog
@@ -200,8 +202,10 @@ class SafetySupervisor:
         self._nodes = None                     # the node monitor (watch_nodes), for lag_allowance
         self._input_nodes: dict = {}
         self._resumed = False
-
-    # ------------------------------------------------------------------ events
+        # outputs a reset released, safe until a command for the sample that said ``resumed``
+        # (:meth:`take_resumed`), and that sample
+        self._releasing: tuple[int, ...] = ()
+        self._resume_k: int | None = None
     def event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
         """Record an intervention (also the service's own: overruns, controllers, out of step)."""
         self.events.append(Event(k, kind, detail, latched))
@@ -311,9 +315,16 @@ class SafetySupervisor:
         return self.silent[name] < self.inputs[name].stale_after_samples
 
     # ------------------------------------------------------------------ per sample
-    def take_resumed(self) -> bool:
-        """True once after a reset released held outputs: the controller must re-initialise."""
+    def take_resumed(self, k: int) -> bool:
+        """True once after a reset released held outputs: sample ``k``, being published, tells the
+        controller to re-initialise; the released outputs stay safe until a command for ``k`` or a
+        later sample comes. The commands before were made by a controller that took its outputs
+        for applied (a PID's integrator wound to 10 V while they were held): slewing towards them
+        set the axis moving before the re-initialised controller's first command (0.67 V steps
+        after a reset under load, the PID's D term meeting the motion)."""
         r, self._resumed = self._resumed, False
+        if r:
+            self._resume_k = k
         return r
 
     def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
@@ -334,13 +345,18 @@ class SafetySupervisor:
         else:
             u = self._command(k, requested)
         # 3. which outputs a latched fault holds (changes only when a fault latches or clears);
-        # one released since then starts to slew
+        # one released since then starts to slew (once the resumed controller has commanded)
+        if self._releasing and requested is not None and self._resume_k is not None and k >= self._resume_k:
+            self._releasing = ()
+            self._latch_changes += 1
         if self._held_seen != self._latch_changes:
             self._held_seen = self._latch_changes
             held = [False] * self.n
             for f in self.latched.values():
                 for i in f.outputs_i:
                     held[i] = True
+            for i in self._releasing:
+                held[i] = True
             self._update_held(held)
         # 4. bumpless: slews (after a reset, after a gap) and the window after a gap
         if any(self._slewing):
@@ -358,6 +374,8 @@ class SafetySupervisor:
         for f in self.latched.values():
             word |= FAULT_BITS[f.kind]
             f.interlock.act(f, u, k)
+        for i in self._releasing:
+            u[i] = self.safe[i]
         for il in self._limits:      # e.g. a soft limit after a reset: no command further out
             il.limit(u, k)
         self.faults_word = word
@@ -456,13 +474,12 @@ class SafetySupervisor:
         return u
 
     def _update_held(self, held: list) -> None:
-        if held == self._held_prev:
-            return
+        """(Only when a fault latched or cleared: the names may change with the same outputs held.)"""
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
                 self._start_slew((i,))        # released: slew from the safe value it held
         self._held_prev = held
-        self.held = {self.outputs[i]: next(f.key for f in self.latched.values() if i in f.outputs_i)
+        self.held = {self.outputs[i]: next((f.key for f in self.latched.values() if i in f.outputs_i), RESUMING)
                      for i in range(self.n) if held[i]}
 
     def all_safe(self) -> list[float]:
@@ -472,6 +489,7 @@ class SafetySupervisor:
     def reset(self, k: int) -> dict:
         """Clear the latched faults the rig allows and whose cause is gone; say why the rest stay."""
         cleared, kept = [], {}
+        released: set[int] = set()
         for key, f in list(self.latched.items()):
             if f.kind not in self.cfg.resettable:
                 kept[key] = "this rig does not allow it to be cleared"
@@ -484,8 +502,12 @@ class SafetySupervisor:
             self._latch_changes += 1
             cleared.append(key)
             f.interlock.cleared(f, k)
+            released.update(f.outputs_i)
+        released -= {i for g in self.latched.values() for i in g.outputs_i}
         if cleared:
             self._resumed = True
+            self._resume_k = None
+            self._releasing = tuple(sorted(released | set(self._releasing)))
         self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
         return {"cleared": cleared, "kept": kept}
 

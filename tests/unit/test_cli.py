@@ -202,6 +202,26 @@ def test_the_pids_sine_starts_at_rest_at_connect_and_after_a_reset():
         assert u[0] == pytest.approx(1.0) and max(steps) < 0.6, (soft, max(steps))  # (kp v T = 0.38 V)
 
 
+def test_the_pid_resumed_on_a_moving_axis_does_not_kick_when_its_slope_comes():
+    """Reset while the axis still moves (1.3 mm/s): the PID's first command is the applied output,
+    and the D term's slope, 0 until a second position came, would then step it by -kd v = 0.65 V
+    (`hil bench resume` under load: 0.668 V). Its integrator takes that kd v instead: the steps of
+    the first samples are what the moving axis makes through kp (60 V/mm x 1.3 um = 0.08 V)."""
+    from controllers.simple import Pid, PidSettings
+    from hillink.protocol import Sample
+    from tests.unit.inprocess import RIG
+    index = {n: i for i, n in enumerate(RIG.signal_names)}
+    pid = Pid(PidSettings())
+    pid.reset(RIG)
+    for k in range(5):
+        pid.step(Sample(k, k * 1e-3, [0.2, -0.1], index))
+    pid.resume(Sample(900, 0.9, [0.3, -0.1], index, applied=[1.0, 0.0], resumed=True))
+    u = [pid.step(Sample(k, k * 1e-3, [0.3 + 1.3e-3 * (k - 900), -0.1], index, applied=[1.0, 0.0]))[0]
+         for k in range(900, 910)]
+    steps = [abs(b - a) for a, b in zip(u, u[1:])]
+    assert u[0] == pytest.approx(1.0) and max(steps) < 0.1, steps
+
+
 def test_the_pid_acts_on_no_position_that_never_came():
     """An input that never answered is NaN with no age: the PID commands 0 V for its axis (the
     applied output after a reset) and keeps NaN out of its history, so the first real position

@@ -106,14 +106,40 @@ def test_watchdog_trips_after_N_missed_commands_not_before(cnc):
     assert "watchdog" in sup.latched and sup.faults_word & FAULT_BITS["watchdog"]
     feed(ds, N + 1)
     assert sup.check(N + 1, [2.0, 1.0]) == [0.0, 0.0]   # a controller that comes back: still safe
-    assert sup.reset(N + 1)["cleared"] == ["watchdog"] and sup.take_resumed()
+    assert sup.reset(N + 1)["cleared"] == ["watchdog"] and sup.take_resumed(N + 2)
     # ... until the fault is reset; then each output ramps from 0 V at 500 V/s (0.5 V a sample)
     got = []
     for k in range(N + 2, N + 7):
         feed(ds, k)
         got.append(sup.check(k, [2.0, 1.0]))
     assert got == [[0.5, 0.5], [1.0, 1.0], [1.5, 1.0], [2.0, 1.0], [2.0, 1.0]]
-    assert not sup.take_resumed()                   # told once
+    assert not sup.take_resumed(N + 7)                   # told once
+
+
+def test_a_reset_releases_outputs_only_to_the_resumed_controllers_commands(cnc):
+    """The reset comes while sample k is served; the controller hears ``resumed`` with sample k+1.
+    Its commands until then were made while it took its outputs for applied (a PID wound to 10 V):
+    the outputs stay safe through them (``held`` says ``resuming``), and the first command for k+1
+    or later slews from 0 V. A late one (none for k+1) keeps them safe one more sample."""
+    sup, ds = cnc
+    N = sup.cfg.watchdog_samples
+    for k in range(N + 1):
+        feed(ds, k)
+        sup.check(k, None)
+    assert "watchdog" in sup.latched
+    k = N + 1
+    feed(ds, k)
+    assert sup.reset(k)["cleared"] == ["watchdog"]
+    assert sup.check(k, [10.0, -10.0]) == [0.0, 0.0]            # made before the controller was told
+    assert sup.held == {"u_x": "resuming", "u_y": "resuming"}
+    assert sup.take_resumed(k + 1) and not sup.take_resumed(k + 2)
+    feed(ds, k + 1)
+    assert sup.check(k + 1, None) == [0.0, 0.0]                 # its command for k+1 is late
+    got = []
+    for kk in range(k + 2, k + 6):
+        feed(ds, kk)
+        got.append(sup.check(kk, [1.2, -0.3]))
+    assert got == [[0.5, -0.3], [1.0, -0.3], [1.2, -0.3], [1.2, -0.3]] and sup.held == {}
 
 
 def test_no_controller_is_safe_but_not_a_fault(cnc):
@@ -194,7 +220,7 @@ def test_soft_limit_stops_and_then_lets_only_inward_moves(schema):
     feed(ds, 1, x=60.1)
     assert sup.check(1, [1.0, 0.5]) == [0.0, 0.0]
     assert "soft_limit:x" in sup.latched
-    assert sup.reset(2)["cleared"] == ["soft_limit:x"]
+    assert sup.reset(2)["cleared"] == ["soft_limit:x"] and sup.take_resumed(2)   # (sample 2 tells the controller)
     feed(ds, 2, x=60.1)                               # still outside after the reset:
     assert sup.check(2, [1.0, 0.5]) == [0.0, 0.5]     # outward refused, y free
     assert "soft_limit:x" not in sup.latched and sup.events[-1].kind == "outward_blocked"
@@ -244,7 +270,7 @@ def test_force_interlock_within_one_sample_retracts_then_holds_safe(fef):
     assert "retract ended" in sup.events[-1].detail
     set_force(ds, 5, 300.0)
     assert sup.check(5, [3.0]) == [0.0]
-    assert sup.reset(6)["cleared"] == ["force_limit"]
+    assert sup.reset(6)["cleared"] == ["force_limit"] and sup.take_resumed(6)
     set_force(ds, 6, 300.0)
     assert sup.check(6, [3.0]) == [0.5]               # released: ramps from the safe value
 
@@ -366,7 +392,7 @@ def test_an_encoder_that_comes_back_elsewhere_is_a_jump_and_stays_held(cnc):
     assert [e.kind for e in sup.events if e.kind == "input_jump"] == ["input_jump"]   # x only: y did not move
     assert "-0.3570 mm" in [e for e in sup.events if e.kind == "input_jump"][0].detail
     assert sup.check(k, [1.0, 1.0]) == [0.0, 0.0] and sup.status()["untrusted_inputs"] == ["x"]
-    assert set(sup.reset(k)["cleared"]) == {"stale_sensor:x", "stale_sensor:y"} and sup.take_resumed()
+    assert set(sup.reset(k)["cleared"]) == {"stale_sensor:x", "stale_sensor:y"} and sup.take_resumed(k + 1)
     assert sup.status()["untrusted_inputs"] == []
 
 
@@ -457,7 +483,7 @@ def test_a_resume_ramp_goes_on_through_a_sample_without_a_command(cnc):
     for k in range(2, 10):                                      # commands go on, u_x held safe
         feed(ds, k)
         assert sup.check(k, [3.5, 0.0]) == [0.0, 0.0]
-    assert sup.reset(10)["cleared"] == ["stale_sensor:x"]
+    assert sup.reset(10)["cleared"] == ["stale_sensor:x"] and sup.take_resumed(10)
     feed(ds, 10)
     assert sup.check(10, None) == [0.0, 0.0]                    # the first sample after it: late
     applied = [[0.0, 0.0]]

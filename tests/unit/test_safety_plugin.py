@@ -51,7 +51,7 @@ def test_a_labs_interlock_latches_holds_and_resets_like_a_built_in(schema, excur
     res = sup.reset(14)
     assert res["cleared"] == [] and res["kept"]["excursion"] == "x still 0.600 mm out"
     feed(ds, 15, x=1.2)
-    assert sup.reset(15)["cleared"] == ["excursion"]
+    assert sup.reset(15)["cleared"] == ["excursion"] and sup.take_resumed(16)
     feed(ds, 16, x=1.2)
     assert sup.check(16, [0.1, 0.0]) == [0.1, 0.0] and sup.faults_word == 0
     sup, ds = supervised(schema, rig_with_band(tmp_path))               # the rig's own resettable list
