@@ -526,16 +526,29 @@ def test_device_killed_and_restarted_mid_move_resumes_bumplessly(tmp_path):
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= step), np.abs(np.diff(ramp, axis=0)).max()
 
 
+def need_fifo() -> None:
+    """Skip unless this user may set SCHED_FIFO (root or CAP_SYS_NICE): the lab's realtime setting."""
+    fifo = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))"],
+                          capture_output=True, text=True)
+    if fifo.returncode != 0:
+        pytest.skip(f"SCHED_FIFO is not permitted here: {fifo.stderr.strip().splitlines()[-1:]}")
+
+
+def lab_priorities(procs: dict) -> None:
+    """The lab's realtime setting (``hil bench resume --rt-priority 10 --pin``): the gateway on a CPU
+    of its own, the node and the controller on another, all SCHED_FIFO, the node one above."""
+    launch.pin_processes(procs, launch.placement(True))
+    got = launch.prioritise(procs, 10, {"device": 1})
+    assert not [v for v in got.values() if v.startswith("not set")], got
+
+
 def test_restart_and_reset_cycles_in_realtime_beside_a_busy_process_on_each_core():
     """`hil bench resume`: the virtual CNC killed mid-move, restarted and reset twice, in realtime
     beside a process spinning on each core (the lab's setting: the three at SCHED_FIFO, the gateway
     on a CPU of its own). In the 200 samples after each reset no applied step exceeds 0.6 V, and
     nothing latches but the stale_sensor the kill causes. (The issue measured 3.3-20 V steps and
     speed/force faults; the first runs of this bench, with no load: 4.97-11.6 V.)"""
-    fifo = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))"],
-                          capture_output=True, text=True)
-    if fifo.returncode != 0:
-        pytest.skip(f"SCHED_FIFO is not permitted here: {fifo.stderr.strip().splitlines()[-1:]}")
+    need_fifo()
     cycles = 2
     p = subprocess.run([sys.executable, "-m", "hiltools", "bench", "resume", "--cycles", str(cycles), "--busy",
                         str(len(os.sched_getaffinity(0))), "--rt-priority", "10", "--pin", "--json"],
@@ -715,9 +728,12 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     A sample handles at most 8 of a stranger's messages and drops the rest unread, and a stranger
     is answered 16 times a second, so the loop keeps serving: the controller's commands are taken,
     no fault latches, and no gap between served samples is longer than a stall of this VM (the test
-    allows 50 ms). The flooder runs SCHED_IDLE: at full speed on a normal priority it takes both
-    cores of this 2-core machine from the node and the controller (their starvation is the host's,
-    not the link's: the watchdog then rightly latches)."""
+    allows 50 ms). The flooder runs SCHED_IDLE and the session in the lab's realtime setting
+    (pinned, SCHED_FIFO): at normal priority the node and the controller, spinning with
+    ``sched_yield``, hand their CPU to any runnable task, even an idle-class one, for up to a
+    tick, and in a suite run the controller missed 100 samples in a row during the flood (the
+    watchdog then rightly latches: the host starved it, not the link)."""
+    need_fifo()
     cfg, over = session("cnc-virtual")
     eps = cfg.gateway.endpoints
     rec = str(tmp_path / "flood.h5")
@@ -727,6 +743,7 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, 8.0, wait_controller_s=30.0)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
+        lab_priorities(dict(zip(("device", "gateway", "controller"), procs)))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
         flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
                                timeout=60)
@@ -745,12 +762,15 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     wall = r["wall_s"]
     gaps_ms = np.diff(wall) * 1e3
     assert gaps_ms.max() < 50.0, gaps_ms.max()
-    # during the flood the loop serves at its rate: gaps over 5 ms are rare (this VM stalls 1-7 ms
-    # on its own: 0-1 such gaps in a 2 s flood here, none over 8 ms), where the old freeze was 2 s
+    # during the flood the loop serves at the rate it has without one, in the same run: gaps over
+    # 5 ms no more often than in its other seconds (the record's writer thread holds the GIL 4-7 ms
+    # every 50 ms: ~2 % of the gaps either way), where the old freeze was 2 s
     t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
-    during = np.nonzero((t[1:] >= float(t_from)) & (t[1:] <= float(t_to)))[0]
-    assert len(during) > 400, len(during)
-    assert (gaps_ms[during] > 5.0).mean() < 0.02, np.sort(gaps_ms[during])[-10:]
+    flood = (t[1:] >= float(t_from)) & (t[1:] <= float(t_to))
+    during, quiet = np.nonzero(flood)[0], np.nonzero(~flood & (r["k"][1:] > 500))[0]
+    assert len(during) > 400 and len(quiet) > 1000, (len(during), len(quiet))
+    rate, base = (gaps_ms[during] > 5.0).mean(), (gaps_ms[quiet] > 5.0).mean()
+    assert rate <= base + 0.01, (rate, base, np.sort(gaps_ms[during])[-10:])
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
     # the controller's commands taken: ~90 % of the samples on this VM without a flood, 73-77 % in
     # the flood's seconds, 45 % beside another job (the flooder's messages still cost the host:
