@@ -258,7 +258,7 @@ class Pid(Controller):
             slope = self.slope(j)
             if self._absorb[j] and len(ks) >= 2:         # the slope's first value, after a tracked start:
                 self._absorb[j] = False                  # the integrator takes its kd v (bumpless)
-                if s.ki > 0:
+                if s.ki > 0 and math.isfinite(slope):
                     self.integral[j] += s.kd * slope / s.ki
             v = s.kp * e + s.ki * self.integral[j] + s.kd * (self.rate(j, tm) - slope)
             if v != v:                                   # (never clamp a NaN to +limit_V)

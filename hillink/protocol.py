@@ -181,9 +181,11 @@ class Sample:
     (after the safety supervisor, or the previous command held when a command was late), V, and
     ``ages``: None when every input answered this SYNC, else per signal the samples since its
     value was measured (0 fresh, None never), see :meth:`age`; ``held``: output -> the latched
-    fault holding it at its safe action (empty when none is held); ``resumed``: True on the one
-    sample after a reset released held outputs: a controller re-initialises its state on it (the
-    released outputs then ramp from their safe values, slew-limited, to what it asks)."""
+    fault holding it at its safe action, or ``"resuming"`` for one a reset released that waits
+    for the controller's first command since ``resumed`` (empty when none is held); ``resumed``:
+    True on the one sample after a reset released held outputs: a controller re-initialises its
+    state on it (the released outputs stay safe until its command for that sample or a later one,
+    then ramp from their safe values, slew-limited, to what it asks)."""
 
     __slots__ = ("k", "t", "values", "faults", "applied", "ages", "held", "resumed", "_index")
 

@@ -370,12 +370,14 @@ class SafetySupervisor:
                 elif prev - u[i] > step:
                     u[i] = prev - step
         # 5. latched faults hold their outputs at their safe action
+        # (a reset's outputs not yet released first: a fault latched again acts over them, a retract)
+        if self._releasing:
+            for i in self._releasing:
+                u[i] = self.safe[i]
         word = 0
         for f in self.latched.values():
             word |= FAULT_BITS[f.kind]
             f.interlock.act(f, u, k)
-        for i in self._releasing:
-            u[i] = self.safe[i]
         for il in self._limits:      # e.g. a soft limit after a reset: no command further out
             il.limit(u, k)
         self.faults_word = word

@@ -745,6 +745,9 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
         lab_priorities(dict(zip(("device", "gateway", "controller"), procs)))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
+        # (unpinned: on the gateway's CPU alone it got 13-94 k messages out in 2 s, no flood; on
+        # the node's it lives on that CPU's idle time, ~16 % here, so Linux 6.12+'s fair server
+        # does not run it there, docs/lab-pc.md: the controller missed at most 9 in a row in 4 runs)
         flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
                                timeout=60)
         n_sent, n_replies, t_from, t_to = flood.stdout.split()
@@ -767,10 +770,11 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     # every 50 ms: ~2 % of the gaps either way), where the old freeze was 2 s
     t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
     flood = (t[1:] >= float(t_from)) & (t[1:] <= float(t_to))
-    during, quiet = np.nonzero(flood)[0], np.nonzero(~flood & (r["k"][1:] > 500))[0]
+    after = (t[1:] > float(t_to)) & (t[1:] < float(t_to) + 0.5)      # (its tail and the queue's drain)
+    during, quiet = np.nonzero(flood)[0], np.nonzero(~flood & ~after & (r["k"][1:] > 500))[0]
     assert len(during) > 400 and len(quiet) > 1000, (len(during), len(quiet))
     rate, base = (gaps_ms[during] > 5.0).mean(), (gaps_ms[quiet] > 5.0).mean()
-    assert rate <= base + 0.01, (rate, base, np.sort(gaps_ms[during])[-10:])
+    assert rate <= base + 0.01 and rate < 0.03, (rate, base, np.sort(gaps_ms[during])[-10:])
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
     # the controller's commands taken: ~90 % of the samples on this VM without a flood, 73-77 % in
     # the flood's seconds, 45 % beside another job (the flooder's messages still cost the host:

@@ -275,6 +275,22 @@ def test_force_interlock_within_one_sample_retracts_then_holds_safe(fef):
     assert sup.check(6, [3.0]) == [0.5]               # released: ramps from the safe value
 
 
+def test_a_force_fault_again_before_the_resumed_command_retracts(fef):
+    """Reset, then (before the resumed controller's first command: none is connected here) the
+    force rises past the limit again: the new fault's retract acts, not the waiting outputs' safe
+    value (the cold review's catch: the release's hold was applied over the faults' actions)."""
+    sup, ds = fef
+    set_force(ds, 0, 805.0)
+    assert sup.check(0, None, controlled=False) == [-10.0]
+    set_force(ds, 1, 300.0)
+    sup.check(1, None, controlled=False)
+    assert sup.reset(1)["cleared"] == ["force_limit"] and sup.take_resumed(2)
+    set_force(ds, 2, 300.0)
+    assert sup.check(2, None, controlled=False) == [0.0] and sup.held == {"u_ram": "resuming"}
+    set_force(ds, 3, 805.0)
+    assert sup.check(3, None, controlled=False) == [-10.0] and sup.held == {"u_ram": "force_limit"}
+
+
 def test_force_interlock_trips_on_the_force_stopping_would_reach(fef):
     sup, ds = fef
     il = next(i for i in sup.interlocks if i.name == "extrusion_force")
