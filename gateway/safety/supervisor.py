@@ -206,6 +206,8 @@ class SafetySupervisor:
         # (:meth:`take_resumed`), and that sample
         self._releasing: tuple[int, ...] = ()
         self._resume_k: int | None = None
+
+    # ------------------------------------------------------------------ events
     def event(self, k: int, kind: str, detail: str, latched: bool = False) -> None:
         """Record an intervention (also the service's own: overruns, controllers, out of step)."""
         self.events.append(Event(k, kind, detail, latched))
