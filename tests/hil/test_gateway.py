@@ -776,11 +776,9 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     rate, base = (gaps_ms[during] > 5.0).mean(), (gaps_ms[quiet] > 5.0).mean()
     assert rate <= base + 0.01 and rate < 0.03, (rate, base, np.sort(gaps_ms[during])[-10:])
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
-    # the controller's commands taken: ~90 % of the samples on this VM without a flood, 73-77 % in
-    # the flood's seconds, 45 % beside another job (the flooder's messages still cost the host:
-    # ZeroMQ's I/O threads); the loop's gaps above are what tells the old freeze apart
-    # (in a clean-clone suite run the loop served 45 % of its slots while the flooder ran: the host
-    # was late, not the link; what tells the old 2 s freeze apart is the gaps above)
+    # the controller's commands taken: 95-99 % of the samples in this realtime setting (73-77 % in
+    # the flood's seconds at normal priority, 45 % beside another job); the loop's gaps above are
+    # what tells the old 2 s freeze apart
     served = np.isfinite(r["requested"][:, 0])
     assert served.mean() > 0.2, served.mean()
     assert len(r["k"]) > 0.25 * (r["k"][-1] + 1)                       # and the samples served
