@@ -352,14 +352,7 @@ class SafetySupervisor:
             self._releasing = ()
             self._latch_changes += 1
         if self._held_seen != self._latch_changes:
-            self._held_seen = self._latch_changes
-            held = [False] * self.n
-            for f in self.latched.values():
-                for i in f.outputs_i:
-                    held[i] = True
-            for i in self._releasing:
-                held[i] = True
-            self._update_held(held)
+            self._refresh_held()
         # 4. bumpless: slews (after a reset, after a gap) and the window after a gap
         if any(self._slewing):
             self._slew(u, requested is not None)
@@ -477,8 +470,19 @@ class SafetySupervisor:
             u[i] = v
         return u
 
+    def _refresh_held(self) -> None:
+        """``held`` from the latched faults and the outputs a reset has not released yet (only when
+        a fault latched or cleared: the names may change with the same outputs held)."""
+        self._held_seen = self._latch_changes
+        held = [False] * self.n
+        for f in self.latched.values():
+            for i in f.outputs_i:
+                held[i] = True
+        for i in self._releasing:
+            held[i] = True
+        self._update_held(held)
+
     def _update_held(self, held: list) -> None:
-        """(Only when a fault latched or cleared: the names may change with the same outputs held.)"""
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
                 self._start_slew((i,))        # released: slew from the safe value it held
@@ -512,6 +516,7 @@ class SafetySupervisor:
             self._resumed = True
             self._resume_k = None
             self._releasing = tuple(sorted(released | set(self._releasing)))
+            self._refresh_held()      # the reply's status says what is held now, not before the reset
         self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
         return {"cleared": cleared, "kept": kept}
 

@@ -130,6 +130,7 @@ def test_a_reset_releases_outputs_only_to_the_resumed_controllers_commands(cnc):
     k = N + 1
     feed(ds, k)
     assert sup.reset(k)["cleared"] == ["watchdog"]
+    assert sup.held == {"u_x": "resuming", "u_y": "resuming"}   # what hil reset's reply shows
     assert sup.check(k, [10.0, -10.0]) == [0.0, 0.0]            # made before the controller was told
     assert sup.held == {"u_x": "resuming", "u_y": "resuming"}
     assert sup.take_resumed(k + 1) and not sup.take_resumed(k + 2)
