@@ -14,6 +14,7 @@ from gateway.config import load_rig
 from hillink import protocol
 from hillink.protocol import GatewayClient, pack, request
 from hiltools import launch, records
+from hiltools.benchloop import StallMonitor
 
 from .helpers import run_three, session
 
@@ -727,35 +728,39 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     serving PID (it once froze the loop for 2 s: 2010 skipped slots, no safety check, the DAC held).
     A sample handles at most 8 of a stranger's messages and drops the rest unread, and a stranger
     is answered 16 times a second, so the loop keeps serving: the controller's commands are taken,
-    no fault latches, and no gap between served samples is longer than a stall of this VM (the test
-    allows 50 ms). The flooder runs SCHED_IDLE and the session in the lab's realtime setting
-    (pinned, SCHED_FIFO): at normal priority the node and the controller, spinning with
-    ``sched_yield``, hand their CPU to any runnable task, even an idle-class one, for up to a
-    tick, and in a suite run the controller missed 100 samples in a row during the flood (the
-    watchdog then rightly latches: the host starved it, not the link)."""
+    no fault latches, and no gap between served samples during the flood exceeds 5 ms, unless a
+    watcher above the loop's priority on the loop's CPU was kept off it over the same time (the
+    host took the CPU, not the link: counted, and at most a few). The session runs in the lab's
+    realtime setting (docs/lab-pc.md: pinned, SCHED_FIFO, the record's writer a process, the node's
+    spin 50 us): at normal priority the node and the controller, spinning with ``sched_yield``,
+    hand their CPU to any runnable task for up to a tick (the controller once missed 100 samples
+    in a row: the watchdog then rightly latches), and a writer thread holds the GIL 4-7 ms every
+    50 ms (gaps of 5-6 ms either way, with or without a flood). The flooder runs SCHED_IDLE."""
     need_fifo()
-    cfg, over = session("cnc-virtual")
+    cfg, over = session("cnc-virtual", 'gateway.record_writer="process"', "transport.spin_us=50")
     eps = cfg.gateway.endpoints
     rec = str(tmp_path / "flood.h5")
-    procs = []
+    procs, watch = [], None
     try:
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, 8.0, wait_controller_s=30.0)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.2"], idle_exit_s=10))
         lab_priorities(dict(zip(("device", "gateway", "controller"), procs)))
+        watch = StallMonitor(60.0, cpus=launch.placement(True)["gateway"])
+        os.sched_setscheduler(watch.procs[0][1].pid, os.SCHED_FIFO, os.sched_param(20))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
-        # (unpinned: on the gateway's CPU alone it got 13-94 k messages out in 2 s, no flood; on
-        # the node's it lives on that CPU's idle time, ~16 % here, so Linux 6.12+'s fair server
-        # does not run it there, docs/lab-pc.md: the controller missed at most 9 in a row in 4 runs)
         flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
                                timeout=60)
         n_sent, n_replies, t_from, t_to = flood.stdout.split()
         sent, replies = int(n_sent), int(n_replies)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
+        stalls = watch.stop_now()
         time.sleep(0.05)
         st = gw.last_json()                                           # (its summary: the run's counts)
     finally:
+        if watch is not None:
+            watch.kill()
         for p in reversed(procs):
             p.stop()
     assert sent > 100_000, sent
@@ -765,23 +770,20 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     wall = r["wall_s"]
     gaps_ms = np.diff(wall) * 1e3
     assert gaps_ms.max() < 50.0, gaps_ms.max()
-    # during the flood the loop serves at the rate it has without one, in the same run: gaps over
-    # 5 ms no more often than in its other seconds (the record's writer thread holds the GIL 4-7 ms
-    # every 50 ms: ~2 % of the gaps either way), where the old freeze was 2 s
     t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
     flood = (t[1:] >= float(t_from)) & (t[1:] <= float(t_to))
-    after = (t[1:] > float(t_to)) & (t[1:] < float(t_to) + 0.5)      # (its tail and the queue's drain)
-    during, quiet = np.nonzero(flood)[0], np.nonzero(~flood & ~after & (r["k"][1:] > 500))[0]
-    assert len(during) > 400 and len(quiet) > 1000, (len(during), len(quiet))
-    rate, base = (gaps_ms[during] > 5.0).mean(), (gaps_ms[quiet] > 5.0).mean()
-    assert rate <= base + 0.01 and rate < 0.03, (rate, base, np.sort(gaps_ms[during])[-10:])
+    assert flood.sum() > 1500, flood.sum()                            # ~2000 samples served in its 2 s
+    host = [(t0, g) for t0, g, _ in stalls if g > 0.002]              # the watcher kept off its CPU > 2 ms
+    long = [(float(t[i]), float(gaps_ms[i])) for i in np.nonzero(flood & (gaps_ms > 5.0))[0]]
+    ours = [(a, g) for a, g in long if not any(t0 < a + g / 1e3 and a < t0 + d for t0, d in host)]
+    assert not ours, (ours, host[:10])                                # the loop itself: never a gap over 5 ms
+    assert len(long) <= 3, (long, host[:10])                          # (and the host's: rare)
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]
-    # the controller's commands taken: 95-99 % of the samples in this realtime setting (73-77 % in
-    # the flood's seconds at normal priority, 45 % beside another job); the loop's gaps above are
-    # what tells the old 2 s freeze apart
+    # the controller's commands taken: 99-100 % of the samples in this realtime setting (73-77 % in
+    # the flood's seconds at normal priority, 45 % beside another job)
     served = np.isfinite(r["requested"][:, 0])
-    assert served.mean() > 0.2, served.mean()
-    assert len(r["k"]) > 0.25 * (r["k"][-1] + 1)                       # and the samples served
+    assert served.mean() > 0.9, served.mean()
+    assert len(r["k"]) > 0.9 * (r["k"][-1] + 1)                        # and the samples served
 
 
 @pytest.fixture
