@@ -20,6 +20,9 @@ Every sample, after the measurements are in and before the command goes out, the
                      finite: every output safe;
    ``recorder``      the record cannot be written (a full disk): recording stopped, every output
                      safe (``stop_outputs``);
+   ``slew_limit``    optional: each limited output moves at most ``max_V_per_s`` x T an update (a
+                     fault's safe action is never slowed); with ``latch_after_samples``, a command
+                     limited that many samples in a row latches it (limited outputs safe);
    ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
                      send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
                      the same sample; a reset clears it after ``quiet_samples`` without one;
@@ -44,6 +47,7 @@ from __future__ import annotations
 # the built-in interlocks, in the order their fault bits are given (the record's faults word)
 from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion  # noqa: F401, I001
 from . import controller_error, recorder_fault  # noqa: F401, I001  (after: their bits are the next ones)
+from . import slew_limit  # noqa: F401, I001  (after: its bit is the next one)
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds, interlock
 from .force_limit import FORCE_COMPONENTS, ForceLimit, ForceLimitSettings, StoppingModel
 from .supervisor import (QUIET_KINDS, ROUTINE_KINDS, Event, InterlockSpec, SafetyConfig, SafetySupervisor,

@@ -152,6 +152,7 @@ class SafetySupervisor:
         """``quantum_V``: each DAC's volts per code. The resume slew steps in whole codes, so the
         quantised output the DAC applies never steps by more than the slew limit either."""
         self.cfg = cfg
+        self.T, self.quantum_V = sample_period_s, dict(quantum_V or {})   # (s, V a code: the interlocks read them)
         self.outputs = outputs
         self.n = len(outputs)
         self.limit = [limits_V[o] for o in outputs]
@@ -175,10 +176,10 @@ class SafetySupervisor:
         # per sample, only the interlocks that override a hook are called for it
         self._checks = _overriding(self.interlocks, "check")
         self._commands = _overriding(self.interlocks, "command")
-        self._limits = _overriding(self.interlocks, "limit")
+        self._limits = sorted(_overriding(self.interlocks, "limit"), key=lambda il: getattr(il, "last", False))  # (last: the slew limit)
         # bumpless resume: per output, slewing from what was applied towards the request
         slew = cfg.resume_slew_V_per_s * sample_period_s
-        q = quantum_V or {}
+        q = self.quantum_V
         # (at least one code: a slew below it would never move)
         self.slew_V = [max(1, math.floor(slew / q[o] + 1e-9)) * q[o] if q.get(o) else slew for o in outputs]
         self._slewing = [False] * self.n
@@ -196,7 +197,6 @@ class SafetySupervisor:
         self._expiring = False                 # a held command ran out: its outputs ramp to safe
         self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
         self._held_seen = 0
-        self.T = sample_period_s
         self._went_silent: dict[str, tuple] = {}
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
         self._nodes = None                     # the node monitor (watch_nodes), for lag_allowance

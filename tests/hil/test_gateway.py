@@ -433,6 +433,25 @@ def test_devices_bridged_over_zeromq(tmp_path):
     assert s["samples"] == 1000 and s["faults_seen"] == [] and s["signals"]["x_mm"]["max"] > 0.2
 
 
+def test_a_rigs_slew_limit_bounds_every_applied_step_through_the_gateway(tmp_path):
+    """A rig file with ``[safety.slew_limit] max_V_per_s = 200`` (0.2 V a sample at 1 kHz): a
+    playback of 3 V steps passes through the gateway with no applied step above 0.2 V, each step
+    a 15-sample ramp; the limiting is an event (not a fault), and the axes still move."""
+    from gateway.config import rig_path
+    rigfile = tmp_path / "cnc-slew.toml"
+    rigfile.write_text(rig_path("cnc-virtual").read_text() + "\n[safety.slew_limit]\nmax_V_per_s = 200\n")
+    summ, rec = run_three(tmp_path, "slew", rig=str(rigfile), controller="playback",
+                          settings=["signal=steps", "amplitude_V=3.0", "duration_s=1.0"])
+    r = records.load(rec)
+    steps = np.abs(np.diff(r["applied"], axis=0))
+    assert steps.max() <= 0.2 + 1e-9, steps.max()
+    asked = np.abs(np.diff(np.nan_to_num(r["requested"]), axis=0))
+    assert asked.max() > 2.9, asked.max()                      # (the steps asked for more)
+    assert "slew_limited" in [e["kind"] for e in r["events"]] and summ["faults"] == []
+    x = r["signals"][:, r["signal_names"].index("x_mm")]
+    assert x.max() - x.min() > 0.05, (x.min(), x.max())
+
+
 def test_a_lost_answer_reaches_the_controller_with_its_age(tmp_path):
     """The virtual CNC loses its answers to SYNC 50 and 51 (fault injection): lockstep gives up on
     them after lockstep_timeout_s, sends the last values with ``age`` 1 and 2, and goes on."""

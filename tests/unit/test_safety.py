@@ -18,6 +18,14 @@ def supervised(schema, rig_name, *overrides):
     return SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs), ds
 
 
+def slew_rig(tmp_path, table: str) -> str:
+    """cnc-virtual's rig file with a ``[safety.slew_limit]`` table of these lines (a path)."""
+    from gateway.config import rig_path
+    p = tmp_path / "cnc-slew.toml"
+    p.write_text(rig_path("cnc-virtual").read_text() + "\n[safety.slew_limit]\n" + table + "\n")
+    return str(p)
+
+
 @pytest.fixture
 def cnc(schema):
     return supervised(schema, "cnc-virtual")
@@ -430,8 +438,8 @@ def test_the_built_in_fault_bits_never_move():
     and the record says which: its ``bits``)."""
     from gateway.safety import FAULT_KINDS
     assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion",
-                           "controller_error", "recorder")
-    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64, 128]
+                           "controller_error", "recorder", "slew_limit")
+    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64, 128, 256]
 
 
 def test_a_command_not_renewed_is_held_a_few_samples_then_ramps_to_safe(cnc):
@@ -576,3 +584,48 @@ def test_a_slew_after_a_short_gap_goes_all_the_way_and_a_swinging_command_is_not
         sup.check(k, [3.0 if j % 2 else -3.0, 0.0])
         slewing.append(bool(sup.status()["slewing"]))
     assert slewing[0] and not slewing[-1] and sum(slewing) <= sup._resume_updates + 1, sum(slewing)
+
+
+def test_a_slew_limit_bounds_every_step_but_never_slows_a_faults_safe_action(schema, tmp_path):
+    """``[safety.slew_limit]``: an output moves at most max_V_per_s x T an update (2000 V/s: 2 V
+    at 1 kHz), through a chattering command too, one event when it begins; a latched fault's stop
+    is immediate."""
+    sup, ds = supervised(schema, slew_rig(tmp_path, 'max_V_per_s = 2000\noutputs = ["u_x"]'))
+    feed(ds, 0)
+    assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
+    feed(ds, 1)
+    assert sup.check(1, [8.0, 8.0]) == pytest.approx([3.0, 8.0])          # u_y is not limited
+    feed(ds, 2)
+    assert sup.check(2, [8.0, 8.0]) == pytest.approx([5.0, 8.0])
+    applied = []
+    for k in range(3, 40):                                               # chatter of +-8 V
+        feed(ds, k)
+        applied.append(sup.check(k, [8.0 if k % 2 else -8.0, 0.0])[0])
+    steps = np.abs(np.diff([5.0] + applied))
+    assert steps.max() <= 2.0 + 1e-12 and [e.kind for e in sup.events] == ["slew_limited"]
+    assert not sup.latched                                               # latch_after_samples 0: never
+    for k in range(40, 40 + sup.cfg.watchdog_samples):                  # the controller stops
+        feed(ds, k)
+        u = sup.check(k, None)
+    assert "watchdog" in sup.latched and u == [0.0, 0.0]                 # the stop is not slowed
+
+
+def test_a_command_that_keeps_stepping_past_the_slew_limit_latches_it(schema, tmp_path):
+    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_samples = 20"))
+    for k in range(19):
+        feed(ds, k)
+        sup.check(k, [5.0 if k % 2 else -5.0, 0.0])
+    assert not sup.latched
+    for k in range(19, 25):
+        feed(ds, k)
+        u = sup.check(k, [5.0 if k % 2 else -5.0, 0.0])
+    assert list(sup.latched) == ["slew_limit:u_x"] and u == [0.0, 0.0]
+    assert "20 samples in a row" in sup.latched["slew_limit:u_x"].detail
+
+
+@pytest.mark.parametrize("table, says", [("max_V_per_s = 0", "max_V_per_s"), ('max_V_per_s = 1000\noutputs = [1.0]', "outputs"),
+                                         ('max_V_per_s = 1000\noutputs = ["u_z"]', "'u_z' is not an output"),
+                                         ("max_V_per_s = 1000\nlatch_after_samples = -1", "latch_after_samples")])
+def test_a_bad_slew_limit_is_refused_at_load(tmp_path, table, says):
+    with pytest.raises(ConfigError, match=says):
+        load_rig(slew_rig(tmp_path, table))
