@@ -68,7 +68,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
     link = GatewayClient(endpoint, name or controller.name, trace=list(names) if names else None, lane=lane, curve=curve)
     n = 0
     on_lane = None
-    resumes = 0
+    resumes, was_resumed = 0, False
     failure = None                  # what failed, told to the gateway in the bye
     t_step = 0.0
     cost = LoopCost()               # from the first sample to the last before going idle
@@ -98,7 +98,8 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 raise ControllerFailed(f"{controller.name} {failure}",
                                        _counts(controller, link, n, t_step, resumes)) from exc
             t_step += dt
-            resumes += resumed
+            resumes += resumed and not was_resumed      # (said again until the release: one resume)
+            was_resumed = resumed
             n += 1
             if max_samples is not None and n >= max_samples:
                 break

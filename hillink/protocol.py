@@ -183,9 +183,10 @@ class Sample:
     value was measured (0 fresh, None never), see :meth:`age`; ``held``: output -> the latched
     fault holding it at its safe action, or ``"resuming"`` for one a reset released that waits
     for the controller's first command since ``resumed`` (empty when none is held); ``resumed``:
-    True on the one sample after a reset released held outputs: a controller re-initialises its
-    state on it (the released outputs stay safe until its command for that sample or a later one,
-    then ramp from their safe values, slew-limited, to what it asks)."""
+    True on the sample after a reset released held outputs, and on each after it until the
+    controller's command for one of them came (a lost sample or a late command still leaves the
+    controller told): a controller re-initialises its state on it (the released outputs stay safe
+    until that command, then ramp from their safe values, slew-limited, to what it asks)."""
 
     __slots__ = ("k", "t", "values", "faults", "applied", "ages", "held", "resumed", "_index")
 

@@ -318,16 +318,20 @@ class SafetySupervisor:
 
     # ------------------------------------------------------------------ per sample
     def take_resumed(self, k: int) -> bool:
-        """True once after a reset released held outputs: sample ``k``, being published, tells the
-        controller to re-initialise; the released outputs stay safe until a command for ``k`` or a
-        later sample comes. The commands before were made by a controller that took its outputs
-        for applied (a PID's integrator wound to 10 V while they were held): slewing towards them
-        set the axis moving before the re-initialised controller's first command (0.67 V steps
-        after a reset under load, the PID's D term meeting the motion)."""
-        r, self._resumed = self._resumed, False
-        if r:
+        """True after a reset released held outputs: sample ``k``, being published, tells the
+        controller to re-initialise; the released outputs stay safe until a command for the first
+        such sample or a later one comes. The commands before were made by a controller that took
+        its outputs for applied (a PID's integrator wound to 10 V while they were held): slewing
+        towards them set the axis moving before the re-initialised controller's first command (0.67
+        V steps after a reset under load, the PID's D term meeting the motion). Every sample says
+        it again until then: a controller that never got the first (a message lost, a late
+        command) still re-initialises before its command releases them (re-initialising again
+        while they are held at safe changes nothing)."""
+        if self._resumed:
+            self._resumed = False
             self._resume_k = k
-        return r
+            return True
+        return bool(self._releasing) and self._resume_k is not None
 
     def check(self, k: int, requested: list | None, controlled: bool = True) -> list[float]:
         """Volts to apply at sample ``k`` for the ``requested`` command (None: none came).

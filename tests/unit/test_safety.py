@@ -128,7 +128,8 @@ def test_a_reset_releases_outputs_only_to_the_resumed_controllers_commands(cnc):
     """The reset comes while sample k is served; the controller hears ``resumed`` with sample k+1.
     Its commands until then were made while it took its outputs for applied (a PID wound to 10 V):
     the outputs stay safe through them (``held`` says ``resuming``), and the first command for k+1
-    or later slews from 0 V. A late one (none for k+1) keeps them safe one more sample."""
+    or later slews from 0 V. A late one (none for k+1) keeps them safe one more sample, and the
+    next sample says ``resumed`` again (a controller that lost the k+1 sample re-initialises too)."""
     sup, ds = cnc
     N = sup.cfg.watchdog_samples
     for k in range(N + 1):
@@ -141,14 +142,16 @@ def test_a_reset_releases_outputs_only_to_the_resumed_controllers_commands(cnc):
     assert sup.held == {"u_x": "resuming", "u_y": "resuming"}   # what hil reset's reply shows
     assert sup.check(k, [10.0, -10.0]) == [0.0, 0.0]            # made before the controller was told
     assert sup.held == {"u_x": "resuming", "u_y": "resuming"}
-    assert sup.take_resumed(k + 1) and not sup.take_resumed(k + 2)
+    assert sup.take_resumed(k + 1)
     feed(ds, k + 1)
     assert sup.check(k + 1, None) == [0.0, 0.0]                 # its command for k+1 is late
+    assert sup.take_resumed(k + 2)                               # (said again: the k+1 sample may be lost)
     got = []
     for kk in range(k + 2, k + 6):
         feed(ds, kk)
         got.append(sup.check(kk, [1.2, -0.3]))
     assert got == [[0.5, -0.3], [1.0, -0.3], [1.2, -0.3], [1.2, -0.3]] and sup.held == {}
+    assert not sup.take_resumed(k + 6)                          # released: said no more
 
 
 def test_no_controller_is_safe_but_not_a_fault(cnc):
