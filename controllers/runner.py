@@ -92,7 +92,7 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
                 cost.resume()
             last = time.monotonic()
             try:
-                dt, resumed = _answer(controller, link, s, names)
+                dt, resumed = _answer(controller, link, s, names, was_resumed)
             except Exception as exc:        # the controller's fault: the gateway is told, outputs go safe
                 failure = _failure(exc, s.k, link.rig)
                 raise ControllerFailed(f"{controller.name} {failure}",
@@ -117,11 +117,13 @@ def run(controller: Controller, endpoint: str, name: str | None = None, idle_exi
             "process": cost.report(), **controller.stats()}
 
 
-def _answer(controller: Controller, link: GatewayClient, s, names) -> tuple[float, bool]:
-    """Sample ``s`` to the controller (``resume`` first after a reset), its command to the gateway;
-    (s spent in the controller, whether it resumed)."""
+def _answer(controller: Controller, link: GatewayClient, s, names, was_resumed: bool = False) -> tuple[float, bool]:
+    """Sample ``s`` to the controller (``resume`` first after a reset: on the first sample that says
+    ``resumed``, ``was_resumed`` False; the gateway says it again until the command comes, and a
+    resume slower than a period must not be repeated on each), its command to the gateway; (s
+    spent in the controller, whether the sample said resumed)."""
     t0 = time.perf_counter()
-    if s.resumed:
+    if s.resumed and not was_resumed:
         controller.resume(s)
     u = controller.step(s)
     dt = time.perf_counter() - t0

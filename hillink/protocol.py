@@ -185,8 +185,9 @@ class Sample:
     for the controller's first command since ``resumed`` (empty when none is held); ``resumed``:
     True on the sample after a reset released held outputs, and on each after it until the
     controller's command for one of them came (a lost sample or a late command still leaves the
-    controller told): a controller re-initialises its state on it (the released outputs stay safe
-    until that command, then ramp from their safe values, slew-limited, to what it asks)."""
+    controller told): a controller re-initialises its state on the first of a run of them (once:
+    the runner does), and the released outputs stay safe until its command, then ramp from their
+    safe values, slew-limited, to what it asks."""
 
     __slots__ = ("k", "t", "values", "faults", "applied", "ages", "held", "resumed", "_index")
 

@@ -20,9 +20,9 @@ Every sample, after the measurements are in and before the command goes out, the
                      finite: every output safe;
    ``recorder``      the record cannot be written (a full disk): recording stopped, every output
                      safe (``stop_outputs``);
-   ``slew_limit``    optional: each limited output moves at most ``max_V_per_s`` x T an update (a
-                     fault's safe action is never slowed); with ``latch_after_samples``, a command
-                     limited that many samples in a row latches it (limited outputs safe);
+   ``slew_limit``    optional: each limited output moves at most ``max_V_per_s`` x T an update
+                     (another fault's safe action is never slowed); with ``latch_after_reversals``,
+                     a command chattering against it latches it (limited outputs ramp to safe);
    ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
                      send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
                      the same sample; a reset clears it after ``quiet_samples`` without one;

@@ -109,7 +109,10 @@ class Interlock:
     :meth:`attach` (the gateway's frame dispatcher). Only the hooks a class overrides are called
     per sample. Class attributes: ``fault`` (the fault kind it latches: a bit of the record's
     faults word), ``always`` (every rig has one, with default settings when its table is left out:
-    at most one then)."""
+    at most one then), ``last`` (its :meth:`limit` runs after every other one's), ``ramps_to_safe``
+    (its fault's :meth:`act` ramps rather than steps: the slew limit; the outputs a fault without
+    it holds are in the supervisor's ``fault_held``). A fault latched in :meth:`limit` acts in the
+    same sample."""
 
     fault = ""
     always = False

@@ -1,19 +1,27 @@
-"""``slew_limit``: an optional rate limit on outputs, always on, for a rig whose amplifier, motor or
-frame must never see a step above a stated size (a piezo stage, a drive that whines at the
-sampling rate). Each limited output moves at most ``max_V_per_s`` x the sample period (V) from
-what the DAC applied at the update before (in whole DAC codes, so the quantised output steps
-no more either; per update: the DAC held its value through a stall, so
-the step it applies is what the hardware sees). A latched fault's safe action is not limited (a
-retract or a stop is never slowed), and it runs after every other limit (the last word on the
-output). Limiting is an event when it begins on an output (``slew_limited``), never per sample;
-with ``latch_after_samples`` a command that keeps asking for more than the limit for that many
-samples in a row latches the ``slew_limit`` fault (a controller chattering against the limit),
-every limited output safe."""
+"""``slew_limit``: an optional rate limit on outputs, for a rig whose amplifier, motor or frame should
+not see steps above a stated size (a piezo stage, a drive that whines at the sampling rate).
+
+Each limited output moves at most ``max_V_per_s`` x the sample period (V) from what was applied at
+the update before, in whole DAC codes (so the quantised output steps no more either; a limit
+below one code an update is refused at start). Per update, not per elapsed time: the DAC held its
+value through a stall, so the step it applies is what the hardware sees. It runs after every other
+limit (the last word on the output), also when no controller is connected (the outputs then ramp to
+safe at the limit). What it does not limit: the safe action of another latched fault (a watchdog's
+stop, a force retract is never slowed: those outputs may step to safe at once), and a DAC bank sent
+every N samples sees N of its steps at once (set the limit for that bank's own rate).
+
+Limiting is an event when it begins on an output (``slew_limited``, quiet after the first few).
+With ``latch_after_reversals``, a command that keeps reversing against the limit (limited one way,
+then the other, that many times with no unlimited sample between: a controller chattering at the
+sampling rate) latches the ``slew_limit`` fault; its outputs then ramp to safe at the limit (it
+is not an emergency). One long step limited all the way (a legitimate large move, the ramp after
+a reset) never latches it."""
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
 
+from drivers.errors import ConfigError
 from hilconf import setting
 
 from .base import Interlock, at, interlock, need_outputs
@@ -21,14 +29,15 @@ from .base import Interlock, at, interlock, need_outputs
 
 @dataclass(frozen=True)
 class SlewLimitSettings:
-    """The outputs to limit (default: every output), their largest rate of change (V/s), and when
-    limiting every sample becomes a fault (0: never)."""
+    """The outputs to limit (default: every output), their largest rate of change (V/s), and how
+    many reversals against the limit in a row make a fault (0: never)."""
 
     max_V_per_s: float = setting(unit="V/s", above=0.0, maxval=1e6,
                                  doc="the largest rate of change of a limited output (a step of this x T per update)")
     outputs: tuple[str, ...] = setting((), doc="the outputs limited (default: every output)")
-    latch_after_samples: int = setting(0, unit="samples", minval=0, maxval=1_000_000,
-                                       doc="samples in a row limited before the slew_limit fault latches (0: never)")
+    latch_after_reversals: int = setting(0, unit="reversals", minval=0, maxval=1_000_000,
+                                         doc="reversals against the limit in a row before the slew_limit fault "
+                                             "latches (0: never)")
 
     def check(self, io, path: str) -> "SlewLimitSettings":
         return replace(self, outputs=need_outputs(at(path, "outputs"), tuple(self.outputs), io))
@@ -38,39 +47,54 @@ class SlewLimitSettings:
 class SlewLimit(Interlock):
     fault = "slew_limit"
     last = True          # the supervisor runs its limit after every other one
+    ramps_to_safe = True  # its own fault's outputs ramp to safe at the limit (the others' step)
 
     def __init__(self, name, settings, sup):
         super().__init__(name, settings, sup)
         self._i = tuple(sup.index[o] for o in settings.outputs)
-        # (V an update; in whole DAC codes, at least one: the quantised output steps no more either)
         step = settings.max_V_per_s * sup.T
         q = sup.quantum_V
-        self.step_V = [max(1, math.floor(step / q[o] + 1e-9)) * q[o] if q.get(o) else step for o in sup.outputs]
-        self._limiting = [0] * sup.n          # samples in a row each output was limited
-        self.limited_samples = 0              # (status: samples on which any output was limited)
+        for o in settings.outputs:
+            if q.get(o) and step < q[o] * (1 - 1e-9):
+                raise ConfigError(f"safety.{name}.max_V_per_s",
+                                  f"{settings.max_V_per_s:g} V/s is less than one code of {o} an update "
+                                  f"({q[o] / sup.T:.4g} V/s at {q[o]:.4g} V a code, T = {sup.T:g} s): "
+                                  f"allowed from {q[o] / sup.T:.4g} V/s")
+        # (V an update, in whole DAC codes: the quantised output steps no more than the limit)
+        self.step_V = [math.floor(step / q[o] + 1e-9) * q[o] if q.get(o) else step for o in sup.outputs]
+        self._dir = [0] * sup.n               # the direction each output was limited last sample (0: not)
+        self._reversals = [0] * sup.n         # reversals against the limit in a row
 
     def limit(self, u: list, k: int) -> None:
         sup, steps = self.sup, self.step_V
-        prev = sup.last_applied
-        held = sup.held
-        any_limited = False
+        prev, hard = sup.last_applied, sup.fault_held
         for i in self._i:
-            name = sup.outputs[i]
-            if name in held and held[name] != "resuming":     # a fault's safe action: never slowed
-                self._limiting[i] = 0
+            if hard[i]:                         # another fault's safe action: never slowed
+                self._dir[i] = self._reversals[i] = 0
                 continue
             step, d = steps[i], u[i] - prev[i]
             if -step <= d <= step:
-                self._limiting[i] = 0
+                self._dir[i] = self._reversals[i] = 0
                 continue
             u[i] = prev[i] + (step if d > 0 else -step)
-            any_limited = True
-            n = self._limiting[i] = self._limiting[i] + 1
-            if n == 1:
-                sup.event(k, "slew_limited", f"{name}: a step of {d:+.3f} V limited to {step:.4f} V "
+            way = 1 if d > 0 else -1
+            if self._dir[i] == 0:
+                sup.event(k, "slew_limited", f"{sup.outputs[i]}: a step of {d:+.3f} V limited to {step:.4f} V "
                                              f"({self.s.max_V_per_s:g} V/s)")
-            if self.s.latch_after_samples and n >= self.s.latch_after_samples:
-                sup.latch(k, self, name, f"{name} limited for {n} samples in a row (the command kept stepping "
-                                         f"more than {step:.4f} V a sample)", self.s.outputs)
-        if any_limited:
-            self.limited_samples += 1
+            elif self._dir[i] != way:
+                self._reversals[i] += 1
+                n = self._reversals[i]
+                if self.s.latch_after_reversals and n >= self.s.latch_after_reversals:
+                    sup.latch(k, self, sup.outputs[i], f"{sup.outputs[i]} reversed against the slew limit {n} "
+                                                       f"times in a row (a command chattering faster than "
+                                                       f"{self.s.max_V_per_s:g} V/s)", self.s.outputs)
+            self._dir[i] = way
+
+    def act(self, f, u: list, k: int) -> None:
+        """Its fault's outputs ramp to safe at the limit (another fault holding one steps it)."""
+        sup, prev = self.sup, self.sup.last_applied
+        for i in f.outputs_i:
+            if sup.fault_held[i]:
+                continue
+            safe, p, step = sup.safe[i], prev[i], self.step_V[i]
+            u[i] = safe if abs(p - safe) <= step else (p - step if p > safe else p + step)

@@ -19,7 +19,7 @@ from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, In
 log = logging.getLogger("gateway.safety")
 
 #: Event kinds that can recur often (stalls, a controller that keeps saturating): logged sparsely.
-QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step", "hold_expired")
+QUIET_KINDS = ("overrun", "clamped", "non_finite", "outward_blocked", "out_of_step", "hold_expired", "slew_limited")
 
 DEFAULT_RESUME_SLEW_V_PER_S = 500.0
 #: a command that comes this many periods or more after the last one (two or more without one:
@@ -190,7 +190,7 @@ class SafetySupervisor:
                                                     default=1.0) - 1e-9))
         self.gap_slews = 0                     # gaps after which the outputs were rate-limited
         self._gap_left = 0                     # updates left of that
-        self._held_prev = [False] * self.n
+        self._held_prev, self.fault_held = [False] * self.n, [False] * self.n   # (fault_held: by a fault that steps to safe)
         self.hold_samples = cfg.hold_command_samples
         self._command_k = -1                   # the last sample a valid command came for
         self._held_n = 0                       # samples served since then without one (the host's stalls not counted)
@@ -324,9 +324,9 @@ class SafetySupervisor:
         its outputs for applied (a PID's integrator wound to 10 V while they were held): slewing
         towards them set the axis moving before the re-initialised controller's first command (0.67
         V steps after a reset under load, the PID's D term meeting the motion). Every sample says
-        it again until then: a controller that never got the first (a message lost, a late
-        command) still re-initialises before its command releases them (re-initialising again
-        while they are held at safe changes nothing)."""
+        it again until then: a controller that never got the first (a message lost) still
+        re-initialises before its command releases them; the runner re-initialises once per run of
+        such samples (a resume slower than a period, repeated on each, would never command)."""
         if self._resumed:
             self._resumed = False
             self._resume_k = k
@@ -377,8 +377,11 @@ class SafetySupervisor:
         for f in self.latched.values():
             word |= FAULT_BITS[f.kind]
             f.interlock.act(f, u, k)
+        n_faults = len(self.latched)
         for il in self._limits:      # e.g. a soft limit after a reset: no command further out
             il.limit(u, k)
+        if len(self.latched) != n_faults:     # a limit latched (the slew limit's): it acts in this sample
+            word = self._act_new(list(self.latched.values())[n_faults:], u, k, word)
         self.faults_word = word
         self.last_applied = u
         return u
@@ -474,14 +477,25 @@ class SafetySupervisor:
             u[i] = v
         return u
 
+    def _act_new(self, faults: list, u: list, k: int, word: int) -> int:
+        """Faults latched by a limit hook (after the others acted): held now, acting in this sample."""
+        self._refresh_held()
+        for f in faults:
+            word |= FAULT_BITS[f.kind]
+            f.interlock.act(f, u, k)
+        return word
+
     def _refresh_held(self) -> None:
         """``held`` from the latched faults and the outputs a reset has not released yet (only when
         a fault latched or cleared: the names may change with the same outputs held)."""
         self._held_seen = self._latch_changes
-        held = [False] * self.n
+        held, hard = [False] * self.n, [False] * self.n
         for f in self.latched.values():
+            ramps = getattr(f.interlock, "ramps_to_safe", False)
             for i in f.outputs_i:
                 held[i] = True
+                hard[i] = hard[i] or not ramps
+        self.fault_held = hard
         for i in self._releasing:
             held[i] = True
         self._update_held(held)

@@ -435,8 +435,9 @@ def test_devices_bridged_over_zeromq(tmp_path):
 
 def test_a_rigs_slew_limit_bounds_every_applied_step_through_the_gateway(tmp_path):
     """A rig file with ``[safety.slew_limit] max_V_per_s = 200`` (0.2 V a sample at 1 kHz): a
-    playback of 3 V steps passes through the gateway with no applied step above 0.2 V, each step
-    a 15-sample ramp; the limiting is an event (not a fault), and the axes still move."""
+    playback of 3 V steps passes through the gateway with no applied step above 0.2 V (each one
+    ramps over 16 samples: 655 DAC codes an update); the limiting is an event (not a fault), and
+    the axes still move."""
     from gateway.config import rig_path
     rigfile = tmp_path / "cnc-slew.toml"
     rigfile.write_text(rig_path("cnc-virtual").read_text() + "\n[safety.slew_limit]\nmax_V_per_s = 200\n")
@@ -445,8 +446,9 @@ def test_a_rigs_slew_limit_bounds_every_applied_step_through_the_gateway(tmp_pat
     r = records.load(rec)
     steps = np.abs(np.diff(r["applied"], axis=0))
     assert steps.max() <= 0.2 + 1e-9, steps.max()
-    asked = np.abs(np.diff(np.nan_to_num(r["requested"]), axis=0))
-    assert asked.max() > 2.9, asked.max()                      # (the steps asked for more)
+    req = r["requested"]
+    both = np.isfinite(req[1:]) & np.isfinite(req[:-1])           # (commands in both samples)
+    assert np.abs(np.diff(req, axis=0))[both].max() > 2.9          # the steps asked for more
     assert "slew_limited" in [e["kind"] for e in r["events"]] and summ["faults"] == []
     x = r["signals"][:, r["signal_names"].index("x_mm")]
     assert x.max() - x.min() > 0.05, (x.min(), x.max())
@@ -754,7 +756,8 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     spin 50 us): at normal priority the node and the controller, spinning with ``sched_yield``,
     hand their CPU to any runnable task for up to a tick (the controller once missed 100 samples
     in a row: the watchdog then rightly latches), and a writer thread holds the GIL 4-7 ms every
-    50 ms (gaps of 5-6 ms either way, with or without a flood). The flooder runs SCHED_IDLE."""
+    50 ms (gaps of 5-6 ms either way, with or without a flood). The flooder runs SCHED_IDLE, off
+    the gateway's CPU (which a lab PC isolates: ``isolcpus``, docs/lab-pc.md)."""
     need_fifo()
     cfg, over = session("cnc-virtual", 'gateway.record_writer="process"', "transport.spin_us=50")
     eps = cfg.gateway.endpoints
@@ -769,8 +772,9 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         watch = StallMonitor(60.0, cpus=launch.placement(True)["gateway"])
         os.sched_setscheduler(watch.procs[0][1].pid, os.SCHED_FIFO, os.sched_param(20))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
+        others = set(os.sched_getaffinity(0)) - set(launch.placement(True)["gateway"])
         flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
-                               timeout=60)
+                               timeout=60, preexec_fn=lambda: os.sched_setaffinity(0, others))
         n_sent, n_replies, t_from, t_to = flood.stdout.split()
         sent, replies = int(n_sent), int(n_replies)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
@@ -794,7 +798,10 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     assert flood.sum() > 1500, flood.sum()                            # ~2000 samples served in its 2 s
     host = [(t0, g) for t0, g, _ in stalls if g > 0.002]              # the watcher kept off its CPU > 2 ms
     long = [(float(t[i]), float(gaps_ms[i])) for i in np.nonzero(flood & (gaps_ms > 5.0))[0]]
-    ours = [(a, g) for a, g in long if not any(t0 < a + g / 1e3 and a < t0 + d for t0, d in host)]
+    # a gap is the host's only as far as the watcher was kept off the CPU over it: what is left
+    # of it is the loop's own, and no more than 5 ms of that
+    ours = [(a, g) for a, g in long
+            if g - 1e3 * sum(max(0.0, min(a + g / 1e3, t0 + d) - max(a, t0)) for t0, d in host) > 5.0]
     assert not ours, (ours, host[:10])                                # the loop itself: never a gap over 5 ms
     assert len(long) <= 3, (long, host[:10])                          # (and the host's: rare)
     assert not [e for e in r["events"] if e["latched"]], [e for e in r["events"] if e["latched"]]

@@ -244,3 +244,32 @@ def test_the_pid_acts_on_no_position_that_never_came():
     assert hold.step(Sample(0, 0.0, [math.nan, 0.1], index, ages=[None, 0]))[0] == 0.0
     u = [hold.step(Sample(k, k * 1e-3, [0.05, 0.1], index, ages=[0, 0]))[0] for k in (1, 2, 3)]
     assert u == pytest.approx([0.0, 0.0, 0.0]), u             # (a NaN set point was clamped to +10 V)
+
+
+def test_the_runner_resumes_once_per_run_of_resumed_samples():
+    """The gateway says ``resumed`` on every sample until the controller's command releases the
+    outputs; the runner calls ``resume`` on the first of a run only (a resume slower than a period,
+    repeated on each, would never command), and every sample is still answered."""
+    from controllers.runner import _answer
+    from hillink.protocol import Sample
+
+    class Ctl:
+        resumes, steps = 0, 0
+
+        def resume(self, s):
+            self.resumes += 1
+
+        def step(self, s):
+            self.steps += 1
+            return [0.0]
+
+    class Link:
+        sent = []
+
+        def send_command(self, k, u, trace):
+            self.sent.append(k)
+
+    ctl, link, was = Ctl(), Link(), False
+    for k, said in enumerate([False, True, True, True, False, True]):
+        _, was = _answer(ctl, link, Sample(k, k * 1e-3, [0.0], {"x_mm": 0}, resumed=said), None, was)
+    assert ctl.resumes == 2 and ctl.steps == 6 and link.sent == [0, 1, 2, 3, 4, 5]

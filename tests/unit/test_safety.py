@@ -591,8 +591,8 @@ def test_a_slew_after_a_short_gap_goes_all_the_way_and_a_swinging_command_is_not
 
 def test_a_slew_limit_bounds_every_step_but_never_slows_a_faults_safe_action(schema, tmp_path):
     """``[safety.slew_limit]``: an output moves at most max_V_per_s x T an update (2000 V/s: 2 V
-    at 1 kHz), through a chattering command too, one event when it begins; a latched fault's stop
-    is immediate."""
+    at 1 kHz), through a chattering command too, one event when it begins; a fault latched while
+    the output is far from safe steps it there in the same sample."""
     sup, ds = supervised(schema, slew_rig(tmp_path, 'max_V_per_s = 2000\noutputs = ["u_x"]'))
     feed(ds, 0)
     assert sup.check(0, [1.0, 1.0]) == [1.0, 1.0]
@@ -606,29 +606,64 @@ def test_a_slew_limit_bounds_every_step_but_never_slows_a_faults_safe_action(sch
         applied.append(sup.check(k, [8.0 if k % 2 else -8.0, 0.0])[0])
     steps = np.abs(np.diff([5.0] + applied))
     assert steps.max() <= 2.0 + 1e-12 and [e.kind for e in sup.events] == ["slew_limited"]
-    assert not sup.latched                                               # latch_after_samples 0: never
-    for k in range(40, 40 + sup.cfg.watchdog_samples):                  # the controller stops
-        feed(ds, k)
-        u = sup.check(k, None)
-    assert "watchdog" in sup.latched and u == [0.0, 0.0]                 # the stop is not slowed
+    assert not sup.latched and abs(applied[-1]) > 1.0                    # latch_after_reversals 0: never
+    feed(ds, 40)
+    assert sup.check(40, [math.nan, 0.0]) == [0.0, 0.0]                 # controller_error: safe at once
+    assert "controller_error" in sup.latched
 
 
-def test_a_command_that_keeps_stepping_past_the_slew_limit_latches_it(schema, tmp_path):
-    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_samples = 20"))
-    for k in range(19):
+def test_a_command_chattering_against_the_slew_limit_latches_it_and_ramps_to_safe(schema, tmp_path):
+    """latch_after_reversals = 5, 1000 V/s (1 V an update): at 4 V, a command chattering 0 <-> 8 V
+    reverses against the limit every sample and latches ``slew_limit`` at the 5th reversal, acting
+    in that sample (the faults word; the output ramps to safe at the limit, it does not step: not
+    an emergency); a reset clears it (the shipped rigs allow it)."""
+    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_reversals = 5"))
+    for k in range(6):
         feed(ds, k)
-        sup.check(k, [5.0 if k % 2 else -5.0, 0.0])
-    assert not sup.latched
-    for k in range(19, 25):
+        sup.check(k, [4.0, 0.0])                                  # up to 4 V in 1 V steps: no reversal
+    got = []
+    for k in range(6, 16):
         feed(ds, k)
-        u = sup.check(k, [5.0 if k % 2 else -5.0, 0.0])
-    assert list(sup.latched) == ["slew_limit:u_x"] and u == [0.0, 0.0]
-    assert "20 samples in a row" in sup.latched["slew_limit:u_x"].detail
+        got.append(sup.check(k, [0.0 if k % 2 == 0 else 8.0, 0.0])[0])
+        if k == 10:
+            assert not sup.latched                                 # 4 reversals
+    assert got[:5] == pytest.approx([3.0, 4.0, 3.0, 4.0, 3.0])
+    f = sup.latched["slew_limit:u_x"]
+    assert f.k == 11 and "5 times in a row" in f.detail
+    assert got[5:] == pytest.approx([2.0, 1.0, 0.0, 0.0, 0.0])     # in the latching sample already
+    assert sup.faults_word & FAULT_BITS["slew_limit"]
+    feed(ds, 16)
+    assert sup.reset(16)["cleared"] == ["slew_limit:u_x"]
+
+
+def test_one_long_step_limited_all_the_way_never_latches_the_slew_limit(schema, tmp_path):
+    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 200\nlatch_after_reversals = 2"))
+    for k in range(100):                                          # 0 -> 8 V at 0.2 V an update: 40 samples
+        feed(ds, k)
+        u = sup.check(k, [8.0, -8.0])
+    assert u == pytest.approx([8.0, -8.0]) and not sup.latched
+
+
+def test_the_slew_limit_steps_in_whole_dac_codes_and_refuses_less_than_one(schema, tmp_path):
+    """With the DACs' volts a code: the step is the largest whole number of codes within the limit
+    (so the quantised output steps no more), and a limit below one code an update is refused."""
+    rig = load_rig(slew_rig(tmp_path, "max_V_per_s = 200"))
+    ds = rig.drivers.build(schema)
+    outs = tuple(ds.dacs)
+    q = {n: 20.0 / 65536 for n in outs}
+    sup = SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs,
+                           quantum_V=q)
+    feed(ds, 0)
+    u = sup.check(0, [3.0, -3.0])
+    assert u[0] == pytest.approx(655 * q["u_x"]) and u[0] <= 0.2 and u[1] == pytest.approx(-u[0])
+    slow = load_rig(slew_rig(tmp_path, "max_V_per_s = 0.1"))
+    with pytest.raises(ConfigError, match=r"less than one code of u_x an update \(0.3052 V/s"):
+        SafetySupervisor(slow.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs, quantum_V=q)
 
 
 @pytest.mark.parametrize("table, says", [("max_V_per_s = 0", "max_V_per_s"), ('max_V_per_s = 1000\noutputs = [1.0]', "outputs"),
                                          ('max_V_per_s = 1000\noutputs = ["u_z"]', "'u_z' is not an output"),
-                                         ("max_V_per_s = 1000\nlatch_after_samples = -1", "latch_after_samples")])
+                                         ("max_V_per_s = 1000\nlatch_after_reversals = -1", "latch_after_reversals")])
 def test_a_bad_slew_limit_is_refused_at_load(tmp_path, table, says):
     with pytest.raises(ConfigError, match=says):
         load_rig(slew_rig(tmp_path, table))
