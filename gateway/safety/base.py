@@ -116,6 +116,8 @@ class Interlock:
 
     fault = ""
     always = False
+    last = False
+    ramps_to_safe = False
 
     def __init__(self, name: str, settings, sup: "SafetySupervisor"):
         self.name = name

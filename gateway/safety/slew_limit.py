@@ -7,15 +7,16 @@ below one code an update is refused at start). Per update, not per elapsed time:
 value through a stall, so the step it applies is what the hardware sees. It runs after every other
 limit (the last word on the output), also when no controller is connected (the outputs then ramp to
 safe at the limit). What it does not limit: the safe action of another latched fault (a watchdog's
-stop, a force retract is never slowed: those outputs may step to safe at once), and a DAC bank sent
-every N samples sees N of its steps at once (set the limit for that bank's own rate).
+stop, a force retract is never slowed: those outputs may step to safe at once), the safe frames the
+gateway sends when it stops (Ctrl-C, the end of ``--duration``: every output steps to safe), and a
+DAC bank sent every N samples sees N of its steps at once (set the limit for that bank's rate).
 
 Limiting is an event when it begins on an output (``slew_limited``, quiet after the first few).
 With ``latch_after_reversals``, a command that keeps reversing against the limit (limited one way,
-then the other, that many times with no unlimited sample between: a controller chattering at the
-sampling rate) latches the ``slew_limit`` fault; its outputs then ramp to safe at the limit (it
-is not an emergency). One long step limited all the way (a legitimate large move, the ramp after
-a reset) never latches it."""
+then the other, that many times with no unlimited sample between; no time window: a square wave
+that flips before its ramp is done counts too) latches the ``slew_limit`` fault; its outputs then
+ramp to safe at the limit (it is not an emergency). One long step limited all the way (a large
+move, the ramp after a reset) never latches it."""
 from __future__ import annotations
 
 import math
@@ -54,12 +55,13 @@ class SlewLimit(Interlock):
         self._i = tuple(sup.index[o] for o in settings.outputs)
         step = settings.max_V_per_s * sup.T
         q = sup.quantum_V
-        for o in settings.outputs:
-            if q.get(o) and step < q[o] * (1 - 1e-9):
-                raise ConfigError(f"safety.{name}.max_V_per_s",
-                                  f"{settings.max_V_per_s:g} V/s is less than one code of {o} an update "
-                                  f"({q[o] / sup.T:.4g} V/s at {q[o]:.4g} V a code, T = {sup.T:g} s): "
-                                  f"allowed from {q[o] / sup.T:.4g} V/s")
+        least = max((q[o] / sup.T for o in settings.outputs if q.get(o)), default=0.0)
+        below = [o for o in settings.outputs if q.get(o) and step < q[o] * (1 - 1e-9)]
+        if below:
+            raise ConfigError(f"safety.{name}.max_V_per_s",
+                              f"{settings.max_V_per_s:g} V/s is less than one code of {below[0]} an update "
+                              f"({q[below[0]]:.4g} V a code, T = {sup.T:g} s): allowed from {least:.4g} V/s "
+                              f"for these outputs ({', '.join(settings.outputs)})")
         # (V an update, in whole DAC codes: the quantised output steps no more than the limit)
         self.step_V = [math.floor(step / q[o] + 1e-9) * q[o] if q.get(o) else step for o in sup.outputs]
         self._dir = [0] * sup.n               # the direction each output was limited last sample (0: not)
@@ -73,7 +75,7 @@ class SlewLimit(Interlock):
                 self._dir[i] = self._reversals[i] = 0
                 continue
             step, d = steps[i], u[i] - prev[i]
-            if -step <= d <= step:
+            if -step * (1 + 1e-9) <= d <= step * (1 + 1e-9):     # (a ramp's own step, to the last ulp)
                 self._dir[i] = self._reversals[i] = 0
                 continue
             u[i] = prev[i] + (step if d > 0 else -step)
@@ -86,9 +88,18 @@ class SlewLimit(Interlock):
                 n = self._reversals[i]
                 if self.s.latch_after_reversals and n >= self.s.latch_after_reversals:
                     sup.latch(k, self, sup.outputs[i], f"{sup.outputs[i]} reversed against the slew limit {n} "
-                                                       f"times in a row (a command chattering faster than "
-                                                       f"{self.s.max_V_per_s:g} V/s)", self.s.outputs)
+                                                       f"times in a row (the command reversing faster than "
+                                                       f"{self.s.max_V_per_s:g} V/s lets it move)", self.s.outputs)
+                    self._forget(self._i)       # (its ramp to safe, or the reset's, is not a reversal)
+                    continue
             self._dir[i] = way
+
+    def _forget(self, outputs) -> None:
+        for i in outputs:
+            self._dir[i] = self._reversals[i] = 0
+
+    def cleared(self, f, k: int) -> None:
+        self._forget(f.outputs_i)
 
     def act(self, f, u: list, k: int) -> None:
         """Its fault's outputs ramp to safe at the limit (another fault holding one steps it)."""

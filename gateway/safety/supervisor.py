@@ -176,7 +176,7 @@ class SafetySupervisor:
         # per sample, only the interlocks that override a hook are called for it
         self._checks = _overriding(self.interlocks, "check")
         self._commands = _overriding(self.interlocks, "command")
-        self._limits = sorted(_overriding(self.interlocks, "limit"), key=lambda il: getattr(il, "last", False))  # (last: the slew limit)
+        self._limits = sorted(_overriding(self.interlocks, "limit"), key=lambda il: il.last)  # (last: the slew limit)
         # bumpless resume: per output, slewing from what was applied towards the request
         slew = cfg.resume_slew_V_per_s * sample_period_s
         q = self.quantum_V
@@ -491,7 +491,7 @@ class SafetySupervisor:
         self._held_seen = self._latch_changes
         held, hard = [False] * self.n, [False] * self.n
         for f in self.latched.values():
-            ramps = getattr(f.interlock, "ramps_to_safe", False)
+            ramps = f.interlock.ramps_to_safe
             for i in f.outputs_i:
                 held[i] = True
                 hard[i] = hard[i] or not ramps

@@ -718,6 +718,8 @@ def test_a_realtime_session_whose_processes_spin_is_pinned_served_and_answered(t
 FLOOD = """
 import os, sys, time
 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # (before ZeroMQ's I/O thread: it inherits it)
+if len(sys.argv) > 3:                                          # (and the CPUs it may run on, the same way)
+    os.sched_setaffinity(0, {int(c) for c in sys.argv[3].split(",")})
 import zmq
 from hillink.protocol import pack
 s = zmq.Context.instance().socket(zmq.DEALER)
@@ -749,9 +751,9 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     serving PID (it once froze the loop for 2 s: 2010 skipped slots, no safety check, the DAC held).
     A sample handles at most 8 of a stranger's messages and drops the rest unread, and a stranger
     is answered 16 times a second, so the loop keeps serving: the controller's commands are taken,
-    no fault latches, and no gap between served samples during the flood exceeds 5 ms, unless a
-    watcher above the loop's priority on the loop's CPU was kept off it over the same time (the
-    host took the CPU, not the link: counted, and at most a few). The session runs in the lab's
+    no fault latches, and no gap between served samples during the flood exceeds 5 ms beyond the
+    part of it a watcher above the loop's priority on the loop's CPU was kept off it (the host took
+    the CPU, not the link: at most 3 such gaps). The session runs in the lab's
     realtime setting (docs/lab-pc.md: pinned, SCHED_FIFO, the record's writer a process, the node's
     spin 50 us): at normal priority the node and the controller, spinning with ``sched_yield``,
     hand their CPU to any runnable task for up to a tick (the controller once missed 100 samples
@@ -772,9 +774,9 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
         watch = StallMonitor(60.0, cpus=launch.placement(True)["gateway"])
         os.sched_setscheduler(watch.procs[0][1].pid, os.SCHED_FIFO, os.sched_param(20))
         wait_status(eps, lambda st: connected(st, 500), "the controller connected")
-        others = set(os.sched_getaffinity(0)) - set(launch.placement(True)["gateway"])
-        flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0"], capture_output=True, text=True,
-                               timeout=60, preexec_fn=lambda: os.sched_setaffinity(0, others))
+        others = ",".join(str(c) for c in sorted(set(os.sched_getaffinity(0)) - set(launch.placement(True)["gateway"])))
+        flood = subprocess.run([sys.executable, "-c", FLOOD, eps.control, "2.0", others], capture_output=True,
+                               text=True, timeout=60)
         n_sent, n_replies, t_from, t_to = flood.stdout.split()
         sent, replies = int(n_sent), int(n_replies)
         assert gw.popen.wait(60) == 0, "".join(gw.errors)
@@ -786,7 +788,7 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
             watch.kill()
         for p in reversed(procs):
             p.stop()
-    assert sent > 100_000, sent
+    assert sent > 500_000, sent                                       # (1.4-1.6 M measured on the node's core)
     t = st["timing"]
     assert t["ignored_messages"] > 1000 and 1 <= replies <= 16 * 4, (replies, t)    # 16 refusals a second, at most
     r = records.load(rec)
@@ -796,7 +798,8 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     t = float(r["attrs"]["wall_origin_monotonic_s"]) + wall
     flood = (t[1:] >= float(t_from)) & (t[1:] <= float(t_to))
     assert flood.sum() > 1500, flood.sum()                            # ~2000 samples served in its 2 s
-    host = [(t0, g) for t0, g, _ in stalls if g > 0.002]              # the watcher kept off its CPU > 2 ms
+    # the watcher kept off its CPU > 1.5 ms: each stall is from its last wake-up, a sleep before it
+    host = [(t0 + 0.0005, g - 0.0005) for t0, g, _ in stalls if g > 0.002]
     long = [(float(t[i]), float(gaps_ms[i])) for i in np.nonzero(flood & (gaps_ms > 5.0))[0]]
     # a gap is the host's only as far as the watcher was kept off the CPU over it: what is left
     # of it is the loop's own, and no more than 5 ms of that

@@ -606,7 +606,7 @@ def test_a_slew_limit_bounds_every_step_but_never_slows_a_faults_safe_action(sch
         applied.append(sup.check(k, [8.0 if k % 2 else -8.0, 0.0])[0])
     steps = np.abs(np.diff([5.0] + applied))
     assert steps.max() <= 2.0 + 1e-12 and [e.kind for e in sup.events] == ["slew_limited"]
-    assert not sup.latched and abs(applied[-1]) > 1.0                    # latch_after_reversals 0: never
+    assert not sup.latched and abs(applied[-1]) > 2.0                    # latch_after_reversals 0: never
     feed(ds, 40)
     assert sup.check(40, [math.nan, 0.0]) == [0.0, 0.0]                 # controller_error: safe at once
     assert "controller_error" in sup.latched
@@ -636,6 +636,47 @@ def test_a_command_chattering_against_the_slew_limit_latches_it_and_ramps_to_saf
     assert sup.reset(16)["cleared"] == ["slew_limit:u_x"]
 
 
+def test_a_fault_latched_over_a_slew_limit_ramp_steps_to_safe(schema, tmp_path):
+    """The slew limit's own fault ramps its outputs to safe; a fault that steps to safe latched on
+    the same output meanwhile (controller_error) takes it to safe at once; a reset of both, with the
+    outputs back at safe, does not count as a reversal (no new latch)."""
+    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_reversals = 5"))
+    for k in range(6):
+        feed(ds, k)
+        sup.check(k, [4.0, 0.0])
+    for k in range(6, 12):
+        feed(ds, k)
+        u = sup.check(k, [0.0 if k % 2 == 0 else 8.0, 0.0])
+    assert "slew_limit:u_x" in sup.latched and u[0] == pytest.approx(2.0)      # ramping to safe
+    feed(ds, 12)
+    assert sup.check(12, [math.nan, 0.0]) == [0.0, 0.0]                        # stepped, not 1.0
+    feed(ds, 13)
+    assert set(sup.reset(13)["cleared"]) == {"slew_limit:u_x", "controller_error"}
+    for k in range(14, 20):
+        feed(ds, k)
+        sup.take_resumed(k)                                                     # (the sample published)
+        sup.check(k, [0.5, 0.0])
+    assert not sup.latched and sup.last_applied[0] == pytest.approx(0.5)
+
+
+def test_a_reset_right_after_the_slew_limit_latched_does_not_latch_it_again(schema, tmp_path):
+    """Reset in the sample after the latch: the released output goes back to safe through the
+    limit (the way down, after a limited step up): that is the gateway's, not a reversal."""
+    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_reversals = 5"))
+    for k in range(6):
+        feed(ds, k)
+        sup.check(k, [4.0, 0.0])
+    for k in range(6, 12):
+        feed(ds, k)
+        u = sup.check(k, [0.0 if k % 2 == 0 else 8.0, 0.0])
+    assert "slew_limit:u_x" in sup.latched and u[0] == pytest.approx(2.0)
+    assert sup.reset(12)["cleared"] == ["slew_limit:u_x"]
+    for k in range(12, 16):
+        feed(ds, k)
+        sup.check(k, [8.0, 0.0])                                  # (made before it was told: held safe)
+    assert not sup.latched and sup.last_applied[0] == 0.0
+
+
 def test_one_long_step_limited_all_the_way_never_latches_the_slew_limit(schema, tmp_path):
     sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 200\nlatch_after_reversals = 2"))
     for k in range(100):                                          # 0 -> 8 V at 0.2 V an update: 40 samples
@@ -657,7 +698,7 @@ def test_the_slew_limit_steps_in_whole_dac_codes_and_refuses_less_than_one(schem
     u = sup.check(0, [3.0, -3.0])
     assert u[0] == pytest.approx(655 * q["u_x"]) and u[0] <= 0.2 and u[1] == pytest.approx(-u[0])
     slow = load_rig(slew_rig(tmp_path, "max_V_per_s = 0.1"))
-    with pytest.raises(ConfigError, match=r"less than one code of u_x an update \(0.3052 V/s"):
+    with pytest.raises(ConfigError, match=r"less than one code of u_x an update .*allowed from 0.3052 V/s"):
         SafetySupervisor(slow.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs, quantum_V=q)
 
 
