@@ -636,10 +636,9 @@ def test_a_command_chattering_against_the_slew_limit_latches_it_and_ramps_to_saf
     assert sup.reset(16)["cleared"] == ["slew_limit:u_x"]
 
 
-def test_a_fault_latched_over_a_slew_limit_ramp_steps_to_safe(schema, tmp_path):
-    """The slew limit's own fault ramps its outputs to safe; a fault that steps to safe latched on
-    the same output meanwhile (controller_error) takes it to safe at once; a reset of both, with the
-    outputs back at safe, does not count as a reversal (no new latch)."""
+def chattered_to_a_slew_latch(schema, tmp_path):
+    """A supervisor with a slew limit of 1000 V/s latching after 5 reversals, u_x taken to 4 V and
+    chattered 0 <-> 8 V until it latched (k = 11); -> (sup, drivers, the last applied)."""
     sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_reversals = 5"))
     for k in range(6):
         feed(ds, k)
@@ -647,6 +646,14 @@ def test_a_fault_latched_over_a_slew_limit_ramp_steps_to_safe(schema, tmp_path):
     for k in range(6, 12):
         feed(ds, k)
         u = sup.check(k, [0.0 if k % 2 == 0 else 8.0, 0.0])
+    return sup, ds, u
+
+
+def test_a_fault_latched_over_a_slew_limit_ramp_steps_to_safe(schema, tmp_path):
+    """The slew limit's own fault ramps its outputs to safe; a fault that steps to safe latched on
+    the same output meanwhile (controller_error) takes it to safe at once; a reset of both, with the
+    outputs back at safe, does not count as a reversal (no new latch)."""
+    sup, ds, u = chattered_to_a_slew_latch(schema, tmp_path)
     assert "slew_limit:u_x" in sup.latched and u[0] == pytest.approx(2.0)      # ramping to safe
     feed(ds, 12)
     assert sup.check(12, [math.nan, 0.0]) == [0.0, 0.0]                        # stepped, not 1.0
@@ -662,13 +669,7 @@ def test_a_fault_latched_over_a_slew_limit_ramp_steps_to_safe(schema, tmp_path):
 def test_a_reset_right_after_the_slew_limit_latched_does_not_latch_it_again(schema, tmp_path):
     """Reset in the sample after the latch: the released output goes back to safe through the
     limit (the way down, after a limited step up): that is the gateway's, not a reversal."""
-    sup, ds = supervised(schema, slew_rig(tmp_path, "max_V_per_s = 1000\nlatch_after_reversals = 5"))
-    for k in range(6):
-        feed(ds, k)
-        sup.check(k, [4.0, 0.0])
-    for k in range(6, 12):
-        feed(ds, k)
-        u = sup.check(k, [0.0 if k % 2 == 0 else 8.0, 0.0])
+    sup, ds, u = chattered_to_a_slew_latch(schema, tmp_path)
     assert "slew_limit:u_x" in sup.latched and u[0] == pytest.approx(2.0)
     assert sup.reset(12)["cleared"] == ["slew_limit:u_x"]
     for k in range(12, 16):
