@@ -8,6 +8,7 @@ with ``check(io, path)`` against the rig) and its :class:`Interlock` subclass, r
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from drivers.errors import ConfigError
@@ -85,6 +86,18 @@ def need_input(key: str, name: str, io: RigIO, kinds: tuple) -> None:
     if io.inputs.get(name) not in kinds:
         have = ", ".join(f"{i} ({k})" for i, k in io.inputs.items())
         raise ConfigError(key, f"{name!r} is not a {'/'.join(kinds)} input of this rig; inputs: {have}")
+
+
+def in_codes(step_V: float, outputs, quantum_V: dict) -> list:
+    """A step (V) per output in whole codes of its DAC (``quantum_V``: V a code; at least one code:
+    a step below it would never move), so the quantised output steps no more than ``step_V``."""
+    return [max(1, math.floor(step_V / quantum_V[o] + 1e-9)) * quantum_V[o] if quantum_V.get(o) else step_V
+            for o in outputs]
+
+
+def toward(v: float, target: float, step: float) -> float:
+    """``v`` moved towards ``target`` by at most ``step``."""
+    return target if abs(v - target) <= step else (v - step if v > target else v + step)
 
 
 def at(path: str, name: str) -> str:

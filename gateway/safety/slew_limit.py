@@ -19,13 +19,12 @@ ramp to safe at the limit (it is not an emergency). One long step limited all th
 move, the ramp after a reset) never latches it."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 from drivers.errors import ConfigError
 from hilconf import setting
 
-from .base import Interlock, at, interlock, need_outputs
+from .base import Interlock, at, in_codes, interlock, need_outputs, toward
 
 
 @dataclass(frozen=True)
@@ -63,7 +62,7 @@ class SlewLimit(Interlock):
                               f"({q[below[0]]:.4g} V a code, T = {sup.T:g} s): allowed from {least:.4g} V/s "
                               f"for these outputs ({', '.join(settings.outputs)})")
         # (V an update, in whole DAC codes: the quantised output steps no more than the limit)
-        self.step_V = [math.floor(step / q[o] + 1e-9) * q[o] if q.get(o) else step for o in sup.outputs]
+        self.step_V = in_codes(step, sup.outputs, q)      # (>= one code: refused above otherwise)
         self._dir = [0] * sup.n               # the direction each output was limited last sample (0: not)
         self._reversals = [0] * sup.n         # reversals against the limit in a row
 
@@ -107,5 +106,4 @@ class SlewLimit(Interlock):
         for i in f.outputs_i:
             if sup.fault_held[i]:
                 continue
-            safe, p, step = sup.safe[i], prev[i], self.step_V[i]
-            u[i] = safe if abs(p - safe) <= step else (p - step if p > safe else p + step)
+            u[i] = toward(prev[i], sup.safe[i], self.step_V[i])

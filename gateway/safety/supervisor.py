@@ -14,7 +14,7 @@ from drivers.config import Section
 from drivers.errors import ConfigError
 from hilconf import RegistryError, entry_points_of, load, load_entry_point
 
-from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, Interlock, RigIO, fault_kinds
+from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, ROUTINE_KINDS, Fault, Interlock, RigIO, fault_kinds, in_codes, toward
 
 log = logging.getLogger("gateway.safety")
 
@@ -181,7 +181,7 @@ class SafetySupervisor:
         slew = cfg.resume_slew_V_per_s * sample_period_s
         q = self.quantum_V
         # (at least one code: a slew below it would never move)
-        self.slew_V = [max(1, math.floor(slew / q[o] + 1e-9)) * q[o] if q.get(o) else slew for o in outputs]
+        self.slew_V = in_codes(slew, outputs, q)
         self._slewing = [False] * self.n
         self._slew_n = 0                       # updates since the slews began
         # the window after a gap lasts at most what crossing the whole range takes (40 updates at
@@ -447,8 +447,7 @@ class SafetySupervisor:
             self.event(k, "hold_expired", f"no command since sample {self._command_k}: the outputs held for "
                                           f"{self.hold_samples} samples ramp to their safe values")
         for i in range(self.n):
-            step, safe, v = self.slew_V[i], self.safe[i], u[i]
-            u[i] = safe if abs(v - safe) <= step else (v - step if v > safe else v + step)
+            u[i] = toward(u[i], self.safe[i], self.slew_V[i])
         return u
 
     def _checked_request(self, k: int, requested: list) -> list[float]:
