@@ -28,6 +28,7 @@ from drivers.errors import ConfigError
 from drivers.transport import TransportConfig
 
 from hilconf import SettingsError, derived, setting
+from hilconf.shm import store_order_refusal
 
 from hillink.protocol import Endpoints, endpoints_from_table
 from .safety import SafetyConfig
@@ -85,14 +86,20 @@ class GatewaySettings:
                                        doc="lockstep: how long the first sample waits for a controller")
     join_grace_s: float = setting(0.2, unit="s", minval=0.0, maxval=60.0,
                                   doc="how long the device join waits for late nodes")
-    record_writer: str = setting("thread", choices=("thread", "process"),
-                                 doc="who writes the record: a thread of the gateway (its h5py calls hold the loop's "
-                                     "GIL ~4-7 ms every 50 ms) or a process of its own (docs/gateway.md, Recording)")
+    record_writer: str = setting("auto", choices=("auto", "thread", "process"),
+                                 doc="who writes the record: a process of its own, or a thread of the gateway (its h5py "
+                                     "calls hold the loop's GIL ~4-7 ms every 50 ms); auto: the process on x86-64 "
+                                     "(it reads the ring without locks), else the thread (docs/gateway.md, Recording)")
     endpoints: Endpoints | None = derived(None, doc="from control/observe/status/tcp_port and the rig's name")
 
     def __post_init__(self):
         if self.command_deadline <= self.measure_budget:
             raise SettingsError("command_deadline", f"{self.command_deadline} must be later than measure_budget = {self.measure_budget}")
+        why = store_order_refusal()
+        if self.record_writer == "process" and why:
+            raise SettingsError("record_writer", f"'process' is not allowed here: {why}; allowed: thread, auto")
+        if self.record_writer == "auto":        # resolved at load: what runs is what the settings say
+            object.__setattr__(self, "record_writer", "thread" if why else "process")
 
     def check(self, rig_name: str, path: str) -> "GatewaySettings":
         table = {k: getattr(self, k) for k in ("control", "observe", "status", "tcp_port", "curve_public_key",

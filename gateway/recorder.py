@@ -59,7 +59,6 @@ import json
 import logging
 import mmap
 import os
-import platform
 import resource
 import select
 import shutil
@@ -73,6 +72,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from hilconf.shm import store_order_refusal
 from hillink.protocol import MAX_TRACE
 from .safety import FAULT_BITS
 
@@ -416,9 +416,8 @@ class Recorder:
                  writer: str = "process"):
         if writer not in ("process", "thread"):
             raise ValueError(f"writer {writer!r}: 'process' or 'thread'")
-        if writer == "process" and platform.machine() not in ("x86_64", "AMD64"):
-            raise ValueError(f"writer 'process' reads the ring without locks, relying on x86-64's store order; "
-                             f"this machine is {platform.machine()}: use writer 'thread'")
+        if writer == "process" and (why := store_order_refusal()):
+            raise ValueError(f"writer 'process': {why}; use writer 'thread'")
         self.path = Path(path)
         self.S, self.O = len(signal_names), len(output_names)
         self.C = capacity

@@ -35,6 +35,14 @@ WAIT_CAP_S = 0.002
 LINE = 64
 
 
+def store_order_refusal() -> str | None:
+    """None when this machine keeps stores in order (x86-64), as a reader of a ring without locks
+    needs (the shm carrier, the lane, the record's writer process); else why not."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return f"a ring read without locks relies on x86-64's store order; this machine is {platform.machine()}"
+    return None
+
+
 def available() -> str | None:
     """None when shared memory works here, else why not."""
     if SYS_FUTEX is None:

@@ -15,7 +15,7 @@
 
     carrier = "shm"                 # device nodes on the gateway's host (virtual rigs), Linux x86-64
     name = "hil-cnc"                # the segment /dev/shm/<name> (default: hil-<rig name>)
-    spin_us = 300                   # a receive spins (yielding its core) this long before it sleeps
+    spin_us = 50                    # a receive spins (yielding its core) this long before it sleeps
 
 Any carrier::
 
@@ -38,7 +38,7 @@ from ..config import Section
 from ..errors import ConfigError
 from .base import Frame, Transport
 from .can import CanTransport
-from .shm import ShmTransport, check_name
+from .shm import SPIN_US, ShmTransport, check_name
 from .zmq import ZmqTransport
 
 CARRIERS = ("can", "zmq", "shm")
@@ -59,7 +59,7 @@ class TransportConfig:
     up: str = ""
     options: dict[str, Any] = field(default_factory=dict)
     name: str = ""
-    spin_us: float = 300.0
+    spin_us: float = SPIN_US
     wait: str = "sleep"
 
     @property
@@ -89,7 +89,7 @@ class TransportConfig:
                     check_name(name)
             except ValueError as exc:
                 raise ConfigError(sec.key("name"), str(exc)) from None
-            spin = sec.get_float("spin_us", 300.0, minval=0.0, maxval=SPIN_ALWAYS_US)
+            spin = sec.get_float("spin_us", SPIN_US, minval=0.0, maxval=SPIN_ALWAYS_US)
             if wait == "spin" and sec.has("spin_us"):
                 raise ConfigError(sec.key("spin_us"), f"{spin:g} us is not used with wait = \"spin\" (the readers never sleep); "
                                                       "give one of them")

@@ -58,6 +58,12 @@ from hilconf.shm import Futex, available, reap_dead
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
 
+#: how long a receive spins before it sleeps by default, us: short enough that a spinning node
+#: leaves its core idle time (a node spinning 300 us beside a SCHED_FIFO controller left its core
+#: 10 % idle, and Linux's fair server then took it away for 50 ms; 50 us: 19.5-19.8 %, no stall;
+#: docs/lab-pc.md)
+SPIN_US = 50.0
+
 MAGIC = b"HILSHM1\0"
 VERSION = 1
 #: frames per ring: at 5 frames per 1 ms sample, 200 ms of traffic a stalled reader may fall behind
@@ -136,7 +142,7 @@ class ShmTransport(Transport):
     segment, writes the down ring, reads every up ring) or ``"node"`` (attaches, writes its own up
     ring, reads the down ring). ``spin_us``: how long a receive spins before it sleeps."""
 
-    def __init__(self, name: str, role: str = "master", spin_us: float = 300.0, attach_timeout_s: float = 0.0):
+    def __init__(self, name: str, role: str = "master", spin_us: float = SPIN_US, attach_timeout_s: float = 0.0):
         if role not in ("master", "node"):
             raise ValueError(f"role {role!r} is not allowed; allowed: master, node")
         why = available()

@@ -753,15 +753,16 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     is answered 16 times a second, so the loop keeps serving: the controller's commands are taken,
     no fault latches, and no gap between served samples during the flood exceeds 5 ms beyond the
     part of it a watcher above the loop's priority on the loop's CPU was kept off it (the host took
-    the CPU, not the link: at most 3 such gaps). The session runs in the lab's
-    realtime setting (docs/lab-pc.md: pinned, SCHED_FIFO, the record's writer a process, the node's
-    spin 50 us): at normal priority the node and the controller, spinning with ``sched_yield``,
-    hand their CPU to any runnable task for up to a tick (the controller once missed 100 samples
-    in a row: the watchdog then rightly latches), and a writer thread holds the GIL 4-7 ms every
-    50 ms (gaps of 5-6 ms either way, with or without a flood). The flooder runs SCHED_IDLE, off
-    the gateway's CPU (which a lab PC isolates: ``isolcpus``, docs/lab-pc.md)."""
+    the CPU, not the link: at most 3 such gaps). The rig's settings are the shipped defaults (the
+    record's writer a process, the node's spin 50 us; a writer thread holds the GIL 4-7 ms every
+    50 ms: gaps of 5-6 ms with or without a flood); the processes are placed as docs/lab-pc.md
+    says (pinned, SCHED_FIFO): at normal priority the node and the controller, spinning with
+    ``sched_yield``, hand their CPU to any runnable task for up to a tick (the controller once
+    missed 100 samples in a row: the watchdog then rightly latches). The flooder runs SCHED_IDLE,
+    off the gateway's CPU (which a lab PC isolates: ``isolcpus``, docs/lab-pc.md)."""
     need_fifo()
-    cfg, over = session("cnc-virtual", 'gateway.record_writer="process"', "transport.spin_us=50")
+    cfg, over = session("cnc-virtual")
+    assert cfg.gateway.record_writer == "process" and cfg.transport.spin_us == 50.0
     eps = cfg.gateway.endpoints
     rec = str(tmp_path / "flood.h5")
     procs, watch = [], None

@@ -1,3 +1,5 @@
+import platform
+
 import pytest
 
 from drivers.errors import ConfigError
@@ -8,7 +10,7 @@ def test_builtin_rigs_load():
     assert {"cnc-virtual", "cnc-socketcan", "fef-virtual", "fef-socketcan"} <= set(list_rigs())
     r = load_rig("cnc-virtual")
     assert r.machine == "cnc" and r.sample_period_s == 1e-3
-    assert r.transport.carrier == "shm" and r.transport.name == "hil-cnc-virtual" and r.transport.spin_us == 300.0
+    assert r.transport.carrier == "shm" and r.transport.name == "hil-cnc-virtual" and r.transport.spin_us == 50.0
     assert load_rig("cnc-socketcan").transport.describe() == {
         "carrier": "can", "interface": "socketcan", "channel": "can0", "bitrate": 1_000_000}
 
@@ -138,8 +140,19 @@ def test_a_bad_rig_name_is_exit_2_with_no_traceback():
     assert r.returncode == 2 and "rig.name" in r.stderr and "Traceback" not in r.stderr, r
 
 
-def test_the_record_writer_is_a_thread_by_default_or_a_process_and_nothing_else():
-    assert load_rig("cnc-virtual").gateway.record_writer == "thread"
+def test_the_record_writer_is_a_process_on_x86_64_and_a_thread_elsewhere_by_default(monkeypatch):
+    """auto (the default) resolves at load, so the settings say what runs: the process where the
+    ring may be read without locks (x86-64's store order), else the thread; a process asked for
+    on another machine is refused at load, naming the machine."""
+    assert platform.machine() == "x86_64"          # this project's hosts (the shm carrier needs it too)
+    assert load_rig("cnc-virtual").gateway.record_writer == "process"
+    assert load_rig("cnc-virtual", ['gateway.record_writer="thread"']).gateway.record_writer == "thread"
     assert load_rig("cnc-virtual", ['gateway.record_writer="process"']).gateway.record_writer == "process"
-    with pytest.raises(ConfigError, match="gateway.record_writer: 'fork' is not allowed; allowed: thread, process"):
+    with pytest.raises(ConfigError, match="gateway.record_writer: 'fork' is not allowed; allowed: auto, thread, process"):
         load_rig("cnc-virtual", ['gateway.record_writer="fork"'])
+    monkeypatch.setattr(platform, "machine", lambda: "aarch64")
+    assert load_rig("cnc-virtual").gateway.record_writer == "thread"
+    assert load_rig("cnc-virtual", ['gateway.record_writer="thread"']).gateway.record_writer == "thread"
+    with pytest.raises(ConfigError, match="gateway.record_writer: 'process' is not allowed here: .*store order; "
+                                          "this machine is aarch64; allowed: thread, auto"):
+        load_rig("cnc-virtual", ['gateway.record_writer="process"'])
