@@ -37,7 +37,7 @@ def main(argv: list[str]) -> int:
             raise RuntimeError(f"the ring's layout differs from the gateway's ({ring.size} against {spec['size']} bytes)")
         os.close(fd)
         rf = RecordFile(ring, spec["path"], spec["signal_names"], spec["signal_units"], spec["output_names"],
-                        spec["attrs"], spec["reserve_bytes"])
+                        spec["attrs"], spec["reserve_bytes"], spec["fault_bits"])
     except Exception as exc:  # said to the gateway, which raises it as the record's error
         out.write(f"ERROR {type(exc).__name__}: {exc}"[:1000].replace("\n", " ") + "\n")
         out.flush()

@@ -27,9 +27,9 @@ clock's. Attributes: the resolved rig (JSON), software version, mode, schema ver
 The sample loop only writes a row into a preallocated ring (no allocation, no I/O); the writer
 appends what is new to the file every ``flush_s`` (50 ms) and flushes it.
 
-The writer may be a process of its own (``gateway.record_writer``; the gateway's ``[gateway]
-record_writer = "process"``, its default is the thread) that maps the same ring (a memfd the
-gateway hands it). As a thread of the gateway it held Python's GIL through each block's h5py
+The writer is a process of its own (``gateway.record_writer``; the gateway's ``[gateway]
+record_writer``: ``"auto"``, the default, is the process on x86-64 and the thread elsewhere) that
+maps the same ring (a memfd the gateway hands it). As a thread of the gateway it held Python's GIL through each block's h5py
 calls (~4-7 ms every 50 ms on a 2-core 2 GHz Xeon): the loop waited for it, and a realtime run had
 a 5-8 ms gap between served samples about once a second, which a stall monitor did not see (the
 host was not late: the loop's own process was). The process also closes the file whole when the
@@ -176,10 +176,13 @@ class Ring:
 
 class RecordFile:
     """The writer's side: the HDF5 file and what of the ring is new to it. Used by the writer
-    process (``gateway.record_writer``) or a writer thread; keeps its counts in the ring's header."""
+    process (``gateway.record_writer``) or a writer thread; keeps its counts in the ring's header.
+    ``fault_bits``: which bit is which fault kind, as the gateway knows them (a lab's interlocks,
+    loaded from entry points in the gateway's process, are not known to a writer process's own
+    ``FAULT_BITS``); default the built-in kinds and whatever this process has loaded."""
 
     def __init__(self, ring: Ring, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
-                 reserve_bytes: int = RESERVE_BYTES):
+                 reserve_bytes: int = RESERVE_BYTES, fault_bits: dict[str, int] | None = None):
         self.ring, self.path, self.reserve_bytes = ring, Path(path), reserve_bytes
         self.S, self.O, self.C = ring.S, ring.O, ring.C
         self.written = 0            # rows of the ring handled (written, or lost)
@@ -195,7 +198,7 @@ class RecordFile:
         self._disk_checked = 0.0
         self._open_file()
         try:
-            self._create_datasets(signal_names, signal_units, output_names)
+            self._create_datasets(signal_names, signal_units, output_names, FAULT_BITS if fault_bits is None else fault_bits)
             for key, value in attrs.items():
                 self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
             self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
@@ -218,7 +221,7 @@ class RecordFile:
         mdc.min_size, mdc.max_size = METADATA_CACHE_BYTES // 4, METADATA_CACHE_BYTES
         self.f.id.set_mdc_config(mdc)
 
-    def _create_datasets(self, signal_names, signal_units, output_names) -> None:
+    def _create_datasets(self, signal_names, signal_units, output_names, fault_bits: dict[str, int]) -> None:
         """Create the file's groups and empty datasets (the layout in the module doc), with their names and units."""
         g = self.f.create_group("samples")
         tg = self.f.create_group("timing")
@@ -232,7 +235,7 @@ class RecordFile:
             "late_in": ds(tg, "late_inputs", np.uint8),
         }
         # which bit is which fault kind (a lab's interlocks add kinds after the built-in six)
-        self._ds["faults"].attrs["bits"] = json.dumps(FAULT_BITS)
+        self._ds["faults"].attrs["bits"] = json.dumps(fault_bits)
         cg = self.f.create_group("controller")
         self._ds["trace"] = ds(cg, "trace", np.float64, TRACE_COLUMNS)
         self._trace_names = cg.create_dataset("names", shape=(TRACE_COLUMNS,), dtype="S40")
@@ -430,7 +433,7 @@ class Recorder:
         self._file: RecordFile | None = None
         spec = dict(path=str(self.path.absolute()), signal_names=list(signal_names), signal_units=list(signal_units),
                     output_names=list(output_names), attrs=_plain(attrs), capacity=capacity, flush_s=flush_s,
-                    reserve_bytes=reserve_bytes)
+                    reserve_bytes=reserve_bytes, fault_bits=dict(FAULT_BITS))
         if writer == "thread":
             self.ring = Ring(self.S, self.O, capacity)
             self._file = RecordFile(self.ring, self.path, signal_names, signal_units, output_names, attrs, reserve_bytes)

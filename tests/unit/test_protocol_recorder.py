@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from gateway.recorder import Recorder
+from gateway.safety import FAULT_BITS
 from hillink.protocol import PROTOCOL_VERSION, ProtocolError, endpoints_from_table, pack, rig_endpoints, unpack
 from hiltools import records
 
@@ -81,6 +82,20 @@ def test_recorder_ring_keeps_up_with_a_fast_loop(tmp_path, writer):
         assert np.all(np.diff(r["k"]) > 0) and r["k"][-1] == 19999, trial
         assert np.array_equal(r["signals"][:, 0], r["k"]) and np.array_equal(r["requested"][:, 0], -r["k"])
         assert np.array_equal(r["applied"][:, 0], 0.5 * r["k"]) and np.allclose(r["t_s"], r["k"] * 1e-3)
+
+
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_the_record_names_a_labs_fault_kinds_whoever_writes_it(tmp_path, monkeypatch, writer):
+    """A lab's interlock (an entry point loaded in the gateway's process) has its own bit: the
+    record's ``fault_bits`` name it also when a writer process, which never loads the lab's
+    entry points, makes the file (it did not: a record of such a fault could not say what it was)."""
+    monkeypatch.setitem(FAULT_BITS, "lab_band", 1 << 12)
+    path = tmp_path / "bits.h5"
+    rec = Recorder(path, ["a"], [""], ["u"], {}, writer=writer)
+    rec.append(0, 0.0, [0.0], [0.0], [0.0], 1 << 12, 0, 0, 0.0, 0.0, 0.0, 0)
+    rec.close()
+    r = records.load(path)
+    assert r["fault_bits"]["lab_band"] == 1 << 12 and r["fault_bits"]["watchdog"] == FAULT_BITS["watchdog"]
 
 
 def test_plot_writes_a_png(tmp_path):
