@@ -20,6 +20,30 @@ import sys
 from gateway.recorder import RecordFile, Ring
 
 
+def off_the_loop(loop_cpus) -> dict:
+    """Leave the loop's CPUs and its priority: a writer started by a gateway already SCHED_FIFO or
+    pinned (``chrt``, ``taskset``, a systemd unit's ``CPUSchedulingPolicy``/``CPUAffinity``) inherits
+    both, and its h5py bursts would then run on the loop's CPU, unpreempted. Goes to SCHED_OTHER,
+    and to the CPUs it may use less ``loop_cpus`` (all online ones less them where the inherited set
+    has no other; kept where the system allows none). Returns what it did."""
+    got = {}
+    if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        got["policy"] = "SCHED_OTHER"
+    avoid = set(loop_cpus)
+    if avoid:
+        for allowed in (os.sched_getaffinity(0), set(range(os.cpu_count() or 1))):
+            want = allowed - avoid
+            if want:
+                try:
+                    os.sched_setaffinity(0, want)
+                    got["cpus"] = sorted(want)
+                    break
+                except OSError:         # (a cpuset that does not have them)
+                    continue
+    return got
+
+
 def main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -36,6 +60,7 @@ def main(argv: list[str]) -> int:
         if ring.size != spec["size"]:
             raise RuntimeError(f"the ring's layout differs from the gateway's ({ring.size} against {spec['size']} bytes)")
         os.close(fd)
+        off_the_loop(spec.get("loop_cpus", ()))
         rf = RecordFile(ring, spec["path"], spec["signal_names"], spec["signal_units"], spec["output_names"],
                         spec["attrs"], spec["reserve_bytes"], spec["fault_bits"])
     except Exception as exc:  # said to the gateway, which raises it as the record's error

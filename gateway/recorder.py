@@ -410,15 +410,19 @@ def _plain(attrs: dict) -> dict:
 
 class Recorder:
     """The loop's side of a record: :meth:`append` writes one row into the ring (no allocation,
-    no I/O, no lock), :meth:`event` one event; the writer (a process by default, ``writer="thread"``
-    in this process) takes them to the file every ``flush_s`` seconds. ``status()`` and ``failed``
-    say what the file holds and why recording stopped, if it did."""
+    no I/O, no lock), :meth:`event` one event; the writer (``writer="process"``, ``"thread"`` in this
+    process, or ``"auto"``: the process on x86-64, else the thread) takes them to the file every
+    ``flush_s`` seconds. A writer process leaves ``loop_cpus`` (the CPUs the gateway's loop is
+    pinned to) and any realtime policy it inherited. ``status()`` and ``failed`` say what the file
+    holds and why recording stopped, if it did."""
 
     def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
                  capacity: int = RING_ROWS, flush_s: float = 0.05, reserve_bytes: int = RESERVE_BYTES,
-                 writer: str = "process"):
-        if writer not in ("process", "thread"):
-            raise ValueError(f"writer {writer!r}: 'process' or 'thread'")
+                 writer: str = "auto", loop_cpus=()):
+        if writer not in ("auto", "process", "thread"):
+            raise ValueError(f"writer {writer!r}: 'auto', 'process' or 'thread'")
+        if writer == "auto":
+            writer = "thread" if store_order_refusal() else "process"
         if writer == "process" and (why := store_order_refusal()):
             raise ValueError(f"writer 'process': {why}; use writer 'thread'")
         self.path = Path(path)
@@ -433,7 +437,7 @@ class Recorder:
         self._file: RecordFile | None = None
         spec = dict(path=str(self.path.absolute()), signal_names=list(signal_names), signal_units=list(signal_units),
                     output_names=list(output_names), attrs=_plain(attrs), capacity=capacity, flush_s=flush_s,
-                    reserve_bytes=reserve_bytes, fault_bits=dict(FAULT_BITS))
+                    reserve_bytes=reserve_bytes, fault_bits=dict(FAULT_BITS), loop_cpus=sorted(loop_cpus))
         if writer == "thread":
             self.ring = Ring(self.S, self.O, capacity)
             self._file = RecordFile(self.ring, self.path, signal_names, signal_units, output_names, attrs, reserve_bytes)

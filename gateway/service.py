@@ -29,6 +29,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -257,7 +258,9 @@ class GatewayService:
                                      self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
                                                     "mode": self.mode, "schema_version": self.schema.version,
                                                     "sample_period_s": self.T, "rig_name": self.rig.name,
-                                                    "wall_origin_monotonic_s": self._started}, writer=self.settings.record_writer)
+                                                    "wall_origin_monotonic_s": self._started,
+                                                    "record_writer": self.settings.record_writer},
+                                     writer=self.settings.record_writer, loop_cpus=self._loop_cpus())
         self._observe_sink = ObserverSink(self.obs)
         self._sinks = ([RecordSink(self.recorder, self.link, len(self.outputs), self._started)] if self.recorder else []) \
             + ([BusLogSink(self.buslog)] if self.buslog is not None else []) + [self._observe_sink]
@@ -299,6 +302,14 @@ class GatewayService:
 
     def stop(self, *_args) -> None:
         self._stop = True
+
+    def _loop_cpus(self) -> tuple[int, ...]:
+        """The CPUs the loop will run on, which the record's writer process keeps off: ``--cpu``'s,
+        or the CPUs this process was confined to (``taskset``, a unit's ``CPUAffinity``), if not all."""
+        if self.rt[1] is not None:
+            return (self.rt[1],)
+        mine = os.sched_getaffinity(0)
+        return tuple(sorted(mine)) if len(mine) < (os.cpu_count() or 1) else ()
 
     # ------------------------------------------------------------------ run
     def run(self, on_ready=None) -> dict:

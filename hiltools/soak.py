@@ -3,7 +3,8 @@
 The virtual rig, a realtime gateway (with a record unless ``--no-record``) and a controller (the
 CNC: ``pid`` tracking its default sine; the FEF: ``pid`` on the ram) run for ``M`` minutes on a
 private bus. Every ``--every`` seconds the resident memory (``VmRSS``) of each process is read from
-``/proc``. The JSON gives, per process (``gateway``, ``device``, ``controller``): ``rss_start_MB``
+``/proc``. The JSON gives, per process (``gateway``, ``device``, ``controller``, and ``writer``, the
+record's writer process, where the gateway records with one: HDF5's buffers grow there): ``rss_start_MB``
 (the first reading), ``rss_warm_MB`` (the end of the first minute, after warm-up; the first
 reading for runs of a minute or less), ``rss_end_MB`` (the last reading before the gateway ends),
 ``rss_growth_MB`` (end - warm) and ``rss_max_MB``; the readings themselves (``rss_MB``, with
@@ -36,13 +37,36 @@ def rss_MB(pid: int) -> float | None:
     return None
 
 
+def writer_pid(gateway_pid: int) -> int | None:
+    """The gateway's record-writer process (its child running ``gateway.record_writer``), or None."""
+    try:
+        tasks = os.listdir(f"/proc/{gateway_pid}/task")
+    except OSError:
+        return None
+    for t in tasks:
+        try:
+            with open(f"/proc/{gateway_pid}/task/{t}/children") as f:
+                children = f.read().split()
+        except OSError:
+            continue
+        for c in children:
+            try:
+                with open(f"/proc/{c}/cmdline", "rb") as f:
+                    if b"gateway.record_writer" in f.read():
+                        return int(c)
+            except OSError:
+                continue
+    return None
+
+
 class _Sampler(threading.Thread):
     def __init__(self, procs: dict, every_s: float, progress=None, total_s: float = 0.0):
         super().__init__(daemon=True)
         self.procs = procs            # name -> Proc
         self.every_s = every_s
         self.t: list[float] = []
-        self.rss: dict[str, list[float]] = {n: [] for n in procs}
+        self.rss: dict[str, list[float]] = {n: [] for n in (*procs, "writer")}
+        self._writer: int | None = None
         self.stop_flag = threading.Event()
         self.progress = progress
         self.total_s = total_s
@@ -53,6 +77,9 @@ class _Sampler(threading.Thread):
             got = {n: rss_MB(p.popen.pid) for n, p in self.procs.items()}
             if got["gateway"] is None:
                 break
+            if self._writer is None:
+                self._writer = writer_pid(self.procs["gateway"].popen.pid)
+            got["writer"] = rss_MB(self._writer) if self._writer is not None else None
             self.t.append(round(time.monotonic() - t0, 1))
             for n, v in got.items():
                 self.rss[n].append(round(v, 2) if v is not None else None)
@@ -115,7 +142,8 @@ def bench_soak(args, progress=None) -> dict:
     timing = summ.get("timing", {})
     out = {"rig": rig.name, "minutes": minutes, "wall_s": round(wall, 1), "every_s": args.every,
            "controller": ctl, "carrier": summ.get("carrier"),
-           "processes": {n: _figures(s.t, s.rss[n]) for n in ("gateway", "device", "controller")},
+           "processes": {n: _figures(s.t, s.rss[n]) for n in ("gateway", "device", "controller", "writer")
+                         if n != "writer" or any(v is not None for v in s.rss[n])},
            "samples": summ.get("samples"), "skipped_slots": timing.get("skipped_slots"),
            "late_commands": timing.get("missed_commands"), "faults": summ.get("faults"),
            "event_counts": (summ.get("safety") or {}).get("event_counts"),
@@ -133,4 +161,4 @@ def bench_soak(args, progress=None) -> dict:
     return out
 
 
-__all__ = ["bench_soak", "rss_MB"]
+__all__ = ["bench_soak", "rss_MB", "writer_pid"]

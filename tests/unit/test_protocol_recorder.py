@@ -1,6 +1,9 @@
 import json
 import math
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -96,6 +99,37 @@ def test_the_record_names_a_labs_fault_kinds_whoever_writes_it(tmp_path, monkeyp
     rec.close()
     r = records.load(path)
     assert r["fault_bits"]["lab_band"] == 1 << 12 and r["fault_bits"]["watchdog"] == FAULT_BITS["watchdog"]
+
+
+def test_the_writer_process_leaves_the_loops_cpu_and_priority(tmp_path):
+    """A gateway started SCHED_FIFO and pinned (``chrt``, ``taskset``, a systemd unit) hands both to
+    its children: the writer process goes back to SCHED_OTHER and off the loop's CPUs, so its h5py
+    bursts never run on the loop's CPU above it. The record says who wrote it (``auto`` resolved).
+    Also: ``hil bench soak`` finds the writer among the gateway's children (its memory is read)."""
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("needs two CPUs")
+    script = f"""
+import os, json
+from gateway.recorder import Recorder
+from hiltools.soak import writer_pid
+rec = Recorder({str(tmp_path / "w.h5")!r}, ["a"], [""], ["u"], {{}}, writer="process", loop_cpus=(0,))
+pid = int(rec.status()["writer"].split()[1])
+import time; time.sleep(0.3)
+print(json.dumps({{"found": writer_pid(os.getpid()) == pid, "policy": os.sched_getscheduler(pid),
+                  "cpus": sorted(os.sched_getaffinity(pid)), "mine": sorted(os.sched_getaffinity(0))}}))
+rec.close()
+"""
+    cmd = ["taskset", "-c", "0", sys.executable, "-c", script]
+    fifo = subprocess.run(["chrt", "-f", "1", "true"], capture_output=True).returncode == 0
+    r = subprocess.run((["chrt", "-f", "1"] if fifo else []) + cmd, capture_output=True, text=True, timeout=60,
+                       cwd=str(Path(__file__).resolve().parents[2]))
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["mine"] == [0] and got["found"]
+    assert 0 not in got["cpus"] and got["cpus"], got          # off the loop's CPU, though it was born on it
+    assert got["policy"] == os.SCHED_OTHER, got
+    if not fifo:
+        pytest.skip("SCHED_FIFO not permitted here: the policy half ran at normal priority only")
 
 
 def test_plot_writes_a_png(tmp_path):
