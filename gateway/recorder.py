@@ -1,4 +1,4 @@
-"""Recording: one HDF5 row per sample, written by a writer thread or process, flushed every 50 ms.
+"""Recording: one HDF5 row per sample, written by a writer process (or thread), flushed every 50 ms.
 
 Layout (h5py, SWMR, so a killed gateway leaves a file readers can open)::
 

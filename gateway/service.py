@@ -254,13 +254,7 @@ class GatewayService:
             raise RuntimeError(f"cannot bind the gateway's endpoints ({eps.control}, {eps.observe}, {eps.status}): {exc}; "
                                "is another gateway running on this rig?") from exc
         if self.record_path:
-            self.recorder = Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
-                                     self.outputs, {"rig": self.rig.resolved(), "software_version": __version__,
-                                                    "mode": self.mode, "schema_version": self.schema.version,
-                                                    "sample_period_s": self.T, "rig_name": self.rig.name,
-                                                    "wall_origin_monotonic_s": self._started,
-                                                    "record_writer": self.settings.record_writer},
-                                     writer=self.settings.record_writer, loop_cpus=self._loop_cpus())
+            self.recorder = self._open_recorder()
         self._observe_sink = ObserverSink(self.obs)
         self._sinks = ([RecordSink(self.recorder, self.link, len(self.outputs), self._started)] if self.recorder else []) \
             + ([BusLogSink(self.buslog)] if self.buslog is not None else []) + [self._observe_sink]
@@ -302,6 +296,13 @@ class GatewayService:
 
     def stop(self, *_args) -> None:
         self._stop = True
+
+    def _open_recorder(self) -> Recorder:
+        attrs = {"rig": self.rig.resolved(), "software_version": __version__, "mode": self.mode,
+                 "schema_version": self.schema.version, "sample_period_s": self.T, "rig_name": self.rig.name,
+                 "wall_origin_monotonic_s": self._started, "record_writer": self.settings.record_writer}
+        return Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
+                        self.outputs, attrs, writer=self.settings.record_writer, loop_cpus=self._loop_cpus())
 
     def _loop_cpus(self) -> tuple[int, ...]:
         """The CPUs the loop will run on, which the record's writer process keeps off: ``--cpu``'s,
@@ -578,7 +579,7 @@ class GatewayService:
         if side:
             rec = self.recorder
             if rec is not None and rec.failed is not None and not self._recorder_told:
-                self._recorder_told = True          # (the writer thread stopped: the recorder fault)
+                self._recorder_told = True          # (the writer stopped: the recorder fault)
                 self.safety.failed(f.k, "recorder", rec.failed)
             if self.stat.getsockopt(_EVENTS) & _POLLIN:
                 self._answer_status(f.k)

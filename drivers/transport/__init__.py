@@ -16,6 +16,7 @@
     carrier = "shm"                 # device nodes on the gateway's host (virtual rigs), Linux x86-64
     name = "hil-cnc"                # the segment /dev/shm/<name> (default: hil-<rig name>)
     spin_us = 50                    # a receive spins (yielding its core) this long before it sleeps
+                                    # (default: the gateway 300 us, the nodes 50 us)
 
 Any carrier::
 
@@ -38,7 +39,7 @@ from ..config import Section
 from ..errors import ConfigError
 from .base import Frame, Transport
 from .can import CanTransport
-from .shm import SPIN_US, ShmTransport, check_name
+from .shm import MASTER_SPIN_US, SPIN_US, ShmTransport, check_name
 from .zmq import ZmqTransport
 
 CARRIERS = ("can", "zmq", "shm")
@@ -59,7 +60,7 @@ class TransportConfig:
     up: str = ""
     options: dict[str, Any] = field(default_factory=dict)
     name: str = ""
-    spin_us: float = SPIN_US
+    spin_us: float | None = None      # None: by role (the gateway's MASTER_SPIN_US, a node's SPIN_US)
     wait: str = "sleep"
 
     @property
@@ -89,7 +90,7 @@ class TransportConfig:
                     check_name(name)
             except ValueError as exc:
                 raise ConfigError(sec.key("name"), str(exc)) from None
-            spin = sec.get_float("spin_us", SPIN_US, minval=0.0, maxval=SPIN_ALWAYS_US)
+            spin = sec.get_float("spin_us", None, minval=0.0, maxval=SPIN_ALWAYS_US) if sec.has("spin_us") else None
             if wait == "spin" and sec.has("spin_us"):
                 raise ConfigError(sec.key("spin_us"), f"{spin:g} us is not used with wait = \"spin\" (the readers never sleep); "
                                                       "give one of them")
@@ -111,7 +112,8 @@ class TransportConfig:
         if self.carrier == "zmq":
             return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate, **w}
         if self.carrier == "shm":
-            return {"carrier": "shm", "name": self.name, "spin_us": self.spin_us, "bitrate": self.bitrate, **w}
+            spin = {"gateway": MASTER_SPIN_US, "nodes": SPIN_US} if self.spin_us is None else self.spin_us
+            return {"carrier": "shm", "name": self.name, "spin_us": spin, "bitrate": self.bitrate, **w}
         d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate, **w}
         if self.port is not None:
             d["port"] = self.port

@@ -58,11 +58,17 @@ from hilconf.shm import Futex, available, reap_dead
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
 
-#: how long a receive spins before it sleeps by default, us: short enough that a spinning node
+#: how long a node's receive spins before it sleeps by default, us: short enough that a spinning node
 #: leaves its core idle time (a node spinning 300 us beside a SCHED_FIFO controller left its core
-#: 10 % idle, and Linux's fair server then took it away for 50 ms; 50 us: 19.5-19.8 %, no stall;
+#: 10 % idle, and it was then kept off it for ~50 ms once a second, most likely by Linux's fair
+#: server (not confirmed); 50 us: 19.5-19.8 %, no stall;
 #: docs/lab-pc.md)
 SPIN_US = 50.0
+#: the gateway's (the master's): a node answers a SYNC in 39-112 us here, and a gateway that slept
+#: before the answers came woke 45-500 us later (``hil bench loop --duration 20``, normal priority,
+#: interleaved on 2026-12-22: 108-156 skipped slots and 330-407 late commands with 50 us, 14-16 and
+#: 16-41 with 300 us); the gateway has its core to itself in a lab's setting (docs/lab-pc.md)
+MASTER_SPIN_US = 300.0
 
 MAGIC = b"HILSHM1\0"
 VERSION = 1
@@ -140,9 +146,10 @@ class _Ring:
 class ShmTransport(Transport):
     """One side of the shared-memory carrier: ``role`` ``"master"`` (the gateway: creates the
     segment, writes the down ring, reads every up ring) or ``"node"`` (attaches, writes its own up
-    ring, reads the down ring). ``spin_us``: how long a receive spins before it sleeps."""
+    ring, reads the down ring). ``spin_us``: how long a receive spins before it sleeps (None: by
+    role, :data:`MASTER_SPIN_US` or :data:`SPIN_US`)."""
 
-    def __init__(self, name: str, role: str = "master", spin_us: float = SPIN_US, attach_timeout_s: float = 0.0):
+    def __init__(self, name: str, role: str = "master", spin_us: float | None = None, attach_timeout_s: float = 0.0):
         if role not in ("master", "node"):
             raise ValueError(f"role {role!r} is not allowed; allowed: master, node")
         why = available()
@@ -152,6 +159,8 @@ class ShmTransport(Transport):
         self.role = role
         self.path = shm_path(name)
         self.description = f"shm:{role}:{name}"
+        if spin_us is None:
+            spin_us = MASTER_SPIN_US if role == "master" else SPIN_US
         self.spin_ns = int(spin_us * 1000)
         self._futex = Futex()
         self._mm: mmap.mmap | None = None

@@ -1,7 +1,7 @@
 """``recorder``: the record cannot be written (a full disk, a failed write). Every rig has one.
 
-The recorder's writer thread stops at the first failed write, with every dataset cut back to the
-rows written whole (:mod:`gateway.recorder`); the service hands the failure here
+The record's writer (a process, or a thread) stops at the first failed write, with every dataset
+cut back to the rows written whole (:mod:`gateway.recorder`); the service hands the failure here
 (:meth:`SafetySupervisor.failed`). A run whose record is lost is void for a lab, so by default
 every output goes safe (``stop_outputs = true``); with ``false`` the run goes on unrecorded. Either
 way the fault is latched (the gateway exits 1); with ``stop_outputs`` a reset does not clear it

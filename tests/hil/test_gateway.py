@@ -199,6 +199,7 @@ def test_killed_gateway_leaves_a_readable_record(tmp_path, writer):
     finally:
         for p in reversed(procs):
             p.stop()
+    assert records.load(rec)["attrs"]["record_writer"] == writer      # the record says who wrote it
     if writer == "thread":
         s = records.summary(rec)                          # opens although never closed
         assert s["samples"] > 500 and s["last_k"] >= k_status - 100     # at most the last 100 ms missing
@@ -762,7 +763,7 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     off the gateway's CPU (which a lab PC isolates: ``isolcpus``, docs/lab-pc.md)."""
     need_fifo()
     cfg, over = session("cnc-virtual")
-    assert cfg.gateway.record_writer == "process" and cfg.transport.spin_us == 50.0
+    assert cfg.gateway.record_writer == "process" and cfg.transport.spin_us is None   # (by role: 300 us, nodes 50)
     eps = cfg.gateway.endpoints
     rec = str(tmp_path / "flood.h5")
     procs, watch = [], None

@@ -10,7 +10,7 @@ def test_builtin_rigs_load():
     assert {"cnc-virtual", "cnc-socketcan", "fef-virtual", "fef-socketcan"} <= set(list_rigs())
     r = load_rig("cnc-virtual")
     assert r.machine == "cnc" and r.sample_period_s == 1e-3
-    assert r.transport.carrier == "shm" and r.transport.name == "hil-cnc-virtual" and r.transport.spin_us == 50.0
+    assert r.transport.carrier == "shm" and r.transport.name == "hil-cnc-virtual" and r.transport.spin_us is None
     assert load_rig("cnc-socketcan").transport.describe() == {
         "carrier": "can", "interface": "socketcan", "channel": "can0", "bitrate": 1_000_000}
 
@@ -144,7 +144,8 @@ def test_the_record_writer_is_a_process_on_x86_64_and_a_thread_elsewhere_by_defa
     """auto (the default) resolves at load, so the settings say what runs: the process where the
     ring may be read without locks (x86-64's store order), else the thread; a process asked for
     on another machine is refused at load, naming the machine."""
-    assert platform.machine() == "x86_64"          # this project's hosts (the shm carrier needs it too)
+    if platform.machine() != "x86_64":
+        pytest.skip("the default's x86-64 half: this machine is " + platform.machine())
     assert load_rig("cnc-virtual").gateway.record_writer == "process"
     assert load_rig("cnc-virtual", ['gateway.record_writer="thread"']).gateway.record_writer == "thread"
     assert load_rig("cnc-virtual", ['gateway.record_writer="process"']).gateway.record_writer == "process"

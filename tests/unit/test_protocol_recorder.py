@@ -104,8 +104,7 @@ def test_the_record_names_a_labs_fault_kinds_whoever_writes_it(tmp_path, monkeyp
 def test_the_writer_process_leaves_the_loops_cpu_and_priority(tmp_path):
     """A gateway started SCHED_FIFO and pinned (``chrt``, ``taskset``, a systemd unit) hands both to
     its children: the writer process goes back to SCHED_OTHER and off the loop's CPUs, so its h5py
-    bursts never run on the loop's CPU above it. The record says who wrote it (``auto`` resolved).
-    Also: ``hil bench soak`` finds the writer among the gateway's children (its memory is read)."""
+    bursts never run on the loop's CPU above it. Also: ``hil bench soak`` finds the writer among the gateway's children (its memory is read)."""
     if (os.cpu_count() or 1) < 2:
         pytest.skip("needs two CPUs")
     script = f"""

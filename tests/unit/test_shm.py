@@ -135,9 +135,14 @@ def test_a_frame_from_another_process_wakes_a_sleeping_reader(shm_name):
 
 def test_rig_files_choose_the_carrier(shm_name):
     r = load_rig("fef-virtual", [f'transport.name="{shm_name}"'])
-    assert r.transport.describe() == {"carrier": "shm", "name": shm_name, "spin_us": 50.0, "bitrate": 1_000_000}
+    assert r.transport.describe() == {"carrier": "shm", "name": shm_name, "spin_us": {"gateway": 300.0, "nodes": 50.0},
+                                      "bitrate": 1_000_000}
     with open_transport(r.transport) as t:
-        assert t.description == f"shm:master:{shm_name}"
+        assert t.description == f"shm:master:{shm_name}" and t.spin_ns == 300_000      # the gateway's spin
+        with open_transport(r.transport, "node") as n:
+            assert n.spin_ns == 50_000                           # a node's: idle time on its core
+    with open_transport(load_rig("fef-virtual", [f'transport.name="{shm_name}"', "transport.spin_us=120"]).transport) as t:
+        assert t.spin_ns == 120_000                              # a rig's spin_us: every reader
     with pytest.raises(ConfigError, match="letters, digits"):
         load_rig("fef-virtual", ['transport.name="a/b"'])
     assert TransportConfig().carrier == "can"
