@@ -15,8 +15,8 @@
 
     carrier = "shm"                 # device nodes on the gateway's host (virtual rigs), Linux x86-64
     name = "hil-cnc"                # the segment /dev/shm/<name> (default: hil-<rig name>)
-    spin_us = 50                    # a receive spins (yielding its core) this long before it sleeps
-                                    # (default: the gateway 300 us, the nodes 50 us)
+    spin_us = 300                   # a receive spins (yielding its core) this long before it sleeps
+                                    # (default 300 us; a node at SCHED_FIFO/RR 50 us)
 
 Any carrier::
 
@@ -39,7 +39,7 @@ from ..config import Section
 from ..errors import ConfigError
 from .base import Frame, Transport
 from .can import CanTransport
-from .shm import MASTER_SPIN_US, SPIN_US, ShmTransport, check_name
+from .shm import RT_NODE_SPIN_US, SPIN_US, ShmTransport, check_name
 from .zmq import ZmqTransport
 
 CARRIERS = ("can", "zmq", "shm")
@@ -60,7 +60,7 @@ class TransportConfig:
     up: str = ""
     options: dict[str, Any] = field(default_factory=dict)
     name: str = ""
-    spin_us: float | None = None      # None: by role (the gateway's MASTER_SPIN_US, a node's SPIN_US)
+    spin_us: float | None = None      # None: SPIN_US, a node at a realtime policy RT_NODE_SPIN_US
     wait: str = "sleep"
 
     @property
@@ -112,7 +112,7 @@ class TransportConfig:
         if self.carrier == "zmq":
             return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate, **w}
         if self.carrier == "shm":
-            spin = {"gateway": MASTER_SPIN_US, "nodes": SPIN_US} if self.spin_us is None else self.spin_us
+            spin = {"default": SPIN_US, "node_realtime": RT_NODE_SPIN_US} if self.spin_us is None else self.spin_us
             return {"carrier": "shm", "name": self.name, "spin_us": spin, "bitrate": self.bitrate, **w}
         d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate, **w}
         if self.port is not None:

@@ -58,17 +58,18 @@ from hilconf.shm import Futex, available, reap_dead
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
 
-#: how long a node's receive spins before it sleeps by default, us: short enough that a spinning node
-#: leaves its core idle time (a node spinning 300 us beside a SCHED_FIFO controller left its core
-#: 10 % idle, and it was then kept off it for ~50 ms once a second, most likely by Linux's fair
-#: server (not confirmed); 50 us: 19.5-19.8 %, no stall;
-#: docs/lab-pc.md)
-SPIN_US = 50.0
-#: the gateway's (the master's): a node answers a SYNC in 39-112 us here, and a gateway that slept
-#: before the answers came woke 45-500 us later (``hil bench loop --duration 20``, normal priority,
-#: interleaved on 2026-12-22: 108-156 skipped slots and 330-407 late commands with 50 us, 14-16 and
-#: 16-41 with 300 us); the gateway has its core to itself in a lab's setting (docs/lab-pc.md)
-MASTER_SPIN_US = 300.0
+#: how long a receive spins before it sleeps by default, us (``transport.spin_us`` sets every
+#: reader's): the gateway's, and a node's at normal priority. A node answers a SYNC in 39-112 us
+#: here, and a reader that slept before a frame came wakes 45-500 us later (``hil bench loop
+#: --duration 20``, normal priority, interleaved on 2026-12-22, the gateway at 50 us: 108-156
+#: skipped slots and 330-407 late commands; at 300 us: 14-16 and 16-41)
+SPIN_US = 300.0
+#: a node's while it runs SCHED_FIFO or SCHED_RR (re-read once a second), us: a realtime spinner is
+#: not preempted, and a node spinning 300 us beside a SCHED_FIFO controller left its core ~10 %
+#: idle; it was then kept off it for ~50 ms once a second (most likely Linux's fair server giving a
+#: starved normal-class task its share, not confirmed): a spurious ``stale_sensor``. At 50 us the
+#: core was 19.5-19.8 % idle and nothing stalled (docs/lab-pc.md)
+RT_NODE_SPIN_US = 50.0
 
 MAGIC = b"HILSHM1\0"
 VERSION = 1
@@ -146,8 +147,8 @@ class _Ring:
 class ShmTransport(Transport):
     """One side of the shared-memory carrier: ``role`` ``"master"`` (the gateway: creates the
     segment, writes the down ring, reads every up ring) or ``"node"`` (attaches, writes its own up
-    ring, reads the down ring). ``spin_us``: how long a receive spins before it sleeps (None: by
-    role, :data:`MASTER_SPIN_US` or :data:`SPIN_US`)."""
+    ring, reads the down ring). ``spin_us``: how long a receive spins before it sleeps (None:
+    :data:`SPIN_US`, and for a node :data:`RT_NODE_SPIN_US` while it runs at a realtime policy)."""
 
     def __init__(self, name: str, role: str = "master", spin_us: float | None = None, attach_timeout_s: float = 0.0):
         if role not in ("master", "node"):
@@ -159,9 +160,9 @@ class ShmTransport(Transport):
         self.role = role
         self.path = shm_path(name)
         self.description = f"shm:{role}:{name}"
-        if spin_us is None:
-            spin_us = MASTER_SPIN_US if role == "master" else SPIN_US
-        self.spin_ns = int(spin_us * 1000)
+        self._auto_spin = spin_us is None and role == "node"      # by the node's policy (recv)
+        self._policy_at_ns = 0
+        self.spin_ns = int((SPIN_US if spin_us is None else spin_us) * 1000)
         self._futex = Futex()
         self._mm: mmap.mmap | None = None
         self._u64 = None
@@ -397,6 +398,10 @@ class ShmTransport(Transport):
         ns = time.monotonic_ns
         now = ns()
         end = None if timeout_s is None else now + int(timeout_s * 1e9)
+        if self._auto_spin and now >= self._policy_at_ns:     # (one system call a second)
+            self._policy_at_ns = now + 1_000_000_000
+            rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+            self.spin_ns = int((RT_NODE_SPIN_US if rt else SPIN_US) * 1000)
         spin_end = now + self.spin_ns
         yield_ = os.sched_yield
         while True:

@@ -755,7 +755,7 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     no fault latches, and no gap between served samples during the flood exceeds 5 ms beyond the
     part of it a watcher above the loop's priority on the loop's CPU was kept off it (the host took
     the CPU, not the link: at most 3 such gaps). The rig's settings are the shipped defaults (the
-    record's writer a process, the node's spin 50 us; a writer thread holds the GIL 4-7 ms every
+    record's writer a process, the node's spin 50 us at SCHED_FIFO; a writer thread holds the GIL 4-7 ms every
     50 ms: gaps of 5-6 ms with or without a flood); the processes are placed as docs/lab-pc.md
     says (pinned, SCHED_FIFO): at normal priority the node and the controller, spinning with
     ``sched_yield``, hand their CPU to any runnable task for up to a tick (the controller once
@@ -763,7 +763,7 @@ def test_a_client_flooding_the_control_endpoint_does_not_starve_the_loop(tmp_pat
     off the gateway's CPU (which a lab PC isolates: ``isolcpus``, docs/lab-pc.md)."""
     need_fifo()
     cfg, over = session("cnc-virtual")
-    assert cfg.gateway.record_writer == "process" and cfg.transport.spin_us is None   # (by role: 300 us, nodes 50)
+    assert cfg.gateway.record_writer == "process" and cfg.transport.spin_us is None   # (300 us; 50 a realtime node)
     eps = cfg.gateway.endpoints
     rec = str(tmp_path / "flood.h5")
     procs, watch = [], None

@@ -133,14 +133,23 @@ def test_a_frame_from_another_process_wakes_a_sleeping_reader(shm_name):
     assert p.returncode == 0
 
 
-def test_rig_files_choose_the_carrier(shm_name):
+def test_rig_files_choose_the_carrier(shm_name, monkeypatch):
     r = load_rig("fef-virtual", [f'transport.name="{shm_name}"'])
-    assert r.transport.describe() == {"carrier": "shm", "name": shm_name, "spin_us": {"gateway": 300.0, "nodes": 50.0},
-                                      "bitrate": 1_000_000}
+    assert r.transport.describe() == {"carrier": "shm", "name": shm_name,
+                                      "spin_us": {"default": 300.0, "node_realtime": 50.0}, "bitrate": 1_000_000}
     with open_transport(r.transport) as t:
         assert t.description == f"shm:master:{shm_name}" and t.spin_ns == 300_000      # the gateway's spin
         with open_transport(r.transport, "node") as n:
-            assert n.spin_ns == 50_000                           # a node's: idle time on its core
+            n.recv(0.001)
+            assert n.spin_ns == 300_000                          # a node at normal priority: as long
+            monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_FIFO)
+            n.recv(0.001)
+            assert n.spin_ns == 300_000                          # (the policy is read once a second)
+            n._policy_at_ns = 0
+            n.recv(0.001)
+            assert n.spin_ns == 50_000                           # realtime: it leaves its core idle time
+            t.recv(0.001)
+            assert t.spin_ns == 300_000                          # (the gateway's own core: it keeps its spin)
     with open_transport(load_rig("fef-virtual", [f'transport.name="{shm_name}"', "transport.spin_us=120"]).transport) as t:
         assert t.spin_ns == 120_000                              # a rig's spin_us: every reader
     with pytest.raises(ConfigError, match="letters, digits"):
