@@ -423,8 +423,12 @@ class GatewayService:
         live = [d for d in self.inputs if d.last_k == 0]
         for n, d in self.ds.inputs.items():   # absent devices are not waited for
             if d.last_k != 0:
-                self.safety.mark_absent(n)
-                log.warning("input %s (%s) did not answer SYNC(0): treated as silent", n, d.message)
+                if self.safety.mark_absent(n):
+                    log.warning("input %s (%s) has not answered yet: %s held safe until it does (state: waiting "
+                                "for nodes; start its device, `hil virtual` for a virtual rig)", n, d.message,
+                                ", ".join(self.rig.safety.feeds[n]))
+                else:                         # (feeds no output: a CNC without its dynamometer)
+                    log.info("input %s (%s) did not answer SYNC(0): treated as silent (it feeds no output)", n, d.message)
         # the declared nodes that answered the join send heartbeats from now on: each is due (and
         # waited for in lockstep) from its first slot; a node with no input here is expected too
         nodes = self.ds.nodes
@@ -434,7 +438,9 @@ class GatewayService:
             if node in heard or node not in with_inputs:
                 nodes.expect(node, 0)
             else:
-                log.warning("node %d (%s) did not answer SYNC(0): its heartbeats are not waited for", node, st.name)
+                feeds = any(node in ns and name in self.rig.safety.feeds for name, ns in self.ds.input_nodes.items())
+                (log.warning if feeds else log.info)("node %d (%s) did not answer SYNC(0): its heartbeats are not "
+                                                     "waited for", node, st.name)
         if not live:
             log.warning("no device answered SYNC(0) on %s; running with every input stale", self.bus.description)
         # from the loop's SYNC(0) on, a device answers each SYNC once (the join repeats SYNC(0))
@@ -651,6 +657,7 @@ class GatewayService:
 
         return {
             "rig": self.rig.name, "machine": self.rig.machine, "mode": self.mode, "sample": self.k,
+            "state": ("waiting for nodes: " + ", ".join(self.safety.waiting)) if self.safety.waiting else "serving",
             "samples": st.samples, "sample_period_s": self.T, "uptime_s": round(time.monotonic() - self._started, 3),
             "controller": None if s is None else {"name": s.name, "connected": not s.lost, "since_k": s.since_k,
                                                   "commands": s.commands, "refused": s.refused},

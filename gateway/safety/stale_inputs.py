@@ -38,9 +38,9 @@ class StaleInputs(Interlock):
         self._watch = [(n, sup.inputs[n], settings.feeds[n]) for n in settings.feeds]
 
     def check(self, k: int) -> None:
-        silent = self.sup.silent
+        silent, waiting = self.sup.silent, self.sup.waiting
         for name, drv, outs in self._watch:
-            if silent[name] >= drv.stale_after_samples:
+            if silent[name] >= drv.stale_after_samples and name not in waiting:   # (not heard yet: held, no fault)
                 self.sup.latch(k, self, name, f"{name} ({drv.message}) silent for {silent[name]} samples "
                                               f"(limit {drv.stale_after_samples})", outs)
 

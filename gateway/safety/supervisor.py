@@ -195,12 +195,13 @@ class SafetySupervisor:
         self._command_k = -1                   # the last sample a valid command came for
         self._held_n = 0                       # samples served since then without one (the host's stalls not counted)
         self._expiring = False                 # a held command ran out: its outputs ramp to safe
-        self._latch_changes = 0                # bumped on every latch and clear: held is recomputed then only
-        self._held_seen = 0
+        self._latch_changes, self._held_seen = 0, 0    # bumped on every latch and clear: held is recomputed then only
         self._went_silent: dict[str, tuple] = {}
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
-        self._nodes = None                     # the node monitor (watch_nodes), for lag_allowance
-        self._input_nodes: dict = {}
+        self._nodes, self._input_nodes = None, {}      # the node monitor (watch_nodes), for lag_allowance
+        #: inputs not heard since the start (:meth:`mark_absent`) -> the outputs they hold safe, and all those
+        self.waiting: dict[str, tuple[int, ...]] = {}
+        self._waiting_out: tuple[int, ...] = ()
         self._resumed = False
         # outputs a reset released, safe until a command for the sample that said ``resumed``
         # (:meth:`take_resumed`), and that sample
@@ -244,6 +245,8 @@ class SafetySupervisor:
         for name, d in self.inputs.items():
             if d.last_k == k:
                 if silent[name]:
+                    if name in self.waiting:
+                        self._joined(k, name)
                     self._returned(k, name, d, silent[name])
                 silent[name] = 0
             elif d.every_samples > 1 and d.last_k is not None and k - d.last_k < d.every_samples:
@@ -309,9 +312,36 @@ class SafetySupervisor:
         for il in self.interlocks:
             il.attach(dispatcher)
 
-    def mark_absent(self, name: str) -> None:
-        """An input that did not answer the join: stale from the start (not waited for)."""
+    def mark_absent(self, name: str) -> bool:
+        """An input that did not answer the join: silent from the start (not waited for). One that
+        feeds outputs holds them safe until its first frame (``held``: ``waiting for NAME``; no
+        fault: a gateway started before its devices is not a failure), which releases them as a
+        reset does (the controller is told ``resumed``; they slew from safe). True when it holds
+        outputs."""
         self.silent[name] = self.inputs[name].stale_after_samples
+        outs = tuple(self.index[o] for o in self.cfg.feeds.get(name, ()))
+        if outs:
+            self.waiting[name] = outs
+            self._waiting_changed()
+        return bool(outs)
+
+    def _waiting_changed(self) -> None:
+        self._waiting_out = tuple(sorted({i for outs in self.waiting.values() for i in outs}))
+        self._latch_changes += 1               # (held is recomputed)
+
+    def _joined(self, k: int, name: str) -> None:
+        """Input ``name`` answered for the first time: the outputs no other input waits for go to
+        the controller after it resumes, slewing from safe (:meth:`take_resumed`)."""
+        outs = self.waiting.pop(name)
+        self._waiting_changed()
+        released = set(outs) - set(self._waiting_out) - {i for f in self.latched.values() for i in f.outputs_i}
+        self.event(k, "joined", f"{name} ({self.inputs[name].message}) answered for the first time"
+                                + (f": {', '.join(self.outputs[i] for i in sorted(released))} released to the "
+                                   f"controller once it resumes" if released else ""))
+        if released:
+            self._resumed = True
+            self._resume_k = None
+            self._releasing = tuple(sorted(released | set(self._releasing)))
 
     def is_live(self, name: str) -> bool:
         return self.silent[name] < self.inputs[name].stale_after_samples
@@ -373,6 +403,8 @@ class SafetySupervisor:
         if self._releasing:
             for i in self._releasing:
                 u[i] = self.safe[i]
+        for i in self._waiting_out:              # (an input not heard yet holds what it feeds)
+            u[i] = self.safe[i]
         word = 0
         for f in self.latched.values():
             word |= FAULT_BITS[f.kind]
@@ -497,6 +529,8 @@ class SafetySupervisor:
         self.fault_held = hard
         for i in self._releasing:
             held[i] = True
+        for i in self._waiting_out:
+            held[i] = True
         self._update_held(held)
 
     def _update_held(self, held: list) -> None:
@@ -504,7 +538,8 @@ class SafetySupervisor:
             if self._held_prev[i] and not held[i]:
                 self._start_slew((i,))        # released: slew from the safe value it held
         self._held_prev = held
-        self.held = {self.outputs[i]: next((f.key for f in self.latched.values() if i in f.outputs_i), RESUMING)
+        self.held = {self.outputs[i]: next((f.key for f in self.latched.values() if i in f.outputs_i), None)
+                     or next((f"waiting for {n}" for n, outs in self.waiting.items() if i in outs), RESUMING)
                      for i in range(self.n) if held[i]}
 
     def all_safe(self) -> list[float]:
@@ -542,6 +577,7 @@ class SafetySupervisor:
                             for k, f in self.latched.items()},
                 "held": dict(self.held),
                 "untrusted_inputs": sorted(self.untrusted),
+                "waiting_for": sorted(self.waiting),
                 "missed_commands_in_a_row": self.missed,
                 "slews_after_gaps": self.gap_slews,
                 "slewing": [self.outputs[i] for i in range(self.n) if self._slewing[i]],

@@ -58,9 +58,13 @@ def _ask(args, what: str) -> int:
 def _print_status(st: dict) -> None:
     c = st["controller"]
     t = st["timing"]
-    print(f"gateway {st['rig']} ({st['mode']}): sample {st['sample']}, {st['samples']} samples, up {st['uptime_s']} s")
+    print(f"gateway {st['rig']} ({st['mode']}): {st.get('state', 'serving')}, sample {st['sample']}, {st['samples']} samples, "
+          f"up {st['uptime_s']} s")
     print(f"  controller  {'none' if c is None else (c['name'] + (' connected' if c['connected'] else ' lost'))}")
     print(f"  faults      {', '.join(st['faults']) or 'none'}")
+    held = (st.get("safety") or {}).get("held") or {}
+    if held:
+        print(f"  held safe   " + ", ".join(f"{o} ({why})" for o, why in held.items()))
     print(f"  timing      late p50 {t['p50_late_us']} us, p99 {t['p99_late_us']} us, max {t['max_late_us']} us; "
           f"{t['missed_commands']} missed commands, {t['skipped_slots']} skipped slots")
     bus = st.get("bus") or {}

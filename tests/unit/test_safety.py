@@ -709,3 +709,46 @@ def test_the_slew_limit_steps_in_whole_dac_codes_and_refuses_less_than_one(schem
 def test_a_bad_slew_limit_is_refused_at_load(tmp_path, table, says):
     with pytest.raises(ConfigError, match=says):
         load_rig(slew_rig(tmp_path, table))
+
+
+def test_an_input_not_heard_yet_holds_what_it_feeds_without_a_fault_then_joins_bumplessly(cnc):
+    """A gateway started before its devices: x and y did not answer the join. Their outputs are held
+    safe (``waiting for x``), for as long as it takes, and nothing latches (stale_sensor is for an
+    input that went silent). x's first frame releases u_x as a reset does: the controller is told
+    ``resumed``, and its first command after that slews from 0 V; u_y waits on for y."""
+    sup, ds = cnc
+    assert sup.mark_absent("x") and sup.mark_absent("y") and not sup.mark_absent("forces")   # (forces feeds nothing)
+    assert sup.waiting == {"x": (0,), "y": (1,)}
+    for k in range(500):                                         # ten times the stale limit
+        sup.observe_inputs(k)
+        assert sup.check(k, [2.0, -2.0]) == [0.0, 0.0]
+    assert sup.latched == {} and sup.held == {"u_x": "waiting for x", "u_y": "waiting for y"}
+    assert not sup.take_resumed(500)
+    e = ds.inputs["x"]
+    e.position_mm, e.velocity_mm_s, e.last_k = 0.0, 0.0, 500
+    sup.observe_inputs(500)
+    assert sup.events[-1].kind == "joined" and "u_x released" in sup.events[-1].detail
+    assert sup.check(500, [2.0, -2.0]) == [0.0, 0.0]              # made before the controller was told
+    assert sup.held == {"u_x": "resuming", "u_y": "waiting for y"} and sup.take_resumed(501)
+    got = []
+    for k in range(501, 506):
+        e.last_k = k
+        sup.observe_inputs(k)
+        got.append(sup.check(k, [1.2, -2.0]))
+    assert got == [[0.5, 0.0], [1.0, 0.0], [1.2, 0.0], [1.2, 0.0], [1.2, 0.0]]
+    assert sup.latched == {} and sup.held == {"u_y": "waiting for y"} and sup.status()["waiting_for"] == ["y"]
+
+
+def test_an_input_that_joined_and_then_went_silent_is_a_stale_sensor(cnc):
+    """Waiting is only for an input never heard: once x has answered, its silence latches as always."""
+    sup, ds = cnc
+    sup.mark_absent("x")
+    feed(ds, 10)
+    sup.observe_inputs(10)
+    assert sup.waiting == {}
+    limit = ds.inputs["x"].stale_after_samples
+    for k in range(11, 12 + limit):
+        ds.inputs["y"].last_k = k
+        sup.observe_inputs(k)
+        sup.check(k, [0.0, 0.0])
+    assert "stale_sensor:x" in sup.latched
