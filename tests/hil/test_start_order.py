@@ -1,0 +1,72 @@
+"""Start in any order (issue 32): a gateway started before its devices waits for them, without a
+fault, and serves once they answer; its outputs are held safe until then."""
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from hillink.protocol import wait_status
+from hiltools import launch, records
+
+from .helpers import session
+
+pytestmark = pytest.mark.hil
+
+
+def _status(eps, pred, what, timeout_s=30.0) -> dict:
+    st, _ = wait_status(eps.status, pred, timeout_s, 0.05, 10.0)
+    assert st is not None and pred(st), f"the gateway never showed {what}: {st and st.get('state')}"
+    return st
+
+
+def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_a_fault(tmp_path):
+    """The gateway (realtime, recording) and the PID start; the virtual CNC only once the gateway
+    has given up its join and says ``waiting for nodes``. Nothing latches; the outputs are 0 V until
+    the encoders' first frames (``joined``), then the controller is told ``resumed`` and they slew
+    from 0 V (at most 0.5 V an update); the gateway ends with exit 0 and no fault."""
+    cfg, over = session("cnc-virtual")
+    eps = cfg.gateway.endpoints
+    rec = str(tmp_path / "order.h5")
+    procs = []
+    try:
+        gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, None)
+        procs.append(gw)
+        ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
+        procs.append(ctl)
+        st = _status(eps, lambda s: s.get("state", "").startswith("waiting for nodes") and s["samples"] > 200,
+                     "waiting for nodes")
+        assert st["faults"] == [] and st["safety"]["held"] == {"u_x": "waiting for x", "u_y": "waiting for y"}, st
+        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        st = _status(eps, lambda s: s["state"] == "serving" and s["safety"]["held"] == {}, "the devices joined")
+        k_joined = st["sample"]
+        _status(eps, lambda s: s["sample"] > k_joined + 1500, "1500 samples after the join")
+        gw.popen.send_signal(signal.SIGTERM)
+        gw.popen.wait(15)
+        time.sleep(0.1)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    assert gw.popen.returncode == 0, gw.lines[-20:]
+    assert (gw.last_json() or {}).get("faults") == [], gw.lines[-5:]
+    said = "\n".join(gw.errors)
+    assert "has not answered yet" in said and "waiting for nodes" in said, said[-2000:]
+    r = records.load(rec)
+    joined = [e for e in r["events"] if e["kind"] == "joined"]
+    assert {e["detail"].split()[0] for e in joined} == {"x", "y"}, joined
+    k_join = max(e["k"] for e in joined)
+    before = r["k"] < min(e["k"] for e in joined)
+    assert before.sum() > 200 and np.all(r["applied"][before] == 0.0)     # safe while nobody answered
+    assert not any(e["latched"] for e in r["events"]), [e for e in r["events"] if e["latched"]]
+    after = r["k"] >= k_join
+    u = r["applied"][after]
+    assert np.abs(u).max() > 0.5                                          # it served: the PID moved the axes
+    # no jump at the join: from safe, one resume-slew step an update (0.5 V) wherever the gateway
+    # shaped the output (applied is not what was requested: the slew, a held command). Where it
+    # passed the command through, the step is the PID's own: kicks of its D term of 0.55-3 V were
+    # seen when the just-started node lagged 4 samples and caught up, not part of the join.
+    window = (r["k"] >= k_join - 5) & (r["k"] <= k_join + 200)
+    a, q = r["applied"][window], r["requested"][window]
+    step = np.abs(np.diff(a, axis=0))
+    shaped = ~np.isclose(a[1:], q[1:], atol=5e-4, rtol=0)     # (applied is in whole DAC codes: 0.3 mV)
+    assert shaped.any() and step[shaped].max() <= 0.5 + 1e-9, step[shaped].max()
