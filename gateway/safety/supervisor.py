@@ -199,8 +199,7 @@ class SafetySupervisor:
         self._went_silent: dict[str, tuple] = {}
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
         self._nodes, self._input_nodes = None, {}      # the node monitor (watch_nodes), for lag_allowance
-        #: inputs not heard since the start (:meth:`mark_absent`) -> the outputs they hold safe, and all those
-        self.waiting: dict[str, tuple[int, ...]] = {}
+        self.waiting: dict[str, tuple[int, ...]] = {}  # inputs never heard (mark_absent) -> the outputs they hold
         self._waiting_out: tuple[int, ...] = ()
         self._resumed = False
         # outputs a reset released, safe until a command for the sample that said ``resumed``
