@@ -194,6 +194,26 @@ def set_timer_slack_ns(ns: int = 1) -> bool:
         return False
 
 
+def _cpu_list(path: str) -> set[int]:
+    """A sysfs CPU list ("0-3,6") as a set; empty when the file is missing or empty."""
+    try:
+        with open(path) as f:
+            text = f.read().strip()
+    except OSError:
+        return set()
+    out: set[int] = set()
+    for part in filter(None, text.split(",")):
+        lo, _, hi = part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def usable_cpus() -> set[int]:
+    """The CPUs a process may be scheduled on by default: online and not isolated (``isolcpus``)."""
+    online = _cpu_list("/sys/devices/system/cpu/online") or set(range(os.cpu_count() or 1))
+    return (online - _cpu_list("/sys/devices/system/cpu/isolated")) or online
+
+
 def realtime_setup(priority: int | None = None, cpu: int | None = None) -> dict:
     """Try SCHED_FIFO at ``priority`` and pinning to ``cpu``; report what took effect."""
     got = {"sched_fifo": False, "cpu": None, "timer_slack_1ns": set_timer_slack_ns(1)}

@@ -17,30 +17,38 @@ import select
 import signal
 import sys
 
+from gateway.clock import usable_cpus
 from gateway.recorder import RecordFile, Ring
 
 
 def off_the_loop(loop_cpus) -> dict:
     """Leave the loop's CPUs and its priority: a writer started by a gateway already SCHED_FIFO or
     pinned (``chrt``, ``taskset``, a systemd unit's ``CPUSchedulingPolicy``/``CPUAffinity``) inherits
-    both, and its h5py bursts would then run on the loop's CPU, unpreempted. Goes to SCHED_OTHER,
-    and to the CPUs it may use less ``loop_cpus`` (all online ones less them where the inherited set
-    has no other; kept where the system allows none). Returns what it did."""
-    got = {}
-    if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        got["policy"] = "SCHED_OTHER"
+    both, and its h5py bursts would then run on the loop's CPU, unpreempted. Every thread of the
+    process (numpy's pool is started by the imports) goes to SCHED_OTHER, and to the CPUs it may use
+    less ``loop_cpus`` (else the usable CPUs less them: online, not isolated; kept where the system
+    allows none). Never raises: the record matters more than where it is written. Returns what it did."""
+    got: dict = {}
+    tids = [int(t) for t in os.listdir("/proc/self/task")]
+    try:
+        if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR):
+            for t in tids:
+                os.sched_setscheduler(t, os.SCHED_OTHER, os.sched_param(0))
+            got["policy"] = "SCHED_OTHER"
+    except OSError as exc:
+        got["policy_error"] = str(exc)
     avoid = set(loop_cpus)
     if avoid:
-        for allowed in (os.sched_getaffinity(0), set(range(os.cpu_count() or 1))):
+        for allowed in (os.sched_getaffinity(0), usable_cpus()):
             want = allowed - avoid
-            if want:
-                try:
-                    os.sched_setaffinity(0, want)
+            try:
+                if want:
+                    for t in tids:
+                        os.sched_setaffinity(t, want)
                     got["cpus"] = sorted(want)
                     break
-                except OSError:         # (a cpuset that does not have them)
-                    continue
+            except OSError as exc:         # (a cpuset that does not have them)
+                got["cpus_error"] = str(exc)
     return got
 
 
@@ -60,7 +68,10 @@ def main(argv: list[str]) -> int:
         if ring.size != spec["size"]:
             raise RuntimeError(f"the ring's layout differs from the gateway's ({ring.size} against {spec['size']} bytes)")
         os.close(fd)
-        off_the_loop(spec.get("loop_cpus", ()))
+        moved = off_the_loop(spec.get("loop_cpus", ()))
+        if moved:
+            (logging.warning if any(k.endswith("_error") for k in moved) else logging.info)(
+                "the record's writer keeps off the loop: %s", moved)
         rf = RecordFile(ring, spec["path"], spec["signal_names"], spec["signal_units"], spec["output_names"],
                         spec["attrs"], spec["reserve_bytes"], spec["fault_bits"])
     except Exception as exc:  # said to the gateway, which raises it as the record's error

@@ -463,6 +463,7 @@ class Recorder:
             env = dict(os.environ)
             root = str(Path(__file__).resolve().parent.parent)
             env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = "1"     # (it computes nothing: no pool)
             # (a session of its own: a terminal's Ctrl-C or hang-up reaches the gateway, whose stop ends it)
             self._proc = subprocess.Popen([sys.executable, "-m", "gateway.record_writer", str(fd)], stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, pass_fds=(fd,), env=env, start_new_session=True)

@@ -57,7 +57,7 @@ from hillink.protocol import (
 )
 
 from . import __version__
-from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup
+from .clock import CLOCK_SPIN_S, LockstepSampleClock, RealtimeSampleClock, realtime_setup, usable_cpus
 from .config import RigConfig
 from .curve import CurveServer, check_private_ipc
 from .frame import BusLogSink, FramePair, ObserverSink, RecordSink, Sink
@@ -310,7 +310,7 @@ class GatewayService:
         if self.rt[1] is not None:
             return (self.rt[1],)
         mine = os.sched_getaffinity(0)
-        return tuple(sorted(mine)) if len(mine) < (os.cpu_count() or 1) else ()
+        return tuple(sorted(mine)) if mine != usable_cpus() else ()     # (isolcpus: isolated CPUs are not ours)
 
     # ------------------------------------------------------------------ run
     def run(self, on_ready=None) -> dict:
@@ -423,11 +423,16 @@ class GatewayService:
         live = [d for d in self.inputs if d.last_k == 0]
         for n, d in self.ds.inputs.items():   # absent devices are not waited for
             if d.last_k != 0:
-                if self.safety.mark_absent(n):
+                node_heard = any(d2.last_k == 0 for n2, d2 in self.ds.inputs.items()
+                                 if set(self.ds.input_nodes[n2]) & set(self.ds.input_nodes[n]))
+                if self.safety.mark_absent(n, 0, node_heard):
                     log.warning("input %s (%s) has not answered yet: %s held safe until it does (state: waiting "
-                                "for nodes; start its device, `hil virtual` for a virtual rig)", n, d.message,
+                                "for inputs; start its device, `hil virtual` for a virtual rig)", n, d.message,
                                 ", ".join(self.rig.safety.feeds[n]))
-                else:                         # (feeds no output: a CNC without its dynamometer)
+                elif node_heard or self.safety.read_by(n):
+                    log.warning("input %s (%s) did not answer SYNC(0): treated as silent%s", n, d.message,
+                                f" ({', '.join(self.safety.read_by(n))} cannot see it)" if self.safety.read_by(n) else "")
+                else:                         # (feeds no output, read by no interlock: a CNC without its dynamometer)
                     log.info("input %s (%s) did not answer SYNC(0): treated as silent (it feeds no output)", n, d.message)
         # the declared nodes that answered the join send heartbeats from now on: each is due (and
         # waited for in lockstep) from its first slot; a node with no input here is expected too
@@ -657,7 +662,7 @@ class GatewayService:
 
         return {
             "rig": self.rig.name, "machine": self.rig.machine, "mode": self.mode, "sample": self.k,
-            "state": ("waiting for nodes: " + ", ".join(self.safety.waiting)) if self.safety.waiting else "serving",
+            "state": ("waiting for inputs: " + ", ".join(self.safety.waiting)) if self.safety.waiting else "serving",
             "samples": st.samples, "sample_period_s": self.T, "uptime_s": round(time.monotonic() - self._started, 3),
             "controller": None if s is None else {"name": s.name, "connected": not s.lost, "since_k": s.since_k,
                                                   "commands": s.commands, "refused": s.refused},

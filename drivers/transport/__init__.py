@@ -112,8 +112,10 @@ class TransportConfig:
         if self.carrier == "zmq":
             return {"carrier": "zmq", "down": self.down, "up": self.up, "bitrate": self.bitrate, **w}
         if self.carrier == "shm":
-            spin = {"default": SPIN_US, "node_realtime": RT_NODE_SPIN_US} if self.spin_us is None else self.spin_us
-            return {"carrier": "shm", "name": self.name, "spin_us": spin, "bitrate": self.bitrate, **w}
+            # (no spin_us unless the rig set one: the default, SPIN_US and a realtime node's
+            # RT_NODE_SPIN_US, is no one number, and what is shown loads back as a rig)
+            spin = {} if self.spin_us is None else {"spin_us": self.spin_us}
+            return {"carrier": "shm", "name": self.name, **spin, "bitrate": self.bitrate, **w}
         d = {"carrier": "can", "interface": self.interface, "channel": self.channel, "bitrate": self.bitrate, **w}
         if self.port is not None:
             d["port"] = self.port

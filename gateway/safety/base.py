@@ -22,7 +22,7 @@ MAX_FAULT_KINDS = 16
 #: Event kinds besides the faults: interventions and the service's own events (recorded, counted).
 ROUTINE_KINDS = ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
                  "out_of_step", "retract", "resumed", "input_jump", "program_start", "hold_expired",
-                 "slew_limited", "joined")
+                 "slew_limited", "joined", "waiting")
 #: the longest event kind the record holds (its events' ``kind`` is 24 bytes)
 MAX_KIND_CHARS = 24
 #: the entry-point group of interlocks in other packages: ``kind = "module"`` (the module registers)

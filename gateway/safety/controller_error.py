@@ -41,7 +41,11 @@ class ControllerError(Interlock):
             return
         sup = self.sup
         if "controller_error" not in sup.latched:
-            bad = [f"{o} = {v!r}" for o, v in zip(sup.outputs, requested) if not math.isfinite(v)]
+            # (an output held while its input has not answered yet: the controller saw NaN for it)
+            bad = [f"{o} = {v!r}" for i, (o, v) in enumerate(zip(sup.outputs, requested))
+                   if not math.isfinite(v) and i not in sup._waiting_out]
+            if not bad:
+                return
             sup.latch(k, self, "", f"the controller commanded {', '.join(bad)} (not finite: a value it did not "
                                    f"compute, or an output it did not name; outputs: {', '.join(sup.outputs)})",
                       sup.outputs)

@@ -50,7 +50,10 @@ class SoftLimits(Interlock):
     def check(self, k: int) -> None:
         self.outside.clear()
         for name, (lo, hi) in self.s.limits_mm.items():
-            x = self.sup.inputs[name].position_mm
+            d = self.sup.inputs[name]
+            x = d.position_mm
+            if d.last_k is None:                 # never heard: no position to judge (its outputs wait)
+                continue
             if x < lo or x > hi:
                 self.outside[name] = 1 if x > hi else -1
                 if name not in self.recovering:

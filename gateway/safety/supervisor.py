@@ -6,6 +6,7 @@ no interlock is special-cased here, so a new one is its own module and one regis
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -200,7 +201,7 @@ class SafetySupervisor:
         self.held: dict[str, str] = {}         # output -> the fault holding it (only changes on transitions)
         self._nodes, self._input_nodes = None, {}      # the node monitor (watch_nodes), for lag_allowance
         self.waiting: dict[str, tuple[int, ...]] = {}  # inputs never heard (mark_absent) -> the outputs they hold
-        self._waiting_out: tuple[int, ...] = ()
+        self._waiting_out, self._join_by = (), {}      # all outputs waiting; (input, node answered) -> k stale
         self._resumed = False
         # outputs a reset released, safe until a command for the sample that said ``resumed``
         # (:meth:`take_resumed`), and that sample
@@ -259,6 +260,8 @@ class SafetySupervisor:
                     old += 1
                 if silent[name] < d.stale_after_samples:
                     late += 1                   # live, but its answer to this SYNC has not come
+                elif self._join_by and name in self._join_by:
+                    self._overdue(k, name)
                 silent[name] += 1
         return late, never, old
 
@@ -311,18 +314,33 @@ class SafetySupervisor:
         for il in self.interlocks:
             il.attach(dispatcher)
 
-    def mark_absent(self, name: str) -> bool:
+    def mark_absent(self, name: str, k: int = 0, node_heard: bool = False) -> bool:
         """An input that did not answer the join: silent from the start (not waited for). One that
         feeds outputs holds them safe until its first frame (``held``: ``waiting for NAME``; no
-        fault: a gateway started before its devices is not a failure), which releases them as a
-        reset does (the controller is told ``resumed``; they slew from safe). True when it holds
-        outputs."""
+        fault: a gateway started before its devices is not a failure; a ``waiting`` event), which
+        releases them as a reset does (the controller is told ``resumed``; they slew from safe).
+        Not where its node answered the join with other inputs (``node_heard``): an input its
+        device does not send is a stale sensor. True when it holds outputs."""
         self.silent[name] = self.inputs[name].stale_after_samples
         outs = tuple(self.index[o] for o in self.cfg.feeds.get(name, ()))
-        if outs:
+        if outs and not node_heard:
             self.waiting[name] = outs
             self._waiting_changed()
-        return bool(outs)
+            self.event(k, "waiting", f"{name} ({self.inputs[name].message}) has not answered: "
+                                     f"{', '.join(self.outputs[i] for i in outs)} held safe until it does")
+        return bool(outs) and not node_heard
+
+    def read_by(self, name: str) -> list[str]:
+        """The interlocks besides ``stale_inputs`` whose settings name input ``name`` (a speed or
+        soft limit reading it): blind while it is silent."""
+        def names(v) -> bool:
+            if isinstance(v, dict):
+                return name in v or any(names(x) for x in v.values())
+            if isinstance(v, (list, tuple, set, frozenset)):
+                return any(names(x) for x in v)
+            return v == name
+        return [s.name for s in self.cfg.interlocks if s.kind != "stale_inputs"
+                and any(names(getattr(s.settings, f.name)) for f in dataclasses.fields(s.settings))]
 
     def _waiting_changed(self) -> None:
         self._waiting_out = tuple(sorted({i for outs in self.waiting.values() for i in outs}))
@@ -332,7 +350,12 @@ class SafetySupervisor:
         """Input ``name`` answered for the first time: the outputs no other input waits for go to
         the controller after it resumes, slewing from safe (:meth:`take_resumed`)."""
         outs = self.waiting.pop(name)
+        self._join_by.pop(name, None)
         self._waiting_changed()
+        mine = {id(st) for st in self._input_nodes.get(name, ())}      # (the nodes' status records)
+        for other in self.waiting:          # an input its answering node still does not send: stale soon
+            if mine & {id(st) for st in self._input_nodes.get(other, ())} and other not in self._join_by:
+                self._join_by[other] = k + self.inputs[other].stale_after_samples
         released = set(outs) - set(self._waiting_out) - {i for f in self.latched.values() for i in f.outputs_i}
         self.event(k, "joined", f"{name} ({self.inputs[name].message}) answered for the first time"
                                 + (f": {', '.join(self.outputs[i] for i in sorted(released))} released to the "
@@ -341,6 +364,15 @@ class SafetySupervisor:
             self._resumed = True
             self._resume_k = None
             self._releasing = tuple(sorted(released | set(self._releasing)))
+        self._refresh_held()                   # (the sample that says resumed shows what is held now)
+
+    def _overdue(self, k: int, name: str) -> None:
+        """A waiting input whose node answered with its other inputs ``stale_after_samples`` ago:
+        no longer waited for (the stale interlock latches it)."""
+        if k >= self._join_by[name]:
+            del self._join_by[name]
+            self.waiting.pop(name, None)
+            self._waiting_changed()
 
     def is_live(self, name: str) -> bool:
         return self.silent[name] < self.inputs[name].stale_after_samples

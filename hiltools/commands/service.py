@@ -62,6 +62,12 @@ def gateway(args) -> int:
     if latched:       # exit 1: a fault latched during the run (README: exit codes)
         print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
         return 1
+    waiting = res["safety"].get("waiting_for") or []
+    if waiting:       # exit 1 too: the run never had those inputs (their outputs were safe throughout)
+        held = res["safety"].get("held") or {}
+        print(f"hil: inputs that never answered: {', '.join(waiting)}; held safe the whole run: "
+              f"{', '.join(o for o, why in held.items() if why.startswith('waiting for'))}", file=sys.stderr)
+        return 1
     rec = res.get("recording")
     if rec and (rec["failed"] or rec["unrecorded"]):     # exit 1 too: the record is not whole
         print(f"hil: the record {rec['path']} holds {rec['rows']} of the {rec['served']} samples served"

@@ -22,7 +22,7 @@ def _status(eps, pred, what, timeout_s=30.0) -> dict:
 
 def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_a_fault(tmp_path):
     """The gateway (realtime, recording) and the PID start; the virtual CNC only once the gateway
-    has given up its join and says ``waiting for nodes``. Nothing latches; the outputs are 0 V until
+    has given up its join and says ``waiting for inputs``. Nothing latches; the outputs are 0 V until
     the encoders' first frames (``joined``), then the controller is told ``resumed`` and they slew
     from 0 V (at most 0.5 V an update); the gateway ends with exit 0 and no fault."""
     cfg, over = session("cnc-virtual")
@@ -34,8 +34,8 @@ def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_
         procs.append(gw)
         ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
         procs.append(ctl)
-        st = _status(eps, lambda s: s.get("state", "").startswith("waiting for nodes") and s["samples"] > 200,
-                     "waiting for nodes")
+        st = _status(eps, lambda s: s.get("state", "").startswith("waiting for inputs") and s["samples"] > 200,
+                     "waiting for inputs")
         assert st["faults"] == [] and st["safety"]["held"] == {"u_x": "waiting for x", "u_y": "waiting for y"}, st
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         st = _status(eps, lambda s: s["state"] == "serving" and s["safety"]["held"] == {}, "the devices joined")
@@ -50,7 +50,7 @@ def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_
     assert gw.popen.returncode == 0, gw.lines[-20:]
     assert (gw.last_json() or {}).get("faults") == [], gw.lines[-5:]
     said = "\n".join(gw.errors)
-    assert "has not answered yet" in said and "waiting for nodes" in said, said[-2000:]
+    assert "has not answered yet" in said and "waiting for inputs" in said, said[-2000:]
     r = records.load(rec)
     joined = [e for e in r["events"] if e["kind"] == "joined"]
     assert {e["detail"].split()[0] for e in joined} == {"x", "y"}, joined
@@ -70,3 +70,20 @@ def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_
     step = np.abs(np.diff(a, axis=0))
     shaped = ~np.isclose(a[1:], q[1:], atol=5e-4, rtol=0)     # (applied is in whole DAC codes: 0.3 mV)
     assert shaped.any() and step[shaped].max() <= 0.5 + 1e-9, step[shaped].max()
+
+
+def test_a_run_whose_devices_never_answer_ends_with_exit_1_saying_so(tmp_path):
+    """Waiting is no fault, but a run that never had its encoders is no run: the gateway says which
+    inputs never answered and what they held safe, and exits 1 (before, stale_sensor latched)."""
+    cfg, over = session("cnc-virtual")
+    gw = launch.start_gateway("cnc-virtual", over, "realtime", str(tmp_path / "none.h5"), 0.5)
+    try:
+        gw.popen.wait(60)
+    finally:
+        gw.stop()
+    said = "\n".join(gw.errors)
+    assert gw.popen.returncode == 1, said[-2000:]
+    assert "inputs that never answered: x, y; held safe the whole run: u_x, u_y" in said, said[-2000:]
+    r = records.load(str(tmp_path / "none.h5"))
+    assert [e["kind"] for e in r["events"]].count("waiting") == 2 and np.all(r["applied"] == 0.0)
+    assert not any(e["latched"] for e in r["events"])

@@ -114,8 +114,11 @@ from hiltools.soak import writer_pid
 rec = Recorder({str(tmp_path / "w.h5")!r}, ["a"], [""], ["u"], {{}}, writer="process", loop_cpus=(0,))
 pid = int(rec.status()["writer"].split()[1])
 import time; time.sleep(0.3)
-print(json.dumps({{"found": writer_pid(os.getpid()) == pid, "policy": os.sched_getscheduler(pid),
-                  "cpus": sorted(os.sched_getaffinity(pid)), "mine": sorted(os.sched_getaffinity(0))}}))
+tids = [int(t) for t in os.listdir(f"/proc/{{pid}}/task")]
+print(json.dumps({{"found": writer_pid(os.getpid()) == pid, "threads": len(tids),
+                  "policy": sorted({{os.sched_getscheduler(t) for t in tids}}),
+                  "cpus": sorted(set().union(*(os.sched_getaffinity(t) for t in tids))),
+                  "mine": sorted(os.sched_getaffinity(0))}}))
 rec.close()
 """
     cmd = ["taskset", "-c", "0", sys.executable, "-c", script]
@@ -126,7 +129,7 @@ rec.close()
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["mine"] == [0] and got["found"]
     assert 0 not in got["cpus"] and got["cpus"], got          # off the loop's CPU, though it was born on it
-    assert got["policy"] == os.SCHED_OTHER, got
+    assert got["policy"] == [os.SCHED_OTHER], got             # every thread of it
     if not fifo:
         pytest.skip("SCHED_FIFO not permitted here: the policy half ran at normal priority only")
 

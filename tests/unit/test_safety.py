@@ -718,16 +718,17 @@ def test_an_input_not_heard_yet_holds_what_it_feeds_without_a_fault_then_joins_b
     ``resumed``, and its first command after that slews from 0 V; u_y waits on for y."""
     sup, ds = cnc
     assert sup.mark_absent("x") and sup.mark_absent("y") and not sup.mark_absent("forces")   # (forces feeds nothing)
-    assert sup.waiting == {"x": (0,), "y": (1,)}
+    assert sup.waiting == {"x": (0,), "y": (1,)} and [e.kind for e in sup.events] == ["waiting", "waiting"]
     for k in range(500):                                         # ten times the stale limit
         sup.observe_inputs(k)
-        assert sup.check(k, [2.0, -2.0]) == [0.0, 0.0]
+        assert sup.check(k, [2.0, -2.0] if k % 2 else [float("nan")] * 2) == [0.0, 0.0]   # (NaN: it saw none)
     assert sup.latched == {} and sup.held == {"u_x": "waiting for x", "u_y": "waiting for y"}
     assert not sup.take_resumed(500)
     e = ds.inputs["x"]
     e.position_mm, e.velocity_mm_s, e.last_k = 0.0, 0.0, 500
     sup.observe_inputs(500)
     assert sup.events[-1].kind == "joined" and "u_x released" in sup.events[-1].detail
+    assert sup.held == {"u_x": "resuming", "u_y": "waiting for y"}  # (what the sample saying resumed shows)
     assert sup.check(500, [2.0, -2.0]) == [0.0, 0.0]              # made before the controller was told
     assert sup.held == {"u_x": "resuming", "u_y": "waiting for y"} and sup.take_resumed(501)
     got = []
@@ -752,3 +753,28 @@ def test_an_input_that_joined_and_then_went_silent_is_a_stale_sensor(cnc):
         sup.observe_inputs(k)
         sup.check(k, [0.0, 0.0])
     assert "stale_sensor:x" in sup.latched
+
+
+def test_an_input_its_answering_node_does_not_send_is_a_stale_sensor_not_waiting(schema):
+    """x and y come from one node. Where the node answered the join with x but not y, y is not
+    waited for (a channel the device does not send is a sensor fault); where the node joins later
+    with x alone, y is waited for only ``stale_after_samples`` more, then latches."""
+    sup, ds = supervised(schema, "cnc-virtual")
+    assert not sup.mark_absent("y", 0, node_heard=True) and sup.waiting == {}
+    feed(ds, 0)
+    ds.inputs["y"].last_k = None
+    sup.observe_inputs(0)
+    sup.check(0, [0.0, 0.0])
+    assert "stale_sensor:y" in sup.latched
+
+    sup, ds = supervised(schema, "cnc-virtual")
+    sup._input_nodes = {"x": ("CNC_ENC",), "y": ("CNC_ENC",)}     # (what watch_nodes sets from the rig)
+    sup.mark_absent("x"), sup.mark_absent("y")
+    limit = ds.inputs["y"].stale_after_samples
+    x = ds.inputs["x"]
+    for k in range(100, 100 + limit + 2):
+        x.position_mm, x.velocity_mm_s, x.last_k = 0.0, 0.0, k     # x joins at 100; y never comes
+        sup.observe_inputs(k)
+        sup.check(k, [0.0, 0.0])
+        assert sup.latched == {} or k >= 100 + limit, (k, sup.latched)
+    assert "stale_sensor:y" in sup.latched and sup.waiting == {}

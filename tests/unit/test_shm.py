@@ -135,8 +135,7 @@ def test_a_frame_from_another_process_wakes_a_sleeping_reader(shm_name):
 
 def test_rig_files_choose_the_carrier(shm_name, monkeypatch):
     r = load_rig("fef-virtual", [f'transport.name="{shm_name}"'])
-    assert r.transport.describe() == {"carrier": "shm", "name": shm_name,
-                                      "spin_us": {"default": 300.0, "node_realtime": 50.0}, "bitrate": 1_000_000}
+    assert r.transport.describe() == {"carrier": "shm", "name": shm_name, "bitrate": 1_000_000}
     with open_transport(r.transport) as t:
         assert t.description == f"shm:master:{shm_name}" and t.spin_ns == 300_000      # the gateway's spin
         with open_transport(r.transport, "node") as n:
