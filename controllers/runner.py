@@ -7,6 +7,7 @@ the gateway stops sending samples for ``idle_exit_s``, or SIGTERM/Ctrl-C.
 from __future__ import annotations
 
 import gc
+import sys
 import time
 
 from hillink.protocol import GatewayClient
@@ -133,7 +134,11 @@ def _answer(controller: Controller, link: GatewayClient, s, names, was_resumed: 
 
 def _join(link: GatewayClient, controller: Controller, connect_timeout_s: float) -> bool:
     """Connect (waiting at most ``connect_timeout_s`` s), reset the controller, freeze the heap; whether on a lane."""
-    rig = link.connect(connect_timeout_s)
+    def waiting(after_s: float) -> None:
+        print(f"hil control: no gateway answered on {link.endpoint} in {after_s:g} s; waiting up to "
+              f"{connect_timeout_s:g} s (start one: `hil gateway --rig RIG`)", file=sys.stderr, flush=True)
+
+    rig = link.connect(connect_timeout_s, notice=waiting)
     on_lane = link.lane is not None         # (said in the result: the link is closed by then)
     controller.reset(rig)
     # what exists now (imports: torch, numpy; the controller's tables) is never scanned again

@@ -396,9 +396,12 @@ class GatewayClient:
         self._hello: dict | None = None
         self._rehello_ns = 0
 
-    def connect(self, timeout_s: float = 10.0) -> RigInfo:
-        """Say hello until the gateway answers (it may not be up yet); returns the rig."""
+    def connect(self, timeout_s: float = 10.0, notice=None, notice_after_s: float = 3.0) -> RigInfo:
+        """Say hello until the gateway answers (it may not be up yet); returns the rig. ``notice(s)``
+        is called once when none has answered after ``notice_after_s`` (a user told early that no
+        gateway is there yet, while the wait goes on: any start order works)."""
         deadline = time.monotonic() + timeout_s
+        notice_at = time.monotonic() + notice_after_s if notice is not None else None
         hello = {"type": "hello", "name": self.name, "role": self.role}
         if self.outputs is not None:
             hello["outputs"] = list(self.outputs)
@@ -423,6 +426,9 @@ class GatewayClient:
                     raise GatewayError(f"gateway refused {self.name}: {msg.get('reason')}")
             if time.monotonic() >= deadline:
                 raise GatewayError(f"no gateway answered on {self.endpoint} within {timeout_s} s")
+            if notice_at is not None and time.monotonic() >= notice_at:
+                notice_at = None
+                notice(notice_after_s)
 
     def _attach_lane(self, path: str, spin_us=LANE_SPIN_US) -> None:
         if not (isinstance(spin_us, (int, float)) and 0 <= spin_us <= LANE_SPIN_ALWAYS_US):

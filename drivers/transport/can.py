@@ -28,6 +28,23 @@ log = logging.getLogger(__name__)
 _tokens = itertools.count()
 
 
+def can_hint(interface: str, channel: str, exc: BaseException) -> str:
+    """What to try when a CAN bus cannot be opened: the likely causes, and the commands that bring
+    a SocketCAN interface up (appended to the error; empty where there is nothing to add)."""
+    if interface != "socketcan":
+        return (f"; is the {interface} adapter plugged in and its driver installed? (a virtual rig, "
+                "`--rig cnc-virtual`, needs no hardware)") if interface not in ("virtual", "udp_multicast") else ""
+    errno_ = getattr(exc, "errno", None)
+    if errno_ == 97:                             # EAFNOSUPPORT: no CAN in this kernel
+        why = "this kernel has no SocketCAN (modprobe can can_raw; a VM or container may not offer it)"
+    elif errno_ == 19:                           # ENODEV: no such interface
+        why = f"there is no interface {channel} (`ip link show {channel}`; is the adapter plugged in?)"
+    else:
+        why = f"is {channel} up? (`ip -details link show {channel}`)"
+    return (f"; {why}. To bring a SocketCAN interface up: `sudo ip link set {channel} type can bitrate 1000000` and "
+            f"`sudo ip link set {channel} up` (docs/lab-pc.md). A virtual rig, `--rig cnc-virtual`, needs no hardware")
+
+
 class CanTransport(Transport):
     """A python-can bus as a :class:`Transport`.
 
@@ -44,7 +61,7 @@ class CanTransport(Transport):
         try:
             self._bus = can.Bus(interface=interface, channel=channel, **options)
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-            raise TransportError(f"cannot open CAN bus {self.description}: {exc}") from exc
+            raise TransportError(f"cannot open CAN bus {self.description}: {exc}{can_hint(interface, channel, exc)}") from exc
         if interface == "udp_multicast" and multicast_interface:
             self._pin_multicast(multicast_interface)
         # udp_multicast fast path: python-can's own datagram reader and unpacker, with our own

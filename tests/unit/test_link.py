@@ -7,7 +7,7 @@ import pytest
 import zmq
 
 from gateway.link import MESSAGES_PER_SERVICE, STRANGER_MESSAGES_PER_SAMPLE, STRANGER_REPLIES, ControllerLink
-from hillink.protocol import GatewayClient, OutputInfo, RigInfo, SignalInfo, pack, unpack
+from hillink.protocol import GatewayClient, GatewayError, OutputInfo, RigInfo, SignalInfo, pack, unpack
 
 RIG = RigInfo("link-test", "cnc", 1e-3, "lockstep", (SignalInfo("x_mm", "mm"),),
               (OutputInfo("u_x", "V", -10, 10, 0), OutputInfo("u_y", "V", -10, 10, 0)))
@@ -153,3 +153,15 @@ def test_a_controller_that_failed_says_so_in_its_bye(link):
     client.close("KeyError: 'x'")
     serve(link, lambda: link.slot is None)
     assert link.failures and "KeyError: 'x'" in link.failures[0][1] and "'broken'" in link.failures[0][1]
+
+
+def test_a_client_with_no_gateway_says_so_early_and_waits_on(tmp_path):
+    """Any start order: a controller started before its gateway waits for it (up to its connect
+    time-out), but says after a few seconds that none has answered and how to start one."""
+    said = []
+    client = GatewayClient(f"ipc://{tmp_path}/nobody", "early", lane=False)
+    t0 = time.monotonic()
+    with pytest.raises(GatewayError, match="no gateway answered"):
+        client.connect(1.0, notice=said.append, notice_after_s=0.3)
+    assert said == [0.3] and time.monotonic() - t0 >= 1.0          # told once, and it waited on
+    client.close()

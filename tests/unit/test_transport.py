@@ -89,6 +89,19 @@ def test_bad_transport_is_a_transport_error():
         CanTransport("no_such_interface", "x")
 
 
+def test_a_socketcan_bus_that_cannot_open_says_what_to_try():
+    """No SocketCAN here (this kernel has none, as many VMs): the error names the likely cause and
+    the commands that bring an interface up, and that a virtual rig needs no hardware."""
+    from drivers.errors import TransportError
+    with pytest.raises(TransportError) as e:
+        CanTransport("socketcan", "can7")
+    msg = str(e.value)
+    assert msg.startswith("cannot open CAN bus can:socketcan:can7: ")
+    assert "sudo ip link set can7 type can bitrate 1000000" in msg and "`sudo ip link set can7 up`" in msg
+    assert "A virtual rig, `--rig cnc-virtual`, needs no hardware" in msg
+    assert ("no SocketCAN" in msg) or ("no interface can7" in msg) or ("is can7 up" in msg)
+
+
 SENDER = textwrap.dedent('''
     import sys, time
     from drivers.schema import load_schema
