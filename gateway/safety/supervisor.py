@@ -184,7 +184,7 @@ class SafetySupervisor:
         # (at least one code: a slew below it would never move)
         self.slew_V = in_codes(slew, outputs, q)
         self._slewing = [False] * self.n
-        self._slew_n = 0                       # updates since the slews began
+        self._slew_left = [0] * self.n         # updates left of each output's slew (its own window)
         # the window after a gap lasts at most what crossing the whole range takes (40 updates at
         # +-10 V and 0.5 V an update)
         self._resume_updates = max(1, math.ceil(max((2.0 * lim / st for lim, st in zip(self.limit, self.slew_V) if st > 0),
@@ -470,13 +470,15 @@ class SafetySupervisor:
         (per update: the DAC held through a stall); it ends only where a command met it (a sample
         without one holds, and the ramp goes on from there when the next command comes), or after
         the updates crossing the whole range takes (a command that keeps swinging faster than the
-        slew is not held back for ever; one that goes one way has met it by then)."""
-        self._slew_n += 1
-        if self._slew_n > self._resume_updates:
-            self._slewing = [False] * self.n
-            return
+        slew is not held back for ever; one that goes one way has met it by then). Each output
+        counts its own updates: one released while another slews gets the whole window."""
+        left = self._slew_left
         for i in range(self.n):
             if self._slewing[i]:
+                left[i] -= 1
+                if left[i] < 0:
+                    self._slewing[i] = False
+                    continue
                 step = self.slew_V[i]
                 prev = self.last_applied[i]
                 d = u[i] - prev
@@ -489,9 +491,9 @@ class SafetySupervisor:
     def _start_slew(self, outputs) -> None:
         """Slew these outputs from what is applied until a command meets them (at most as many
         updates as crossing the whole range takes)."""
-        if not any(self._slewing):
-            self._slew_n = 0
         for i in outputs:
+            if not self._slewing[i]:
+                self._slew_left[i] = self._resume_updates
             self._slewing[i] = True
 
     def _hold(self, k: int) -> list[float]:
