@@ -11,6 +11,7 @@ to ``""`` to let the kernel choose (a multi-host test bench).
 """
 from __future__ import annotations
 
+import errno
 import itertools
 import logging
 import os
@@ -28,21 +29,27 @@ log = logging.getLogger(__name__)
 _tokens = itertools.count()
 
 
-def can_hint(interface: str, channel: str, exc: BaseException) -> str:
+def can_hint(interface: str, channel: str, exc: BaseException, bitrate: int | None = None) -> str:
     """What to try when a CAN bus cannot be opened: the likely causes, and the commands that bring
-    a SocketCAN interface up (appended to the error; empty where there is nothing to add)."""
+    a SocketCAN interface up (appended to the error; empty where there is nothing to add: bad
+    options, a stand-in interface)."""
+    if isinstance(exc, can.CanInterfaceNotImplementedError):
+        return f"; python-can has no interface {interface!r} (socketcan, pcan, kvaser, gs_usb, slcan, ...)"
+    if not isinstance(exc, (OSError, can.CanInitializationError)) or interface in ("virtual", "udp_multicast"):
+        return ""
     if interface != "socketcan":
-        return (f"; is the {interface} adapter plugged in and its driver installed? (a virtual rig, "
-                "`--rig cnc-virtual`, needs no hardware)") if interface not in ("virtual", "udp_multicast") else ""
+        return (f"; is the {interface} adapter (or service) there and its driver installed? A virtual rig, "
+                "`--rig cnc-virtual`, needs no hardware")
     errno_ = getattr(exc, "errno", None)
-    if errno_ == 97:                             # EAFNOSUPPORT: no CAN in this kernel
+    if errno_ == errno.EAFNOSUPPORT:
         why = "this kernel has no SocketCAN (modprobe can can_raw; a VM or container may not offer it)"
-    elif errno_ == 19:                           # ENODEV: no such interface
+    elif errno_ == errno.ENODEV:
         why = f"there is no interface {channel} (`ip link show {channel}`; is the adapter plugged in?)"
     else:
         why = f"is {channel} up? (`ip -details link show {channel}`)"
-    return (f"; {why}. To bring a SocketCAN interface up: `sudo ip link set {channel} type can bitrate 1000000` and "
-            f"`sudo ip link set {channel} up` (docs/lab-pc.md). A virtual rig, `--rig cnc-virtual`, needs no hardware")
+    return (f"; {why}. To bring a SocketCAN interface up: `sudo ip link set {channel} type can bitrate "
+            f"{bitrate or 1000000}` (the rig's transport.bitrate) and `sudo ip link set {channel} up` "
+            f"(docs/lab-pc.md). A virtual rig, `--rig cnc-virtual`, needs no hardware")
 
 
 class CanTransport(Transport):
@@ -61,7 +68,8 @@ class CanTransport(Transport):
         try:
             self._bus = can.Bus(interface=interface, channel=channel, **options)
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-            raise TransportError(f"cannot open CAN bus {self.description}: {exc}{can_hint(interface, channel, exc)}") from exc
+            hint = can_hint(interface, channel, exc, options.get("bitrate"))
+            raise TransportError(f"cannot open CAN bus {self.description}: {exc}{hint}") from exc
         if interface == "udp_multicast" and multicast_interface:
             self._pin_multicast(multicast_interface)
         # udp_multicast fast path: python-can's own datagram reader and unpacker, with our own

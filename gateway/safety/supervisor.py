@@ -488,11 +488,11 @@ class SafetySupervisor:
                 else:
                     u[i] = prev + (step if d > 0 else -step)
 
-    def _start_slew(self, outputs) -> None:
+    def _start_slew(self, outputs, fresh: bool = False) -> None:
         """Slew these outputs from what is applied until a command meets them (at most as many
         updates as crossing the whole range takes)."""
         for i in outputs:
-            if not self._slewing[i]:
+            if fresh or not self._slewing[i]:        # (a gap slew begun while it was held counted down meanwhile)
                 self._slew_left[i] = self._resume_updates
             self._slewing[i] = True
 
@@ -569,7 +569,7 @@ class SafetySupervisor:
     def _update_held(self, held: list) -> None:
         for i in range(self.n):
             if self._held_prev[i] and not held[i]:
-                self._start_slew((i,))        # released: slew from the safe value it held
+                self._start_slew((i,), fresh=True)   # released: slew from the safe value it held, a whole window
         self._held_prev = held
         self.held = {self.outputs[i]: next((f.key for f in self.latched.values() if i in f.outputs_i), None)
                      or next((f"waiting for {n}" for n, outs in self.waiting.items() if i in outs), RESUMING)

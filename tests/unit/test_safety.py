@@ -780,11 +780,12 @@ def test_an_input_its_answering_node_does_not_send_is_a_stale_sensor_not_waiting
     assert "stale_sensor:y" in sup.latched and sup.waiting == {}
 
 
-def test_an_output_released_while_another_slews_gets_its_whole_slew(cnc):
+@pytest.mark.parametrize("gapped", [False, True])
+def test_an_output_released_while_another_slews_gets_its_whole_slew(cnc, gapped):
     """Staggered releases (x's node joins, y's 30 samples later): u_x slews towards a command that
     swings faster than the slew and never meets it; u_y, released later, still ramps 0.5 V an
     update all the way to its 9.5 V (a window shared by all outputs ended u_y's slew early: a
-    5 -> 9.5 V step)."""
+    5 -> 9.5 V step; so did a gap slew begun while u_y was still held)."""
     sup, ds = cnc
     sup.mark_absent("x"), sup.mark_absent("y")
     x, y = ds.inputs["x"], ds.inputs["y"]
@@ -795,6 +796,7 @@ def test_an_output_released_while_another_slews_gets_its_whole_slew(cnc):
             y.position_mm, y.velocity_mm_s, y.last_k = 0.0, 0.0, k
         sup.observe_inputs(k)
         sup.take_resumed(k)
-        applied.append(sup.check(k, [8.0 if k % 2 else -8.0, 9.5]))
+        gap = gapped and 101 <= k <= 103                # (a controller 3 ms late: a gap slew of every output)
+        applied.append(sup.check(k, None if gap else [8.0 if k % 2 else -8.0, 9.5]))
     uy = np.array(applied)[:, 1]
     assert np.abs(np.diff(uy)).max() <= 0.5 + 1e-9 and uy[-1] == 9.5, uy
