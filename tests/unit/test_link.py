@@ -61,12 +61,16 @@ def test_a_flooding_stranger_costs_bounded_work_per_service_and_few_replies(link
     for k in range(100):
         link.publish({"type": "sample", "k": k})            # (no controller: nothing is sent)
         before = link.refused_messages
-        got = 0
-        for _ in range(3):
+        got, n, until = 0, 0, time.monotonic() + 1.0
+        # three services a sample, and more while fewer than a sample's 8 have come: ZeroMQ's I/O
+        # thread refills the gateway's queue as it is read, and on a loaded host it lags (a fixed
+        # three services once found the queue short in 78 of 100 samples: the test, not the link)
+        while n < 3 or (got < STRANGER_MESSAGES_PER_SAMPLE and time.monotonic() < until):
             seen = link.refused_messages + link.unread_messages
             link.service(0.0, k)
             read.append(link.refused_messages + link.unread_messages - seen)
             got += read[-1]
+            n += 1
         handled.append((link.refused_messages - before, got))
     elapsed = time.monotonic() - t0
     # a service reads at most its 64 (ZeroMQ's I/O thread refills the gateway's queue as it is read:
@@ -74,7 +78,7 @@ def test_a_flooding_stranger_costs_bounded_work_per_service_and_few_replies(link
     # each sample read, not assumed); a sample handles the first 8 it read, the rest unread
     assert max(read) == MESSAGES_PER_SERVICE and all(r <= MESSAGES_PER_SERVICE for r in read)
     assert all(h == min(STRANGER_MESSAGES_PER_SAMPLE, got) for h, got in handled), handled
-    assert sum(h == STRANGER_MESSAGES_PER_SAMPLE for h, _ in handled) >= 50        # (50 000 queued: mostly full)
+    assert all(h == STRANGER_MESSAGES_PER_SAMPLE for h, _ in handled), handled     # (50 000 queued: every sample full)
     replies = 0
     while flood.poll(100):
         assert unpack(flood.recv())["type"] == "error"
