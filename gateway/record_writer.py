@@ -18,6 +18,7 @@ import signal
 import sys
 
 from gateway.clock import usable_cpus
+from hilconf.shm import runs_realtime
 from gateway.recorder import RecordFile, Ring
 
 
@@ -31,7 +32,7 @@ def off_the_loop(loop_cpus) -> dict:
     got: dict = {}
     tids = [int(t) for t in os.listdir("/proc/self/task")]
     try:
-        if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR):
+        if runs_realtime():
             for t in tids:
                 os.sched_setscheduler(t, os.SCHED_OTHER, os.sched_param(0))
             got["policy"] = "SCHED_OTHER"

@@ -43,6 +43,12 @@ def store_order_refusal() -> str | None:
     return None
 
 
+def runs_realtime(pid: int = 0) -> bool:
+    """Whether process ``pid`` (0: this one) runs SCHED_FIFO or SCHED_RR (``SCHED_RESET_ON_FORK``,
+    which ``chrt -R`` adds to the policy, ignored)."""
+    return os.sched_getscheduler(pid) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR)
+
+
 def available() -> str | None:
     """None when shared memory works here, else why not."""
     if SYS_FUTEX is None:

@@ -53,7 +53,7 @@ import time
 from collections import deque
 
 from hilconf.shm import WAIT_CAP_S as _WAIT_CAP_S
-from hilconf.shm import Futex, available, reap_dead
+from hilconf.shm import Futex, available, reap_dead, runs_realtime
 
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
@@ -400,8 +400,7 @@ class ShmTransport(Transport):
         end = None if timeout_s is None else now + int(timeout_s * 1e9)
         if self._auto_spin and now >= self._policy_at_ns:     # (one system call a second)
             self._policy_at_ns = now + 1_000_000_000
-            rt = os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR)
-            self.spin_ns = int((RT_NODE_SPIN_US if rt else SPIN_US) * 1000)
+            self.spin_ns = int((RT_NODE_SPIN_US if runs_realtime() else SPIN_US) * 1000)
         spin_end = now + self.spin_ns
         yield_ = os.sched_yield
         while True:

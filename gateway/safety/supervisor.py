@@ -361,10 +361,17 @@ class SafetySupervisor:
                                 + (f": {', '.join(self.outputs[i] for i in sorted(released))} released to the "
                                    f"controller once it resumes" if released else ""))
         if released:
-            self._resumed = True
-            self._resume_k = None
-            self._releasing = tuple(sorted(released | set(self._releasing)))
-        self._refresh_held()                   # (the sample that says resumed shows what is held now)
+            self._release(released)
+        else:
+            self._refresh_held()               # (the sample that says resumed shows what is held now)
+
+    def _release(self, outputs: set[int]) -> None:
+        """Release ``outputs`` to the controller once it resumes (a reset, a join): safe until its
+        command for the sample that says ``resumed``, then a slew from safe."""
+        self._resumed = True
+        self._resume_k = None
+        self._releasing = tuple(sorted(outputs | set(self._releasing)))
+        self._refresh_held()                   # (a reply or sample shows what is held now, not before)
 
     def _overdue(self, k: int, name: str) -> None:
         """A waiting input whose node answered with its other inputs ``stale_after_samples`` ago:
@@ -598,10 +605,7 @@ class SafetySupervisor:
             released.update(f.outputs_i)
         released -= {i for g in self.latched.values() for i in g.outputs_i}
         if cleared:
-            self._resumed = True
-            self._resume_k = None
-            self._releasing = tuple(sorted(released | set(self._releasing)))
-            self._refresh_held()      # the reply's status says what is held now, not before the reset
+            self._release(released)
         self.event(k, "reset", f"cleared {cleared or 'nothing'}" + (f"; kept {kept}" if kept else ""))
         return {"cleared": cleared, "kept": kept}
 
