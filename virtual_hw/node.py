@@ -17,11 +17,13 @@ Per frame received:
   ``SYNC_GAP``. Only up to ``[devices.sync] max_gap_samples`` (:class:`SyncPolicy`): a SYNC whose
   counter jumps further is refused, not advanced through (``SYNC_REFUSED``), unless the next SYNC
   follows it in sequence (the gateway really stalled that long: the node re-locks, advancing by the
-  gap); a random forged counter rarely has its successor next;
+  gap); a random forged counter rarely has its successor next. A SYNC(0) out of sequence (beyond
+  that gap) is a restarted gateway's join: the node counts from 0 again, its plant going on as it was;
 - where the carrier says who sent a frame (the CAN stand-in), the node takes SYNC and its commands
   from the sender of the first SYNC only; any other sender's SYNC or command is counted, not used,
-  and reported as ``SECOND_SENDER`` in the next heartbeat. On a real CAN bus nothing tells senders
-  apart: there a forged command reaches the device (docs/hostile-bus.md, "What the gateway cannot protect");
+  and reported as ``SECOND_SENDER`` in the next heartbeat, until the master has sent no SYNC for
+  ``MASTER_SILENT_S``: then a new sender's SYNC(0) (a restarted gateway) makes it the master. On a
+  real CAN bus nothing tells senders apart: there a forged command reaches the device (docs/hostile-bus.md, "What the gateway cannot protect");
 - anything else (other nodes' frames) is ignored.
 
 Fault injection (``[devices.faults]`` in the rig file, :class:`FaultInjection`): ``lost_answers``
@@ -59,6 +61,8 @@ ERR_BAD_COMMAND = ERROR_CODES.index("BAD_COMMAND")
 ERR_SECOND_SENDER = ERROR_CODES.index("SECOND_SENDER")
 #: With --idle-exit, how long a node waits at most for its first SYNC, s.
 FIRST_SYNC_WAIT_S = 60.0
+#: a SYNC(0) from a new sender is a restarted gateway's join once the master has been silent this long (s)
+MASTER_SILENT_S = 0.5
 ERR_SYNC_REFUSED = ERROR_CODES.index("SYNC_REFUSED")
 
 
@@ -121,6 +125,7 @@ class NodeHost:
         self.sync_policy = sync or SyncPolicy()
         self._max_gap = self.sync_policy.max_gap_samples
         self._refused_counter: int | None = None     # the last SYNC counter refused as a jump
+        self._master_sync_t = float("-inf")          # monotonic s of the last SYNC taken
         self.master: str | None = None               # the sender of the first SYNC (where the carrier tells)
         self.foreign: Counter[str] = Counter()       # frames from a second sender, by message
         self.faults = faults or FaultInjection()
@@ -149,7 +154,7 @@ class NodeHost:
         if (sender is not None or self.master is not None) and frame.arbitration_id in self._guarded:
             if self.master is None and frame.arbitration_id == SYNC_ID:
                 self.master = sender
-            elif sender != self.master:              # SYNC or a command from a second sender
+            elif sender != self.master and not self._takes_over(frame, sender):   # a second sender
                 codec = self.schema.by_id(frame.arbitration_id)
                 self.foreign[codec.name if codec is not None else "?"] += 1
                 self.pending_error = ERR_SECOND_SENDER
@@ -164,13 +169,34 @@ class NodeHost:
         self.dispatcher.dispatch(frame, max(self.k, 0))
         return []
 
+    def _takes_over(self, frame: Frame, sender: str | None) -> bool:
+        """A restarted gateway is a new sender: its join's SYNC(0) is taken, and it becomes the
+        master, once the master has sent no SYNC for :data:`MASTER_SILENT_S` (a second sender
+        while the master runs is still refused)."""
+        if frame.arbitration_id != SYNC_ID or frame.data[:1] != b"\x00" or frame.error is not None:
+            return False
+        if time.monotonic() - self._master_sync_t < MASTER_SILENT_S:
+            return False
+        log.info("SYNC(0) from a new sender after %.1f s without the gateway's SYNC: following it (a restarted gateway)",
+                 time.monotonic() - self._master_sync_t)
+        self.master = sender
+        self.counts["new_masters"] += 1
+        return True
+
     def _on_sync(self, counter: int) -> list[tuple[int, bytes]]:
+        self._master_sync_t = time.monotonic()
+        expected = (self.k + 1) & 0xFF
+        gap = (counter - expected) & 0xFF
         if self.k < 0:
             self.k = 0 if counter == 0 else counter   # join at the bus's sample number (mod 256)
             self.state = OPERATIONAL
+        elif counter == 0 and self.k & 0xFF and gap >= self._max_gap:
+            # a restarted gateway's join (a jump to 0 the rig allows is a stall through the wrap):
+            # the plant goes on as it was, no step, no reset; the node counts from 0 again
+            self.k = 0
+            self._refused_counter = None
+            self.counts["rejoins"] += 1
         else:
-            expected = (self.k + 1) & 0xFF
-            gap = (counter - expected) & 0xFF
             if self._max_gap <= gap < 128:              # a jump further than the rig allows
                 relock = self._refused_counter is not None and counter == (self._refused_counter + 1) & 0xFF
                 if not relock:
@@ -187,6 +213,7 @@ class NodeHost:
                     self.plant.step()
                 self.k += gap
             elif gap:                                   # a repeated/old SYNC: answer again, no step
+                self.counts["repeated_syncs"] += 1
                 return self.plant.measurements()
             self.plant.step()
             self.k += 1
@@ -205,6 +232,8 @@ class NodeHost:
     def status(self) -> dict:
         return {"k": self.k, "syncs": self.counts["syncs"], "lost_answers": self.counts["lost_answers"], "sync_gaps": self.sync_gaps,
                 "missed_syncs": self.missed_syncs, "refused_syncs": self.counts["refused_syncs"],
+                "repeated_syncs": self.counts["repeated_syncs"], "rejoins": self.counts["rejoins"],
+                "new_masters": self.counts["new_masters"],
                 "second_sender": dict(self.foreign), "rejected": self.dispatcher.rejections(),
                 "plant": self.plant.status(), "process": self.cost.report(self.counts["syncs"])}
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hillink.protocol import wait_status
+from drivers.transport import can_standin
 from hiltools import launch, records
 
 from .helpers import session
@@ -87,3 +88,53 @@ def test_a_run_whose_devices_never_answer_ends_with_exit_1_saying_so(tmp_path):
     r = records.load(str(tmp_path / "none.h5"))
     assert [e["kind"] for e in r["events"]].count("waiting") == 2 and np.all(r["applied"] == 0.0)
     assert not any(e["latched"] for e in r["events"])
+
+
+
+#: where the nodes' counter is when the gateway stops (its sample & 0xFF): a new SYNC(0) was, before
+#: issue 32, answered as a repeat with the plant frozen (1-128), refused as a jump (129-224, the
+#: rig's max_gap_samples 32), or advanced through as lost SYNCs (225-255)
+RESTART_WINDOWS = ((20, 90), (140, 200), None)
+
+
+@pytest.mark.parametrize("carrier", ["shm", "can"])
+def test_a_gateway_restarted_while_its_devices_run_joins_them_at_once(tmp_path, carrier):
+    """The virtual CNC keeps running while the gateway (and its PID) is stopped and started again,
+    twice, stopped where the nodes' counter makes a new SYNC(0) first a 'repeat', then a 'jump':
+    the new gateway's SYNC(0) is a join to the nodes either way (before, the plant froze for up to
+    128 samples, or the join waited its 5 s and the inputs were waited for), so each new gateway
+    serves within seconds, nobody waited for, no fault. On the CAN stand-in the new gateway is a
+    new sender too, followed once the old one has been silent (the nodes refused it before)."""
+    cfg, over = session("cnc-virtual", *(can_standin("239.79.1.2", 47002) if carrier == "can" else ()))
+    eps = cfg.gateway.endpoints
+    procs = []
+    try:
+        dev = launch.start_virtual(cfg, "cnc-virtual", over)
+        procs.append(dev)
+        for run, window in enumerate(RESTART_WINDOWS):
+            rec = str(tmp_path / f"run{run}.h5")
+            gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, None)
+            ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
+                                          idle_exit_s=20)
+            procs += [gw, ctl]
+            lo, hi = window or (0, 255)
+            _status(eps, lambda s: s["state"] == "serving" and s["samples"] > 300 and lo <= s["sample"] & 0xFF <= hi,
+                    f"serving, at a counter in {lo}-{hi}")
+            gw.popen.send_signal(signal.SIGTERM)
+            gw.popen.wait(15)
+            ctl.stop()
+            assert gw.popen.returncode == 0, gw.lines[-20:]
+            assert (gw.last_json() or {}).get("faults") == [], gw.lines[-5:]
+            said = "\n".join(gw.errors)
+            assert "did not answer SYNC(0)" not in said and "has not answered yet" not in said, said[-2000:]
+            r = records.load(rec)
+            assert "waiting" not in [e["kind"] for e in r["events"]], r["events"]
+            assert not any(e["latched"] for e in r["events"]), r["events"]
+        dev.stop()
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    st = dev.last_json()
+    assert st["rejoins"] == 2 and st["refused_syncs"] == 0 and set(st["second_sender"]) <= {"SYNC"}, st
+    assert st["new_masters"] == (2 if carrier == "can" else 0), st
+    assert st["repeated_syncs"] <= 10 * len(RESTART_WINDOWS), st        # the joins' own repeats, no frozen plant

@@ -170,3 +170,42 @@ def test_sync_and_commands_from_a_second_sender_are_not_taken(host, schema):
         if heartbeat_error(schema, out) is not None:
             break
     assert heartbeat_error(schema, out) == "SECOND_SENDER"
+
+
+@pytest.mark.parametrize("k_before", [40, 100, 200, 300])
+def test_a_restarted_gateways_sync0_is_a_join_from_any_counter(host, k_before):
+    """A gateway restarted while the node runs starts again at SYNC(0): whatever the node's counter
+    (a jump 'ahead' the rig refuses, or 'behind' that would be answered as a repeat and freeze the
+    plant), the node counts from 0 again at once, its plant going on where it was, no step."""
+    for k in range(k_before + 1):
+        host.handle(sync(k))
+    t = host.plant.t_s
+    assert host.handle(sync(0)) != [] and host.k == 0 and host.plant.t_s == t
+    assert host.handle(sync(0)) != [] and host.k == 0 and host.plant.t_s == t      # the join's repeat
+    for k in range(1, 5):
+        assert host.handle(sync(k)) != []
+    assert host.k == 4 and host.plant.t_s == pytest.approx(t + 4e-3)
+    assert host.status()["rejoins"] == 1 and host.status()["refused_syncs"] == 0
+
+
+def test_the_wrap_and_a_stall_through_it_are_not_a_rejoin(host):
+    for k in range(256):
+        host.handle(sync(k))
+    host.handle(sync(256))                               # counter 0 in sequence: the wrap
+    assert host.k == 256
+    for k in range(257, 500):
+        host.handle(sync(k))
+    host.handle(sync(512 + 3))                           # a stall of 16 samples through the wrap
+    assert host.k == 515 and host.status()["rejoins"] == 0
+
+
+def test_a_new_sender_is_followed_only_once_the_master_has_gone_quiet(host, monkeypatch):
+    import virtual_hw.node as node
+    for k in range(50):
+        host.handle(sync(k, "old-gw"))
+    assert host.handle(sync(0, "new-gw")) == [] and host.k == 49     # the master runs: refused
+    monkeypatch.setattr(node, "MASTER_SILENT_S", 0.0)                    # ... it has gone quiet
+    assert host.handle(sync(0, "new-gw")) != [] and host.k == 0 and host.master == "new-gw"
+    assert host.handle(sync(1, "new-gw")) != [] and host.k == 1
+    assert host.handle(sync(50, "old-gw")) == []                         # the old one is the stranger now
+    assert host.status()["new_masters"] == 1
