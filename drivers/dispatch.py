@@ -14,7 +14,8 @@ This is the one place a bad frame is handled. For each received frame the dispat
 
 Plausibility the dispatcher itself checks (``implausible``): with :attr:`one_answer_per_sample`
 on (the gateway's loop, after the join), a second frame of one message in one sample (a device
-answers each SYNC once: the second one is someone else's, or a fault); a heartbeat of a node the
+answers each SYNC once: the second one is someone else's, or a fault; after none in the sample
+before, a device late by a sample catching up, routine on a loaded host and logged at INFO); a heartbeat of a node the
 rig does not declare (scope ``nodes``). Frames on the ids only the gateway sends
 (:meth:`guard`: SYNC, the command ids) are ``intrusion`` on the ``bus`` scope, and counted per id
 in :attr:`foreign` for the safety supervisor's ``bus_intrusion`` interlock: the carriers never hand
@@ -35,6 +36,9 @@ from .schema import MessageCodec, Schema
 from .transport.base import Frame, Transport
 
 log = logging.getLogger("drivers.dispatch")
+#: a second frame of a message in one sample after none in the sample before: a device that was
+#: late by a sample catching up (routine on a loaded host; still refused and counted)
+CAUGHT_UP = "caught-up"
 
 #: Scope of rejections no driver can own (unknown ids, carrier-level garbage, intrusions).
 BUS_SCOPE = "bus"
@@ -66,6 +70,7 @@ class FrameDispatcher:
         self._again = {fid: tuple(d.answered_again for d in ds if getattr(d, "answered_again", None))
                        for fid, (codec, ds) in routes.items()}
         self._answered = {fid: -1 for fid in self._routes}    # the sample each message last answered
+        self._after_gap = {fid: False for fid in self._routes}  # ... and whether it had missed the one before
         #: refuse a second frame of one message in one sample (the gateway turns it on after the join)
         self.one_answer_per_sample = False
         #: a heartbeat of a node the rig does not declare is implausible (the gateway's, which knows
@@ -79,7 +84,7 @@ class FrameDispatcher:
         self.rejected: Counter[tuple[str, str]] = Counter()
         self.ignored: Counter[str] = Counter()   # known frames no driver here listens to
         self.accepted = 0
-        self._logged: set[tuple[str, str]] = set()
+        self._logged: set[tuple[str, str, str]] = set()
 
     def dispatch(self, frame: Frame, k: int) -> bool:
         """Process one frame received in sample ``k``; True when a driver took it."""
@@ -106,8 +111,12 @@ class FrameDispatcher:
             return False
         codec, drivers, checks = route
         if self.one_answer_per_sample and self._answered[fid] == k:
-            self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
-                                                         "(a device answers each SYNC once)")
+            if self._after_gap[fid]:        # the first was the late answer of a missed sample: routine
+                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k}, after "
+                                     "none in the one before (a device late by a sample catching up)", CAUGHT_UP)
+            else:
+                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
+                                                             "(a device answers each SYNC once)")
             for again in self._again[fid]:
                 try:
                     again(k)
@@ -137,6 +146,7 @@ class FrameDispatcher:
                 self._reject(d.name, exc.reason, f"{codec.name}: {exc.detail}", (d,))
             except Exception as exc:  # a driver that cannot take a value keeps its last good one
                 self._reject(d.name, "undecodable", f"{codec.name} rejected by driver: {type(exc).__name__}: {exc}", (d,))
+        self._after_gap[fid] = 0 <= self._answered[fid] < k - 1
         self._answered[fid] = k
         self.accepted += 1
         return True
@@ -146,6 +156,7 @@ class FrameDispatcher:
         self.one_answer_per_sample = on
         for fid in self._answered:
             self._answered[fid] = -1
+            self._after_gap[fid] = False
 
     def guard(self, frame_ids) -> None:
         """Ids only this end sends (SYNC, commands): any received is an ``intrusion``."""
@@ -180,18 +191,21 @@ class FrameDispatcher:
             n += self.dispatch(frame, k)
         return n
 
-    def _reject_drivers(self, drivers, reason: str, detail: str) -> None:
+    def _reject_drivers(self, drivers, reason: str, detail: str, kind: str = "") -> None:
         for d in drivers:
-            self._reject(d.name, reason, detail, (d,))
+            self._reject(d.name, reason, detail, (d,), kind)
 
-    def _reject(self, scope: str, reason: str, detail: str, drivers) -> None:
+    def _reject(self, scope: str, reason: str, detail: str, drivers, kind: str = "") -> None:
+        """Count (and the first of each scope, reason and kind, log) a rejection. ``kind``
+        :data:`CAUGHT_UP` is routine on a loaded host (logged at INFO, once, apart from the rest)."""
         self.rejected[(scope, reason)] += 1
         for d in drivers:
             d.reject(reason)
-        if (scope, reason) not in self._logged:
-            self._logged.add((scope, reason))
-            self.log.warning("dropped frame [%s/%s]: %s (further %s rejections on %s are counted, not logged)",
-                             scope, reason, detail, reason, scope)
+        if (scope, reason, kind) not in self._logged:
+            self._logged.add((scope, reason, kind))
+            self.log.log(logging.INFO if kind == CAUGHT_UP else logging.WARNING,
+                         "dropped frame [%s/%s]: %s (further %s%s rejections on %s are counted, not logged)",
+                         scope, reason, detail, kind and kind + " ", reason, scope)
 
     def rejections(self) -> dict[str, dict[str, int]]:
         """``{scope: {reason: count}}`` for every non-zero count."""

@@ -13,6 +13,7 @@ and the gateway exist: it shows the wire end to end, across processes, in about 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import socket
@@ -25,6 +26,11 @@ from drivers.schema import load_schema
 from drivers.transport import TransportConfig, can_standin, open_transport
 from drivers.transport.base import Frame
 from gateway.config import load_rig
+
+#: the self-test's dispatcher logs here, at ERROR and above only: the rejections of the frames it
+#: injects are checked and printed as counts, not warned about on a PASS
+_INJECTED = logging.getLogger("hiltools.wirecheck.injected")
+_INJECTED.setLevel(logging.ERROR)
 
 #: Samples at which the scripted node injects each kind of bad frame (after its good frame).
 INJECT = {"unknown_id": 17, "bad_length": 29, "out_of_range": 41, "undecodable": 53}
@@ -84,6 +90,7 @@ def selftest(samples: int = 500, timeout_s: float = 20.0) -> dict:
     rig = load_rig("cnc-virtual", can_standin(group, port))
     schema = load_schema()
     ds = rig.drivers.build(schema)
+    ds.dispatcher.log = _INJECTED            # the bad frames it injects are expected: counted, not logged
     bus = open_transport(rig.transport)
     proc = subprocess.Popen([sys.executable, "-m", "hiltools.wirecheck", "--group", group,
                              "--port", str(port), "--samples", str(samples)],
