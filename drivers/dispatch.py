@@ -14,8 +14,8 @@ This is the one place a bad frame is handled. For each received frame the dispat
 
 Plausibility the dispatcher itself checks (``implausible``): with :attr:`one_answer_per_sample`
 on (the gateway's loop, after the join), a second frame of one message in one sample (a device
-answers each SYNC once: the second one is someone else's, or a fault; after none in the sample
-before, a device late by a sample catching up, routine on a loaded host and logged at INFO); a heartbeat of a node the
+answers each SYNC once: the second one is someone else's, or a fault; shortly after a sample
+without one, a device that was late catching up, routine on a loaded host and logged at INFO); a heartbeat of a node the
 rig does not declare (scope ``nodes``). Frames on the ids only the gateway sends
 (:meth:`guard`: SYNC, the command ids) are ``intrusion`` on the ``bus`` scope, and counted per id
 in :attr:`foreign` for the safety supervisor's ``bus_intrusion`` interlock: the carriers never hand
@@ -36,9 +36,11 @@ from .schema import MessageCodec, Schema
 from .transport.base import Frame, Transport
 
 log = logging.getLogger("drivers.dispatch")
-#: a second frame of a message in one sample after none in the sample before: a device that was
-#: late by a sample catching up (routine on a loaded host; still refused and counted)
+#: a second frame of a message in one sample within CAUGHT_UP_SAMPLES samples of one that had none
+#: before it (the device's, or the gateway's own late slot): a device that was late catching up,
+#: its late answer taken for a later sample (routine on a loaded host; still refused and counted)
 CAUGHT_UP = "caught-up"
+CAUGHT_UP_SAMPLES = 8
 
 #: Scope of rejections no driver can own (unknown ids, carrier-level garbage, intrusions).
 BUS_SCOPE = "bus"
@@ -70,7 +72,7 @@ class FrameDispatcher:
         self._again = {fid: tuple(d.answered_again for d in ds if getattr(d, "answered_again", None))
                        for fid, (codec, ds) in routes.items()}
         self._answered = {fid: -1 for fid in self._routes}    # the sample each message last answered
-        self._after_gap = {fid: False for fid in self._routes}  # ... and whether it had missed the one before
+        self._gap_k = {fid: -CAUGHT_UP_SAMPLES - 1 for fid in self._routes}  # ... and the last after a sample without
         #: refuse a second frame of one message in one sample (the gateway turns it on after the join)
         self.one_answer_per_sample = False
         #: a heartbeat of a node the rig does not declare is implausible (the gateway's, which knows
@@ -111,9 +113,9 @@ class FrameDispatcher:
             return False
         codec, drivers, checks = route
         if self.one_answer_per_sample and self._answered[fid] == k:
-            if self._after_gap[fid]:        # the first was the late answer of a missed sample: routine
-                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k}, after "
-                                     "none in the one before (a device late by a sample catching up)", CAUGHT_UP)
+            if k - self._gap_k[fid] <= CAUGHT_UP_SAMPLES:   # a late answer, taken for a later sample: routine
+                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k}, "
+                                     "shortly after a sample without one (a device that was late, catching up)", CAUGHT_UP)
             else:
                 self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
                                                              "(a device answers each SYNC once)")
@@ -146,7 +148,8 @@ class FrameDispatcher:
                 self._reject(d.name, exc.reason, f"{codec.name}: {exc.detail}", (d,))
             except Exception as exc:  # a driver that cannot take a value keeps its last good one
                 self._reject(d.name, "undecodable", f"{codec.name} rejected by driver: {type(exc).__name__}: {exc}", (d,))
-        self._after_gap[fid] = 0 <= self._answered[fid] < k - 1
+        if 0 <= self._answered[fid] < k - 1:
+            self._gap_k[fid] = k
         self._answered[fid] = k
         self.accepted += 1
         return True
@@ -156,7 +159,7 @@ class FrameDispatcher:
         self.one_answer_per_sample = on
         for fid in self._answered:
             self._answered[fid] = -1
-            self._after_gap[fid] = False
+            self._gap_k[fid] = -CAUGHT_UP_SAMPLES - 1
 
     def guard(self, frame_ids) -> None:
         """Ids only this end sends (SYNC, commands): any received is an ``intrusion``."""

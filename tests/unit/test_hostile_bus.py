@@ -212,18 +212,19 @@ def test_a_new_sender_is_followed_only_once_the_master_has_gone_quiet(host, monk
 
 
 def test_a_lagging_devices_caught_up_answer_is_refused_but_said_at_info(cnc, schema, caplog):
-    """Two answers in one sample after none in the one before: a device late by a sample (routine
+    """Two answers in one sample shortly after a sample without one: a device that was late (routine
     on a loaded host), refused and counted like any second frame but logged at INFO; a second
-    frame with no gap before it is still a WARNING, logged apart."""
+    frame with no gap in the 8 samples before it is still a WARNING, logged apart."""
     d = cnc.dispatcher
     d.answer_once_per_sample()
     assert d.dispatch(enc(schema, 1, 1), 0)
     with caplog.at_level("INFO", logger="drivers.dispatch"):
         assert d.dispatch(enc(schema, 3, 3), 2)                # sample 1 had none: the late answer of 1
         assert not d.dispatch(enc(schema, 4, 4), 2)            # ... and 2's own: refused, counted
-        assert d.dispatch(enc(schema, 5, 5), 3)
-        assert not d.dispatch(enc(schema, 6, 6), 3)            # no gap before: someone else's
+        for k in range(3, 12):
+            assert d.dispatch(enc(schema, 2 + k, 2 + k), k)
+        assert not d.dispatch(enc(schema, 99, 99), 11)         # 9 samples without a gap: someone else's
     said = [(r.levelname, r.getMessage()) for r in caplog.records if "second frame" in r.getMessage()]
     assert [lv for lv, _ in said] == ["INFO", "INFO", "WARNING", "WARNING"], said       # (x and y)
     assert "catching up" in said[0][1] and "answers each SYNC once" in said[2][1]
-    assert d.rejections() == {"x": {"implausible": 2}, "y": {"implausible": 2}}
+    assert d.rejections() == {"x": {"implausible": 2}, "y": {"implausible": 2}} and cnc.inputs["x"].counts == 13
