@@ -157,3 +157,20 @@ def test_the_record_writer_is_a_process_on_x86_64_and_a_thread_elsewhere_by_defa
     with pytest.raises(ConfigError, match="gateway.record_writer: 'process' is not allowed here: .*store order; "
                                           "this machine is aarch64; allowed: thread, auto"):
         load_rig("cnc-virtual", ['gateway.record_writer="process"'])
+
+
+def test_a_rig_file_path_resolves_from_the_working_directory_for_gateway_and_controller(tmp_path, monkeypatch):
+    """``--rig sub/my-cnc.toml`` from another directory (issue 32 said it worked only from the
+    file's own): the gateway's rig and the controller's endpoints both load it from the cwd."""
+    from gateway.config import rig_path
+    from hillink.protocol import rig_endpoints
+    (tmp_path / "sub").mkdir()
+    src = rig_path("cnc-virtual").read_text().replace('name = "cnc-virtual"', 'name = "my-cnc"')
+    (tmp_path / "sub" / "my-cnc.toml").write_text(src)
+    monkeypatch.chdir(tmp_path)
+    assert load_rig("sub/my-cnc.toml").name == "my-cnc"
+    assert "my-cnc" in rig_endpoints("sub/my-cnc.toml").control
+    monkeypatch.chdir(tmp_path / "sub")
+    assert load_rig("my-cnc.toml").name == "my-cnc" and load_rig("./my-cnc.toml").name == "my-cnc"
+    with pytest.raises(ConfigError, match="my-cnc2.toml"):
+        load_rig("my-cnc2.toml")
