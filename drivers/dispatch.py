@@ -113,17 +113,7 @@ class FrameDispatcher:
             return False
         codec, drivers, checks = route
         if self.one_answer_per_sample and self._answered[fid] == k:
-            if k - self._gap_k[fid] <= CAUGHT_UP_SAMPLES:   # a late answer, taken for a later sample: routine
-                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k}, "
-                                     "shortly after a sample without one (a device that was late, catching up)", CAUGHT_UP)
-            else:
-                self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
-                                                             "(a device answers each SYNC once)")
-            for again in self._again[fid]:
-                try:
-                    again(k)
-                except Exception as exc:  # a driver bug must not stop the loop
-                    self._reject(BUS_SCOPE, "undecodable", f"{codec.name}: answered_again: {type(exc).__name__}: {exc}", ())
+            self._second_frame(fid, codec, drivers, k)
             return False
         try:
             values = codec.decode(frame.data)
@@ -153,6 +143,20 @@ class FrameDispatcher:
         self._answered[fid] = k
         self.accepted += 1
         return True
+
+    def _second_frame(self, fid: int, codec, drivers, k: int) -> None:
+        """Refuse a second frame of one message in sample ``k`` (and tell the drivers that count it)."""
+        if k - self._gap_k[fid] <= CAUGHT_UP_SAMPLES:   # a late answer, taken for a later sample: routine
+            self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k}, "
+                                 "shortly after a sample without one (a device that was late, catching up)", CAUGHT_UP)
+        else:
+            self._reject_drivers(drivers, "implausible", f"{codec.name}: a second frame in sample {k} "
+                                                         "(a device answers each SYNC once)")
+        for again in self._again[fid]:
+            try:
+                again(k)
+            except Exception as exc:  # a driver bug must not stop the loop
+                self._reject(BUS_SCOPE, "undecodable", f"{codec.name}: answered_again: {type(exc).__name__}: {exc}", ())
 
     def answer_once_per_sample(self, on: bool = True) -> None:
         """Refuse a second frame of one message in one sample (``implausible``) from now on."""

@@ -235,6 +235,9 @@ class GatewayService:
                 self.lock.release()
                 raise
             self.bus = LoggedTransport(self.bus, self.buslog)
+        self.safety.watch_transport(self.bus)      # can_bus: the CAN controller's state, its restart
+        self._poll_state = self.bus.poll_state if self.bus.polls_state else None
+        self._poll_every = max(1, round(1.0 / self.T))
         # (transport.wait = "spin": the lane's ends never sleep)
         self.link = ControllerLink(self._ctx, self.outputs, self.rig_info, eps.observe, self.safety.event, lambda: self.k,
                                    LANE_SPIN_ALWAYS_US if self.rig.transport.spinning else LANE_SPIN_US,
@@ -469,6 +472,8 @@ class GatewayService:
         self.clock.after_apply(k)
         self._fill(self._frames.current, k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
         self._frames.finish()
+        if self._poll_state is not None and k % self._poll_every == 0:
+            self._poll_state()                  # an adapter's status word (pcan), once a second
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
@@ -692,8 +697,10 @@ class GatewayService:
 
     def _bus_status(self) -> dict:
         d = self.ds.dispatcher
+        st = getattr(getattr(self, "bus", None), "bus_state", None)
         return {"foreign_frames": d.foreign_total, "foreign_ids": d.foreign_ids(), "first_foreign_k": d.foreign_first_k,
-                "last_foreign_k": d.foreign_last_k, "rejected": d.rejections()}
+                "last_foreign_k": d.foreign_last_k, "rejected": d.rejections(),
+                "can": None if st is None else st.status()}
 
     def summary(self) -> dict:
         st = self.status()

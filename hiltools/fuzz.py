@@ -6,7 +6,9 @@ bus; once the controller commands, a flooder joins the bus and sends ``frames`` 
 (seeded): 30 % on the schema's ids with random payloads of the message's length (forged
 measurements, heartbeats, SYNCs and commands), the rest random standard ids, extended, remote and
 error frames (on the shared-memory carrier, which carries only standard data frames, those are
-random standard ids too). While it floods, ``hil status`` is asked every 0.2 s. Then the record
+random standard ids too; on the CAN stand-in an error frame is read as the controller's state, so
+a forged bus-off may latch ``bus_off``: on a real bus error frames are the gateway's own
+controller's, never another sender's). While it floods, ``hil status`` is asked every 0.2 s. Then the record
 and the gateway's summary are checked:
 
 - the loop survived (the gateway ran to its end and exited 0 or 1, samples kept coming) and

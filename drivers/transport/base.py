@@ -10,6 +10,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
+from ..errors import TransportError
+
 
 class Frame(NamedTuple):
     """One received frame. ``timestamp`` is in seconds (carrier clock); ``error`` is None when usable.
@@ -38,6 +40,18 @@ class Transport(ABC):
 
     #: Short name for logs and status ("can:udp_multicast:239.74.163.2", "zmq:ipc:///tmp/x").
     description: str = "transport"
+    #: the CAN controller's state (:class:`drivers.transport.canstate.CanBusState`); None on a
+    #: carrier without one
+    bus_state = None
+    #: whether :meth:`poll_state` reads anything (an adapter that reports a status word, not error frames)
+    polls_state = False
+
+    def poll_state(self) -> None:
+        """Read the adapter's status into :attr:`bus_state` (once a second, where :attr:`polls_state`)."""
+
+    def restart(self) -> None:
+        """Close and open the carrier again (a CAN adapter re-initialised after bus-off)."""
+        raise TransportError(f"{self.description} cannot be restarted by the gateway")
 
     @abstractmethod
     def send(self, arbitration_id: int, data: bytes) -> None:

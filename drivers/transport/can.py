@@ -24,6 +24,7 @@ from can.interfaces.udp_multicast.utils import unpack_message
 
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
+from .canstate import CanBusState
 
 log = logging.getLogger(__name__)
 _tokens = itertools.count()
@@ -65,18 +66,42 @@ class CanTransport(Transport):
         self.channel = channel
         self.description = f"can:{interface}:{channel}" + (f":{options['port']}" if "port" in options else "")
         self._token = f"hil-{os.getpid()}-{next(_tokens)}"
+        self._options = options
+        self._multicast_interface = multicast_interface
+        self.bus_state = CanBusState()
+        self.polls_state = interface == "pcan"       # python-can's pcan: a status word, not error frames
+        self._open()
+        self._closed = False
+
+    def _open(self) -> None:
+        interface, channel, options = self.interface, self.channel, self._options
         try:
             self._bus = can.Bus(interface=interface, channel=channel, **options)
         except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
             hint = can_hint(interface, channel, exc, options.get("bitrate"))
             raise TransportError(f"cannot open CAN bus {self.description}: {exc}{hint}") from exc
-        if interface == "udp_multicast" and multicast_interface:
-            self._pin_multicast(multicast_interface)
+        if interface == "udp_multicast" and self._multicast_interface:
+            self._pin_multicast(self._multicast_interface)
         # udp_multicast fast path: python-can's own datagram reader and unpacker, with our own
         # frames recognised by their token in the raw datagram (no unpack, no Message for them)
         self._mc = getattr(self._bus, "_multicast", None) if interface == "udp_multicast" else None
         self._token_b = self._token.encode()
-        self._closed = False
+
+    def restart(self) -> None:
+        """Close and open the python-can bus (re-initialises a native adapter after bus-off; a
+        SocketCAN controller is restarted by the kernel, ``restart-ms``, not by this)."""
+        try:
+            self._bus.shutdown()
+        except Exception as exc:         # a dead adapter may fail to close: open anyway
+            log.warning("closing %s for a restart failed: %s", self.description, exc)
+        self._open()
+
+    def poll_state(self) -> None:
+        """python-can's ``pcan``: its status word into :attr:`bus_state`."""
+        try:
+            self.bus_state.from_pcan_status(int(self._bus.status()))
+        except Exception as exc:         # a status read must not stop the loop
+            log.debug("status of %s could not be read: %s", self.description, exc)
 
     def _pin_multicast(self, address: str) -> None:
         """Keep udp_multicast traffic on the interface that owns ``address`` (IPv4 only)."""
@@ -100,6 +125,7 @@ class CanTransport(Transport):
         try:
             self._bus.send(msg)
         except can.CanError as exc:
+            self.bus_state.on_send_failed(exc)
             raise TransportError(f"send on {self.description} failed: {exc}") from exc
 
     def _recv_mc(self, timeout_s: float | None):
@@ -129,8 +155,12 @@ class CanTransport(Transport):
                 timeout_s = 0.0 if timeout_s is not None else None
                 continue  # our own frame, handed back by udp_multicast
             data = bytes(msg.data)
-            if msg.is_error_frame:
-                return Frame(msg.arbitration_id, data, msg.timestamp, msg.is_extended_id, "CAN error frame")
+            if msg.is_error_frame:          # the controller's state (error-passive, bus-off, ...), not a frame
+                self.bus_state.on_error_frame(msg.arbitration_id, data)
+                timeout_s = 0.0 if timeout_s is not None else None
+                continue
+            if self.bus_state.down_by_send:
+                self.bus_state.on_frame()
             if msg.is_remote_frame:
                 return Frame(msg.arbitration_id, b"", msg.timestamp, msg.is_extended_id,
                              f"remote (RTR) frame for id 0x{msg.arbitration_id:X} carries no payload")

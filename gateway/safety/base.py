@@ -22,7 +22,7 @@ MAX_FAULT_KINDS = 16
 #: Event kinds besides the faults: interventions and the service's own events (recorded, counted).
 ROUTINE_KINDS = ("non_finite", "clamped", "outward_blocked", "reset", "overrun", "controller",
                  "out_of_step", "retract", "resumed", "input_jump", "program_start", "hold_expired",
-                 "slew_limited", "joined", "waiting")
+                 "slew_limited", "joined", "waiting", "bus_state")
 #: the longest event kind the record holds (its events' ``kind`` is 24 bytes)
 MAX_KIND_CHARS = 24
 #: the entry-point group of interlocks in other packages: ``kind = "module"`` (the module registers)
@@ -119,7 +119,7 @@ class Interlock:
     (a reset cleared it), :meth:`input_jumped` (an input came back from silence elsewhere),
     :meth:`failed` (a part outside the loop failed: ``what`` is ``"controller"`` (it said so in
     its bye) or ``"recorder"`` (the record cannot be written)),
-    :meth:`attach` (the gateway's frame dispatcher). Only the hooks a class overrides are called
+    :meth:`attach` (the gateway's frame dispatcher), :meth:`attach_transport` (its device bus). Only the hooks a class overrides are called
     per sample. Class attributes: ``fault`` (the fault kind it latches: a bit of the record's
     faults word), ``always`` (every rig has one, with default settings when its table is left out:
     at most one then), ``last`` (its :meth:`limit` runs after every other one's), ``ramps_to_safe``
@@ -156,6 +156,9 @@ class Interlock:
         pass
 
     def attach(self, dispatcher) -> None:
+        pass
+
+    def attach_transport(self, bus) -> None:
         pass
 
     def still_present(self, f: "Fault", k: int) -> str | None:

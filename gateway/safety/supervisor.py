@@ -314,6 +314,12 @@ class SafetySupervisor:
         for il in self.interlocks:
             il.attach(dispatcher)
 
+    def watch_transport(self, transport) -> None:
+        """Hand the gateway's device bus to the interlocks that read it (``can_bus``: the CAN
+        controller's state, and its restart)."""
+        for il in self.interlocks:
+            il.attach_transport(transport)
+
     def mark_absent(self, name: str, k: int = 0, node_heard: bool = False) -> bool:
         """An input that did not answer the join: silent from the start (not waited for). One that
         feeds outputs holds them safe until its first frame (``held``: ``waiting for NAME``; no

@@ -71,6 +71,11 @@ def _print_status(st: dict) -> None:
     refused = sum(n for reasons in (bus.get("rejected") or {}).values() for n in reasons.values())
     print(f"  bus         {refused} frames refused" + (f", {bus['foreign_frames']} from another sender on the gateway's "
           f"ids {bus['foreign_ids']} (samples {bus['first_foreign_k']}-{bus['last_foreign_k']})" if bus.get("foreign_frames") else ""))
+    can_ = bus.get("can")
+    if can_:
+        counters = "" if can_["tx_errors"] is None else f", TEC {can_['tx_errors']} REC {can_['rx_errors']}"
+        print(f"  CAN         {can_['state']}{counters}; {can_['error_frames']} error frames, {can_['lost_frames']} lost "
+              f"frames, {can_['bus_errors']} bus errors, {can_['restarts']} restarts, {can_['send_failures']} failed sends")
     sec = st.get("security") or {}
     if sec.get("curve"):
         print(f"  security    CURVE: {sec['accepted']} clients accepted, refused {sec['refused']}")

@@ -89,13 +89,14 @@ def test_remote_and_error_frames_from_python_can_are_flagged(schema):
         a._bus.send(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False))
         a._bus.send(can.Message(arbitration_id=0x181, is_error_frame=True, is_extended_id=False))
         a._bus.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=True))
-        f1, f2, f3 = b.recv(1), b.recv(1), b.recv(1)
-    assert "remote" in f1.error and "error frame" in f2.error
+        f1, f3 = b.recv(1), b.recv(1)                 # the error frame is the controller's state, not a frame
+        assert b.recv(0.05) is None and b.bus_state.error_frames == 1
+    assert "remote" in f1.error
     assert f3.error is None and f3.is_extended_id
     ds_rig = load_rig("cnc-virtual").drivers.build(schema)
-    for f in (f1, f2, f3):
+    for f in (f1, f3):
         assert ds_rig.dispatcher.dispatch(f, 0) is False
-    assert ds_rig.dispatcher.rejections() == {"bus": {"undecodable": 2, "unknown_id": 1}}
+    assert ds_rig.dispatcher.rejections() == {"bus": {"undecodable": 1, "unknown_id": 1}}
     assert ds_rig.inputs["x"].counts is None
 
 

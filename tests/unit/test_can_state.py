@@ -1,0 +1,136 @@
+"""CAN error states (issue 32): the controller's state from SocketCAN error frames (and a PCAN
+status word), the ``can_bus`` interlock that turns it into events and the ``bus_off`` fault, and
+python-can's ``virtual`` interface carrying the error frames a real adapter sends."""
+import errno
+
+import can
+import pytest
+
+from drivers.errors import TransportError
+from drivers.transport.can import CanTransport
+from drivers.transport.canstate import (CAN_ERR_BUSOFF, CAN_ERR_CNT, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE,
+                                        CAN_ERR_CRTL_RX_OVERFLOW, CAN_ERR_CRTL_TX_PASSIVE, CAN_ERR_CRTL_TX_WARNING,
+                                        CAN_ERR_PROT, CAN_ERR_RESTARTED, PCAN_ERROR_BUSOFF, PCAN_ERROR_BUSPASSIVE,
+                                        CanBusState)
+from gateway.config import load_rig
+from gateway.safety import SafetySupervisor
+
+
+def crtl(bits, tec=0, rec=0):
+    """A SocketCAN controller-problem error frame (linux/can/error.h): class, data[1], counters."""
+    return CAN_ERR_CRTL | CAN_ERR_CNT, bytes([0, bits, 0, 0, 0, 0, tec, rec])
+
+
+def test_error_frames_walk_the_states_with_counters():
+    st = CanBusState()
+    st.on_error_frame(*crtl(CAN_ERR_CRTL_TX_WARNING, 97, 3))
+    assert (st.state, st.tx_errors, st.rx_errors, st.changes) == ("error-warning", 97, 3, 1)
+    st.on_error_frame(*crtl(CAN_ERR_CRTL_TX_PASSIVE, 130, 3))
+    assert st.state == "error-passive" and "TEC 130, REC 3" in st.detail and "wiring" in st.detail
+    st.on_error_frame(CAN_ERR_PROT, bytes(8))                   # a protocol error: counted, no change
+    assert st.bus_errors == 1 and st.changes == 2
+    st.on_error_frame(CAN_ERR_BUSOFF, bytes(8))
+    assert st.state == "bus-off" and st.changes == 3
+    st.on_error_frame(CAN_ERR_RESTARTED, bytes(8))
+    assert st.state == "error-active" and st.restarts == 1
+    st.on_error_frame(*crtl(CAN_ERR_CRTL_RX_OVERFLOW))
+    assert st.lost_frames == 1 and st.state == "error-active" and st.error_frames == 6
+    st.on_error_frame(*crtl(CAN_ERR_CRTL_TX_PASSIVE))
+    st.on_error_frame(*crtl(CAN_ERR_CRTL_ACTIVE))
+    assert st.state == "error-active" and st.changes == 6
+
+
+def test_a_pcan_status_word_and_a_down_interface():
+    st = CanBusState()
+    st.from_pcan_status(PCAN_ERROR_BUSPASSIVE)
+    assert st.state == "error-passive"
+    st.from_pcan_status(PCAN_ERROR_BUSOFF)
+    st.from_pcan_status(0)
+    assert st.state == "error-active" and st.restarts == 1
+    st.on_send_failed(can.CanOperationError("Failed to transmit: [Errno 100] Network is down", error_code=errno.ENETDOWN))
+    assert st.state == "bus-off" and "down" in st.detail and st.send_failures == 1
+    st.on_frame()                                                # frames flow again
+    assert st.state == "error-active" and st.restarts == 2
+    st.on_send_failed(can.CanOperationError("Transmit buffer full", error_code=errno.ENOBUFS))
+    assert st.state == "error-active" and st.send_failures == 2  # a full queue is not bus-off
+
+
+def supervised(restart="wait", after=5):
+    from drivers.schema import load_schema
+    rig = load_rig("cnc-socketcan", [f'safety.can_bus.restart="{restart}"', f"safety.can_bus.restart_after_samples={after}"])
+    ds = rig.drivers.build(load_schema())
+    outs = tuple(ds.dacs)
+    return SafetySupervisor(rig.safety, outs, {n: 10.0 for n in outs}, {n: 0.0 for n in outs}, ds.inputs)
+
+
+class FakeBus:
+    def __init__(self, fail=0):
+        self.bus_state = CanBusState()
+        self.restarts, self.fail = 0, fail
+
+    def restart(self):
+        self.restarts += 1
+        if self.fail:
+            self.fail -= 1
+            raise TransportError("adapter gone")
+
+
+def test_error_passive_is_an_event_and_bus_off_latches_every_output_safe_until_a_reset_after_the_restart():
+    sup, bus = supervised(), FakeBus()
+    sup.watch_transport(bus)
+    assert sup.check(0, [1.0, 1.0], True) == [1.0, 1.0]
+    bus.bus_state.on_error_frame(*crtl(CAN_ERR_CRTL_TX_PASSIVE, 128, 0))
+    assert sup.check(1, [1.0, 1.0], True) == [1.0, 1.0] and not sup.latched
+    assert [(e.kind, e.latched) for e in sup.events][-1] == ("bus_state", False)
+    bus.bus_state.on_error_frame(CAN_ERR_BUSOFF, bytes(8))
+    assert sup.check(2, [1.0, 1.0], True) == [0.0, 0.0] and "bus_off" in sup.latched
+    assert "waiting for the interface to restart" in sup.events[-1].detail
+    assert sup.reset(3)["kept"] == {"bus_off": "the CAN bus is still off (" + bus.bus_state.detail + ")"}
+    bus.bus_state.on_error_frame(CAN_ERR_RESTARTED, bytes(8))
+    assert sup.check(4, [1.0, 1.0], True) == [0.0, 0.0]          # back on the bus, the fault stays
+    assert sup.events[-1].kind == "bus_state" and bus.restarts == 0
+    assert sup.reset(5)["cleared"] == ["bus_off"]
+
+
+def test_reopen_policy_reopens_the_bus_after_its_samples_and_tries_again_while_it_fails():
+    sup, bus = supervised("reopen", after=5), FakeBus(fail=1)
+    sup.watch_transport(bus)
+    bus.bus_state.on_error_frame(CAN_ERR_BUSOFF, bytes(8))
+    for k in range(5):
+        sup.check(k, [1.0, 1.0], True)
+    assert bus.restarts == 0 and "reopening the bus in 5 samples" in [e for e in sup.events if e.latched][0].detail
+    sup.check(5, [1.0, 1.0], True)
+    assert bus.restarts == 1 and "failed" in sup.events[-1].detail
+    for k in range(6, 11):
+        sup.check(k, [1.0, 1.0], True)
+    assert bus.restarts == 2 and "was reopened" in sup.events[-1].detail
+    for k in range(11, 30):
+        sup.check(k, [1.0, 1.0], True)
+    assert bus.restarts == 2                                    # not again until the next bus-off
+
+
+def test_a_carrier_without_a_can_controller_leaves_the_interlock_idle():
+    sup = supervised()
+    sup.watch_transport(object())
+    assert sup.check(0, [1.0, 1.0], True) == [1.0, 1.0]
+
+
+def test_the_bad_policy_is_refused_naming_the_choices():
+    from drivers.errors import ConfigError
+    with pytest.raises(ConfigError, match="reopen"):
+        load_rig("cnc-socketcan", ['safety.can_bus.restart="reboot"'])
+
+
+def test_python_can_carries_the_error_frames_into_the_transports_state_and_reopens():
+    a, b = CanTransport("virtual", "hil-can-state"), CanTransport("virtual", "hil-can-state")
+    with a, b:
+        cid, data = crtl(CAN_ERR_CRTL_TX_PASSIVE, 140, 2)
+        a._bus.send(can.Message(arbitration_id=cid, data=data, is_error_frame=True, is_extended_id=False))
+        a._bus.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=bytes(8), is_error_frame=True, is_extended_id=False))
+        a.send(0x181, bytes(8))
+        f = b.recv(1)
+        assert f is not None and f.arbitration_id == 0x181 and f.error is None
+        assert b.bus_state.state == "bus-off" and b.bus_state.tx_errors == 140 and b.bus_state.error_frames == 2
+        b.restart()                                              # close and open the python-can bus
+        a.send(0x182, bytes(4))
+        assert b.recv(1).arbitration_id == 0x182
