@@ -123,6 +123,14 @@ class Ring:
 
 
 class GatewayService:
+    #: systemd's notify socket (:class:`gateway.sdnotify.Notifier`), set before :meth:`run` by
+    #: ``hil gateway`` under a ``Type=notify`` unit; None: nothing is sent
+    notifier = None
+    _ping_every = 0                 # samples between watchdog pings (0: none)
+    #: set before :meth:`run` (``--state-dir``) when the gateway before this one did not end
+    #: cleanly (:class:`gateway.runmarker.RunMarker`): latched as ``unclean_restart`` at sample 0
+    unclean_previous: str | None = None
+
     def __init__(self, rig: RigConfig, mode: str = "lockstep", record: str | None = None,
                  duration_s: float | None = None, max_samples: int | None = None,
                  rt_priority: int | None = None, cpu: int | None = None, wait_controller_s: float | None = None,
@@ -323,6 +331,13 @@ class GatewayService:
         self._open()
         if on_ready is not None:
             on_ready(self)
+        if self.notifier is not None:          # a systemd unit (Type=notify): READY, then the watchdog's pings
+            n = self.notifier
+            self._ping_every = max(1, int(n.ping_every_s / self.T)) if n.ping_every_s else 0
+            n.ready(self.status_line())
+        if self.unclean_previous:
+            self.safety.failed(0, "restart", self.unclean_previous)
+            self._drain_events()
         signals = StopOnSignals(self.stop).install()
         gc.collect()
         gc.freeze()
@@ -340,6 +355,8 @@ class GatewayService:
         return self.summary()
 
     def _shutdown(self) -> None:
+        if self.notifier is not None:
+            self.notifier.stopping(f"stopping at sample {self.k}, outputs safe; " + self.status_line())
         # actuators to their safe values (a few times: a frame can be lost on a busy bus)
         try:
             for _ in range(3):
@@ -474,6 +491,8 @@ class GatewayService:
         self._frames.finish()
         if self._poll_state is not None and k % self._poll_every == 0:
             self._poll_state()                  # an adapter's status word (pcan), once a second
+        if self._ping_every and k % self._ping_every == 0:
+            self.notifier.ping(self.status_line())     # systemd's watchdog: the loop is alive
 
     def _sync(self, k: int) -> tuple[list, list]:
         """SYNC(k); the live inputs and their frame counts (an input has answered when its count moved on)."""
@@ -658,6 +677,13 @@ class GatewayService:
             log.exception("status request could not be answered")
             reply = {"type": "error", "reason": f"status request failed: {type(exc).__name__}: {exc}"[:300]}
         self.stat.send(pack(reply))
+
+    def status_line(self) -> str:
+        """The state in one line (systemd's STATUS=, ``systemctl status``)."""
+        s = self.link.slot if self.link is not None else None
+        state = ("waiting for inputs: " + ", ".join(self.safety.waiting)) if self.safety.waiting else "serving"
+        return (f"{state}; sample {self.k}; faults: {', '.join(sorted(self.safety.latched)) or 'none'}; "
+                f"controller: {'none' if s is None or s.lost else s.name}")
 
     def status(self) -> dict:
         s = self.link.slot if self.link is not None else None

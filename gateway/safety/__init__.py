@@ -26,6 +26,8 @@ Every sample, after the measurements are in and before the command goes out, the
    ``bus_intrusion`` a frame on an id only the gateway sends (SYNC, a command) that it did not
                      send (:meth:`drivers.dispatch.FrameDispatcher.guard`): every output safe in
                      the same sample; a reset clears it after ``quiet_samples`` without one;
+   ``unclean_restart`` the gateway before this one did not end cleanly (``--state-dir``): every
+                     output safe until a reset;
    ``can_bus``       the CAN controller's state: error-passive is a ``bus_state`` event; bus-off
                      latches ``bus_off``, every output safe, and the bus restarts by ``restart``;
 
@@ -50,7 +52,7 @@ from __future__ import annotations
 from . import watchdog, stale_inputs, force_limit, speed_limit, soft_limits, bus_intrusion  # noqa: F401, I001
 from . import controller_error, recorder_fault  # noqa: F401, I001  (after: their bits are the next ones)
 from . import slew_limit  # noqa: F401, I001  (after: its bit is the next one)
-from . import can_bus  # noqa: F401, I001  (after: its bit is the next one)
+from . import can_bus, unclean_restart  # noqa: F401, I001  (after: their bits are the next ones)
 from .base import ENTRY_POINTS, FAULT_BITS, INTERLOCKS, Fault, Interlock, RigIO, fault_kinds, interlock
 from .force_limit import FORCE_COMPONENTS, ForceLimit, ForceLimitSettings, StoppingModel
 from .supervisor import (QUIET_KINDS, ROUTINE_KINDS, Event, InterlockSpec, SafetyConfig, SafetySupervisor,

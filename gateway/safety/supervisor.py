@@ -284,7 +284,8 @@ class SafetySupervisor:
 
     def failed(self, k: int, what: str, detail: str) -> None:
         """A part outside the loop failed: ``what`` = ``"controller"`` (its ``bye`` carried an error:
-        ``controller_error``) or ``"recorder"`` (the record cannot be written: ``recorder``)."""
+        ``controller_error``), ``"recorder"`` (the record cannot be written: ``recorder``) or
+        ``"restart"`` (the gateway before this one did not end cleanly: ``unclean_restart``)."""
         for il in self.interlocks:
             il.failed(k, what, detail)
 
