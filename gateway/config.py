@@ -90,6 +90,11 @@ class GatewaySettings:
                                  doc="who writes the record: a process of its own, or a thread of the gateway (its h5py "
                                      "calls hold the loop's GIL ~4-7 ms every 50 ms); auto: the process on x86-64 "
                                      "(it reads the ring without locks), else the thread (docs/gateway.md, Recording)")
+    record_rotate_s: float = setting(0.0, unit="s", minval=0.0, maxval=30 * 86400.0,
+                                     doc="start a new part of the record after this long (0: one file); each part "
+                                         "is RECORD-NNNN.h5, readable on its own")
+    record_rotate_mb: float = setting(0.0, unit="MB", minval=0.0, maxval=1e7,
+                                      doc="start a new part of the record once the current one is this big (0: no limit)")
     endpoints: Endpoints | None = derived(None, doc="from control/observe/status/tcp_port and the rig's name")
 
     def __post_init__(self):

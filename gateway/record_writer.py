@@ -74,7 +74,8 @@ def main(argv: list[str]) -> int:
             (logging.warning if any(k.endswith("_error") for k in moved) else logging.info)(
                 "the record's writer keeps off the loop: %s", moved)
         rf = RecordFile(ring, spec["path"], spec["signal_names"], spec["signal_units"], spec["output_names"],
-                        spec["attrs"], spec["reserve_bytes"], spec["fault_bits"])
+                        spec["attrs"], spec["reserve_bytes"], spec["fault_bits"],
+                        spec.get("rotate_rows", 0), spec.get("rotate_bytes", 0))
     except Exception as exc:  # said to the gateway, which raises it as the record's error
         out.write(f"ERROR {type(exc).__name__}: {exc}"[:1000].replace("\n", " ") + "\n")
         out.flush()

@@ -110,7 +110,7 @@ WRITER_CLOSE_S = 30.0
 
 #: The ring's header: int64 counters the loop (N, EV_N, NAMES_SEQ) and the writer (the rest) keep.
 H_N, H_EV_N, H_NAMES_SEQ, H_ROWS, H_WRITTEN, H_LOST, H_EVENTS_WRITTEN, H_EVENTS_LOST, H_LOW_DISK, H_FAILED, \
-    H_CLOSED = range(11)
+    H_CLOSED, H_PART = range(12)
 HEADER_LEN = 16
 FAILED_BYTES = 256
 
@@ -124,6 +124,13 @@ def _dataset(grp, name, dtype, cols=None):
     ch = CHUNK_ROWS
     shape, maxshape, chunks = ((0,), (None,), (ch,)) if cols is None else ((0, cols), (None, cols), (ch, max(cols, 1)))
     return grp.create_dataset(name, shape=shape, maxshape=maxshape, chunks=chunks, dtype=dtype)
+
+
+def part_path(base: str | Path, part: int) -> Path:
+    """Part ``part`` of a rotating record ``base``: ``run.h5`` -> ``run-0000.h5``, ``run-0001.h5``, ...
+    (four digits: a day's parts sort by name)."""
+    b = Path(base)
+    return b.with_name(f"{b.stem}-{part:04d}{b.suffix}")
 
 
 class Ring:
@@ -182,12 +189,25 @@ class RecordFile:
     ``FAULT_BITS``); default the built-in kinds and whatever this process has loaded."""
 
     def __init__(self, ring: Ring, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
-                 reserve_bytes: int = RESERVE_BYTES, fault_bits: dict[str, int] | None = None):
-        self.ring, self.path, self.reserve_bytes = ring, Path(path), reserve_bytes
+                 reserve_bytes: int = RESERVE_BYTES, fault_bits: dict[str, int] | None = None,
+                 rotate_rows: int = 0, rotate_bytes: int = 0):
+        self.ring, self.reserve_bytes = ring, reserve_bytes
         self.S, self.O, self.C = ring.S, ring.O, ring.C
+        #: rotation (0: off): a new part once the current one holds ``rotate_rows`` rows or
+        #: ``rotate_bytes`` bytes; every part is ``<stem>-NNNN<suffix>`` and readable on its own
+        self.rotate_rows, self.rotate_bytes = int(rotate_rows), int(rotate_bytes)
+        self.base = Path(path)
+        self.part = 0
+        self.path = part_path(self.base, 0) if self.rotating else self.base
+        self.parts = [str(self.path)]
+        self._layout = (list(signal_names), list(signal_units), list(output_names), dict(attrs),
+                        FAULT_BITS if fault_bits is None else fault_bits)
         self.written = 0            # rows of the ring handled (written, or lost)
-        self.rows = 0               # rows in the file, whole in every dataset
-        self.events_written = 0
+        self.rows = 0               # rows in the current file, whole in every dataset
+        self.rows_before = 0        # rows in the parts closed before it
+        self._served_before = 0     # ring rows handled before the current part
+        self.events_written = 0     # events written, in every part
+        self._ev_rows = 0           # events in the current file
         self.events_taken = 0       # events of the ring handled (written, or lost)
         self.lost = 0
         self.events_lost = 0
@@ -196,20 +216,60 @@ class RecordFile:
         self.closed = False
         self._names_seq = 0
         self._disk_checked = 0.0
+        self._new_file()
+        #: bytes a row takes in the file (its chunks' share; their index and the metadata come on top)
+        self._row_bytes = sum(a.itemsize * (a.size // self.C) for _, a in ring.arrays) + 64
+
+    @property
+    def rotating(self) -> bool:
+        return bool(self.rotate_rows or self.rotate_bytes)
+
+    def _new_file(self) -> None:
+        """Open :attr:`path` and lay it out (the datasets, names, units, attributes), SWMR."""
+        signal_names, signal_units, output_names, attrs, fault_bits = self._layout
         self._open_file()
         try:
-            self._create_datasets(signal_names, signal_units, output_names, FAULT_BITS if fault_bits is None else fault_bits)
+            self._create_datasets(signal_names, signal_units, output_names, fault_bits)
             for key, value in attrs.items():
                 self.f.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value, default=str)
             self.f.attrs["created"] = datetime.now(timezone.utc).isoformat()
             self.f.attrs["integrity_marks"] = 1     # (hil record summary checks closed_rows only where this is)
+            if self.rotating:
+                self.f.attrs["part"] = self.part
+                if self.part:
+                    self.f.attrs["previous_part"] = Path(self.parts[-2]).name
             self.f.swmr_mode = True
             self.f.flush()
         except Exception:           # (a record that cannot even be laid out is not left open)
             self.f.close()
             raise
-        #: bytes a row takes in the file (its chunks' share; their index and the metadata come on top)
-        self._row_bytes = sum(a.itemsize * (a.size // self.C) for _, a in ring.arrays) + 64
+
+    def _rotate_due(self) -> bool:
+        if self.rotate_rows and self.rows >= self.rotate_rows:
+            return True
+        return bool(self.rotate_bytes) and os.stat(self.path).st_size >= self.rotate_bytes
+
+    def _rotate(self) -> None:
+        """Close the current part whole (its integrity marks, the next part's name) and open the next."""
+        nxt = part_path(self.base, self.part + 1)
+        self.f.attrs["next_part"] = nxt.name
+        self._mark_closed(self.written)
+        self.f.close()
+        self.part += 1
+        self.rows_before += self.rows
+        self.rows, self._ev_rows, self._names_seq = 0, 0, 0
+        self._served_before = self.written
+        self.path = nxt
+        self.parts.append(str(nxt))
+        self._new_file()
+        log.info("recorder: part %d: %s", self.part, nxt)
+
+    def _mark_closed(self, served: int) -> None:
+        """The integrity marks `hil record summary` checks, for the current file: its rows, the rows
+        the loop served in its span (``served``: ring rows handled to its end), events lost."""
+        self.f.attrs["closed_rows"] = self.rows
+        self.f.attrs["served_rows"] = served - self._served_before      # (rows lost in it: served, not recorded)
+        self.f.attrs["events_lost"] = self.events_lost
 
     def _open_file(self) -> None:
         """Create the HDF5 file (its folder too), its chunk cache CHUNK_CACHE_BYTES and metadata cache
@@ -265,6 +325,8 @@ class RecordFile:
             self._write_events()
             self.f.flush()
             self._check_disk()
+            if self.rotating and self._rotate_due():
+                self._rotate()
         except Exception as exc:  # the loop must not die of it: recording stops, the service is told
             self._fail(exc)
         finally:
@@ -272,7 +334,8 @@ class RecordFile:
 
     def _publish(self) -> None:
         h = self.ring.hdr
-        h[H_ROWS], h[H_WRITTEN], h[H_LOST] = self.rows, self.written, self.lost
+        h[H_ROWS], h[H_WRITTEN], h[H_LOST] = self.rows_before + self.rows, self.written, self.lost
+        h[H_PART] = self.part
         h[H_EVENTS_WRITTEN], h[H_EVENTS_LOST], h[H_LOW_DISK] = self.events_written, self.events_lost, self.low_disk
         h[H_CLOSED] = self.closed
         if self.failed is not None and not h[H_FAILED]:
@@ -326,10 +389,11 @@ class RecordFile:
             batch = batch[first - lo:]
         m = len(batch)
         if m:
-            b = self.events_written
+            b = self._ev_rows
             self._ev.resize(b + m, axis=0)
             self._ev[b:] = batch
-            self.events_written = b + m
+            self._ev_rows = b + m
+            self.events_written += m
         self.events_taken = n
 
     def _space_left(self) -> int:
@@ -347,9 +411,7 @@ class RecordFile:
         log.error("recorder: %s: recording stopped at %d rows (%s)", why, self.rows, self.path)
         try:
             self.f.attrs["stopped"] = why
-            self.f.attrs["closed_rows"] = self.rows
-            self.f.attrs["events_lost"] = self.events_lost
-            self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
+            self._mark_closed(int(self.ring.hdr[H_N]))
             self.f.close()
             self.closed = True
         except Exception:
@@ -375,8 +437,8 @@ class RecordFile:
             for d in self._ds.values():
                 if d.shape[0] != self.rows:
                     d.resize(self.rows, axis=0)
-            if self._ev.shape[0] != self.events_written:
-                self._ev.resize(self.events_written, axis=0)
+            if self._ev.shape[0] != self._ev_rows:
+                self._ev.resize(self._ev_rows, axis=0)
             self.f.flush()
         except Exception:       # the disk may refuse even that: the readers' SWMR view stays what was flushed
             log.debug("recorder: could not cut the datasets back", exc_info=True)
@@ -389,9 +451,7 @@ class RecordFile:
             return
         try:
             if self.failed is None:     # the integrity marks `hil record summary` checks
-                self.f.attrs["closed_rows"] = self.rows
-                self.f.attrs["served_rows"] = int(self.ring.hdr[H_N])
-                self.f.attrs["events_lost"] = self.events_lost
+                self._mark_closed(int(self.ring.hdr[H_N]))
                 if ended:
                     self.f.attrs["ended"] = ended
             self.f.close()
@@ -418,7 +478,7 @@ class Recorder:
 
     def __init__(self, path: str | Path, signal_names, signal_units, output_names, attrs: dict,
                  capacity: int = RING_ROWS, flush_s: float = 0.05, reserve_bytes: int = RESERVE_BYTES,
-                 writer: str = "auto", loop_cpus=()):
+                 writer: str = "auto", loop_cpus=(), rotate_rows: int = 0, rotate_bytes: int = 0):
         if writer not in ("auto", "process", "thread"):
             raise ValueError(f"writer {writer!r}: 'auto', 'process' or 'thread'")
         if writer == "auto":
@@ -437,10 +497,13 @@ class Recorder:
         self._file: RecordFile | None = None
         spec = dict(path=str(self.path.absolute()), signal_names=list(signal_names), signal_units=list(signal_units),
                     output_names=list(output_names), attrs=_plain(attrs), capacity=capacity, flush_s=flush_s,
-                    reserve_bytes=reserve_bytes, fault_bits=dict(FAULT_BITS), loop_cpus=sorted(loop_cpus))
+                    reserve_bytes=reserve_bytes, fault_bits=dict(FAULT_BITS), loop_cpus=sorted(loop_cpus),
+                    rotate_rows=int(rotate_rows), rotate_bytes=int(rotate_bytes))
+        self.rotating = bool(rotate_rows or rotate_bytes)
         if writer == "thread":
             self.ring = Ring(self.S, self.O, capacity)
-            self._file = RecordFile(self.ring, self.path, signal_names, signal_units, output_names, attrs, reserve_bytes)
+            self._file = RecordFile(self.ring, self.path, signal_names, signal_units, output_names, attrs, reserve_bytes,
+                                    rotate_rows=rotate_rows, rotate_bytes=rotate_bytes)
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
             self._thread.start()
@@ -571,7 +634,9 @@ class Recorder:
     def status(self) -> dict:
         """What the record holds against what the loop served (``unrecorded``: served, not in the file)."""
         rows = self.rows
-        return {"path": str(self.path), "rows": rows, "served": self.n, "lost": self.lost,
+        part = int(self._hdr[H_PART])
+        rot = {"part": part, "part_path": str(part_path(self.path, part))} if self.rotating else {}
+        return {"path": str(self.path), **rot, "rows": rows, "served": self.n, "lost": self.lost,
                 "unrecorded": self.n - rows, "events": self.events_written, "events_lost": int(self._hdr[H_EVENTS_LOST]),
                 "failed": self.failed, "low_disk": self.low_disk,
                 "writer": "thread" if self._proc is None else f"process {self._proc.pid}"}

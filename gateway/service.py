@@ -312,8 +312,10 @@ class GatewayService:
         attrs = {"rig": self.rig.resolved(), "software_version": __version__, "mode": self.mode,
                  "schema_version": self.schema.version, "sample_period_s": self.T, "rig_name": self.rig.name,
                  "wall_origin_monotonic_s": self._started, "record_writer": self.settings.record_writer}
+        g = self.settings
         return Recorder(self.record_path, [s.name for s in self.signal_info], [s.unit for s in self.signal_info],
-                        self.outputs, attrs, writer=self.settings.record_writer, loop_cpus=self._loop_cpus())
+                        self.outputs, attrs, writer=g.record_writer, loop_cpus=self._loop_cpus(),
+                        rotate_rows=int(round(g.record_rotate_s / self.T)), rotate_bytes=int(g.record_rotate_mb * 1e6))
 
     def _loop_cpus(self) -> tuple[int, ...]:
         """The CPUs the loop will run on, which the record's writer process keeps off: ``--cpu``'s,

@@ -334,3 +334,39 @@ def test_the_resume_bench_counts_a_stale_sensor_that_no_kill_caused_as_spurious(
     assert [c["kill_k"] for c in m["cycles"]] == [150] and m["cycles"][0]["resets_k"] == [300, 600]
     assert [(e["k"], e["kind"]) for e in m["spurious"]] == [(450, "stale_sensor")]
     assert [c["kill_k"] for c in measure(str(path), 200)["cycles"]] == [150, 450]      # (without the kills' samples)
+
+
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_a_rotating_record_is_parts_each_whole_and_readable_that_together_hold_every_row(tmp_path, writer):
+    """Rotation by rows (the gateway's ``record_rotate_s``): ``run-0000.h5``, ``run-0001.h5``, ...
+    each laid out whole (names, units, attributes, its integrity marks: ``hil record summary``
+    finds nothing wrong in any), linked by ``next_part``/``previous_part``, sorting by name, and
+    together every row served and every event, once."""
+    path = tmp_path / "run.h5"
+    rec = Recorder(path, ["x_mm"], ["mm"], ["u_x"], {"mode": "realtime", "sample_period_s": 1e-3}, flush_s=0.005,
+                   writer=writer, rotate_rows=1000)
+    for k in range(4500):
+        rec.append(k, k * 1e-3, [k * 0.1], [0.5], [0.5], 0, 0, 0, k * 1e-3, 1.0, 20.0, 0)
+        if k % 500 == 0:
+            rec.event(k, "controller", f"event at {k}", False)
+        if k % 100 == 0:
+            import time
+            time.sleep(0.004)                     # (the loop's pace, roughly: the writer cuts parts as it goes)
+    st = rec.status()
+    rec.close()
+    assert st["part"] >= 1 and st["part_path"].endswith(f"run-{st['part']:04d}.h5") and not path.exists()
+    parts = sorted(tmp_path.glob("run-*.h5"))
+    assert len(parts) >= 4 and [p.name for p in parts][:2] == ["run-0000.h5", "run-0001.h5"]
+    ks, events = [], []
+    for i, p in enumerate(parts):
+        assert records.integrity(p) == [], (p, records.integrity(p))
+        r = records.load(p)
+        assert r["signal_names"] == ["x_mm"] and r["attrs"]["mode"] == "realtime" and r["attrs"]["part"] == i
+        if i + 1 < len(parts):
+            assert r["attrs"]["next_part"] == parts[i + 1].name and len(r["k"]) >= 1000
+        if i:
+            assert r["attrs"]["previous_part"] == parts[i - 1].name
+        ks.append(r["k"])
+        events += [e["k"] for e in r["events"]]
+    assert np.array_equal(np.concatenate(ks), np.arange(4500))
+    assert events == list(range(0, 4500, 500)) and rec.status()["rows"] == 4500
