@@ -48,6 +48,31 @@ def load(path: str | Path) -> dict:
     return out
 
 
+def parts(path: str | Path) -> list[Path]:
+    """The files of a record: ``path`` itself, or the parts of a rotating one (``path``'s
+    ``<stem>-NNNN<suffix>``, in order); [] when there is neither."""
+    p = Path(path)
+    if p.exists():
+        return [p]
+    return sorted(q for q in p.parent.glob(f"{p.stem}-[0-9][0-9][0-9][0-9]{p.suffix}"))
+
+
+def load_parts(path: str | Path) -> dict:
+    """:func:`load` of every file of a record (:func:`parts`), the rows and events concatenated
+    in order, and ``parts`` (how many)."""
+    files = parts(path)
+    if not files:
+        raise FileNotFoundError(f"no record {path} and no parts of one ({Path(path).stem}-NNNN{Path(path).suffix})")
+    got = [load(f) for f in files]
+    out = dict(got[0])
+    for key, v in got[0].items():
+        if isinstance(v, np.ndarray):
+            out[key] = np.concatenate([g[key] for g in got])
+    out["events"] = [e for g in got for e in g["events"]]
+    out["parts"] = len(files)
+    return out
+
+
 def integrity(path: str | Path) -> list[str]:
     """What is wrong with a record, in words (empty: nothing): datasets of unequal length, sample
     numbers that do not increase, events without a kind, a file its gateway did not close (killed,

@@ -93,7 +93,7 @@ def measure(record: str, window: int, kills_k: list[int] | None = None) -> dict:
     faults latched that the kill did not cause. ``kills_k``: the samples served just before each
     kill; a ``stale_sensor`` latch that is not the first after one of them is spurious too (None:
     every stale_sensor latch counts as a kill's)."""
-    r = records.load(record)
+    r = records.load_parts(record)          # (a rotating record: its parts in order)
     k, u, q = r["k"], r["applied"], r["requested"]
     stale = sorted({e["k"] for e in r["events"] if e["latched"] and e["kind"] == "stale_sensor"})
     if kills_k is None:

@@ -15,12 +15,15 @@ the gateway served is in it (``record_complete``).
 from __future__ import annotations
 
 import os
+import shutil
+import signal
+import subprocess
 import sys
 import tempfile
 import threading
 import time
 
-from . import launch, records
+from . import launch, records, resume
 
 WARMUP_S = 60.0
 
@@ -161,4 +164,110 @@ def bench_soak(args, progress=None) -> dict:
     return out
 
 
-__all__ = ["bench_soak", "rss_MB", "writer_pid"]
+def bench_day(args, say) -> dict:
+    """A lab's long day (``--restart-every``): the realtime run with the record rotating every
+    ``--rotate-s`` (0: one file), ``--busy`` spinning processes beside it, and every
+    ``--restart-every`` s the virtual CNC killed, started again and reset twice as an operator
+    would (``hil bench resume``'s cycle). Memory per process as :func:`bench_soak`; the faults no
+    kill caused (``spurious_faults``), the largest applied step after each reset, and whether every
+    served sample is in the record's parts."""
+    minutes = float(args.minutes)
+    if not 1.0 <= minutes <= 24 * 60 or not 20.0 <= args.restart_every <= 3600 or not 0 <= args.busy <= 64:
+        raise RuntimeError("--minutes 1..1440, --restart-every 20..3600 s and --busy 0..64 with a long day, got "
+                           f"{minutes:g}, {args.restart_every:g}, {args.busy}")
+    cfg, over = launch.load_private(args.rig, list(args.overrides), "day")
+    if not launch.is_virtual(cfg) or cfg.machine != "cnc":
+        raise RuntimeError(f"rig {cfg.name!r}: the long day kills and restarts a virtual CNC (try --rig cnc-virtual)")
+    if args.rotate_s:
+        over.append(f"gateway.record_rotate_s={args.rotate_s}")
+    tmp = tempfile.mkdtemp(prefix="hil-day-")
+    record = args.record or f"{tmp}/day.h5"
+    try:
+        procs, kills, sampler = _day_run(args, cfg, over, record, minutes * 60.0, say)
+        summ = procs["gateway"].last_json() or {}
+        m = resume.measure(record, 200, kills)
+        files = records.parts(record)
+        size = sum(os.path.getsize(f) for f in files)
+        problems = {f.name: records.integrity(f) for f in files}
+    finally:
+        if args.record is None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return _day_figures(args, cfg, minutes, procs, kills, sampler, summ, m, files, size, problems)
+
+
+def _day_run(args, cfg, over: list[str], record: str, duration_s: float, say) -> tuple[dict, list[int], "_Sampler"]:
+    """The long day's processes, load and restart cycles: (the processes, the kills' samples, the memory sampler)."""
+    procs: dict = {}
+    busy: list = []
+    kills: list[int] = []
+    sampler = None
+    try:
+        procs["device"] = launch.start_virtual(cfg, args.rig, over)
+        procs["gateway"] = launch.start_gateway(args.rig, over, "realtime", record, None, None,
+                                                launch.REALTIME_WAIT_CONTROLLER_S)
+        procs["controller"] = launch.start_controller("pid", args.rig, over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
+                                                      idle_exit_s=5)
+        where = launch.pin_processes(procs, launch.placement(args.pin))
+        prio = launch.prioritise(procs, args.rt_priority, {"device": 1})      # (as hil bench resume: the device above)
+        refused = {r: v for r, v in (prio or {}).items() if v.startswith("not set")}
+        if refused:
+            raise RuntimeError(f"--rt-priority {args.rt_priority}: SCHED_FIFO refused ({refused}); it needs root or "
+                               "CAP_SYS_NICE (or leave --rt-priority out)")
+        resume._wait(cfg.gateway.endpoints, lambda st: st["controller"] is not None and st["controller"]["commands"] > 500,
+                     "500 commands")
+        busy = resume._busy(args.busy)
+
+        def adopt(dev):                  # the restarted device placed and prioritised as the first
+            launch.pin_processes({"device": dev}, where)
+            launch.prioritise({"device": dev}, args.rt_priority, {"device": 1})
+        sampler = _Sampler(procs, args.every, None, duration_s)        # (reads procs["device"] as it is replaced)
+        sampler.start()
+        t0 = time.monotonic()
+        while True:
+            due = t0 + (len(kills) + 1) * args.restart_every
+            if due + 15.0 > t0 + duration_s:                          # (a cycle takes ~3 s; none cut by the end)
+                break
+            time.sleep(max(0.0, due - time.monotonic()))
+            kills.append(resume._cycle(len(kills), cfg, args.rig, over, procs, say, adopt))
+        time.sleep(max(0.0, t0 + duration_s - time.monotonic()))
+        procs["gateway"].popen.send_signal(signal.SIGTERM)
+        procs["gateway"].popen.wait(60)
+        try:
+            procs["controller"].popen.wait(20)
+        except subprocess.TimeoutExpired:
+            pass
+    finally:
+        if sampler is not None:
+            sampler.stop_flag.set()
+            sampler.join(5)
+        resume._stop(busy, procs)
+    return procs, kills, sampler
+
+
+def _day_figures(args, cfg, minutes, procs, kills, sampler, summ, m, files, size, problems) -> dict:
+    cycles = [c for c in m["cycles"] if c["resets_k"]]
+    kinds: dict[str, int] = {}
+    for f in m["spurious"]:
+        kinds[f["kind"]] = kinds.get(f["kind"], 0) + 1
+    worst = max((c["max_step_V"] for c in cycles), default=None)
+    timing = summ.get("timing") or {}
+    out = {"rig": cfg.name, "minutes": minutes, "busy_processes": args.busy, "restart_every_s": args.restart_every,
+           "rt_priority": args.rt_priority, "pin": args.pin,
+           "rotate_s": args.rotate_s, "restarts": len(kills), "cycles_reset": len(cycles),
+           "max_step_after_reset_V": worst, "max_step_allowed_V": args.max_step,
+           "spurious_faults": kinds, "spurious_fault_events": m["spurious"][:20],
+           "samples": summ.get("samples"), "recorded_rows": m["samples"],
+           "record_complete": m["samples"] == summ.get("samples"),
+           "record_parts": len(files), "record_MB": round(size / 2**20, 2),
+           "record_problems": {k: v for k, v in problems.items() if v},
+           "skipped_slots": timing.get("skipped_slots"), "late_commands": timing.get("missed_commands"),
+           "gateway_exit": procs["gateway"].popen.returncode,
+           "processes": {n: _figures(sampler.t, sampler.rss[n]) for n in ("gateway", "device", "controller", "writer")
+                         if n != "writer" or any(v is not None for v in sampler.rss[n])},
+           "rss_MB": {"t_s": sampler.t, **sampler.rss}}
+    out["ok"] = bool(len(cycles) == len(kills) > 0 and worst is not None and worst <= args.max_step and not kinds
+                     and out["record_complete"] and not out["record_problems"])
+    return out
+
+
+__all__ = ["bench_soak", "bench_day", "rss_MB", "writer_pid"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 from hiltools import benchloop, benchrecord, launch, resume, soak
 from hiltools.bench import bench_codec
@@ -65,8 +66,26 @@ def lockstep(args) -> int:
          arg("--minutes", type=float, default=10.0, help="minutes of realtime run (default 10)"),
          arg("--record", default=None, metavar="FILE", help="keep the record here (default: a temporary file)"),
          arg("--no-record", action="store_true", help="run without a record"),
-         arg("--every", type=float, default=10.0, help="seconds between memory readings (default 10)"))
+         arg("--every", type=float, default=10.0, help="seconds between memory readings (default 10)"),
+         arg("--restart-every", type=float, default=0.0, metavar="S",
+             help="a long day: every S s the virtual CNC is killed, restarted and reset (default 0: never)"),
+         arg("--busy", type=int, default=0, help="with --restart-every: processes spinning beside the run (default 0)"),
+         arg("--rotate-s", type=float, default=0.0, metavar="S",
+             help="with --restart-every: the record rotates every S s (gateway.record_rotate_s; default 0: one file)"),
+         arg("--max-step", type=float, default=0.6, help="with --restart-every: the largest applied step allowed "
+                                                         "after a reset, V (default 0.6)"),
+         arg("--rt-priority", type=int, default=None, metavar="N",
+             help="with --restart-every: SCHED_FIFO at N for the three processes (as a lab PC runs them)"),
+         arg("--pin", action="store_true", help="with --restart-every: the gateway on one CPU, the device and the "
+                                                "controller on another"))
 def soak_(args) -> int:
+    if args.restart_every:
+        say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+        res = soak.bench_day(args, say)
+        _print(args, res)
+        return 0 if res["ok"] else 1
+    if args.busy or args.rotate_s or args.rt_priority is not None or args.pin:
+        raise CommandError("--busy, --rotate-s, --rt-priority and --pin go with --restart-every (a long day)")
     launch.show_progress(not args.json, "hil bench soak")
     return _print(args, soak.bench_soak(args))
 

@@ -70,7 +70,6 @@ def gateway(args) -> int:
         raise CommandError(str(exc)) from exc
     if marker is not None:
         marker.clean_end()                   # (an exception leaves it: the next gateway latches unclean_restart)
-    latched = sorted(k for k, n in res["safety"]["event_counts"].items() if k in fault_kinds() and n)
     if args.json:
         print(json.dumps(res, default=str), flush=True)
     else:
@@ -79,6 +78,12 @@ def gateway(args) -> int:
               f"{t['skipped_slots']} skipped slots, faults: {', '.join(res['faults']) or 'none'}"
               + (f", record {record}" if record else "")
               + (f", bus log {args.bus_log} ({res['bus_log']['frames']} frames)" if res.get("bus_log") else ""))
+    return exit_code(res)
+
+
+def exit_code(res: dict) -> int:
+    """1 (said on stderr) when a fault latched in the run, inputs never answered, or the record is not whole; else 0."""
+    latched = sorted(k for k, n in res["safety"]["event_counts"].items() if k in fault_kinds() and n)
     if latched:       # exit 1: a fault latched during the run (README: exit codes)
         print(f"hil: faults latched during the run: {', '.join(latched)}", file=sys.stderr)
         return 1

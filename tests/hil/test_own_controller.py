@@ -155,7 +155,7 @@ def test_a_labs_interlock_by_entry_point_stops_the_gateways_outputs(tmp_path, mo
     k = int(np.argmax(np.abs(x - x[0]) > 0.3))
     assert trip["k"] == r["k"][k] and trip["latched"]
     assert np.all(r["applied"][k:] == 0.0)                  # every output safe from that sample on
-    assert r["fault_bits"]["excursion"] == 1 << 9 and np.all(r["faults"][k:] & (1 << 9))   # the record says its bit
+    assert r["fault_bits"]["excursion"] == 1 << 11 and np.all(r["faults"][k:] & (1 << 11))   # the record says its bit
     assert records.summary(rec)["faults_seen"] == ["excursion"]
 
 

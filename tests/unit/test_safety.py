@@ -441,8 +441,8 @@ def test_the_built_in_fault_bits_never_move():
     and the record says which: its ``bits``)."""
     from gateway.safety import FAULT_KINDS
     assert FAULT_KINDS == ("watchdog", "stale_sensor", "force_limit", "speed_limit", "soft_limit", "bus_intrusion",
-                           "controller_error", "recorder", "slew_limit")
-    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64, 128, 256]
+                           "controller_error", "recorder", "slew_limit", "bus_off", "unclean_restart")
+    assert [FAULT_BITS[k] for k in FAULT_KINDS] == [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024]
 
 
 def test_a_command_not_renewed_is_held_a_few_samples_then_ramps_to_safe(cnc):

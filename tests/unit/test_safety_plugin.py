@@ -40,7 +40,7 @@ def excursion(monkeypatch):
 
 def test_a_labs_interlock_latches_holds_and_resets_like_a_built_in(schema, excursion, tmp_path):
     sup, ds = supervised(schema, rig_with_band(tmp_path), RESETTABLE, NO_SPEED_LIMIT)
-    assert FAULT_BITS["excursion"] == 1 << 9         # after the nine built-in kinds, whose bits never move
+    assert FAULT_BITS["excursion"] == 1 << 11        # after the eleven built-in kinds, whose bits never move
     for k in range(10):
         feed(ds, k, x=1.0 + 0.04 * k)
         assert sup.check(k, [2.0, 1.0]) == [2.0, 1.0]
