@@ -58,6 +58,7 @@ def test_error_passive_is_shown_and_bus_off_latches_safe_until_the_restart_and_a
             st = _status(eps, lambda s: "bus_off" in s["faults"], "bus_off latched")
             assert st["bus"]["can"]["state"] == "bus-off"
             assert st["safety"]["held"] == {"u_x": "bus_off", "u_y": "bus_off"}, st["safety"]
+            time.sleep(0.3)                                         # (an operator reads the status)
             r = request(eps.status, {"type": "reset"})
             assert "bus_off" in r["result"]["kept"] and "still off" in r["result"]["kept"]["bus_off"]
             _error_frame(inject, CAN_ERR_RESTARTED)
@@ -79,5 +80,6 @@ def test_error_passive_is_shown_and_bus_off_latches_safe_until_the_restart_and_a
     off = [e for e in ev if e["kind"] == "bus_off"]
     assert len(off) == 1 and off[0]["latched"]
     off_run = (r["k"] >= off[0]["k"]) & (r["k"] < k_reset)
-    assert off_run.sum() > 20 and np.all(r["applied"][off_run] == 0.0)   # safe from the sample it latched to the reset
+    assert off_run.sum() > 100, (off[0]["k"], k_reset, [(e["k"], e["kind"]) for e in ev if e["kind"] != "overrun"])
+    assert np.all(r["applied"][off_run] == 0.0)   # safe from the sample it latched to the reset
     assert np.abs(r["applied"][r["k"] > k_reset + 100]).max() > 0.0  # and serving again after the reset
