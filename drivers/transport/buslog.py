@@ -109,6 +109,21 @@ class LoggedTransport(Transport):
             self.log.note(f.arbitration_id, f.data, True, f.error is not None)
         return f
 
+    # (the base class's defaults would hide the carrier's: delegate them explicitly)
+    @property
+    def bus_state(self):
+        return self.inner.bus_state
+
+    @property
+    def polls_state(self) -> bool:
+        return self.inner.polls_state
+
+    def poll_state(self) -> None:
+        self.inner.poll_state()
+
+    def restart(self) -> None:
+        self.inner.restart()
+
     def __getattr__(self, name):          # carrier-specific extras (ZmqTransport.wait_connected, ...)
         if name == "inner":
             raise AttributeError(name)

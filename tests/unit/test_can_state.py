@@ -134,3 +134,17 @@ def test_python_can_carries_the_error_frames_into_the_transports_state_and_reope
         b.restart()                                              # close and open the python-can bus
         a.send(0x182, bytes(4))
         assert b.recv(1).arbitration_id == 0x182
+
+
+def test_a_bus_log_keeps_the_can_state_and_the_restart_of_the_bus_it_wraps(tmp_path):
+    """``--bus-log`` wraps the transport: the CAN state and the restart must be the wrapped bus's,
+    not the base class's 'none' (the interlock would see no CAN controller at all)."""
+    from drivers.transport.buslog import BusLog, LoggedTransport
+    inner = CanTransport("virtual", "hil-can-state-log")
+    t = LoggedTransport(inner, BusLog(str(tmp_path / "b.log"), "vcan0"))
+    try:
+        assert t.bus_state is inner.bus_state and t.polls_state is False
+        t.restart()
+        t.poll_state()
+    finally:
+        t.close()
