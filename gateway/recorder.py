@@ -206,6 +206,7 @@ class RecordFile:
         self.rows = 0               # rows in the current file, whole in every dataset
         self.rows_before = 0        # rows in the parts closed before it
         self._served_before = 0     # ring rows handled before the current part
+        self._events_lost_before = 0  # ... and events lost before it
         self.events_written = 0     # events written, in every part
         self._ev_rows = 0           # events in the current file
         self.events_taken = 0       # events of the ring handled (written, or lost)
@@ -258,7 +259,7 @@ class RecordFile:
         self.part += 1
         self.rows_before += self.rows
         self.rows, self._ev_rows, self._names_seq = 0, 0, 0
-        self._served_before = self.written
+        self._served_before, self._events_lost_before = self.written, self.events_lost
         self.path = nxt
         self.parts.append(str(nxt))
         self._new_file()
@@ -269,7 +270,7 @@ class RecordFile:
         the loop served in its span (``served``: ring rows handled to its end), events lost."""
         self.f.attrs["closed_rows"] = self.rows
         self.f.attrs["served_rows"] = served - self._served_before      # (rows lost in it: served, not recorded)
-        self.f.attrs["events_lost"] = self.events_lost
+        self.f.attrs["events_lost"] = self.events_lost - self._events_lost_before   # (this part's)
 
     def _open_file(self) -> None:
         """Create the HDF5 file (its folder too), its chunk cache CHUNK_CACHE_BYTES and metadata cache

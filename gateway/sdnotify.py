@@ -43,6 +43,10 @@ class Notifier:
         address = env.get("NOTIFY_SOCKET")
         if not address:
             return None
+        if address[0] not in "/@":          # (systemd 254+ may hand out vsock:...: not spoken here)
+            log.warning("NOTIFY_SOCKET=%s is not a Unix socket path or abstract name: no READY or watchdog pings "
+                        "(use Type=simple, or a unit on this host)", address)
+            return None
         usec, pid = env.get("WATCHDOG_USEC"), env.get("WATCHDOG_PID")
         watchdog_s = None
         if usec and (not pid or pid == str(os.getpid())):

@@ -127,6 +127,9 @@ class GatewayService:
     #: ``hil gateway`` under a ``Type=notify`` unit; None: nothing is sent
     notifier = None
     _ping_every = 0                 # samples between watchdog pings (0: none)
+    _next_ping_k = 0
+    _next_poll_k = 0
+    _ping_due_s = 0.0               # (before the loop: the join's pings, by the clock)
     #: set before :meth:`run` (``--state-dir``) when the gateway before this one did not end
     #: cleanly (:class:`gateway.runmarker.RunMarker`): latched as ``unclean_restart`` at sample 0
     unclean_previous: str | None = None
@@ -194,6 +197,11 @@ class GatewayService:
         self.ds.dispatcher.guard(self.ds.sent_ids())
         self.safety.watch_bus(self.ds.dispatcher)
         self.safety.watch_nodes(self.ds.nodes, self.ds.input_nodes or {})
+        kept = [f for f in ("bus_off", "unclean_restart") if f not in rig.safety.resettable]
+        if kept:                # (a lab's rig file from before they existed: its resettable list lacks them)
+            log.warning("[safety] resettable does not list %s: `hil reset` cannot clear %s on this rig, only a restart "
+                        "of the gateway (add %s to the list)", ", ".join(kept), "them" if len(kept) > 1 else "it",
+                        ", ".join(f'"{f}"' for f in kept))
 
     def _init_loop_state(self) -> None:
         """The sample loop's per-output tables, the DACs' previous values (V) and its bookkeeping."""
@@ -333,10 +341,8 @@ class GatewayService:
         self._open()
         if on_ready is not None:
             on_ready(self)
-        if self.notifier is not None:          # a systemd unit (Type=notify): READY, then the watchdog's pings
-            n = self.notifier
-            self._ping_every = max(1, int(n.ping_every_s / self.T)) if n.ping_every_s else 0
-            n.ready(self.status_line())
+        if self.notifier is not None and self.notifier.ping_every_s:   # (a systemd unit's watchdog)
+            self._ping_every = max(1, int(self.notifier.ping_every_s / self.T))
         if self.unclean_previous:
             self.safety.failed(0, "restart", self.unclean_previous)
             self._drain_events()
@@ -349,6 +355,8 @@ class GatewayService:
             if self.wait_first:
                 self._wait_for_controller()
             self._join_devices()
+            if self.notifier is not None:     # a systemd unit (Type=notify): ready once it serves
+                self.notifier.ready(self.status_line())
             self._loop()
         finally:
             self._shutdown()
@@ -390,6 +398,13 @@ class GatewayService:
         deadline = time.monotonic() + self.wait_controller_s
         while self.link.slot is None and time.monotonic() < deadline and not self._stop:
             self.link.service(0.02)
+            self._ping_before_loop("waiting for a controller")
+
+    def _ping_before_loop(self, doing: str) -> None:
+        """systemd's watchdog before the loop runs (waiting for a controller, the join): by the clock."""
+        if self._ping_every and time.monotonic() >= self._ping_due_s:
+            self._ping_due_s = time.monotonic() + self.notifier.ping_every_s
+            self.notifier.ping(f"starting: {doing}")
 
     def _loop(self) -> None:
         clock = self.clock
@@ -430,18 +445,13 @@ class GatewayService:
             f = self.bus.recv(0.01)
             if f is not None:
                 self.ds.dispatcher.dispatch(f, 0)
+            self._ping_before_loop("joining the devices")
             if first is None and any(d.last_k == 0 for d in self.inputs):
                 first = time.monotonic()
             if first is not None and (all(d.last_k == 0 for d in self.inputs)
                                       or time.monotonic() - first > self.settings.join_grace_s):
                 break
-        quiet_until = time.monotonic() + 0.03
-        give_up = time.monotonic() + 1.0           # a bus that never goes quiet (another master on it)
-        while time.monotonic() < min(quiet_until, give_up) and not self._stop:
-            f = self.bus.recv(0.005)
-            if f is not None:
-                self.ds.dispatcher.dispatch(f, 0)
-                quiet_until = time.monotonic() + 0.03
+        self._drain_join()
         live = [d for d in self.inputs if d.last_k == 0]
         for n, d in self.ds.inputs.items():   # absent devices are not waited for
             if d.last_k != 0:
@@ -473,6 +483,17 @@ class GatewayService:
         # from the loop's SYNC(0) on, a device answers each SYNC once (the join repeats SYNC(0))
         self.ds.dispatcher.answer_once_per_sample()
 
+    def _drain_join(self) -> None:
+        """Take what is still in flight after the join until the bus is quiet 30 ms (at most 1 s:
+        a bus that never goes quiet has another master on it)."""
+        quiet_until = time.monotonic() + 0.03
+        give_up = time.monotonic() + 1.0
+        while time.monotonic() < min(quiet_until, give_up) and not self._stop:
+            f = self.bus.recv(0.005)
+            if f is not None:
+                self.ds.dispatcher.dispatch(f, 0)
+                quiet_until = time.monotonic() + 0.03
+
     # ------------------------------------------------------------------ one sample
     def _sample(self, k: int, late_ns: int, skipped: int) -> None:
         live, before = self._sync(k)
@@ -491,9 +512,11 @@ class GatewayService:
         self.clock.after_apply(k)
         self._fill(self._frames.current, k, values, ages, faults, requested, controlled, late_ns, skipped, late_inputs)
         self._frames.finish()
-        if self._poll_state is not None and k % self._poll_every == 0:
+        if self._poll_state is not None and k >= self._next_poll_k:
+            self._next_poll_k = k + self._poll_every
             self._poll_state()                  # an adapter's status word (pcan), once a second
-        if self._ping_every and k % self._ping_every == 0:
+        if self._ping_every and k >= self._next_ping_k:         # (k jumps over skipped slots: >=, not %)
+            self._next_ping_k = k + self._ping_every
             self.notifier.ping(self.status_line())     # systemd's watchdog: the loop is alive
 
     def _sync(self, k: int) -> tuple[list, list]:

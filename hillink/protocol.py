@@ -235,7 +235,15 @@ class Endpoints:
 
 def runtime_dir() -> str:
     """The user's private directory for ipc endpoints and locks: ``<XDG_RUNTIME_DIR or the temp
-    directory>/hil-<uid>``, made with mode 0700 (others cannot connect to what is inside)."""
+    directory>/hil-<uid>``, made with mode 0700 (others cannot connect to what is inside).
+    ``HIL_RUNTIME_DIR`` names a shared one instead, used as it is: a service's (``/run/hil``, its
+    group's to enter, where the gateway of a systemd unit and the lab's users meet)."""
+    shared = os.environ.get("HIL_RUNTIME_DIR")
+    if shared:
+        if not os.path.isdir(shared):
+            raise RuntimeError(f"HIL_RUNTIME_DIR={shared} is not a directory (the service's RuntimeDirectory: is the "
+                               "gateway's unit running?)")
+        return shared
     d = os.path.join(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir(), f"hil-{os.getuid()}")
     try:
         os.mkdir(d, 0o700)

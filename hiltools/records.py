@@ -49,12 +49,21 @@ def load(path: str | Path) -> dict:
 
 
 def parts(path: str | Path) -> list[Path]:
-    """The files of a record: ``path`` itself, or the parts of a rotating one (``path``'s
-    ``<stem>-NNNN<suffix>``, in order); [] when there is neither."""
+    """The files of a record: ``path`` itself, or the parts of a rotating one, from
+    ``<stem>-0000<suffix>`` along each part's ``next_part`` (so an older run's parts that the
+    same name left behind are not taken for this one's); [] when there is neither."""
     p = Path(path)
     if p.exists():
         return [p]
-    return sorted(q for q in p.parent.glob(f"{p.stem}-[0-9][0-9][0-9][0-9]{p.suffix}"))
+    out, q = [], p.with_name(f"{p.stem}-0000{p.suffix}")
+    while q.exists() and q not in out:
+        out.append(q)
+        with open_record(q) as f:
+            nxt = f.attrs.get("next_part")
+        if nxt is None:
+            break
+        q = q.with_name(nxt if isinstance(nxt, str) else nxt.decode())
+    return out
 
 
 def load_parts(path: str | Path) -> dict:

@@ -7,7 +7,10 @@ What it writes (under ``root``, ``/`` on the lab PC; a scratch folder in the tes
   ``Restart=on-failure``, stdout/stderr to the journal (``journalctl -u hil-gateway-<rig>``: the
   gateway logs plain lines, the journal stamps them), run as a non-root user with the rights a
   spinning realtime loop on CAN needs (``CAP_NET_RAW`` for the raw CAN socket, ``CAP_SYS_NICE`` and
-  ``LimitRTPRIO`` for SCHED_FIFO, ``LimitMEMLOCK``, ``CPUAffinity`` for the loop's core);
+  ``LimitRTPRIO`` for SCHED_FIFO, ``LimitMEMLOCK``; ``--cpu`` pins the loop's thread alone, as a
+  unit's ``CPUAffinity`` would pin every thread, the ZeroMQ I/O ones too, under the loop's FIFO);
+  its endpoints in ``/run/hil`` (``RuntimeDirectory``, mode 0770, ``UMask=0007``), where the lab's
+  users in its group reach it with ``HIL_RUNTIME_DIR=/run/hil``;
 - ``etc/hil/rigs/<rig>.toml``: the rig file, found by name through ``HIL_RIGS=/etc/hil/rigs``
   (edit it there; a built-in rig is copied so that an upgrade does not change a lab's rig);
 - ``etc/hil/gateway-<rig>.env``: the environment the unit reads (``HIL_RIGS``, ``HIL_KEYS`` for
@@ -33,7 +36,7 @@ from pathlib import Path
 
 from gateway.config import load_rig, rig_path
 
-#: the watchdog period the unit asks for, s: the gateway's join (<= 5 s) comes before its first ping
+#: the watchdog period the unit asks for, s (the gateway pings twice a period, in its join too)
 WATCHDOG_S = 15
 
 
@@ -51,7 +54,6 @@ def render_unit(rig_name: str, *, user: str = "hil", python: str = sys.executabl
     if cpu is not None:
         args += ["--cpu", str(cpu)]
     exec_start = " ".join(shlex.quote(a) for a in [python, *args])
-    affinity = f"CPUAffinity={cpu}\n" if cpu is not None else ""
     return f"""\
 # The HIL gateway of rig {rig_name}, written by `hil service install` (docs/lab-pc.md).
 # systemctl enable --now {unit_name(rig_name)}; journalctl -u {unit_name(rig_name)} -f
@@ -65,22 +67,28 @@ Type=notify
 NotifyAccess=main
 ExecStart={exec_start}
 EnvironmentFile={etc}/gateway-{rig_name}.env
-# a failure (crash, kill, watchdog) restarts it; the new gateway latches unclean_restart until `hil reset`
+# a failure (crash, kill, watchdog) restarts it; the new gateway latches unclean_restart until `hil reset`;
+# exit 1 (a run that ended with faults latched, stopped by someone other than systemd) is not restarted
 Restart=on-failure
+RestartPreventExitStatus=1
 RestartSec=2
 WatchdogSec={WATCHDOG_S}
-TimeoutStopSec=20
+# (the record's writer may take up to 30 s to close the file)
+TimeoutStopSec=45
 KillSignal=SIGTERM
 User={user}
 Group={user}
 StateDirectory=hil hil/records
-RuntimeDirectory=hil-gateway-{rig_name}
-# a raw CAN socket, and SCHED_FIFO for the loop
+# its endpoints and locks, where the lab's users (group {user}, HIL_RUNTIME_DIR=/run/hil) reach them
+RuntimeDirectory=hil
+RuntimeDirectoryMode=0770
+UMask=0007
+# a raw CAN socket, and SCHED_FIFO for the loop (--cpu pins the loop's thread alone, not the service)
 AmbientCapabilities=CAP_NET_RAW CAP_SYS_NICE
 CapabilityBoundingSet=CAP_NET_RAW CAP_SYS_NICE
 LimitRTPRIO=99
 LimitMEMLOCK=infinity
-{affinity}StandardOutput=journal
+StandardOutput=journal
 StandardError=journal
 SyslogIdentifier=hil-gateway-{rig_name}
 NoNewPrivileges=true
@@ -94,7 +102,7 @@ WantedBy=multi-user.target
 
 def render_env(etc: str = "/etc/hil") -> str:
     return (f"# read by the hil-gateway units (systemd EnvironmentFile: KEY=VALUE lines)\n"
-            f"HIL_RIGS={etc}/rigs\nHIL_KEYS={etc}/keys\nPYTHONUNBUFFERED=1\n")
+            f"HIL_RIGS={etc}/rigs\nHIL_KEYS={etc}/keys\nHIL_RUNTIME_DIR=/run/hil\nPYTHONUNBUFFERED=1\n")
 
 
 def install(rig_arg: str, root: str = "/", user: str = "hil", cpu: int | None = None, rt_priority: int | None = 80,
@@ -119,6 +127,8 @@ def install(rig_arg: str, root: str = "/", user: str = "hil", cpu: int | None = 
         p.write_text(text)
     unit = unit_name(rig.name)
     todo = [f"useradd --system --no-create-home --shell /usr/sbin/nologin {user}  # once, if {user} does not exist",
+            f"usermod -aG {user} LABUSER; echo 'export HIL_RUNTIME_DIR=/run/hil HIL_RIGS=/etc/hil/rigs' "
+            ">> /etc/profile.d/hil.sh  # the lab's users reach the service (hil status/reset/control)",
             "ip link set can0 type can bitrate 1000000 restart-ms 100 && ip link set can0 up  # a CAN rig, at boot",
             "systemctl daemon-reload", f"systemctl enable --now {unit}", f"journalctl -u {unit} -f"]
     return {"rig": rig.name, "unit": unit, "written": [str(p) for p in files], "then": todo}

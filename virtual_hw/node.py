@@ -18,7 +18,8 @@ Per frame received:
   counter jumps further is refused, not advanced through (``SYNC_REFUSED``), unless the next SYNC
   follows it in sequence (the gateway really stalled that long: the node re-locks, advancing by the
   gap); a random forged counter rarely has its successor next. A SYNC(0) out of sequence (beyond
-  that gap) is a restarted gateway's join: the node counts from 0 again, its plant going on as it was;
+  that gap) after ``REJOIN_QUIET_S`` without SYNCs is a restarted gateway's join: the node counts
+  from 0 again, its plant going on as it was;
 - where the carrier says who sent a frame (the CAN stand-in), the node takes SYNC and its commands
   from the sender of the first SYNC only; any other sender's SYNC or command is counted, not used,
   and reported as ``SECOND_SENDER`` in the next heartbeat, until the master has sent no SYNC for
@@ -63,6 +64,8 @@ ERR_SECOND_SENDER = ERROR_CODES.index("SECOND_SENDER")
 FIRST_SYNC_WAIT_S = 60.0
 #: a SYNC(0) from a new sender is a restarted gateway's join once the master has been silent this long (s)
 MASTER_SILENT_S = 0.5
+#: a SYNC(0) out of sequence is a (re)started gateway's join only after SYNCs stopped this long (s)
+REJOIN_QUIET_S = 0.05
 ERR_SYNC_REFUSED = ERROR_CODES.index("SYNC_REFUSED")
 
 
@@ -184,15 +187,17 @@ class NodeHost:
         return True
 
     def _on_sync(self, counter: int) -> list[tuple[int, bytes]]:
-        self._master_sync_t = time.monotonic()
+        now = time.monotonic()
+        quiet_s, self._master_sync_t = now - self._master_sync_t, now
         expected = (self.k + 1) & 0xFF
         gap = (counter - expected) & 0xFF
         if self.k < 0:
             self.k = 0 if counter == 0 else counter   # join at the bus's sample number (mod 256)
             self.state = OPERATIONAL
-        elif counter == 0 and self.k & 0xFF and gap >= self._max_gap:
-            # a restarted gateway's join (a jump to 0 the rig allows is a stall through the wrap):
-            # the plant goes on as it was, no step, no reset; the node counts from 0 again
+        elif counter == 0 and self.k & 0xFF and gap >= self._max_gap and quiet_s >= REJOIN_QUIET_S:
+            # a restarted gateway's join, after SYNCs stopped (a jump to 0 the rig allows is a stall
+            # through the wrap; a stray SYNC(0) in a running stream is refused as any jump): the
+            # plant goes on as it was, no step, no reset; the node counts from 0 again
             self.k = 0
             self._refused_counter = None
             self.counts["rejoins"] += 1

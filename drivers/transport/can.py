@@ -24,7 +24,7 @@ from can.interfaces.udp_multicast.utils import unpack_message
 
 from ..errors import TransportError
 from .base import Frame, Transport, check_outgoing
-from .canstate import CanBusState
+from .canstate import BUS_OFF, CanBusState
 
 log = logging.getLogger(__name__)
 _tokens = itertools.count()
@@ -144,6 +144,7 @@ class CanTransport(Transport):
                 raise can.CanOperationError(f"could not unpack received message: {type(exc).__name__}") from None
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        end = None if not timeout_s else time.monotonic() + timeout_s     # (an error frame keeps the wait)
         while True:
             try:
                 msg = self._recv_mc(timeout_s) if self._mc is not None else self._bus.recv(timeout_s)
@@ -151,16 +152,16 @@ class CanTransport(Transport):
                 return Frame(-1, b"", 0.0, False, f"carrier could not unpack a frame: {exc}")
             if msg is None:
                 return None
+            if end is not None:
+                timeout_s = max(0.0, end - time.monotonic())
             if msg.channel == self._token:
-                timeout_s = 0.0 if timeout_s is not None else None
                 continue  # our own frame, handed back by udp_multicast
             data = bytes(msg.data)
             if msg.is_error_frame:          # the controller's state (error-passive, bus-off, ...), not a frame
                 self.bus_state.on_error_frame(msg.arbitration_id, data)
-                timeout_s = 0.0 if timeout_s is not None else None
                 continue
-            if self.bus_state.down_by_send:
-                self.bus_state.on_frame()
+            if self.bus_state.state is BUS_OFF:
+                self.bus_state.on_frame()   # a bus-off controller receives nothing: the bus is back
             if msg.is_remote_frame:
                 return Frame(msg.arbitration_id, b"", msg.timestamp, msg.is_extended_id,
                              f"remote (RTR) frame for id 0x{msg.arbitration_id:X} carries no payload")

@@ -16,8 +16,9 @@ native ``pcan`` interface (Windows, or Linux without the kernel driver) reports 
 instead, read by :meth:`CanBusState.from_pcan_status`.
 
 Nothing here runs per frame on a healthy bus: a state changes only when an error frame comes (or
-a status poll, once a second, says so), and the gateway looks at :attr:`CanBusState.changes` (one
-integer) per sample.
+a status poll, once a second, says so; a data frame received while bus-off, since a bus-off
+controller receives nothing), and the gateway looks at :attr:`CanBusState.changes` (one integer)
+per sample.
 """
 from __future__ import annotations
 
@@ -50,6 +51,9 @@ PCAN_ERROR_BUSOFF = 0x00010
 PCAN_ERROR_QOVERRUN = 0x00040
 PCAN_ERROR_OVERRUN = 0x00002
 PCAN_ERROR_BUSPASSIVE = 0x40000
+PCAN_ERROR_QRCVEMPTY = 0x00020
+PCAN_BUS_BITS = PCAN_ERROR_BUSLIGHT | PCAN_ERROR_BUSHEAVY | PCAN_ERROR_BUSOFF | PCAN_ERROR_BUSPASSIVE
+PCAN_QUEUE_BITS = PCAN_ERROR_QRCVEMPTY | PCAN_ERROR_OVERRUN | PCAN_ERROR_QOVERRUN
 
 #: the states, from healthy to off the bus
 STATES = ("error-active", "error-warning", "error-passive", "bus-off")
@@ -77,7 +81,6 @@ class CanBusState:
         self.send_failures = 0
         self.changes = 0
         self.detail = ""
-        self.down_by_send = False
 
     def _set(self, state: str, detail: str) -> None:
         if state != self.state:
@@ -95,15 +98,11 @@ class CanBusState:
             self.tx_errors, self.rx_errors = d[6], d[7]
         counters = "" if self.tx_errors is None else f" (TEC {self.tx_errors}, REC {self.rx_errors})"
         if can_id & CAN_ERR_BUSOFF:
-            self.down_by_send = False
             self._set(BUS_OFF, f"the CAN controller went bus-off{counters}: it sends and acknowledges nothing "
                                "until it is restarted")
             return
         if can_id & CAN_ERR_RESTARTED:
-            self.down_by_send = False
-            if self.state == BUS_OFF:
-                self.restarts += 1
-            self._set(ACTIVE, f"the CAN controller was restarted and is error-active again{counters}")
+            self._restarted("the CAN controller was restarted and is error-active again")
             return
         if can_id & CAN_ERR_CRTL:
             c = d[1]
@@ -120,37 +119,46 @@ class CanBusState:
                 self._set(ACTIVE, f"the CAN controller is error-active again{counters}")
 
     def from_pcan_status(self, status: int) -> None:
-        """Take a PCAN-Basic status word (``bus.status()`` of python-can's ``pcan``)."""
+        """Take a PCAN-Basic status word (``bus.status()`` of python-can's ``pcan``). Only 0 and
+        the bus-state and queue bits are read as states; any other code (no driver, illegal
+        hardware, not initialised: an unplugged adapter) is the adapter off the bus."""
+        other = status & ~(PCAN_BUS_BITS | PCAN_QUEUE_BITS)
         if status & PCAN_ERROR_BUSOFF:
             self._set(BUS_OFF, "the PCAN adapter reports bus-off: it sends and acknowledges nothing until reset")
+        elif other:
+            self._set(BUS_OFF, f"the PCAN adapter reports error 0x{status:X} (no driver, its hardware, not "
+                               "initialised: unplugged?)")
         elif status & PCAN_ERROR_BUSPASSIVE:
             self._set(PASSIVE, "the PCAN adapter reports error-passive: the bus is failing")
         elif status & (PCAN_ERROR_BUSHEAVY | PCAN_ERROR_BUSLIGHT):
             self._set(WARNING, "the PCAN adapter reports its error counters past the warning level")
         else:
-            if self.state == BUS_OFF:
-                self.restarts += 1
-            self._set(ACTIVE, "the PCAN adapter reports the bus error-active again")
+            self._restarted("the PCAN adapter reports the bus error-active again")
         if status & (PCAN_ERROR_QOVERRUN | PCAN_ERROR_OVERRUN):
             self.lost_frames += 1
 
+    def _restarted(self, detail: str) -> None:
+        """Back on the bus (error-active): a restart counted if it was off; the counters start again."""
+        if self.state == BUS_OFF:
+            self.restarts += 1
+            self.tx_errors = self.rx_errors = None
+        self._set(ACTIVE, detail)
+
     def on_send_failed(self, exc: BaseException) -> None:
-        """A send the interface refused. ENETDOWN is an interface that is down (``ip link``), or,
-        with SocketCAN, a controller that is bus-off: taken as bus-off until frames flow again."""
+        """A send the interface refused. ENETDOWN: the interface is down (``ip link set canX down``);
+        ENODEV/ENXIO: it is gone (a USB adapter unplugged): both taken as off the bus until frames
+        come again. A full queue (ENOBUFS), which a bus-off SocketCAN controller also gives, is only
+        counted: the error frame says bus-off."""
         self.send_failures += 1
-        codes = (getattr(exc, "errno", None), getattr(exc, "error_code", None), getattr(exc.__cause__, "errno", None))
-        if _errno.ENETDOWN in codes \
-                and self.state != BUS_OFF:
-            self._set(BUS_OFF, f"the CAN interface is down (send: {exc}); `ip -details link show` says why")
-            self.down_by_send = True
+        codes = {getattr(exc, "errno", None), getattr(exc, "error_code", None), getattr(exc.__cause__, "errno", None)}
+        if codes & {_errno.ENETDOWN, _errno.ENODEV, _errno.ENXIO} and self.state != BUS_OFF:
+            gone = "gone (unplugged?)" if codes & {_errno.ENODEV, _errno.ENXIO} else "down"
+            self._set(BUS_OFF, f"the CAN interface is {gone} (send: {exc}); `ip -details link show` says why")
 
     def on_frame(self) -> None:
-        """A frame came while bus-off: a bus taken as off for a refused send is back (one that an
-        error frame said went bus-off waits for the restart to be reported)."""
-        if self.down_by_send:
-            self.down_by_send = False
-            self.restarts += 1
-            self._set(ACTIVE, "frames flow again on the CAN interface")
+        """A data frame came while bus-off: a bus-off controller receives nothing, so the bus is
+        back (an interface brought down and up, an adapter plugged in again: no restart is reported)."""
+        self._restarted("frames come again on the CAN interface")
 
     def status(self) -> dict:
         return {"state": self.state, "tx_errors": self.tx_errors, "rx_errors": self.rx_errors,

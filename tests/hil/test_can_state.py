@@ -1,10 +1,12 @@
 """CAN error states through the real processes (issue 32): a realtime gateway holding the CNC's
 axes on the CAN stand-in (python-can udp_multicast) is handed the error frames a SocketCAN
 adapter reports (linux/can/error.h), from another process on the bus: error-passive is an event
-and shows in ``hil status``; bus-off latches ``bus_off`` with the outputs safe in the same sample
-and ``hil status`` says bus-off; a reset is refused until the controller is restarted, then
-clears it. What only a real adapter shows: the counters rising by themselves, a TEC reaching 256
+and shows in ``hil status``; bus-off (the device stopped: the bus stops answering) latches
+``bus_off`` with the outputs safe in the same sample and ``hil status`` says bus-off; a reset is
+refused while it is off; frames coming again end it, and a reset clears it. What only a real adapter shows: the counters rising by themselves, a TEC reaching 256
 from real errors, and the kernel's restart-ms."""
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -14,8 +16,7 @@ import numpy as np
 import pytest
 
 from drivers.transport import can_standin, open_transport
-from drivers.transport.canstate import (CAN_ERR_BUSOFF, CAN_ERR_CNT, CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE,
-                                        CAN_ERR_RESTARTED)
+from drivers.transport.canstate import CAN_ERR_BUSOFF, CAN_ERR_CNT, CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE
 from hillink.protocol import request, wait_status
 from hiltools import launch, records
 
@@ -41,7 +42,8 @@ def test_error_passive_is_shown_and_bus_off_latches_safe_until_the_restart_and_a
     rec = str(tmp_path / "busoff.h5")
     procs = []
     try:
-        procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
+        dev = launch.start_virtual(cfg, "cnc-virtual", over)
+        procs.append(dev)
         gw = launch.start_gateway("cnc-virtual", over, "realtime", rec, None)
         procs.append(gw)
         procs.append(launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
@@ -54,18 +56,23 @@ def test_error_passive_is_shown_and_bus_off_latches_safe_until_the_restart_and_a
             shown = subprocess.run([sys.executable, "-m", "hiltools", "status", "--rig", "cnc-virtual", *sum(
                 (["--set", o] for o in over), [])], capture_output=True, text=True, timeout=30).stdout
             assert "CAN         error-passive, TEC 131 REC 5" in shown, shown
-            _error_frame(inject, CAN_ERR_BUSOFF)
-            st = _status(eps, lambda s: "bus_off" in s["faults"], "bus_off latched")
-            assert st["bus"]["can"]["state"] == "bus-off"
-            assert st["safety"]["held"] == {"u_x": "bus_off", "u_y": "bus_off"}, st["safety"]
-            time.sleep(0.3)                                         # (an operator reads the status)
-            r = request(eps.status, {"type": "reset"})
-            assert "bus_off" in r["result"]["kept"] and "still off" in r["result"]["kept"]["bus_off"]
-            _error_frame(inject, CAN_ERR_RESTARTED)
-            st = _status(eps, lambda s: s["bus"]["can"]["state"] == "error-active", "the restart")
+            # bus-off, and the bus stops answering (the device stopped: a bus-off controller hears nothing)
+            os.kill(dev.popen.pid, signal.SIGSTOP)
+            try:
+                _error_frame(inject, CAN_ERR_BUSOFF)
+                st = _status(eps, lambda s: "bus_off" in s["faults"], "bus_off latched")
+                assert st["bus"]["can"]["state"] == "bus-off"
+                assert st["safety"]["held"]["u_x"] in ("bus_off", "stale_sensor:x"), st["safety"]
+                time.sleep(0.3)                                     # (an operator reads the status)
+                r = request(eps.status, {"type": "reset"})
+                assert "bus_off" in r["result"]["kept"] and "still off" in r["result"]["kept"]["bus_off"]
+            finally:
+                os.kill(dev.popen.pid, signal.SIGCONT)              # frames come again: the bus is back
+            st = _status(eps, lambda s: s["bus"]["can"]["state"] == "error-active", "the bus back")
             assert "bus_off" in st["faults"] and st["bus"]["can"]["restarts"] == 1     # latched until a reset
+            _status(eps, lambda s: s["drivers"]["inputs"]["x"]["age_samples"] == 0, "the device answering")
             r = request(eps.status, {"type": "reset"})
-            assert "bus_off" in r["result"]["cleared"], r["result"]
+            assert "bus_off" in r["result"]["cleared"] and not r["result"]["kept"], r["result"]
             k_reset = r["status"]["sample"]
         _status(eps, lambda s: s["sample"] > k_reset + 500 and not s["safety"]["held"], "serving after the reset")
         gw.popen.terminate()

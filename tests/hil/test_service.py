@@ -44,10 +44,13 @@ def test_notify_watchdog_and_an_unclean_restart_latched_until_a_reset(tmp_path, 
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
         gw = launch.start_gateway("cnc-virtual", over, "realtime", None, None, extra=extra)
         procs.append(gw)
-        got = _messages(sock, lambda g: sum(m.startswith("WATCHDOG=1") for m in g) >= 4)
-        assert got and got[0].startswith("READY=1\nSTATUS=") and f"MAINPID={gw.popen.pid}" in got[0], got[:2]
-        pings = [m for m in got if m.startswith("WATCHDOG=1")]
-        assert len(pings) >= 4 and "STATUS=serving; sample " in pings[-1], got
+        got = _messages(sock, lambda g: sum("STATUS=serving; sample" in m for m in g) >= 4)
+        ready = [i for i, m in enumerate(got) if m.startswith("READY=1")]
+        assert len(ready) == 1 and f"MAINPID={gw.popen.pid}" in got[ready[0]], got[:4]
+        # before READY only the join's pings ("starting: ..."); after it, the loop's, twice a period
+        assert all(m.startswith("WATCHDOG=1\nSTATUS=starting: ") for m in got[:ready[0]]), got[:ready[0]]
+        pings = [m for m in got[ready[0] + 1:] if m.startswith("WATCHDOG=1")]
+        assert len(pings) >= 3 and "STATUS=serving; sample " in pings[-1], got
         assert (state / "cnc-virtual.running").exists()
         gw.popen.send_signal(signal.SIGKILL)                            # a crash: no clean end
         gw.popen.wait(10)

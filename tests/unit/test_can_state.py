@@ -2,6 +2,7 @@
 status word), the ``can_bus`` interlock that turns it into events and the ``bus_off`` fault, and
 python-can's ``virtual`` interface carrying the error frames a real adapter sends."""
 import errno
+import time
 
 import can
 import pytest
@@ -104,9 +105,13 @@ def test_reopen_policy_reopens_the_bus_after_its_samples_and_tries_again_while_i
     for k in range(6, 11):
         sup.check(k, [1.0, 1.0], True)
     assert bus.restarts == 2 and "was reopened" in sup.events[-1].detail
-    for k in range(11, 30):
+    for k in range(11, 16):
         sup.check(k, [1.0, 1.0], True)
-    assert bus.restarts == 2                                    # not again until the next bus-off
+    assert bus.restarts == 3                                    # reopened, still off: again
+    bus.bus_state.on_frame()                                    # frames come: the bus is back
+    for k in range(16, 40):
+        sup.check(k, [1.0, 1.0], True)
+    assert bus.restarts == 3 and bus.bus_state.state == "error-active" and "bus_off" in sup.latched
 
 
 def test_a_carrier_without_a_can_controller_leaves_the_interlock_idle():
@@ -122,15 +127,23 @@ def test_the_bad_policy_is_refused_naming_the_choices():
 
 
 def test_python_can_carries_the_error_frames_into_the_transports_state_and_reopens():
+    """python-can's virtual bus hands over error frames as a SocketCAN adapter does; a receive
+    waiting for a data frame keeps waiting through them (it returned at once before, which cut a
+    sample's input window short), and a data frame while bus-off is the bus back."""
+    import threading
     a, b = CanTransport("virtual", "hil-can-state"), CanTransport("virtual", "hil-can-state")
     with a, b:
         cid, data = crtl(CAN_ERR_CRTL_TX_PASSIVE, 140, 2)
         a._bus.send(can.Message(arbitration_id=cid, data=data, is_error_frame=True, is_extended_id=False))
         a._bus.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=bytes(8), is_error_frame=True, is_extended_id=False))
-        a.send(0x181, bytes(8))
-        f = b.recv(1)
-        assert f is not None and f.arbitration_id == 0x181 and f.error is None
+        assert b.recv(0.2) is None
         assert b.bus_state.state == "bus-off" and b.bus_state.tx_errors == 140 and b.bus_state.error_frames == 2
+        threading.Timer(0.15, lambda: a.send(0x181, bytes(8))).start()
+        a._bus.send(can.Message(arbitration_id=CAN_ERR_PROT, data=bytes(8), is_error_frame=True, is_extended_id=False))
+        t0 = time.monotonic()
+        f = b.recv(1.0)                                          # an error frame first, the data frame 0.15 s later
+        assert f is not None and f.arbitration_id == 0x181 and time.monotonic() - t0 >= 0.1
+        assert b.bus_state.state == "error-active" and b.bus_state.restarts == 1 and b.bus_state.tx_errors is None
         b.restart()                                              # close and open the python-can bus
         a.send(0x182, bytes(4))
         assert b.recv(1).arbitration_id == 0x182
@@ -148,3 +161,22 @@ def test_a_bus_log_keeps_the_can_state_and_the_restart_of_the_bus_it_wraps(tmp_p
         t.poll_state()
     finally:
         t.close()
+
+
+def test_the_constants_are_the_kernels_and_peaks():
+    """linux/can/error.h and PCANBasic's values, written out (the tests above build frames from the
+    module's own names: a wrong value there could not fail them)."""
+    from drivers.transport import canstate as c
+    assert [c.CAN_ERR_TX_TIMEOUT, c.CAN_ERR_LOSTARB, c.CAN_ERR_CRTL, c.CAN_ERR_PROT, c.CAN_ERR_TRX, c.CAN_ERR_ACK,
+            c.CAN_ERR_BUSOFF, c.CAN_ERR_BUSERROR, c.CAN_ERR_RESTARTED, c.CAN_ERR_CNT] == \
+        [0x1, 0x2, 0x4, 0x8, 0x10, 0x20, 0x40, 0x80, 0x100, 0x200]
+    assert [c.CAN_ERR_CRTL_RX_OVERFLOW, c.CAN_ERR_CRTL_TX_OVERFLOW, c.CAN_ERR_CRTL_RX_WARNING, c.CAN_ERR_CRTL_TX_WARNING,
+            c.CAN_ERR_CRTL_RX_PASSIVE, c.CAN_ERR_CRTL_TX_PASSIVE, c.CAN_ERR_CRTL_ACTIVE] == \
+        [0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x40]
+    assert [c.PCAN_ERROR_OVERRUN, c.PCAN_ERROR_BUSLIGHT, c.PCAN_ERROR_BUSHEAVY, c.PCAN_ERROR_BUSOFF, c.PCAN_ERROR_QRCVEMPTY,
+            c.PCAN_ERROR_QOVERRUN, c.PCAN_ERROR_BUSPASSIVE] == [0x2, 0x4, 0x8, 0x10, 0x20, 0x40, 0x40000]
+    st = c.CanBusState()
+    st.from_pcan_status(0x200)                                  # PCAN_ERROR_NODRIVER: not "active"
+    assert st.state == "bus-off" and "0x200" in st.detail
+    st.from_pcan_status(c.PCAN_ERROR_QRCVEMPTY)                 # an empty queue is fine
+    assert st.state == "error-active"

@@ -172,8 +172,15 @@ def test_sync_and_commands_from_a_second_sender_are_not_taken(host, schema):
     assert heartbeat_error(schema, out) == "SECOND_SENDER"
 
 
+@pytest.fixture
+def quiet_at_once(monkeypatch):
+    """The SYNCs' pause before a rejoin, here between two calls (a restarted gateway takes ~1 s)."""
+    import virtual_hw.node as node
+    monkeypatch.setattr(node, "REJOIN_QUIET_S", 0.0)
+
+
 @pytest.mark.parametrize("k_before", [40, 100, 200, 300])
-def test_a_restarted_gateways_sync0_is_a_join_from_any_counter(host, k_before):
+def test_a_restarted_gateways_sync0_is_a_join_from_any_counter(host, k_before, quiet_at_once):
     """A gateway restarted while the node runs starts again at SYNC(0): whatever the node's counter
     (a jump 'ahead' the rig refuses, or 'behind' that would be answered as a repeat and freeze the
     plant), the node counts from 0 again at once, its plant going on where it was, no step."""
@@ -199,7 +206,7 @@ def test_the_wrap_and_a_stall_through_it_are_not_a_rejoin(host):
     assert host.k == 515 and host.status()["rejoins"] == 0
 
 
-def test_a_new_sender_is_followed_only_once_the_master_has_gone_quiet(host, monkeypatch):
+def test_a_new_sender_is_followed_only_once_the_master_has_gone_quiet(host, monkeypatch, quiet_at_once):
     import virtual_hw.node as node
     for k in range(50):
         host.handle(sync(k, "old-gw"))
@@ -228,3 +235,12 @@ def test_a_lagging_devices_caught_up_answer_is_refused_but_said_at_info(cnc, sch
     assert [lv for lv, _ in said] == ["INFO", "INFO", "WARNING", "WARNING"], said       # (x and y)
     assert "catching up" in said[0][1] and "answers each SYNC once" in said[2][1]
     assert d.rejections() == {"x": {"implausible": 2}, "y": {"implausible": 2}} and cnc.inputs["x"].counts == 13
+
+
+def test_a_stray_sync0_in_a_running_stream_is_refused_not_a_rejoin(host):
+    """On a carrier that does not tell senders apart, one SYNC(0) amid the gateway's SYNCs (no pause
+    before it) is a jump like any other: refused, and the stream goes on in sequence."""
+    for k in range(150):
+        host.handle(sync(k))
+    assert host.handle(sync(0)) == [] and host.k == 149               # 150-224 ahead: refused
+    assert host.handle(sync(150)) != [] and host.k == 150 and host.status()["rejoins"] == 0

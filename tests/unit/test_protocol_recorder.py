@@ -370,3 +370,20 @@ def test_a_rotating_record_is_parts_each_whole_and_readable_that_together_hold_e
         events += [e["k"] for e in r["events"]]
     assert np.array_equal(np.concatenate(ks), np.arange(4500))
     assert events == list(range(0, 4500, 500)) and rec.status()["rows"] == 4500
+
+
+def test_the_parts_of_a_record_are_its_chain_not_an_older_runs_leftovers(tmp_path):
+    """A rotating record reusing a name: the new run's parts are found along ``next_part`` from
+    part 0, not by the name's pattern (an older, longer run's part 2 is left on disk)."""
+    for n_rows in (3500, 1500):                              # the longer run first, then a shorter one
+        rec = Recorder(tmp_path / "run.h5", ["a"], [""], ["u"], {}, writer="thread", flush_s=1e6, rotate_rows=1000)
+        for k in range(n_rows):
+            rec.append(k, k * 1e-3, [float(n_rows)], [0.0], [0.0], 0, 0, 0, 0.0, 0.0, 0.0, 0)
+            if k % 100 == 99:
+                rec._write_new()
+        rec.close()
+    assert (tmp_path / "run-0003.h5").exists()               # the first run's
+    got = records.parts(tmp_path / "run.h5")
+    assert [p.name for p in got] == ["run-0000.h5", "run-0001.h5"]
+    r = records.load_parts(tmp_path / "run.h5")
+    assert r["parts"] == 2 and np.array_equal(r["k"], np.arange(1500)) and np.all(r["signals"] == 1500.0)

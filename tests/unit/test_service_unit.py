@@ -69,13 +69,16 @@ def test_the_installed_unit_verifies_and_a_labs_edits_are_not_overwritten(tmp_pa
     unit = tmp_path / "etc/systemd/system/hil-gateway-cnc-socketcan.service"
     text = unit.read_text()
     for line in ("Type=notify", "Restart=on-failure", f"WatchdogSec={systemd.WATCHDOG_S}", "User=hil",
-                 "AmbientCapabilities=CAP_NET_RAW CAP_SYS_NICE", "LimitRTPRIO=99", "CPUAffinity=1",
-                 "StandardOutput=journal", "StateDirectory=hil hil/records"):
+                 "AmbientCapabilities=CAP_NET_RAW CAP_SYS_NICE", "LimitRTPRIO=99", "RestartPreventExitStatus=1",
+                 "StandardOutput=journal", "StateDirectory=hil hil/records", "RuntimeDirectory=hil",
+                 "RuntimeDirectoryMode=0770", "UMask=0007", "TimeoutStopSec=45"):
         assert line + "\n" in text, line
+    assert "CPUAffinity" not in text          # (it would pin every thread, the ZeroMQ I/O ones too, with the loop)
     assert "--state-dir /var/lib/hil" in text and "--record '/var/lib/hil/records/{rig}-{start}.h5'" in text
     assert "--cpu 1" in text and "--rt-priority 80" in text
     assert (tmp_path / "etc/hil/rigs/cnc-socketcan.toml").read_text().startswith("# ")
-    assert "HIL_RIGS=/etc/hil/rigs" in (tmp_path / "etc/hil/gateway-cnc-socketcan.env").read_text()
+    env = (tmp_path / "etc/hil/gateway-cnc-socketcan.env").read_text()
+    assert "HIL_RIGS=/etc/hil/rigs" in env and "HIL_RUNTIME_DIR=/run/hil" in env
     ok, said = systemd.verify(unit)
     if ok is None:
         pytest.skip(said)
@@ -127,3 +130,19 @@ def test_record_names_fill_in_the_rig_and_the_start():
     assert name.startswith("/d/cnc-2") and len(name) == len("/d/cnc-20261222T130512.h5")
     with pytest.raises(CommandError, match=r"only \{rig\} and \{start\}"):
         record_name("/d/{date}.h5", "cnc")
+
+
+def test_a_shared_runtime_dir_is_where_the_service_and_the_labs_users_meet(tmp_path, monkeypatch):
+    """HIL_RUNTIME_DIR (the unit's /run/hil): the endpoints and locks there, as they are, for every
+    user of the service's group; one that does not exist says so."""
+    from hillink.protocol import default_endpoints, runtime_dir
+    monkeypatch.setenv("HIL_RUNTIME_DIR", str(tmp_path))
+    assert runtime_dir() == str(tmp_path) and default_endpoints("r").control == f"ipc://{tmp_path}/hil-r-control"
+    monkeypatch.setenv("HIL_RUNTIME_DIR", str(tmp_path / "missing"))
+    with pytest.raises(RuntimeError, match="is not a directory"):
+        runtime_dir()
+
+
+def test_a_vsock_notify_socket_is_said_and_not_used(caplog):
+    assert Notifier.from_env({"NOTIFY_SOCKET": "vsock:2:1234"}) is None
+    assert "not a Unix socket" in caplog.text
