@@ -108,8 +108,9 @@ def _spawn(name: str, cmd: list[str], ready_prefix: str | None, timeout_s: float
     return proc
 
 
-def start_virtual(rig: RigConfig, rig_arg: str, overrides: list[str]) -> Proc:
-    cmd = [sys.executable, "-m", "virtual_hw", rig.machine, "--rig", rig_arg, "--idle-exit", "10"]
+def start_virtual(rig: RigConfig, rig_arg: str, overrides: list[str], idle_exit_s: float = 10.0) -> Proc:
+    """The rig's virtual devices; they exit ``idle_exit_s`` after the last SYNC."""
+    cmd = [sys.executable, "-m", "virtual_hw", rig.machine, "--rig", rig_arg, "--idle-exit", f"{idle_exit_s:g}"]
     for o in overrides:
         cmd += ["--set", o]
     return _spawn(f"virtual {rig.machine}", cmd, "READY")

@@ -108,8 +108,11 @@ def test_a_gateway_restarted_while_its_devices_run_joins_them_at_once(tmp_path, 
     cfg, over = session("cnc-virtual", *(can_standin("239.79.1.2", 47002) if carrier == "can" else ()))
     eps = cfg.gateway.endpoints
     procs = []
+    stops = []                              # s the controller took to stop after its gateway
     try:
-        dev = launch.start_virtual(cfg, "cnc-virtual", over)
+        # (a long idle exit: the stops between gateways, the controller's with its bye, took over the
+        # default 10 s once on a loaded host, and the device had gone when the third gateway came)
+        dev = launch.start_virtual(cfg, "cnc-virtual", over, idle_exit_s=120.0)
         procs.append(dev)
         for run, window in enumerate(RESTART_WINDOWS):
             rec = str(tmp_path / f"run{run}.h5")
@@ -118,11 +121,14 @@ def test_a_gateway_restarted_while_its_devices_run_joins_them_at_once(tmp_path, 
                                           idle_exit_s=20)
             procs += [gw, ctl]
             lo, hi = window or (0, 255)
+            assert dev.popen.poll() is None, ("the device exited", dev.lines[-3:], dev.errors[-5:])
             _status(eps, lambda s: s["state"] == "serving" and s["samples"] > 300 and lo <= s["sample"] & 0xFF <= hi,
-                    f"serving, at a counter in {lo}-{hi}")
+                    f"serving, at a counter in {lo}-{hi} (device {'running' if dev.popen.poll() is None else 'gone'})")
             gw.popen.send_signal(signal.SIGTERM)
             gw.popen.wait(15)
+            t_stop = time.monotonic()
             ctl.stop()
+            stops.append(round(time.monotonic() - t_stop, 1))
             assert gw.popen.returncode == 0, gw.lines[-20:]
             assert (gw.last_json() or {}).get("faults") == [], gw.lines[-5:]
             said = "\n".join(gw.errors)
@@ -135,6 +141,6 @@ def test_a_gateway_restarted_while_its_devices_run_joins_them_at_once(tmp_path, 
         for p in reversed(procs):
             p.stop()
     st = dev.last_json()
-    assert st["rejoins"] == 2 and st["refused_syncs"] == 0 and set(st["second_sender"]) <= {"SYNC"}, st
+    assert st["rejoins"] == 2 and st["refused_syncs"] == 0 and set(st["second_sender"]) <= {"SYNC"}, (st, stops)
     assert st["new_masters"] == (2 if carrier == "can" else 0), st
     assert st["repeated_syncs"] <= 10 * len(RESTART_WINDOWS), st        # the joins' own repeats, no frozen plant
