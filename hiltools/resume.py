@@ -148,33 +148,41 @@ def _stop(busy: list, procs: dict) -> None:
         p.stop()
 
 
+def start_held(args, cfg, over: list[str], record: str, procs: dict):
+    """The device, a recording realtime gateway and the PID tracking its sine started into
+    ``procs`` (the caller stops them), placed by ``args.pin`` and given ``args.rt_priority``, and
+    500 commands served: (priority, placement, ``adopt(dev)`` placing a restarted device the same way)."""
+    procs["device"] = launch.start_virtual(cfg, args.rig, over)
+    procs["gateway"] = launch.start_gateway(args.rig, over, "realtime", record, None, None,
+                                            launch.REALTIME_WAIT_CONTROLLER_S)
+    procs["controller"] = launch.start_controller("pid", args.rig, over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
+                                                  idle_exit_s=5)
+    where = launch.pin_processes(procs, launch.placement(args.pin))
+    # the device node stands in for hardware that answers at once: above the controller it
+    # shares a CPU with (equal SCHED_FIFO priorities do not preempt each other)
+    prio = launch.prioritise(procs, args.rt_priority, {"device": 1})
+    refused = {r: v for r, v in (prio or {}).items() if v.startswith("not set")}
+    if refused:
+        raise RuntimeError(f"--rt-priority {args.rt_priority}: SCHED_FIFO refused ({refused}); it needs root or "
+                           "CAP_SYS_NICE (or leave --rt-priority out)")
+    _wait(cfg.gateway.endpoints, lambda st: st["controller"] is not None and st["controller"]["commands"] > 500,
+          "500 commands")
+
+    def adopt(dev):
+        launch.pin_processes({"device": dev}, where)
+        got = launch.prioritise({"device": dev}, args.rt_priority, {"device": 1})
+        if got and got["device"].startswith("not set"):
+            raise RuntimeError(f"the restarted device: {got['device']}")
+    return prio, where, adopt
+
+
 def _run(args, cfg, over: list[str], record: str, say, kills: list) -> tuple[dict, dict | None, dict | None]:
     """The three processes, the busy ones and the cycles: (the processes, priority, placement)."""
     procs: dict = {}
     busy: list = []
     try:
-        procs["device"] = launch.start_virtual(cfg, args.rig, over)
-        procs["gateway"] = launch.start_gateway(args.rig, over, "realtime", record, None, None,
-                                                launch.REALTIME_WAIT_CONTROLLER_S)
-        procs["controller"] = launch.start_controller("pid", args.rig, over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
-                                                      idle_exit_s=5)
-        where = launch.pin_processes(procs, launch.placement(args.pin))
-        # the device node stands in for hardware that answers at once: above the controller it
-        # shares a CPU with (equal SCHED_FIFO priorities do not preempt each other)
-        prio = launch.prioritise(procs, args.rt_priority, {"device": 1})
-        refused = {r: v for r, v in (prio or {}).items() if v.startswith("not set")}
-        if refused:
-            raise RuntimeError(f"--rt-priority {args.rt_priority}: SCHED_FIFO refused ({refused}); it needs root or "
-                               "CAP_SYS_NICE (or leave --rt-priority out)")
-        _wait(cfg.gateway.endpoints, lambda st: st["controller"] is not None and st["controller"]["commands"] > 500,
-              "500 commands")
+        prio, where, adopt = start_held(args, cfg, over, record, procs)
         busy = _busy(args.busy)
-
-        def adopt(dev):
-            launch.pin_processes({"device": dev}, where)
-            got = launch.prioritise({"device": dev}, args.rt_priority, {"device": 1})
-            if got and got["device"].startswith("not set"):
-                raise RuntimeError(f"the restarted device: {got['device']}")
         for i in range(args.cycles):
             kills.append(_cycle(i, cfg, args.rig, over, procs, say, adopt))
         procs["gateway"].popen.send_signal(signal.SIGTERM)

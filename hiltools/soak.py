@@ -202,24 +202,8 @@ def _day_run(args, cfg, over: list[str], record: str, duration_s: float, say) ->
     kills: list[int] = []
     sampler = None
     try:
-        procs["device"] = launch.start_virtual(cfg, args.rig, over)
-        procs["gateway"] = launch.start_gateway(args.rig, over, "realtime", record, None, None,
-                                                launch.REALTIME_WAIT_CONTROLLER_S)
-        procs["controller"] = launch.start_controller("pid", args.rig, over, ["amplitude_mm=0.5", "frequency_hz=2.0"],
-                                                      idle_exit_s=5)
-        where = launch.pin_processes(procs, launch.placement(args.pin))
-        prio = launch.prioritise(procs, args.rt_priority, {"device": 1})      # (as hil bench resume: the device above)
-        refused = {r: v for r, v in (prio or {}).items() if v.startswith("not set")}
-        if refused:
-            raise RuntimeError(f"--rt-priority {args.rt_priority}: SCHED_FIFO refused ({refused}); it needs root or "
-                               "CAP_SYS_NICE (or leave --rt-priority out)")
-        resume._wait(cfg.gateway.endpoints, lambda st: st["controller"] is not None and st["controller"]["commands"] > 500,
-                     "500 commands")
+        _, _, adopt = resume.start_held(args, cfg, over, record, procs)
         busy = resume._busy(args.busy)
-
-        def adopt(dev):                  # the restarted device placed and prioritised as the first
-            launch.pin_processes({"device": dev}, where)
-            launch.prioritise({"device": dev}, args.rt_priority, {"device": 1})
         sampler = _Sampler(procs, args.every, None, duration_s)        # (reads procs["device"] as it is replaced)
         sampler.start()
         t0 = time.monotonic()
