@@ -9,6 +9,7 @@ import time
 
 from drivers.transport import open_transport
 from gateway.config import load_rig
+from hillink.protocol import wait_status
 from hiltools import launch
 
 
@@ -100,3 +101,13 @@ def check_golden(suite, results: dict) -> None:
     want = suite.golden()
     bad = [f"{c} {f.describe()}" for c, m in results.items() for f in suite.compare(c, m, want.get(c)) if f.ok is False]
     assert not bad, "\n".join(bad)
+
+
+def status_until(eps, pred, what: str, timeout_s: float = 30.0) -> dict:
+    """The running gateway's status once ``pred(status)`` holds (asked every 50 ms, for at most
+    ``timeout_s``); fails naming ``what`` and what the gateway last said."""
+    st, _ = wait_status(eps.status, pred, timeout_s, 0.05, 10.0)
+    assert st is not None and pred(st), (f"the gateway never showed {what}: "
+                                         f"{st and {k: st.get(k) for k in ('state', 'faults', 'bus')}}")
+    return st
+

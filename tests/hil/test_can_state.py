@@ -17,18 +17,16 @@ import pytest
 
 from drivers.transport import can_standin, open_transport
 from drivers.transport.canstate import CAN_ERR_BUSOFF, CAN_ERR_CNT, CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE
-from hillink.protocol import request, wait_status
+from hillink.protocol import request
 from hiltools import launch, records
 
-from .helpers import session
+from .helpers import session, status_until
 
 pytestmark = pytest.mark.hil
 
 
-def _status(eps, pred, what, timeout_s=20.0) -> dict:
-    st, _ = wait_status(eps.status, pred, timeout_s, 0.05, 10.0)
-    assert st is not None and pred(st), f"the gateway never showed {what}: {st and st['bus']}"
-    return st
+def _status(eps, pred, what):
+    return status_until(eps, pred, what, 20.0)
 
 
 def _error_frame(bus, can_id, data=bytes(8)):

@@ -6,19 +6,12 @@ import time
 import numpy as np
 import pytest
 
-from hillink.protocol import wait_status
 from drivers.transport import can_standin
 from hiltools import launch, records
 
-from .helpers import session
+from .helpers import session, status_until
 
 pytestmark = pytest.mark.hil
-
-
-def _status(eps, pred, what, timeout_s=30.0) -> dict:
-    st, _ = wait_status(eps.status, pred, timeout_s, 0.05, 10.0)
-    assert st is not None and pred(st), f"the gateway never showed {what}: {st and st.get('state')}"
-    return st
 
 
 def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_a_fault(tmp_path):
@@ -35,13 +28,13 @@ def test_a_gateway_started_before_its_devices_waits_for_them_and_serves_without_
         procs.append(gw)
         ctl = launch.start_controller("pid", "cnc-virtual", over, ["amplitude_mm=0.5", "frequency_hz=2.0"], idle_exit_s=20)
         procs.append(ctl)
-        st = _status(eps, lambda s: s.get("state", "").startswith("waiting for inputs") and s["samples"] > 200,
+        st = status_until(eps, lambda s: s.get("state", "").startswith("waiting for inputs") and s["samples"] > 200,
                      "waiting for inputs")
         assert st["faults"] == [] and st["safety"]["held"] == {"u_x": "waiting for x", "u_y": "waiting for y"}, st
         procs.append(launch.start_virtual(cfg, "cnc-virtual", over))
-        st = _status(eps, lambda s: s["state"] == "serving" and s["safety"]["held"] == {}, "the devices joined")
+        st = status_until(eps, lambda s: s["state"] == "serving" and s["safety"]["held"] == {}, "the devices joined")
         k_joined = st["sample"]
-        _status(eps, lambda s: s["sample"] > k_joined + 1500, "1500 samples after the join")
+        status_until(eps, lambda s: s["sample"] > k_joined + 1500, "1500 samples after the join")
         gw.popen.send_signal(signal.SIGTERM)
         gw.popen.wait(15)
         time.sleep(0.1)
@@ -122,7 +115,7 @@ def test_a_gateway_restarted_while_its_devices_run_joins_them_at_once(tmp_path, 
             procs += [gw, ctl]
             lo, hi = window or (0, 255)
             assert dev.popen.poll() is None, ("the device exited", dev.lines[-3:], dev.errors[-5:])
-            _status(eps, lambda s: s["state"] == "serving" and s["samples"] > 300 and lo <= s["sample"] & 0xFF <= hi,
+            status_until(eps, lambda s: s["state"] == "serving" and s["samples"] > 300 and lo <= s["sample"] & 0xFF <= hi,
                     f"serving, at a counter in {lo}-{hi} (device {'running' if dev.popen.poll() is None else 'gone'})")
             gw.popen.send_signal(signal.SIGTERM)
             gw.popen.wait(15)
