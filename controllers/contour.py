@@ -33,7 +33,8 @@ from hillink.protocol import RigInfo, Sample
 from hilconf import setting
 
 from .base import Controller, ControllerError
-from .errorspace import AxisModel, PositionPredictor, Weights, bottom_level, exact_gain
+from .errorspace import (VOLTAGE_LAWS, AxisModel, PositionPredictor, SmoothLaw, Weights, bottom_level, exact_gain,
+                         observer_gain, smooth_axis, smooth_gain, zpetc_steps)
 from .gains import GainTable
 from .registry import controller
 from .gcode import load_path
@@ -87,6 +88,15 @@ class ContourSettings(GcodeSettings):
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
     corner_law: str = setting("eq26", choices=CORNER_LAWS,
                               doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (docs/paper1.md)")
+    voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
+                               doc="paper: eq. (25) as printed (cancels the sampling zero: chatters); smooth: the zero kept, "
+                                   "an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
+    smoothing: float = setting(30.0, above=0.0, maxval=1e6,
+                               doc="smooth law: the weight of a volt step, in units of the paper's r_b on b1' du")
+    observer_process_ratio: float = setting(1e-4, above=0.0, maxval=1e6,
+                                            doc="smooth law: the error model's noise against the counts' quantisation noise")
+    encoder_resolution_mm: float = setting(1.075e-4, unit="mm/count", above=0.0, maxval=1.0,
+                                           doc="smooth law: the encoders' travel per count (the observer's measurement noise)")
 
 
 def gcode_options(s) -> dict:
@@ -138,11 +148,18 @@ class PathFollower(Controller):
 
 
 #: the settings a gain table depends on (its artifact key), as ``hil build gains`` takes them
-TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid")
+TABLE_SETTINGS = ("q", "q_b", "r_b", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "voltage_law", "smoothing")
 
 
 def table_inputs(s: ContourSettings) -> tuple[AxisModel, AxisModel, Weights, int]:
     return AxisModel(s.tau_x_s, s.K_x, s.T), AxisModel(s.tau_y_s, s.K_y, s.T), Weights(s.q, s.q_b, s.r_b), s.grid
+
+
+def smooth_law(s) -> SmoothLaw | None:
+    """The smooth law's design constants from a controller's settings; None for the paper's law."""
+    if getattr(s, "voltage_law", "paper") != "smooth":
+        return None
+    return SmoothLaw(s.smoothing, s.observer_process_ratio)
 
 
 def needs_table(s: ContourSettings, q_zero: bool = False) -> bool:
@@ -174,6 +191,7 @@ class HierarchicalContour(PathFollower):
         self.mx = AxisModel(s.tau_x_s, s.K_x, s.T)
         self.my = AxisModel(s.tau_y_s, s.K_y, s.T)
         self.w = Weights(self.q, s.q_b, s.r_b)
+        self.law = smooth_law(s)
         A, B = bottom_level(self.mx, self.my)
         # off line: one exact gain per straight part; the table for arcs and curves
         self.part_gain: dict[int, np.ndarray] = {}
@@ -182,9 +200,9 @@ class HierarchicalContour(PathFollower):
         for i, p in enumerate(self.path.parts):
             if isinstance(p, Line):
                 th = math.atan2(p.p1[1] - p.p0[1], p.p1[0] - p.p0[0])
-                self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
+                self.part_gain[i] = self._exact(A, B, math.sin(th), -math.cos(th))
             elif isinstance(p, Dwell):         # the reference holds; its direction is the last move's
-                self.part_gain[i] = exact_gain(A, B, self.w, math.sin(th), -math.cos(th))
+                self.part_gain[i] = self._exact(A, B, math.sin(th), -math.cos(th))
             else:
                 needs_table = True
                 th = p.at(p.length)[2]
@@ -198,17 +216,37 @@ class HierarchicalContour(PathFollower):
             needs_table = needs_table or bool(self._apex)
         self.table = None
         if needs_table and self.q > 0:
-            self.table = GainTable.load(self.mx, self.my, self.w, s.grid)
+            self.table = GainTable.load(self.mx, self.my, self.w, s.grid, law=self.law)
             if self.table is None:
-                raise ControllerError(f"no gain table for these settings in {GainTable.path_for(self.mx, self.my, self.w, s.grid).parent} "
+                raise ControllerError(f"no gain table for these settings in {GainTable.path_for(self.mx, self.my, self.w, s.grid, law=self.law).parent} "
                                       f"(the path has arcs or curves); build it first: {build_command(s)}")
         if needs_table and self.q == 0:
-            K0 = exact_gain(A, B, self.w, 0.0, 0.0)          # q = 0: the gain does not depend on C
+            K0 = self._exact(A, B, 0.0, 0.0)          # q = 0: the gain does not depend on C
             for i in range(len(self.path.parts)):
                 self.part_gain.setdefault(i, K0)
         self.ax, self.bx = self.mx.a, self.mx.b
         self.ay, self.by = self.my.a, self.my.b
         self._lists()
+        self._smooth_setup()
+
+    def _exact(self, A: np.ndarray, B: np.ndarray, cx: float, cy: float) -> np.ndarray:
+        """The exact gain of this controller's law at ``(cx, cy)``: K_b (2x6) or the smooth law's K (2x8)."""
+        if self.law is None:
+            return exact_gain(A, B, self.w, cx, cy)
+        return smooth_gain(self.mx, self.my, self.w, self.law, cx, cy)
+
+    def _smooth_setup(self) -> None:
+        """Off line, for the smooth law: each axis's observer gain and (A, B) rows as floats, and
+        the ZPETC feed-forward steps and residuals of the whole reference as lists."""
+        if self.law is None:
+            return
+        res = self.settings.encoder_resolution_mm
+        self._obs = []
+        for m, r in ((self.mx, self.ref.x), (self.my, self.ref.y)):
+            A, B = smooth_axis(m)
+            du, left = zpetc_steps(r, m)
+            self._obs.append((tuple(observer_gain(m, self.law, res).tolist()), tuple(A[2].tolist()), float(B[2, 0]),
+                              du.tolist(), left.tolist()))
 
     def _check_weights(self) -> None:
         """The weights q, q_b, r_b finite and >= 0, q_b and r_b > 0 (ControllerError otherwise)."""
@@ -245,6 +283,9 @@ class HierarchicalContour(PathFollower):
         self.last_c = (0.0, 0.0)
         # a position whose answer was late or lost (sample.age > 0) is carried forward by the model
         self.px, self.py = PositionPredictor(self.mx), PositionPredictor(self.my)
+        # the smooth law's observed state per axis, [e(k-2), e(k-1), e(k), du_fb(k-1)], and what it commanded
+        self.zx, self.zy = [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]
+        self.asked = [0.0, 0.0]
 
     def resume(self, sample) -> None:
         """After a reset the law's histories start from the state now, not from zeros: the errors
@@ -263,6 +304,8 @@ class HierarchicalContour(PathFollower):
         if sample.applied:
             ax, ay = sample.applied[0], sample.applied[1]
             self.ux, self.uy = [ax, ax], [ay, ay]
+        self.zx, self.zy = [rx - x] * 3 + [0.0], [ry - y] * 3 + [0.0]
+        self.asked = [self.ux[0], self.uy[0]]
         self.px.reset(x, self.ux[0])
         self.py.reset(y, self.uy[0])
 
@@ -358,6 +401,8 @@ class HierarchicalContour(PathFollower):
             ex, ey = rx - sample["x_mm"], ry - sample["y_mm"]
         self.ex = [self.ex[1], self.ex[2], ex]
         self.ey = [self.ey[1], self.ey[2], ey]
+        if self.law is not None:
+            return self._smooth_step(i, ex, ey)
         c = self.aggregation(i, ex, ey)
         self.last_c = c
         kr0, kr1 = self._gain_rows(i, c)
@@ -376,6 +421,49 @@ class HierarchicalContour(PathFollower):
             hist[1], hist[0] = hist[0], v
             u.append(v)
         if i >= len(self._rx) - 1:
+            self.done = True
+        return u
+
+
+    def _smooth_step(self, i: int, ex: float, ey: float) -> list[float]:
+        """One sample of the smooth law (:class:`controllers.errorspace.SmoothLaw`): the observer
+        takes this sample's measured errors (mm), the aggregation and the gain act on its
+        estimate, the volts step by the ZPETC feed-forward plus ``-K z``, saturated; the observer
+        then predicts the next sample with the feedback step the DAC really got."""
+        lim = self.settings.limit_V
+        zs = (self.zx, self.zy)
+        for axis, (z, e, hist) in enumerate(((self.zx, ex, self.ux), (self.zy, ey, self.uy))):
+            L = self._obs[axis][0]
+            held = hist[0] - self.asked[axis]      # what the DAC held against what was asked (late, safe)
+            if held:
+                z[2] -= self._obs[axis][2] * held  # the model's prediction with the volts the axis got
+                z[3] += held
+            innov = e - z[2]
+            z[0] += L[0] * innov
+            z[1] += L[1] * innov
+            z[2] += L[2] * innov
+        c = self.aggregation(i, self.zx[2], self.zy[2])
+        self.last_c = c
+        kr0, kr1 = self._gain_rows(i, c)
+        zb = self.zx + self.zy
+        n = len(self._rx)
+        j = 0 if i < 0 else (n - 1 if i >= n else i)
+        u = []
+        for axis, row, hist in ((0, kr0, self.ux), (1, kr1, self.uy)):
+            L, arow, b1n, duff, left = self._obs[axis]
+            ff = duff[j] if 0 <= i < n else 0.0
+            v = hist[0] + ff - sum(a * b for a, b in zip(row, zb))
+            if v > lim or v < -lim:
+                v = lim if v > 0 else -lim
+                self.saturated += 1
+            dfb = v - hist[0] - ff
+            z = zs[axis]
+            nxt = arow[0] * z[0] + arow[1] * z[1] + arow[2] * z[2] + arow[3] * z[3] + b1n * dfb + (left[j] if 0 <= i < n else 0.0)
+            z[0], z[1], z[2], z[3] = z[1], z[2], nxt, dfb
+            hist[1], hist[0] = hist[0], v
+            self.asked[axis] = v
+            u.append(v)
+        if i >= n - 1:
             self.done = True
         return u
 

@@ -157,3 +157,100 @@ class PositionPredictor:
         x.insert(0, xk)
         x.pop()
         return xk
+
+
+# --------------------------------------------------------------------------- the smooth voltage law
+#: The voltage laws of the error-space controllers: ``paper`` is eq. (25)/(36) as printed, the
+#: optimal virtual input ``mu`` turned into volts through the inverse of the axis's sampled
+#: numerator ``b1' + b2' z^-1``, whose zero near ``z = -0.97`` it cancels (the command then carries a
+#: mode alternating at the sampling rate, excited by every encoder count); ``smooth`` keeps the
+#: zero in the model (:class:`SmoothLaw`).
+VOLTAGE_LAWS = ("paper", "smooth")
+
+
+@dataclass(frozen=True)
+class SmoothLaw:
+    """The error-space law that does not cancel the sampling zero (docs/paper1.md, "The smooth law").
+
+    Per axis the state is ``z = [e(k-2), e(k-1), e(k), du(k-1)]`` and the input the step of the
+    volts ``du(k) = u(k) - u(k-1)``: the IMP error model ``e(k+1) = -a1 e(k) - a2 e(k-1) - a3 e(k-2)
+    - b1' du(k) - b2' du(k-1)`` (the same as eq. 13, the numerator written out, so the zero is a
+    property of the model the LQR sees, not a factor it divides by). The cost is the paper's
+    ``q (C e)^2 + q_b |e|^2`` and ``r_b * smoothing * (b1' du)^2`` per axis: the paper's r_b on the
+    position a one-sample volt step moves (``b1' du``, mm), times ``smoothing``. A Kalman filter
+    (:class:`ErrorObserver`) estimates ``z`` from the quantised error, with the encoder's
+    quantisation as measurement noise (``res^2 / 12``) and ``process_ratio`` times that as the
+    noise of the model's error row. The reference enters through a zero-phase (ZPETC, Tomizuka 1987)
+    feed-forward that needs one sample more of the known path and does not invert the zero either.
+    """
+
+    smoothing: float = 30.0
+    process_ratio: float = 1e-4
+
+    def __post_init__(self):
+        for name in ("smoothing", "process_ratio"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"smooth law {name} = {v}: must be a finite number > 0")
+
+
+def smooth_axis(m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of one axis's smooth-law state ``[e(k-2), e(k-1), e(k), du(k-1)]``, input ``du(k)`` (V)."""
+    a1, a2, a3 = m.a
+    b1p, b2p = m.zoh
+    A = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [-a3, -a2, -a1, -b2p], [0.0, 0.0, 0.0, 0.0]])
+    B = np.array([[0.0], [0.0], [-b1p], [1.0]])
+    return A, B
+
+
+def smooth_gain(x: AxisModel, y: AxisModel, w: Weights, law: SmoothLaw, c_x: float, c_y: float,
+                form: str = "contour") -> np.ndarray:
+    """K (2x8) of the smooth law, ``du = -K [z_x, z_y]``, for the aggregation ``(c_x, c_y)``."""
+    Ax, Bx = smooth_axis(x)
+    Ay, By = smooth_axis(y)
+    A = np.zeros((8, 8))
+    A[:4, :4], A[4:, 4:] = Ax, Ay
+    B = np.zeros((8, 2))
+    B[:4, 0], B[4:, 1] = Bx[:, 0], By[:, 0]
+    C6 = contour_row(c_x, c_y, form)[0]
+    C = np.zeros((1, 8))
+    C[0, :3], C[0, 4:7] = C6[:3], C6[3:]
+    e_states = np.diag([1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0])
+    Q = w.q * (C.T @ C) + w.q_b * e_states
+    R = w.r_b * law.smoothing * np.diag([x.zoh[0] ** 2, y.zoh[0] ** 2])
+    try:
+        P = solve_discrete_are(A, B, Q, R)
+    except (ValueError, np.linalg.LinAlgError):
+        P = solve_discrete_are(A, B, Q, R, balanced=False)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def observer_gain(m: AxisModel, law: SmoothLaw, resolution_mm: float) -> np.ndarray:
+    """The steady-state Kalman gain (4,) of one axis's smooth-law state from its measured error."""
+    A, _ = smooth_axis(m)
+    H = np.array([[0.0, 0.0, 1.0, 0.0]])
+    V = resolution_mm ** 2 / 12.0
+    W = np.diag([0.0, 0.0, law.process_ratio * V, 0.0]) + 1e-6 * V * law.process_ratio * np.eye(4)
+    S = solve_discrete_are(A.T, H.T, W, np.array([[V]]))
+    return (S @ H.T / (H @ S @ H.T + V)[0, 0])[:, 0]
+
+
+def zpetc_steps(r: np.ndarray, m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+    """The feed-forward volt steps ``du_ff(k)`` (V) of a sampled reference ``r`` (mm), one per
+    sample, and what they leave of ``d(k)`` in the error model (mm): ``d(k) - b1' du_ff(k) - b2' du_ff(k-1)``.
+
+    ``d(k) = r(k+1) + a1 r(k) + a2 r(k-1) + a3 r(k-2)`` is what the reference asks of the IMP model
+    (0 on a constant feed); the exact inverse ``b1' du(k) + b2' du(k-1) = d(k)`` would divide by the
+    zero, so ZPETC's ``du(k) = (b2' d(k+1) + b1' d(k)) / (b1' + b2')^2`` is used: the axis then
+    follows ``[b1'b2' r(k+1) + (b1'^2 + b2'^2) r(k) + b1'b2' r(k-1)] / (b1'+b2')^2``, which is ``r``
+    itself on lines and arcs to within a sample's curvature. Before the start and after the end
+    the reference holds; the steps sum to the volts the final feed needs."""
+    a1, a2, a3 = m.a
+    b1p, b2p = m.zoh
+    rp = np.concatenate([[r[0]] * 3, r, [r[-1]] * 2])
+    d = rp[3:] + a1 * rp[2:-1] + a2 * rp[1:-2] + a3 * rp[:-3]        # d(k), k = -1 .. n
+    du = (b2p * d[1:] + b1p * d[:-1]) / (b1p + b2p) ** 2             # du(k), k = -1 .. n-1
+    du[1] += du[0]          # the step ZPETC asks one sample before the start is given at the start
+    du = du[1:]
+    res = d[1:-1] - b1p * du - b2p * np.concatenate([[0.0], du[:-1]])
+    return du, res

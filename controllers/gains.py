@@ -33,7 +33,7 @@ import numpy as np
 
 from hilconf import artifacts
 
-from .errorspace import AGGREGATION_FORMS, AxisModel, Weights, bottom_level, exact_gain
+from .errorspace import AGGREGATION_FORMS, AxisModel, SmoothLaw, Weights, bottom_level, exact_gain, smooth_gain
 
 TABLE_VERSION = 1
 C_RANGE = 1.5
@@ -72,13 +72,28 @@ def cache_dir() -> Path:
     return artifacts.cache_dir("gains")
 
 
-def _key(x: AxisModel, y: AxisModel, w: Weights, n: int, agg: Aggregation = CONTOUR) -> str:
+def _key(x: AxisModel, y: AxisModel, w: Weights, n: int, agg: Aggregation = CONTOUR, law: SmoothLaw | None = None) -> str:
     d = {"v": TABLE_VERSION, "x": [x.tau_s, x.K, x.T], "y": [y.tau_s, y.K, y.T],
          "w": [w.q, w.q_b, w.r_b], "n": n, "range": C_RANGE}
     if agg != CONTOUR:             # Paper I's keys are what they were: its cached tables stay valid
         d.update(range=agg.c_max, form=agg.form, scale=agg.c_scale)
+    if law is not None:            # the smooth law's gains (2 x 8): another table
+        d.update(law="smooth", smoothing=law.smoothing)
     blob = json.dumps(d, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def width(law: SmoothLaw | None) -> int:
+    """Entries per node: the paper's law's 2 x 6 gain, or the smooth law's 2 x 8."""
+    return 12 if law is None else 16
+
+
+def law_gain(x: AxisModel, y: AxisModel, w: Weights, cx: float, cy: float, form: str, law: SmoothLaw | None) -> np.ndarray:
+    """The exact gain at one node: the paper's law's K_b, or the smooth law's K (``law``)."""
+    if law is None:
+        A, B = bottom_level(x, y)
+        return exact_gain(A, B, w, cx, cy, form)
+    return smooth_gain(x, y, w, law, cx, cy, form)
 
 
 def _cubic_weights(f: float) -> np.ndarray:
@@ -89,7 +104,7 @@ def _cubic_weights(f: float) -> np.ndarray:
 
 class GainTable:
     def __init__(self, table: np.ndarray, n: int, meta: dict, agg: Aggregation = CONTOUR):
-        self.table = table                  # (n+2, n+2, 12): gains at the padded grid nodes
+        self.table = table                  # (n+2, n+2, 12 or 16): gains (2x6 or 2x8) at the padded grid nodes
         self.n = n
         self.agg = agg
         self.c_max = agg.c_max
@@ -98,7 +113,8 @@ class GainTable:
         self.lo = -W - self.h
         self._warp = agg.warp if agg.c_scale > 0 else None
         self.meta = meta
-        self._flat = table.reshape(n + 2, n + 2, 12)
+        self._flat = table.reshape(n + 2, n + 2, table.shape[-1])
+        self._shape = (2, table.shape[-1] // 2)
 
     @staticmethod
     def nodes(n: int, agg: Aggregation = CONTOUR) -> np.ndarray:
@@ -109,29 +125,31 @@ class GainTable:
 
     @classmethod
     def build(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61, progress=None,
-              agg: Aggregation = CONTOUR) -> "GainTable":
-        A, B = bottom_level(x, y)
+              agg: Aggregation = CONTOUR, law: SmoothLaw | None = None) -> "GainTable":
         grid = cls.nodes(n, agg)
-        tab = np.empty((n + 2, n + 2, 12))
+        tab = np.empty((n + 2, n + 2, width(law)))
         t0 = time.perf_counter()
         for i, cx in enumerate(grid):
             for j, cy in enumerate(grid):
-                tab[i, j] = exact_gain(A, B, w, float(cx), float(cy), agg.form).ravel()
+                tab[i, j] = law_gain(x, y, w, float(cx), float(cy), agg.form, law).ravel()
             if progress is not None:
                 progress(i + 1, n + 2)
         meta = {"q": w.q, "q_b": w.q_b, "r_b": w.r_b, "n": n, "build_s": round(time.perf_counter() - t0, 3),
                 "x": [x.tau_s, x.K, x.T], "y": [y.tau_s, y.K, y.T], "version": TABLE_VERSION,
-                "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale}
+                "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale,
+                "law": "paper" if law is None else "smooth", "smoothing": None if law is None else law.smoothing}
         return cls(tab, n, meta, agg)
 
     @staticmethod
-    def path_for(x: AxisModel, y: AxisModel, w: Weights, n: int = 61, agg: Aggregation = CONTOUR) -> Path:
-        return cache_dir() / f"gains-{_key(x, y, w, n, agg)}.npz"
+    def path_for(x: AxisModel, y: AxisModel, w: Weights, n: int = 61, agg: Aggregation = CONTOUR,
+                 law: SmoothLaw | None = None) -> Path:
+        return cache_dir() / f"gains-{_key(x, y, w, n, agg, law)}.npz"
 
     @classmethod
-    def load(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61, agg: Aggregation = CONTOUR) -> "GainTable | None":
+    def load(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61, agg: Aggregation = CONTOUR,
+             law: SmoothLaw | None = None) -> "GainTable | None":
         """The cached table for exactly these inputs, or None (missing, damaged, or another version)."""
-        path = cls.path_for(x, y, w, n, agg)
+        path = cls.path_for(x, y, w, n, agg, law)
         if not path.is_file():
             return None
         try:
@@ -139,29 +157,29 @@ class GainTable:
             t = cls(z["table"], int(z["n"]), json.loads(str(z["meta"])), agg)
         except (OSError, ValueError, KeyError):
             return None
-        if t.meta.get("version") != TABLE_VERSION or t.table.shape != (n + 2, n + 2, 12):
+        if t.meta.get("version") != TABLE_VERSION or t.table.shape != (n + 2, n + 2, width(law)):
             return None
         t.meta["path"] = str(path)
         return t
 
     @classmethod
     def cached(cls, x: AxisModel, y: AxisModel, w: Weights, n: int = 61, progress=None,
-               agg: Aggregation = CONTOUR) -> "GainTable":
+               agg: Aggregation = CONTOUR, law: SmoothLaw | None = None) -> "GainTable":
         """The cached table, built and stored first if it is missing or damaged (off line only)."""
-        t = cls.load(x, y, w, n, agg)
+        t = cls.load(x, y, w, n, agg, law)
         if t is not None:
             t.meta["cached"] = True
             return t
-        path = cls.path_for(x, y, w, n, agg)
+        path = cls.path_for(x, y, w, n, agg, law)
         path.unlink(missing_ok=True)               # a damaged artifact is rebuilt, not trusted
-        t = cls.build(x, y, w, n, progress, agg)
+        t = cls.build(x, y, w, n, progress, agg, law)
         artifacts.write_atomic(path, lambda tmp: np.savez(tmp, table=t.table, n=n, meta=json.dumps(t.meta)))
         t.meta["path"] = str(path)
         t.meta["cached"] = False
         return t
 
     def lookup(self, c_x: float, c_y: float) -> np.ndarray:
-        """K_b (2 x 6) at (c_x, c_y), clamped to the table's range."""
+        """K_b (2 x 6, or the smooth law's 2 x 8) at (c_x, c_y), clamped to the table's range."""
         m = self.c_max
         c_x = -m if c_x < -m else (m if c_x > m else c_x)
         c_y = -m if c_y < -m else (m if c_y > m else c_y)
@@ -172,18 +190,18 @@ class GainTable:
         i = min(int(u), self.n)
         j = min(int(v), self.n)
         blk = self._flat[i - 1:i + 3, j - 1:j + 3].reshape(4, -1)
-        return (_cubic_weights(v - j) @ (_cubic_weights(u - i) @ blk).reshape(4, -1)).reshape(2, 6)
+        return (_cubic_weights(v - j) @ (_cubic_weights(u - i) @ blk).reshape(4, -1)).reshape(self._shape)
 
 
-def accuracy(table: GainTable, x: AxisModel, y: AxisModel, w: Weights, samples: int = 400, seed: int = 0) -> dict:
+def accuracy(table: GainTable, x: AxisModel, y: AxisModel, w: Weights, samples: int = 400, seed: int = 0,
+             law: SmoothLaw | None = None) -> dict:
     """Worst and median relative error of the table against the exact DARE gain (random points,
     uniform in the table's node coordinate: in c, or in asinh(c / c_scale))."""
-    A, B = bottom_level(x, y)
     rng = np.random.default_rng(seed)
     agg = table.agg
     W = agg.warp(agg.c_max)
     errs = []
     for cx, cy in agg.unwarp(rng.uniform(-W, W, size=(samples, 2))):
-        Ke = exact_gain(A, B, w, float(cx), float(cy), agg.form)
+        Ke = law_gain(x, y, w, float(cx), float(cy), agg.form, law)
         errs.append(float(np.max(np.abs(table.lookup(float(cx), float(cy)) - Ke)) / np.max(np.abs(Ke))))
     return {"max_rel_err": max(errs), "median_rel_err": float(np.median(errs)), "points": samples}

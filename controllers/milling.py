@@ -230,6 +230,7 @@ class HierarchicalMilling(HierarchicalContour):
         below = self.z_ref_mm < s.surface_z_mm
         cut = below if self.ref.cutting is None else (self.ref.cutting & below)
         self._cut = None if cut.all() else cut.tolist()
+        self.law = None                 # the paper's voltage law (the smooth law: Paper I's controllers so far)
         self.q = 0.0 if self.force_q_zero else s.q
         mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
         self.mx, self.my, self.w = mx, my, w

@@ -9,6 +9,8 @@ import numpy as np
 from drivers.machines import need
 from hiltools.records import load
 
+from . import smoothness
+
 #: the windows of the metrics (s): a corner's transient from the sample the reference turns it; the
 #: start of the run, and around each corner, left out of the steady RMS
 CORNER_WINDOW_S = 0.3
@@ -115,6 +117,8 @@ def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) ->
         corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w), "contour_estimate": mx(est, w)}
     u = r["applied"]
     sat = np.any(np.abs(u) >= 9.999, axis=1)
+    sm = smoothness.of_outputs(u, list(r["output_names"]), {"steady": steady, "run": np.ones(len(k), bool)}, ref.T,
+                               only=("u_x", "u_y"))
     return {
         "max_transient_um": {"ex": mx(ex, cut), "ey": mx(ey, cut), "contour": mx(cont, cut), "contour_estimate": mx(est, cut)},
         "corners": corners,
@@ -123,6 +127,8 @@ def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) ->
         "steady_samples": int(steady.sum()),
         "travel_samples": int((~cut).sum()),
         "saturated_fraction": round(float(sat.mean()), 5),
+        "smoothness": sm,
+        "smoothness_steady_worst": smoothness.worst(sm),
         "samples": int(len(k)),
         "missed_commands": int(r["missed"].sum()),
         "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),

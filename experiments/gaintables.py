@@ -20,8 +20,10 @@ def ensure_gains(settings: list[str] | object, progress: bool = True) -> dict:
     if s.q <= 0:
         return {"needed": False, "why": "q = 0: the gain does not depend on the contour direction"}
     x, y, w, n = contour.table_inputs(s)
-    return _cached_table(x, y, w, n, CONTOUR, progress, f"gain table q={s.q:g} q_b={s.q_b:g}") | {
-        "q": s.q, "q_b": s.q_b, "r_b": s.r_b}
+    law = contour.smooth_law(s)
+    desc = f"gain table q={s.q:g} q_b={s.q_b:g}" + ("" if law is None else f" (smooth law, smoothing {law.smoothing:g})")
+    return _cached_table(x, y, w, n, CONTOUR, progress, desc, law) | {
+        "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "voltage_law": s.voltage_law}
 
 
 def ensure_milling_gains(settings, progress: bool = True) -> dict:
@@ -34,13 +36,14 @@ def ensure_milling_gains(settings, progress: bool = True) -> dict:
         "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale}
 
 
-def _cached_table(x, y, w, n, agg, progress: bool, desc: str) -> dict:
+def _cached_table(x, y, w, n, agg, progress: bool, desc: str, law=None) -> dict:
     bar = None
-    if GainTable.load(x, y, w, n, agg) is None and progress and sys.stderr.isatty():   # no bar in a log
+    if GainTable.load(x, y, w, n, agg, law) is None and progress and sys.stderr.isatty():   # no bar in a log
         from tqdm import tqdm
         bar = tqdm(total=n + 2, desc=f"{desc} ({n + 2}x{n + 2} DAREs)", unit="row", file=sys.stderr, leave=False)
     try:
-        t = GainTable.cached(x, y, w, n, progress=(lambda i, total: bar.update(1)) if bar is not None else None, agg=agg)
+        t = GainTable.cached(x, y, w, n, progress=(lambda i, total: bar.update(1)) if bar is not None else None, agg=agg,
+                             law=law)
     finally:
         if bar is not None:
             bar.close()

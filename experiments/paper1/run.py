@@ -62,6 +62,7 @@ class RunSpec:
     record: str | None = None
     corner_law: str = "eq26"
     bus_log: str | None = None
+    voltage_law: str = "paper"
 
     def controller_settings(self, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
@@ -69,6 +70,8 @@ class RunSpec:
             s.append(f'corner_law="{self.corner_law}"')
         if offsets:
             s.append(offsets_setting(offsets))
+        if self.controller != "ccc" and self.voltage_law != "paper":
+            s.append(f'voltage_law="{self.voltage_law}"')
         if self.controller != "ccc":
             if self.q is not None:
                 s.append(f"q={self.q}")
@@ -97,6 +100,7 @@ def run(spec: RunSpec) -> dict:
         lambda record: metrics(record, path, ref))
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              corner_law=spec.corner_law if spec.controller == "hierarchical" else None,
+             voltage_law=spec.voltage_law if spec.controller != "ccc" else None,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
              record=spec.record, bus_log=spec.bus_log)
     return m
@@ -117,6 +121,9 @@ class RunContour(Experiment):
         r.add_argument("--corner-law", choices=("eq26", "apex"), default="eq26",
                        help="eq26: Paper I's aggregation (the reproduction); apex: the distance to a sharp corner's "
                             "apex while the tool is past it (docs/paper1.md)")
+        r.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
+                       help="paper: eq. (25) as printed, the reproduction (cancels the sampling zero: the command "
+                            "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
         r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
         r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
         add(r, rig("cnc-virtual"), RUN)
@@ -132,7 +139,7 @@ class RunContour(Experiment):
             q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)
         qb = args.qb if args.qb is not None else (0.1 if args.controller != "ccc" else None)
         m = run(RunSpec(args.contour, args.controller, q, qb, args.rb, args.speed, args.size, args.rig, args.mode,
-                        tuple(args.overrides), args.record, args.corner_law, args.bus_log))
+                        tuple(args.overrides), args.record, args.corner_law, args.bus_log, args.voltage_law))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:
