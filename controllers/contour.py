@@ -93,7 +93,7 @@ class ContourSettings(GcodeSettings):
                                    "an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
     smoothing: float = setting(30.0, above=0.0, maxval=1e6,
                                doc="smooth law: the weight of a volt step, in units of the paper's r_b on b1' du")
-    observer_process_ratio: float = setting(1e-4, above=0.0, maxval=1e6,
+    observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
                                             doc="smooth law: the error model's noise against the counts' quantisation noise")
     encoder_resolution_mm: float = setting(1.075e-4, unit="mm/count", above=0.0, maxval=1.0,
                                            doc="smooth law: the encoders' travel per count (the observer's measurement noise)")

@@ -185,7 +185,7 @@ class SmoothLaw:
     """
 
     smoothing: float = 30.0
-    process_ratio: float = 1e-4
+    process_ratio: float = 1e-6
 
     def __post_init__(self):
         for name in ("smoothing", "process_ratio"):
