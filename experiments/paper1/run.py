@@ -158,3 +158,7 @@ def print_run(m: dict) -> None:
     for name, c in m["corners"].items():
         print(f"  {name:8s} corner  ex {c['ex']} um, ey {c['ey']} um, contour {c['contour']} um (estimate {c['contour_estimate']})")
     print(f"  steady RMS     ex {s['ex']} um, ey {s['ey']} um, contour {s['contour']} um")
+    for out, f in (m.get("smoothness") or {}).items():
+        c = f["steady"]
+        print(f"  {out} steady   step RMS {c['step_rms_V']} V, reversing steps {c['reversing_steps']}, "
+              f"power above fs/4 {c['power_above_quarter_fs']} ({m.get('voltage_law') or 'ccc'} law)")
