@@ -95,8 +95,6 @@ class ContourSettings(GcodeSettings):
                                doc="smooth law: the weight of a volt step, in units of the paper's r_b on b1' du")
     observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
                                             doc="smooth law: the error model's noise against the counts' quantisation noise")
-    encoder_resolution_mm: float = setting(1.075e-4, unit="mm/count", above=0.0, maxval=1.0,
-                                           doc="smooth law: the encoders' travel per count (the observer's measurement noise)")
 
 
 def gcode_options(s) -> dict:
@@ -240,7 +238,7 @@ class HierarchicalContour(PathFollower):
         the ZPETC feed-forward steps and residuals of the whole reference as lists."""
         if self.law is None:
             return
-        res = self.settings.encoder_resolution_mm
+        res = 1.075e-4        # mm per count; the observer's gain depends on observer_process_ratio only
         self._obs = []
         for m, r in ((self.mx, self.ref.x), (self.my, self.ref.y)):
             A, B = smooth_axis(m)
@@ -436,7 +434,7 @@ class HierarchicalContour(PathFollower):
             L = self._obs[axis][0]
             held = hist[0] - self.asked[axis]      # what the DAC held against what was asked (late, safe)
             if held:
-                z[2] -= self._obs[axis][2] * held  # the model's prediction with the volts the axis got
+                z[2] += self._obs[axis][2] * held  # the model's prediction with the volts the axis got
                 z[3] += held
             innov = e - z[2]
             z[0] += L[0] * innov

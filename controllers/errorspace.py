@@ -177,10 +177,10 @@ class SmoothLaw:
     - b1' du(k) - b2' du(k-1)`` (the same as eq. 13, the numerator written out, so the zero is a
     property of the model the LQR sees, not a factor it divides by). The cost is the paper's
     ``q (C e)^2 + q_b |e|^2`` and ``r_b * smoothing * (b1' du)^2`` per axis: the paper's r_b on the
-    position a one-sample volt step moves (``b1' du``, mm), times ``smoothing``. A Kalman filter
-    (:class:`ErrorObserver`) estimates ``z`` from the quantised error, with the encoder's
-    quantisation as measurement noise (``res^2 / 12``) and ``process_ratio`` times that as the
-    noise of the model's error row. The reference enters through a zero-phase (ZPETC, Tomizuka 1987)
+    position a one-sample volt step moves (``b1' du``, mm), times ``smoothing``. A steady-state
+    Kalman filter (:func:`observer_gain`) estimates ``z`` from the quantised error, with the
+    encoder's quantisation as measurement noise (``res^2 / 12``) and ``process_ratio`` times that as
+    the noise of the model's error row (so the gain depends on the ratio only, not on ``res``). The reference enters through a zero-phase (ZPETC, Tomizuka 1987)
     feed-forward that needs one sample more of the known path and does not invert the zero either.
     """
 

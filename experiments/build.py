@@ -30,7 +30,7 @@ class BuildGains(Experiment):
     def add_arguments(self, p):
         p.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                        help="hierarchical-controller settings the table depends on: q, q_b, r_b, tau_x_s, tau_y_s, "
-                            "K_x, K_y, T, grid (hil control hierarchical --help lists them)")
+                            "K_x, K_y, T, grid, voltage_law, smoothing (hil control hierarchical --help lists them)")
         p.add_argument("--controller", choices=("hierarchical", "milling"), default="hierarchical",
                        help="hierarchical: Paper I's contour table; milling: Paper II's force table (it needs the "
                             "force model of hil identify milling)")

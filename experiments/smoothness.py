@@ -41,7 +41,7 @@ def one(u: np.ndarray, mask: np.ndarray, T: float, code_V: float = DAC_CODE_V) -
     """The smoothness figures (module docstring) of one output ``u`` (V) over ``mask``, at period ``T`` s."""
     u = np.asarray(u, float)
     mask = np.asarray(mask, bool) & np.isfinite(u)
-    steps, pairs, rev, hf, total = [], 0, 0, 0.0, 0.0
+    steps, pairs, rev, hf, total, spectra = [], 0, 0, 0.0, 0.0, 0
     thr = REVERSAL_CODES * code_V
     for a, b in stretches(mask):
         if b - a < 2:
@@ -56,10 +56,11 @@ def one(u: np.ndarray, mask: np.ndarray, T: float, code_V: float = DAC_CODE_V) -
             f = np.fft.rfftfreq(b - a, T)
             hf += float(P[f > 0.25 / T].sum())
             total += float(P.sum())
+            spectra += 1
     d = np.concatenate(steps) if steps else np.zeros(0)
     return {"step_rms_V": round(float(np.sqrt(np.mean(d * d))), 4) if len(d) else None,
             "reversing_steps": round(rev / pairs, 4) if pairs else None,
-            "power_above_quarter_fs": round(hf / total, 4) if total > 0 else (0.0 if hf == 0 and pairs else None),
+            "power_above_quarter_fs": (round(hf / total, 4) if total > 0 else 0.0) if spectra else None,
             "samples": int(mask.sum())}
 
 

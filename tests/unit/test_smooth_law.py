@@ -4,14 +4,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from controllers.contour import ContourSettings, HierarchicalContour
 from controllers.errorspace import (AxisModel, SmoothLaw, Weights, bottom_level, exact_gain, observer_gain, smooth_axis,
                                     smooth_gain, zpetc_steps)
 from controllers.gains import GainTable
 from experiments import smoothness
+from hillink.protocol import Sample
+from tests.unit.inprocess import INDEX, RIG, paper1_axes
 
 MX = AxisModel(9.943e-3, 1.882)
 MY = AxisModel(1.044e-2, 1.764)
 T = 1e-3
+RES = 1.075e-4          # mm per count
 
 
 def test_an_alternating_command_is_all_reversals_and_high_frequency():
@@ -87,3 +91,34 @@ def test_the_observer_estimates_below_a_count_and_the_table_holds_the_smooth_gai
     assert exact_gain(A, B, w, 0.75, -0.75).shape == (2, 6)
     with pytest.raises(ValueError, match="smoothing"):
         SmoothLaw(smoothing=0.0)
+
+
+def held_run(hold: int, at: int = 400) -> np.ndarray:
+    """Case I on the diamond in process with the smooth law and counts of 0.1075 um; the DAC holds
+    its previous volts for ``hold`` samples from sample ``at`` (a late command, a slewing release),
+    told to the controller through ``applied``. Returns the axes' positions (mm) per sample."""
+    c = HierarchicalContour(ContourSettings(q=1e-3, q_b=0.1, voltage_law="smooth"))
+    c.reset(RIG)
+    ax, ay = paper1_axes(friction=False)
+    applied, X = None, []
+    for k in range(at + 250):
+        u = c.step(Sample(k, k * 1e-3, [round(ax.x_mm / RES) * RES, round(ay.x_mm / RES) * RES], INDEX, applied=applied))
+        if at <= k < at + hold:
+            u = list(applied)
+        applied = list(u)
+        ax.step(u[0])
+        ay.step(u[1])
+        X.append((ax.x_mm, ay.x_mm))
+    return np.array(X)
+
+
+def test_volts_the_dac_held_instead_are_taken_into_the_observer():
+    """A command held for ten samples at the diamond's right corner (the volts reversing) moves the
+    axes ~45 um off the undisturbed run; the observer takes the held volts in (``_smooth_step``'s
+    ``held``), so they are back within 0.05 um 50 samples after the hold. With the correction's
+    sign reversed they overshoot by ~67 um and are still 8 um off there."""
+    at = 662
+    free, held = held_run(0, at), held_run(10, at)
+    dev = np.abs(held - free).max(axis=1) * 1e3                   # um
+    assert dev[at:at + 10].max() > 20.0                            # the hold did disturb the axes
+    assert dev[at + 60:].max() < 0.05, dev[at + 10:].max()
