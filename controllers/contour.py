@@ -91,8 +91,9 @@ class ContourSettings(GcodeSettings):
     voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
                                doc="paper: eq. (25) as printed (cancels the sampling zero: chatters); smooth: the zero kept, "
                                    "an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
-    smoothing: float = setting(30.0, above=0.0, maxval=1e6,
-                               doc="smooth law: the weight of a volt step, in units of the paper's r_b on b1' du")
+    smoothing: float = setting(8.0, above=0.0, maxval=1e6,
+                               doc="smooth law: the weight of a volt step in units of the paper's r_b on (b1'+b2') du "
+                                   "(1: the paper's cost at low frequency)")
     observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
                                             doc="smooth law: the error model's noise against the counts' quantisation noise")
 

@@ -176,15 +176,18 @@ class SmoothLaw:
     volts ``du(k) = u(k) - u(k-1)``: the IMP error model ``e(k+1) = -a1 e(k) - a2 e(k-1) - a3 e(k-2)
     - b1' du(k) - b2' du(k-1)`` (the same as eq. 13, the numerator written out, so the zero is a
     property of the model the LQR sees, not a factor it divides by). The cost is the paper's
-    ``q (C e)^2 + q_b |e|^2`` and ``r_b * smoothing * (b1' du)^2`` per axis: the paper's r_b on the
-    position a one-sample volt step moves (``b1' du``, mm), times ``smoothing``. A steady-state
+    ``q (C e)^2 + q_b |e|^2`` and ``r_b * smoothing * ((b1' + b2') du)^2`` per axis: the paper's r_b
+    on what a held volt step adds to the travel per sample (``(b1' + b2') du = K T (1 - p) du``, mm),
+    times ``smoothing``. At ``smoothing = 1`` this is the paper's cost at low frequency (there
+    ``mu = (b1' + b2') du``); unlike the paper's ``r_b mu^2`` it does not vanish at the sampling
+    rate's half, where ``mu = (b1' - b2') du`` is ~3 % of it and the paper's law chatters. A steady-state
     Kalman filter (:func:`observer_gain`) estimates ``z`` from the quantised error, with the
     encoder's quantisation as measurement noise (``res^2 / 12``) and ``process_ratio`` times that as
     the noise of the model's error row (so the gain depends on the ratio only, not on ``res``). The reference enters through a zero-phase (ZPETC, Tomizuka 1987)
     feed-forward that needs one sample more of the known path and does not invert the zero either.
     """
 
-    smoothing: float = 30.0
+    smoothing: float = 8.0
     process_ratio: float = 1e-6
 
     def __post_init__(self):
@@ -217,7 +220,7 @@ def smooth_gain(x: AxisModel, y: AxisModel, w: Weights, law: SmoothLaw, c_x: flo
     C[0, :3], C[0, 4:7] = C6[:3], C6[3:]
     e_states = np.diag([1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0])
     Q = w.q * (C.T @ C) + w.q_b * e_states
-    R = w.r_b * law.smoothing * np.diag([x.zoh[0] ** 2, y.zoh[0] ** 2])
+    R = w.r_b * law.smoothing * np.diag([sum(x.zoh) ** 2, sum(y.zoh) ** 2])
     try:
         P = solve_discrete_are(A, B, Q, R)
     except (ValueError, np.linalg.LinAlgError):

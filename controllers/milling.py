@@ -37,10 +37,10 @@ from hillink.protocol import RigInfo
 from hilconf import derived, setting
 
 from .base import ControllerError
-from .contour import GcodeSettings, HierarchicalContour, PathFollower
-from .errorspace import AxisModel, Weights, bottom_level, exact_gain
+from .contour import GcodeSettings, HierarchicalContour, PathFollower, smooth_law
+from .errorspace import VOLTAGE_LAWS, AxisModel, Weights
 from .forcemodel import ForceModel, ForceModelError
-from .gains import Aggregation, GainTable
+from .gains import Aggregation, GainTable, law_gain
 from .registry import controller
 from .trajectories import Dwell, interpolate, tool_profile, with_cut_feed
 
@@ -100,12 +100,20 @@ class MillingSettings(GcodeSettings):
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
+    voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
+                               doc="paper: eq. (36) as printed (cancels the sampling zero: chatters); smooth: the zero "
+                                   "kept, an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
+    smoothing: float = setting(1.0, above=0.0, maxval=1e6,
+                               doc="smooth law: the weight of a volt step in units of r_b on (b1'+b2') du "
+                                   "(1: the paper's cost at low frequency)")
+    observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
+                                            doc="smooth law: the error model's noise against the counts' quantisation noise")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 
 #: the settings a milling gain table depends on (with the force model, through c_max and c_scale)
 MILLING_TABLE_SETTINGS = ("q", "q_b", "r_b", "weights_unit", "tau_x_s", "tau_y_s", "K_x", "K_y", "T", "grid", "model",
-                          "force_ref_N", "spindle_rpm", "depth_of_cut_mm")
+                          "force_ref_N", "spindle_rpm", "depth_of_cut_mm", "voltage_law", "smoothing")
 
 
 #: The outputs of a milling rig besides u_x, u_y (``CNC_SPINDLE``): the spindle drive and the Z stage.
@@ -230,20 +238,19 @@ class HierarchicalMilling(HierarchicalContour):
         below = self.z_ref_mm < s.surface_z_mm
         cut = below if self.ref.cutting is None else (self.ref.cutting & below)
         self._cut = None if cut.all() else cut.tolist()
-        self.law = None                 # the paper's voltage law (the smooth law: Paper I's controllers so far)
+        self.law = smooth_law(s)
         self.q = 0.0 if self.force_q_zero else s.q
         mx, my, w, n, agg = table_inputs(replace(s, q=self.q), self.model)
         self.mx, self.my, self.w = mx, my, w
         self.table = None
         if self.q > 0:
-            self.table = GainTable.load(mx, my, w, n, agg)
+            self.table = GainTable.load(mx, my, w, n, agg, self.law)
             if self.table is None:
-                raise ControllerError(f"no milling gain table for these settings in {GainTable.path_for(mx, my, w, n, agg).parent}; "
+                raise ControllerError(f"no milling gain table for these settings in {GainTable.path_for(mx, my, w, n, agg, self.law).parent}; "
                                       f"build it first: {build_command(s)}")
             self.part_gain = {}
         else:
-            A, B = bottom_level(mx, my)
-            K0 = exact_gain(A, B, w, 0.0, 0.0, "force")        # q = 0: the gain does not depend on C
+            K0 = law_gain(mx, my, w, 0.0, 0.0, "force", self.law)     # q = 0: the gain does not depend on C
             self.part_gain = {i: K0 for i in range(len(self.path.parts))}
         self._apex, self._end, self._apex_on, self.apex_samples = {}, None, False, 0   # Paper I's corner law: not here
         self._G = self.model.aggregation_gain(s.spindle_rpm, s.depth_of_cut_mm, s.T)
@@ -260,6 +267,7 @@ class HierarchicalMilling(HierarchicalContour):
         self.ax, self.bx = mx.a, mx.b
         self.ay, self.by = my.a, my.b
         self._lists()
+        self._smooth_setup()
 
     toolhead_outputs = TOOLHEAD_OUTPUTS
 
@@ -337,8 +345,10 @@ class HierarchicalMilling(HierarchicalContour):
         self._cutting = True
         r0x, r0y = self._r(i)
         r1x, r1y = self._r(i - 1)
-        vx = (r0x - r1x - (self.ex[2] - self.ex[1])) * self._vk     # mm/min
-        vy = (r0y - r1y - (self.ey[2] - self.ey[1])) * self._vk
+        # the smooth law's observer estimates the errors below a count: its feed is not differenced counts
+        ex, ey = (self.zx, self.zy) if self.law is not None else (self.ex, self.ey)
+        vx = (r0x - r1x - (ex[2] - ex[1])) * self._vk     # mm/min
+        vy = (r0y - r1y - (ey[2] - ey[1])) * self._vk
         self.feed = (vx, vy)
         V = math.sqrt(vx * vx + vy * vy)
         if V < V_MIN_MM_MIN:

@@ -12,11 +12,15 @@ from hiltools.records import load
 from . import smoothness
 
 #: the windows of the metrics (s): a corner's transient from the sample the reference turns it; the
-#: start of the run, and around each corner, left out of the steady RMS
+#: start of the run, and around each corner, axis reversal, start from rest or stop of the
+#: reference, left out of the steady RMS
 CORNER_WINDOW_S = 0.3
 START_S = 0.3
 BEFORE_S = 0.05
 AFTER_S = 0.3
+#: a change of the reference's speed larger than this within one sample is a start or a stop (mm/s):
+#: a G-code program's moves start from rest and stop at full feed (a dwell, a Z move, travel)
+SPEED_JUMP_MM_S = 1.0
 
 
 def offsets_setting(offsets: dict) -> str:
@@ -71,6 +75,8 @@ def windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
         nz = np.nonzero(sgn)[0]
         flips = nz[1:][sgn[nz[1:]] != sgn[nz[:-1]]]
         rev.extend(int(i) for i in flips)
+    speed = np.hypot(vx, vy) / T
+    rev.extend(int(i) for i in np.nonzero(np.abs(np.diff(speed)) > SPEED_JUMP_MM_S)[0] + 1)
     steady = (k * T >= START_S) & (k < ref.moving_samples)
     for kc in list(events.values()) + rev:
         steady &= ~((k >= kc - BEFORE_S / T) & (k <= kc + AFTER_S / T))

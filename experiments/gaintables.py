@@ -32,8 +32,11 @@ def ensure_milling_gains(settings, progress: bool = True) -> dict:
     if s.q <= 0:
         return {"needed": False, "why": "q = 0: the gain does not depend on the force aggregation"}
     x, y, w, n, agg = milling.table_inputs(s, load_model(s))
-    return _cached_table(x, y, w, n, agg, progress, f"milling gain table q={s.q:g} q_b={s.q_b:g}") | {
-        "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale}
+    law = contour.smooth_law(s)
+    desc = f"milling gain table q={s.q:g} q_b={s.q_b:g}" + ("" if law is None else f" (smooth law, smoothing {law.smoothing:g})")
+    return _cached_table(x, y, w, n, agg, progress, desc, law) | {
+        "q": s.q, "q_b": s.q_b, "r_b": s.r_b, "form": agg.form, "c_max": agg.c_max, "c_scale": agg.c_scale,
+        "voltage_law": s.voltage_law}
 
 
 def _cached_table(x, y, w, n, agg, progress: bool, desc: str, law=None) -> dict:

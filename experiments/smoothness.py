@@ -9,9 +9,12 @@ For each output, over a window of samples (a mask over the record):
   ``REVERSAL_CODES`` DAC codes (a step smaller than that is the DAC's own resolution, not a
   reversal). A command alternating at the sampling rate reverses ~100 % of its steps; a smooth one
   reverses few.
-- ``power_above_quarter_fs``: the share of the command's power, after its straight-line trend is
-  taken out of each contiguous stretch of the window, that lies above a quarter of the sampling
-  rate (250 Hz at 1 kHz): where a 10 ms feed drive no longer follows, and where a motor whines.
+- ``power_above_quarter_fs``: the share of the command's variation (its power once the
+  straight-line trend of each contiguous stretch of the window is taken out) that lies above a
+  quarter of the sampling rate (250 Hz at 1 kHz): where a 10 ms feed drive no longer follows, and
+  where a motor whines. A strict figure: a command that barely varies has its share taken of very
+  little, so read it beside the next.
+- ``above_quarter_fs_rms_V``: the RMS of that part above 250 Hz, V: the volts of whine.
 - ``samples``: how many samples the window held.
 
 A window with fewer than ``MIN_STRETCH`` consecutive samples in a stretch leaves that stretch out of
@@ -41,7 +44,7 @@ def one(u: np.ndarray, mask: np.ndarray, T: float, code_V: float = DAC_CODE_V) -
     """The smoothness figures (module docstring) of one output ``u`` (V) over ``mask``, at period ``T`` s."""
     u = np.asarray(u, float)
     mask = np.asarray(mask, bool) & np.isfinite(u)
-    steps, pairs, rev, hf, total, spectra = [], 0, 0, 0.0, 0.0, 0
+    steps, pairs, rev, hf, total, spectra, n_hf = [], 0, 0, 0.0, 0.0, 0, 0
     thr = REVERSAL_CODES * code_V
     for a, b in stretches(mask):
         if b - a < 2:
@@ -52,15 +55,17 @@ def one(u: np.ndarray, mask: np.ndarray, T: float, code_V: float = DAC_CODE_V) -
             pairs += len(d) - 1
             rev += int(np.count_nonzero((d[1:] * d[:-1] < 0) & (np.abs(d[1:]) > thr) & (np.abs(d[:-1]) > thr)))
         if b - a >= MIN_STRETCH:
-            P = np.abs(np.fft.rfft(detrend(u[a:b]))) ** 2
-            f = np.fft.rfftfreq(b - a, T)
-            hf += float(P[f > 0.25 / T].sum())
+            n = b - a
+            P = np.abs(np.fft.fft(detrend(u[a:b]))) ** 2 / n       # Parseval: sums to n x the mean square
+            hf += float(P[np.abs(np.fft.fftfreq(n, T)) > 0.25 / T].sum())
             total += float(P.sum())
             spectra += 1
+            n_hf += n
     d = np.concatenate(steps) if steps else np.zeros(0)
     return {"step_rms_V": round(float(np.sqrt(np.mean(d * d))), 4) if len(d) else None,
             "reversing_steps": round(rev / pairs, 4) if pairs else None,
             "power_above_quarter_fs": (round(hf / total, 4) if total > 0 else 0.0) if spectra else None,
+            "above_quarter_fs_rms_V": round(float(np.sqrt(hf / n_hf)), 4) if spectra else None,
             "samples": int(mask.sum())}
 
 
@@ -77,6 +82,6 @@ def of_outputs(applied: np.ndarray, names: list[str], windows: dict[str, np.ndar
 
 def worst(sm: dict, window: str = "steady") -> dict:
     """The largest of each figure over the outputs, in ``window``: what a golden tolerance holds."""
-    keys = ("step_rms_V", "reversing_steps", "power_above_quarter_fs")
+    keys = ("step_rms_V", "reversing_steps", "power_above_quarter_fs", "above_quarter_fs_rms_V")
     vals = {k: [f[window][k] for f in sm.values() if f.get(window, {}).get(k) is not None] for k in keys}
     return {k: (max(v) if v else None) for k, v in vals.items()}

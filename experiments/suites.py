@@ -274,6 +274,47 @@ class Paper1(Suite):
         return 0.01 * abs(v) + 0.001, "1 % + 0.001 um (a tenth of a 10 % change; ten times the figure's rounding)"
 
 
+@SUITES.register("paper1-smooth", "Paper I's hierarchical controller with the smooth voltage law (issue 29): "
+                                   "diamond I and V, freeform X, a CAM program with 3 mm arcs")
+class Paper1Smooth(Paper1):
+    """The smooth law (:class:`controllers.errorspace.SmoothLaw`) on Paper I's cases: the contour
+    figures of :class:`Paper1` and the command's smoothness per axis (:mod:`experiments.smoothness`:
+    step RMS, reversing steps, power above a quarter of the sampling rate, over the steady windows)."""
+
+    name = "paper1-smooth"
+    title = "Paper I with the smooth voltage law"
+    cases = ("I", "V", "X", "cam")
+    #: the CAM-style test program: 3 mm arcs at 8 mm/s (G2/G3), a dwell and Z moves
+    CAM = Path(__file__).resolve().parents[1] / "tests" / "data" / "cam_arcs.nc"
+    SMOOTH = ("step_rms_V", "reversing_steps", "power_above_quarter_fs", "above_quarter_fs_rms_V")
+
+    def spec(self, case: str, ctx: Context):
+        if case == "cam":
+            return paper1.RunSpec(contour=str(self.CAM), q=1e-3, q_b=0.1, voltage_law="smooth", rig=ctx.rig,
+                                  mode=ctx.mode, overrides=tuple(ctx.overrides), record=ctx.record)
+        spec = super().spec(case, ctx)
+        spec.voltage_law = "smooth"
+        return spec
+
+    def figures(self, m: dict) -> dict:
+        f = super().figures(m)
+        for out, w in m["smoothness"].items():
+            f.update({f"{out}.steady.{k}": w["steady"][k] for k in self.SMOOTH})
+        return f
+
+    def default_tolerance(self, case, key, v):
+        if key.endswith(self.SMOOTH):
+            return 0.002 + self.REL * abs(v), "10 % + 0.002 (a single run's spread is not measured)"
+        return super().default_tolerance(case, key, v)
+
+    def floor(self, key, v):
+        if key.endswith(self.SMOOTH):
+            # the smoothness figures come from the counts' quantisation: they move with the rounding
+            # more than the errors do; held to 2 % + 0.0005 (a tenth of a 20 % change)
+            return 0.02 * abs(v) + 5e-4, "2 % + 0.0005 (a tenth of a 20 % change of a smoothness figure)"
+        return super().floor(key, v)
+
+
 # ---------------------------------------------------------------------------------- Paper II
 @SUITES.register("paper2", "Paper II: hierarchical force-position control of micro end milling (cases I, VII, IX, XIV, XVI)")
 class Paper2(Suite):

@@ -193,7 +193,11 @@ def plot(path: str | Path, out: str | Path) -> Path:
     scaled, volts = _output_panels(r)
     plotted = [u for u in ("mm", "mm/s", "N", "mm (line)") if u in units]
     rows = len(plotted) + 2 + bool(states) + bool(other) + bool(scaled)
-    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows), sharex=True)
+    fig, all_axes = plt.subplots(rows + 1, 1, figsize=(11, 2.4 * rows + 2.2), height_ratios=[1.0] * rows + [0.9])
+    axes, zoom = all_axes[:-1], all_axes[-1]
+    for a in axes[:-1]:
+        a.sharex(axes[-1])
+        a.tick_params(labelbottom=False)
     for ax, unit in zip(axes, plotted):
         _draw_lines(ax, t, units[unit], unit)
     i = len(plotted)
@@ -204,8 +208,9 @@ def plot(path: str | Path, out: str | Path) -> Path:
         _draw_controller(axes[i], t, other)
     if scaled:
         _draw_scaled(axes[-3], t, r, scaled)
-    _draw_volts(axes[-2], t, r, volts)
+    colors = _draw_volts(axes[-2], t, r, volts)
     _draw_timing(axes, t, r)
+    _draw_zoom(zoom, t, r, volts, colors)
     s = summary(path)
     fig.suptitle(f"{s['rig']} ({s['mode']}): {s['samples']} samples, {s['missed_commands']} missed commands, "
                  f"faults: {', '.join(s['faults_seen']) or 'none'}", fontsize=10)
@@ -307,13 +312,49 @@ def _draw_scaled(ax, t, r: dict, scaled: list) -> None:
     ax.grid(alpha=0.3)
 
 
-def _draw_volts(ax, t, r: dict, volts: list) -> None:
-    """The panel of the outputs in volts, applied and requested (V)."""
+#: the zoomed panel of the outputs: this long a window (s) at the middle of the record
+INSET_S = 0.05
+
+
+def _step_rms(col: np.ndarray) -> float | None:
+    """The RMS of a command's step between consecutive samples (V), over its finite samples."""
+    d = np.diff(col)
+    d = d[np.isfinite(d)]
+    return float(np.sqrt(np.mean(d * d))) if len(d) else None
+
+
+def _draw_volts(ax, t, r: dict, volts: list) -> list:
+    """The panel of the outputs in volts, applied and requested (V), each labelled with the RMS of
+    its step between samples; returns each output's colour."""
+    colors = []
     for j, name in volts:
-        ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied")
-        ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", label=f"{name} requested")
-    ax.set_ylabel("V")
+        rms = _step_rms(r["applied"][:, j])
+        extra = f", step RMS {rms:.3g} V" if rms is not None else ""
+        line, = ax.plot(t, r["applied"][:, j], lw=1, label=f"{name} applied{extra}")
+        colors.append(line.get_color())
+        ax.plot(t, r["requested"][:, j], lw=0.8, ls="--", color=line.get_color(), alpha=0.6, label=f"{name} requested")
+    ax.set_ylabel("output (V)")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    return colors
+
+
+def _draw_zoom(ax, t, r: dict, volts: list, colors: list) -> None:
+    """The bottom panel: the applied outputs over ``INSET_S`` at the middle of the record, sample by
+    sample, each about its own mean (so that outputs volts apart share one scale): chatter at the
+    sampling rate is visible here, or visibly absent."""
+    if len(t) < 2 or not volts:
+        ax.set_visible(False)
+        return
+    mid = 0.5 * (t[0] + t[-1])
+    w = (t >= mid - INSET_S / 2) & (t <= mid + INSET_S / 2)
+    for (j, name), c in zip(volts, colors):
+        col = r["applied"][w, j]
+        mean = float(np.nanmean(col)) if np.any(np.isfinite(col)) else 0.0
+        ax.plot((t[w] - mid) * 1e3, col - mean, lw=0.8, marker=".", ms=3, color=c, label=f"{name} (mean {mean:.3g} V)")
+    ax.set_xlabel(f"t - {mid:.3f} s (ms): {INSET_S * 1e3:.0f} ms at the middle of the record, every sample")
+    ax.set_ylabel("output - mean (V)")
+    ax.legend(loc="upper right", fontsize=8, ncol=len(volts))
     ax.grid(alpha=0.3)
 
 

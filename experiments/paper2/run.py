@@ -94,6 +94,7 @@ class MillingSpec:
     depth_mm_given: float | None = None         # --depth as given (None: the program's Z, else 0.5)
     weights_unit: str = "mm"                    # the unit q_b weighs the axis errors in (controllers.milling)
     force_cap_N: float = 0.0                    # the controller's force cap (0: off, Paper II; controllers.milling)
+    voltage_law: str = "paper"                  # eq. (36) as printed, or the smooth law (controllers.errorspace)
 
     def controller_name(self) -> str:
         if self.controller not in CONTROLLERS:
@@ -108,6 +109,8 @@ class MillingSpec:
             s.append(f'weights_unit="{self.weights_unit}"')
         if self.force_cap_N:
             s.append(f"force_cap_N={self.force_cap_N}")
+        if self.voltage_law != "paper":
+            s.append(f'voltage_law="{self.voltage_law}"')
         if offsets:
             s.append(offsets_setting(offsets))
         if self.controller == "hierarchical":
@@ -197,7 +200,8 @@ def run(spec: MillingSpec) -> dict:
              if spec.controller == "hierarchical" else 0.0, q_b=spec.q_b, r_b=spec.r_b, force_ref_N=spec.force_ref_N,
              reference_feed_mm_s=round(feed, 5), spindle_rpm=spec.spindle_rpm, depth_mm=spec.depth_mm,
              size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode, model=model_ref, record=spec.record,
-             bus_log=spec.bus_log, weights_unit=spec.weights_unit, force_cap_N=spec.force_cap_N)
+             bus_log=spec.bus_log, weights_unit=spec.weights_unit, force_cap_N=spec.force_cap_N,
+             voltage_law=spec.voltage_law)
     stats = ctl.last_json() or {}
     if spec.force_cap_N:
         m["capped_commands"] = stats.get("capped_commands")
@@ -275,6 +279,9 @@ class RunMilling(Experiment):
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
         weights_unit_argument(r)
         force_cap_argument(r)
+        r.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
+                       help="paper: eq. (36) as printed, the reproduction (cancels the sampling zero: the command "
+                            "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
@@ -295,7 +302,7 @@ class RunMilling(Experiment):
                             args.spindle if args.spindle is not None else 7000.0,
                             args.depth if args.depth is not None else 0.5, args.model, args.rig,
                             args.mode, tuple(args.overrides), args.record, args.spindle, args.bus_log, args.depth,
-                            args.weights_unit, args.force_cap))
+                            args.weights_unit, args.force_cap, args.voltage_law))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

@@ -83,21 +83,55 @@ def test_freeform_axial_errors_rise_with_contour_emphasis(results):
 
 
 def test_figures_match_the_golden_file(regressed):
-    """hil regress's verdict: every figure of every case within its tolerance of the golden file."""
+    """hil regress's verdict: every figure of every case within its tolerance of the golden file
+    (Paper I's law and the smooth law's suite)."""
     r, out, res = regressed
-    failed = {c: v["failed"] for c, v in res["suites"]["paper1"]["cases"].items() if not v["passed"]}
+    failed = {(n, c): v["failed"] for n in ("paper1", "paper1-smooth") for c, v in res["suites"][n]["cases"].items()
+              if not v["passed"]}
     assert r.returncode == 0 and res["passed"] and not failed, failed
+
+
+#: issue 29's bounds on a steady window's command, per output
+STEP_RMS_V, REVERSING, ABOVE_QUARTER_FS = 0.5, 0.20, 0.05
+
+
+def test_the_smooth_law_keeps_two_encoder_resolutions_without_chatter(regressed):
+    """The smooth voltage law (issue 29; suite paper1-smooth): diamond I and V, freeform X and a CAM
+    program with 3 mm arcs, a dwell and Z moves, each within two encoder resolutions and the
+    issue's bounds on the steady command of both axes."""
+    cases = regressed[2]["suites"]["paper1-smooth"]["cases"]
+    assert sorted(cases) == ["I", "V", "X", "cam"]
+    for c, v in cases.items():
+        m = v["metrics"]
+        assert v["error"] is None and m["voltage_law"] == "smooth" and m["faults"] == [] and m["missed_commands"] == 0, c
+        assert m["steady_samples"] > 1000, c
+        for key in ("ex", "ey", "contour"):
+            assert m["steady_rms_um"][key] <= TWO_RESOLUTIONS_UM, (c, key, m["steady_rms_um"])
+        for out, f in m["smoothness"].items():
+            s = f["steady"]
+            assert s["step_rms_V"] <= STEP_RMS_V and s["reversing_steps"] <= REVERSING, (c, out, s)
+            assert s["power_above_quarter_fs"] <= ABOVE_QUARTER_FS, (c, out, s)
+
+
+def test_the_papers_law_chatters_on_the_same_rig(results):
+    """The mechanism switched back: eq. (25) as printed (the reproduction's cases) steps by volts,
+    reverses nearly every step and puts most of its variation above 250 Hz, in every case."""
+    for c, m in results.items():
+        for out, f in m["smoothness"].items():
+            s = f["steady"]
+            assert s["step_rms_V"] > 2.0 and s["reversing_steps"] > 0.8 and s["power_above_quarter_fs"] > 0.5, (c, out, s)
 
 
 def test_hil_regress_writes_its_report_and_junit_file(regressed):
     r, out, res = regressed
-    assert res["suites_skipped"] == ["paper2", "paper3"] and res["cases_run"] == 12
+    assert res["suites_skipped"] == ["paper2", "paper3"] and res["cases_run"] == 16
     assert "nothing is cut" in res["suites"]["paper2"]["skipped"] and "lacks ram" in res["suites"]["paper3"]["skipped"]
     md = (out / "report.md").read_text()
-    assert "**PASSED**: 12 of 12 cases passed" in md and "| paper1 | V-apex | pass |" in md
+    assert "**PASSED**: 16 of 16 cases passed" in md and "| paper1 | V-apex | pass |" in md
+    assert "| paper1-smooth | cam | pass |" in md
     assert "| right.contour_estimate |" in md and "software version" in md and "records/paper1_V.h5" in md
     root = ET.parse(out / "junit.xml").getroot()
-    assert (root.get("tests"), root.get("failures"), root.get("skipped")) == ("14", "0", "2")
+    assert (root.get("tests"), root.get("failures"), root.get("skipped")) == ("18", "0", "2")
     cases = root.findall("./testsuite[@name='paper1']/testcase")
     assert [c.get("name") for c in cases] == list(res["suites"]["paper1"]["cases"])
     assert all(c.find("failure") is None and "ran on" in c.find("system-out").text for c in cases)

@@ -39,7 +39,7 @@ def test_a_figure_outside_its_tolerance_fails_hil_regress_naming_it(tmp_path):
 
 def test_bad_usage_is_refused_before_anything_runs(tmp_path, capsys):
     from experiments.regress import main
-    for args, msg in ((["--suite", "paper9"], "no regression suite 'paper9'; known: paper1, paper2, paper3"),
+    for args, msg in ((["--suite", "paper9"], "no regression suite 'paper9'; known: paper1, paper1-smooth, paper2, paper3"),
                       (["--case", "XXV"], "--case XXV: not a case"),
                       (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "exclude each other")):
         rc = main(["--rig", "cnc-virtual", "--out", str(tmp_path / "o"), *args])
