@@ -33,8 +33,8 @@ from hillink.protocol import RigInfo, Sample
 from hilconf import setting
 
 from .base import Controller, ControllerError
-from .errorspace import (VOLTAGE_LAWS, AxisModel, PositionPredictor, SmoothLaw, Weights, bottom_level, exact_gain,
-                         observer_gain, smooth_axis, smooth_gain, zpetc_steps)
+from .errorspace import (VOLTAGE_LAWS, AxisModel, PositionPredictor, SmoothLaw, Weights, bottom_level, coulomb_steps,
+                         exact_gain, observer_gain, smooth_axis, smooth_gain, zpetc_steps)
 from .gains import GainTable
 from .registry import controller
 from .gcode import load_path
@@ -96,6 +96,11 @@ class ContourSettings(GcodeSettings):
                                    "(1: the paper's cost at low frequency)")
     observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
                                             doc="smooth law: the error model's noise against the counts' quantisation noise")
+    coulomb_x_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: x's Coulomb friction, fed forward where the reference reverses "
+                                        "(hil identify cnc's coulomb_mm_s; 0: none)")
+    coulomb_y_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: y's Coulomb friction, fed forward where the reference reverses")
 
 
 def gcode_options(s) -> dict:
@@ -240,12 +245,14 @@ class HierarchicalContour(PathFollower):
         if self.law is None:
             return
         res = 1.075e-4        # mm per count; the observer's gain depends on observer_process_ratio only
-        self._obs = []
-        for m, r in ((self.mx, self.ref.x), (self.my, self.ref.y)):
+        s = self.settings
+        self._obs, self._fric = [], []
+        for m, r, fc in ((self.mx, self.ref.x, s.coulomb_x_mm_s), (self.my, self.ref.y, s.coulomb_y_mm_s)):
             A, B = smooth_axis(m)
             du, left = zpetc_steps(r, m)
             self._obs.append((tuple(observer_gain(m, self.law, res).tolist()), tuple(A[2].tolist()), float(B[2, 0]),
                               du.tolist(), left.tolist()))
+            self._fric.append(coulomb_steps(r, fc / m.K, m.T).tolist())
 
     def _check_weights(self) -> None:
         """The weights q, q_b, r_b finite and >= 0, q_b and r_b > 0 (ControllerError otherwise)."""
@@ -451,11 +458,12 @@ class HierarchicalContour(PathFollower):
         for axis, row, hist in ((0, kr0, self.ux), (1, kr1, self.uy)):
             L, arow, b1n, duff, left = self._obs[axis]
             ff = duff[j] if 0 <= i < n else 0.0
-            v = hist[0] + ff - sum(a * b for a, b in zip(row, zb))
+            fr = self._fric[axis][j] if 0 <= i < n else 0.0     # cancels friction: not in the model's prediction
+            v = hist[0] + ff + fr - sum(a * b for a, b in zip(row, zb))
             if v > lim or v < -lim:
                 v = lim if v > 0 else -lim
                 self.saturated += 1
-            dfb = v - hist[0] - ff
+            dfb = v - hist[0] - ff - fr
             z = zs[axis]
             nxt = arow[0] * z[0] + arow[1] * z[1] + arow[2] * z[2] + arow[3] * z[3] + b1n * dfb + (left[j] if 0 <= i < n else 0.0)
             z[0], z[1], z[2], z[3] = z[1], z[2], nxt, dfb

@@ -257,3 +257,18 @@ def zpetc_steps(r: np.ndarray, m: AxisModel) -> tuple[np.ndarray, np.ndarray]:
     du = du[1:]
     res = d[1:-1] - b1p * du - b2p * np.concatenate([[0.0], du[:-1]])
     return du, res
+
+
+#: the reference's speed below which it is at rest for the friction feed-forward, mm/s
+REST_MM_S = 1e-3
+
+
+def coulomb_steps(r: np.ndarray, level_V: float, T: float) -> np.ndarray:
+    """The volt steps (V) that feed a Coulomb friction of ``level_V`` (its level over the axis gain,
+    ``Fc / K``) forward: ``level_V * sign(r(k+1) - r(k))`` held over each sample, 0 where the
+    reference rests, as steps ``u(k) - u(k-1)``. A friction a lab identified (``hil identify cnc``),
+    not the plant's: it cancels the step of the friction where the axis reverses, which the IMP
+    otherwise rejects only as fast as the observer sees it."""
+    v = np.diff(np.concatenate([r, [r[-1]]])) / T
+    u = level_V * np.where(np.abs(v) > REST_MM_S, np.sign(v), 0.0)
+    return np.diff(np.concatenate([[0.0], u]))

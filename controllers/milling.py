@@ -108,6 +108,11 @@ class MillingSettings(GcodeSettings):
                                    "(1: the paper's cost at low frequency)")
     observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
                                             doc="smooth law: the error model's noise against the counts' quantisation noise")
+    coulomb_x_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: x's Coulomb friction, fed forward where the reference reverses "
+                                        "(hil identify cnc's coulomb_mm_s; 0: none)")
+    coulomb_y_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: y's Coulomb friction, fed forward where the reference reverses")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 

@@ -75,6 +75,8 @@ def windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
         nz = np.nonzero(sgn)[0]
         flips = nz[1:][sgn[nz[1:]] != sgn[nz[:-1]]]
         rev.extend(int(i) for i in flips)
+    # starts from rest and stops inside the path (the path's own end is not one: Paper I's golden
+    # windows run up to it; a law that previews the reference steps there, see docs/paper1.md)
     speed = np.hypot(vx, vy) / T
     rev.extend(int(i) for i in np.nonzero(np.abs(np.diff(speed)) > SPEED_JUMP_MM_S)[0] + 1)
     steady = (k * T >= START_S) & (k < ref.moving_samples)

@@ -34,6 +34,8 @@ from pathlib import Path
 
 from drivers.machines import MACHINES
 from hilconf import Registry
+from hiltools import launch
+from hiltools.identify import identify_cnc
 from hiltools.launch import is_virtual
 
 from .paper1 import run as paper1
@@ -279,7 +281,9 @@ class Paper1(Suite):
 class Paper1Smooth(Paper1):
     """The smooth law (:class:`controllers.errorspace.SmoothLaw`) on Paper I's cases: the contour
     figures of :class:`Paper1` and the command's smoothness per axis (:mod:`experiments.smoothness`:
-    step RMS, reversing steps, power above a quarter of the sampling rate, over the steady windows)."""
+    step RMS, reversing steps, power above a quarter of the sampling rate, over the steady windows).
+    Each axis's Coulomb friction is identified on the rig first (``hil identify cnc``, what a lab
+    runs) and fed forward where the reference reverses."""
 
     name = "paper1-smooth"
     title = "Paper I with the smooth voltage law"
@@ -288,12 +292,21 @@ class Paper1Smooth(Paper1):
     CAM = Path(__file__).resolve().parents[1] / "tests" / "data" / "cam_arcs.nc"
     SMOOTH = ("step_rms_V", "reversing_steps", "power_above_quarter_fs", "above_quarter_fs_rms_V")
 
+    def prepare(self, ctx: Context, progress: bool = False) -> dict:
+        """Both axes identified on the rig (``hil identify cnc``: 6 s of voltage steps)."""
+        rig, over = launch.load_private(ctx.rig, list(ctx.overrides), "identify")
+        record = str(Path(ctx.workdir) / "paper1_smooth_identify.h5")
+        return {"axes": identify_cnc(rig, ctx.rig, over, ctx.mode, record, start_devices=is_virtual(rig))}
+
     def spec(self, case: str, ctx: Context):
+        axes = ctx.prepared["axes"]
+        coulomb = (round(axes["x"]["coulomb_mm_s"], 6), round(axes["y"]["coulomb_mm_s"], 6))
         if case == "cam":
-            return paper1.RunSpec(contour=str(self.CAM), q=1e-3, q_b=0.1, voltage_law="smooth", rig=ctx.rig,
-                                  mode=ctx.mode, overrides=tuple(ctx.overrides), record=ctx.record)
-        spec = super().spec(case, ctx)
-        spec.voltage_law = "smooth"
+            spec = paper1.RunSpec(contour=str(self.CAM), q=1e-3, q_b=0.1, rig=ctx.rig, mode=ctx.mode,
+                                  overrides=tuple(ctx.overrides), record=ctx.record)
+        else:
+            spec = super().spec(case, ctx)
+        spec.voltage_law, spec.coulomb_mm_s = "smooth", coulomb
         return spec
 
     def figures(self, m: dict) -> dict:

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from . import launch
 from .records import load
 
 
@@ -44,6 +45,21 @@ def fit_axis(x_mm: np.ndarray, u_V: np.ndarray, T: float, min_speed_mm_s: float 
     resid = y[steady] - A @ coef
     return {"tau_s": tau, "K": K, "coulomb_mm_s": c / (T * (1 - p)) * -1.0,
             "fit_rms_um": float(np.sqrt(np.mean(resid ** 2)) * 1e3), "samples_used": int(steady.sum())}
+
+
+#: the excitation ``hil identify cnc`` gives both feed axes (the playback controller's steps)
+CNC_EXCITATION = ("signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12", "seed=11")
+
+
+def identify_cnc(rig, rig_arg: str, overrides: list[str], mode: str, record: str, duration_s: float = 6.0,
+                 start_devices: bool = True) -> dict:
+    """Both feed axes identified through the gateway: ``duration_s`` of voltage steps (the record
+    kept at ``record``), then :func:`identify_record`. What ``hil identify cnc`` runs, and what a
+    suite that needs the rig's friction identifies first."""
+    launch.run_session(rig, rig_arg, overrides, mode, record, duration_s, "playback",
+                       [*CNC_EXCITATION, f"duration_s={duration_s}"], start_devices=start_devices,
+                       timeout_s=max(120.0, 20 * duration_s))
+    return identify_record(record)
 
 
 def identify_record(path: str, axes: tuple[str, ...] = ("x", "y")) -> dict:

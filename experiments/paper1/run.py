@@ -63,6 +63,7 @@ class RunSpec:
     corner_law: str = "eq26"
     bus_log: str | None = None
     voltage_law: str = "paper"
+    coulomb_mm_s: tuple | None = None          # (x, y): the smooth law's friction feed-forward (hil identify cnc)
 
     def controller_settings(self, offsets: dict | None = None) -> list[str]:
         s = [f'contour="{self.contour}"', f"speed_mm_s={self.speed_mm_s}", f"size_mm={self.size_mm}"]
@@ -72,6 +73,8 @@ class RunSpec:
             s.append(offsets_setting(offsets))
         if self.controller != "ccc" and self.voltage_law != "paper":
             s.append(f'voltage_law="{self.voltage_law}"')
+            if self.coulomb_mm_s:
+                s += [f"coulomb_x_mm_s={self.coulomb_mm_s[0]}", f"coulomb_y_mm_s={self.coulomb_mm_s[1]}"]
         if self.controller != "ccc":
             if self.q is not None:
                 s.append(f"q={self.q}")
@@ -101,6 +104,7 @@ def run(spec: RunSpec) -> dict:
     m.update(controller=spec.controller, contour=spec.contour, q=spec.q, q_b=spec.q_b, r_b=spec.r_b,
              corner_law=spec.corner_law if spec.controller == "hierarchical" else None,
              voltage_law=spec.voltage_law if spec.controller != "ccc" else None,
+             coulomb_mm_s=list(spec.coulomb_mm_s) if spec.coulomb_mm_s else None,
              speed_mm_s=spec.speed_mm_s, size_mm=spec.size_mm, rig=spec.rig, mode=spec.mode,
              record=spec.record, bus_log=spec.bus_log)
     return m
@@ -124,6 +128,9 @@ class RunContour(Experiment):
         r.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
                        help="paper: eq. (25) as printed, the reproduction (cancels the sampling zero: the command "
                             "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
+        r.add_argument("--coulomb", type=float, nargs=2, default=None, metavar=("X_MM_S", "Y_MM_S"),
+                       help="with --voltage-law smooth: each axis's Coulomb friction to feed forward where the "
+                            "reference reverses, mm/s (hil identify cnc's coulomb_mm_s; default none)")
         r.add_argument("--speed", type=float, default=8.0, help="feed, mm/s (default 8)")
         r.add_argument("--size", type=float, default=10.0, help="path size, mm (default 10)")
         add(r, rig("cnc-virtual"), RUN)
@@ -139,7 +146,8 @@ class RunContour(Experiment):
             q = 0.0 if args.controller == "decentralized" else (1e-3 if args.controller == "hierarchical" else None)
         qb = args.qb if args.qb is not None else (0.1 if args.controller != "ccc" else None)
         m = run(RunSpec(args.contour, args.controller, q, qb, args.rb, args.speed, args.size, args.rig, args.mode,
-                        tuple(args.overrides), args.record, args.corner_law, args.bus_log, args.voltage_law))
+                        tuple(args.overrides), args.record, args.corner_law, args.bus_log, args.voltage_law,
+                        tuple(args.coulomb) if args.coulomb else None))
         if args.json:
             print(json.dumps(m, indent=2, default=str))
         else:

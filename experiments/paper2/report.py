@@ -37,7 +37,7 @@ FIG7_CASES = ("X", "XIV", "XVIII", "XIX")
 
 def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = None, workers: int = 2,
               progress: bool = True, weights_unit: str = "mm", overrides: tuple = (), corner_phases: int = 1,
-              force_cap_N: float = 0.0) -> dict:
+              force_cap_N: float = 0.0, voltage_law: str = "paper") -> dict:
     """Every case, ``workers`` at a time (each its own three processes on a private bus; lockstep,
     so the figures do not depend on it); the records are kept in ``out``. ``overrides``: the
     rig's ``--set KEY=VALUE`` for every run (e.g. a finer encoder: docs/paper2.md).
@@ -46,7 +46,7 @@ def run_cases(out: Path, cases=(*HIER_CASES, *DEC_CASES), model: str | None = No
     and ``corner_phases`` lists every run's (only the first run's record is kept)."""
     out.mkdir(parents=True, exist_ok=True)
     cases = list(cases)
-    kw = dict(weights_unit=weights_unit, overrides=tuple(overrides), force_cap_N=force_cap_N)
+    kw = dict(weights_unit=weights_unit, overrides=tuple(overrides), force_cap_N=force_cap_N, voltage_law=voltage_law)
     sizes, span = corner_phase_sizes(case_spec(cases[0], model, **kw), corner_phases) if corner_phases > 1 else ([None], 0.0)
     jobs = [(c, j) for c in cases for j in range(len(sizes))]
 
@@ -184,7 +184,8 @@ def _report_head(any_m: dict) -> list[str]:
              f"{any_m['spindle_rpm']:g} rpm, {any_m['depth_mm']:g} mm (force model {any_m['model']}); lockstep, three processes, "
              f"R_b = {any_m['r_b']:g} I2, the weights for axis errors in {any_m.get('weights_unit', 'mm')}"
              f"{' (--weights-unit um: docs/paper2.md)' if any_m.get('weights_unit') == 'um' else ''}"
-             f"{'; the force cap at ' + format(any_m['force_cap_N'], 'g') + ' N (--force-cap)' if any_m.get('force_cap_N') else ''}. "
+             f"{'; the force cap at ' + format(any_m['force_cap_N'], 'g') + ' N (--force-cap)' if any_m.get('force_cap_N') else ''}"
+             f"{'; the smooth voltage law (--voltage-law smooth: docs/paper1.md)' if any_m.get('voltage_law') == 'smooth' else ''}. "
              f"Right-corner maxima over {CORNER_WINDOW_S:g} s after the corner; the force is the "
              "dynamometer's largest lateral force over each revolution. Steady figures of a tripped run are after the stop.", ""]
     nph = len(any_m.get("corner_phases") or ())
@@ -199,8 +200,9 @@ def _report_head(any_m: dict) -> list[str]:
 def _case_table(title: str, cs: list[str], results: dict) -> list[str]:
     """Table 1 or 2 as Markdown lines: a row per case of ``cs`` with the figures measured here (um, N)."""
     head = ("| case | q | q_b | emphasis | right ex (um) | right ey (um) | right contour (um) | right force error (N) | "
-            "steady ex (um) | steady ey (um) | steady force error (N) | max force (N) | faults |")
-    rule = "|" + "---|" * 13
+            "steady ex (um) | steady ey (um) | steady force error (N) | max force (N) | steady step RMS (V) | "
+            "reversing steps | faults |")
+    rule = "|" + "---|" * 15
     lines = [f"## {title}", "", head, rule]
     for c in cs:
         m = results[c]
@@ -209,9 +211,11 @@ def _case_table(title: str, cs: list[str], results: dict) -> list[str]:
         if m.get("corner_phases"):
             trips = sum(bool(p["faults"]) for p in m["corner_phases"])
             faults = f"{faults}; {trips}/{len(m['corner_phases'])} phases tripped"
+        w = m.get("smoothness_steady_worst") or {}
         lines.append(f"| {c} | {m['q']:g} | {m['q_b']:g} | {emphasis(c):g} | {phase_range(m, 'right_ex_um')} | {rc['ey']} | "
                      f"{rc['contour']} | {phase_range(m, 'right_force_error_N')} | {s['ex_um']} | {s['ey_um']} | "
-                     f"{s['force_error_N']} | {phase_range(m, 'max_force_N')} | {faults} |")
+                     f"{s['force_error_N']} | {phase_range(m, 'max_force_N')} | {w.get('step_rms_V')} | "
+                     f"{w.get('reversing_steps')} | {faults} |")
     lines.append("")
     return lines
 
@@ -233,6 +237,8 @@ class ReportMilling(Experiment):
                        help="run each case N times, its right corner moved over one tooth period (default 1: once)")
         weights_unit_argument(p)
         force_cap_argument(p)
+        p.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
+                       help="paper: eq. (36) as printed (the reproduction); smooth: the sampling zero kept (docs/paper1.md)")
 
     def main(self, args) -> int:
         cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)
@@ -248,7 +254,7 @@ class ReportMilling(Experiment):
             print(f"hil report milling: error: --corner-phases {args.corner_phases}: allowed 1-64", file=sys.stderr)
             return 2
         res = run_cases(out, cases, args.model, args.workers, weights_unit=args.weights_unit, overrides=tuple(args.overrides),
-                        force_cap_N=args.force_cap,
+                        force_cap_N=args.force_cap, voltage_law=args.voltage_law,
                         corner_phases=args.corner_phases)
         for f in write_report(res, out):
             print(f"wrote {f}")

@@ -10,7 +10,7 @@ import numpy as np
 
 from drivers.machines import need
 from hiltools import launch
-from hiltools.identify import identify_paste_record, identify_record
+from hiltools.identify import identify_cnc, identify_paste_record
 
 from ..command import RIG, CommandError, arg, command, hand_over, verb_help
 
@@ -32,12 +32,8 @@ def cnc(args) -> int:
     if not args.duration > 0:
         raise CommandError(f"--duration {args.duration}: must be > 0 s")
     tmp, record = _record_path(args, "identify.h5")
-    launch.run_session(rig, args.rig, over, args.mode, record, args.duration, "playback", [
-        "signal=steps", "amplitude_V=6.0", "min_V=1.5", "hold_min_s=0.04", "hold_max_s=0.12",
-        f"duration_s={args.duration}", "seed=11"], start_devices=_start_devices(args, rig),
-        timeout_s=max(120.0, 20 * args.duration))
     try:
-        res = identify_record(record)
+        res = identify_cnc(rig, args.rig, over, args.mode, record, args.duration, _start_devices(args, rig))
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from controllers.contour import ContourSettings, HierarchicalContour
-from controllers.errorspace import (AxisModel, SmoothLaw, Weights, bottom_level, exact_gain, observer_gain, smooth_axis,
-                                    smooth_gain, zpetc_steps)
+from controllers.errorspace import (AxisModel, SmoothLaw, Weights, bottom_level, coulomb_steps, exact_gain, observer_gain,
+                                    smooth_axis, smooth_gain, zpetc_steps)
 from controllers.gains import GainTable
 from experiments import smoothness
 from hillink.protocol import Sample
@@ -122,3 +122,13 @@ def test_volts_the_dac_held_instead_are_taken_into_the_observer():
     dev = np.abs(held - free).max(axis=1) * 1e3                   # um
     assert dev[at:at + 10].max() > 20.0                            # the hold did disturb the axes
     assert dev[at + 60:].max() < 0.05, dev[at + 10:].max()
+
+
+def test_the_friction_feed_forward_steps_where_the_reference_reverses_and_rests():
+    """``level * sign(v)`` held per sample: one step of +level at the start, 2 x level at a
+    reversal, -level where the reference comes to rest, nothing else."""
+    r = np.r_[np.zeros(3), np.arange(1, 11) * 0.008, 0.08 - np.arange(1, 11) * 0.008, np.zeros(5)]
+    du = coulomb_steps(r, 0.05, T)
+    nz = {int(i): round(float(du[i]), 6) for i in np.nonzero(np.abs(du) > 1e-12)[0]}
+    assert nz == {2: 0.05, 12: -0.1, 22: 0.05}, nz
+    assert du.sum() == pytest.approx(0.0, abs=1e-12)
