@@ -180,7 +180,7 @@ class SmoothLaw:
     on what a held volt step adds to the travel per sample (``(b1' + b2') du = K T (1 - p) du``, mm),
     times ``smoothing``. At ``smoothing = 1`` this is the paper's cost at low frequency (there
     ``mu = (b1' + b2') du``); unlike the paper's ``r_b mu^2`` it does not vanish at the sampling
-    rate's half, where ``mu = (b1' - b2') du`` is ~3 % of it and the paper's law chatters. A steady-state
+    rate's half, where ``mu = (b1' - b2') du`` is 1.7 % of it and the paper's law chatters. A steady-state
     Kalman filter (:func:`observer_gain`) estimates ``z`` from the quantised error, with the
     encoder's quantisation as measurement noise (``res^2 / 12``) and ``process_ratio`` times that as
     the noise of the model's error row (so the gain depends on the ratio only, not on ``res``). The reference enters through a zero-phase (ZPETC, Tomizuka 1987)

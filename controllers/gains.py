@@ -77,8 +77,8 @@ def _key(x: AxisModel, y: AxisModel, w: Weights, n: int, agg: Aggregation = CONT
          "w": [w.q, w.q_b, w.r_b], "n": n, "range": C_RANGE}
     if agg != CONTOUR:             # Paper I's keys are what they were: its cached tables stay valid
         d.update(range=agg.c_max, form=agg.form, scale=agg.c_scale)
-    if law is not None:            # the smooth law's gains (2 x 8): another table
-        d.update(law="smooth", smoothing=law.smoothing)
+    if law is not None:            # the smooth law's gains (2 x 8): another table; its weight on (b1'+b2') du
+        d.update(law="smooth", smoothing=law.smoothing, du_weight="b1p+b2p")
     blob = json.dumps(d, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

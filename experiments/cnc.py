@@ -18,9 +18,11 @@ CORNER_WINDOW_S = 0.3
 START_S = 0.3
 BEFORE_S = 0.05
 AFTER_S = 0.3
-#: a change of the reference's speed larger than this within one sample is a start or a stop (mm/s):
-#: a G-code program's moves start from rest and stop at full feed (a dwell, a Z move, travel)
-SPEED_JUMP_MM_S = 1.0
+#: a change of the reference's speed within one sample larger than this share of the larger of the
+#: two speeds (and than SPEED_JUMP_MIN_MM_S) is a start or a stop: a G-code program's moves start
+#: from rest and stop at full feed (a dwell, a Z move, travel), at any feed
+SPEED_JUMP_SHARE = 0.25
+SPEED_JUMP_MIN_MM_S = 0.05
 
 
 def offsets_setting(offsets: dict) -> str:
@@ -78,11 +80,23 @@ def windows(ref, k: np.ndarray) -> tuple[dict, np.ndarray]:
     # starts from rest and stops inside the path (the path's own end is not one: Paper I's golden
     # windows run up to it; a law that previews the reference steps there, see docs/paper1.md)
     speed = np.hypot(vx, vy) / T
-    rev.extend(int(i) for i in np.nonzero(np.abs(np.diff(speed)) > SPEED_JUMP_MM_S)[0] + 1)
+    jump = np.abs(np.diff(speed))
+    limit = np.maximum(SPEED_JUMP_MIN_MM_S, SPEED_JUMP_SHARE * np.maximum(speed[1:], speed[:-1]))
+    rev.extend(int(i) for i in np.nonzero(jump > limit)[0] + 1)
     steady = (k * T >= START_S) & (k < ref.moving_samples)
     for kc in list(events.values()) + rev:
         steady &= ~((k >= kc - BEFORE_S / T) & (k <= kc + AFTER_S / T))
     return events, steady
+
+
+def axis_smoothness(r: dict, steady: np.ndarray, k: np.ndarray, ref) -> dict:
+    """The feed drives' command smoothness (:mod:`experiments.smoothness`) over the steady windows
+    less the last ``BEFORE_S`` before the path's end (a law that previews the reference steps
+    there, where it stops from full feed within a sample; the error figures keep Paper I's
+    windows, which run up to the end), and over the whole run."""
+    calm = steady & (k < ref.moving_samples - BEFORE_S / ref.T)
+    return smoothness.of_outputs(r["applied"], list(r["output_names"]), {"steady": calm, "run": np.ones(len(k), bool)},
+                                 ref.T, only=("u_x", "u_y"))
 
 
 def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) -> dict:
@@ -125,8 +139,7 @@ def metrics(record: str, path, ref, corner_window_s: float = CORNER_WINDOW_S) ->
         corners[name] = {"ex": mx(ex, w), "ey": mx(ey, w), "contour": mx(cont, w), "contour_estimate": mx(est, w)}
     u = r["applied"]
     sat = np.any(np.abs(u) >= 9.999, axis=1)
-    sm = smoothness.of_outputs(u, list(r["output_names"]), {"steady": steady, "run": np.ones(len(k), bool)}, ref.T,
-                               only=("u_x", "u_y"))
+    sm = axis_smoothness(r, steady, k, ref)
     return {
         "max_transient_um": {"ex": mx(ex, cut), "ey": mx(ey, cut), "contour": mx(cont, cut), "contour_estimate": mx(est, cut)},
         "corners": corners,

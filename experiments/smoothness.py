@@ -10,7 +10,8 @@ For each output, over a window of samples (a mask over the record):
   reversal). A command alternating at the sampling rate reverses ~100 % of its steps; a smooth one
   reverses few.
 - ``power_above_quarter_fs``: the share of the command's variation (its power once the
-  straight-line trend of each contiguous stretch of the window is taken out) that lies above a
+  straight-line trend of each contiguous stretch of the window is taken out, the stretch under a
+  Hann window so that its slow curvature does not leak into the high bins) that lies above a
   quarter of the sampling rate (250 Hz at 1 kHz): where a 10 ms feed drive no longer follows, and
   where a motor whines. A strict figure: a command that barely varies has its share taken of very
   little, so read it beside the next.
@@ -56,7 +57,10 @@ def one(u: np.ndarray, mask: np.ndarray, T: float, code_V: float = DAC_CODE_V) -
             rev += int(np.count_nonzero((d[1:] * d[:-1] < 0) & (np.abs(d[1:]) > thr) & (np.abs(d[:-1]) > thr)))
         if b - a >= MIN_STRETCH:
             n = b - a
-            P = np.abs(np.fft.fft(detrend(u[a:b]))) ** 2 / n       # Parseval: sums to n x the mean square
+            # a Hann window keeps a stretch's slow curvature from leaking into the bins above fs/4;
+            # divided by its mean square, the bins still sum to n x the mean square (Parseval)
+            w = np.hanning(n)
+            P = np.abs(np.fft.fft(w * detrend(u[a:b]))) ** 2 / (n * float(np.mean(w * w)))
             hf += float(P[np.abs(np.fft.fftfreq(n, T)) > 0.25 / T].sum())
             total += float(P.sum())
             spectra += 1

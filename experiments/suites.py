@@ -32,6 +32,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from controllers import contour
 from drivers.machines import MACHINES
 from hilconf import Registry
 from hiltools import launch
@@ -292,6 +293,19 @@ class Paper1Smooth(Paper1):
     CAM = Path(__file__).resolve().parents[1] / "tests" / "data" / "cam_arcs.nc"
     SMOOTH = ("step_rms_V", "reversing_steps", "power_above_quarter_fs", "above_quarter_fs_rms_V")
 
+    @staticmethod
+    def coulomb(axes: dict) -> tuple[float, float]:
+        """The friction levels (mm/s) to feed forward, from ``hil identify cnc``'s figures: each axis's
+        ``coulomb_mm_s`` is a velocity in units of its identified gain, so it is rescaled to the
+        controller's (Paper I's) gain, ``Fc K_controller / K_identified``, for the volts to be the
+        identified ones; and clamped at 0 (the fit reads about -0.025 mm/s on a friction-free plant:
+        the counts' quantisation in its regressor)."""
+        out = []
+        for a, K in (("x", contour.PAPER1["K_x"]), ("y", contour.PAPER1["K_y"])):
+            v = axes[a]
+            out.append(round(max(0.0, v["coulomb_mm_s"] * K / v["K"]), 6))
+        return out[0], out[1]
+
     def prepare(self, ctx: Context, progress: bool = False) -> dict:
         """Both axes identified on the rig (``hil identify cnc``: 6 s of voltage steps)."""
         rig, over = launch.load_private(ctx.rig, list(ctx.overrides), "identify")
@@ -299,8 +313,7 @@ class Paper1Smooth(Paper1):
         return {"axes": identify_cnc(rig, ctx.rig, over, ctx.mode, record, start_devices=is_virtual(rig))}
 
     def spec(self, case: str, ctx: Context):
-        axes = ctx.prepared["axes"]
-        coulomb = (round(axes["x"]["coulomb_mm_s"], 6), round(axes["y"]["coulomb_mm_s"], 6))
+        coulomb = self.coulomb(ctx.prepared["axes"])
         if case == "cam":
             spec = paper1.RunSpec(contour=str(self.CAM), q=1e-3, q_b=0.1, rig=ctx.rig, mode=ctx.mode,
                                   overrides=tuple(ctx.overrides), record=ctx.record)

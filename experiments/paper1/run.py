@@ -87,6 +87,9 @@ class RunSpec:
 def run(spec: RunSpec) -> dict:
     if spec.controller not in CONTROLLERS:
         raise ValueError(f"controller {spec.controller!r} is not allowed; allowed: {', '.join(CONTROLLERS)}")
+    if spec.coulomb_mm_s and (spec.voltage_law != "smooth" or spec.controller == "ccc"):
+        raise ValueError("--coulomb: the friction feed-forward is the smooth law's (--voltage-law smooth, with the "
+                         "hierarchical or decentralized controller)")
     rig, over = launch.load_private(spec.rig, list(spec.overrides), "contour")
     offsets = gcode_offsets(rig)
     gw_extra = launch.bus_log_args(spec.bus_log)

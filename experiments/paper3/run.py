@@ -44,11 +44,17 @@ from hiltools import launch
 from hiltools.records import load
 
 from .empc import build
+from .. import smoothness
 from ..registry import Experiment, experiment
 
 CONTROLLERS = ("hmpc", "hgtc")
 TRIM_MM = 2.0
 RESOLUTION_N = 7.0
+#: the ringing after a switch to velocity emphasis (issue 29): the command against its own 20 ms
+#: moving mean, from 50 ms after the switch to the next switch (at most 0.5 s), V
+RING_MEAN_S, RING_FROM_S, RING_UNTIL_S = 0.02, 0.05, 0.5
+#: at rest: from this long after the stop, until the next start (s)
+REST_AFTER_S = 0.2
 BUBBLE_DROP_N = 40.0
 BUBBLE_WITHIN_S = 0.002
 #: Paper III's dwell per run paste (s); other presets get the rig's.
@@ -188,8 +194,46 @@ def metrics(record: str, F_ref: float, zero_flow_N: float, prog) -> dict:
     wall = r["wall_s"]
     timing = _timing(r)
     return {"dashes": dashes, "summary": summary, "F_ref_N": F_ref, "samples": int(len(r["k"])), "timing": timing,
+            "smoothness": _command(r, ext, on, off, dashes, T),
             "faults": sorted({e["kind"] for e in r["events"] if e["latched"]}),
             "realtime_factor": round(float(r["t_s"][-1] - r["t_s"][0]) / max(1e-9, float(wall[-1] - wall[0])), 2)}
+
+
+def _command(r: dict, ext: np.ndarray, on: np.ndarray, off: np.ndarray, dashes: list[dict], T: float) -> dict:
+    """The ram command's smoothness (:mod:`experiments.smoothness`) over the whole run, while
+    extruding once the force is reached, and at rest (``REST_AFTER_S`` after a stop to the next
+    start); and ``velocity_switch_ringing_V``: the largest distance of the command from its 20 ms
+    moving mean from 50 ms after each switch to velocity emphasis (the controller's ``force_mode``
+    trace 1 -> 0) to the next switch, at most 0.5 s (None without that trace)."""
+    u = r["applied"][:, 0]
+    n = len(u)
+    extruding = np.zeros(n, bool)
+    for a, b, d in zip(on, off, dashes):
+        if d["time_to_force_s"] is not None:           # a dash that never reached its force has no steady part
+            extruding[int(a) + int(round(d["time_to_force_s"] / T)):int(b)] = True
+    rest = ~ext
+    for b in off:
+        rest[int(b):int(b) + int(round(REST_AFTER_S / T))] = False
+    out = {"u_ram": {"run": smoothness.one(u, np.ones(n, bool), T), "extruding": smoothness.one(u, extruding, T),
+                     "rest": smoothness.one(u, rest, T)}}
+    names = r["trace_names"]
+    ring = None
+    if "force_mode" in names and n:
+        mode = r["trace"][:, names.index("force_mode")]
+        sw = np.flatnonzero((mode[:-1] > 0.5) & (mode[1:] < 0.5)) + 1
+        m = max(1, int(round(RING_MEAN_S / T)))
+        mean = np.convolve(np.nan_to_num(u), np.ones(m) / m, mode="same")
+        nxt = np.flatnonzero(np.diff((mode > 0.5).astype(np.int8)) != 0) + 1
+        for s0 in sw:
+            later = nxt[nxt > s0]
+            end = min(int(later[0]) if len(later) else n, s0 + int(round(RING_UNTIL_S / T)), n)
+            a = s0 + int(round(RING_FROM_S / T))
+            if end > a:
+                dev = float(np.nanmax(np.abs(u[a:end] - mean[a:end])))
+                ring = dev if ring is None else max(ring, dev)
+    out["velocity_switch_ringing_V"] = None if ring is None else round(ring, 4)
+    out["velocity_switches"] = int(len(sw)) if "force_mode" in names and n else None
+    return out
 
 
 def _dash(i: int, a: int, b: int, on: np.ndarray, t_s: np.ndarray, F: np.ndarray, sensor: tuple, F_ref: float,

@@ -261,7 +261,7 @@ def test_the_smooth_law_keeps_the_decentralized_corner_below_the_limit_with_a_sm
 
 def test_the_smooth_law_on_the_hierarchical_case_holds_the_force_with_millivolt_steps(ident, results):
     """Case I (q/q_b = 2e-4) with the smooth law: the steady force error below the paper's law's
-    median over the phases, the steady x error a tenth of the paper's law's, and millivolt steps
+    median over the phases, the steady x error under a fifth of the paper's law's, and millivolt steps
     (the paper's law: ~11 V). Its residual of a few millivolts reverses ~64 % of its steps (docs/paper1.md)."""
     m = run(case_spec("I", ident["model"], voltage_law="smooth"))
     assert m["faults"] == []

@@ -9,8 +9,8 @@ from experiments.suites import SUITES, Figure, Golden, suite
 from gateway.config import load_rig
 
 
-@pytest.mark.parametrize("rig, runs", [("cnc-virtual", {"paper1"}), ("cnc-milling-virtual", {"paper2"}),
-                                       ("fef-virtual", {"paper3"}), ("cnc-socketcan", {"paper1", "paper2"}),
+@pytest.mark.parametrize("rig, runs", [("cnc-virtual", {"paper1", "paper1-smooth"}), ("cnc-milling-virtual", {"paper2"}),
+                                       ("fef-virtual", {"paper3"}), ("cnc-socketcan", {"paper1", "paper1-smooth", "paper2"}),
                                        ("fef-socketcan", set())])
 def test_each_suite_runs_where_its_rig_has_what_it_drives(rig, runs):
     r = load_rig(rig)
