@@ -64,7 +64,27 @@ class GcodeSettings:
 
 
 @dataclass(frozen=True)
-class ContourSettings(GcodeSettings):
+class VoltageLawSettings(GcodeSettings):
+    """The voltage law of an error-space path follower (Paper I's contour and Paper II's milling
+    controllers), :class:`controllers.errorspace.SmoothLaw`'s constants and its friction feed-forward."""
+
+    voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
+                               doc="paper: eq. (25)/(36) as printed (cancels the sampling zero: chatters); smooth: the zero kept, "
+                                   "an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
+    smoothing: float = setting(8.0, above=0.0, maxval=1e6,
+                               doc="smooth law: the weight of a volt step in units of the paper's r_b on (b1'+b2') du "
+                                   "(1: the paper's cost at low frequency)")
+    observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
+                                            doc="smooth law: the error model's noise against the counts' quantisation noise")
+    coulomb_x_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: x's Coulomb friction, fed forward where the reference reverses "
+                                        "(hil identify cnc's coulomb_mm_s; 0: none)")
+    coulomb_y_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
+                                    doc="smooth law: y's Coulomb friction, fed forward where the reference reverses")
+
+
+@dataclass(frozen=True)
+class ContourSettings(VoltageLawSettings):
     """contour: ``diamond``, ``freeform`` or a G-code file; size_mm, speed_mm_s (the
     interpolator's feed); q, q_b, r_b: the weights (Paper I: R_b = 8 I2, Q_b = q_b I6); the axis
     models (default Paper I's); grid: gain-table nodes per side; settle_s: time held at the end;
@@ -88,19 +108,6 @@ class ContourSettings(GcodeSettings):
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
     corner_law: str = setting("eq26", choices=CORNER_LAWS,
                               doc="eq26: Paper I's aggregation everywhere; apex: past a sharp corner, the distance to its apex (docs/paper1.md)")
-    voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
-                               doc="paper: eq. (25) as printed (cancels the sampling zero: chatters); smooth: the zero kept, "
-                                   "an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
-    smoothing: float = setting(8.0, above=0.0, maxval=1e6,
-                               doc="smooth law: the weight of a volt step in units of the paper's r_b on (b1'+b2') du "
-                                   "(1: the paper's cost at low frequency)")
-    observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
-                                            doc="smooth law: the error model's noise against the counts' quantisation noise")
-    coulomb_x_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
-                                    doc="smooth law: x's Coulomb friction, fed forward where the reference reverses "
-                                        "(hil identify cnc's coulomb_mm_s; 0: none)")
-    coulomb_y_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
-                                    doc="smooth law: y's Coulomb friction, fed forward where the reference reverses")
 
 
 def gcode_options(s) -> dict:

@@ -37,8 +37,8 @@ from hillink.protocol import RigInfo
 from hilconf import derived, setting
 
 from .base import ControllerError
-from .contour import GcodeSettings, HierarchicalContour, PathFollower, smooth_law
-from .errorspace import VOLTAGE_LAWS, AxisModel, Weights
+from .contour import HierarchicalContour, PathFollower, VoltageLawSettings, smooth_law
+from .errorspace import AxisModel, Weights
 from .forcemodel import ForceModel, ForceModelError
 from .gains import Aggregation, GainTable, law_gain
 from .registry import controller
@@ -68,7 +68,7 @@ def weights(s: "MillingSettings") -> Weights:
 
 
 @dataclass(frozen=True)
-class MillingSettings(GcodeSettings):
+class MillingSettings(VoltageLawSettings):
     """contour: ``diamond`` or a G-code file; force_ref_N: the desired maximum normal force per
     revolution (Paper II: 30 N); spindle_rpm, depth_of_cut_mm: the cut (must be the rig's); model:
     the force model (a rig name: its ``hil identify milling`` artifact, or a .json file); q, q_b,
@@ -100,19 +100,9 @@ class MillingSettings(GcodeSettings):
     grid: int = setting(61, unit="nodes", minval=5, maxval=401, doc="gain-table nodes per side")
     limit_V: float = setting(10.0, unit="V", above=0.0, maxval=10.0, doc="output saturation")
     predict_stale: bool = setting(True, doc="carry a late or lost position forward with the axis model")
-    voltage_law: str = setting("paper", choices=VOLTAGE_LAWS,
-                               doc="paper: eq. (36) as printed (cancels the sampling zero: chatters); smooth: the zero "
-                                   "kept, an observer on the counts, ZPETC feed-forward (docs/paper1.md)")
     smoothing: float = setting(1.0, above=0.0, maxval=1e6,
                                doc="smooth law: the weight of a volt step in units of r_b on (b1'+b2') du "
-                                   "(1: the paper's cost at low frequency)")
-    observer_process_ratio: float = setting(1e-6, above=0.0, maxval=1e6,
-                                            doc="smooth law: the error model's noise against the counts' quantisation noise")
-    coulomb_x_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
-                                    doc="smooth law: x's Coulomb friction, fed forward where the reference reverses "
-                                        "(hil identify cnc's coulomb_mm_s; 0: none)")
-    coulomb_y_mm_s: float = setting(0.0, unit="mm/s", minval=0.0, maxval=100.0,
-                                    doc="smooth law: y's Coulomb friction, fed forward where the reference reverses")
+                                   "(1: the paper's cost at low frequency; Paper II's default, Paper I's is 8)")
     speed_mm_s: float = derived(0.0, doc="the reference feed from force_ref_N (eq. 18-20), mm/s")
 
 
