@@ -25,6 +25,14 @@ SPEED_JUMP_SHARE = 0.25
 SPEED_JUMP_MIN_MM_S = 0.05
 
 
+def voltage_law_argument(p, equation: str) -> None:
+    """``--voltage-law`` of ``hil run contour``, ``hil run milling`` and ``hil report milling``
+    (``equation``: the paper's law, "(25)" or "(36)"; checked by the controllers' settings)."""
+    p.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
+                   help=f"paper: eq. {equation} as printed, the reproduction (cancels the sampling zero: the command "
+                        "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
+
+
 def offsets_setting(offsets: dict) -> str:
     """The work offsets as a controller's ``--set`` value (an inline TOML table)."""
     return "work_offsets_mm={" + ", ".join(f"{k} = [{v[0]}, {v[1]}]" for k, v in offsets.items()) + "}"

@@ -32,7 +32,7 @@ from controllers.trajectories import interpolate
 from hilconf.arguments import RUN, add, rig
 from hiltools import launch
 
-from ..cnc import check_path_fits, gcode_offsets, metrics, offsets_setting
+from ..cnc import check_path_fits, gcode_offsets, metrics, offsets_setting, voltage_law_argument
 from ..gaintables import ensure_gains
 from ..registry import Experiment, experiment
 
@@ -128,9 +128,7 @@ class RunContour(Experiment):
         r.add_argument("--corner-law", choices=("eq26", "apex"), default="eq26",
                        help="eq26: Paper I's aggregation (the reproduction); apex: the distance to a sharp corner's "
                             "apex while the tool is past it (docs/paper1.md)")
-        r.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
-                       help="paper: eq. (25) as printed, the reproduction (cancels the sampling zero: the command "
-                            "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
+        voltage_law_argument(r, "(25)")
         r.add_argument("--coulomb", type=float, nargs=2, default=None, metavar=("X_MM_S", "Y_MM_S"),
                        help="with --voltage-law smooth: each axis's Coulomb friction to feed forward where the "
                             "reference reverses, mm/s (hil identify cnc's coulomb_mm_s; default none)")

@@ -14,6 +14,7 @@ from gateway.config import load_rig
 from hiltools.records import load
 
 from ..cluster import fan_out
+from ..cnc import voltage_law_argument
 from ..registry import Experiment, experiment
 from .forces import lateral_force, per_rev_max, rev_samples
 from .run import (
@@ -237,8 +238,7 @@ class ReportMilling(Experiment):
                        help="run each case N times, its right corner moved over one tooth period (default 1: once)")
         weights_unit_argument(p)
         force_cap_argument(p)
-        p.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
-                       help="paper: eq. (36) as printed (the reproduction); smooth: the sampling zero kept (docs/paper1.md)")
+        voltage_law_argument(p, "(36)")
 
     def main(self, args) -> int:
         cases = tuple(c.strip() for c in args.cases.split(",")) if args.cases else (*HIER_CASES, *DEC_CASES)

@@ -43,7 +43,7 @@ from hiltools.records import load
 
 from ..cnc import check_path_fits, gcode_offsets
 from ..cnc import metrics as contour_metrics
-from ..cnc import offsets_setting, windows
+from ..cnc import offsets_setting, voltage_law_argument, windows
 from ..gaintables import ensure_milling_gains
 from ..registry import Experiment, experiment
 from .forces import lateral_force, need_milling_rig, per_rev_max, rev_samples
@@ -279,9 +279,7 @@ class RunMilling(Experiment):
         r.add_argument("--rb", type=float, default=1e3, help="control weight r_b (default 1e3, Paper II)")
         weights_unit_argument(r)
         force_cap_argument(r)
-        r.add_argument("--voltage-law", choices=("paper", "smooth"), default="paper",
-                       help="paper: eq. (36) as printed, the reproduction (cancels the sampling zero: the command "
-                            "chatters); smooth: the zero kept, an observer on the counts (docs/paper1.md)")
+        voltage_law_argument(r, "(36)")
         r.add_argument("--force-ref", type=float, default=30.0, help="max normal force per revolution, N (default 30)")
         r.add_argument("--size", type=float, default=4.0, help="diamond size, mm (default 4)")
         r.add_argument("--spindle", type=float, default=None,
